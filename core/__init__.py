@@ -1,0 +1,1 @@
+"""Sinew core: the pipeline stages on (vertices, faces) arrays. Never imports bpy."""

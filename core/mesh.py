@@ -1,0 +1,164 @@
+"""Triangle-mesh basics shared by every stage: validation, topology, measures.
+
+A surface is a pair ``(vertices, faces)``: ``vertices`` float64 (n, 3) in millimetres,
+``faces`` int64 (m, 3), counter-clockwise seen from outside (outward normals).
+Everything here is vectorised; nothing loops over vertices in Python.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .errors import SinewError
+
+
+def as_surface(vertices, faces, *, name=None, stage=None):
+    """Validate and convert to ``(float64 (n,3), int64 (m,3))``; raise SinewError on bad input."""
+    v = np.asarray(vertices, dtype=np.float64)
+    try:
+        f = np.asarray(faces)
+    except ValueError:  # ragged polygon lists
+        raise SinewError("surface is not a triangle mesh (faces of mixed size)", obj=name, stage=stage)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise SinewError(f"vertices must be an (n, 3) array, got shape {v.shape}", obj=name, stage=stage)
+    if f.size == 0:
+        raise SinewError("surface has no faces", obj=name, stage=stage)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise SinewError(f"surface is not a triangle mesh (faces of shape {f.shape})", obj=name, stage=stage)
+    if not np.issubdtype(f.dtype, np.integer):
+        raise SinewError("face indices are not integers", obj=name, stage=stage)
+    f = f.astype(np.int64, copy=False)
+    if f.min() < 0 or f.max() >= len(v):
+        raise SinewError(f"face indices out of range 0..{len(v) - 1}", obj=name, stage=stage)
+    if not np.isfinite(v).all():
+        bad = int((~np.isfinite(v)).any(axis=1).sum())
+        raise SinewError(f"{bad} vertices have NaN or infinite coordinates", obj=name, stage=stage)
+    return v, f
+
+
+def edges_of(faces):
+    """Directed half-edges (3m, 2): face k gives rows 3k, 3k+1, 3k+2 = (a,b), (b,c), (c,a)."""
+    f = np.asarray(faces)
+    return np.stack([f, np.roll(f, -1, axis=1)], axis=2).reshape(-1, 2)
+
+
+def unique_edges(faces):
+    """Undirected edges (e, 2) with e[:,0] < e[:,1], plus for every half-edge its edge id."""
+    he = np.sort(edges_of(faces), axis=1)
+    edges, inverse = np.unique(he, axis=0, return_inverse=True)
+    return edges, inverse.reshape(-1)
+
+
+@dataclass
+class Topology:
+    """Edge-manifold diagnostics of a triangle surface."""
+    boundary_edges: int      # edges used by one face (holes)
+    nonmanifold_edges: int   # edges used by more than two faces
+    misoriented_edges: int   # interior edges whose two faces run the same way
+    components: int          # face-connected components
+
+    @property
+    def closed(self):
+        return self.boundary_edges == 0 and self.nonmanifold_edges == 0
+
+    @property
+    def oriented(self):
+        return self.misoriented_edges == 0
+
+
+def topology(faces):
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return Topology(0, 0, 0, 0)
+    he = edges_of(f)
+    edges, inv = unique_edges(f)
+    count = np.bincount(inv, minlength=len(edges))
+    # orientation: on a consistently oriented 2-manifold, each edge is used once a->b, once b->a
+    forward = (he[:, 0] < he[:, 1]).astype(np.int64)
+    n_forward = np.bincount(inv, weights=forward, minlength=len(edges)).astype(np.int64)
+    interior = count == 2
+    misoriented = int((interior & (n_forward != 1)).sum())
+    return Topology(boundary_edges=int((count == 1).sum()),
+                    nonmanifold_edges=int((count > 2).sum()),
+                    misoriented_edges=misoriented,
+                    components=int(face_components(f)[0]))
+
+
+def face_adjacency_matrix(faces):
+    """Sparse (m, m) matrix with a 1 where two faces share an edge."""
+    f = np.asarray(faces, dtype=np.int64)
+    _, inv = unique_edges(f)
+    face_of_he = np.repeat(np.arange(len(f)), 3)
+    inc = sp.csr_matrix((np.ones(len(inv)), (face_of_he, inv)), shape=(len(f), inv.max() + 1))
+    adj = (inc @ inc.T).tocsr()
+    adj.setdiag(0)
+    adj.eliminate_zeros()
+    return adj
+
+
+def face_components(faces):
+    """(count, labels) of edge-connected face components."""
+    adj = face_adjacency_matrix(faces)
+    return connected_components(adj, directed=False)
+
+
+def vertex_adjacency_matrix(faces, n_vertices):
+    """Symmetric sparse (n, n) 0/1 matrix of mesh edges."""
+    edges, _ = unique_edges(faces)
+    i = np.concatenate([edges[:, 0], edges[:, 1]])
+    j = np.concatenate([edges[:, 1], edges[:, 0]])
+    return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
+
+
+def face_normals(vertices, faces, *, unit=True):
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    if unit:
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    return n
+
+
+def vertex_normals(vertices, faces):
+    """Unit vertex normals: the average of the unit normals of the faces around each vertex (eq. 6)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    fn = face_normals(v, f)
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    length = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, length, out=np.zeros_like(vn), where=length > 0)
+
+
+def signed_volume(vertices, faces):
+    """Volume enclosed by a closed surface (positive for outward normals), mm^3."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if len(f) == 0:
+        return 0.0
+    c = v[f].mean(axis=(0, 1))  # shift to the centroid for accuracy far from the origin
+    a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
+    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+
+
+def surface_area(vertices, faces):
+    return float(0.5 * np.linalg.norm(face_normals(vertices, faces, unit=False), axis=1).sum())
+
+
+def remove_unused_vertices(vertices, faces):
+    """Drop vertices no face uses; returns (vertices, faces, old_index_of_new)."""
+    used = np.unique(np.asarray(faces).ravel())
+    remap = np.full(len(vertices), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return np.asarray(vertices)[used], remap[faces], used
+
+
+def summary(vertices, faces):
+    """The ``surface`` record of report.json for one closed surface."""
+    topo = topology(faces)
+    return {"vertices": int(len(vertices)), "faces": int(len(faces)),
+            "volume_mm3": signed_volume(vertices, faces), "closed": bool(topo.closed),
+            "oriented": bool(topo.oriented), "components": topo.components}
