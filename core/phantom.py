@@ -18,15 +18,15 @@ import numpy as np
 from .dataset import Attachment, Dataset, SurfaceObject
 
 NOISE_MM = 0.4
-SEGMENTS = 40
-RING_SPACING_MM = 2.5
+SEGMENTS = 64
+RING_SPACING_MM = 1.6
 ATTACH_DISTANCE_MM = 6.0
 FOOT_TOP_Z = 45.0
 SOLEUS_BOTTOM_Z = 150.0
 SOLEUS_GAP_MM = SOLEUS_BOTTOM_Z - FOOT_TOP_Z
 TA_TIBIA_OVERLAP_MM = 4.0
 
-TIBIA = dict(start=(0, 0, 60), end=(0, 0, 420), radius=lambda t: (16 + 4 * t ** 3, 16 + 4 * t ** 3))
+TIBIA = dict(start=(0, 0, 80), end=(0, 0, 420), radius=lambda t: (16 + 4 * t ** 3, 16 + 4 * t ** 3))
 FIBULA = dict(start=(41, -20, 70), end=(41, -20, 400), radius=lambda t: (7.0, 7.0))
 CALCANEUS = dict(start=(0, -40, 22.5), end=(0, 40, 22.5), radius=lambda t: (22.5, 22.5))
 
@@ -39,16 +39,25 @@ def _frame(tangent):
     return u, np.cross(tangent, u)
 
 
-def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None):
+def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None, cap_rings=8):
     """Closed tube through the centreline points ``centre`` (k, 3) with elliptic radii (k, 2).
 
-    Vertices: k rings of ``segments`` and two poles (first and last centreline points pushed out
-    by the end radius). Faces point outward.
+    Each end is closed by ``cap_rings`` rings on a half-ellipsoid and a pole vertex, so the
+    ends are round (no needle fans). Vertices: rings of ``segments``, then the two poles.
+    Faces point outward.
     """
     centre = np.asarray(centre, dtype=float)
     radii = np.asarray(radii, dtype=float)
     tangent = np.gradient(centre, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    # rounded ends: rings on a quarter-circle profile beyond each end of the centreline
+    a = np.linspace(0, np.pi / 2, cap_rings + 2)[1:-1]
+    depth0, depth1 = radii[0].mean(), radii[-1].mean()
+    head = centre[0] - tangent[0] * (depth0 * np.sin(a[::-1]))[:, None]
+    tail = centre[-1] + tangent[-1] * (depth1 * np.sin(a))[:, None]
+    centre = np.concatenate([head, centre, tail])
+    radii = np.concatenate([radii[0] * np.cos(a[::-1])[:, None], radii, radii[-1] * np.cos(a)[:, None]])
+    tangent = np.concatenate([np.repeat(tangent[:1], cap_rings, 0), tangent, np.repeat(tangent[-1:], cap_rings, 0)])
     u, w = _frame(tangent)
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
     ring = (centre[:, None, :] + radii[:, None, 0:1] * np.cos(phi)[None, :, None] * u[:, None, :]
@@ -56,9 +65,9 @@ def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None):
     if noise:
         radial = ring - centre[:, None, :]
         ring += radial / np.linalg.norm(radial, axis=2, keepdims=True) * rng.normal(0, noise, ring.shape[:2])[..., None]
+    ends = np.array([head[0] - tangent[0] * depth0 * (1 - np.sin(a[-1])),
+                     tail[-1] + tangent[-1] * depth1 * (1 - np.sin(a[-1]))])
     k, s = len(centre), segments
-    ends = np.array([centre[0] - tangent[0] * radii[0].mean() * 0.5,
-                     centre[-1] + tangent[-1] * radii[-1].mean() * 0.5])
     vertices = np.concatenate([ring.reshape(-1, 3), ends])
     idx = np.arange(k * s).reshape(k, s)
     a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
@@ -109,20 +118,20 @@ def make_phantom(seed=0):
     (cal_v, cal_f), _ = _straight(CALCANEUS, rng)
 
     # soleus: behind tibia and fibula, bottom end 105 mm above the foot bone's top
-    t = np.linspace(0, 1, 76)
-    sol_c = np.stack([14 + 0 * t, -35 + 0 * t, SOLEUS_BOTTOM_Z + t * (340 - SOLEUS_BOTTOM_Z)], 1)
+    t = np.linspace(0, 1, 120)
+    sol_c = np.stack([14 + 0 * t, -35 + 0 * t, SOLEUS_BOTTOM_Z + 7 + t * (333 - SOLEUS_BOTTOM_Z)], 1)  # +7: the rounded end
     sol_r = np.stack([_belly(t, 16, 6), _belly(t, 26, 8)], 1)  # (along y, along x)
     sol_v, sol_f = swept_tube(sol_c, sol_r, noise=NOISE_MM, rng=rng)
 
     # tibialis anterior: in front of the tibia, pushed into it by TA_TIBIA_OVERLAP_MM
-    t = np.linspace(0, 1, 100)
+    t = np.linspace(0, 1, 170)
     ta_r = np.stack([_belly(t, 12, 5), _belly(t, 12, 5)], 1)
     ta_y = TIBIA["radius"](0.5)[0] + 12 - TA_TIBIA_OVERLAP_MM
     ta_c = np.stack([0 * t, ta_y + 0 * t, 120 + t * 270], 1)
     ta_v, ta_f = swept_tube(ta_c, ta_r, noise=NOISE_MM, rng=rng)
 
     # gastrocnemius: behind the soleus, with a kink at z = 330 sharper than its radius (the fold)
-    z = np.linspace(240, 430, 80)
+    z = np.linspace(240, 430, 120)
     kink = np.clip((z - 330) / 6.0, 0, 1)  # the centreline steps back 14 mm within 6 mm of height
     gas_c = np.stack([10 + 0 * z, -88 + 14 * kink, z], 1)
     tg = (z - z[0]) / (z[-1] - z[0])

@@ -1,0 +1,153 @@
+"""Blender meshes <-> ``core`` arrays, in millimetres and world space.
+
+Units: ``core`` works in millimetres. One Blender unit is ``scene.unit_settings.scale_length``
+metres, so a coordinate in Blender units times ``mm_per_unit(scene)`` is millimetres. Import
+divides by it (a default metre scene gets real-size objects: a 400 mm tibia is 0.4 units);
+a scene set up with scale 0.001 keeps the millimetre numbers as they are.
+Object transforms (parents included) are applied on read (``matrix_world``) and undone on
+write, so objects keep their transforms and nothing assumes identity matrices.
+"""
+import bpy
+import numpy as np
+
+from ..core.errors import SinewError
+
+ATTACHMENT_PREFIX = "attachment:"
+TENDON_GROUP = "tendon"
+
+
+def mm_per_unit(scene):
+    return scene.unit_settings.scale_length * 1000.0
+
+
+def _matrix(obj):
+    return np.array(obj.matrix_world, dtype=np.float64)
+
+
+def read_mesh(obj, scene):
+    """World-space ``(vertices mm (n,3), triangles (m,3), triangulated polygon count)``.
+
+    Quads and n-gons are triangulated (Blender's loop triangles); the count is reported.
+    """
+    if obj.type != "MESH":
+        raise SinewError(f"is a {obj.type.lower()}, not a mesh", obj=obj.name)
+    mesh = obj.data
+    n = len(mesh.vertices)
+    co = np.empty(n * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(n, 3)
+    sizes = np.empty(len(mesh.polygons), dtype=np.int64)
+    mesh.polygons.foreach_get("loop_total", sizes)
+    if (sizes == 3).all():
+        loops = np.empty(len(mesh.loops), dtype=np.int64)
+        mesh.loops.foreach_get("vertex_index", loops)
+        tris = loops.reshape(-1, 3)
+        triangulated = 0
+    else:
+        mesh.calc_loop_triangles()
+        tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+        mesh.loop_triangles.foreach_get("vertices", tris)
+        tris = tris.reshape(-1, 3)
+        triangulated = int((sizes > 3).sum())
+    m = _matrix(obj)
+    world = co @ m[:3, :3].T + m[:3, 3]
+    return world * mm_per_unit(scene), tris, triangulated
+
+
+def write_coordinates(obj, scene, vertices_mm):
+    """Same topology, new positions: keeps vertex groups, materials, UVs."""
+    mesh = obj.data
+    if len(vertices_mm) != len(mesh.vertices):
+        raise SinewError("vertex count changed; cannot write coordinates in place", obj=obj.name)
+    local = _to_local(obj, scene, vertices_mm)
+    mesh.vertices.foreach_set("co", local.astype(np.float32).ravel())
+    mesh.update()
+
+
+def _to_local(obj, scene, vertices_mm):
+    m_inv = np.linalg.inv(_matrix(obj))
+    world = np.asarray(vertices_mm, dtype=np.float64) / mm_per_unit(scene)
+    return world @ m_inv[:3, :3].T + m_inv[:3, 3]
+
+
+def fill_mesh(mesh, vertices_local, faces):
+    """Replace a mesh's geometry with triangles, vectorised."""
+    mesh.clear_geometry()
+    v = np.asarray(vertices_local, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int32)
+    mesh.vertices.add(len(v))
+    mesh.vertices.foreach_set("co", v.ravel())
+    mesh.loops.add(f.size)
+    mesh.loops.foreach_set("vertex_index", f.ravel())
+    mesh.polygons.add(len(f))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
+    mesh.polygons.foreach_set("loop_total", np.full(len(f), 3, dtype=np.int32))
+    mesh.update(calc_edges=True)
+    mesh.validate(verbose=False)
+
+
+def write_mesh(obj, scene, vertices_mm, faces):
+    """New topology in the object's own frame. Vertex groups are emptied: callers re-derive them."""
+    fill_mesh(obj.data, _to_local(obj, scene, vertices_mm), faces)
+
+
+def new_mesh_object(name, scene, vertices_mm, faces, collection):
+    """A mesh object with identity transform holding world-space millimetre data."""
+    mesh = bpy.data.meshes.new(name)
+    fill_mesh(mesh, np.asarray(vertices_mm) / mm_per_unit(scene), faces)
+    obj = bpy.data.objects.new(name, mesh)
+    collection.objects.link(obj)
+    return obj
+
+
+def vertex_groups(obj):
+    """``{group name: int64 vertex indices}`` for Sinew's groups (attachments and tendon)."""
+    wanted = {g.index: g.name for g in obj.vertex_groups
+              if g.name.startswith(ATTACHMENT_PREFIX) or g.name == TENDON_GROUP}
+    members = {name: [] for name in wanted.values()}
+    if not wanted:
+        return {}
+    for v in obj.data.vertices:  # Blender exposes memberships only per vertex
+        for g in v.groups:
+            name = wanted.get(g.group)
+            if name is not None and g.weight > 0:
+                members[name].append(v.index)
+    return {name: np.asarray(idx, dtype=np.int64) for name, idx in members.items()}
+
+
+def set_vertex_group(obj, name, indices):
+    group = obj.vertex_groups.get(name) or obj.vertex_groups.new(name=name)
+    group.remove(list(range(len(obj.data.vertices))))
+    idx = np.asarray(indices, dtype=np.int64)
+    if len(idx):
+        group.add(idx.tolist(), 1.0, "REPLACE")
+    return group
+
+
+def collection(name, scene, *, hidden=False):
+    coll = bpy.data.collections.get(name)
+    if coll is None:
+        coll = bpy.data.collections.new(name)
+        scene.collection.children.link(coll)
+        if hidden:
+            coll.hide_viewport = True
+            coll.hide_render = True
+    return coll
+
+
+def keep_original(obj, scene, stage):
+    """Hidden copy of ``obj`` in the 'Originals' collection, once per object (the first input)."""
+    originals = collection("Originals", scene, hidden=True)
+    name = f"{obj.name} (original)"
+    if name in originals.objects:
+        return originals.objects[name]
+    copy = obj.copy()
+    copy.data = obj.data.copy()
+    copy.name = name
+    copy.sinew.kind = "original"
+    copy.parent = None
+    copy.matrix_world = obj.matrix_world
+    originals.objects.link(copy)
+    copy["sinew_original_of"] = obj.name
+    copy["sinew_stage"] = stage
+    return copy

@@ -1,0 +1,100 @@
+"""VTK XML UnstructuredGrid (``.vtu``) of all parts, for ParaView.
+
+Every part is written, including those left out of the solver files, so the picture shows
+what the solvers do not get; cell data ``in_solve`` tells which. Arrays are inline binary:
+base64 of a UInt64 byte count followed by the little-endian values (VTK's uncompressed
+``format="binary"``), written straight from numpy.
+
+- Points: Float64 (mm), in the exporters' shared Assembly order.
+- Cells: tetra (VTK type 10), connectivity/offsets Int64.
+- CellData: ``object_id`` (index into FieldData ``object_names``), ``role_id`` (index into
+  ``role_names``), ``tendon`` (1 for tendon-material elements), ``in_solve``.
+- PointData: ``nodeset_<key>`` (UInt8 0/1) for every node-set key of any part, e.g.
+  ``nodeset_attachment:tibia_l``, ``nodeset_tendon``.
+- FieldData: ``object_names``, ``role_names`` as VTK String arrays (ascii: each string's
+  character codes followed by 0).
+"""
+import base64
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import ROLES
+from .fe_model import STAGE, ExportResult, assemble, summarize
+from .errors import SinewError
+from .surface_io import atomic_write
+
+VTK_TETRA = 10
+_VTK_TYPE = {np.dtype("float64"): "Float64", np.dtype("int64"): "Int64", np.dtype("int32"): "Int32",
+             np.dtype("uint8"): "UInt8"}
+
+
+def _attr(text):
+    return (str(text).replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;")
+            .replace(">", "&gt;"))
+
+
+def _array(name, values, components=1):
+    values = np.ascontiguousarray(values)
+    data = values.astype(values.dtype.newbyteorder("<"), copy=False).tobytes()
+    payload = base64.b64encode(np.uint64(len(data)).tobytes() + data).decode("ascii")
+    return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" '
+            f'NumberOfComponents="{components}" format="binary">{payload}</DataArray>\n').encode("ascii")
+
+
+def _string_array(name, strings):
+    codes = " ".join(" ".join(map(str, s.encode("utf-8"))) + " 0" if s else "0" for s in strings)
+    return (f'<DataArray type="String" Name="{_attr(name)}" NumberOfTuples="{len(strings)}" '
+            f'format="ascii">{codes}</DataArray>\n').encode("utf-8")
+
+
+def write_vtu(path, model):
+    """Write every part of ``model`` to ``path`` (.vtu); return an ExportResult."""
+    model.validate()
+    left_out = model.constraint_problems()
+    asm = assemble(model.parts)
+    if not len(asm.elements):
+        raise SinewError("the model has no elements", obj=model.name, stage=STAGE)
+    n_parts = len(asm.parts)
+    counts = np.diff(asm.elem_start)
+    object_id = np.repeat(np.arange(n_parts, dtype=np.int32), counts)
+    role_id = np.repeat(np.array([ROLES.index(p.role) for p in asm.parts], dtype=np.int32), counts)
+    in_solve = np.repeat(np.array([p.name not in left_out for p in asm.parts], dtype=np.uint8), counts)
+    tendon = np.zeros(len(asm.elements), dtype=np.uint8)
+    for i in range(n_parts):
+        tendon[asm.tendon(i)] = 1
+
+    keys = sorted({k for sets in asm.node_sets for k in sets})
+    marks = {k: np.zeros(len(asm.nodes), dtype=np.uint8) for k in keys}
+    for sets in asm.node_sets:
+        for k, ids in sets.items():
+            marks[k][ids] = 1
+
+    with atomic_write(path, "wb") as fh:
+        fh.write(b'<?xml version="1.0" encoding="UTF-8"?>\n'
+                 b'<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" '
+                 b'header_type="UInt64">\n<UnstructuredGrid>\n<FieldData>\n')
+        fh.write(_string_array("object_names", [p.name for p in asm.parts]))
+        fh.write(_string_array("role_names", list(ROLES)))
+        fh.write(b"</FieldData>\n")
+        fh.write(f'<Piece NumberOfPoints="{len(asm.nodes)}" NumberOfCells="{len(asm.elements)}">\n'
+                 .encode("ascii"))
+        fh.write(b"<PointData>\n")
+        for k in keys:
+            fh.write(_array(f"nodeset_{k}", marks[k]))
+        fh.write(b"</PointData>\n<CellData>\n")
+        fh.write(_array("object_id", object_id))
+        fh.write(_array("role_id", role_id))
+        fh.write(_array("tendon", tendon))
+        fh.write(_array("in_solve", in_solve))
+        fh.write(b"</CellData>\n<Points>\n")
+        fh.write(_array("Points", asm.nodes, 3))
+        fh.write(b"</Points>\n<Cells>\n")
+        fh.write(_array("connectivity", asm.elements.astype(np.int64).ravel()))
+        fh.write(_array("offsets", np.arange(4, 4 * len(asm.elements) + 1, 4, dtype=np.int64)))
+        fh.write(_array("types", np.full(len(asm.elements), VTK_TETRA, dtype=np.uint8)))
+        fh.write(b"</Cells>\n</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
+
+    return ExportResult("vtu", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
+                        summarize(asm, model.materials), {},
+                        notes=[f"{len(left_out)} unconstrained parts written with in_solve=0"] if left_out else [])

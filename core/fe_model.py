@@ -1,0 +1,423 @@
+"""The finite-element model handed to the exporters: one tet-mesh part per object.
+
+Units are consistent for millimetre geometry: length mm, force N, stress MPa (N/mm^2),
+density tonne/mm^3, time s, so gravity is 9810 mm/s^2. A part's node sets use the keys of
+FORMAT.md: ``attachment:<bone>`` (nodes bound to that bone) and ``tendon`` (nodes inside
+the tendon hulls); the elements whose four nodes are all tendon nodes get the tendon
+material. Exporters never write a part that a solver could not hold still: see
+:meth:`FEModel.constraint_problems`.
+
+Every exporter writes the same :class:`Assembly` (global node and element numbering:
+parts in model order, within a part the non-tendon elements first, then the tendon
+elements; unused nodes dropped), and its report is computed from those written arrays.
+"""
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .dataset import ROLES
+from .errors import SinewError
+
+STAGE = "export"
+GRAVITY_MM_S2 = 9810.0
+SOFT_ROLES = ("muscle", "tendon", "ligament", "cartilage")
+ATTACHMENT = "attachment:"
+TENDON = "tendon"
+
+
+@dataclass(frozen=True)
+class Material:
+    """Small-strain constants of one tissue; a soft tissue is neo-Hookean with these E, v."""
+    E: float         # Young's modulus, MPa
+    v: float         # Poisson's ratio
+    density: float   # tonne/mm^3
+    rigid: bool = False  # FEBio rigid body; CalculiX gets a stiff elastic material, nodes fixed
+
+    def as_dict(self):
+        return {"E_MPa": self.E, "v": self.v, "density_t_mm3": self.density, "rigid": self.rigid}
+
+
+# Defaults, overridable per model (FEModel.materials). Passive soft tissue in a static
+# gravity step: muscle ~100 kPa with v 0.45 (nearly incompressible, still fine for linear
+# tets); tendon and ligament are collagen-stiff (GPa / hundreds of MPa); cartilage at its
+# drained (equilibrium) modulus; bone is rigid in FEBio and cortical-stiff in CalculiX.
+MATERIALS = {
+    "muscle": Material(E=0.1, v=0.45, density=1.06e-9),
+    "tendon": Material(E=1200.0, v=0.4, density=1.12e-9),
+    "ligament": Material(E=300.0, v=0.4, density=1.10e-9),
+    "cartilage": Material(E=1.0, v=0.3, density=1.10e-9),
+    "bone": Material(E=17000.0, v=0.3, density=1.90e-9, rigid=True),
+}
+
+
+def tet_signed_volumes(nodes, tets):
+    """Signed volume of each tet (k,); positive when d lies on the side (b-a)x(c-a) points to."""
+    a, b, c, d = (nodes[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+
+
+def tet_quality(nodes, tets):
+    """Per tet: (min dihedral angle in degrees, circumradius / shortest edge)."""
+    p = nodes[tets]                                   # (k, 4, 3)
+    # outward normal of the face opposite vertex i, whatever the orientation
+    opposite = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+    f = p[:, opposite]                                # (k, 4, 3, 3)
+    n = np.cross(f[:, :, 1] - f[:, :, 0], f[:, :, 2] - f[:, :, 0])
+    away = np.einsum("kij,kij->ki", n, f[:, :, 0] - p)
+    n *= np.where(away < 0, -1.0, 1.0)[:, :, None]
+    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
+    i, j = np.triu_indices(4, 1)
+    cos = -np.einsum("kej,kej->ke", n[:, i], n[:, j])
+    dihedral = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).min(axis=1)
+
+    u, v, w = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    vw, wu, uv = np.cross(v, w), np.cross(w, u), np.cross(u, v)
+    det = np.einsum("ij,ij->i", u, vw)
+    num = (np.einsum("ij,ij->i", u, u)[:, None] * vw + np.einsum("ij,ij->i", v, v)[:, None] * wu
+           + np.einsum("ij,ij->i", w, w)[:, None] * uv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius = np.linalg.norm(num, axis=1) / np.abs(2.0 * det)
+        edges = p[:, j] - p[:, i]
+        shortest = np.linalg.norm(edges, axis=2).min(axis=1)
+        ratio = np.where(det != 0, radius / shortest, np.inf)
+    return dihedral, ratio
+
+
+def elements_within(tets, node_indices, n_nodes):
+    """Indices of the tets whose four nodes are all in ``node_indices``."""
+    inside = np.zeros(n_nodes, dtype=bool)
+    inside[np.asarray(node_indices, dtype=np.int64)] = True
+    return np.flatnonzero(inside[tets].all(axis=1))
+
+
+def safe_name(text):
+    """A solver-safe identifier: letters, digits, underscore; never starting with a digit."""
+    s = re.sub(r"[^A-Za-z0-9_]", "_", str(text))
+    return s if s and not s[0].isdigit() else "P_" + s
+
+
+@dataclass
+class Part:
+    """One object's tet mesh: local nodes (n,3) mm, tets (k,4) positively oriented, node sets."""
+    name: str
+    role: str
+    nodes: np.ndarray
+    tets: np.ndarray
+    node_sets: dict = field(default_factory=dict)  # key -> local node indices
+    tendon_elements: np.ndarray = None              # local tet indices; None: from node_sets["tendon"]
+
+    def __post_init__(self):
+        self.nodes = np.ascontiguousarray(self.nodes, dtype=np.float64)
+        tets = np.asarray(self.tets)
+        if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+            raise SinewError(f"tets must be a non-empty (k, 4) array, got shape {tets.shape}",
+                             obj=self.name, stage=STAGE)
+        if not np.issubdtype(tets.dtype, np.integer):
+            raise SinewError("tet node indices are not integers", obj=self.name, stage=STAGE)
+        self.tets = np.ascontiguousarray(tets, dtype=np.int64)
+        self.node_sets = {str(k): np.unique(np.asarray(v, dtype=np.int64).reshape(-1))
+                          for k, v in self.node_sets.items()}
+        self.check_structure()
+        if self.tendon_elements is None:
+            tendon = self.node_sets.get(TENDON)
+            self.tendon_elements = (np.zeros(0, np.int64) if tendon is None or self.role == "bone"
+                                    else elements_within(self.tets, tendon, len(self.nodes)))
+        self.tendon_elements = np.unique(np.asarray(self.tendon_elements, dtype=np.int64).reshape(-1))
+        self._check_range(self.tendon_elements, len(self.tets), "tendon_elements")
+
+    def _check_range(self, idx, n, what):
+        if len(idx) and (idx[0] < 0 or idx[-1] >= n):  # idx is sorted
+            bad = int(idx[0] if idx[0] < 0 else idx[-1])
+            raise SinewError(f"{what}: index {bad} out of range 0..{n - 1}", obj=self.name, stage=STAGE)
+
+    def check_structure(self):
+        """Shapes, finiteness and index ranges; raises SinewError."""
+        if self.role not in ROLES:
+            raise SinewError(f"unknown role {self.role!r} (one of {', '.join(ROLES)})",
+                             obj=self.name, stage=STAGE)
+        if self.nodes.ndim != 2 or self.nodes.shape[1] != 3:
+            raise SinewError(f"nodes must be an (n, 3) array, got shape {self.nodes.shape}",
+                             obj=self.name, stage=STAGE)
+        if not np.isfinite(self.nodes).all():
+            raise SinewError("nodes have NaN or infinite coordinates", obj=self.name, stage=STAGE)
+        if self.tets.min() < 0 or self.tets.max() >= len(self.nodes):
+            raise SinewError(f"tet node indices out of range 0..{len(self.nodes) - 1}",
+                             obj=self.name, stage=STAGE)
+        for key, idx in self.node_sets.items():
+            if key.startswith(ATTACHMENT) and not key[len(ATTACHMENT):]:
+                raise SinewError(f"node set {key!r} names no bone", obj=self.name, stage=STAGE)
+            self._check_range(idx, len(self.nodes), f"node set {key!r}")
+
+    @property
+    def soft(self):
+        return self.role in SOFT_ROLES
+
+    @property
+    def attachments(self):
+        """bone name -> local node indices, for the non-empty ``attachment:<bone>`` sets."""
+        return {k[len(ATTACHMENT):]: v for k, v in self.node_sets.items()
+                if k.startswith(ATTACHMENT) and len(v)}
+
+    def inverted(self):
+        """Number of tets with volume <= 0 (inverted or flat)."""
+        return int((tet_signed_volumes(self.nodes, self.tets) <= 0).sum())
+
+
+@dataclass
+class FEModel:
+    name: str
+    parts: list
+    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_MM_S2]))  # mm/s^2
+    materials: dict = field(default_factory=lambda: dict(MATERIALS))  # role -> Material
+
+    @classmethod
+    def with_superior(cls, name, parts, superior, **kw):
+        """Gravity pointing from head to feet, i.e. along ``-superior`` (Dataset.superior)."""
+        s = np.asarray(superior, dtype=np.float64)
+        return cls(name, parts, gravity=-GRAVITY_MM_S2 * s / np.linalg.norm(s), **kw)
+
+    def get(self, name):
+        for p in self.parts:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @property
+    def bones(self):
+        return {p.name for p in self.parts if p.role == "bone"}
+
+    def validate(self):
+        """Raise SinewError on anything a solver would reject or misread."""
+        if not self.parts:
+            raise SinewError("the model has no parts", obj=self.name, stage=STAGE)
+        names = [p.name for p in self.parts]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise SinewError(f"duplicate part names: {', '.join(dupes)}", obj=self.name, stage=STAGE)
+        safe = [safe_name(n).upper() for n in names]
+        clash = sorted({n for n, s in zip(names, safe) if safe.count(s) > 1})
+        if clash:
+            raise SinewError(f"part names collide once made solver-safe: {', '.join(clash)}",
+                             obj=self.name, stage=STAGE)
+        g = np.asarray(self.gravity, dtype=np.float64)
+        if g.shape != (3,) or not np.isfinite(g).all():
+            raise SinewError("gravity must be a finite 3-vector", obj=self.name, stage=STAGE)
+        bones = self.bones
+        for p in self.parts:
+            p.check_structure()
+            if p.role not in self.materials:
+                raise SinewError(f"no material for role {p.role!r}", obj=p.name, stage=STAGE)
+            bad = p.inverted()
+            if bad:
+                raise SinewError(f"{bad} of {len(p.tets)} tets are inverted or flat (volume <= 0)",
+                                 obj=p.name, stage=STAGE)
+            for bone in (k[len(ATTACHMENT):] for k in p.node_sets if k.startswith(ATTACHMENT)):
+                if bone not in bones:
+                    raise SinewError(f"attached to {bone!r}, which is not a bone part of the model",
+                                     obj=p.name, stage=STAGE)
+        if TENDON not in self.materials and any(len(p.tendon_elements) for p in self.parts):
+            raise SinewError("tendon elements but no tendon material", obj=self.name, stage=STAGE)
+
+    def without_missing_bones(self):
+        """A copy whose attachment sets to bones absent from the model are dropped, plus the
+        dropped ``(part, bone)`` pairs -- for a run where a bone failed an earlier stage."""
+        bones = self.bones
+        dropped, parts = [], []
+        for p in self.parts:
+            keep = {}
+            for k, v in p.node_sets.items():
+                if k.startswith(ATTACHMENT) and k[len(ATTACHMENT):] not in bones:
+                    dropped.append((p.name, k[len(ATTACHMENT):]))
+                else:
+                    keep[k] = v
+            parts.append(Part(p.name, p.role, p.nodes, p.tets, keep, p.tendon_elements))
+        return FEModel(self.name, parts, self.gravity, self.materials), dropped
+
+    def constraint_problems(self):
+        """Soft-tissue part name -> why a static solve could not hold it (no attachment to a
+        bone of the model, or a connected piece with fewer than three non-collinear attached
+        nodes). Such parts are left out of the solver files and reported."""
+        bones = self.bones
+        problems = {}
+        for p in self.parts:
+            if not p.soft:
+                continue
+            held = np.zeros(len(p.nodes), dtype=bool)
+            for bone, idx in p.attachments.items():
+                if bone in bones:
+                    held[idx] = True
+            held_used = held & _used_nodes(p)
+            if not held_used.any():
+                problems[p.name] = "no attachment to a bone of the model"
+                continue
+            free = _unheld_pieces(p, held_used)
+            if free:
+                problems[p.name] = (f"{free[0]} of {free[1]} connected pieces are not held by "
+                                    f"three non-collinear attachment nodes")
+        return problems
+
+    def unconstrained_parts(self):
+        return list(self.constraint_problems())
+
+    def summary(self):
+        """Report of the whole model (all parts), computed like the exporters' reports."""
+        return summarize(assemble(self.parts), self.materials)
+
+
+def _used_nodes(part):
+    used = np.zeros(len(part.nodes), dtype=bool)
+    used[part.tets.ravel()] = True
+    return used
+
+
+def _unheld_pieces(part, held):
+    """(pieces not held, pieces) over the node-connected pieces of the part's tets."""
+    n = len(part.nodes)
+    t = part.tets
+    rows = np.repeat(t[:, 0], 3)
+    cols = t[:, 1:].ravel()
+    graph = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    label_of_piece = np.unique(label[t[:, 0]])
+    # per piece: count and second moment of the held nodes -> rank of their spread
+    hl = label[held]
+    x = part.nodes[held]
+    m = label.max() + 1
+    cnt = np.bincount(hl, minlength=m).astype(np.float64)
+    mean = np.stack([np.bincount(hl, x[:, k], m) for k in range(3)], axis=1) / np.maximum(cnt, 1)[:, None]
+    d = x - mean[hl]
+    cov = np.zeros((m, 3, 3))
+    for a in range(3):
+        for b in range(3):
+            cov[:, a, b] = np.bincount(hl, d[:, a] * d[:, b], m)
+    cov /= np.maximum(cnt, 1)[:, None, None]
+    ev = np.linalg.eigvalsh(cov[label_of_piece])  # ascending
+    scale = np.ptp(part.nodes, axis=0).max()
+    # collinear held nodes leave a rotation about their line free: need a second direction
+    held_ok = (cnt[label_of_piece] >= 3) & (ev[:, 1] > (1e-6 * scale) ** 2)
+    bad = int((~held_ok).sum())
+    return (bad, len(label_of_piece)) if bad else None
+
+
+@dataclass
+class Assembly:
+    """Global numbering shared by every exporter (0-based here; files add 1)."""
+    parts: list
+    nodes: np.ndarray       # (N, 3) float64
+    elements: np.ndarray    # (E, 4) int64 global node indices
+    node_start: np.ndarray  # (P+1,) part i owns nodes node_start[i]:node_start[i+1]
+    elem_start: np.ndarray  # (P+1,)
+    n_body: np.ndarray      # (P,) non-tendon elements of part i; its tendon elements follow
+    node_sets: list         # per part: key -> sorted global node indices
+    unused_dropped: np.ndarray  # (P,) nodes used by no tet, left out
+
+    def nodes_of(self, i):
+        return np.arange(self.node_start[i], self.node_start[i + 1])
+
+    def body(self, i):
+        return np.arange(self.elem_start[i], self.elem_start[i] + self.n_body[i])
+
+    def tendon(self, i):
+        return np.arange(self.elem_start[i] + self.n_body[i], self.elem_start[i + 1])
+
+
+def assemble(parts):
+    nodes, elements, sets = [], [], []
+    n_body, dropped = [], []
+    node_start, elem_start = [0], [0]
+    for p in parts:
+        used = _used_nodes(p)
+        remap = np.cumsum(used) - 1 + node_start[-1]
+        tendon = np.zeros(len(p.tets), dtype=bool)
+        tendon[p.tendon_elements] = True
+        order = np.concatenate([np.flatnonzero(~tendon), np.flatnonzero(tendon)])
+        nodes.append(p.nodes[used])
+        elements.append(remap[p.tets[order]])
+        sets.append({k: remap[v[used[v]]] for k, v in p.node_sets.items()})
+        n_body.append(int((~tendon).sum()))
+        dropped.append(int((~used).sum()))
+        node_start.append(node_start[-1] + int(used.sum()))
+        elem_start.append(elem_start[-1] + len(p.tets))
+    return Assembly(list(parts),
+                    np.concatenate(nodes) if nodes else np.zeros((0, 3)),
+                    np.concatenate(elements) if elements else np.zeros((0, 4), np.int64),
+                    np.array(node_start), np.array(elem_start), np.array(n_body, dtype=np.int64),
+                    sets, np.array(dropped, dtype=np.int64))
+
+
+def summarize(asm, materials):
+    """Per part: what the files hold -- counts, orientation and quality of the written arrays."""
+    out = {}
+    for i, p in enumerate(asm.parts):
+        el = asm.elements[asm.elem_start[i]:asm.elem_start[i + 1]]
+        vol = tet_signed_volumes(asm.nodes, el)
+        dihedral, ratio = tet_quality(asm.nodes, el)
+        out[p.name] = {
+            "role": p.role,
+            "materials": [p.role] + (["tendon"] if len(el) > asm.n_body[i] and p.role != "tendon" else []),
+            "nodes": int(asm.node_start[i + 1] - asm.node_start[i]),
+            "elements": int(len(el)),
+            "tendon_elements": int(len(el) - asm.n_body[i]),
+            "inverted": int((vol <= 0).sum()),
+            "volume_mm3": float(vol.sum()),
+            "min_dihedral_deg": _finite(dihedral.min()),
+            "max_radius_edge": _finite(ratio.max()),
+            "unused_nodes_dropped": int(asm.unused_dropped[i]),
+            "node_sets": {k: int(len(v)) for k, v in asm.node_sets[i].items()},
+        }
+    return out
+
+
+def _finite(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+@dataclass
+class ExportResult:
+    """What one exporter wrote; ``as_dict()`` goes into report.json."""
+    format: str
+    path: str
+    nodes: int
+    elements: int
+    parts: dict            # name -> summarize() entry, for the parts in the file
+    left_out: dict         # name -> reason it is not in the file
+    notes: list = field(default_factory=list)
+
+    def as_dict(self):
+        return {"format": self.format, "path": self.path, "nodes": self.nodes,
+                "elements": self.elements, "parts": self.parts, "left_out": self.left_out,
+                "notes": list(self.notes)}
+
+
+def prepare_solver_model(model):
+    """Validate; return (assembly of the parts a static solve can hold, left-out reasons)."""
+    model.validate()
+    left_out = model.constraint_problems()
+    parts = [p for p in model.parts if p.name not in left_out]
+    if not parts:
+        raise SinewError("no part can be held still by a solver: every part is unconstrained",
+                         obj=model.name, stage=STAGE)
+    return assemble(parts), left_out
+
+
+def id_lines(ids, per_line, sep, indent=""):
+    """Ids as text lines of ``per_line`` entries joined by ``sep``, no separator after the last id
+    of a line; callers that need a continued list join the lines themselves."""
+    ids = np.asarray(ids, dtype=np.int64)
+    full = len(ids) // per_line * per_line
+    lines = "".join(format_rows(indent + sep.join(["%d"] * per_line) + "\n", ids[:full].reshape(-1, per_line)))
+    lines = lines.splitlines()
+    if full < len(ids):
+        lines.append(indent + sep.join(map(str, ids[full:].tolist())))
+    return lines
+
+
+def format_rows(fmt, rows, chunk=65536):
+    """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row."""
+    for s in range(0, len(rows), chunk):
+        block = rows[s:s + chunk]
+        yield (fmt * len(block)) % tuple(block.ravel().tolist())

@@ -1,0 +1,269 @@
+"""Stage: remove overlaps between objects by boolean subtraction (paper 3.6, Appendix B).
+
+Objects are processed in order (soft tissue first, bones last; each group by descending
+volume). From each object the raw offset (by ``offset`` mm, 1 mm in the paper) of every later
+object whose bounding box can touch it is subtracted, so an earlier object ends up at least
+about ``offset`` away from every later one and later objects are never changed by earlier ones.
+The booleans are manifold3d's (in double precision); where manifold3d rejects an input (holes,
+misoriented or non-manifold edges) the subtraction falls back, as the paper does, to the
+region-growing subtraction of the self-intersection stage, or is recorded as failed.
+
+An object that no subtraction changed is returned as the very same arrays (vertex order kept,
+attachment indices valid). A changed object comes back as manifold3d's output: closed and
+oriented, but with a new vertex order, so callers turn attachments into hulls first.
+"""
+from dataclasses import asdict, dataclass, field
+
+import manifold3d as m3
+import numpy as np
+
+from .errors import SinewError
+from .mesh import as_surface, signed_volume, vertex_normals
+
+STAGE = "overlaps"
+OFFSET_MM = 1.0
+#: pieces of a cut object smaller than this are boolean slivers, not anatomy: dropped, counted
+MIN_PIECE_VOLUME_MM3 = 1.0
+#: an intersection volume at or below this counts as none (manifold3d works in doubles; its own
+#: tolerance on these meshes is ~1e-9 mm, so a real overlap is many orders above this)
+VOLUME_TOLERANCE_MM3 = 1e-6
+
+
+def raw_offset(vertices, faces, distance):
+    """Every vertex moved by ``distance`` along its vertex normal (the paper's raw offset)."""
+    v, f = as_surface(vertices, faces, stage=STAGE)
+    return v + float(distance) * vertex_normals(v, f)
+
+
+def processing_order(objects):
+    """Names in processing order from ``(name, role, volume)`` triples.
+
+    Soft tissue (every role but bone) first, bones last, each by descending volume: the first
+    object processed loses most, and bones, segmented most reliably, are never cut.
+    """
+    indexed = list(enumerate(objects))
+    indexed.sort(key=lambda item: (item[1][1] == "bone", -float(item[1][2]), item[0]))
+    return [obj[0] for _, obj in indexed]
+
+
+@dataclass
+class OverlapPair:
+    a: str                      # the object cut
+    b: str                      # the later object whose offset was subtracted
+    volume_before_mm3: float    # volume of (original a) ∩ b; None when manifold3d rejects a or b
+    volume_after_mm3: float     # volume of (a after this subtraction) ∩ b; None if not measurable
+    removed_mm3: float          # volume a lost in this subtraction
+    method: str                 # "manifold3d" | "region_growing" | "failed"
+    error: str = None
+
+    def as_dict(self):
+        return asdict(self)
+
+
+@dataclass
+class OverlapObject:
+    name: str
+    role: str
+    order: int
+    status: str                 # "unchanged" | "cut" | "pieces" | "removed" | "failed"
+    volume_before_mm3: float
+    volume_after_mm3: float
+    pieces: int = 1             # pieces kept (all in one surface)
+    dropped_pieces: int = 0     # slivers below MIN_PIECE_VOLUME_MM3
+    dropped_volume_mm3: float = 0.0
+    error: str = None
+
+    def as_dict(self):
+        return asdict(self)
+
+
+@dataclass
+class OverlapResult:
+    offset_mm: float
+    order: list
+    pairs: list = field(default_factory=list)     # [OverlapPair], one per subtraction run
+    objects: dict = field(default_factory=dict)   # name -> OverlapObject
+    pairs_considered: int = 0
+    pairs_skipped_bbox: int = 0
+
+    @property
+    def subtractions(self):
+        return len(self.pairs)
+
+    @property
+    def failures(self):
+        return [p for p in self.pairs if p.method == "failed"]
+
+    @property
+    def max_volume_after_mm3(self):
+        after = [p.volume_after_mm3 for p in self.pairs if p.volume_after_mm3 is not None]
+        return max(after, default=0.0)
+
+    def as_dict(self):
+        return {"offset_mm": self.offset_mm, "order": list(self.order),
+                "pairs_considered": self.pairs_considered, "pairs_skipped_bbox": self.pairs_skipped_bbox,
+                "subtractions": self.subtractions, "failures": len(self.failures),
+                "max_volume_after_mm3": self.max_volume_after_mm3,
+                "pairs": [p.as_dict() for p in self.pairs],
+                "objects": {k: o.as_dict() for k, o in self.objects.items()}}
+
+
+def _manifold(v, f):
+    """manifold3d solid in double precision, or ``(None, status name)`` if it rejects the mesh."""
+    solid = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
+                                  tri_verts=np.ascontiguousarray(f, dtype=np.uint32)))
+    status = solid.status()
+    if status != m3.Error.NoError:
+        return None, status.name
+    return solid, None
+
+
+def _arrays(solid):
+    mesh = solid.to_mesh64()
+    return (np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3].copy(),
+            np.asarray(mesh.tri_verts, dtype=np.int64).copy())
+
+
+def _boxes_touch(box_a, box_b):
+    return bool(np.all(box_a[0] <= box_b[1]) and np.all(box_b[0] <= box_a[1]))
+
+
+def _box(v):
+    return np.stack([v.min(axis=0), v.max(axis=0)])
+
+
+class _Solid:
+    """One object as arrays plus (when manifold3d accepts them) its manifold3d solid."""
+
+    def __init__(self, v, f):
+        self.v, self.f = v, f
+        self.solid, self.rejected = _manifold(v, f)
+
+    @property
+    def volume(self):
+        return self.solid.volume() if self.solid is not None else signed_volume(self.v, self.f)
+
+    def set_solid(self, solid):
+        self.solid, self.rejected = solid, None
+        self.v, self.f = _arrays(solid)
+
+    def set_arrays(self, v, f):
+        self.v, self.f = v, f
+        self.solid, self.rejected = _manifold(v, f)
+
+
+def _intersection_volume(x, y):
+    if x is None or y is None:
+        return None
+    vol = (x ^ y).volume()
+    return 0.0 if vol <= VOLUME_TOLERANCE_MM3 else float(vol)
+
+
+def _fallback(a, b_offset):
+    """Region-growing subtraction (paper 3.6) when manifold3d rejected one of the inputs."""
+    try:
+        from .self_intersections import subtract_by_region_growing
+    except ImportError:
+        return None, "the region-growing fallback (self-intersection stage) is not available"
+    try:
+        v, f, _ = subtract_by_region_growing(a.v, a.f, b_offset.v, b_offset.f)
+    except SinewError as err:
+        return None, f"region-growing subtraction failed: {err.message}"
+    return (v, f), None
+
+
+def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_PIECE_VOLUME_MM3):
+    """Subtract later objects' offsets from earlier ones; returns ``(new_surfaces, OverlapResult)``.
+
+    ``surfaces``: name -> (vertices, faces); ``roles``: name -> role. ``new_surfaces`` has every
+    object that still has volume (a removed one is only in the result, status ``"removed"``).
+    """
+    missing = sorted(set(surfaces) - set(roles))
+    if missing:
+        raise SinewError(f"no role given for {', '.join(missing)}", stage=STAGE)
+    if not offset >= 0:
+        raise SinewError(f"the offset must be >= 0 mm, got {offset}", stage=STAGE)
+    arrays = {name: as_surface(v, f, name=name, stage=STAGE) for name, (v, f) in surfaces.items()}
+    state = {name: _Solid(v, f) for name, (v, f) in arrays.items()}
+    order = processing_order([(name, roles[name], state[name].volume) for name in arrays])
+    result = OverlapResult(offset_mm=float(offset), order=order)
+    offsets = {}  # offset solids of later objects, built once each when first needed
+
+    for i, name_a in enumerate(order):
+        a = state[name_a]
+        original_a = a.solid
+        volume_before = a.volume
+        changed = False
+        for name_b in order[i + 1:]:
+            result.pairs_considered += 1
+            b = state[name_b]  # not processed yet: still the original surface
+            if name_b not in offsets:
+                offsets[name_b] = _Solid(raw_offset(b.v, b.f, offset), b.f)
+            b_offset = offsets[name_b]
+            if not _boxes_touch(_box(a.v), _box(b_offset.v)):
+                result.pairs_skipped_bbox += 1
+                continue
+            before = _intersection_volume(original_a, b.solid)
+            if a.solid is not None and b_offset.solid is not None:
+                cut = a.solid - b_offset.solid
+                removed = a.solid.volume() - cut.volume()
+                if cut.num_tri() != a.solid.num_tri() or removed > VOLUME_TOLERANCE_MM3:
+                    a.set_solid(cut)
+                    changed = True
+                result.pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
+                                                max(float(removed), 0.0), "manifold3d"))
+                continue
+            rejected = (f"manifold3d rejects {name_a} ({a.rejected})" if a.solid is None
+                        else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})")
+            volume_a = a.volume
+            out, problem = _fallback(a, b_offset)
+            if out is None:
+                result.pairs.append(OverlapPair(name_a, name_b, before, None, 0.0, "failed",
+                                                f"{rejected}; {problem}"))
+                continue
+            a.set_arrays(*out)
+            changed = True
+            result.pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
+                                            max(float(volume_a - a.volume), 0.0), "region_growing",
+                                            None if a.solid is not None else
+                                            f"{rejected}; the result is not measurable with manifold3d"))
+        result.objects[name_a] = _finish(name_a, roles[name_a], i, a, volume_before, changed,
+                                         min_piece_volume, any(p.a == name_a and p.method == "failed"
+                                                               for p in result.pairs))
+    new_surfaces = {}
+    for name in arrays:
+        record = result.objects[name]
+        if record.status == "removed":
+            continue
+        new_surfaces[name] = arrays[name] if record.status == "unchanged" else (state[name].v, state[name].f)
+    return new_surfaces, result
+
+
+def _finish(name, role, order, a, volume_before, changed, min_piece_volume, failed):
+    """Status of one object after all its subtractions; splits off slivers of a cut object."""
+    record = OverlapObject(name=name, role=role, order=order, status="unchanged",
+                           volume_before_mm3=float(volume_before), volume_after_mm3=float(volume_before))
+    if failed:
+        record.status = "failed"
+        record.error = "a subtraction could not run; see the pairs"
+    if not changed:
+        return record
+    if a.solid is None:  # a region-growing result manifold3d cannot split; keep it as it is
+        record.status = record.status if failed else "cut"
+        record.volume_after_mm3 = float(a.volume)
+        return record
+    pieces = a.solid.decompose()
+    volumes = np.array([p.volume() for p in pieces])
+    keep = volumes >= min_piece_volume
+    record.pieces = int(keep.sum())
+    record.dropped_pieces = int((~keep).sum())
+    record.dropped_volume_mm3 = float(volumes[~keep].sum())
+    record.volume_after_mm3 = float(volumes[keep].sum())
+    if not keep.any():
+        record.status = "removed"
+        return record
+    if record.dropped_pieces:
+        a.set_solid(m3.Manifold.compose([p for p, k in zip(pieces, keep) if k]))
+    if not failed:
+        record.status = "pieces" if record.pieces > 1 else "cut"
+    return record

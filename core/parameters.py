@@ -1,0 +1,127 @@
+"""Every tunable of the pipeline, with its default (paper Appendix B and Table 1) and what it does.
+
+This table is the one source: the Blender panel builds its properties and tooltips from it,
+the batch run reads overrides from a TOML file into it, and report.json records it.
+"""
+import tomllib
+from dataclasses import dataclass
+
+from .errors import SinewError
+
+
+@dataclass(frozen=True)
+class Parameter:
+    name: str
+    default: object
+    stage: str
+    label: str
+    description: str
+    minimum: float = None
+    maximum: float = None
+    choices: tuple = None  # for text parameters with a fixed set of values
+
+
+PARAMETERS = (
+    Parameter("smooth_lambda", 0.33, "smooth", "λ", "Taubin shrink factor λ (paper 3.3): each step moves a "
+              "vertex this fraction towards the mean of its neighbours", 0.0001, 1.0),
+    Parameter("smooth_mu", -0.331, "smooth", "μ", "Taubin inflate factor μ (< -λ): the second step of each "
+              "iteration moves vertices back out, which keeps the volume", -1.0, -0.0001),
+    Parameter("smooth_iterations", 1000, "smooth", "Iterations", "Number N of λ|μ iteration pairs", 0, 100000),
+    Parameter("smooth_volume_warning", 1.0, "smooth", "Volume warning %", "Warn when smoothing changes an "
+              "object's volume by more than this percentage", 0.0, 100.0),
+    Parameter("tendon_theta", 60.0, "tendon", "Bottom angle θ", "Faces whose normal is within θ degrees of "
+              "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0),
+    Parameter("tendon_row_spacing", 2.0, "tendon", "Row spacing", "Distance in mm between the rows of "
+              "vertices that fill the gap between muscle and foot", 0.1, 50.0),
+    Parameter("tendon_smooth_iterations", 50, "tendon", "Tendon smoothing", "Taubin iterations on the "
+              "generated part only (the rest of the muscle stays fixed)", 0, 10000),
+    Parameter("degenerate_min_edge", 0.5, "self_intersections", "Min edge ε_e", "Edges shorter than this "
+              "(mm) are collapsed to their midpoint", 0.0, 10.0),
+    Parameter("degenerate_min_angle", 0.01, "self_intersections", "Min angle ε_α", "Triangles with an angle "
+              "below this (degrees) get their longest edge flipped", 0.0, 10.0),
+    Parameter("overlap_offset", 1.0, "overlaps", "Offset λ", "Each later object is grown by this distance "
+              "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
+    Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "
+              "distance (mm) so that nodes on their surface count as inside", 0.0, 20.0),
+    Parameter("tet_backend", "auto", "tetmesh", "Mesher", "auto: CGAL Mesh_3 for clean closed surfaces, "
+              "fTetWild (pytetwild) where defects remain; or force one", choices=("auto", "cgal", "tetwild")),
+    Parameter("muscle_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
+              "(degrees) for soft tissue", 1.0, 30.0),
+    Parameter("muscle_facet_size", 5.0, "tetmesh", "Facet size", "Upper bound of surface facet radius (mm) "
+              "for soft tissue", 0.1, 1000.0),
+    Parameter("muscle_facet_distance", 0.5, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
+              "between facets and the input surface, soft tissue", 0.01, 100.0),
+    Parameter("muscle_cell_radius_edge", 1.25, "tetmesh", "Radius-edge", "Upper bound of the tets' "
+              "circumradius / shortest edge, soft tissue", 1.0, 10.0),
+    Parameter("muscle_cell_size", 3.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), soft "
+              "tissue", 0.1, 1000.0),
+    Parameter("bone_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
+              "(degrees) for bones", 1.0, 30.0),
+    Parameter("bone_facet_size", 15.0, "tetmesh", "Facet size", "Upper bound of surface facet radius (mm) "
+              "for bones", 0.1, 1000.0),
+    Parameter("bone_facet_distance", 0.75, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
+              "between facets and the input surface, bones", 0.01, 100.0),
+    Parameter("bone_cell_radius_edge", 4.0, "tetmesh", "Radius-edge", "Upper bound of the tets' "
+              "circumradius / shortest edge, bones", 1.0, 10.0),
+    Parameter("bone_cell_size", 100.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), bones "
+              "(rigid, so coarse)", 0.1, 10000.0),
+)
+BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def defaults():
+    return {p.name: p.default for p in PARAMETERS}
+
+
+def validated(values):
+    """Defaults overridden by ``values``; unknown names or out-of-range values raise SinewError."""
+    out = defaults()
+    for name, value in (values or {}).items():
+        if name not in BY_NAME:
+            raise SinewError(f"unknown parameter {name!r}", stage="parameters")
+        p = BY_NAME[name]
+        if p.choices:
+            if value not in p.choices:
+                raise SinewError(f"parameter {name} must be one of {', '.join(p.choices)}; got {value!r}",
+                                 stage="parameters")
+        else:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise SinewError(f"parameter {name} must be a number; got {value!r}", stage="parameters")
+            if not (p.minimum <= value <= p.maximum):
+                raise SinewError(f"parameter {name}={value} outside {p.minimum}..{p.maximum}", stage="parameters")
+            value = type(p.default)(value)
+        out[name] = value
+    return out
+
+
+def load_toml(path):
+    """Parameters from a TOML file: flat ``name = value`` or grouped in tables by stage."""
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise SinewError(f"parameter file not found: {path}", stage="parameters")
+    except tomllib.TOMLDecodeError as err:
+        raise SinewError(f"parameter file {path} is not valid TOML: {err}", stage="parameters")
+    flat = {}
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            flat.update(value)
+        else:
+            flat[key] = value
+    return validated(flat)
+
+
+def save_toml(path, values):
+    """Write parameters grouped by stage (a preset file ``load_toml`` reads back)."""
+    from .surface_io import atomic_write
+    lines = []
+    for stage in dict.fromkeys(p.stage for p in PARAMETERS):
+        lines.append(f"[{stage}]")
+        for p in PARAMETERS:
+            if p.stage == stage:
+                v = values.get(p.name, p.default)
+                lines.append(f'{p.name} = "{v}"' if isinstance(v, str) else f"{p.name} = {v!r}")
+        lines.append("")
+    with atomic_write(path, "w") as fh:
+        fh.write("\n".join(lines))

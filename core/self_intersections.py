@@ -1,0 +1,984 @@
+"""Self-intersection removal and degenerate triangles (paper 3.5), subtraction fallback (3.6).
+
+The paper adapts Jung et al.'s region growing: start from a seed triangle that is surely on the
+valid outside (eq. 5-7), grow over valid triangles, and at an intersection curve cross over onto the
+valid continuation, so inverted folds are left out.  Here "valid" is made precise with the
+winding number of the input: the output bounds the region where the winding number is positive.
+
+1. Intersecting triangle pairs are found with a k-d tree over face bounding spheres and a vectorised
+   Moller-style interval test.
+2. The triangles of those pairs are split along the intersection curves (every curve point is keyed
+   by what made it: an edge crossing a face, or three faces meeting), so neighbouring splits agree
+   exactly and the split mesh is conforming; each split face is re-triangulated with a constrained
+   Delaunay triangulation (CGAL) in its own parameter space.
+3. The split mesh falls apart into patches bounded by the curves.  One generalised winding number
+   per patch tells on which side of it the input's inside lies; patches with winding 0 in front and
+   1 behind bound the positive-winding region and are valid.
+4. Region growing from the paper's seed over valid patches gathers the shell(s).
+
+Configurations that are not in general position (coplanar overlaps, a vertex exactly on another
+triangle, curves through vertices) are resolved by moving the vertices involved by ~1e-5 of an
+edge length and trying again; everything away from the intersections keeps its exact positions.
+"""
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from . import mesh
+from .errors import SinewError
+
+STAGE = "self_intersections"
+_MAX_ROUNDS = 12          # perturbation rounds before giving up on a degenerate configuration
+_PERTURB = 1e-5           # perturbation, as a fraction of the median edge length
+_GENERIC = 1e-3           # "too close to call" band, as a fraction of the perturbation
+
+
+# ----------------------------------------------------------------------------------------------
+# result records
+
+
+@dataclass
+class DegenerateResult:
+    edges_collapsed: int = 0
+    short_edges_left: int = 0       # shorter than min_edge but collapsing would break the surface
+    edges_flipped: int = 0
+    needles_left: int = 0
+    duplicate_faces_removed: int = 0
+    opposite_faces_removed: int = 0
+    faces_before: int = 0
+    faces_after: int = 0
+
+    def as_dict(self):
+        return asdict(self)
+
+
+@dataclass
+class SelfIntersectionResult:
+    pairs_before: int = 0
+    pairs_after: int = 0
+    faces_removed: int = 0          # input faces with no part in the output
+    faces_split: int = 0            # input faces cut along an intersection curve
+    faces_reoriented: int = 0       # faces flipped to make the input consistently oriented
+    holes_closed: int = 0
+    patches: int = 0                # pieces between intersection curves
+    patches_kept: int = 0
+    shells: int = 0                 # closed components of the output
+    seed_face: int = -1             # seed triangle (index into the input faces)
+    perturbed_vertices: int = 0     # vertices moved ~1e-5 edge lengths to reach general position
+    volume_before: float = 0.0
+    volume_after: float = 0.0
+    degenerate: DegenerateResult = field(default_factory=DegenerateResult)
+
+    def as_dict(self):
+        d = asdict(self)
+        d["degenerate"] = self.degenerate.as_dict()
+        return d
+
+
+class _NotGeneric(Exception):
+    """Internal: the faces given are in a degenerate configuration; perturb them and retry."""
+
+    def __init__(self, faces):
+        super().__init__("degenerate configuration")
+        self.faces = np.unique(np.asarray(faces, dtype=np.int64))
+
+
+# ----------------------------------------------------------------------------------------------
+# detection
+
+
+def _face_frames(v, f):
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1)
+    n = np.divide(n, length[:, None], out=np.zeros_like(n), where=length[:, None] > 0)
+    return n, np.einsum("ij,ij->i", n, a)
+
+
+def _scale(v):
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) or 1.0
+
+
+def _bounding_spheres(v, f):
+    lo = v[f].min(axis=1)
+    hi = v[f].max(axis=1)
+    return 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1), lo, hi
+
+
+def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
+    """Pairs of faces whose bounding spheres overlap: (i, j), i in a, j in b (i < j when b is a).
+
+    Most faces are about the same size, so one fixed-radius k-d tree query covers them; the few
+    unusually large faces get their own ball queries.
+    """
+    self_pairs = centre_b is None
+    if self_pairs:
+        centre_b, radius_b = centre_a, radius_a
+    typical = 3.0 * float(np.median(np.concatenate([radius_a, radius_b])))
+    small_a, small_b = radius_a <= typical, radius_b <= typical
+    ia, ib = np.flatnonzero(small_a), np.flatnonzero(small_b)
+    tree_a = cKDTree(centre_a[ia])
+    if self_pairs:
+        p = tree_a.query_pairs(2.0 * typical, output_type="ndarray")
+        found = [ia[p]]
+        tree_b = tree_a
+    else:
+        tree_b = cKDTree(centre_b[ib])
+        p = tree_a.sparse_distance_matrix(tree_b, 2.0 * typical, output_type="ndarray")
+        found = [np.stack([ia[p["i"]], ib[p["j"]]], axis=1)]
+    # large faces of a against all of b, then large faces of b against the small faces of a
+    for big, centre, radius, other_tree, other_idx, other_max, big_is_a in (
+            (np.flatnonzero(~small_a), centre_a, radius_a, None, None, radius_b.max(), True),
+            (np.flatnonzero(~small_b), centre_b, radius_b, tree_a, ia, typical, False)):
+        if len(big) == 0:
+            continue
+        if other_tree is None:
+            other_tree, other_idx = cKDTree(centre_b), np.arange(len(centre_b))
+        hits = other_tree.query_ball_point(centre[big], radius[big] + other_max)
+        counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+        if counts.sum() == 0:
+            continue
+        j = other_idx[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])]
+        i = np.repeat(big, counts)
+        found.append(np.stack([i, j], axis=1) if big_is_a else np.stack([j, i], axis=1))
+    pairs = np.concatenate(found).astype(np.int64)
+    if self_pairs:
+        pairs = np.sort(pairs, axis=1)
+        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    if len(found) > 1:
+        pairs = np.unique(pairs, axis=0)
+    return pairs
+
+
+def _box_overlap(lo_a, hi_a, lo_b, hi_b, pairs, tol):
+    i, j = pairs[:, 0], pairs[:, 1]
+    return ((lo_a[i] <= hi_b[j] + tol) & (lo_b[j] <= hi_a[i] + tol)).all(axis=1)
+
+
+def _interval(d, p):
+    """Interval, along the line of two planes, of the part of a triangle on the other plane.
+
+    d: (k, 3) signed distances of the vertices to the other plane, p: (k, 3) their projections on
+    the line.  Crossing edges give interpolated points, vertices on the plane give themselves.
+    """
+    dn, pn = np.roll(d, -1, axis=1), np.roll(p, -1, axis=1)
+    crossing = d * dn < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = p + (pn - p) * (d / np.where(crossing, d - dn, 1.0))
+    on = d == 0
+    lo = np.minimum(np.where(crossing, t, np.inf).min(axis=1), np.where(on, p, np.inf).min(axis=1))
+    hi = np.maximum(np.where(crossing, t, -np.inf).max(axis=1), np.where(on, p, -np.inf).max(axis=1))
+    return lo, hi
+
+
+def _coplanar_overlap(tri_a, tri_b, normal, tol):
+    """Do coplanar triangles overlap in more than a point or an edge? Separating axes in 2D."""
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(normal, u)
+    a2 = np.stack([np.einsum("kij,kj->ki", tri_a, u), np.einsum("kij,kj->ki", tri_a, w)], axis=2)
+    b2 = np.stack([np.einsum("kij,kj->ki", tri_b, u), np.einsum("kij,kj->ki", tri_b, w)], axis=2)
+    separated = np.zeros(len(tri_a), dtype=bool)
+    for tri in (a2, b2):
+        edge = np.roll(tri, -1, axis=1) - tri
+        axes = np.stack([-edge[:, :, 1], edge[:, :, 0]], axis=2)
+        axes /= np.maximum(np.linalg.norm(axes, axis=2, keepdims=True), 1e-300)
+        for k in range(3):
+            pa = np.einsum("kij,kj->ki", a2, axes[:, k])
+            pb = np.einsum("kij,kj->ki", b2, axes[:, k])
+            separated |= (pa.max(axis=1) <= pb.min(axis=1) + tol) | (pb.max(axis=1) <= pa.min(axis=1) + tol)
+    return ~separated
+
+
+def _triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh):
+    """Vectorised triangle-triangle test over candidate pairs (Moller's interval method).
+
+    Pairs meeting only in shared vertices or a shared edge do not count; vertices shared by index
+    (same mesh) are exactly on both planes, so a shared vertex or edge yields a zero-length overlap.
+    """
+    i, j = pairs[:, 0], pairs[:, 1]
+    ta, tb = va[fa[i]], vb[fb[j]]
+    d_b = np.einsum("kij,kj->ki", tb, na[i]) - oa[i][:, None]
+    d_a = np.einsum("kij,kj->ki", ta, nb[j]) - ob[j][:, None]
+    d_b[np.abs(d_b) <= tol] = 0.0
+    d_a[np.abs(d_a) <= tol] = 0.0
+    if same_mesh:
+        shared = fa[i][:, :, None] == fb[j][:, None, :]
+        d_a[shared.any(axis=2)] = 0.0
+        d_b[shared.any(axis=1)] = 0.0
+    coplanar = (d_b == 0).all(axis=1) | (d_a == 0).all(axis=1)
+    straddle = (((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1))
+                & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1)))
+    result = np.zeros(len(pairs), dtype=bool)
+    k = np.flatnonzero(straddle & ~coplanar)
+    if len(k):
+        line = np.cross(na[i[k]], nb[j[k]])
+        length = np.linalg.norm(line, axis=1)
+        ok = length > 1e-12
+        line = line / np.where(ok, length, 1.0)[:, None]
+        lo_a, hi_a = _interval(d_a[k], np.einsum("kij,kj->ki", ta[k], line))
+        lo_b, hi_b = _interval(d_b[k], np.einsum("kij,kj->ki", tb[k], line))
+        result[k] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
+    k = np.flatnonzero(coplanar)
+    if len(k):
+        result[k] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
+    return result
+
+
+def _self_pairs(v, f):
+    centre, radius, lo, hi = _bounding_spheres(v, f)
+    tol = 1e-10 * _scale(v)
+    pairs = _candidate_pairs(centre, radius)
+    pairs = pairs[_box_overlap(lo, hi, lo, hi, pairs, tol)]
+    n, o = _face_frames(v, f)
+    hit = _triangles_intersect(v, f, n, o, v, f, n, o, pairs, tol, same_mesh=True)
+    return pairs[hit]
+
+
+def find_self_intersections(vertices, faces):
+    """Intersecting face pairs (k, 2), i < j, sorted; pairs that only share a vertex or an edge
+    are excluded, coplanar overlaps and crossing neighbours are included."""
+    v, f = mesh.as_surface(vertices, faces, stage=STAGE)
+    pairs = _self_pairs(v, f)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def find_intersections_between(va, fa, vb, fb):
+    """Intersecting pairs (k, 2) of (face of a, face of b) between two surfaces."""
+    va, fa = mesh.as_surface(va, fa, stage=STAGE)
+    vb, fb = mesh.as_surface(vb, fb, stage=STAGE)
+    ca, ra, lo_a, hi_a = _bounding_spheres(va, fa)
+    cb, rb, lo_b, hi_b = _bounding_spheres(vb, fb)
+    tol = 1e-10 * max(_scale(va), _scale(vb))
+    pairs = _candidate_pairs(ca, ra, cb, rb)
+    pairs = pairs[_box_overlap(lo_a, hi_a, lo_b, hi_b, pairs, tol)]
+    na, oa = _face_frames(va, fa)
+    nb, ob = _face_frames(vb, fb)
+    pairs = pairs[_triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh=False)]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+# ----------------------------------------------------------------------------------------------
+# degenerate triangles
+
+
+def _remove_duplicate_faces(f):
+    """Drop repeated faces (keep one) and pairs of opposite faces (both: they bound no volume)."""
+    key = np.sort(f, axis=1)
+    _, first, inverse, counts = np.unique(key, axis=0, return_index=True, return_inverse=True,
+                                          return_counts=True)
+    inverse = inverse.reshape(-1)
+    if counts.max(initial=1) == 1:
+        return f, 0, 0
+    # orientation parity of each face relative to its sorted key: even permutation or odd
+    rolled = [np.roll(f, -r, axis=1) for r in range(3)]
+    even = np.zeros(len(f), dtype=bool)
+    for r in rolled:
+        even |= (r == key).all(axis=1)
+    n_even = np.bincount(inverse, weights=even, minlength=len(counts)).astype(np.int64)
+    n_odd = counts - n_even
+    # per vertex set: opposite faces cancel pairwise, what remains is one face of the surplus side
+    survivors = np.abs(n_even - n_odd) > 0
+    keep_even = n_even > n_odd
+    keep = np.zeros(len(f), dtype=bool)
+    singles = counts == 1
+    keep[first[singles]] = True
+    multi = np.flatnonzero((counts > 1) & survivors)
+    if len(multi):
+        # first face of the surviving orientation in each group
+        candidates = np.flatnonzero(np.isin(inverse, multi) & (even == keep_even[inverse]))
+        _, pos = np.unique(inverse[candidates], return_index=True)
+        keep[candidates[pos]] = True
+    group_multi = counts[inverse] > 1
+    opposite = int((2 * np.minimum(n_even, n_odd)).sum())
+    duplicates = int(group_multi.sum() - opposite - survivors[counts > 1].sum())
+    return f[keep], duplicates, opposite
+
+
+def _edge_lengths(v, f):
+    return np.linalg.norm(v[np.roll(f, -1, axis=1)] - v[f], axis=2)
+
+
+def _angles(v, f):
+    """Interior angles (m, 3) in degrees, angle k at vertex k."""
+    e_next = v[np.roll(f, -1, axis=1)] - v[f]
+    e_prev = v[np.roll(f, 1, axis=1)] - v[f]
+    cross = np.linalg.norm(np.cross(e_next, e_prev), axis=2)
+    dot = np.einsum("kij,kij->ki", e_next, e_prev)
+    return np.degrees(np.arctan2(cross, dot))
+
+
+def _collapse_round(v, f, min_edge, region):
+    """One round of simultaneous, independent short-edge collapses. Returns (v, f, done, left)."""
+    edges, _ = mesh.unique_edges(f)
+    length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    short = length < min_edge
+    if region is not None:
+        short &= region[edges[:, 0]] & region[edges[:, 1]]
+    cand = np.flatnonzero(short)
+    if len(cand) == 0:
+        return v, f, 0, 0
+    n = len(v)
+    adj = mesh.vertex_adjacency_matrix(f, n).tocsr()
+    # link condition: an edge of a closed manifold may collapse iff its ends share exactly two
+    # neighbours (otherwise the surface pinches)
+    a, b = edges[cand, 0], edges[cand, 1]
+    common = np.asarray(adj[a].multiply(adj[b]).sum(axis=1)).ravel()
+    cand = cand[common == 2]
+    left = int(short.sum()) - len(cand)
+    rejected = np.zeros(len(edges), dtype=bool)
+    ei, ej = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
+    for _ in range(20):
+        live = cand[~rejected[cand]]
+        if len(live) == 0:
+            return v, f, 0, left + len(cand)
+        # independent set: an edge collapses if it is the shortest within the 1-ring of both ends
+        rank = np.full(len(edges), np.iinfo(np.int64).max)
+        rank[live[np.argsort(length[live], kind="stable")]] = np.arange(len(live))
+        r0 = np.full(n, np.iinfo(np.int64).max)
+        np.minimum.at(r0, edges[live, 0], rank[live])
+        np.minimum.at(r0, edges[live, 1], rank[live])
+        r1 = r0.copy()
+        np.minimum.at(r1, ei, r0[ej])
+        chosen = live[(rank[live] == r1[edges[live, 0]]) & (rank[live] == r1[edges[live, 1]])]
+        keep_v, drop_v = edges[chosen, 0], edges[chosen, 1]
+        new_v = v.copy()
+        new_v[keep_v] = 0.5 * (v[keep_v] + v[drop_v])
+        new_v[drop_v] = new_v[keep_v]
+        # reject collapses that would turn a surviving neighbour face over
+        edge_of_vertex = np.full(n, -1)
+        edge_of_vertex[keep_v] = chosen
+        edge_of_vertex[drop_v] = chosen
+        touched = np.flatnonzero((edge_of_vertex[f] >= 0).any(axis=1))
+        tf = f[touched]
+        remap = np.arange(n)
+        remap[drop_v] = keep_v
+        rf = remap[tf]
+        dies = (rf[:, 0] == rf[:, 1]) | (rf[:, 1] == rf[:, 2]) | (rf[:, 2] == rf[:, 0])
+        old_n = mesh.face_normals(v, tf, unit=False)
+        new_n = mesh.face_normals(new_v, tf, unit=False)
+        bad = ~dies & (np.einsum("ij,ij->i", old_n, new_n) <= 0.0)
+        if bad.any():
+            culprits = edge_of_vertex[tf[bad]]
+            rejected[np.unique(culprits[culprits >= 0])] = True
+            continue
+        f = remap[f]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+        return new_v, f, len(chosen), left
+    return v, f, 0, left + len(cand)
+
+
+def _flip_round(v, f, min_angle_deg, region):
+    """Flip the longest edge of triangles with an angle below min_angle_deg. Returns (f, flips, left)."""
+    ang = _angles(v, f)
+    needle = ang.min(axis=1) < min_angle_deg
+    if region is not None:
+        needle &= region[f].all(axis=1)
+    k = np.flatnonzero(needle)
+    if len(k) == 0:
+        return f, 0, 0
+    m = len(f)
+    # longest edge is opposite the largest angle: local edge (i, i+1) is opposite vertex i+2
+    big = ang[k].argmax(axis=1)
+    li = (big + 1) % 3
+    vi, vj, vh = f[k, li], f[k, (li + 1) % 3], f[k, big]
+    he = mesh.edges_of(f)
+    he_key = he[:, 0] * len(v) + he[:, 1]
+    order = np.argsort(he_key)
+    pos = np.searchsorted(he_key[order], vj * len(v) + vi)
+    pos = np.minimum(pos, len(order) - 1)
+    found = he_key[order[pos]] == vj * len(v) + vi
+    k, li, vi, vj, vh, pos = k[found], li[found], vi[found], vj[found], vh[found], pos[found]
+    mate_he = order[pos]
+    mate, mate_local = mate_he // 3, mate_he % 3
+    vg = f[mate, (mate_local + 2) % 3]
+    # the new edge (h, g) must not exist already, and the quad must be convex (no fold-over)
+    adj = mesh.vertex_adjacency_matrix(f, len(v)).tocsr()
+    exists = np.asarray(adj[vh, vg]).ravel() > 0
+    new_k = np.stack([vh, vi, vg], axis=1)
+    new_m = np.stack([vg, vj, vh], axis=1)
+    ref = mesh.face_normals(v, f[k], unit=False) + mesh.face_normals(v, f[mate], unit=False)
+    convex = ((np.einsum("ij,ij->i", mesh.face_normals(v, new_k, unit=False), ref) > 0)
+              & (np.einsum("ij,ij->i", mesh.face_normals(v, new_m, unit=False), ref) > 0))
+    old_min = np.minimum(ang[k].min(axis=1), _angles(v, f[mate]).min(axis=1))
+    new_min = np.minimum(_angles(v, new_k).min(axis=1), _angles(v, new_m).min(axis=1))
+    ok = ~exists & convex & (new_min > old_min) & (vh != vg)
+    k, mate, new_k, new_m = k[ok], mate[ok], new_k[ok], new_m[ok]
+    if len(k) == 0:
+        return f, 0, int(needle.sum())
+    # independent flips: each face takes part in at most one
+    rank = np.arange(len(k))
+    owner = np.full(m, len(k))
+    np.minimum.at(owner, k, rank)
+    np.minimum.at(owner, mate, rank)
+    sel = (owner[k] == rank) & (owner[mate] == rank)
+    f = f.copy()
+    f[k[sel]] = new_k[sel]
+    f[mate[sel]] = new_m[sel]
+    return f, int(sel.sum()), int(needle.sum()) - int(sel.sum())
+
+
+def clean_degenerate(vertices, faces, min_edge=0.5, min_angle_deg=0.01, *, region=None):
+    """Collapse edges shorter than ``min_edge`` (mm) to their midpoints, flip the longest edge of
+    triangles with an angle below ``min_angle_deg``, and drop duplicated and opposite faces.
+
+    ``region`` (bool per vertex) limits collapses and flips to edges / faces inside it.  Collapses
+    that would pinch the surface (link condition) or turn a neighbour face over are skipped, so a
+    closed oriented surface stays closed and oriented.  Returns ``(vertices, faces, result)``;
+    unused vertices are dropped (the order of the others is kept).
+    """
+    v, f = mesh.as_surface(vertices, faces, stage=STAGE)
+    region = None if region is None else np.asarray(region, dtype=bool)
+    v, f, res, _ = _clean_degenerate(v, f, min_edge, min_angle_deg, region)
+    return v, f, res
+
+
+def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
+    """clean_degenerate plus, for each output vertex, its index in the input."""
+    res = DegenerateResult(faces_before=len(f))
+    f, dup, opp = _remove_duplicate_faces(f)
+    res.duplicate_faces_removed += dup
+    res.opposite_faces_removed += opp
+    for _ in range(64):
+        v, f, done, left = _collapse_round(v, f, min_edge, region)
+        res.edges_collapsed += done
+        res.short_edges_left = left
+        if done == 0:
+            break
+        f, dup, opp = _remove_duplicate_faces(f)
+        res.duplicate_faces_removed += dup
+        res.opposite_faces_removed += opp
+    for _ in range(16):
+        f, flips, left = _flip_round(v, f, min_angle_deg, region)
+        res.edges_flipped += flips
+        res.needles_left = left
+        if flips == 0:
+            break
+    if len(f) == 0:
+        raise SinewError("the surface vanished while removing degenerate triangles", stage=STAGE)
+    v, f, used = mesh.remove_unused_vertices(v, f)
+    res.faces_after = len(f)
+    return v, f, res, used
+
+
+# ----------------------------------------------------------------------------------------------
+# preparing the input: holes, orientation
+
+
+def _close_holes(v, f):
+    """Fill every boundary loop with a fan from the loop's centroid. Returns (v, f, loops)."""
+    he = mesh.edges_of(f)
+    _, inv = mesh.unique_edges(f)
+    boundary = he[np.bincount(inv)[inv] == 1]
+    nxt = {}
+    for a, b in boundary.tolist():
+        if a in nxt:
+            raise SinewError("cannot close holes: boundary loops touch at a vertex", stage=STAGE)
+        nxt[a] = b
+    new_v, new_f, loops = [], [], 0
+    seen = set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        while nxt.get(loop[-1]) is not None and nxt[loop[-1]] != start:
+            loop.append(nxt[loop[-1]])
+            if loop[-1] in seen:
+                raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
+            seen.add(loop[-1])
+        if nxt.get(loop[-1]) != start:
+            raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
+        centre = len(v) + len(new_v)
+        new_v.append(v[loop].mean(axis=0))
+        ring = np.asarray(loop)
+        new_f.append(np.stack([np.roll(ring, -1), ring, np.full(len(ring), centre)], axis=1))
+        loops += 1
+    return np.vstack([v, np.asarray(new_v)]), np.vstack([f] + new_f), loops
+
+
+def _orient_consistently(f):
+    """Flip the fewest faces so every interior edge is used once each way. Returns (f, flipped).
+
+    Two copies of every face (kept, flipped) are linked across each edge so that the linked
+    copies agree; on an orientable surface the copies fall into two mirror components per shell.
+    """
+    m = len(f)
+    _, inv = mesh.unique_edges(f)
+    he = mesh.edges_of(f)
+    order = np.argsort(inv, kind="stable")
+    pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
+    fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
+    same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
+    # node x (face kept) and m+x (face flipped); opposite-way edges keep (x, y) or flip both
+    src = np.where(same_way, fa, fa)
+    dst = np.where(same_way, fb + m, fb)
+    rows = np.concatenate([src, src + m, ])
+    cols = np.concatenate([dst, (dst + m) % (2 * m)])
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m, 2 * m))
+    _, label = connected_components(graph, directed=False)
+    if (label[:m] == label[m:]).any():
+        raise SinewError("surface is not orientable (Moebius-like twist)", stage=STAGE)
+    # per pair of mirror components, keep the orientation most faces already have
+    kept_label = label[:m]
+    flipped_label = label[m:]
+    size = np.bincount(label, minlength=2 * m)
+    flip = size[flipped_label] > size[kept_label]
+    flip |= (size[flipped_label] == size[kept_label]) & (flipped_label < kept_label)
+    if not flip.any():
+        return f, 0
+    f = f.copy()
+    f[flip] = f[flip][:, ::-1]
+    return f, int(flip.sum())
+
+
+def _prepare(v, f, close_holes, name):
+    """Closed, edge-manifold, consistently and outward oriented; else SinewError."""
+    res = SelfIntersectionResult()
+    topo = mesh.topology(f)
+    if topo.nonmanifold_edges:
+        raise SinewError(f"surface has {topo.nonmanifold_edges} edges shared by more than two "
+                         "faces; cannot resolve self-intersections", obj=name, stage=STAGE)
+    if topo.boundary_edges:
+        if not close_holes:
+            raise SinewError(f"surface is open ({topo.boundary_edges} boundary edges); close the "
+                             "holes first or pass close_holes=True", obj=name, stage=STAGE)
+        v, f, res.holes_closed = _close_holes(v, f)
+    if not mesh.topology(f).oriented:
+        f, res.faces_reoriented = _orient_consistently(f)
+    return v, f, res
+
+
+# ----------------------------------------------------------------------------------------------
+# winding numbers, seed
+
+
+def winding_numbers(vertices, faces, points, *, skip_face=None):
+    """Generalised winding number of a triangle surface at points (van Oosterom-Strackee).
+
+    ``skip_face`` (one face index per point, or -1) leaves that face out of the sum for that point.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    q = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    tri = v[f]
+    out = np.empty(len(q))
+    chunk = max(1, 4_000_000 // max(len(f), 1))
+    for s in range(0, len(q), chunk):
+        d = tri[None, :, :, :] - q[s:s + chunk, None, None, :]
+        length = np.linalg.norm(d, axis=3)
+        a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
+        la, lb, lc = length[:, :, 0], length[:, :, 1], length[:, :, 2]
+        num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
+               + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
+        omega = 2.0 * np.arctan2(num, den)
+        if skip_face is not None:
+            sk = np.asarray(skip_face)[s:s + chunk]
+            rows = np.flatnonzero(sk >= 0)
+            omega[rows, sk[rows]] = 0.0
+        out[s:s + chunk] = omega.sum(axis=1) / (4.0 * np.pi)
+    return out
+
+
+def seed_face(vertices, faces, candidates=None):
+    """Seed triangle (paper eq. 5-7): among convex-hull vertices, the one whose vertex normal
+    points most outward from the centre of mass; returns a face around it.
+
+    ``candidates`` (bool per face) restricts the vertices considered to those of these faces.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    use = np.zeros(len(v), dtype=bool)
+    use[f[candidates].ravel() if candidates is not None else f.ravel()] = True
+    idx = np.flatnonzero(use)
+    try:
+        hull = idx[ConvexHull(v[idx]).vertices]
+    except (QhullError, ValueError):
+        hull = idx
+    centre = v[idx].mean(axis=0)                                  # eq. 5
+    vn = mesh.vertex_normals(v, f)                                # eq. 6
+    u = v[hull] - centre
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+    best = hull[np.argmax(np.einsum("ij,ij->i", vn[hull], u))]    # eq. 7
+    around = np.flatnonzero((f == best).any(axis=1) & (True if candidates is None else candidates))
+    return int(around[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# splitting along intersection curves
+
+
+class _Arrangement:
+    """Intersection points and curves of a set of intersecting pairs, then the split mesh."""
+
+    def __init__(self, v, f, pairs, gtol):
+        self.v, self.f, self.gtol = v, f, gtol
+        m = len(f)
+        self.m = m
+        self.edges, he_edge = mesh.unique_edges(f)
+        self.fe = he_edge.reshape(m, 3)
+        order = np.argsort(he_edge, kind="stable")
+        self.edge_faces = (order // 3).reshape(-1, 2)
+        self.n, self.o = _face_frames(v, f)
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        self.corner = np.stack([a, b, c], axis=1)
+        inward = np.cross(self.n[:, None, :], np.roll(self.corner, -1, axis=1) - self.corner)
+        self.inward = inward / np.maximum(np.linalg.norm(inward, axis=2, keepdims=True), 1e-300)
+        self._close_pairs(pairs)
+
+    def _edge_dist(self, faces, points):
+        """Signed distances (k, 3) of points to the edge lines of faces, positive inside."""
+        return np.einsum("kij,kij->ki", points[:, None, :] - self.corner[faces], self.inward[faces])
+
+    def _test_keys(self, keys):
+        """Which (edge, face) keys are proper crossings; raises _NotGeneric near degeneracy."""
+        m, v, f, g = self.m, self.v, self.f, self.gtol
+        e, face = keys // m, keys % m
+        ia, ib = self.edges[e, 0], self.edges[e, 1]
+        a, b = v[ia], v[ib]
+        da = np.einsum("ij,ij->i", a, self.n[face]) - self.o[face]
+        db = np.einsum("ij,ij->i", b, self.n[face]) - self.o[face]
+        a_on = (f[face] == ia[:, None]).any(axis=1)
+        b_on = (f[face] == ib[:, None]).any(axis=1)
+        da[a_on] = 0.0
+        db[b_on] = 0.0
+        crossing = da * db < 0
+        t = np.where(crossing, da / np.where(crossing, da - db, 1.0), 0.0)
+        x = a + (b - a) * t[:, None]
+        dist = self._edge_dist(face, x).min(axis=1)
+        bad = crossing & (np.abs(dist) <= g) | crossing & ((np.abs(da) <= g) | (np.abs(db) <= g))
+        for end, d_end, on in ((a, da, a_on), (b, db, b_on)):
+            near = ~on & (np.abs(d_end) <= g)
+            if near.any():
+                bad |= near & (self._edge_dist(face, end).min(axis=1) > -g)
+        if bad.any():
+            e_bad = e[bad]
+            raise _NotGeneric(np.concatenate([face[bad], self.edge_faces[e_bad].ravel()]))
+        hit = crossing & (dist > g)
+        return hit, x, t
+
+    def _pair_keys(self, pairs):
+        m = self.m
+        a, b = pairs[:, 0], pairs[:, 1]
+        return np.concatenate([self.fe[a] * m + b[:, None], self.fe[b] * m + a[:, None]], axis=1)
+
+    def _close_pairs(self, pairs):
+        """Grow the pair set until every true crossing's faces are paired with the crossed face."""
+        m = self.m
+        pair_set = np.unique(np.sort(pairs, axis=1)[:, 0] * m + np.sort(pairs, axis=1)[:, 1])
+        for _ in range(50):
+            pairs = np.stack([pair_set // m, pair_set % m], axis=1)
+            keys = np.unique(self._pair_keys(pairs).ravel())
+            hit, x, t = self._test_keys(keys)
+            true_keys = keys[hit]
+            e, face = true_keys // m, true_keys % m
+            more = np.concatenate([np.stack([self.edge_faces[e, 0], face], axis=1),
+                                   np.stack([self.edge_faces[e, 1], face], axis=1)])
+            more = np.sort(more, axis=1)
+            grown = np.union1d(pair_set, more[:, 0] * m + more[:, 1])
+            if len(grown) == len(pair_set):
+                break
+            pair_set = grown
+        else:
+            raise _NotGeneric(pairs.ravel())
+        self.keys, self.key_point, self.key_t = true_keys, x[hit], t[hit]
+        # endpoints of every pair's segment
+        pk = self._pair_keys(pairs)
+        pos = np.searchsorted(true_keys, pk)
+        pos = np.minimum(pos, max(len(true_keys) - 1, 0))
+        found = (true_keys[pos] == pk) if len(true_keys) else np.zeros(pk.shape, dtype=bool)
+        count = found.sum(axis=1)
+        shared = (self.f[pairs[:, 0]][:, :, None] == self.f[pairs[:, 1]][:, None, :])
+        n_shared = shared.any(axis=2).sum(axis=1)
+        segment = ((count == 2) & (n_shared == 0)) | ((count == 1) & (n_shared == 1))
+        empty = (count == 0)
+        if (~segment & ~empty).any():
+            raise _NotGeneric(pairs[~segment & ~empty].ravel())
+        n_v = len(self.v)
+        pid = n_v + pos                                  # point id of key endpoints
+        ends = np.full((len(pairs), 2), -1, dtype=np.int64)
+        sel = np.flatnonzero(segment)
+        for r in sel.tolist():
+            ids = pid[r][found[r]].tolist()
+            if len(ids) == 1:                            # crossing neighbours: starts at the shared vertex
+                fa = self.f[pairs[r, 0]]
+                ids.insert(0, int(fa[shared[r].any(axis=1)][0]))
+            ends[r] = ids
+        self.pairs, self.ends = pairs[sel], ends[sel]
+
+    def _triple_points(self):
+        """Points where three mutually intersecting faces meet (on all three segments)."""
+        partners = {}
+        for a, b in self.pairs.tolist():
+            partners.setdefault(a, set()).add(b)
+            partners.setdefault(b, set()).add(a)
+        triples = []
+        for a, b in self.pairs.tolist():
+            for c in partners[a] & partners[b]:
+                if c > b:
+                    triples.append((a, b, c))
+        if not triples:
+            return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
+        tri = np.asarray(triples, dtype=np.int64)
+        normals = self.n[tri]
+        det = np.linalg.det(normals)
+        if (np.abs(det) < 1e-9).any():
+            raise _NotGeneric(tri[np.abs(det) < 1e-9].ravel())
+        p = np.linalg.solve(normals, self.o[tri][:, :, None])[:, :, 0]
+        dist = np.stack([self._edge_dist(tri[:, k], p).min(axis=1) for k in range(3)], axis=1)
+        if (np.abs(dist) <= self.gtol).any():
+            raise _NotGeneric(tri[(np.abs(dist) <= self.gtol).any(axis=1)].ravel())
+        inside = (dist > self.gtol).all(axis=1)
+        return tri[inside], p[inside]
+
+    def split(self):
+        """Split mesh: (vertices, faces, parent face of each face, input faces that were split)."""
+        v, f, m = self.v, self.f, self.m
+        triples, triple_p = self._triple_points()
+        n_v, n_k = len(v), len(self.keys)
+        points = np.vstack([v, self.key_point, triple_p])
+        # polylines: segment endpoints plus the triple points on them, in order along the segment
+        on_segment = {}
+        for t, (a, b, c) in enumerate(triples.tolist()):
+            for pair in ((a, b), (a, c), (b, c)):
+                on_segment.setdefault(pair, []).append(n_v + n_k + t)
+        polylines = {}
+        for (a, b), (e0, e1) in zip(self.pairs.tolist(), self.ends.tolist()):
+            inner = on_segment.get((a, b), [])
+            if inner:
+                direction = points[e1] - points[e0]
+                inner = sorted(inner, key=lambda q: float(np.dot(points[q] - points[e0], direction)))
+            polylines[(a, b)] = [e0] + inner + [e1]
+        # which faces to split, and what lies on them
+        split_faces = np.unique(self.pairs.ravel())
+        boundary = {}                       # face -> list of (local edge, param along local edge, id)
+        key_e, key_face = self.keys // m, self.keys % m
+        for idx, (e, t) in enumerate(zip(key_e.tolist(), self.key_t.tolist())):
+            for face in self.edge_faces[e].tolist():
+                local = int(np.flatnonzero(self.fe[face] == e)[0])
+                forward = f[face, local] == self.edges[e, 0]
+                boundary.setdefault(face, []).append((local, t if forward else 1.0 - t, n_v + idx))
+        interior = {}
+        for idx, face in enumerate(key_face.tolist()):
+            interior.setdefault(face, []).append(n_v + idx)
+        for t, tri in enumerate(triples.tolist()):
+            for face in tri:
+                interior.setdefault(face, []).append(n_v + n_k + t)
+        lines_of = {}
+        for pair, line in polylines.items():
+            for face in pair:
+                lines_of.setdefault(face, []).append(line)
+        from CGAL.CGAL_Kernel import Point_2
+        from CGAL.CGAL_Triangulation_2 import Constrained_Delaunay_triangulation_2
+
+        new_faces, parents = [], []
+        for face in split_faces.tolist():
+            c0, c1, c2 = self.corner[face]
+            ids = f[face].tolist()
+            uv = {ids[0]: (0.0, 0.0), ids[1]: (1.0, 0.0), ids[2]: (0.0, 1.0)}
+            along = {0: [], 1: [], 2: []}
+            for local, tau, pid in boundary.get(face, []):
+                along[local].append((tau, pid))
+                if local == 0:
+                    uv[pid] = (tau, 0.0)
+                elif local == 2:
+                    uv[pid] = (0.0, 1.0 - tau)
+                elif tau >= 0.5:               # x + y == 1 exactly (Sterbenz)
+                    uv[pid] = (1.0 - tau, tau)
+                else:
+                    x = 1.0 - tau
+                    uv[pid] = (x, 1.0 - x)
+            inner = interior.get(face, [])
+            if inner:
+                basis = np.stack([c1 - c0, c2 - c0], axis=1)
+                st = np.linalg.lstsq(basis, (points[inner] - c0).T, rcond=None)[0].T
+                for pid, (s, t) in zip(inner, st.tolist()):
+                    uv[pid] = (s, t)
+            if len(set(uv.values())) != len(uv):
+                raise _NotGeneric([face])
+            cdt = Constrained_Delaunay_triangulation_2()
+            handle = {pid: cdt.insert(Point_2(*xy)) for pid, xy in uv.items()}
+            for local in range(3):
+                chain = [ids[local]] + [p for _, p in sorted(along[local])] + [ids[(local + 1) % 3]]
+                for p, q in zip(chain[:-1], chain[1:]):
+                    cdt.insert_constraint(handle[p], handle[q])
+            for line in lines_of.get(face, []):
+                for p, q in zip(line[:-1], line[1:]):
+                    cdt.insert_constraint(handle[p], handle[q])
+            if cdt.number_of_vertices() != len(uv):
+                raise _NotGeneric([face])      # constraints crossed where no curve point was computed
+            back = {xy: pid for pid, xy in uv.items()}
+            for fc in cdt.finite_faces():
+                tri = []
+                for k in range(3):
+                    pt = fc.vertex(k).point()
+                    tri.append(back[(pt.x(), pt.y())])
+                new_faces.append(tri)
+                parents.append(face)
+        keep = np.ones(m, dtype=bool)
+        keep[split_faces] = False
+        out_f = np.vstack([f[keep], np.asarray(new_faces, dtype=np.int64).reshape(-1, 3)])
+        parent = np.concatenate([np.flatnonzero(keep), np.asarray(parents, dtype=np.int64)])
+        return points, out_f, parent, split_faces
+
+
+# ----------------------------------------------------------------------------------------------
+# removal
+
+
+def _patches(faces):
+    """Patches of a split mesh: faces connected across edges used by exactly two faces."""
+    edges, inv = mesh.unique_edges(faces)
+    count = np.bincount(inv, minlength=len(edges))
+    order = np.argsort(inv, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+    manifold = np.flatnonzero(count == 2)
+    fa = order[starts[manifold]] // 3
+    fb = order[starts[manifold] + 1] // 3
+    m = len(faces)
+    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(m, m))
+    return connected_components(graph, directed=False)
+
+
+def _representatives(v, f, labels, n_labels):
+    """Per patch, its roundest face (area over squared perimeter), so the centroid is well inside."""
+    area = 0.5 * np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1)
+    perimeter = _edge_lengths(v, f).sum(axis=1)
+    quality = area / np.maximum(perimeter ** 2, 1e-300)
+    order = np.lexsort((-quality, labels))
+    first = np.searchsorted(labels[order], np.arange(n_labels))
+    return order[first]
+
+
+def _perturb(v, faces_to_move, f, scale, rng):
+    idx = np.unique(f[faces_to_move].ravel())
+    step = rng.normal(size=(len(idx), 3))
+    step *= scale / np.linalg.norm(step, axis=1, keepdims=True)
+    v = v.copy()
+    v[idx] += step
+    return v, idx
+
+
+def _resolve(v, f, res, seed_mark, min_edge, min_angle_deg, name):
+    """Split along the curves, classify patches by winding number, grow from the seed.
+
+    ``seed_mark`` (bool per vertex or None) restricts the seed to faces of these vertices.
+    """
+    pairs = _self_pairs(v, f)
+    # degenerate triangles are repaired only near the intersections: elsewhere the input is kept
+    near = np.zeros(len(v), dtype=bool)
+    near[f[np.unique(pairs.ravel())].ravel()] = True
+    adj = mesh.vertex_adjacency_matrix(f, len(v))
+    for _ in range(2):
+        near |= (adj @ near.astype(np.float64)) > 0
+    v, f, res.degenerate, used = _clean_degenerate(v, f, min_edge, min_angle_deg, near)
+    if not mesh.topology(f).closed:
+        raise SinewError("removing degenerate triangles opened the surface", obj=name, stage=STAGE)
+    seed_faces = None if seed_mark is None else seed_mark[used][f].all(axis=1)
+    step = _PERTURB * float(np.median(_edge_lengths(v, f)))
+    gtol = _GENERIC * step
+    rng = np.random.default_rng(20140501)
+    moved = set()
+    for _ in range(_MAX_ROUNDS):
+        pairs = _self_pairs(v, f)
+        if len(pairs) == 0:      # cleaning or perturbation removed them; still classify shells
+            points, split_f, parent, split_faces = v, f, np.arange(len(f)), np.zeros(0, np.int64)
+            break
+        try:
+            points, split_f, parent, split_faces = _Arrangement(v, f, pairs, gtol).split()
+            break
+        except _NotGeneric as err:
+            v, idx = _perturb(v, err.faces, f, step, rng)
+            moved.update(idx.tolist())
+            res.perturbed_vertices = len(moved)
+    else:
+        raise SinewError("could not bring the intersections into general position", obj=name,
+                         stage=STAGE)
+    res.faces_split = len(split_faces)
+    n_patch, label = _patches(split_f)
+    rep = _representatives(points, split_f, label, n_patch)
+    centroid = points[split_f[rep]].mean(axis=1)
+    # the centroid lies on its parent face only; without that face the winding number there is
+    # the mean of the values in front and behind, i.e. (front + 0.5)
+    w = winding_numbers(v, f, centroid, skip_face=parent[rep]) - 0.5
+    w_front = np.rint(w)
+    if (np.abs(w - w_front) > 0.05).any():
+        raise SinewError("winding numbers are not integral: the surface is not closed and oriented",
+                         obj=name, stage=STAGE)
+    valid_patch = w_front == 0
+    res.patches, res.patches_kept = int(n_patch), int(valid_patch.sum())
+    # region growing from the seed over valid triangles: across a curve only the valid
+    # continuation takes part, so the inverted parts are never entered
+    seed = seed_face(v, f, seed_faces)
+    res.seed_face = seed
+    if not valid_patch[label[parent == seed]].any():
+        raise SinewError("seed triangle is classified inverted: orientation is inconsistent",
+                         obj=name, stage=STAGE)
+    valid = valid_patch[label]
+    out_f = split_f[valid]
+    if len(out_f) == 0:
+        raise SinewError("nothing is left: the whole surface is inverted or subtracted", obj=name,
+                         stage=STAGE)
+    res.faces_removed = int(len(f) - len(np.unique(parent[valid])))
+    out_v, out_f, _ = mesh.remove_unused_vertices(points, out_f)
+    topo = mesh.topology(out_f)
+    if not (topo.closed and topo.oriented):
+        raise SinewError("self-intersection removal produced an open or misoriented surface",
+                         obj=name, stage=STAGE)
+    res.shells = topo.components
+    return out_v, out_f
+
+
+def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.01,
+                              close_holes=False, name=None):
+    """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
+    winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
+    faces away from the intersections keep their vertex positions.  Returns (v, f, result)."""
+    v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
+    res_pairs = len(_self_pairs(v, f))
+    v, f, res = _prepare(v, f, close_holes, name)
+    res.pairs_before = res_pairs
+    res.volume_before = mesh.signed_volume(v, f)
+    if res_pairs == 0:
+        res.volume_after = res.volume_before
+        res.shells = mesh.topology(f).components
+        return v, f, res
+    if res.volume_before < 0:
+        f = f[:, ::-1].copy()
+        res.faces_reoriented = len(f) - res.faces_reoriented
+    out_v, out_f = _resolve(v, f, res, None, min_edge, min_angle_deg, name)
+    res.pairs_after = len(_self_pairs(out_v, out_f))
+    res.volume_after = mesh.signed_volume(out_v, out_f)
+    return out_v, out_f, res
+
+
+def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,
+                               close_holes=False, name=None):
+    """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged
+    winding number is w_a - w_b, and resolve it as one self-intersecting surface with the seed on
+    S_a.  Returns (v, f, result); ``pairs_before`` counts crossing pairs between a and b."""
+    va, fa = mesh.as_surface(va, fa, name=name, stage=STAGE)
+    vb, fb = mesh.as_surface(vb, fb, name=name, stage=STAGE)
+    va, fa, res = _prepare(va, fa, close_holes, name)
+    vb, fb, res_b = _prepare(vb, fb, close_holes, name)
+    if mesh.signed_volume(va, fa) < 0:
+        fa = fa[:, ::-1].copy()
+    if mesh.signed_volume(vb, fb) < 0:
+        fb = fb[:, ::-1].copy()
+    res.holes_closed += res_b.holes_closed
+    res.faces_reoriented += res_b.faces_reoriented
+    res.pairs_before = len(find_intersections_between(va, fa, vb, fb))
+    res.volume_before = mesh.signed_volume(va, fa)
+    v = np.vstack([va, vb])
+    f = np.vstack([fa, fb[:, ::-1] + len(va)])
+    mark = np.zeros(len(v), dtype=bool)
+    mark[:len(va)] = True
+    out_v, out_f = _resolve(v, f, res, mark, min_edge, min_angle_deg, name)
+    res.pairs_after = len(_self_pairs(out_v, out_f))
+    res.volume_after = mesh.signed_volume(out_v, out_f)
+    return out_v, out_f, res

@@ -1,0 +1,38 @@
+"""What every stage operator does: selected surfaces -> ``stages.compute`` -> apply or cancel."""
+import json
+
+from ..addon import stages
+from ..addon.properties import parameters_of
+
+
+def selected_surfaces(context):
+    return [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+
+
+def run_stage(operator, context, stage, objects=None):
+    """Run ``stage`` on the selected surfaces; nothing changes unless every object succeeds."""
+    scene = context.scene
+    objects = selected_surfaces(context) if objects is None else objects
+    if not objects:
+        operator.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+        return {"CANCELLED"}
+    wm = context.window_manager
+    wm.progress_begin(0, len(objects))
+    try:
+        run = stages.compute(stage, objects, scene, parameters_of(scene),
+                             progress=lambda i, n: wm.progress_update(i))
+    finally:
+        wm.progress_end()
+    if run.failures:
+        first = next(iter(run.failures.values()))
+        more = f" (and {len(run.failures) - 1} more)" if len(run.failures) > 1 else ""
+        operator.report({"ERROR"}, f"{first}{more}; nothing was changed")
+        return {"CANCELLED"}
+    for outcome in run.outcomes:
+        outcome.apply(scene, stage)
+    scene.sinew.last_report = json.dumps({"stage": stage, "objects": run.records(), "warnings": run.warnings()},
+                                         default=float)
+    for warning in run.warnings():
+        operator.report({"WARNING"}, warning)
+    operator.report({"INFO"}, f"{stage}: {len(run.outcomes)} object(s) done")
+    return {"FINISHED"}
