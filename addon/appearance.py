@@ -25,7 +25,8 @@ def material(key):
         rgba = COLOURS[key]
         mat = bpy.data.materials.new(name)
         mat.diffuse_color = rgba
-        mat.use_nodes = True
+        if mat.node_tree is None:  # Blender < 5.0 creates materials without nodes
+            mat.use_nodes = True
         bsdf = mat.node_tree.nodes.get("Principled BSDF")
         if bsdf is not None:
             bsdf.inputs["Base Color"].default_value = rgba

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import SinewError
 from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
-                       prepare_solver_model, safe_name, summarize)
+                       prepare_solver_model, safe_name, solver_notes, summarize)
 from .surface_io import atomic_write
 
 MAX_NAME = 80
@@ -121,4 +121,4 @@ def write_inp(path, model):
     return ExportResult("calculix", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
                         summarize(asm, mats), left_out,
                         notes=["bones and attachment nodes fixed (*BOUNDARY 1-3)",
-                               "soft tissue linear elastic (neo-Hookean small-strain E, v)"])
+                               "soft tissue linear elastic (neo-Hookean small-strain E, v)"] + solver_notes(asm))

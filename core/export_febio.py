@@ -26,7 +26,8 @@ import numpy as np
 
 from .errors import SinewError
 from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
-                       prepare_solver_model, safe_name, summarize, tet_signed_volumes)
+                       prepare_solver_model, safe_name, solver_notes, summarize,
+                       tet_signed_volumes)
 from .surface_io import atomic_write
 
 TIME_STEPS = 10
@@ -206,7 +207,7 @@ def write_feb(path, model):
         fh.write("</febio_spec>\n")
 
     notes = ["attachment nodes bound to their bone's rigid body; bones rigid_fixed",
-             "gravity as a const body load, written as -g (FEBio's sign convention)"]
+             "gravity as a const body load, written as -g (FEBio's sign convention)"] + solver_notes(asm)
     if bound_twice:
         notes.append(f"{bound_twice} nodes in two attachment sets bound to the first bone only")
     return ExportResult("febio", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),

@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import ROLES
-from .fe_model import STAGE, ExportResult, assemble, summarize
-from .errors import SinewError
+from .fe_model import ExportResult, assemble, summarize
 from .surface_io import atomic_write
 
 VTK_TETRA = 10
@@ -53,8 +52,6 @@ def write_vtu(path, model):
     model.validate()
     left_out = model.constraint_problems()
     asm = assemble(model.parts)
-    if not len(asm.elements):
-        raise SinewError("the model has no elements", obj=model.name, stage=STAGE)
     n_parts = len(asm.parts)
     counts = np.diff(asm.elem_start)
     object_id = np.repeat(np.arange(n_parts, dtype=np.int32), counts)

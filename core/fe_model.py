@@ -60,29 +60,28 @@ def tet_signed_volumes(nodes, tets):
 
 
 def tet_quality(nodes, tets):
-    """Per tet: (min dihedral angle in degrees, circumradius / shortest edge)."""
-    p = nodes[tets]                                   # (k, 4, 3)
-    # outward normal of the face opposite vertex i, whatever the orientation
-    opposite = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    f = p[:, opposite]                                # (k, 4, 3, 3)
-    n = np.cross(f[:, :, 1] - f[:, :, 0], f[:, :, 2] - f[:, :, 0])
-    away = np.einsum("kij,kij->ki", n, f[:, :, 0] - p)
-    n *= np.where(away < 0, -1.0, 1.0)[:, :, None]
-    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    i, j = np.triu_indices(4, 1)
-    cos = -np.einsum("kej,kej->ke", n[:, i], n[:, j])
-    dihedral = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).min(axis=1)
+    """Per tet: (min dihedral angle in degrees, circumradius / shortest edge), any orientation."""
+    a = nodes[tets[:, 0]]
+    u, v, w = nodes[tets[:, 1]] - a, nodes[tets[:, 2]] - a, nodes[tets[:, 3]] - a
+    # g_k is det * grad(barycentric k): the face opposite vertex k has outward normal -g_k
+    g1, g2, g3 = np.cross(v, w), np.cross(w, u), np.cross(u, v)
+    g = (-(g1 + g2 + g3), g1, g2, g3)
+    norm = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in g]
+    cos_max = np.full(len(tets), -1.0)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                c = -np.einsum("ij,ij->i", g[i], g[j]) / (norm[i] * norm[j])
+            cos_max = np.fmax(cos_max, c)
+    dihedral = np.degrees(np.arccos(np.clip(cos_max, -1.0, 1.0)))
 
-    u, v, w = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    vw, wu, uv = np.cross(v, w), np.cross(w, u), np.cross(u, v)
-    det = np.einsum("ij,ij->i", u, vw)
-    num = (np.einsum("ij,ij->i", u, u)[:, None] * vw + np.einsum("ij,ij->i", v, v)[:, None] * wu
-           + np.einsum("ij,ij->i", w, w)[:, None] * uv)
+    det = np.einsum("ij,ij->i", u, g1)
+    uu, vv, ww = (np.einsum("ij,ij->i", x, x) for x in (u, v, w))
+    num = uu[:, None] * g1 + vv[:, None] * g2 + ww[:, None] * g3
+    shortest2 = np.minimum.reduce([uu, vv, ww] + [np.einsum("ij,ij->i", x, x) for x in (v - u, w - u, w - v)])
     with np.errstate(divide="ignore", invalid="ignore"):
-        radius = np.linalg.norm(num, axis=1) / np.abs(2.0 * det)
-        edges = p[:, j] - p[:, i]
-        shortest = np.linalg.norm(edges, axis=2).min(axis=1)
-        ratio = np.where(det != 0, radius / shortest, np.inf)
+        ratio = np.sqrt(np.einsum("ij,ij->i", num, num) / shortest2) / np.abs(2.0 * det)
+    ratio[det == 0] = np.inf
     return dihedral, ratio
 
 
@@ -357,7 +356,7 @@ def summarize(asm, materials):
         dihedral, ratio = tet_quality(asm.nodes, el)
         out[p.name] = {
             "role": p.role,
-            "materials": [p.role] + (["tendon"] if len(el) > asm.n_body[i] and p.role != "tendon" else []),
+            "materials": sorted({r for r, n in ((p.role, asm.n_body[i]), (TENDON, len(el) - asm.n_body[i])) if n}),
             "nodes": int(asm.node_start[i + 1] - asm.node_start[i]),
             "elements": int(len(el)),
             "tendon_elements": int(len(el) - asm.n_body[i]),
@@ -402,6 +401,13 @@ def prepare_solver_model(model):
         raise SinewError("no part can be held still by a solver: every part is unconstrained",
                          obj=model.name, stage=STAGE)
     return assemble(parts), left_out
+
+
+def solver_notes(asm):
+    """Notes every solver file's report carries."""
+    if any(p.soft for p in asm.parts):
+        return []
+    return ["no soft-tissue part is held by a bone: the file has nothing to deform"]
 
 
 def id_lines(ids, per_line, sep, indent=""):

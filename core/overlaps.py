@@ -166,7 +166,8 @@ def _fallback(a, b_offset):
     except ImportError:
         return None, "the region-growing fallback (self-intersection stage) is not available"
     try:
-        v, f, _ = subtract_by_region_growing(a.v, a.f, b_offset.v, b_offset.f)
+        # holes are the usual reason manifold3d refused; the fallback closes them (paper 3.6)
+        v, f, _ = subtract_by_region_growing(a.v, a.f, b_offset.v, b_offset.f, close_holes=True)
     except SinewError as err:
         return None, f"region-growing subtraction failed: {err.message}"
     return (v, f), None

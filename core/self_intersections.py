@@ -108,18 +108,29 @@ def _bounding_spheres(v, f):
     return 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1), lo, hi
 
 
+def _ball_pairs(tree, idx, centre, radius, reach):
+    """(query index, idx of tree point) for every tree point within radius + reach of a query."""
+    hits = tree.query_ball_point(centre, radius + reach)
+    counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+    if counts.sum() == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    j = idx[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if len(h)])]
+    return np.repeat(np.arange(len(hits)), counts), j
+
+
 def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
     """Pairs of faces whose bounding spheres overlap: (i, j), i in a, j in b (i < j when b is a).
 
     Most faces are about the same size, so one fixed-radius k-d tree query covers them; the few
-    unusually large faces get their own ball queries.
+    unusually large faces get ball queries of their own.
     """
     self_pairs = centre_b is None
     if self_pairs:
         centre_b, radius_b = centre_a, radius_a
-    typical = 3.0 * float(np.median(np.concatenate([radius_a, radius_b])))
-    small_a, small_b = radius_a <= typical, radius_b <= typical
-    ia, ib = np.flatnonzero(small_a), np.flatnonzero(small_b)
+    both = np.concatenate([radius_a, radius_b])
+    typical = min(float(both.max()), 1.5 * float(np.quantile(both, 0.99)))
+    big_a, big_b = np.flatnonzero(radius_a > typical), np.flatnonzero(radius_b > typical)
+    ia, ib = np.flatnonzero(radius_a <= typical), np.flatnonzero(radius_b <= typical)
     tree_a = cKDTree(centre_a[ia])
     if self_pairs:
         p = tree_a.query_pairs(2.0 * typical, output_type="ndarray")
@@ -129,27 +140,23 @@ def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
         tree_b = cKDTree(centre_b[ib])
         p = tree_a.sparse_distance_matrix(tree_b, 2.0 * typical, output_type="ndarray")
         found = [np.stack([ia[p["i"]], ib[p["j"]]], axis=1)]
-    # large faces of a against all of b, then large faces of b against the small faces of a
-    for big, centre, radius, other_tree, other_idx, other_max, big_is_a in (
-            (np.flatnonzero(~small_a), centre_a, radius_a, None, None, radius_b.max(), True),
-            (np.flatnonzero(~small_b), centre_b, radius_b, tree_a, ia, typical, False)):
-        if len(big) == 0:
-            continue
-        if other_tree is None:
-            other_tree, other_idx = cKDTree(centre_b), np.arange(len(centre_b))
-        hits = other_tree.query_ball_point(centre[big], radius[big] + other_max)
-        counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
-        if counts.sum() == 0:
-            continue
-        j = other_idx[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])]
-        i = np.repeat(big, counts)
-        found.append(np.stack([i, j], axis=1) if big_is_a else np.stack([j, i], axis=1))
+    if len(big_a):
+        q, j = _ball_pairs(tree_b, ib, centre_a[big_a], radius_a[big_a], typical)
+        found.append(np.stack([big_a[q], j], axis=1))
+    if len(big_b) and not self_pairs:
+        q, i = _ball_pairs(tree_a, ia, centre_b[big_b], radius_b[big_b], typical)
+        found.append(np.stack([i, big_b[q]], axis=1))
+    if len(big_a) and len(big_b):
+        q, j = _ball_pairs(cKDTree(centre_b[big_b]), big_b, centre_a[big_a], radius_a[big_a],
+                           radius_b[big_b].max())
+        found.append(np.stack([big_a[q], j], axis=1))
     pairs = np.concatenate(found).astype(np.int64)
     if self_pairs:
         pairs = np.sort(pairs, axis=1)
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     if len(found) > 1:
-        pairs = np.unique(pairs, axis=0)
+        key = np.unique(pairs[:, 0] * len(centre_b) + pairs[:, 1])
+        pairs = np.stack([key // len(centre_b), key % len(centre_b)], axis=1)
     return pairs
 
 
@@ -194,17 +201,23 @@ def _coplanar_overlap(tri_a, tri_b, normal, tol):
     return ~separated
 
 
-def _triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh):
+def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh):
     """Vectorised triangle-triangle test over candidate pairs (Moller's interval method).
 
-    Pairs meeting only in shared vertices or a shared edge do not count; vertices shared by index
-    (same mesh) are exactly on both planes, so a shared vertex or edge yields a zero-length overlap.
+    Pairs meeting only in shared vertices or a shared edge do not count: vertices shared by index
+    (same mesh) are put exactly on both planes, so they give a zero-length overlap.
     """
-    i, j = pairs[:, 0], pairs[:, 1]
-    ta, tb = va[fa[i]], vb[fb[j]]
-    d_b = np.einsum("kij,kj->ki", tb, na[i]) - oa[i][:, None]
-    d_a = np.einsum("kij,kj->ki", ta, nb[j]) - ob[j][:, None]
+    result = np.zeros(len(pairs), dtype=bool)
+    # cheap screen first: b must straddle (or lie in) the plane of a; distances within tol of a
+    # plane are zero, which also covers shared vertices up to rounding
+    d_b = np.einsum("kij,kj->ki", tri_b[pairs[:, 1]], na[pairs[:, 0]]) - oa[pairs[:, 0]][:, None]
     d_b[np.abs(d_b) <= tol] = 0.0
+    keep = (d_b > 0).any(axis=1) & (d_b < 0).any(axis=1) | (d_b == 0).all(axis=1)
+    sub = np.flatnonzero(keep)
+    i, j = pairs[sub, 0], pairs[sub, 1]
+    ta, tb = tri_a[i], tri_b[j]
+    d_b = d_b[sub]
+    d_a = np.einsum("kij,kj->ki", ta, nb[j]) - ob[j][:, None]
     d_a[np.abs(d_a) <= tol] = 0.0
     if same_mesh:
         shared = fa[i][:, :, None] == fb[j][:, None, :]
@@ -213,7 +226,6 @@ def _triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh):
     coplanar = (d_b == 0).all(axis=1) | (d_a == 0).all(axis=1)
     straddle = (((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1))
                 & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1)))
-    result = np.zeros(len(pairs), dtype=bool)
     k = np.flatnonzero(straddle & ~coplanar)
     if len(k):
         line = np.cross(na[i[k]], nb[j[k]])
@@ -222,21 +234,55 @@ def _triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh):
         line = line / np.where(ok, length, 1.0)[:, None]
         lo_a, hi_a = _interval(d_a[k], np.einsum("kij,kj->ki", ta[k], line))
         lo_b, hi_b = _interval(d_b[k], np.einsum("kij,kj->ki", tb[k], line))
-        result[k] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
+        result[sub[k]] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
     k = np.flatnonzero(coplanar)
     if len(k):
-        result[k] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
+        result[sub[k]] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
     return result
 
 
+def _simple_stars(v, f, normals):
+    """Per vertex: do its faces project one-to-one onto the plane across its normal?
+
+    Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
+    vertex need a test only around vertices where this fails (folds, sharp cones).
+    """
+    area_n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(area_n, f[:, k], normals)
+    length = np.linalg.norm(area_n, axis=1, keepdims=True)
+    vn = np.divide(area_n, length, out=np.zeros_like(area_n), where=length > 0)
+    p = f.ravel()
+    e1 = v[np.roll(f, -1, axis=1).ravel()] - v[p]
+    e2 = v[np.roll(f, -2, axis=1).ravel()] - v[p]
+    n_p = vn[p]
+    e1 -= np.einsum("ij,ij->i", e1, n_p)[:, None] * n_p
+    e2 -= np.einsum("ij,ij->i", e2, n_p)[:, None] * n_p
+    angle = np.arctan2(np.einsum("ij,ij->i", np.cross(e1, e2), n_p), np.einsum("ij,ij->i", e1, e2))
+    turning = np.bincount(p, weights=angle, minlength=len(v))
+    positive = np.bincount(p, weights=angle <= 1e-9, minlength=len(v)) == 0
+    return positive & (np.abs(turning - 2 * np.pi) < 1e-6)
+
+
 def _self_pairs(v, f):
-    centre, radius, lo, hi = _bounding_spheres(v, f)
+    tri = v[f]
+    centre = tri.mean(axis=1)
+    radius = np.sqrt(((tri - centre[:, None, :]) ** 2).sum(axis=2).max(axis=1))
     tol = 1e-10 * _scale(v)
     pairs = _candidate_pairs(centre, radius)
-    pairs = pairs[_box_overlap(lo, hi, lo, hi, pairs, tol)]
-    n, o = _face_frames(v, f)
-    hit = _triangles_intersect(v, f, n, o, v, f, n, o, pairs, tol, same_mesh=True)
-    return pairs[hit]
+    a, b = f[pairs[:, 0]], f[pairs[:, 1]]
+    shared = a[:, :, None] == b[:, None, :]
+    n_shared = shared.any(axis=2).sum(axis=1)
+    unit_n, o = _face_frames(v, f)
+    simple = _simple_stars(v, f, np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    # a shared-vertex pair needs a test only if the star of a shared vertex is not simple
+    folded = ~(simple[a] | ~shared.any(axis=2)).all(axis=1)
+    test = np.flatnonzero((n_shared == 0) | folded)
+    pairs = pairs[test]
+    close = (np.linalg.norm(centre[pairs[:, 0]] - centre[pairs[:, 1]], axis=1)
+             <= radius[pairs[:, 0]] + radius[pairs[:, 1]] + tol)
+    pairs = pairs[close]
+    return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
 
 
 def find_self_intersections(vertices, faces):
@@ -258,7 +304,8 @@ def find_intersections_between(va, fa, vb, fb):
     pairs = pairs[_box_overlap(lo_a, hi_a, lo_b, hi_b, pairs, tol)]
     na, oa = _face_frames(va, fa)
     nb, ob = _face_frames(vb, fb)
-    pairs = pairs[_triangles_intersect(va, fa, na, oa, vb, fb, nb, ob, pairs, tol, same_mesh=False)]
+    pairs = pairs[_triangles_intersect(va[fa], fa, na, oa, vb[fb], fb, nb, ob, pairs, tol,
+                                       same_mesh=False)]
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
@@ -583,6 +630,16 @@ def winding_numbers(vertices, faces, points, *, skip_face=None):
             omega[rows, sk[rows]] = 0.0
         out[s:s + chunk] = omega.sum(axis=1) / (4.0 * np.pi)
     return out
+
+
+def _inside_out(v, f):
+    """True when even the most outward convex-hull vertex normal (eq. 7) points inward.
+
+    The signed volume cannot tell: an inverted fold larger than the valid part makes it negative.
+    """
+    face = seed_face(v, f)
+    u = v[f[face]].mean(axis=0) - v[f].reshape(-1, 3).mean(axis=0)
+    return float(np.dot(mesh.face_normals(v, f[face:face + 1])[0], u)) < 0
 
 
 def seed_face(vertices, faces, candidates=None):
@@ -948,7 +1005,7 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
         res.volume_after = res.volume_before
         res.shells = mesh.topology(f).components
         return v, f, res
-    if res.volume_before < 0:
+    if _inside_out(v, f):
         f = f[:, ::-1].copy()
         res.faces_reoriented = len(f) - res.faces_reoriented
     out_v, out_f = _resolve(v, f, res, None, min_edge, min_angle_deg, name)
@@ -966,9 +1023,9 @@ def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.
     vb, fb = mesh.as_surface(vb, fb, name=name, stage=STAGE)
     va, fa, res = _prepare(va, fa, close_holes, name)
     vb, fb, res_b = _prepare(vb, fb, close_holes, name)
-    if mesh.signed_volume(va, fa) < 0:
+    if _inside_out(va, fa):
         fa = fa[:, ::-1].copy()
-    if mesh.signed_volume(vb, fb) < 0:
+    if _inside_out(vb, fb):
         fb = fb[:, ::-1].copy()
     res.holes_closed += res_b.holes_closed
     res.faces_reoriented += res_b.faces_reoriented

@@ -6,6 +6,9 @@ Its vertices move straight down (along ``-superior``, as in the paper) until the
 level with the top of the foot bone; the region's border is duplicated, the copy stays at the
 original position, and the gap between the two loops is filled with rows of vertices every
 ``row_spacing`` mm. The new part is then Taubin-smoothed with the rest of the muscle fixed.
+Where the region's border zigzags (noisy surfaces), faces of the rest can hang below it, in the
+way of the straight extrusion; the faces the new part crosses join the region and the extrusion
+is redone, until nothing crosses.
 
 Index contract: the first ``len(vertices)`` output vertices are the input vertices in the same
 order (attachment indices stay valid). The region's interior vertices keep their index and
@@ -31,6 +34,7 @@ SMOOTH_ITERATIONS = 1000
 #: so that a pointed bottom still gives a patch, not a single vertex
 ATTACHMENT_BAND_MM = 2.0
 _REGION_REPAIR_ROUNDS = 20
+_CROSSING_ROUNDS = 10
 
 
 @dataclass
@@ -49,7 +53,7 @@ class TendonResult:
     moved_mm: float                 # how far the bottom region moved along -superior
     gap_to_bone_mm: float           # lowest point minus foot top, along superior (0 = touching)
     region_faces_grown: int         # faces reached by the θ growth
-    region_faces_absorbed: int      # faces added to make the region a disk (islands, pinches)
+    region_faces_absorbed: int      # faces added: islands, pinches, faces the extrusion crossed
     theta_deg: float
     smooth: dict = field(default_factory=dict)
 
@@ -117,7 +121,8 @@ def bottom_region(vertices, faces, superior, theta_deg=THETA_DEG, *, name=None):
     Growth as in the paper. A concave bottom can leave islands inside the grown region (a dimple
     whose walls are steeper than θ) or make its border touch itself at a vertex; both would stop
     the region from being a disk with one border loop, so islands (every part of the rest except
-    its largest piece) and the faces around pinch vertices are added to the region.
+    its largest piece) and the faces around pinch vertices are added to the region. Other shells
+    of a multi-shell surface are left alone.
     """
     v, f = vertices, faces
     s = _unit(superior)
@@ -130,16 +135,25 @@ def bottom_region(vertices, faces, superior, theta_deg=THETA_DEG, *, name=None):
     region = np.zeros(len(f), dtype=bool)
     region[idx[np.isin(labels, labels[seeds[idx]])]] = True
     grown = int(region.sum())
+    region = _as_disk(f, region, adj, theta_deg, name)
+    return region, grown, int(region.sum()) - grown
+
+
+def _as_disk(f, region, adj, theta_deg, name):
+    """``region`` plus its islands and the faces around its pinch vertices, checked to be a disk."""
+    region = region.copy()
+    _, shells = connected_components(adj, directed=False)
+    shell = np.isin(shells, shells[region])
     for _ in range(_REGION_REPAIR_ROUNDS):
-        rest = np.flatnonzero(~region)
+        rest = np.flatnonzero(shell & ~region)
         if len(rest) == 0:
-            raise SinewError(f"the bottom region (θ={theta_deg:g}°) covers the whole surface; "
+            raise SinewError(f"the bottom region (θ={theta_deg:g}°) covers the whole shell; "
                              "use a smaller θ", obj=name, stage=STAGE)
         n_parts, parts = connected_components(adj[rest][:, rest], directed=False)
         if n_parts > 1:
             region[rest[parts != np.argmax(np.bincount(parts))]] = True
         border = _region_border(f, region)
-        pinch = np.flatnonzero(np.bincount(border[:, 0], minlength=len(v)) > 1)
+        pinch = np.flatnonzero(np.bincount(border[:, 0], minlength=f.max() + 1) > 1)
         if len(pinch) == 0:
             break
         region |= np.isin(f, pinch).any(axis=1)
@@ -151,7 +165,7 @@ def bottom_region(vertices, faces, superior, theta_deg=THETA_DEG, *, name=None):
     if n_v - n_e + int(region.sum()) != 1:
         raise SinewError("the bottom region is not a disk (the surface has a handle there)",
                          obj=name, stage=STAGE)
-    return region, grown, int(region.sum()) - grown
+    return region
 
 
 def _ordered_loop(border, n_vertices):
@@ -201,7 +215,50 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
             moved_mm=0.0, gap_to_bone_mm=drop, region_faces_grown=0, region_faces_absorbed=0,
             theta_deg=float(theta_deg))
 
-    region, grown, absorbed = bottom_region(v, f, s, theta_deg, name=name)
+    region, grown, _ = bottom_region(v, f, s, theta_deg, name=name)
+    adj = None
+    for _ in range(_CROSSING_ROUNDS):
+        out_v, out_f, rows, tendon, attach, smooth_record = _extrude(
+            v, f, region, s, drop, foot_top_height, row_spacing, smooth_iterations, attachment_band, name)
+        gap_faces = np.arange(len(f), len(out_f))
+        if not check_intersections:
+            break
+        new_faces = np.concatenate([np.flatnonzero(region), gap_faces])
+        crossing = _crossing_faces(out_v, out_f, new_faces)
+        if crossing is None or len(crossing) == 0:
+            break
+        # where the region's border zigzags, faces of the rest hang below it and the straight
+        # extrusion passes through them: they belong to the bottom, so they move with it
+        if adj is None:
+            adj = face_adjacency_matrix(f)
+            shells = connected_components(adj, directed=False)[1]
+            shell = np.isin(shells, shells[region])
+        old = crossing[crossing < len(f)]
+        hanging = old[shell[old] & ~region[old]]
+        if len(hanging) == 0:
+            raise SinewError("the generated tendon crosses itself or another shell of the surface; "
+                             "check the muscle's bottom", obj=name, stage=STAGE)
+        region[hanging] = True
+        region = _as_disk(f, region, adj, theta_deg, name)
+    else:
+        raise SinewError(f"the generated tendon still crosses the muscle surface after "
+                         f"{_CROSSING_ROUNDS} rounds of adding the faces it crosses to the bottom "
+                         "region; try a smaller θ or check the muscle's bottom", obj=name, stage=STAGE)
+
+    spacing = -np.diff(out_v[rows] @ s, axis=0).mean(axis=1)
+    step = np.linalg.norm(np.diff(out_v[rows], axis=0), axis=2)
+    return out_v, out_f, TendonResult(
+        status="generated", tendon_vertices=np.sort(tendon), foot_attachment_vertices=attach,
+        bottom_faces=np.flatnonzero(region), gap_faces=gap_faces, rows=rows,
+        row_spacing_mm=float(spacing.mean()), row_spacing_min_mm=float(spacing.min()),
+        row_spacing_max_mm=float(spacing.max()), row_step_max_mm=float(step.max()),
+        length_mm=float(step.sum(axis=0).mean()), moved_mm=drop,
+        gap_to_bone_mm=float((out_v @ s).min() - foot_top_height), region_faces_grown=grown,
+        region_faces_absorbed=int(region.sum()) - grown, theta_deg=float(theta_deg), smooth=smooth_record)
+
+
+def _extrude(v, f, region, s, drop, foot_top_height, row_spacing, smooth_iterations, attachment_band, name):
+    """The paper's extrusion of ``region`` by ``drop`` along -s, gap rows, local smoothing."""
     loop = _ordered_loop(_region_border(f, region), len(v))
     n_loop = len(loop)
     interior = np.setdiff1d(np.unique(f[region]), loop)
@@ -226,11 +283,10 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
     gap = np.concatenate([np.stack([up_a, up_b, lo_b], -1).reshape(-1, 3),
                           np.stack([up_a, lo_b, lo_a], -1).reshape(-1, 3)])
     out_f = np.vstack([out_f, gap])
-    gap_faces = len(f) + np.arange(len(gap))
 
     tendon = np.concatenate([interior, rows[1:].ravel()])
     cap = np.concatenate([interior, rows[-1]])
-    lowest = int(np.argmin(height))
+    lowest = int(np.argmin(v @ s))
     ring = np.unique(out_f[(out_f == lowest).any(axis=1)])
     attach = np.union1d(cap[out_v[cap] @ s - foot_top_height <= attachment_band], ring)
     smooth_record = {}
@@ -243,28 +299,19 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
         # rows stay ``drop / n_seg`` apart along superior as built
         out_v[rows[1:]] += (heights - out_v[rows[1:]] @ s)[..., None] * s
         smooth_record = smoothed.as_dict()
-
-    if check_intersections:
-        _check_intersections(out_v, out_f, np.concatenate([np.flatnonzero(region), gap_faces]), name)
-    spacing = -np.diff(out_v[rows] @ s, axis=0).mean(axis=1)
-    step = np.linalg.norm(np.diff(out_v[rows], axis=0), axis=2)
-    return out_v, out_f, TendonResult(
-        status="generated", tendon_vertices=np.sort(tendon), foot_attachment_vertices=attach,
-        bottom_faces=np.flatnonzero(region), gap_faces=gap_faces, rows=rows,
-        row_spacing_mm=float(spacing.mean()), row_spacing_min_mm=float(spacing.min()),
-        row_spacing_max_mm=float(spacing.max()), row_step_max_mm=float(step.max()),
-        length_mm=float(step.sum(axis=0).mean()), moved_mm=drop,
-        gap_to_bone_mm=float((out_v @ s).min() - foot_top_height), region_faces_grown=grown,
-        region_faces_absorbed=absorbed, theta_deg=float(theta_deg), smooth=smooth_record)
+    return out_v, out_f, rows, tendon, attach, smooth_record
 
 
-def _check_intersections(v, f, new_faces, name):
+def _crossing_faces(v, f, new_faces):
+    """Faces in intersecting pairs that involve a new face (both members), or None when the
+    self-intersection stage is not available. Only faces that can reach the new part are tested."""
     try:
         from .self_intersections import find_self_intersections
-    except ImportError:  # the self-intersection stage is optional for this one
-        return
-    pairs = np.asarray(find_self_intersections(v, f)).reshape(-1, 2)
-    bad = np.isin(pairs, new_faces).any(axis=1)
-    if bad.any():
-        raise SinewError(f"the generated tendon crosses the muscle surface ({int(bad.sum())} intersecting "
-                         "triangle pairs); try a smaller θ or check the muscle's bottom", obj=name, stage=STAGE)
+    except ImportError:
+        return None
+    corners = v[f[new_faces]].reshape(-1, 3)
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    tri = v[f]
+    near = np.flatnonzero(np.all(tri.min(axis=1) <= hi, axis=1) & np.all(tri.max(axis=1) >= lo, axis=1))
+    pairs = near[np.asarray(find_self_intersections(v, f[near])).reshape(-1, 2)]
+    return np.unique(pairs[np.isin(pairs, new_faces).any(axis=1)])

@@ -1,0 +1,177 @@
+import json
+
+import bpy
+import numpy as np
+import pytest
+from conftest import DATA, MODULE, SCENES, call, group_members, mesh_coordinates, viewport
+
+from core.mesh import signed_volume
+
+LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
+
+
+def import_manifest(path):
+    assert call(bpy.ops.sinew.import_dataset, filepath=str(path)) == {"FINISHED"}
+
+
+def world_mm(obj, scene):
+    m = np.array(obj.matrix_world)
+    co = mesh_coordinates(obj)
+    return (co @ m[:3, :3].T + m[:3, 3]) * scene.unit_settings.scale_length * 1000
+
+
+def triangles(obj):
+    loops = np.empty(len(obj.data.loops), dtype=np.int64)
+    obj.data.loops.foreach_get("vertex_index", loops)
+    return loops.reshape(-1, 3)
+
+
+def test_registers_and_unregisters_twice(sinew):
+    for _ in range(2):
+        bpy.ops.preferences.addon_disable(module=MODULE)
+        assert not hasattr(bpy.types.Scene, "sinew")
+        assert "SINEW_PT_main" not in dir(bpy.types)
+        bpy.ops.preferences.addon_enable(module=MODULE)
+        assert hasattr(bpy.types.Scene, "sinew") and hasattr(bpy.types.Object, "sinew")
+        assert "SINEW_PT_main" in dir(bpy.types)
+        assert bpy.ops.sinew.smooth_surfaces.idname() == "SINEW_OT_smooth_surfaces"
+
+
+def test_import_real_manifest(scene):
+    import_manifest(LOWER_LEG)
+    doc = json.loads(LOWER_LEG.read_text())
+    assert {o.name for o in scene.objects} == {o["name"] for o in doc["objects"]}
+    for entry in doc["objects"]:
+        obj = scene.objects[entry["name"]]
+        assert obj.sinew.role == entry["role"]
+        for att in entry.get("attachments", []):
+            assert group_members(obj, "attachment:" + att["bone"]) == sorted(att["vertices"])
+        assert obj.sinew.tendon_towards == entry.get("missing_tendon", {}).get("towards", "")
+    # millimetres -> metres in a default scene: the tibia is 0.337 units long
+    tibia = scene.objects["tibia_l"]
+    assert tibia.dimensions.z == pytest.approx(0.337, abs=0.005)
+    assert scene.sinew.superior == "+z"
+    assert scene.unit_settings.length_unit == "MILLIMETERS"
+
+
+def test_smooth_operator_volume_order_groups_and_undo(scene):
+    import_manifest(LOWER_LEG)
+    import_manifest(SCENES / "vhf_knee_l.json")
+    names = ["soleus_l", "vastus_lateralis_l", "popliteus_l"]
+    objs = [scene.objects[n] for n in names]
+    before = {o.name: mesh_coordinates(o) for o in objs}
+    groups = {o.name: {g.name: group_members(o, g.name) for g in o.vertex_groups} for o in objs}
+    for o in scene.objects:
+        o.select_set(o.name in names)
+    assert call(bpy.ops.sinew.smooth_surfaces) == {"FINISHED"}
+    report = json.loads(scene.sinew.last_report)
+    for o in objs:
+        after = mesh_coordinates(o)
+        assert after.shape == before[o.name].shape
+        assert not np.allclose(after, before[o.name])
+        # vertex order unchanged: each vertex moved by a few mm at most (mm = 1e-3 units here)
+        assert np.linalg.norm(after - before[o.name], axis=1).max() < 5e-3
+        assert {g.name: group_members(o, g.name) for g in o.vertex_groups} == groups[o.name]
+        change = signed_volume(after, triangles(o)) / signed_volume(before[o.name], triangles(o)) - 1
+        assert report["objects"][o.name]["volume_change_percent"] == pytest.approx(100 * change, abs=1e-3)
+    assert abs(report["objects"]["soleus_l"]["volume_change_percent"]) < 0.5
+    assert abs(report["objects"]["vastus_lateralis_l"]["volume_change_percent"]) < 0.5
+    assert report["objects"]["popliteus_l"]["volume_change_percent"] < -2.0
+    assert any(w.startswith("popliteus_l") for w in report["warnings"])
+    # originals kept hidden, once
+    assert "soleus_l (original)" in bpy.data.collections["Originals"].objects
+    with viewport():
+        bpy.ops.ed.undo()
+    for name in names:
+        assert np.array_equal(mesh_coordinates(bpy.data.objects[name]), before[name])
+
+
+def test_transforms_and_unit_scale_are_applied(scene, sinew):
+    """A rotated, scaled, parented object in a millimetre scene reads the same world millimetres."""
+    from importlib import import_module
+    meshdata = import_module(MODULE + ".addon.meshdata")
+    import_manifest(LOWER_LEG)
+    obj = scene.objects["popliteus_l"]
+    reference, faces, _ = meshdata.read_mesh(obj, scene)
+    # same world geometry with a different frame: parent rotated, child counter-transformed
+    parent = bpy.data.objects.new("frame", None)
+    scene.collection.objects.link(parent)
+    parent.rotation_euler = (0.3, -0.2, 1.1)
+    parent.scale = (2.0, 2.0, 2.0)
+    bpy.context.view_layer.update()
+    world = obj.matrix_world.copy()
+    obj.parent = parent
+    obj.matrix_world = world
+    bpy.context.view_layer.update()
+    assert not np.allclose(np.array(obj.matrix_basis), np.eye(4))
+    again, _, _ = meshdata.read_mesh(obj, scene)
+    assert np.allclose(again, reference, atol=1e-3)
+    # a millimetre scene: 1 unit = 1 mm; reading is still in millimetres once the data are scaled
+    scene.unit_settings.scale_length = 0.001
+    parent.scale = (2000.0, 2000.0, 2000.0)
+    bpy.context.view_layer.update()
+    again, _, _ = meshdata.read_mesh(obj, scene)
+    assert np.allclose(again, reference, rtol=1e-5, atol=1e-2)
+    # smoothing through the operator equals core smoothing of the world coordinates
+    from core.smooth import taubin_smooth
+    expected, _ = taubin_smooth(reference, faces, iterations=10)
+    scene.sinew.parameters.smooth_iterations = 10
+    for o in scene.objects:
+        o.select_set(o is obj)
+    assert call(bpy.ops.sinew.smooth_surfaces) == {"FINISHED"}
+    result, _, _ = meshdata.read_mesh(obj, scene)
+    assert np.allclose(result, expected, atol=1e-2)
+
+
+def test_operator_without_selection_changes_nothing(scene):
+    import_manifest(LOWER_LEG)
+    for o in scene.objects:
+        o.select_set(False)
+    with pytest.raises(RuntimeError, match="Select one or more"):
+        call(bpy.ops.sinew.smooth_surfaces)
+
+
+def test_batch_command_on_real_manifest(sinew, tmp_path):
+    from importlib import import_module
+    cli = import_module(MODULE + ".addon.cli")
+    out = tmp_path / "run"
+    assert cli.main(["run", str(LOWER_LEG), "--out", str(out), "--stages", "smooth"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    doc = json.loads(LOWER_LEG.read_text())
+    assert report["dataset"] == "vhf_lower_leg_l"
+    assert set(report["objects"]) == {o["name"] for o in doc["objects"]}
+    for name, entry in report["objects"].items():
+        assert entry["status"] == "ok" and entry["error"] is None
+        assert entry["surface"]["closed"] and entry["surface"]["vertices"] > 0
+        assert (out / "surfaces" / f"{name}.ply").is_file()
+        assert "volume_change_percent" in entry["stages"]["smooth"]
+    assert abs(report["objects"]["soleus_l"]["stages"]["smooth"]["volume_change_percent"]) < 0.5
+    assert any("popliteus_l" in w for w in report["warnings"])
+    assert (out / "vhf_lower_leg_l.blend").is_file()
+    assert report["timings_s"]["smooth"] > 0
+    # an existing output folder is not clobbered without --force
+    assert cli.main(["run", str(LOWER_LEG), "--out", str(out)]) == 2
+    assert json.loads((out / "report.json").read_text()) == report
+
+
+def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
+    from importlib import import_module
+    cli = import_module(MODULE + ".addon.cli")
+    (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n")
+    manifest = {"format": "sinew-dataset/1", "name": "bad", "units": "mm", "superior": "+z", "objects": [
+        {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")},
+        {"name": "ghost", "role": "muscle", "surface": "missing.ply"},
+        {"name": "skin", "role": "skin", "surface": str(DATA / "popliteus_l.ply")},
+        {"name": "far", "role": "muscle", "surface": str(DATA / "popliteus_l.ply"),
+         "attachments": [{"bone": "tibia_l", "vertices": [0, 5000]}]},
+        {"name": "quads", "role": "muscle", "surface": "quad.obj"}]}
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(manifest))
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--out", str(out), "--stages", "smooth"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["objects"]["popliteus_l"]["status"] == "ok"
+    for name in ("ghost", "skin", "far", "quads"):
+        entry = report["objects"][name]
+        assert entry["status"] == "failed" and name in entry["error"] and "import" in entry["error"]
+    assert (out / "surfaces" / "popliteus_l.ply").is_file()

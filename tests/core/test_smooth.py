@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+from conftest import real_surface
+
+from core.errors import SinewError
+from core.mesh import signed_volume, vertex_adjacency_matrix
+from core.smooth import taubin_smooth
+
+
+def roughness(v, f):
+    """Mean distance of each vertex from the centroid of its neighbours (an independent measure)."""
+    adj = vertex_adjacency_matrix(f, len(v))
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return float(np.linalg.norm(adj @ v / deg[:, None] - v, axis=1).mean())
+
+
+@pytest.mark.parametrize("name", ["soleus_l", "vastus_lateralis_l"])
+def test_real_muscles_keep_volume_within_half_percent(name):
+    v, f = real_surface(name)
+    out, result = taubin_smooth(v, f)
+    assert out.shape == v.shape
+    change = abs(signed_volume(out, f) / signed_volume(v, f) - 1)
+    assert change < 0.005
+    assert result.volume_change_percent == pytest.approx(100 * (signed_volume(out, f) / signed_volume(v, f) - 1))
+    # vertex order kept: every vertex stays near where it was (a permutation would not)
+    assert np.linalg.norm(out - v, axis=1).max() < 5.0
+    assert result.warning is None
+
+
+def test_coarse_object_shrinks_and_warns():
+    v, f = real_surface("popliteus_l")
+    out, result = taubin_smooth(v, f)
+    assert -6.0 < result.volume_change_percent < -2.0  # ~4 % with uniform weights
+    assert result.warning and "volume changed" in result.warning
+
+
+def test_noise_is_removed_on_the_phantom(phantom):
+    obj = phantom.get("tibialis_anterior")
+    out, _ = taubin_smooth(obj.vertices, obj.faces)
+    assert roughness(out, obj.faces) < 0.5 * roughness(obj.vertices, obj.faces)
+
+
+def test_fixed_and_subset_vertices(phantom):
+    obj = phantom.get("soleus")
+    v, f = obj.vertices, obj.faces
+    fixed = np.arange(0, len(v), 7)
+    out, _ = taubin_smooth(v, f, iterations=20, fixed=fixed)
+    assert np.array_equal(out[fixed], v[fixed])
+    assert not np.array_equal(out, v)
+    subset = np.flatnonzero(v[:, 2] < 200)
+    out, result = taubin_smooth(v, f, iterations=20, subset=subset)
+    untouched = np.setdiff1d(np.arange(len(v)), subset)
+    assert np.array_equal(out[untouched], v[untouched])
+    assert 0 < result.moved_vertices <= len(subset)
+
+
+def test_zero_iterations_is_identity(phantom):
+    obj = phantom.get("fibula")
+    out, result = taubin_smooth(obj.vertices, obj.faces, iterations=0)
+    assert np.array_equal(out, obj.vertices) and result.moved_vertices == 0
+
+
+def test_one_step_matches_the_definition():
+    """x + λ(mean - x) then x + μ(mean - x), computed by hand on a tetrahedron."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    out, _ = taubin_smooth(v, f, iterations=1)
+    x = v.copy()
+    for factor in (0.33, -0.331):
+        mean = np.array([(x.sum(0) - x[i]) / 3 for i in range(4)])
+        x = x + factor * (mean - x)
+    assert np.allclose(out, x)
+
+
+@pytest.mark.parametrize("kwargs", [dict(lam=0.5, mu=-0.4), dict(iterations=-1), dict(fixed=[10 ** 6])])
+def test_bad_parameters_raise_sinew_error(phantom, kwargs):
+    obj = phantom.get("fibula")
+    with pytest.raises(SinewError):
+        taubin_smooth(obj.vertices, obj.faces, **kwargs)

@@ -1,0 +1,248 @@
+"""Tendon generation (paper 3.4): constructed muscles, the phantom and the real lower leg.
+
+Self-intersections are checked independently of Sinew's own detector, with CGAL's exact
+``Polygon_mesh_processing.self_intersections``.
+"""
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.errors import SinewError
+from core.mesh import signed_volume, topology
+from core.tendons import bottom_region, foot_top, generate_tendon, superior_from_tibia
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+LOWER_LEG = SHARED / "data" / "scenes" / "vhf_lower_leg_l.json"
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def cgal_self_intersections(v, f):
+    from CGAL import CGAL_Polygon_mesh_processing as pmp
+    from CGAL.CGAL_Polyhedron_3 import Polyhedron_3
+    with tempfile.NamedTemporaryFile("w", suffix=".off", delete=False) as fh:
+        fh.write(f"OFF\n{len(v)} {len(f)} 0\n")
+        np.savetxt(fh, v, fmt="%.17g")
+        np.savetxt(fh, np.hstack([np.full((len(f), 1), 3), f]), fmt="%d")
+    try:
+        poly = Polyhedron_3(fh.name)
+    finally:
+        os.unlink(fh.name)
+    assert poly.size_of_facets() == len(f)
+    pairs = []
+    pmp.self_intersections(poly, pairs)
+    return len(pairs)
+
+
+def revolved(profile, segments=32):
+    """Closed surface of revolution about z: ``profile`` (k, 2) of (radius, z) from the bottom
+    pole to the top pole, both poles excluded. Outward faces."""
+    profile = np.asarray(profile, dtype=float)
+    phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    rings = np.stack([profile[:, :1] * np.cos(phi), profile[:, :1] * np.sin(phi),
+                      np.repeat(profile[:, 1:], segments, axis=1)], axis=2)
+    bottom = [0, 0, profile[0, 1] - 0.5 * abs(profile[1, 1] - profile[0, 1]) - 1e-9]
+    top = [0, 0, profile[-1, 1] + 0.5 * abs(profile[-1, 1] - profile[-2, 1]) + 1e-9]
+    v = np.vstack([rings.reshape(-1, 3), bottom, top])
+    k, s = len(profile), segments
+    idx = np.arange(k * s).reshape(k, s)
+    a, b, c, d = idx[:-1], np.roll(idx[:-1], -1, 1), idx[1:], np.roll(idx[1:], -1, 1)
+    quads = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    cap0 = np.stack([np.full(s, k * s), np.roll(idx[0], -1), idx[0]], -1)
+    cap1 = np.stack([np.full(s, k * s + 1), idx[-1], np.roll(idx[-1], -1)], -1)
+    f = np.concatenate([quads, cap0, cap1]).astype(np.int64)
+    if signed_volume(v, f) < 0:
+        f = f[:, ::-1].copy()
+    return v, f
+
+
+def capsule_muscle(bottom_z=60.0, radius=10.0, length=80.0, seed=0):
+    """Ellipsoid-ended muscle belly, slightly noisy, lowest point near ``bottom_z``."""
+    t = np.linspace(0.02, 0.98, 30)
+    z = bottom_z + t * length
+    r = radius * np.sqrt(np.clip(1 - (2 * t - 1) ** 2, 0, None)) + 1.0
+    v, f = revolved(np.stack([r, z], 1))
+    v += np.random.default_rng(seed).normal(0, 0.05, v.shape)
+    return v, f
+
+
+def dimpled_muscle(bottom_z=60.0):
+    """A bottom with a deep dimple: lowest on a ring; the dimple's walls are steeper than 60°,
+    its ceiling faces down, so the grown region has the ceiling as an island."""
+    profile = [(3.0, bottom_z + 10.0), (3.5, bottom_z + 6.0), (4.0, bottom_z + 2.0), (6.0, bottom_z),
+               (9.0, bottom_z + 0.5), (10.0, bottom_z + 4.0)]
+    profile += [(10.0, bottom_z + 4.0 + 3.0 * i) for i in range(1, 20)]
+    return revolved(profile, segments=36)
+
+
+def check_generated(v0, f0, v, f, r, top, superior):
+    n = len(v0)
+    topo = topology(f)
+    assert topo.closed and topo.oriented and topo.components == 1
+    assert signed_volume(v, f) > signed_volume(v0, f0)
+    h = v @ superior
+    assert abs(h.min() - top) <= 2.0
+    untouched = np.setdiff1d(np.arange(n), r.tendon_vertices)
+    np.testing.assert_array_equal(v[untouched], v0[untouched])
+    kept_faces = np.setdiff1d(np.arange(len(f0)), r.bottom_faces)
+    np.testing.assert_array_equal(f[kept_faces], f0[kept_faces])
+    # rows: every row is one loop, consecutive rows 2 mm apart along superior within 10 %
+    rows = np.asarray(r.rows)
+    assert rows.ndim == 2 and len(rows) >= 2
+    spacing = -np.diff(v[rows] @ superior, axis=0)
+    assert np.all(np.abs(spacing - 2.0) <= 0.2)
+    # the foot attachment is the lowest part, all new or moved, within reach of the foot
+    att = r.foot_attachment_vertices
+    assert len(att) >= 3 and np.isin(att, r.tendon_vertices).all()
+    assert np.all(h[att] - top <= 2.0 + 1e-9)
+    assert cgal_self_intersections(v, f) == 0
+
+
+@pytest.mark.parametrize("theta", [45.0, 60.0])
+def test_capsule_above_box_foot(theta):
+    v0, f0 = capsule_muscle()
+    foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
+    top = foot_top(foot, Z)
+    assert top == 5.0
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta)
+    assert r.status == "generated"
+    check_generated(v0, f0, v, f, r, top, Z)
+    # the added volume is the loop's cross-section swept over the drop (smoothing aside)
+    loop = v0[r.rows[0]]
+    x, y = loop[:, 0], loop[:, 1]
+    area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    added = signed_volume(v, f) - signed_volume(v0, f0)
+    assert added == pytest.approx(area * r.moved_mm, rel=0.15)
+    assert r.moved_mm == pytest.approx(v0[:, 2].min() - top)
+    d = r.as_dict()
+    assert d["status"] == "generated" and d["rows"] == len(r.rows)
+    assert abs(d["gap_to_bone_mm"]) <= 2.0
+
+
+def test_any_superior_axis_gives_the_rotated_result():
+    v0, f0 = capsule_muscle()
+    v, f, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
+    angle = np.radians(50)
+    rot = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+    rot = rot @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    vr, fr, rr = generate_tendon(v0 @ rot.T, f0, foot_top_height=5.0, superior=rot @ Z)
+    np.testing.assert_array_equal(fr, f)
+    np.testing.assert_allclose(vr, v @ rot.T, atol=1e-6)
+    np.testing.assert_array_equal(rr.foot_attachment_vertices, r.foot_attachment_vertices)
+
+
+def test_muscle_already_reaching_the_foot_is_returned_unchanged():
+    v0, f0 = capsule_muscle(bottom_z=60.0)
+    v, f, r = generate_tendon(v0, f0, foot_top_height=70.0, superior=Z)
+    assert r.status == "already_reaches"
+    assert r.gap_to_bone_mm < 0
+    np.testing.assert_array_equal(v, v0)
+    np.testing.assert_array_equal(f, f0)
+    assert len(r.tendon_vertices) == 0 and len(r.foot_attachment_vertices) == 0
+    assert r.as_dict()["status"] == "already_reaches"
+
+
+def test_concave_bottom_region_is_made_a_disk():
+    v0, f0 = dimpled_muscle()
+    region, grown, absorbed = bottom_region(v0, f0, Z)
+    assert absorbed > 0  # the dimple's ceiling was an island inside the grown ring
+    sub = f0[region]
+    n_v = len(np.unique(sub))
+    t = topology(sub)
+    n_e = (3 * len(sub) + t.boundary_edges) // 2
+    assert t.components == 1 and n_v - n_e + len(sub) == 1  # a disk
+    v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z)
+    assert r.region_faces_absorbed == absorbed
+    check_generated(v0, f0, v, f, r, 10.0, Z)
+
+
+def test_bad_input_raises_sinew_error():
+    v0, f0 = capsule_muscle()
+    with pytest.raises(SinewError, match="closed"):
+        generate_tendon(v0, f0[1:], foot_top_height=5.0, superior=Z)
+    with pytest.raises(SinewError, match="θ"):
+        generate_tendon(v0, f0, foot_top_height=5.0, superior=Z, theta_deg=95)
+    with pytest.raises(SinewError, match="superior"):
+        generate_tendon(v0, f0, foot_top_height=5.0, superior=[0, 0, 0])
+
+
+def test_other_shells_are_left_alone():
+    low, f_low = capsule_muscle(bottom_z=60.0)
+    high, f_high = capsule_muscle(bottom_z=100.0, radius=4.0, length=20.0)
+    high += [40.0, 0.0, 0.0]
+    v0, f0 = np.vstack([low, high]), np.vstack([f_low, f_high + len(low)])
+    v, f, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
+    np.testing.assert_array_equal(v[len(low):len(v0)], high)
+    assert np.all(r.tendon_vertices < len(low)) | np.all(r.tendon_vertices >= len(v0))
+    assert topology(f).components == 2 and cgal_self_intersections(v, f) == 0
+
+
+def test_a_crossing_involving_the_new_part_is_an_error(monkeypatch):
+    import core.self_intersections as si
+    v0, f0 = capsule_muscle()
+    _, _, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z, check_intersections=False)
+    # faces far from the new part are not handed to the detector; a reported pair with a gap
+    # face (the detector's last faces: gap faces are appended) is an error
+    calls = []
+
+    def fake(v, f, pairs):
+        calls.append(len(f))
+        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+    monkeypatch.setattr(si, "find_self_intersections", lambda v, f: fake(v, f, []))
+    generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
+    assert calls and calls[-1] < len(f0) + len(r.gap_faces)  # the upper muscle was left out
+    n_near = calls[-1]
+    monkeypatch.setattr(si, "find_self_intersections", lambda v, f: fake(v, f, [[n_near - 1, n_near - 2]]))
+    with pytest.raises(SinewError, match="crosses"):
+        generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
+
+
+def test_superior_from_tibia_points_to_the_plateau():
+    from core.phantom import make_phantom
+    tibia = make_phantom().get("tibia").vertices
+    assert superior_from_tibia(tibia) @ Z > 0.99
+    assert superior_from_tibia(tibia * [1, 1, -1]) @ Z < -0.99
+
+
+def test_phantom_soleus_reaches_the_foot():
+    from core.phantom import KNOWN, make_phantom
+    ds = make_phantom()
+    muscle, bone = KNOWN["missing_tendon"]
+    obj = ds.get(muscle)
+    assert obj.missing_tendon == bone
+    top = foot_top(ds.get(bone).vertices, ds.superior)
+    v, f, r = generate_tendon(obj.vertices, obj.faces, foot_top_height=top, superior=ds.superior)
+    check_generated(obj.vertices, obj.faces, v, f, r, top, ds.superior)
+    assert r.length_mm == pytest.approx(obj.vertices[:, 2].min() - top, rel=0.1)
+    for att in obj.attachments:  # the proximal attachments are far from the bottom: untouched
+        np.testing.assert_array_equal(v[att.vertices], obj.vertices[att.vertices])
+
+
+@pytest.fixture(scope="module")
+def lower_leg():
+    if not LOWER_LEG.exists():
+        pytest.skip("real data not available")
+    from core.dataset import load_manifest
+    return load_manifest(LOWER_LEG)
+
+
+def test_superior_from_real_tibia(lower_leg):
+    axis = superior_from_tibia(lower_leg.get("tibia_l").vertices)
+    assert axis @ lower_leg.superior > 0.95
+
+
+@pytest.mark.parametrize("muscle", ["soleus_l", "gastrocnemius_medial_head_l", "gastrocnemius_lateral_head_l"])
+def test_real_muscles_reach_the_calcaneus(lower_leg, muscle):
+    obj = lower_leg.get(muscle)
+    assert obj.missing_tendon == "calcaneus_l"
+    calcaneus = lower_leg.get("calcaneus_l")
+    top = float((calcaneus.vertices @ lower_leg.superior).max())
+    v, f, r = generate_tendon(obj.vertices, obj.faces, foot_top_height=foot_top(calcaneus.vertices, lower_leg.superior),
+                              superior=lower_leg.superior)
+    assert r.status == "generated" and r.moved_mm > 35
+    check_generated(obj.vertices, obj.faces, v, f, r, top, lower_leg.superior)
+    for att in obj.attachments:
+        np.testing.assert_array_equal(v[att.vertices], obj.vertices[att.vertices])
