@@ -16,13 +16,14 @@ from ..core.dataset import load_manifest
 from ..core.errors import SinewError
 from ..core.mesh import summary
 from ..core.phantom import make_phantom
+from ..core.self_intersections import find_self_intersections
 from ..core.surface_io import atomic_write, write_ply
-from . import stages
+from . import fe_export, preview, stages
 from .meshdata import read_mesh
 from .scene_import import import_dataset
 
-#: stages in pipeline order (paper Fig. 1)
-PIPELINE = ("smooth",)
+#: stages in pipeline order (paper Fig. 1), then the export of the FE model
+PIPELINE = stages.ORDER + ("export",)
 
 
 def load_source(source):
@@ -75,25 +76,38 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, lo
     log(f"[sinew] {dataset.name}: {len(objects)} objects imported, {len(dataset.problems)} failed")
 
     live = list(objects)
-    for stage in report["stages_run"]:
-        t0 = time.perf_counter()
-        run = stages.compute(stage, live, scene, values,
+    for stage in [s for s in report["stages_run"] if s != "export"]:
+        todo = [o for o in live if stages.applies(stage, o, scene)]
+        run = stages.compute(stage, todo, scene, values,
                              progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)
             report["objects"][outcome.obj.name]["stages"][stage] = outcome.record
         for name, message in run.failures.items():
-            entry = report["objects"][name]
-            entry.update(status="failed", error=message)
+            report["objects"][name].update(status="failed", error=message)
             log(f"[sinew] FAILED {message}")
         for warning in run.warnings():
             report["warnings"].append(f"{stage}: {warning}")
             log(f"[sinew] warning {stage}: {warning}")
+        if stage == "overlaps":
+            report["overlaps"] = [{k: p[k] for k in ("a", "b", "volume_before_mm3", "volume_after_mm3",
+                                                     "removed_mm3", "method", "error")}
+                                  for p in run.extra.get("pairs", [])]
         live = [o for o in live if o.name not in run.failures]
-        report["timings_s"][stage] = round(time.perf_counter() - t0, 3)
-        log(f"[sinew] {stage}: done in {report['timings_s'][stage]:.1f} s")
+        report["timings_s"][stage] = round(run.seconds, 3)
+        log(f"[sinew] {stage}: {len(run.outcomes)} done, {len(run.failures)} failed, {run.seconds:.1f} s")
 
-    write_outputs(report, live, scene, out, dataset.name)
+    t0 = time.perf_counter()
+    write_surfaces(report, live, scene, out)
+    if "export" in report["stages_run"]:
+        write_fe_model(report, live, scene, out, dataset.name, log)
+    try:
+        preview.render(scene, out / "preview.png")
+    except SinewError as err:
+        report["warnings"].append(f"preview: {err}")
+        log(f"[sinew] warning preview: {err}")
+    save_blend(out / f"{dataset.name}.blend")
+    report["timings_s"]["output"] = round(time.perf_counter() - t0, 3)
     report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
     write_report(report, out)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
@@ -101,16 +115,51 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, lo
     return report, (1 if failed else 0)
 
 
-def write_outputs(report, objects, scene, out, name):
-    """Surfaces and the .blend; the report's numbers are measured on what is written."""
+def write_surfaces(report, objects, scene, out):
+    """Each cleaned surface; its report numbers are measured on what is written."""
     for obj in objects:
         vertices, faces, _ = read_mesh(obj, scene)
         write_ply(out / "surfaces" / f"{obj.name}.ply", vertices, faces)
-        report["objects"][obj.name]["surface"] = summary(vertices, faces)
-    blend = out / f"{name}.blend"
-    tmp = blend.with_name(blend.name + ".tmp.blend")
+        record = summary(vertices, faces)
+        record["self_intersections"] = int(len(find_self_intersections(vertices, faces)))
+        report["objects"][obj.name]["surface"] = record
+
+
+def write_fe_model(report, objects, scene, out, name, log):
+    """.feb, .inp, .vtu from the tet meshes; per-object tets and node sets from what was written."""
+    names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
+    try:
+        model, dropped = fe_export.build_model(scene, name, names)
+    except SinewError as err:
+        report["warnings"].append(f"export: {err}")
+        log(f"[sinew] warning export: {err}")
+        return
+    for part, bone in dropped:
+        report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
+    report["files"] = {}
+    for fmt in fe_export.WRITERS:
+        try:
+            result = fe_export.export(model, out / f"{name}.{fmt}", fmt)
+        except SinewError as err:
+            report["warnings"].append(f"export {fmt}: {err}")
+            log(f"[sinew] FAILED export {fmt}: {err}")
+            continue
+        report["files"][fmt] = result.as_dict()
+        for reason in result.left_out.items():
+            report["warnings"].append(f"export {fmt}: {reason[0]} left out: {reason[1]}")
+        if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
+            for part, entry in result.parts.items():
+                obj = report["objects"][part]
+                obj["tets"] = {k: entry[k] for k in ("nodes", "elements", "inverted", "min_dihedral_deg",
+                                                     "max_radius_edge") if k in entry}
+                obj["tets"]["loose_removed"] = obj["stages"].get("tetmesh", {}).get("loose_removed", 0)
+                obj["node_sets"] = entry.get("node_sets", {})
+
+
+def save_blend(path):
+    tmp = path.with_name(path.name + ".tmp.blend")
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
-    tmp.replace(blend)
+    tmp.replace(path)
 
 
 def write_report(report, out):

@@ -5,23 +5,48 @@ in two phases: ``compute`` runs ``core`` on all objects without touching the sce
 collects one :class:`Outcome` (or a one-line failure) per object; ``Outcome.apply`` then
 writes into the scene. An operator applies nothing unless every object succeeded, so a
 failing stage leaves the scene as it was; the batch run applies what succeeded.
+
+Attachments and tendons survive topology changes as hull objects (paper 3.8): a stage that
+changes an object's topology first makes sure the object's vertex groups have hulls, and
+afterwards re-derives the groups from the hulls on the new surface.
 """
+import time
 from dataclasses import dataclass, field
 
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from ..core import hulls as core_hulls
+from ..core import overlaps as core_overlaps
+from ..core import self_intersections as core_self_intersections
+from ..core import tendons as core_tendons
+from ..core import tetmesh as core_tetmesh
 from ..core.errors import SinewError
+from ..core.mesh import vertex_adjacency_matrix
 from ..core.smooth import taubin_smooth
-from .meshdata import keep_original, read_mesh, write_coordinates
+from . import appearance
+from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, keep_original, new_mesh_object, read_mesh,
+                       set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from .scene_import import superior_of
+
+#: stages in pipeline order (paper Fig. 1); hulls come right after smoothing, before the first
+#: topology change, from the smoothed vertex list (paper 3.8)
+ORDER = ("smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh")
+MIN_HULL_VERTICES = 4
 
 
 @dataclass
 class Outcome:
     obj: object
     record: dict
-    write: object  # callable() -> None that changes the scene
+    write: object = None  # callable() -> None that changes the scene; None: nothing to change
     warnings: list = field(default_factory=list)
+    changes_surface: bool = True  # False: the stage only adds objects (hulls, tet meshes)
 
     def apply(self, scene, stage):
-        if scene.sinew.keep_originals:
+        if self.write is None:
+            return
+        if scene.sinew.keep_originals and self.changes_surface and self.obj.sinew.kind == "surface":
             keep_original(self.obj, scene, stage)
         self.write()
 
@@ -31,6 +56,8 @@ class StageRun:
     stage: str
     outcomes: list = field(default_factory=list)
     failures: dict = field(default_factory=dict)  # object name -> one-line message
+    extra: dict = field(default_factory=dict)     # stage-wide results (e.g. overlap pairs)
+    seconds: float = 0.0
 
     def records(self):
         return {o.obj.name: o.record for o in self.outcomes}
@@ -39,18 +66,141 @@ class StageRun:
         return [f"{o.obj.name}: {w}" for o in self.outcomes for w in o.warnings]
 
 
+def applies(stage, obj, scene):
+    """Whether the batch run runs ``stage`` on ``obj`` (an operator runs on what is selected)."""
+    if stage == "tendon":
+        return bool(tendon_target(obj, scene))
+    return True
+
+
 def compute(stage, objects, scene, params, *, progress=None):
-    """Run ``STAGES[stage]`` on each object; never raises for one object's bad input."""
+    """Run one stage on the objects; never raises for one object's bad input."""
+    start = time.perf_counter()
     run = StageRun(stage)
-    for i, obj in enumerate(objects):
-        try:
-            run.outcomes.append(STAGES[stage](obj, scene, params))
-        except SinewError as err:
-            run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
-        if progress:
-            progress(i + 1, len(objects))
+    if stage in GROUP_STAGES:
+        GROUP_STAGES[stage](run, objects, scene, params)
+    else:
+        for i, obj in enumerate(objects):
+            try:
+                run.outcomes.append(PER_OBJECT_STAGES[stage](obj, scene, params))
+            except SinewError as err:
+                run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
+            if progress:
+                progress(i + 1, len(objects))
+    run.seconds = time.perf_counter() - start
     return run
 
+
+# --- hulls: attachment / tendon regions as geometry -----------------------------------------
+
+def hull_objects(obj, scene):
+    """Hull objects of a surface: ``[(group key, hull object)]``."""
+    out = []
+    for h in scene.objects:
+        if h.sinew.kind in ("attachment_hull", "tendon_hull") and h.sinew.muscle == obj.name:
+            key = ATTACHMENT_PREFIX + h.sinew.bone if h.sinew.kind == "attachment_hull" else TENDON_GROUP
+            out.append((key, h))
+    return out
+
+
+def hull_arrays(obj, scene):
+    """``{key: [(hv, hf), ...]}`` in world millimetres, from the object's hull objects."""
+    out = {}
+    for key, h in hull_objects(obj, scene):
+        hv, hf, _ = read_mesh(h, scene)
+        out.setdefault(key, []).append((hv, hf))
+    return out
+
+
+def group_hulls(vertices, faces, groups, grow):
+    """One grown convex hull per edge-connected patch of each group (``{key: [(hv, hf)]}``).
+
+    A group can hold several patches (two contact areas on one bone, a manifest tendon and a
+    generated one); one hull around all of them would swallow the muscle between them.
+    Patches of fewer than MIN_HULL_VERTICES vertices are too small to bound a region: skipped.
+    """
+    adjacency = vertex_adjacency_matrix(faces, len(vertices))
+    out, skipped = {}, 0
+    for key, idx in groups.items():
+        if len(idx) == 0:
+            continue
+        _, labels = connected_components(adjacency[idx][:, idx], directed=False)
+        sizes = np.bincount(labels)
+        for label in np.flatnonzero(sizes >= MIN_HULL_VERTICES):
+            out.setdefault(key, []).append(core_hulls.region_hull(vertices, idx[labels == label], grow=grow))
+        skipped += int((sizes < MIN_HULL_VERTICES).sum())
+    return out, skipped
+
+
+def _hull_writer(obj, scene, hulls, *, replace):
+    """Callable creating hull objects (parented to ``obj``); ``replace``: drop its old hulls first."""
+    def write():
+        import bpy
+        if replace:
+            for _, h in hull_objects(obj, scene):
+                bpy.data.objects.remove(h)
+        coll = obj.users_collection[0] if obj.users_collection else scene.collection
+        for key, regions in hulls.items():
+            for hv, hf in regions:
+                is_attachment = key.startswith(ATTACHMENT_PREFIX)
+                kind = "attachment_hull" if is_attachment else "tendon_hull"
+                h = new_mesh_object(f"{obj.name} {key}", scene, hv, hf, coll)
+                h.sinew.kind = kind
+                h.sinew.role = "none"
+                h.sinew.muscle = obj.name
+                h.sinew.bone = key[len(ATTACHMENT_PREFIX):] if is_attachment else ""
+                h["sinew_kind"], h["sinew_muscle"], h["sinew_bone"] = kind, obj.name, h.sinew.bone
+                appearance.assign(h, kind)
+                h.display_type = "SOLID"
+                h.show_wire = True
+                world = h.matrix_world.copy()
+                h.parent = obj
+                h.matrix_world = world  # keep it in place under the muscle's transform
+    return write
+
+
+def hulls(obj, scene, params):
+    vertices, faces, _ = read_mesh(obj, scene)
+    groups = vertex_groups(obj)
+    made, skipped = group_hulls(vertices, faces, groups, params["hull_grow"])
+    record = {"groups": {k: int(len(v)) for k, v in groups.items()},
+              "hulls": {k: len(v) for k, v in made.items()}, "patches_too_small": skipped}
+    warnings = [f"{skipped} patch(es) of fewer than {MIN_HULL_VERTICES} vertices got no hull"] if skipped else []
+    return Outcome(obj, record, _hull_writer(obj, scene, made, replace=True) if groups else None, warnings,
+                   changes_surface=False)
+
+
+def _existing_or_new_hulls(obj, scene, vertices, faces, params):
+    """Hulls to re-derive groups from after a topology change, and a writer for new ones."""
+    existing = hull_arrays(obj, scene)
+    groups = {k: v for k, v in vertex_groups(obj).items() if k not in existing}
+    made, _ = group_hulls(vertices, faces, groups, params["hull_grow"])
+    merged = dict(existing)
+    for key, regions in made.items():
+        merged.setdefault(key, []).extend(regions)
+    return merged, (_hull_writer(obj, scene, made, replace=False) if made else None)
+
+
+def _rederive_groups(obj, vertices, hulls_by_key):
+    for key, regions in hulls_by_key.items():
+        inside = np.zeros(len(vertices), dtype=bool)
+        for hv, hf in regions:
+            inside |= core_hulls.points_inside(hv, hf, vertices)
+        set_vertex_group(obj, key, np.flatnonzero(inside))
+
+
+def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None):
+    def write():
+        if new_hulls_writer:
+            new_hulls_writer()
+        write_mesh(obj, scene, vertices, faces)
+        _rederive_groups(obj, vertices, hulls_by_key)
+        if after:
+            after()
+    return write
+
+
+# --- the stages ---------------------------------------------------------------------------
 
 def smooth(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
@@ -63,4 +213,167 @@ def smooth(obj, scene, params):
     return Outcome(obj, record, lambda: write_coordinates(obj, scene, new_vertices), warnings)
 
 
-STAGES = {"smooth": smooth}
+def tendon_target(obj, scene):
+    return scene.sinew.tendon_target or obj.sinew.tendon_towards
+
+
+def tendon(obj, scene, params):
+    target = tendon_target(obj, scene)
+    if not target:
+        raise SinewError("no bone to grow a tendon to: set 'Missing Tendon To' on the object or the "
+                         "panel's Foot Bone")
+    bone = scene.objects.get(target)
+    if bone is None or bone.type != "MESH":
+        raise SinewError(f"tendon target bone {target!r} is not in the scene")
+    superior = superior_of(scene)
+    bone_vertices, _, _ = read_mesh(bone, scene)
+    vertices, faces, _ = read_mesh(obj, scene)
+    new_v, new_f, result = core_tendons.generate_tendon(
+        vertices, faces, foot_top_height=core_tendons.foot_top(bone_vertices, superior), superior=superior,
+        theta_deg=params["tendon_theta"], row_spacing=params["tendon_row_spacing"],
+        smooth_iterations=params["tendon_smooth_iterations"], name=obj.name)
+    record = result.as_dict()
+    record["target"] = target
+    if result.status != "generated":
+        return Outcome(obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); "
+                                           "no tendon generated"])
+    hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
+    grow = params["hull_grow"]
+    generated = {TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
+                 ATTACHMENT_PREFIX + target: [core_hulls.region_hull(new_v, result.foot_attachment_vertices,
+                                                                     grow=grow)]}
+    for key, regions in generated.items():
+        hulls_by_key.setdefault(key, []).extend(regions)
+    generated_writer = _hull_writer(obj, scene, generated, replace=False)
+
+    def mark_tendon_faces():
+        appearance.add_face_material(obj, "tendon", result.tendon_faces)
+        obj["sinew_tendon_length_mm"] = result.length_mm
+        obj["sinew_tendon_gap_mm"] = result.gap_to_bone_mm
+        obj["sinew_tendon_target"] = target
+
+    def write_new_hulls():
+        if new_hulls:
+            new_hulls()
+        generated_writer()
+
+    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_new_hulls,
+                                                 after=mark_tendon_faces))
+
+
+def self_intersections(obj, scene, params):
+    vertices, faces, _ = read_mesh(obj, scene)
+    new_v, new_f, result = core_self_intersections.remove_self_intersections(
+        vertices, faces, min_edge=params["degenerate_min_edge"], min_angle_deg=params["degenerate_min_angle"])
+    record = result.as_dict()
+    unchanged = len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
+        and np.array_equal(new_v, vertices)
+    if unchanged:
+        return Outcome(obj, record, None)
+    hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
+    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
+
+
+def overlaps(run, objects, scene, params):
+    """Multi-object stage: later objects' offsets are subtracted from earlier ones (paper 3.6)."""
+    surfaces, roles, inputs = {}, {}, {}
+    for obj in objects:
+        try:
+            v, f, _ = read_mesh(obj, scene)
+        except SinewError as err:
+            run.failures[obj.name] = str(err.with_context(obj=obj.name, stage="overlaps"))
+            continue
+        surfaces[obj.name], roles[obj.name], inputs[obj.name] = (v, f), obj.sinew.role, obj
+    if not surfaces:
+        return
+    try:
+        new_surfaces, result = core_overlaps.remove_overlaps(surfaces, roles, offset=params["overlap_offset"])
+    except SinewError as err:
+        message = str(err.with_context(stage="overlaps"))
+        for name in surfaces:
+            run.failures[name] = message
+        return
+    run.extra = {"pairs": [p.as_dict() for p in result.pairs], "order": list(result.order),
+                 "pairs_considered": result.pairs_considered, "pairs_skipped_bbox": result.pairs_skipped_bbox}
+    pair_failures = {}
+    for pair in result.failures:
+        pair_failures.setdefault(pair.a, []).append(f"could not subtract {pair.b}: {pair.error}")
+    for name, obj in inputs.items():
+        state = result.objects[name]
+        record = state.as_dict()
+        record["pairs"] = [p.as_dict() for p in result.pairs if p.a == name]
+        warnings = list(pair_failures.get(name, []))
+        if state.status == "removed":
+            run.failures[name] = (f"object {name!r}, stage overlaps: removed completely (it lies inside the "
+                                  f"objects subtracted from it)")
+            continue
+        if state.status == "failed":
+            run.failures[name] = f"object {name!r}, stage overlaps: {state.error}"
+            continue
+        if state.status == "pieces":
+            warnings.append(f"cut into {state.pieces} pieces")
+        if state.status == "unchanged":
+            run.outcomes.append(Outcome(obj, record, None, warnings))
+            continue
+        v, f = surfaces[name]
+        new_v, new_f = new_surfaces[name]
+        hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, v, f, params)
+        run.outcomes.append(Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key,
+                                                                  new_hulls), warnings))
+
+
+def sizing(role, params):
+    prefix = "bone" if role == "bone" else "muscle"
+    return core_tetmesh.Sizing(**{k: params[f"{prefix}_{k}"] for k in
+                                  ("facet_angle", "facet_size", "facet_distance", "cell_radius_edge",
+                                   "cell_size")})
+
+
+def tet_object_of(obj, scene):
+    for t in scene.objects:
+        if t.sinew.kind == "tet_mesh" and t.sinew.muscle == obj.name:
+            return t
+    return None
+
+
+def tet_arrays(tet_obj, scene):
+    """``(nodes mm, tets)`` of a tet-mesh object (tets stored in ``obj['sinew_tets']``)."""
+    nodes, _, _ = read_mesh(tet_obj, scene)
+    tets = np.frombuffer(memoryview(tet_obj.data["sinew_tets"]), dtype=np.int32).reshape(-1, 4)
+    return nodes, tets.astype(np.int64)
+
+
+def tetmesh(obj, scene, params):
+    if obj.sinew.role == "none":
+        raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
+    vertices, faces, _ = read_mesh(obj, scene)
+    nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
+        vertices, faces, sizing=sizing(obj.sinew.role, params), backend=params["tet_backend"], name=obj.name)
+    hulls_by_key = hull_arrays(obj, scene)
+    sets = core_hulls.node_sets(nodes, hulls_by_key) if hulls_by_key else {}
+    record = result.as_dict()
+    record["node_sets"] = {k: int(len(v)) for k, v in sets.items()}
+
+    def write():
+        import bpy
+        old = tet_object_of(obj, scene)
+        if old is not None:
+            bpy.data.objects.remove(old)
+        from .meshdata import collection
+        coll = collection("Tet Meshes", scene)
+        t = new_mesh_object(f"{obj.name} tets", scene, nodes, core_tetmesh.tet_boundary_faces(tets), coll)
+        t.data["sinew_tets"] = tets.astype(np.int32).ravel()
+        t.sinew.kind = "tet_mesh"
+        t.sinew.role = obj.sinew.role
+        t.sinew.muscle = obj.name
+        t["sinew_backend"] = result.backend
+        for key, idx in sets.items():
+            set_vertex_group(t, key, idx)
+        appearance.assign(t, "tet_mesh")
+        t.show_wire = True
+    return Outcome(obj, record, write, changes_surface=False)
+
+
+PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon,
+                     "self_intersections": self_intersections, "tetmesh": tetmesh}
+GROUP_STAGES = {"overlaps": overlaps}

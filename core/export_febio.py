@@ -129,6 +129,7 @@ def write_feb(path, model):
 
         fh.write("  <Mesh>\n")
         node_sets = []
+        bound = np.zeros(len(asm.nodes), dtype=bool)  # parts own disjoint node ranges
         for i, p in enumerate(asm.parts):
             base = safe_name(p.name)
             lo, hi = asm.node_start[i], asm.node_start[i + 1]
@@ -158,7 +159,6 @@ def write_feb(path, model):
                 _sub(fc, "rb", rigid_name[p.name])
                 for dof in ("Rx", "Ry", "Rz", "Ru", "Rv", "Rw"):
                     _sub(fc, f"{dof}_dof", 1)
-            bound = np.zeros(len(asm.nodes), dtype=bool)
             for key, ids in asm.node_sets[i].items():
                 if not len(ids):
                     continue
@@ -211,4 +211,4 @@ def write_feb(path, model):
     if bound_twice:
         notes.append(f"{bound_twice} nodes in two attachment sets bound to the first bone only")
     return ExportResult("febio", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
-                        summarize(asm, mats), left_out, notes)
+                        summarize(asm), left_out, notes)

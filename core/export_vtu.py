@@ -93,5 +93,5 @@ def write_vtu(path, model):
         fh.write(b"</Cells>\n</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
 
     return ExportResult("vtu", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
-                        summarize(asm, model.materials), {},
+                        summarize(asm), {},
                         notes=[f"{len(left_out)} unconstrained parts written with in_solve=0"] if left_out else [])

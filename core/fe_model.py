@@ -30,14 +30,11 @@ TENDON = "tendon"
 
 @dataclass(frozen=True)
 class Material:
-    """Small-strain constants of one tissue; a soft tissue is neo-Hookean with these E, v."""
+    """Small-strain constants of one tissue: neo-Hookean in FEBio, linear elastic in CalculiX.
+    Bones are always a rigid body in FEBio (density used) and fixed in CalculiX."""
     E: float         # Young's modulus, MPa
     v: float         # Poisson's ratio
     density: float   # tonne/mm^3
-    rigid: bool = False  # FEBio rigid body; CalculiX gets a stiff elastic material, nodes fixed
-
-    def as_dict(self):
-        return {"E_MPa": self.E, "v": self.v, "density_t_mm3": self.density, "rigid": self.rigid}
 
 
 # Defaults, overridable per model (FEModel.materials). Passive soft tissue in a static
@@ -49,7 +46,7 @@ MATERIALS = {
     "tendon": Material(E=1200.0, v=0.4, density=1.12e-9),
     "ligament": Material(E=300.0, v=0.4, density=1.10e-9),
     "cartilage": Material(E=1.0, v=0.3, density=1.10e-9),
-    "bone": Material(E=17000.0, v=0.3, density=1.90e-9, rigid=True),
+    "bone": Material(E=17000.0, v=0.3, density=1.90e-9),  # FEBio: rigid body with this density
 }
 
 
@@ -263,7 +260,7 @@ class FEModel:
 
     def summary(self):
         """Report of the whole model (all parts), computed like the exporters' reports."""
-        return summarize(assemble(self.parts), self.materials)
+        return summarize(assemble(self.parts))
 
 
 def _used_nodes(part):
@@ -313,9 +310,6 @@ class Assembly:
     node_sets: list         # per part: key -> sorted global node indices
     unused_dropped: np.ndarray  # (P,) nodes used by no tet, left out
 
-    def nodes_of(self, i):
-        return np.arange(self.node_start[i], self.node_start[i + 1])
-
     def body(self, i):
         return np.arange(self.elem_start[i], self.elem_start[i] + self.n_body[i])
 
@@ -347,7 +341,7 @@ def assemble(parts):
                     sets, np.array(dropped, dtype=np.int64))
 
 
-def summarize(asm, materials):
+def summarize(asm):
     """Per part: what the files hold -- counts, orientation and quality of the written arrays."""
     out = {}
     for i, p in enumerate(asm.parts):

@@ -28,7 +28,7 @@ TA_TIBIA_OVERLAP_MM = 4.0
 
 TIBIA = dict(start=(0, 0, 80), end=(0, 0, 420), radius=lambda t: (16 + 4 * t ** 3, 16 + 4 * t ** 3))
 FIBULA = dict(start=(41, -20, 70), end=(41, -20, 400), radius=lambda t: (7.0, 7.0))
-CALCANEUS = dict(start=(0, -40, 22.5), end=(0, 40, 22.5), radius=lambda t: (22.5, 22.5))
+CALCANEUS = dict(start=(14, -75, 22.5), end=(14, 25, 22.5), radius=lambda t: (22.5, 22.5))
 
 
 def _frame(tangent):

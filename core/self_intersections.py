@@ -128,13 +128,13 @@ def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
     if self_pairs:
         centre_b, radius_b = centre_a, radius_a
     both = np.concatenate([radius_a, radius_b])
-    typical = min(float(both.max()), 1.5 * float(np.quantile(both, 0.99)))
+    typical = float(np.quantile(both, 0.99))
     big_a, big_b = np.flatnonzero(radius_a > typical), np.flatnonzero(radius_b > typical)
     ia, ib = np.flatnonzero(radius_a <= typical), np.flatnonzero(radius_b <= typical)
     tree_a = cKDTree(centre_a[ia])
     if self_pairs:
-        p = tree_a.query_pairs(2.0 * typical, output_type="ndarray")
-        found = [ia[p]]
+        p = tree_a.query_pairs(2.0 * typical, output_type="ndarray")   # i < j already
+        found = [ia[p] if len(ia) < len(centre_a) else p]
         tree_b = tree_a
     else:
         tree_b = cKDTree(centre_b[ib])
@@ -150,13 +150,15 @@ def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
         q, j = _ball_pairs(cKDTree(centre_b[big_b]), big_b, centre_a[big_a], radius_a[big_a],
                            radius_b[big_b].max())
         found.append(np.stack([big_a[q], j], axis=1))
-    pairs = np.concatenate(found).astype(np.int64)
+    if len(found) == 1:
+        return found[0].astype(np.int64, copy=False)
+    extra = np.concatenate(found[1:]).astype(np.int64)
     if self_pairs:
-        pairs = np.sort(pairs, axis=1)
-        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    if len(found) > 1:
-        key = np.unique(pairs[:, 0] * len(centre_b) + pairs[:, 1])
-        pairs = np.stack([key // len(centre_b), key % len(centre_b)], axis=1)
+        extra = np.sort(extra, axis=1)
+        extra = extra[extra[:, 0] != extra[:, 1]]
+    key = np.unique(extra[:, 0] * len(centre_b) + extra[:, 1])
+    pairs = np.concatenate([found[0].astype(np.int64, copy=False),
+                            np.stack([key // len(centre_b), key % len(centre_b)], axis=1)])
     return pairs
 
 
@@ -247,12 +249,11 @@ def _simple_stars(v, f, normals):
     Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
     vertex need a test only around vertices where this fails (folds, sharp cones).
     """
-    area_n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(area_n, f[:, k], normals)
+    p = f.ravel()
+    area_n = np.stack([np.bincount(p, weights=np.repeat(normals[:, k], 3), minlength=len(v))
+                       for k in range(3)], axis=1)
     length = np.linalg.norm(area_n, axis=1, keepdims=True)
     vn = np.divide(area_n, length, out=np.zeros_like(area_n), where=length > 0)
-    p = f.ravel()
     e1 = v[np.roll(f, -1, axis=1).ravel()] - v[p]
     e2 = v[np.roll(f, -2, axis=1).ravel()] - v[p]
     n_p = vn[p]
@@ -270,18 +271,27 @@ def _self_pairs(v, f):
     radius = np.sqrt(((tri - centre[:, None, :]) ** 2).sum(axis=2).max(axis=1))
     tol = 1e-10 * _scale(v)
     pairs = _candidate_pairs(centre, radius)
-    a, b = f[pairs[:, 0]], f[pairs[:, 1]]
-    shared = a[:, :, None] == b[:, None, :]
-    n_shared = shared.any(axis=2).sum(axis=1)
-    unit_n, o = _face_frames(v, f)
-    simple = _simple_stars(v, f, np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-    # a shared-vertex pair needs a test only if the star of a shared vertex is not simple
-    folded = ~(simple[a] | ~shared.any(axis=2)).all(axis=1)
+    f32 = f.astype(np.int32)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    simple = _simple_stars(v, f, normal)
+    # neighbours sharing a vertex need a test only if the star of a shared vertex is not simple
+    # (column-wise comparisons: reductions over tiny axes are slow in numpy)
+    b0, b1, b2 = (f32[pairs[:, 1], k] for k in range(3))
+    n_shared = np.zeros(len(pairs), dtype=np.int8)
+    folded = np.zeros(len(pairs), dtype=bool)
+    for k in range(3):
+        a_k = f32[pairs[:, 0], k]
+        s_k = (a_k == b0) | (a_k == b1) | (a_k == b2)
+        n_shared += s_k
+        folded |= s_k & ~simple[a_k]
     test = np.flatnonzero((n_shared == 0) | folded)
     pairs = pairs[test]
     close = (np.linalg.norm(centre[pairs[:, 0]] - centre[pairs[:, 1]], axis=1)
              <= radius[pairs[:, 0]] + radius[pairs[:, 1]] + tol)
     pairs = pairs[close]
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    unit_n = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
 
 
@@ -313,10 +323,45 @@ def find_intersections_between(va, fa, vb, fb):
 # degenerate triangles
 
 
+def _unique_edges(f):
+    """Same as mesh.unique_edges, via int64 keys (np.unique over rows is ~20x slower)."""
+    he = mesh.edges_of(f)
+    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+    n = int(f.max()) + 1
+    keys, inverse = np.unique(lo * n + hi, return_inverse=True)
+    return np.stack([keys // n, keys % n], axis=1), inverse.reshape(-1)
+
+
+def _vertex_adjacency(f, n_vertices):
+    edges, _ = _unique_edges(f)
+    i = np.concatenate([edges[:, 0], edges[:, 1]])
+    j = np.concatenate([edges[:, 1], edges[:, 0]])
+    return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
+
+
+def _topology(f):
+    """(closed, oriented, components) of a triangle surface; fast version of mesh.topology."""
+    he = mesh.edges_of(f)
+    _, inv = _unique_edges(f)
+    count = np.bincount(inv)
+    forward = np.bincount(inv, weights=he[:, 0] < he[:, 1], minlength=len(count))
+    closed = bool((count == 2).all())
+    oriented = bool((forward[count == 2] == 1).all())
+    order = np.argsort(inv, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+    two = np.flatnonzero(count == 2)
+    fa, fb = order[starts[two]] // 3, order[starts[two] + 1] // 3
+    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(len(f), len(f)))
+    return closed, oriented, int(connected_components(graph, directed=False)[0])
+
+
 def _remove_duplicate_faces(f):
     """Drop repeated faces (keep one) and pairs of opposite faces (both: they bound no volume)."""
     key = np.sort(f, axis=1)
-    _, first, inverse, counts = np.unique(key, axis=0, return_index=True, return_inverse=True,
+    n = int(f.max()) + 1
+    flat = (key[:, 0] * n + key[:, 1]) * n + key[:, 2] if n < 2 ** 20 else key
+    _, first, inverse, counts = np.unique(flat, axis=0 if flat.ndim == 2 else None,
+                                          return_index=True, return_inverse=True,
                                           return_counts=True)
     inverse = inverse.reshape(-1)
     if counts.max(initial=1) == 1:
@@ -361,7 +406,7 @@ def _angles(v, f):
 
 def _collapse_round(v, f, min_edge, region):
     """One round of simultaneous, independent short-edge collapses. Returns (v, f, done, left)."""
-    edges, _ = mesh.unique_edges(f)
+    edges, _ = _unique_edges(f)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     short = length < min_edge
     if region is not None:
@@ -370,7 +415,7 @@ def _collapse_round(v, f, min_edge, region):
     if len(cand) == 0:
         return v, f, 0, 0
     n = len(v)
-    adj = mesh.vertex_adjacency_matrix(f, n).tocsr()
+    adj = _vertex_adjacency(f, n).tocsr()
     # link condition: an edge of a closed manifold may collapse iff its ends share exactly two
     # neighbours (otherwise the surface pinches)
     a, b = edges[cand, 0], edges[cand, 1]
@@ -444,7 +489,7 @@ def _flip_round(v, f, min_angle_deg, region):
     mate, mate_local = mate_he // 3, mate_he % 3
     vg = f[mate, (mate_local + 2) % 3]
     # the new edge (h, g) must not exist already, and the quad must be convex (no fold-over)
-    adj = mesh.vertex_adjacency_matrix(f, len(v)).tocsr()
+    adj = _vertex_adjacency(f, len(v)).tocsr()
     exists = np.asarray(adj[vh, vg]).ravel() > 0
     new_k = np.stack([vh, vi, vg], axis=1)
     new_m = np.stack([vg, vj, vh], axis=1)
@@ -519,7 +564,7 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
 def _close_holes(v, f):
     """Fill every boundary loop with a fan from the loop's centroid. Returns (v, f, loops)."""
     he = mesh.edges_of(f)
-    _, inv = mesh.unique_edges(f)
+    _, inv = _unique_edges(f)
     boundary = he[np.bincount(inv)[inv] == 1]
     nxt = {}
     for a, b in boundary.tolist():
@@ -555,7 +600,7 @@ def _orient_consistently(f):
     copies agree; on an orientable surface the copies fall into two mirror components per shell.
     """
     m = len(f)
-    _, inv = mesh.unique_edges(f)
+    _, inv = _unique_edges(f)
     he = mesh.edges_of(f)
     order = np.argsort(inv, kind="stable")
     pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
@@ -586,16 +631,16 @@ def _orient_consistently(f):
 def _prepare(v, f, close_holes, name):
     """Closed, edge-manifold, consistently and outward oriented; else SinewError."""
     res = SelfIntersectionResult()
-    topo = mesh.topology(f)
-    if topo.nonmanifold_edges:
-        raise SinewError(f"surface has {topo.nonmanifold_edges} edges shared by more than two "
+    count = np.bincount(_unique_edges(f)[1])
+    if (count > 2).any():
+        raise SinewError(f"surface has {int((count > 2).sum())} edges shared by more than two "
                          "faces; cannot resolve self-intersections", obj=name, stage=STAGE)
-    if topo.boundary_edges:
+    if (count == 1).any():
         if not close_holes:
-            raise SinewError(f"surface is open ({topo.boundary_edges} boundary edges); close the "
-                             "holes first or pass close_holes=True", obj=name, stage=STAGE)
+            raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
+                             "the holes first or pass close_holes=True", obj=name, stage=STAGE)
         v, f, res.holes_closed = _close_holes(v, f)
-    if not mesh.topology(f).oriented:
+    if not _topology(f)[1]:
         f, res.faces_reoriented = _orient_consistently(f)
     return v, f, res
 
@@ -677,7 +722,7 @@ class _Arrangement:
         self.v, self.f, self.gtol = v, f, gtol
         m = len(f)
         self.m = m
-        self.edges, he_edge = mesh.unique_edges(f)
+        self.edges, he_edge = _unique_edges(f)
         self.fe = he_edge.reshape(m, 3)
         order = np.argsort(he_edge, kind="stable")
         self.edge_faces = (order // 3).reshape(-1, 2)
@@ -890,7 +935,7 @@ class _Arrangement:
 
 def _patches(faces):
     """Patches of a split mesh: faces connected across edges used by exactly two faces."""
-    edges, inv = mesh.unique_edges(faces)
+    edges, inv = _unique_edges(faces)
     count = np.bincount(inv, minlength=len(edges))
     order = np.argsort(inv, kind="stable")
     starts = np.concatenate([[0], np.cumsum(count)[:-1]])
@@ -921,28 +966,29 @@ def _perturb(v, faces_to_move, f, scale, rng):
     return v, idx
 
 
-def _resolve(v, f, res, seed_mark, min_edge, min_angle_deg, name):
+def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name):
     """Split along the curves, classify patches by winding number, grow from the seed.
 
     ``seed_mark`` (bool per vertex or None) restricts the seed to faces of these vertices.
     """
-    pairs = _self_pairs(v, f)
     # degenerate triangles are repaired only near the intersections: elsewhere the input is kept
     near = np.zeros(len(v), dtype=bool)
     near[f[np.unique(pairs.ravel())].ravel()] = True
-    adj = mesh.vertex_adjacency_matrix(f, len(v))
+    adj = _vertex_adjacency(f, len(v))
     for _ in range(2):
         near |= (adj @ near.astype(np.float64)) > 0
     v, f, res.degenerate, used = _clean_degenerate(v, f, min_edge, min_angle_deg, near)
-    if not mesh.topology(f).closed:
+    if not _topology(f)[0]:
         raise SinewError("removing degenerate triangles opened the surface", obj=name, stage=STAGE)
     seed_faces = None if seed_mark is None else seed_mark[used][f].all(axis=1)
     step = _PERTURB * float(np.median(_edge_lengths(v, f)))
     gtol = _GENERIC * step
     rng = np.random.default_rng(20140501)
     moved = set()
-    for _ in range(_MAX_ROUNDS):
-        pairs = _self_pairs(v, f)
+    cleaned = res.degenerate.faces_after != res.degenerate.faces_before or res.degenerate.edges_flipped
+    for round_ in range(_MAX_ROUNDS):
+        if round_ or cleaned:
+            pairs = _self_pairs(v, f)
         if len(pairs) == 0:      # cleaning or perturbation removed them; still classify shells
             points, split_f, parent, split_faces = v, f, np.arange(len(f)), np.zeros(0, np.int64)
             break
@@ -983,11 +1029,11 @@ def _resolve(v, f, res, seed_mark, min_edge, min_angle_deg, name):
                          stage=STAGE)
     res.faces_removed = int(len(f) - len(np.unique(parent[valid])))
     out_v, out_f, _ = mesh.remove_unused_vertices(points, out_f)
-    topo = mesh.topology(out_f)
-    if not (topo.closed and topo.oriented):
+    closed, oriented, shells = _topology(out_f)
+    if not (closed and oriented):
         raise SinewError("self-intersection removal produced an open or misoriented surface",
                          obj=name, stage=STAGE)
-    res.shells = topo.components
+    res.shells = shells
     return out_v, out_f
 
 
@@ -997,18 +1043,20 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
     faces away from the intersections keep their vertex positions.  Returns (v, f, result)."""
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
-    res_pairs = len(_self_pairs(v, f))
+    pairs = _self_pairs(v, f)
     v, f, res = _prepare(v, f, close_holes, name)
-    res.pairs_before = res_pairs
+    res.pairs_before = len(pairs)
     res.volume_before = mesh.signed_volume(v, f)
-    if res_pairs == 0:
+    if len(pairs) == 0:
         res.volume_after = res.volume_before
-        res.shells = mesh.topology(f).components
+        res.shells = _topology(f)[2]
         return v, f, res
     if _inside_out(v, f):
         f = f[:, ::-1].copy()
         res.faces_reoriented = len(f) - res.faces_reoriented
-    out_v, out_f = _resolve(v, f, res, None, min_edge, min_angle_deg, name)
+    if res.holes_closed:
+        pairs = _self_pairs(v, f)
+    out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name)
     res.pairs_after = len(_self_pairs(out_v, out_f))
     res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res
@@ -1035,7 +1083,7 @@ def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.
     f = np.vstack([fa, fb[:, ::-1] + len(va)])
     mark = np.zeros(len(v), dtype=bool)
     mark[:len(va)] = True
-    out_v, out_f = _resolve(v, f, res, mark, min_edge, min_angle_deg, name)
+    out_v, out_f = _resolve(v, f, _self_pairs(v, f), res, mark, min_edge, min_angle_deg, name)
     res.pairs_after = len(_self_pairs(out_v, out_f))
     res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res

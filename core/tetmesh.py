@@ -90,6 +90,7 @@ def sizing_for_role(role):
 class TetResult:
     backend: str
     reason: str                 # why this backend ran (auto choice or user request)
+    input_faces: int            # surface triangles the mesher got (after any pre-simplification)
     nodes: int
     elements: int
     inverted: int               # tets with non-positive volume after the orientation fix; must be 0
@@ -111,7 +112,7 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
                    min_piece_fraction=MIN_PIECE_FRACTION, name=None):
     """Tet-mesh the solid bounded by ``(vertices, faces)``: ``(nodes (n,3) float64, tets (k,4) int64,
     TetResult)``. ``tetwild_options`` override :func:`tetwild_parameters` (keys of
-    ``pytetwild.tetrahedralize`` plus ``presimplify_faces``)."""
+    ``pytetwild.tetrahedralize`` plus ``presimplify``)."""
     start = time.perf_counter()
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
     if backend not in BACKENDS:
@@ -119,26 +120,28 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
                          obj=name, stage=STAGE)
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
-    problem = surface_problem(v, f) if backend != "tetwild" else None
-    if backend == "cgal" and problem:
-        raise SinewError(f"CGAL needs a clean closed surface, but it {problem}; use the tetwild backend",
-                         obj=name, stage=STAGE)
-    if backend == "tetwild" or (backend == "auto" and problem):
-        used = "tetwild"
-        reason = "requested" if backend == "tetwild" else f"auto: surface {problem}"
-        nodes, tets = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
-    else:
-        used, reason = "cgal", "requested" if backend == "cgal" else "auto: clean closed surface"
-        nodes, tets = _mesh_cgal(v, f, sizing, name)
+    with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
+        problem, poly = _cgal_check(v, f, tmp) if backend != "tetwild" else (None, None)
+        if backend == "cgal" and problem:
+            raise SinewError(f"CGAL needs a clean closed surface, but it {problem}; "
+                             "use the tetwild backend", obj=name, stage=STAGE)
+        if backend == "tetwild" or problem:
+            used = "tetwild"
+            reason = "requested" if backend == "tetwild" else f"auto: surface {problem}"
+            nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
+        else:
+            used, reason = "cgal", "requested" if backend == "cgal" else "auto: clean closed surface"
+            nodes, tets = _mesh_cgal(poly, sizing, tmp)
+            input_faces = len(f)
     if len(tets) == 0:
         raise SinewError(f"{used} produced no tetrahedra", obj=name, stage=STAGE)
     nodes, tets, reoriented, loose, pieces = clean_tets(nodes, tets, min_piece_fraction=min_piece_fraction)
     if len(tets) == 0:
         raise SinewError(f"no tetrahedra left after removing loose ones ({used})", obj=name, stage=STAGE)
     q = tet_quality(nodes, tets)
-    result = TetResult(backend=used, reason=reason, nodes=int(len(nodes)), elements=int(len(tets)),
-                       inverted=q["inverted"], reoriented=reoriented, loose_removed=loose,
-                       pieces_removed=pieces, min_dihedral_deg=q["min_dihedral_deg"],
+    result = TetResult(backend=used, reason=reason, input_faces=int(input_faces), nodes=int(len(nodes)),
+                       elements=int(len(tets)), inverted=q["inverted"], reoriented=reoriented,
+                       loose_removed=loose, pieces_removed=pieces, min_dihedral_deg=q["min_dihedral_deg"],
                        max_radius_edge=q["max_radius_edge"], volume_mm3=q["volume_mm3"],
                        surface_volume_mm3=signed_volume(v, f), seconds=time.perf_counter() - start,
                        sizing=sizing.as_dict())
@@ -147,24 +150,30 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
 
 def surface_problem(vertices, faces):
     """``None`` if CGAL can mesh the surface, else what is wrong with it (for messages)."""
-    topo = topology(faces)
-    if topo.boundary_edges:
-        return f"has {topo.boundary_edges} boundary edges (holes)"
-    if topo.nonmanifold_edges:
-        return f"has {topo.nonmanifold_edges} non-manifold edges"
-    if topo.misoriented_edges:
-        return f"has {topo.misoriented_edges} inconsistently oriented edges"
-    with tempfile.TemporaryDirectory(prefix="sinew_cgal_") as tmp:
-        poly = _cgal_polyhedron(vertices, faces, tmp)
-        if poly.size_of_facets() != len(faces):
-            return "is not a polyhedral 2-manifold (non-manifold vertices or duplicated faces)"
-        from CGAL.CGAL_Polygon_mesh_processing import does_self_intersect
-        if does_self_intersect(poly):
-            return "intersects itself"
-    return None
+    v, f = as_surface(vertices, faces, stage=STAGE)
+    with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
+        return _cgal_check(v, f, tmp)[0]
 
 
 # --- CGAL Mesh_3 ----------------------------------------------------------------------------------
+
+def _cgal_check(vertices, faces, tmp):
+    """``(problem or None, Polyhedron_3 or None)``."""
+    topo = topology(faces)
+    if topo.boundary_edges:
+        return f"has {topo.boundary_edges} boundary edges (holes)", None
+    if topo.nonmanifold_edges:
+        return f"has {topo.nonmanifold_edges} non-manifold edges", None
+    if topo.misoriented_edges:
+        return f"has {topo.misoriented_edges} inconsistently oriented edges", None
+    poly = _cgal_polyhedron(vertices, faces, tmp)
+    if poly.size_of_facets() != len(faces):
+        return "is not a polyhedral 2-manifold (non-manifold vertices or duplicated faces)", None
+    from CGAL.CGAL_Polygon_mesh_processing import does_self_intersect
+    if does_self_intersect(poly):
+        return "intersects itself", None
+    return None, poly
+
 
 def _cgal_polyhedron(vertices, faces, tmp):
     from CGAL.CGAL_Polyhedron_3 import Polyhedron_3
@@ -176,21 +185,17 @@ def _cgal_polyhedron(vertices, faces, tmp):
     return Polyhedron_3(path)
 
 
-def _mesh_cgal(vertices, faces, sizing, name):
+def _mesh_cgal(poly, sizing, tmp):
     from CGAL import CGAL_Mesh_3 as mesh3
-    with tempfile.TemporaryDirectory(prefix="sinew_cgal_") as tmp:
-        poly = _cgal_polyhedron(vertices, faces, tmp)
-        if poly.size_of_facets() != len(faces):
-            raise SinewError("CGAL could not read the surface as a polyhedron", obj=name, stage=STAGE)
-        domain = mesh3.Polyhedral_mesh_domain_3(poly)
-        criteria = mesh3.Default_mesh_criteria()
-        criteria.facet_angle(sizing.facet_angle).facet_size(sizing.facet_size)
-        criteria.facet_distance(sizing.facet_distance)
-        criteria.cell_radius_edge_ratio(sizing.cell_radius_edge).cell_size(sizing.cell_size)
-        c3t3 = mesh3.make_mesh_3(domain, criteria, mesh3.Mesh_3_parameters())
-        out = os.path.join(tmp, "volume.mesh")
-        c3t3.output_to_medit(out)
-        return read_medit(out)
+    domain = mesh3.Polyhedral_mesh_domain_3(poly)
+    criteria = mesh3.Default_mesh_criteria()
+    criteria.facet_angle(sizing.facet_angle).facet_size(sizing.facet_size)
+    criteria.facet_distance(sizing.facet_distance)
+    criteria.cell_radius_edge_ratio(sizing.cell_radius_edge).cell_size(sizing.cell_size)
+    c3t3 = mesh3.make_mesh_3(domain, criteria, mesh3.Mesh_3_parameters())
+    out = os.path.join(tmp, "volume.mesh")
+    c3t3.output_to_medit(out)
+    return read_medit(out)
 
 
 def read_medit(path):
@@ -215,65 +220,59 @@ def read_medit(path):
 # --- fTetWild -------------------------------------------------------------------------------------
 
 def tetwild_parameters(vertices, sizing):
-    """Default pytetwild settings for a sizing (see the module docstring for the measurements)."""
+    """Default pytetwild settings for a sizing (see the module docstring for the measurements).
+
+    ``presimplify`` (mm, 0 = off) is ours, not pytetwild's: the surface is first simplified with
+    manifold3d within that distance, when manifold3d accepts it (holes and non-manifold edges make
+    it refuse; then fTetWild gets the full surface and only its own, slower, simplification)."""
     diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
     return {
         "edge_length_abs": float(min(sizing.facet_size, TETWILD_EDGE_PER_CELL_SIZE * sizing.cell_size)),
         "epsilon": float(sizing.facet_distance / diag),
-        "stop_energy": 20.0,
-        "num_opt_iter": 10,
+        "stop_energy": TETWILD_STOP_ENERGY,
+        "num_opt_iter": TETWILD_OPT_ITER,
         "coarsen": True,
-        "presimplify_faces": PRESIMPLIFY_FACES,
+        "presimplify": float(sizing.facet_distance),
     }
 
 
-TETWILD_EDGE_PER_CELL_SIZE = 1.0
-PRESIMPLIFY_FACES = 8000
+TETWILD_EDGE_PER_CELL_SIZE = 1.2  # CGAL's cell size bounds circumradii; 1.2x as edge gives similar counts
+TETWILD_STOP_ENERGY = 10.0
+TETWILD_OPT_ITER = 80
+_TETWILD_KEYS = {"edge_length_fac", "edge_length_abs", "optimize", "simplify", "epsilon", "stop_energy",
+                 "coarsen", "num_threads", "num_opt_iter", "loglevel", "disable_filtering", "presimplify"}
 
 
 def _mesh_tetwild(vertices, faces, sizing, options, name):
     import pytetwild
-    params = tetwild_parameters(vertices, sizing)
-    unknown = set(options) - set(params) - {"optimize", "simplify", "num_threads", "loglevel",
-                                           "disable_filtering", "edge_length_fac"}
+    unknown = set(options) - _TETWILD_KEYS
     if unknown:
         raise SinewError(f"unknown tetwild option(s): {', '.join(sorted(unknown))}", obj=name, stage=STAGE)
-    params.update(options)
+    params = tetwild_parameters(vertices, sizing)
     if "edge_length_fac" in options and "edge_length_abs" not in options:
         params.pop("edge_length_abs")
-    limit = params.pop("presimplify_faces")
-    v, f = vertices, faces
-    if limit and len(f) > limit:
-        v, f = cluster_vertices(v, f, max_faces=limit, max_error=0.5 * params["epsilon"]
-                                * float(np.linalg.norm(np.ptp(vertices, axis=0))))
+    params.update(options)
+    tolerance = params.pop("presimplify")
+    v, f = simplify_surface(vertices, faces, tolerance) if tolerance > 0 else (vertices, faces)
     try:
         nodes, tets = pytetwild.tetrahedralize(v, f.astype(np.int32), quiet=True, **params)
-    except (RuntimeError, ValueError) as err:
+    except (RuntimeError, ValueError, TypeError) as err:
         raise SinewError(f"fTetWild failed: {err}", obj=name, stage=STAGE)
-    return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64)
+    return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64), len(f)
 
 
-def cluster_vertices(vertices, faces, *, max_faces, max_error):
-    """Vertex clustering: snap vertices to a grid, merge each cell's vertices at their mean and drop
-    collapsed triangles. Fast and topology-agnostic (fTetWild accepts the resulting triangle soup);
-    the grid is the coarsest that keeps the error below ``max_error`` (a cell's half diagonal),
-    refined no further than needed to reach ``max_faces``."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    cell = 2.0 * max_error / np.sqrt(3.0)
-    lo = v.min(axis=0)
-    key = np.floor((v - lo) / cell).astype(np.int64)
-    _, label = np.unique(key, axis=0, return_inverse=True)
-    label = label.reshape(-1)
-    counts = np.bincount(label)
-    merged = np.zeros((len(counts), 3))
-    np.add.at(merged, label, v)
-    merged /= counts[:, None]
-    nf = label[f]
-    keep = (nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])
-    nf = nf[keep]
-    nf = np.unique(np.sort(nf, axis=1), axis=0, return_index=True)[1]
-    return merged, label[f][keep][np.sort(nf)]
+def simplify_surface(vertices, faces, tolerance):
+    """manifold3d edge-collapse simplification within ``tolerance`` mm; the input unchanged when
+    manifold3d rejects the surface (holes, non-manifold edges)."""
+    import manifold3d
+    mesh = manifold3d.Mesh(vert_properties=np.asarray(vertices, dtype=np.float32),
+                           tri_verts=np.asarray(faces, dtype=np.uint32))
+    solid = manifold3d.Manifold(mesh)
+    if solid.status() != manifold3d.Error.NoError:
+        return vertices, faces
+    out = solid.simplify(tolerance).to_mesh()
+    return (np.asarray(out.vert_properties)[:, :3].astype(np.float64),
+            np.asarray(out.tri_verts).astype(np.int64))
 
 
 # --- cleanup and quality --------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """FE model, FEBio / CalculiX / VTU exporters: files read back by readers written here, and a
 real CalculiX solve checked against the analytic sag of a column hanging under its own weight."""
 import base64
+import json
 import os
 import re
 import shutil
@@ -249,9 +250,10 @@ def test_gravity_follows_the_superior_axis():
 # ---------------------------------------------------------------- CalculiX
 
 
-def test_calculix_solves_the_hanging_column(tmp_path):
+@pytest.mark.parametrize("solver", ["ITERATIVE CHOLESKY", "SPOOLES"])
+def test_calculix_solves_the_hanging_column(tmp_path, solver):
     model = hanging_model()
-    result = write_inp(tmp_path / "job.inp", model)
+    result = write_inp(tmp_path / "job.inp", model, solver=solver)
     assert list(result.left_out) == ["floating_l"]
     proc = run_ccx(tmp_path, "job")
     log = proc.stdout + proc.stderr
@@ -333,6 +335,8 @@ def test_inp_is_consistent(tmp_path):
     bone_nodes = nsets["TIBIA_L_N"]
     assert nsets["FIXED"] == bone_nodes | nsets["SOLEUS_L_ATTACH_TIBIA_L"]
     assert len(nsets["SOLEUS_L_ATTACH_TIBIA_L"]) == result.parts["soleus_l"]["node_sets"]["attachment:tibia_l"]
+    with pytest.raises(SinewError, match="unknown CalculiX solver"):
+        write_inp(tmp_path / "other.inp", model, solver="GAUSS")
 
 
 def test_a_failed_export_leaves_the_previous_file(tmp_path):
@@ -474,6 +478,7 @@ def test_reports_count_what_the_files_hold(tmp_path):
     summary = model.summary()
     for write, name in ((write_inp, "m.inp"), (write_feb, "m.feb"), (write_vtu, "m.vtu")):
         report = write(tmp_path / name, model).as_dict()
+        assert json.loads(json.dumps(report)) == report
         assert report["path"].endswith(name)
         for part, entry in report["parts"].items():
             assert entry["inverted"] == 0
@@ -483,3 +488,38 @@ def test_reports_count_what_the_files_hold(tmp_path):
     vtu = read_vtu(tmp_path / "m.vtu")
     assert vtu["n_points"] == sum(e["nodes"] for e in summary.values())
     assert summary["soleus_l"]["volume_mm3"] == pytest.approx(10.0 * 10.0 * LENGTH)
+
+
+# ---------------------------------------------------------------- phantom, end to end
+
+
+def test_calculix_solves_the_exported_phantom(tmp_path, phantom):
+    """Phantom objects CGAL can mesh (coarse sizing for speed), node sets from the hulls, all three
+    files written; ccx must end normally with finite displacements and the bones held still."""
+    from core.hulls import node_sets, object_hulls
+    from core.tetmesh import Sizing, tetrahedralize
+
+    coarse = Sizing(facet_size=10.0, facet_distance=1.5, cell_radius_edge=2.0, cell_size=8.0)
+    parts = []
+    for obj in phantom.objects:
+        if obj.name == "gastrocnemius":  # the fold makes it a tetwild case, which is slow
+            continue
+        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, backend="cgal", name=obj.name)
+        sets = node_sets(nodes, object_hulls(obj)) if obj.role != "bone" else {}
+        parts.append(Part(obj.name, obj.role, nodes, tets, sets))
+    model = FEModel.with_superior(phantom.name, parts, phantom.superior)
+    assert model.constraint_problems() == {}
+    result = write_inp(tmp_path / "phantom.inp", model)
+    write_feb(tmp_path / "phantom.feb", model)
+    write_vtu(tmp_path / "phantom.vtu", model)
+    assert result.parts["tibialis_anterior"]["tendon_elements"] > 0
+    proc = run_ccx(tmp_path, "phantom")
+    assert proc.returncode == 0 and "*ERROR" not in proc.stdout, (proc.stdout + proc.stderr)[-2000:]
+    nodes, _, _, nsets, _ = inp_model(tmp_path / "phantom.inp")
+    disp = read_frd_displacements(tmp_path / "phantom.frd")
+    assert len(disp) == len(nodes) == result.nodes
+    u = np.array(list(disp.values()))
+    assert np.isfinite(u).all() and np.abs(u).max() > 0
+    assert all(disp[k] == (0.0, 0.0, 0.0) for k in nsets["TIBIA_N"] | nsets["FIBULA_N"])
+    soleus = np.array([disp[k] for k in nsets["SOLEUS_N"]])
+    assert soleus[:, 2].mean() < 0  # sags along gravity (-z, the phantom's superior is +z)

@@ -86,7 +86,7 @@ def check_generated(v0, f0, v, f, r, top, superior):
     assert abs(h.min() - top) <= 2.0
     untouched = np.setdiff1d(np.arange(n), r.tendon_vertices)
     np.testing.assert_array_equal(v[untouched], v0[untouched])
-    kept_faces = np.setdiff1d(np.arange(len(f0)), r.bottom_faces)
+    kept_faces = np.setdiff1d(np.arange(len(f0)), np.concatenate([r.bottom_faces, r.split_faces]))
     np.testing.assert_array_equal(f[kept_faces], f0[kept_faces])
     # rows: every row is one loop, consecutive rows 2 mm apart along superior within 10 %
     rows = np.asarray(r.rows)
@@ -110,7 +110,7 @@ def test_capsule_above_box_foot(theta):
     assert r.status == "generated"
     check_generated(v0, f0, v, f, r, top, Z)
     # the added volume is the loop's cross-section swept over the drop (smoothing aside)
-    loop = v0[r.rows[0]]
+    loop = v[r.rows[0]]
     x, y = loop[:, 0], loop[:, 1]
     area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
     added = signed_volume(v, f) - signed_volume(v0, f0)
@@ -119,6 +119,19 @@ def test_capsule_above_box_foot(theta):
     d = r.as_dict()
     assert d["status"] == "generated" and d["rows"] == len(r.rows)
     assert abs(d["gap_to_bone_mm"]) <= 2.0
+
+
+def test_bottom_region_is_the_papers_growth():
+    from core.mesh import face_components, face_normals
+    v0, f0 = capsule_muscle()
+    region = bottom_region(v0, f0, Z, 60.0)
+    lowest = int(np.argmin(v0[:, 2]))
+    seeds = (f0 == lowest).any(axis=1)
+    assert region[seeds].all()
+    steep = face_normals(v0, f0) @ -Z <= np.cos(np.radians(60.0))
+    assert not (region & steep & ~seeds).any()
+    assert face_components(f0[region])[0] == 1
+    assert region.sum() < bottom_region(v0, f0, Z, 80.0).sum()
 
 
 def test_any_superior_axis_gives_the_rotated_result():
@@ -146,16 +159,13 @@ def test_muscle_already_reaching_the_foot_is_returned_unchanged():
 
 def test_concave_bottom_region_is_made_a_disk():
     v0, f0 = dimpled_muscle()
-    region, grown, absorbed = bottom_region(v0, f0, Z)
-    assert absorbed > 0  # the dimple's ceiling was an island inside the grown ring
-    sub = f0[region]
-    n_v = len(np.unique(sub))
-    t = topology(sub)
-    n_e = (3 * len(sub) + t.boundary_edges) // 2
-    assert t.components == 1 and n_v - n_e + len(sub) == 1  # a disk
     v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z)
-    assert r.region_faces_absorbed == absorbed
+    assert r.islands_absorbed > 0  # the dimple's ceiling, enclosed by the moving ring
     check_generated(v0, f0, v, f, r, 10.0, Z)
+    part = f[r.bottom_faces]
+    t = topology(part)
+    n_e = (3 * len(part) + t.boundary_edges) // 2
+    assert t.components == 1 and len(np.unique(part)) - n_e + len(part) == 1  # a disk
 
 
 def test_bad_input_raises_sinew_error():
@@ -175,7 +185,8 @@ def test_other_shells_are_left_alone():
     v0, f0 = np.vstack([low, high]), np.vstack([f_low, f_high + len(low)])
     v, f, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
     np.testing.assert_array_equal(v[len(low):len(v0)], high)
-    assert np.all(r.tendon_vertices < len(low)) | np.all(r.tendon_vertices >= len(v0))
+    tv = r.tendon_vertices
+    assert not ((tv >= len(low)) & (tv < len(v0))).any()
     assert topology(f).components == 2 and cgal_self_intersections(v, f) == 0
 
 

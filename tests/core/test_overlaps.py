@@ -1,0 +1,174 @@
+"""Overlap removal (paper 3.6): constructed solids, the phantom and the real knee pair.
+
+Volumes are re-measured here with manifold3d on the returned arrays, and gaps with plain
+distances, independently of the stage's own bookkeeping.
+"""
+import json
+from pathlib import Path
+
+import manifold3d as m3
+import numpy as np
+import pytest
+import trimesh
+
+from core.mesh import signed_volume, topology
+from core.overlaps import processing_order, raw_offset, remove_overlaps
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+KNEE = SHARED / "data" / "scenes" / "vhf_knee_l.json"
+
+
+def sphere(centre, radius, subdivisions=3):
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(s.vertices) + centre, np.asarray(s.faces, dtype=np.int64)
+
+
+def box(lo, hi):
+    b = trimesh.creation.box(bounds=[lo, hi])
+    return np.asarray(b.vertices, dtype=float), np.asarray(b.faces, dtype=np.int64)
+
+
+def solid(v, f):
+    return m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64),
+                                 tri_verts=np.ascontiguousarray(f, np.uint32)))
+
+
+def overlap_volume(a, b):
+    return (solid(*a) ^ solid(*b)).volume()
+
+
+def test_processing_order_soft_tissue_first_bones_last():
+    objects = [("femur", "bone", 500.0), ("vl", "muscle", 300.0), ("acl", "ligament", 5.0),
+               ("patella", "bone", 50.0), ("vm", "muscle", 400.0), ("cart", "cartilage", 20.0)]
+    assert processing_order(objects) == ["vm", "vl", "cart", "acl", "femur", "patella"]
+
+
+def test_raw_offset_moves_along_normals():
+    v, f = sphere([0, 0, 0], 10.0)
+    out = raw_offset(v, f, 1.5)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 11.5, atol=1e-3)  # face-averaged normals
+    np.testing.assert_allclose(raw_offset(v, f, 0.0), v)
+
+
+def test_spheres_and_bone():
+    big = sphere([0, 0, 0], 10.0)
+    small = sphere([12, 0, 0], 5.0)
+    bone = box([-4, -4, -30], [4, 4, -6])           # pokes into the big sphere from below
+    far = sphere([200, 0, 0], 3.0)                  # touches nothing
+    surfaces = {"bone": bone, "small": small, "far": far, "big": big}
+    roles = {"bone": "bone", "small": "muscle", "far": "muscle", "big": "muscle"}
+    new, res = remove_overlaps(surfaces, roles, offset=1.0)
+    assert res.order == ["big", "small", "far", "bone"]
+    # pairs whose boxes (b grown by the offset) touch: big-small, big-bone; all others skipped
+    assert sorted((p.a, p.b) for p in res.pairs) == [("big", "bone"), ("big", "small")]
+    assert res.pairs_considered == 6 and res.pairs_skipped_bbox == 4 and res.subtractions == 2
+    for p in res.pairs:
+        assert p.method == "manifold3d" and p.error is None
+        assert p.volume_before_mm3 == pytest.approx(overlap_volume(surfaces["big"], surfaces[p.b]), rel=1e-9)
+        assert p.volume_before_mm3 > 10.0
+        assert p.volume_after_mm3 == 0.0
+        assert overlap_volume(new["big"], surfaces[p.b]) < 1e-6  # re-measured on the output
+    # later objects are never changed, and come back as the very same arrays
+    for name in ("small", "far", "bone"):
+        assert new[name][0] is surfaces[name][0] and new[name][1] is surfaces[name][1]
+        assert res.objects[name].status == "unchanged"
+    v, f = new["big"]
+    topo = topology(f)
+    assert topo.closed and topo.oriented and topo.components == 1
+    assert res.objects["big"].status == "cut"
+    assert res.objects["big"].volume_after_mm3 == pytest.approx(signed_volume(v, f), rel=1e-9)
+    # the offset keeps a ~1 mm gap: no vertex of the result is within 0.9 mm of the small sphere
+    d = np.linalg.norm(v - [12, 0, 0], axis=1) - 5.0
+    assert d.min() > 0.9
+    json.dumps(res.as_dict())
+
+
+def test_object_inside_a_bone_is_removed_and_reported():
+    bone = box([-20, -20, -20], [20, 20, 20])
+    inner = sphere([0, 0, 0], 5.0)
+    new, res = remove_overlaps({"inner": inner, "bone": bone}, {"inner": "muscle", "bone": "bone"})
+    assert "inner" not in new and "bone" in new
+    assert res.objects["inner"].status == "removed"
+    assert res.objects["inner"].volume_after_mm3 == 0.0
+
+
+def test_object_cut_in_two_keeps_both_pieces():
+    bar = box([-30, -3, -3], [30, 3, 3])
+    slab = box([-2, -10, -10], [2, 10, 10])
+    new, res = remove_overlaps({"bar": bar, "slab": slab}, {"bar": "muscle", "slab": "bone"})
+    v, f = new["bar"]
+    rec = res.objects["bar"]
+    assert rec.status == "pieces" and rec.pieces == 2 and rec.dropped_pieces == 0
+    topo = topology(f)
+    assert topo.closed and topo.oriented and topo.components == 2
+    expected = (solid(*bar) - solid(raw_offset(*slab, 1.0), slab[1])).volume()
+    assert signed_volume(v, f) == pytest.approx(expected, rel=1e-9)
+    assert signed_volume(v, f) < 36 * (60 - 4)  # the slab and more (the offset) are gone
+
+
+def test_small_pieces_are_dropped_and_counted():
+    bar = box([-30, -3, -3], [30, 3, 3])
+    slab = box([-26, -10, -10], [-22, 10, 10])  # leaves a ~3 mm end piece (~100 mm3)
+    new, res = remove_overlaps({"bar": bar, "slab": slab}, {"bar": "muscle", "slab": "bone"},
+                               min_piece_volume=200.0)
+    rec = res.objects["bar"]
+    assert rec.status == "cut" and rec.pieces == 1 and rec.dropped_pieces == 1
+    assert 50 < rec.dropped_volume_mm3 < 200
+    v, f = new["bar"]
+    assert topology(f).components == 1 and v[:, 0].min() > -22
+
+
+def test_mesh_with_a_hole_falls_back_or_fails_clearly():
+    holed_v, holed_f = sphere([0, 0, 0], 10.0)
+    holed_f = holed_f[1:]  # manifold3d rejects an open surface
+    bone = sphere([10, 0, 0], 4.0)
+    new, res = remove_overlaps({"muscle": (holed_v, holed_f), "bone": bone},
+                               {"muscle": "muscle", "bone": "bone"})
+    (pair,) = res.pairs
+    assert pair.method in ("region_growing", "failed")
+    assert pair.volume_before_mm3 is None  # not measurable: manifold3d rejects the muscle
+    if pair.method == "failed":
+        assert "rejects muscle" in pair.error and res.objects["muscle"].status == "failed"
+        assert len(res.failures) == 1
+    else:
+        v, f = new["muscle"]
+        topo = topology(f)
+        assert topo.closed and topo.oriented
+        assert pair.volume_after_mm3 is not None and pair.volume_after_mm3 < 1e-6
+        assert overlap_volume((v, f), bone) < 1e-6
+
+
+def test_phantom_overlap_with_bone():
+    from core.phantom import KNOWN, make_phantom
+    ds = make_phantom()
+    muscle, bone = KNOWN["overlap"]
+    surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects if o.name in (muscle, bone)}
+    roles = {name: ds.get(name).role for name in surfaces}
+    new, res = remove_overlaps(surfaces, roles)
+    (pair,) = [p for p in res.pairs if (p.a, p.b) == (muscle, bone)]
+    assert pair.volume_before_mm3 > 100.0
+    assert pair.volume_after_mm3 == 0.0
+    assert overlap_volume(new[muscle], surfaces[bone]) < 1e-6
+    assert new[bone][0] is surfaces[bone][0]
+
+
+@pytest.fixture(scope="module")
+def knee():
+    if not KNEE.exists():
+        pytest.skip("real data not available")
+    from core.dataset import load_manifest
+    return load_manifest(KNEE)
+
+
+def test_real_vasti_overlap(knee):
+    names = ("vastus_intermedius_l", "vastus_lateralis_l")
+    surfaces = {n: (knee.get(n).vertices, knee.get(n).faces) for n in names}
+    new, res = remove_overlaps(surfaces, {n: "muscle" for n in names})
+    (pair,) = res.pairs
+    assert pair.a == "vastus_lateralis_l"  # the larger one is cut
+    assert pair.volume_before_mm3 == pytest.approx(6.63, abs=0.05)
+    assert pair.volume_after_mm3 == 0.0
+    assert overlap_volume(new[pair.a], surfaces[pair.b]) < 1e-6
+    topo = topology(new[pair.a][1])
+    assert topo.closed and topo.oriented and topo.components == 1
+    assert new[pair.b][0] is surfaces[pair.b][0]

@@ -1,0 +1,292 @@
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import real_surface
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, Delaunay
+
+from core.errors import SinewError
+from core.mesh import signed_volume, topology
+from core.phantom import swept_tube
+from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, call_in_subprocess, clean_tets,
+                          sizing_for_role, surface_problem, tet_boundary_faces, tet_quality,
+                          tetrahedralize, tetrahedralize_in_subprocess)
+
+
+# --- independent checks ---------------------------------------------------------------------------
+
+def volumes(nodes, tets):
+    a, b, c, d = (nodes[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+
+
+def face_incidence(tets):
+    """Sparse tet x face incidence (faces as sorted node triples, via np.unique)."""
+    tri = np.sort(np.concatenate([tets[:, [0, 1, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 3]],
+                                  tets[:, [1, 2, 3]]]), axis=1)
+    _, face_id = np.unique(tri, axis=0, return_inverse=True)
+    owner = np.tile(np.arange(len(tets)), 4)
+    return sp.csr_matrix((np.ones(len(owner)), (owner, face_id.reshape(-1))))
+
+
+def face_neighbour_counts(tets):
+    inc = face_incidence(tets)
+    shared = np.asarray(inc.sum(axis=0)).ravel() == 2
+    return np.asarray(inc[:, shared].sum(axis=1)).ravel()
+
+
+def n_components(tets):
+    adj = face_incidence(tets)
+    return connected_components(adj @ adj.T, directed=False)[0]
+
+
+def assert_clean_mesh(nodes, tets, result, surface_volume, rel=0.03):
+    assert nodes.dtype == np.float64 and nodes.shape[1] == 3
+    assert tets.dtype == np.int64 and tets.shape[1] == 4
+    vol = volumes(nodes, tets)
+    assert (vol > 0).all()
+    assert face_neighbour_counts(tets).min() >= 2          # no loose tets left
+    assert n_components(tets) == 1
+    assert np.array_equal(np.unique(tets), np.arange(len(nodes)))  # every node used
+    assert vol.sum() == pytest.approx(surface_volume, rel=rel)
+    assert (result.nodes, result.elements, result.inverted) == (len(nodes), len(tets), 0)
+    assert result.volume_mm3 == pytest.approx(vol.sum())
+    bf = tet_boundary_faces(tets)
+    topo = topology(bf)
+    assert topo.closed and topo.oriented
+    assert signed_volume(nodes, bf) == pytest.approx(vol.sum(), rel=1e-9)  # outward boundary
+
+
+def sphere(radius=15.0, n=600, centre=(0.0, 0.0, 0.0)):
+    i = np.arange(n) + 0.5
+    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5 ** 0.5) * i
+    p = np.c_[np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)]
+    hull = ConvexHull(p)
+    f = hull.simplices.copy()
+    n_f = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+    flip = np.einsum("ij,ij->i", n_f, p[f[:, 0]]) < 0
+    f[flip] = f[flip][:, ::-1]
+    return radius * p + centre, f.astype(np.int64)
+
+
+# --- sizing ---------------------------------------------------------------------------------------
+
+def test_table_1_sizing():
+    assert (MUSCLE_SIZING.facet_angle, MUSCLE_SIZING.facet_size, MUSCLE_SIZING.facet_distance,
+            MUSCLE_SIZING.cell_radius_edge, MUSCLE_SIZING.cell_size) == (30, 5, 0.5, 1.25, 3)
+    assert (BONE_SIZING.facet_angle, BONE_SIZING.facet_size, BONE_SIZING.facet_distance,
+            BONE_SIZING.cell_radius_edge, BONE_SIZING.cell_size) == (30, 15, 0.75, 4.0, 100)
+    assert sizing_for_role("bone") is BONE_SIZING
+    assert all(sizing_for_role(r) is MUSCLE_SIZING for r in ("muscle", "tendon", "ligament", "cartilage"))
+    with pytest.raises(SinewError):
+        sizing_for_role("skin")
+
+
+# --- quality and cleanup on constructed tets ------------------------------------------------------
+
+def test_tet_quality_of_known_tets():
+    corner = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    q = tet_quality(corner, np.array([[0, 1, 2, 3]]))
+    assert q["min_dihedral_deg"] == pytest.approx(np.degrees(np.arccos(1 / np.sqrt(3))))
+    assert q["max_radius_edge"] == pytest.approx(np.sqrt(3) / 2)
+    assert q["inverted"] == 0 and q["volume_mm3"] == pytest.approx(1 / 6)
+    regular = np.array([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]])
+    both = np.concatenate([corner, regular])
+    q = tet_quality(both, np.array([[0, 1, 2, 3], [4, 5, 7, 6], [4, 5, 6, 7]]))
+    assert q["min_dihedral_deg"] == pytest.approx(54.7356, abs=1e-3)
+    assert q["inverted"] == 1  # exactly one of the two orderings of the regular tet is negative
+    q = tet_quality(regular, np.array([[0, 1, 3, 2]]))
+    assert q["max_radius_edge"] == pytest.approx(np.sqrt(6) / 4)
+    assert q["min_dihedral_deg"] == pytest.approx(np.degrees(np.arccos(1 / 3)))
+
+
+def test_clean_tets_orients_removes_loose_tets_and_small_pieces():
+    rng = np.random.default_rng(0)
+    grid = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T * 2.0 + rng.uniform(-0.2, 0.2, (216, 3))
+    box = Delaunay(grid).simplices
+    small = Delaunay(grid[:27] * 0.2 + 100).simplices + len(grid)        # far away, tiny volume
+    big2 = Delaunay(grid + [50, 0, 0]).simplices + len(grid) + 27        # far away, same volume
+    nodes = np.concatenate([grid, grid[:27] * 0.2 + 100, grid + [50, 0, 0]])
+    # a tet hanging on one boundary face of the box: one face neighbour -> loose
+    hull = ConvexHull(grid)
+    a, b, c = hull.simplices[0]
+    tip = grid[[a, b, c]].mean(axis=0) + 3 * hull.equations[0, :3]
+    nodes = np.concatenate([nodes, [tip]])
+    tets = np.concatenate([box, small, big2, [[a, b, c, len(nodes) - 1]]])
+    tets[::3] = tets[::3][:, [0, 2, 1, 3]]  # scramble orientation
+    negative_in = int((volumes(nodes, tets) < 0).sum())
+    out_nodes, out_tets, reoriented, loose, pieces = clean_tets(nodes, tets)
+    assert reoriented == negative_in > 0
+    assert (volumes(out_nodes, out_tets) > 0).all()
+    assert face_neighbour_counts(out_tets).min() >= 2
+    assert loose >= 1 and pieces >= 1
+    assert n_components(out_tets) == 2                                     # box and its copy
+    assert not np.isclose(out_nodes, tip).all(axis=1).any()               # loose tip node dropped
+    assert not (out_nodes > 90).all(axis=1).any()                         # tiny piece dropped
+    assert np.array_equal(np.unique(out_tets), np.arange(len(out_nodes)))
+
+
+def test_boundary_faces_of_one_tet_point_outward():
+    nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    bf = tet_boundary_faces(np.array([[0, 1, 2, 3]]))
+    assert len(bf) == 4 and signed_volume(nodes, bf) == pytest.approx(1 / 6)
+    n = np.cross(nodes[bf[:, 1]] - nodes[bf[:, 0]], nodes[bf[:, 2]] - nodes[bf[:, 0]])
+    centre_to_face = nodes[bf].mean(axis=1) - nodes.mean(axis=0)
+    assert (np.einsum("ij,ij->i", n, centre_to_face) > 0).all()
+
+
+# --- CGAL -----------------------------------------------------------------------------------------
+
+FINE = Sizing(facet_size=3.0, facet_distance=0.1, cell_radius_edge=1.25, cell_size=3.0)
+
+
+def test_cgal_sphere():
+    v, f = sphere(15.0)
+    nodes, tets, result = tetrahedralize(v, f, sizing=FINE)
+    assert result.backend == "cgal" and result.reason.startswith("auto")
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.02)
+    assert result.min_dihedral_deg > 5 and result.max_radius_edge < 3
+    assert np.linalg.norm(nodes, axis=1).max() < 15.0 + 1e-6  # inscribed in the input surface
+
+
+def test_table_1_muscle_sizing_loses_little_volume_on_a_small_sphere():
+    v, f = sphere(15.0)
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
+    # facet distance 0.5 mm on a 15 mm radius: the inscribed mesh loses a few percent, never gains
+    assert 0.95 < volumes(nodes, tets).sum() / signed_volume(v, f) < 1.0
+
+
+def test_cgal_cylinder_from_the_phantom_sweep():
+    t = np.linspace(0, 1, 40)
+    centre = np.c_[0 * t, 0 * t, 60 * t]
+    v, f = swept_tube(centre, np.full((40, 2), 10.0))
+    nodes, tets, result = tetrahedralize(v, f, sizing=BONE_SIZING, backend="cgal")
+    assert result.reason == "requested"
+    # bone sizing (facet size 15 mm) on a 10 mm radius cuts corners: ~7 % less volume
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.1)
+    assert result.volume_mm3 < signed_volume(v, f)
+
+
+@pytest.mark.parametrize("name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)),
+                                                  ("tibia_l", BONE_SIZING, (1500, 6000))])
+def test_cgal_real_surfaces(name, sizing, elements):
+    v, f = real_surface(name)
+    nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name)
+    assert result.backend == "cgal"
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
+    assert elements[0] < len(tets) < elements[1]
+    assert result.min_dihedral_deg > 3
+    d = result.as_dict()
+    assert d["surface_volume_mm3"] == pytest.approx(signed_volume(v, f)) and d["sizing"]["cell_size"] == sizing.cell_size
+
+
+def test_cgal_refuses_a_surface_with_a_hole():
+    v, f = sphere(15.0)
+    with pytest.raises(SinewError, match="boundary edges"):
+        tetrahedralize(v, f[3:], backend="cgal")
+
+
+def test_bad_arguments_raise_sinew_error():
+    v, f = sphere(10.0, n=100)
+    with pytest.raises(SinewError, match="backend"):
+        tetrahedralize(v, f, backend="gmsh")
+    with pytest.raises(SinewError, match="unknown tetwild option"):
+        tetrahedralize(v, f, backend="tetwild", tetwild_options={"speed": 11})
+    with pytest.raises(SinewError, match="Sizing"):
+        tetrahedralize(v, f, sizing={"cell_size": 3})
+    with pytest.raises(SinewError):
+        tetrahedralize(v, f[:, :2])
+
+
+# --- fTetWild -------------------------------------------------------------------------------------
+
+def test_tetwild_on_a_sphere_with_a_hole():
+    v, f = sphere(15.0, n=400)
+    holed = f[4:]
+    assert "boundary edges" in surface_problem(v, holed)
+    nodes, tets, result = tetrahedralize(v, holed, sizing=MUSCLE_SIZING)
+    assert result.backend == "tetwild" and "boundary edges" in result.reason
+    assert result.reoriented > 0  # fTetWild delivers negative tets: the fix is exercised
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.05)
+
+
+def test_tetwild_on_self_intersecting_spheres_meshes_their_union():
+    r, d = 12.0, 12.0
+    va, fa = sphere(r, n=400)
+    vb, fb = sphere(r, n=400, centre=(d, 0, 0))
+    v, f = np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)])
+    assert surface_problem(v, f) == "intersects itself"
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
+    assert result.backend == "tetwild"
+    lens = np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
+    union = 2 * signed_volume(va, fa) - lens * signed_volume(va, fa) / (4 / 3 * np.pi * r ** 3)
+    assert_clean_mesh(nodes, tets, result, union, rel=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,sizing", [("tibia_l", BONE_SIZING), ("soleus_l", MUSCLE_SIZING)])
+def test_tetwild_real_surfaces(name, sizing):
+    v, f = real_surface(name)
+    nodes, tets, result = tetrahedralize(v, f, sizing=sizing, backend="tetwild")
+    assert result.input_faces < len(f)  # pre-simplified
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.05)
+
+
+# --- worker process -------------------------------------------------------------------------------
+
+def _hook_kill_self():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _hook_segfault():
+    os.kill(os.getpid(), signal.SIGSEGV)
+
+
+def _hook_raise():
+    raise SinewError("the hook refuses", stage="hook")
+
+
+def _hook_sleep():
+    time.sleep(60)
+
+
+def _hook_double(x):
+    return {"x": x * 2}
+
+
+def test_worker_returns_results_and_forwards_errors():
+    out = call_in_subprocess(_hook_double, x=np.arange(3))
+    np.testing.assert_array_equal(out["x"], [0, 2, 4])
+    with pytest.raises(SinewError, match="the hook refuses") as err:
+        call_in_subprocess(_hook_raise, name="m")
+    assert err.value.stage == "hook" and err.value.obj == "m"
+
+
+@pytest.mark.parametrize("hook,signame", [(_hook_kill_self, "SIGKILL"), (_hook_segfault, "SIGSEGV")])
+def test_worker_crash_becomes_sinew_error(hook, signame):
+    with pytest.raises(SinewError, match=f"crashed \\({signame}\\)") as err:
+        call_in_subprocess(hook, name="soleus")
+    assert err.value.obj == "soleus" and err.value.stage == "tetmesh"
+
+
+def test_worker_timeout_becomes_sinew_error():
+    start = time.perf_counter()
+    with pytest.raises(SinewError, match="timed out"):
+        call_in_subprocess(_hook_sleep, timeout=2)
+    assert time.perf_counter() - start < 20
+
+
+def test_tetrahedralize_in_subprocess_matches_in_process():
+    v, f = sphere(12.0, n=300)
+    nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, timeout=120)
+    assert result.backend == "cgal"
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
+    _, tets2, result2 = tetrahedralize(v, f, sizing=FINE)
+    assert result.volume_mm3 == pytest.approx(result2.volume_mm3, rel=0.01)
+    with pytest.raises(SinewError, match="boundary edges"):
+        tetrahedralize_in_subprocess(v, f[2:], backend="cgal", sizing=Sizing(
+            facet_size=5, facet_distance=0.5, cell_radius_edge=2, cell_size=4))
