@@ -1,18 +1,19 @@
 """Operators: one per pipeline stage on the selected objects, plus import/export."""
 import bpy
 
-from . import dataset_import, smooth
+from . import dataset_import, export, smooth, stages
 
-CLASSES = dataset_import.CLASSES + smooth.CLASSES
+CLASSES = dataset_import.CLASSES + smooth.CLASSES + stages.CLASSES + export.CLASSES
 
-_IMPORT_MENUS = (dataset_import.menu_import,)
+_MENUS = ((bpy.types.TOPBAR_MT_file_import, dataset_import.menu_import),
+          (bpy.types.TOPBAR_MT_file_export, export.menu_export))
 
 
 def register_menus():
-    for draw in _IMPORT_MENUS:
-        bpy.types.TOPBAR_MT_file_import.append(draw)
+    for menu, draw in _MENUS:
+        menu.append(draw)
 
 
 def unregister_menus():
-    for draw in _IMPORT_MENUS:
-        bpy.types.TOPBAR_MT_file_import.remove(draw)
+    for menu, draw in _MENUS:
+        menu.remove(draw)

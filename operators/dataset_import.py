@@ -38,8 +38,27 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+class SINEW_OT_add_phantom(bpy.types.Operator):
+    """Add Sinew's procedural lower-leg phantom: three bones, three muscles with noise, an overlap,
+    a self-intersecting fold and a missing tendon (the demo's input)"""
+    bl_idname = "sinew.add_phantom"
+    bl_label = "Add Phantom"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from ..core.phantom import make_phantom
+        objects = import_dataset(make_phantom(), context.scene)
+        for obj in context.selected_objects:
+            obj.select_set(False)
+        for obj in objects:
+            obj.select_set(True)
+        context.view_layer.objects.active = objects[0]
+        self.report({"INFO"}, f"added the phantom: {len(objects)} objects")
+        return {"FINISHED"}
+
+
 def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_dataset.bl_idname, text="Sinew Dataset (.json)")
 
 
-CLASSES = (SINEW_OT_import_dataset,)
+CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom)

@@ -1,57 +1,95 @@
-"""The ``Sinew`` tab in the 3D viewport sidebar: stages in pipeline order and the last report."""
+"""The ``Sinew`` tab in the 3D viewport sidebar: the stages in pipeline order and the last report."""
 import json
 
 import bpy
 
 from ..core import parameters as core_parameters
 
+# (panel label, operator, icon, parameter stage)
+STAGE_PANELS = (
+    ("1. Smoothing", "sinew.smooth_surfaces", "MOD_SMOOTH", "smooth"),
+    ("2. Attachment Hulls", "sinew.build_hulls", "MESH_ICOSPHERE", "hulls"),
+    ("3. Missing Tendons", "sinew.generate_tendons", "CON_TRACKTO", "tendon"),
+    ("4. Self-Intersections", "sinew.remove_self_intersections", "MOD_MESHDEFORM", "self_intersections"),
+    ("5. Overlaps", "sinew.remove_overlaps", "MOD_BOOLEAN", "overlaps"),
+    ("6. Tet Mesh", "sinew.tetrahedralize", "MESH_DATA", "tetmesh"),
+)
 
-def _draw_parameters(layout, scene, stage):
+
+def draw_parameters(layout, scene, stage):
     props = scene.sinew.parameters
     col = layout.column(align=True)
+    section = None
     for p in core_parameters.PARAMETERS:
-        if p.stage == stage:
-            col.prop(props, p.name)
+        if p.stage != stage:
+            continue
+        group = p.name.split("_")[0] if stage == "tetmesh" else None
+        if group in ("muscle", "bone") and group != section:
+            section = group
+            col.label(text="Soft tissue" if group == "muscle" else "Bones")
+        col.prop(props, p.name)
 
 
-class SINEW_PT_main(bpy.types.Panel):
-    bl_label = "Sinew"
-    bl_idname = "SINEW_PT_main"
+class SinewPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Sinew"
+
+
+class SINEW_PT_main(SinewPanel, bpy.types.Panel):
+    bl_label = "Sinew"
+    bl_idname = "SINEW_PT_main"
 
     def draw(self, context):
         layout = self.layout
         scene = context.scene
-        layout.operator("sinew.import_dataset", icon="IMPORT")
+        row = layout.row(align=True)
+        row.operator("sinew.import_dataset", icon="IMPORT")
+        row.operator("sinew.add_phantom", text="Phantom", icon="OUTLINER_OB_ARMATURE")
+        row.operator("sinew.export_fe_model", text="Export", icon="EXPORT")
         obj = context.active_object
         if obj is not None and obj.type == "MESH":
             box = layout.box()
             box.label(text=obj.name, icon="OBJECT_DATA")
-            box.prop(obj.sinew, "role")
-            box.prop(obj.sinew, "tendon_towards")
-        layout.prop(scene.sinew, "keep_originals")
+            if obj.sinew.kind == "surface":
+                box.prop(obj.sinew, "role")
+                box.prop(obj.sinew, "tendon_towards")
+            else:
+                box.label(text=f"{obj.sinew.bl_rna.properties['kind'].enum_items[obj.sinew.kind].name} "
+                               f"of {obj.sinew.muscle}" + (f" on {obj.sinew.bone}" if obj.sinew.bone else ""))
+        col = layout.column(align=True)
+        col.prop(scene.sinew, "superior")
+        col.prop(scene.sinew, "keep_originals")
 
 
-class SINEW_PT_smooth(bpy.types.Panel):
-    bl_label = "1. Smoothing"
-    bl_parent_id = "SINEW_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Sinew"
-
+def _stage_panel(index, label, operator, icon, stage):
     def draw(self, context):
-        self.layout.operator("sinew.smooth_surfaces", icon="MOD_SMOOTH")
-        _draw_parameters(self.layout, context.scene, "smooth")
+        self.layout.operator(operator, icon=icon)
+        if stage == "tendon":
+            self.layout.prop_search(context.scene.sinew, "tendon_target", context.scene, "objects")
+            draw_generated_tendons(self.layout, context.scene)
+        draw_parameters(self.layout, context.scene, stage)
+    return type(f"SINEW_PT_stage_{stage}", (SinewPanel, bpy.types.Panel), {
+        "bl_label": label, "bl_idname": f"SINEW_PT_stage_{stage}", "bl_parent_id": "SINEW_PT_main",
+        "bl_order": index, "draw": draw})
 
 
-class SINEW_PT_report(bpy.types.Panel):
+def draw_generated_tendons(layout, scene):
+    """Each generated tendon with its length and the gap left to its bone."""
+    rows = [o for o in scene.objects if "sinew_tendon_length_mm" in o]
+    if not rows:
+        return
+    col = layout.box().column(align=True)
+    for o in rows:
+        col.label(text=f"{o.name} → {o['sinew_tendon_target']}: {o['sinew_tendon_length_mm']:.1f} mm, "
+                       f"gap {o['sinew_tendon_gap_mm']:.1f} mm", icon="CON_TRACKTO")
+
+
+class SINEW_PT_report(SinewPanel, bpy.types.Panel):
     bl_label = "Report"
+    bl_idname = "SINEW_PT_report"
     bl_parent_id = "SINEW_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Sinew"
+    bl_order = 100
 
     def draw(self, context):
         text = context.scene.sinew.last_report
@@ -67,12 +105,28 @@ class SINEW_PT_report(bpy.types.Panel):
             col.label(text=warning, icon="ERROR")
 
 
-def summarise(stage, record):
+def summarise(stage, r):
     """One line per object for the report area."""
     if stage == "smooth":
-        return (f"moved {record['moved_vertices']} vertices, max {record['max_displacement_mm']:.2f} mm, "
-                f"volume {record['volume_change_percent']:+.2f} %")
-    return ", ".join(f"{k}={v}" for k, v in record.items() if isinstance(v, (int, float, str)))
+        return (f"moved {r['moved_vertices']} vertices, max {r['max_displacement_mm']:.2f} mm, "
+                f"volume {r['volume_change_percent']:+.2f} %")
+    if stage == "hulls":
+        return ", ".join(f"{k}: {n} hull(s)" for k, n in r["hulls"].items()) or "no attachment or tendon groups"
+    if stage == "tendon":
+        if r["status"] != "generated":
+            return f"already reaches {r['target']} (gap {r['gap_to_bone_mm']:.1f} mm)"
+        return (f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "
+                f"{r['row_spacing_mm']:.2f} mm, gap {r['gap_to_bone_mm']:.1f} mm")
+    if stage == "self_intersections":
+        return (f"{r['pairs_before']} intersecting pairs -> {r['pairs_after']}, {r['faces_removed']} faces removed, "
+                f"{r['faces_split']} split")
+    if stage == "overlaps":
+        removed = sum(p["removed_mm3"] or 0 for p in r["pairs"])
+        return f"{r['status']}, {removed:.1f} mm³ removed in {len(r['pairs'])} subtraction(s)"
+    if stage == "tetmesh":
+        return (f"{r['elements']} tets ({r['backend']}), {r['inverted']} inverted, {r['loose_removed']} loose "
+                f"removed, min dihedral {r['min_dihedral_deg']:.1f}°, {r['seconds']:.1f} s")
+    return ", ".join(f"{k}={v}" for k, v in r.items() if isinstance(v, (int, float, str)))
 
 
-CLASSES = (SINEW_PT_main, SINEW_PT_smooth, SINEW_PT_report)
+CLASSES = (SINEW_PT_main, *(_stage_panel(i, *spec) for i, spec in enumerate(STAGE_PANELS)), SINEW_PT_report)

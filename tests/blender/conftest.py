@@ -71,7 +71,7 @@ def call(operator, **props):
     """
     with viewport():
         result = operator(**props)
-        if result == {"FINISHED"}:
+        if result == {"FINISHED"} and "UNDO" in operator.bl_options:
             bpy.ops.ed.undo_push(message=operator.idname_py())
     return result
 

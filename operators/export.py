@@ -1,0 +1,45 @@
+import bpy
+from bpy_extras.io_utils import ExportHelper
+
+from ..addon import fe_export
+from ..core.errors import SinewError
+
+
+class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
+    """Export the tet meshes of the scene as one FE model: FEBio .feb, Abaqus/CalculiX .inp or VTK .vtu"""
+    bl_idname = "sinew.export_fe_model"
+    bl_label = "Export FE Model"
+
+    filename_ext = ".feb"
+    filter_glob: bpy.props.StringProperty(default="*.feb;*.inp;*.vtu", options={"HIDDEN"})
+    file_format: bpy.props.EnumProperty(
+        name="Format", default="feb",
+        items=[("feb", "FEBio (.feb)", "FEBio 4.0: rigid bones, neo-Hookean soft tissue, attachments bound"),
+               ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
+               ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data")])
+
+    def check(self, context):
+        self.filename_ext = "." + self.file_format
+        return super().check(context)
+
+    def execute(self, context):
+        scene = context.scene
+        try:
+            model, dropped = fe_export.build_model(scene, scene.name)
+            result = fe_export.export(model, self.filepath, self.file_format)
+        except SinewError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        for part, bone in dropped:
+            self.report({"WARNING"}, f"{part}: attachment to {bone} dropped (no tet mesh of {bone})")
+        for name, reason in result.left_out.items():
+            self.report({"WARNING"}, f"{name} left out: {reason}")
+        self.report({"INFO"}, f"wrote {result.nodes} nodes, {result.elements} elements to {self.filepath}")
+        return {"FINISHED"}
+
+
+def menu_export(self, context):
+    self.layout.operator(SINEW_OT_export_fe_model.bl_idname, text="Sinew FE Model (.feb/.inp/.vtu)")
+
+
+CLASSES = (SINEW_OT_export_fe_model,)

@@ -1,0 +1,63 @@
+"""One operator per pipeline stage, acting on the selected surfaces (paper Fig. 1 order)."""
+import bpy
+
+from .common import run_stage
+
+
+class SINEW_OT_build_hulls(bpy.types.Operator):
+    """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hull
+    objects (paper 3.8), so the regions survive any later change of topology"""
+    bl_idname = "sinew.build_hulls"
+    bl_label = "Build Attachment Hulls"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return run_stage(self, context, "hulls")
+
+
+class SINEW_OT_generate_tendons(bpy.types.Operator):
+    """Extrude the bottom of each selected muscle down to the top of its foot bone and tag the new
+    part as tendon, with an attachment to the bone (paper 3.4)"""
+    bl_idname = "sinew.generate_tendons"
+    bl_label = "Generate Missing Tendons"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return run_stage(self, context, "tendon")
+
+
+class SINEW_OT_remove_self_intersections(bpy.types.Operator):
+    """Remove the inverted folds of the selected surfaces and clean degenerate triangles; the result
+    stays closed (paper 3.5)"""
+    bl_idname = "sinew.remove_self_intersections"
+    bl_label = "Remove Self-Intersections"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return run_stage(self, context, "self_intersections")
+
+
+class SINEW_OT_remove_overlaps(bpy.types.Operator):
+    """Subtract a grown copy of each later object from each earlier one among the selected
+    surfaces; bones last, larger volumes first (paper 3.6)"""
+    bl_idname = "sinew.remove_overlaps"
+    bl_label = "Remove Overlaps"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return run_stage(self, context, "overlaps")
+
+
+class SINEW_OT_tetrahedralize(bpy.types.Operator):
+    """Make a tetrahedral mesh of each selected surface with its role's sizing (paper 3.7, Table 1);
+    each appears as an object in the 'Tet Meshes' collection"""
+    bl_idname = "sinew.tetrahedralize"
+    bl_label = "Tetrahedralize"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return run_stage(self, context, "tetmesh")
+
+
+CLASSES = (SINEW_OT_build_hulls, SINEW_OT_generate_tendons, SINEW_OT_remove_self_intersections,
+           SINEW_OT_remove_overlaps, SINEW_OT_tetrahedralize)
