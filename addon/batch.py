@@ -27,13 +27,34 @@ PIPELINE = stages.ORDER + ("export",)
 
 
 def load_source(source):
-    """``'phantom'`` or a path to a ``sinew-dataset/1`` manifest -> Dataset."""
+    """Put the objects of ``source`` into the scene: ``(scene, name, objects, problems)``.
+
+    ``source``: a ``sinew-dataset/1`` manifest (.json), ``'phantom'``, a .blend whose surface
+    objects carry roles, or None for the file Blender has open (``blender -b file.blend
+    --command sinew run``). ``problems``: object name -> one-line reason it is not in the run.
+    """
+    if source is None or Path(str(source)).suffix.lower() == ".blend":
+        if source is not None:
+            if not Path(source).is_file():
+                raise SinewError(f"blend file not found: {source}", stage="import")
+            bpy.ops.wm.open_mainfile(filepath=str(source))
+        scene = bpy.context.scene
+        objects = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind == "surface"
+                   and o.sinew.role != "none"]
+        if not objects:
+            raise SinewError(f"{bpy.data.filepath or 'the open file'} has no surface objects with a Sinew "
+                             "role", stage="import")
+        name = Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name
+        return scene, name, objects, {}
     if str(source) == "phantom":
-        return make_phantom()
-    path = Path(source)
-    if path.suffix.lower() == ".json":
-        return load_manifest(path)
-    raise SinewError(f"cannot run on {source!r}: give a .json manifest or 'phantom'", stage="import")
+        dataset = make_phantom()
+    elif Path(str(source)).suffix.lower() == ".json":
+        dataset = load_manifest(Path(source))
+    else:
+        raise SinewError(f"cannot run on {source!r}: give a .json manifest, a .blend or 'phantom'",
+                         stage="import")
+    scene = fresh_scene()
+    return scene, dataset.name, import_dataset(dataset, scene), dict(dataset.problems)
 
 
 def prepare_output(out_dir, force):
@@ -51,11 +72,10 @@ def fresh_scene():
     return bpy.context.scene
 
 
-def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, log=print):
+def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=1, log=print):
     """Run the pipeline; returns ``(report, exit_code)``."""
     started = time.perf_counter()
     out = prepare_output(out_dir, force)
-    dataset = load_source(source)
     values = core_parameters.validated(params)
     chosen = list(stage_names or PIPELINE)
     unknown = [s for s in chosen if s not in PIPELINE]
@@ -63,22 +83,21 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, lo
         raise SinewError(f"unknown stage(s) {', '.join(unknown)}; stages are {', '.join(PIPELINE)}",
                          stage="parameters")
 
-    scene = fresh_scene()
-    objects = import_dataset(dataset, scene)
-    report = {"dataset": dataset.name, "source": str(source), "parameters": values,
+    scene, name, objects, problems = load_source(source)
+    report = {"dataset": name, "source": str(source), "parameters": values,
               "stages_run": [s for s in PIPELINE if s in chosen],
               "objects": {}, "overlaps": [], "warnings": [], "timings_s": {}}
     for obj in objects:
         report["objects"][obj.name] = {"role": obj.sinew.role, "status": "ok", "error": None, "stages": {}}
-    for name, problem in dataset.problems.items():
-        report["objects"][name] = {"role": None, "status": "failed", "error": problem, "stages": {}}
+    for failed_name, problem in problems.items():
+        report["objects"][failed_name] = {"role": None, "status": "failed", "error": problem, "stages": {}}
         log(f"[sinew] FAILED {problem}")
-    log(f"[sinew] {dataset.name}: {len(objects)} objects imported, {len(dataset.problems)} failed")
+    log(f"[sinew] {name}: {len(objects)} objects, {len(problems)} failed to load")
 
     live = list(objects)
     for stage in [s for s in report["stages_run"] if s != "export"]:
         todo = [o for o in live if stages.applies(stage, o, scene)]
-        run = stages.compute(stage, todo, scene, values,
+        run = stages.compute(stage, todo, scene, values, workers=workers,
                              progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)
@@ -100,13 +119,13 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, lo
     t0 = time.perf_counter()
     write_surfaces(report, live, scene, out)
     if "export" in report["stages_run"]:
-        write_fe_model(report, live, scene, out, dataset.name, log)
+        write_fe_model(report, live, scene, out, name, log)
     try:
         preview.render(scene, out / "preview.png")
     except SinewError as err:
         report["warnings"].append(f"preview: {err}")
         log(f"[sinew] warning preview: {err}")
-    save_blend(out / f"{dataset.name}.blend")
+    save_blend(out / f"{name}.blend")
     report["timings_s"]["output"] = round(time.perf_counter() - t0, 3)
     report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
     write_report(report, out)

@@ -3,6 +3,8 @@
 The scene's parameter properties are generated from ``core.parameters.PARAMETERS`` so the panel,
 the batch run and the report share one table of names, defaults and tooltips.
 """
+import os
+
 import bpy
 
 from ..core import parameters as core_parameters
@@ -64,6 +66,10 @@ class SinewSceneSettings(bpy.types.PropertyGroup):
     tendon_target: bpy.props.StringProperty(
         name="Foot Bone", description="Bone the generated tendons reach; empty: each muscle's own target "
         "(set at import from the manifest's missing_tendon)")
+    workers: bpy.props.IntProperty(
+        name="Workers", default=max(1, (os.cpu_count() or 2) - 1), min=1, max=64,
+        description="Objects meshed at the same time, each in its own worker process "
+                    "(one core stays free for Blender)")
     last_report: bpy.props.StringProperty(
         name="Last Report", description="JSON record of the last stage run, shown in the panel")
 

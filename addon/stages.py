@@ -25,7 +25,7 @@ from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from ..core.smooth import taubin_smooth
 from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, keep_original, new_mesh_object, read_mesh,
+from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object, read_mesh,
                        set_vertex_group, vertex_groups, write_coordinates, write_mesh)
 from .scene_import import superior_of
 
@@ -73,11 +73,15 @@ def applies(stage, obj, scene):
     return True
 
 
-def compute(stage, objects, scene, params, *, progress=None):
-    """Run one stage on the objects; never raises for one object's bad input."""
+def compute(stage, objects, scene, params, *, progress=None, workers=1, cancel=None):
+    """Run one stage on the objects; never raises for one object's bad input.
+
+    ``workers``/``cancel`` reach the stages that run worker processes (tet meshing)."""
     start = time.perf_counter()
     run = StageRun(stage)
-    if stage in GROUP_STAGES:
+    if stage == "tetmesh":
+        tetmesh_parallel(run, objects, scene, params, workers=workers, cancel=cancel, progress=progress)
+    elif stage in GROUP_STAGES:
         GROUP_STAGES[stage](run, objects, scene, params)
     else:
         for i, obj in enumerate(objects):
@@ -343,14 +347,26 @@ def tet_arrays(tet_obj, scene):
     return nodes, tets.astype(np.int64)
 
 
-def tetmesh(obj, scene, params):
+def tetmesh_job(obj, scene, params):
+    """Everything meshing one object needs, read from the scene (main thread only)."""
     if obj.sinew.role == "none":
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
+    return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": sizing(obj.sinew.role, params),
+            "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene)}
+
+
+def run_tetmesh_job(job, cancel=None):
+    """Mesh in a worker process (a native crash cannot take Blender down); no bpy access, so it can
+    run in a thread. ``cancel``: a threading.Event that kills the worker when set."""
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
-        vertices, faces, sizing=sizing(obj.sinew.role, params), backend=params["tet_backend"], name=obj.name)
-    hulls_by_key = hull_arrays(obj, scene)
-    sets = core_hulls.node_sets(nodes, hulls_by_key) if hulls_by_key else {}
+        job["vertices"], job["faces"], sizing=job["sizing"], backend=job["backend"], name=job["name"],
+        cancel=cancel)
+    sets = core_hulls.node_sets(nodes, job["hulls"]) if job["hulls"] else {}
+    return nodes, tets, result, sets
+
+
+def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
     record = result.as_dict()
     record["node_sets"] = {k: int(len(v)) for k, v in sets.items()}
 
@@ -359,7 +375,6 @@ def tetmesh(obj, scene, params):
         old = tet_object_of(obj, scene)
         if old is not None:
             bpy.data.objects.remove(old)
-        from .meshdata import collection
         coll = collection("Tet Meshes", scene)
         t = new_mesh_object(f"{obj.name} tets", scene, nodes, core_tetmesh.tet_boundary_faces(tets), coll)
         t.data["sinew_tets"] = tets.astype(np.int32).ravel()
@@ -374,6 +389,32 @@ def tetmesh(obj, scene, params):
     return Outcome(obj, record, write, changes_surface=False)
 
 
+def tetmesh_parallel(run, objects, scene, params, *, workers=1, cancel=None, progress=None):
+    """Tet meshing of several objects, ``workers`` worker processes at a time (objects are independent)."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+    jobs = {}
+    for obj in objects:
+        try:
+            jobs[obj.name] = (obj, tetmesh_job(obj, scene, params))
+        except SinewError as err:
+            run.failures[obj.name] = str(err.with_context(obj=obj.name, stage="tetmesh"))
+    done = 0
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = {pool.submit(run_tetmesh_job, job, cancel): name for name, (_, job) in jobs.items()}
+        for future in as_completed(futures):
+            name = futures[future]
+            obj = jobs[name][0]
+            try:
+                run.outcomes.append(tetmesh_outcome(obj, scene, *future.result()))
+            except SinewError as err:
+                run.failures[name] = str(err.with_context(obj=name, stage="tetmesh"))
+            done += 1
+            if progress:
+                progress(done, len(jobs))
+    order = {o.name: i for i, o in enumerate(objects)}
+    run.outcomes.sort(key=lambda o: order[o.obj.name])
+
+
 PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon,
-                     "self_intersections": self_intersections, "tetmesh": tetmesh}
+                     "self_intersections": self_intersections}
 GROUP_STAGES = {"overlaps": overlaps}

@@ -71,6 +71,7 @@ class OverlapObject:
     pieces: int = 1             # pieces kept (all in one surface)
     dropped_pieces: int = 0     # slivers below MIN_PIECE_VOLUME_MM3
     dropped_volume_mm3: float = 0.0
+    crossings_cleaned: int = 0  # crossing sliver pairs the boolean left, removed afterwards
     error: str = None
 
     def as_dict(self):
@@ -231,6 +232,8 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
         result.objects[name_a] = _finish(name_a, roles[name_a], i, a, volume_before, changed,
                                          min_piece_volume, any(p.a == name_a and p.method == "failed"
                                                                for p in result.pairs))
+        if result.objects[name_a].status in ("cut", "pieces"):
+            _clean_cut(a, result.objects[name_a])
     new_surfaces = {}
     for name in arrays:
         record = result.objects[name]
@@ -238,6 +241,20 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
             continue
         new_surfaces[name] = arrays[name] if record.status == "unchanged" else (state[name].v, state[name].f)
     return new_surfaces, result
+
+
+def _clean_cut(a, record):
+    """Booleans leave needle slivers (edges of 1e-4 mm) along the cut that cross each other; the
+    degenerate-triangle cleanup and self-intersection removal of stage 3.5 take them out, so the
+    tet mesher gets a clean surface."""
+    from .self_intersections import remove_self_intersections
+    try:
+        v, f, cleanup = remove_self_intersections(a.v, a.f)
+    except SinewError as err:
+        record.error = f"cleanup after the boolean failed: {err.message}"
+        return
+    record.crossings_cleaned = int(cleanup.pairs_before)
+    a.set_arrays(v, f)
 
 
 def _finish(name, role, order, a, volume_before, changed, min_piece_volume, failed):

@@ -66,6 +66,8 @@ class SelfIntersectionResult:
     patches: int = 0                # pieces between intersection curves
     patches_kept: int = 0
     shells: int = 0                 # closed components of the output
+    cavities_filled: int = 0        # inner shells (winding-0 pockets) left out
+    cavity_volume: float = 0.0      # mm^3 they enclosed
     seed_face: int = -1             # seed triangle (index into the input faces)
     perturbed_vertices: int = 0     # vertices moved ~1e-5 edge lengths to reach general position
     volume_before: float = 0.0
@@ -128,7 +130,8 @@ def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
     if self_pairs:
         centre_b, radius_b = centre_a, radius_a
     both = np.concatenate([radius_a, radius_b])
-    typical = float(np.quantile(both, 0.99))
+    # query radius 2 * typical: candidates grow with its square, ball queries with the big faces
+    typical = min(float(np.quantile(both, 0.99)), 1.5 * float(np.median(both)))
     big_a, big_b = np.flatnonzero(radius_a > typical), np.flatnonzero(radius_b > typical)
     ia, ib = np.flatnonzero(radius_a <= typical), np.flatnonzero(radius_b <= typical)
     tree_a = cKDTree(centre_a[ia])
@@ -606,10 +609,10 @@ def _orient_consistently(f):
     pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
     fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
     same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
-    # node x (face kept) and m+x (face flipped); opposite-way edges keep (x, y) or flip both
-    src = np.where(same_way, fa, fa)
+    # node x: face x kept, node m + x: face x flipped.  Faces running an edge opposite ways agree
+    # as (kept, kept) or (flipped, flipped); the same way, as (kept, flipped) or (flipped, kept)
     dst = np.where(same_way, fb + m, fb)
-    rows = np.concatenate([src, src + m, ])
+    rows = np.concatenate([fa, fa + m])
     cols = np.concatenate([dst, (dst + m) % (2 * m)])
     graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m, 2 * m))
     _, label = connected_components(graph, directed=False)
@@ -659,7 +662,7 @@ def winding_numbers(vertices, faces, points, *, skip_face=None):
     q = np.atleast_2d(np.asarray(points, dtype=np.float64))
     tri = v[f]
     out = np.empty(len(q))
-    chunk = max(1, 4_000_000 // max(len(f), 1))
+    chunk = max(1, 300_000 // max(len(f), 1))   # ~50 MB of temporaries per chunk
     for s in range(0, len(q), chunk):
         d = tri[None, :, :, :] - q[s:s + chunk, None, None, :]
         length = np.linalg.norm(d, axis=3)
@@ -966,7 +969,23 @@ def _perturb(v, faces_to_move, f, scale, rng):
     return v, idx
 
 
-def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name):
+def _face_components(f):
+    """(count, labels) of edge-connected components of a closed surface."""
+    _, inv = _unique_edges(f)
+    order = np.argsort(inv, kind="stable").reshape(-1, 2)
+    fa, fb = order[:, 0] // 3, order[:, 1] // 3
+    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(len(f), len(f)))
+    return connected_components(graph, directed=False)
+
+
+def _signed_volumes(v, f, label, n_label):
+    c = v[f].reshape(-1, 3).mean(axis=0)
+    a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
+    return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0,
+                       minlength=n_label)
+
+
+def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_cavities):
     """Split along the curves, classify patches by winding number, grow from the seed.
 
     ``seed_mark`` (bool per vertex or None) restricts the seed to faces of these vertices.
@@ -1019,16 +1038,22 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name):
     # continuation takes part, so the inverted parts are never entered
     seed = seed_face(v, f, seed_faces)
     res.seed_face = seed
-    if not valid_patch[label[parent == seed]].any():
+    seed_split = np.flatnonzero((parent == seed) & valid_patch[label])
+    if len(seed_split) == 0:
         raise SinewError("seed triangle is classified inverted: orientation is inconsistent",
                          obj=name, stage=STAGE)
-    valid = valid_patch[label]
-    out_f = split_f[valid]
-    if len(out_f) == 0:
-        raise SinewError("nothing is left: the whole surface is inverted or subtracted", obj=name,
-                         stage=STAGE)
-    res.faces_removed = int(len(f) - len(np.unique(parent[valid])))
-    out_v, out_f, _ = mesh.remove_unused_vertices(points, out_f)
+    valid = np.flatnonzero(valid_patch[label])
+    n_shell, shell = _face_components(split_f[valid])
+    volume = _signed_volumes(points, split_f[valid], shell, n_shell)
+    main = shell[np.searchsorted(valid, seed_split[0])]
+    # the seed's shell, other outer shells (separate positive lobes), and inner shells (pockets
+    # of winding number 0 inside the volume) only if asked: the paper's growth never reaches them
+    cavity = (volume < 0) & (np.arange(n_shell) != main)
+    res.cavities_filled = 0 if keep_cavities else int(cavity.sum())
+    res.cavity_volume = 0.0 if keep_cavities else float(-volume[cavity].sum())
+    keep = valid[keep_cavities | ~cavity[shell]]
+    res.faces_removed = int(len(f) - len(np.unique(parent[keep])))
+    out_v, out_f, _ = mesh.remove_unused_vertices(points, split_f[keep])
     closed, oriented, shells = _topology(out_f)
     if not (closed and oriented):
         raise SinewError("self-intersection removal produced an open or misoriented surface",
@@ -1038,10 +1063,16 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name):
 
 
 def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.01,
-                              close_holes=False, name=None):
+                              close_holes=False, keep_cavities=False, name=None):
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
-    faces away from the intersections keep their vertex positions.  Returns (v, f, result)."""
+    faces away from the intersections keep their vertex positions.  Returns (v, f, result).
+
+    Folds can also enclose small pockets of winding number 0 inside the volume; the paper's
+    region growing never reaches their shells, so they are filled unless ``keep_cavities``.
+    An open surface raises SinewError unless ``close_holes`` (each hole gets a fan).
+    A surface without intersections comes back unchanged (only re-oriented if it was not).
+    """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
     pairs = _self_pairs(v, f)
     v, f, res = _prepare(v, f, close_holes, name)
@@ -1056,14 +1087,14 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
         res.faces_reoriented = len(f) - res.faces_reoriented
     if res.holes_closed:
         pairs = _self_pairs(v, f)
-    out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name)
+    out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name, keep_cavities)
     res.pairs_after = len(_self_pairs(out_v, out_f))
     res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res
 
 
 def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,
-                               close_holes=False, name=None):
+                               close_holes=False, keep_cavities=True, name=None):
     """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged
     winding number is w_a - w_b, and resolve it as one self-intersecting surface with the seed on
     S_a.  Returns (v, f, result); ``pairs_before`` counts crossing pairs between a and b."""
@@ -1083,7 +1114,8 @@ def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.
     f = np.vstack([fa, fb[:, ::-1] + len(va)])
     mark = np.zeros(len(v), dtype=bool)
     mark[:len(va)] = True
-    out_v, out_f = _resolve(v, f, _self_pairs(v, f), res, mark, min_edge, min_angle_deg, name)
+    out_v, out_f = _resolve(v, f, _self_pairs(v, f), res, mark, min_edge, min_angle_deg, name,
+                            keep_cavities)
     res.pairs_after = len(_self_pairs(out_v, out_f))
     res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res

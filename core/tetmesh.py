@@ -13,19 +13,35 @@ triangles; the Python-level incremental builder would cost a SWIG call per verte
 result is read back from CGAL's Medit output with numpy (0.1 s), not by iterating cells in Python.
 
 ``tetwild``: fTetWild through pytetwild 0.2.3, which accepts surfaces with holes, self-intersections
-or non-manifold edges. Its cost grows with the number of input triangles inside the envelope and
-with the optimisation effort, so the defaults derived from the sizing (:func:`tetwild_parameters`)
-are:
+or non-manifold edges. Its run time grows steeply with the number of input triangles (tibia_l,
+59k triangles, edge 15 mm: not done after 400 s; the same surface simplified to 4k triangles: 19 s,
+to 2.4k: 8-11 s) and with the number of output tets (soleus_l on 4.4k triangles: edge 5 mm, 16k
+tets, 28 s; edge 3 mm, 72k tets, 122 s). The defaults (:func:`tetwild_parameters`) are therefore:
 
-- ``edge_length_abs`` = the target edge length (see :func:`tetwild_parameters`),
-- ``epsilon`` (envelope, relative to the bounding-box diagonal) = the facet distance, so the
-  surface error matches CGAL's bound,
-- ``stop_energy=20, num_opt_iter=10`` instead of 10/80: the AMIPS optimisation is where the time
-  goes; 20 still gives sound elements (min dihedral angle reported per object),
-- ``coarsen=True``: fTetWild otherwise keeps its dense refinement near the surface,
-- the input is pre-simplified to at most ``presimplify_faces`` triangles (a quadric-free, fast
-  vertex clustering on a grid finer than the envelope) because fTetWild's envelope tests scale
-  with the triangle count.
+- ``presimplify`` = facet distance: the surface is first simplified by manifold3d within that
+  distance (0.1 s; soleus_l 28k -> 4.4k triangles, tibia_l 59k -> 2.4k); skipped when manifold3d
+  refuses the surface (holes, non-manifold edges), then fTetWild's own simplification does it;
+- ``epsilon`` (envelope, relative to the bounding-box diagonal) = facet distance, CGAL's bound;
+- ``edge_length_abs`` = min(facet size, 1.2 x cell size): 3.6 mm for muscle (44k tets on
+  soleus_l against CGAL's 54k), 15 mm for bone;
+- ``coarsen=True`` (soleus_l at 4 mm: 30k tets in 32 s instead of 48k in 40 s);
+- pytetwild's own ``stop_energy=10, num_opt_iter=80``: the cheaper 20/10 saves a third of the
+  time on soleus_l but leaves slivers (min dihedral 3 deg instead of 9 deg), bad for a solver.
+
+Measured with ``bench/bench_tetmesh.py`` (2 shared cores, busy; CGAL on soleus_l alone: 3.2 s):
+
+    object               backend  in tris  time s   tets  min dih  max r/e  vol/surf
+    soleus_l             cgal       28452    11.1  54105    12.25     1.38    0.9955
+    soleus_l             tetwild     4402    61.0  44364     9.02     3.62    0.9924
+    tibia_l              cgal       59456     4.1   3044     5.47     4.08    0.9786
+    tibia_l              tetwild     2358     7.8   1773     8.78     4.34    0.9686
+    fibula_l             cgal       18918     7.2   1889    12.00     3.09    0.9172
+    fibula_l             tetwild     1312     3.8    863     9.18     3.87    0.8865
+    tibialis_anterior_l  cgal       12420     3.7  15002    12.35     1.34    0.9886
+    tibialis_anterior_l  tetwild     2346    21.0  11424    10.58     3.90    0.9824
+
+fTetWild's raw tets all come out with negative volume (checked on every run above: all
+reoriented); CGAL's come out positive. Both are checked and fixed per tet, never assumed.
 
 `auto` picks CGAL when the surface is closed, oriented and free of self-intersections (CGAL's own
 ``does_self_intersect``, 0.1 s on 60k triangles), otherwise fTetWild; the reason is in the result.
@@ -219,6 +235,13 @@ def read_medit(path):
 
 # --- fTetWild -------------------------------------------------------------------------------------
 
+TETWILD_EDGE_PER_CELL_SIZE = 1.2  # CGAL's cell size bounds circumradii; 1.2x as edge gives similar counts
+TETWILD_STOP_ENERGY = 10.0
+TETWILD_OPT_ITER = 80
+_TETWILD_KEYS = {"edge_length_fac", "edge_length_abs", "optimize", "simplify", "epsilon", "stop_energy",
+                 "coarsen", "num_threads", "num_opt_iter", "loglevel", "disable_filtering", "presimplify"}
+
+
 def tetwild_parameters(vertices, sizing):
     """Default pytetwild settings for a sizing (see the module docstring for the measurements).
 
@@ -234,13 +257,6 @@ def tetwild_parameters(vertices, sizing):
         "coarsen": True,
         "presimplify": float(sizing.facet_distance),
     }
-
-
-TETWILD_EDGE_PER_CELL_SIZE = 1.2  # CGAL's cell size bounds circumradii; 1.2x as edge gives similar counts
-TETWILD_STOP_ENERGY = 10.0
-TETWILD_OPT_ITER = 80
-_TETWILD_KEYS = {"edge_length_fac", "edge_length_abs", "optimize", "simplify", "epsilon", "stop_energy",
-                 "coarsen", "num_threads", "num_opt_iter", "loglevel", "disable_filtering", "presimplify"}
 
 
 def _mesh_tetwild(vertices, faces, sizing, options, name):
@@ -385,11 +401,14 @@ def tet_quality(nodes, tets):
 
 def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto",
                                  tetwild_options=None, min_piece_fraction=MIN_PIECE_FRACTION,
-                                 name=None, timeout=None):
-    """:func:`tetrahedralize` in a fresh Python process: a native crash or ``timeout`` (seconds)
-    becomes a :class:`SinewError` instead of killing the caller (Blender)."""
+                                 name=None, timeout=None, cancel=None):
+    """:func:`tetrahedralize` in a fresh Python process: a native crash, ``timeout`` (seconds) or
+    ``cancel`` (a ``threading.Event``, set from another thread) kills the worker and raises
+    :class:`SinewError` instead of killing the caller (Blender)."""
+    if not isinstance(sizing, Sizing):
+        raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     nodes, tets, record = call_in_subprocess(
-        _tetrahedralize_plain, timeout=timeout, name=name,
+        _tetrahedralize_plain, timeout=timeout, cancel=cancel, name=name,
         vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing.as_dict(),
         backend=backend, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
     return nodes, tets, TetResult(**record)
@@ -421,9 +440,12 @@ os.replace(job + "/out.tmp", job + "/out.pkl")
 """
 
 
-def call_in_subprocess(function, *, timeout=None, name=None, stage=STAGE, **kwargs):
+def call_in_subprocess(function, *, timeout=None, cancel=None, name=None, stage=STAGE, **kwargs):
     """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
-    data) in a new interpreter; its exceptions, a crash or a timeout raise :class:`SinewError`."""
+    data) in a new interpreter; its exceptions, a crash or a timeout raise :class:`SinewError`.
+
+    The worker is ``sys.executable`` (inside Blender: its bundled Python) with the caller's
+    ``sys.path``; functions of this package are imported there as ``core.<module>``."""
     package = __package__ or "core"
     module = function.__module__
     if module == package or module.startswith(package + "."):
@@ -438,15 +460,11 @@ def call_in_subprocess(function, *, timeout=None, name=None, stage=STAGE, **kwar
             proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, job], stdin=subprocess.DEVNULL,
                                     stdout=log, stderr=subprocess.STDOUT)
             try:
-                code = proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                raise SinewError(f"worker timed out after {timeout:g} s", obj=name, stage=stage)
-            except BaseException:
-                proc.kill()  # e.g. KeyboardInterrupt: never leave a mesher running
-                proc.wait()
-                raise
+                code = _wait(proc, timeout, cancel, name, stage)
+            finally:
+                if proc.poll() is None:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
+                    proc.kill()
+                    proc.wait()
         result = os.path.join(job, "out.pkl")
         if code != 0 or not os.path.exists(result):
             raise SinewError(f"worker process {_describe_exit(code)}{_last_line(job)}", obj=name, stage=stage)
@@ -457,6 +475,22 @@ def call_in_subprocess(function, *, timeout=None, name=None, stage=STAGE, **kwar
         text = message if kind == "SinewError" else f"{kind}: {message}"
         raise SinewError(text, obj=name, stage=err_stage or stage)
     return out[1]
+
+
+def _wait(proc, timeout, cancel, name, stage):
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        step = 0.1 if cancel is not None else None
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise SinewError(f"worker timed out after {timeout:g} s", obj=name, stage=stage)
+            step = left if step is None else min(step, left)
+        try:
+            return proc.wait(timeout=step)
+        except subprocess.TimeoutExpired:
+            if cancel is not None and cancel.is_set():
+                raise SinewError("cancelled", obj=name, stage=stage)
 
 
 def _describe_exit(code):

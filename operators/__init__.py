@@ -1,9 +1,10 @@
 """Operators: one per pipeline stage on the selected objects, plus import/export."""
 import bpy
 
-from . import dataset_import, export, smooth, stages
+from . import dataset_import, export, scene_tools, smooth, stages
 
-CLASSES = dataset_import.CLASSES + smooth.CLASSES + stages.CLASSES + export.CLASSES
+CLASSES = (dataset_import.CLASSES + smooth.CLASSES + stages.CLASSES + export.CLASSES
+           + scene_tools.CLASSES)
 
 _MENUS = ((bpy.types.TOPBAR_MT_file_import, dataset_import.menu_import),
           (bpy.types.TOPBAR_MT_file_export, export.menu_export))

@@ -19,7 +19,7 @@ def run_stage(operator, context, stage, objects=None):
     wm = context.window_manager
     wm.progress_begin(0, len(objects))
     try:
-        run = stages.compute(stage, objects, scene, parameters_of(scene),
+        run = stages.compute(stage, objects, scene, parameters_of(scene), workers=scene.sinew.workers,
                              progress=lambda i, n: wm.progress_update(i))
     finally:
         wm.progress_end()

@@ -1,9 +1,12 @@
 import bpy
 from bpy_extras.io_utils import ImportHelper
 
+from ..addon.properties import ROLE_ITEMS
 from ..addon.scene_import import import_dataset
-from ..core.dataset import load_manifest
+from ..core.dataset import ROLES, Dataset, SurfaceObject, load_manifest, parse_axis
 from ..core.errors import SinewError
+from ..core.mesh import as_surface
+from ..core.surface_io import read_surface
 
 
 class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
@@ -57,8 +60,43 @@ class SINEW_OT_add_phantom(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
+    """Import PLY/OBJ/STL triangle surfaces as Sinew objects with a role, keeping the files' vertex order"""
+    bl_idname = "sinew.import_surfaces"
+    bl_label = "Import Surfaces"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: bpy.props.StringProperty(default="*.ply;*.obj;*.stl", options={"HIDDEN"})
+    files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    role: bpy.props.EnumProperty(name="Role", items=[r for r in ROLE_ITEMS if r[0] in ROLES], default="muscle")
+    units: bpy.props.EnumProperty(name="File Units", default="mm", items=[
+        ("mm", "Millimetres", ""), ("cm", "Centimetres", ""), ("m", "Metres", "")])
+
+    def execute(self, context):
+        import os
+        from pathlib import Path
+        scale = {"mm": 1.0, "cm": 10.0, "m": 1000.0}[self.units]
+        paths = [Path(self.directory) / f.name for f in self.files if f.name] or [Path(self.filepath)]
+        items = []
+        try:  # read every file before creating anything: one bad file changes nothing
+            for path in paths:
+                name = Path(os.path.basename(path)).stem
+                v, f = read_surface(path, name=name)
+                v, f = as_surface(v * scale, f, name=name, stage="import")
+                items.append(SurfaceObject(name, self.role, v, f))
+        except SinewError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        objects = import_dataset(Dataset("Surfaces", parse_axis(context.scene.sinew.superior), items),
+                                 context.scene, collection_name="Surfaces")
+        self.report({"INFO"}, f"imported {len(objects)} surface(s) as {self.role}")
+        return {"FINISHED"}
+
+
 def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_dataset.bl_idname, text="Sinew Dataset (.json)")
+    self.layout.operator(SINEW_OT_import_surfaces.bl_idname, text="Sinew Surfaces (.ply/.obj/.stl)")
 
 
-CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom)
+CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces)

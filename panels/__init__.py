@@ -57,9 +57,17 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
             else:
                 box.label(text=f"{obj.sinew.bl_rna.properties['kind'].enum_items[obj.sinew.kind].name} "
                                f"of {obj.sinew.muscle}" + (f" on {obj.sinew.bone}" if obj.sinew.bone else ""))
+            row = box.row(align=True)
+            row.operator_menu_enum("sinew.set_role", "role", text="Set Role of Selected")
         col = layout.column(align=True)
         col.prop(scene.sinew, "superior")
         col.prop(scene.sinew, "keep_originals")
+        col.prop(scene.sinew, "workers")
+        layout.operator("sinew.run_all", icon="PLAY")
+        row = layout.row(align=True)
+        row.operator("sinew.load_preset", text="Load", icon="FILEBROWSER")
+        row.operator("sinew.save_preset", text="Save", icon="FILE_TICK")
+        row.operator("sinew.reset_parameters", text="Defaults", icon="LOOP_BACK")
 
 
 def _stage_panel(index, label, operator, icon, stage):

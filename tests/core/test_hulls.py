@@ -148,3 +148,19 @@ def test_object_hulls_need_the_file_order_vertex_list(phantom):
     obj = phantom.get("soleus")
     with pytest.raises(SinewError, match="file order"):
         object_hulls(obj, vertices=obj.vertices[:-1])
+
+
+def test_phantom_soleus_tet_node_sets(phantom):
+    from core.tetmesh import MUSCLE_SIZING, tetrahedralize
+    obj = phantom.get("soleus")
+    hulls = object_hulls(obj)
+    nodes, _, _ = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING, backend="cgal")
+    sets = node_sets(nodes, hulls)
+    for att in obj.attachments:
+        got = sets[f"attachment:{att.bone}"]
+        assert len(got) > 0
+        (hv, _), = hulls[f"attachment:{att.bone}"]
+        np.testing.assert_array_equal(got, np.flatnonzero(inside_by_delaunay(hv, nodes)))
+        # attachment vertices were taken above z = 250: their grown hull cannot reach below
+        assert nodes[got, 2].min() > obj.vertices[att.vertices, 2].min() - 0.5 - 1e-9
+    assert not set(sets["attachment:tibia"]) & set(sets["attachment:fibula"])

@@ -1,5 +1,6 @@
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -164,10 +165,10 @@ def test_cgal_cylinder_from_the_phantom_sweep():
     t = np.linspace(0, 1, 40)
     centre = np.c_[0 * t, 0 * t, 60 * t]
     v, f = swept_tube(centre, np.full((40, 2), 10.0))
-    nodes, tets, result = tetrahedralize(v, f, sizing=BONE_SIZING, backend="cgal")
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, backend="cgal")
     assert result.reason == "requested"
-    # bone sizing (facet size 15 mm) on a 10 mm radius cuts corners: ~7 % less volume
-    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.1)
+    # facet distance 0.5 mm on a 10 mm radius cuts corners: ~3 % less volume, never more
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.05)
     assert result.volume_mm3 < signed_volume(v, f)
 
 
@@ -280,13 +281,30 @@ def test_worker_timeout_becomes_sinew_error():
     assert time.perf_counter() - start < 20
 
 
+def test_worker_cancel_event_kills_it():
+    cancel = threading.Event()
+    threading.Timer(0.5, cancel.set).start()
+    start = time.perf_counter()
+    with pytest.raises(SinewError, match="cancelled"):
+        call_in_subprocess(_hook_sleep, cancel=cancel, timeout=50)
+    assert time.perf_counter() - start < 20
+
+
 def test_tetrahedralize_in_subprocess_matches_in_process():
     v, f = sphere(12.0, n=300)
     nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, timeout=120)
     assert result.backend == "cgal"
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
-    _, tets2, result2 = tetrahedralize(v, f, sizing=FINE)
+    _, _, result2 = tetrahedralize(v, f, sizing=FINE)
     assert result.volume_mm3 == pytest.approx(result2.volume_mm3, rel=0.01)
     with pytest.raises(SinewError, match="boundary edges"):
         tetrahedralize_in_subprocess(v, f[2:], backend="cgal", sizing=Sizing(
             facet_size=5, facet_distance=0.5, cell_radius_edge=2, cell_size=4))
+
+
+@pytest.mark.slow
+def test_phantom_fold_goes_to_tetwild(phantom):
+    obj = phantom.get("gastrocnemius")
+    nodes, tets, result = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING, name=obj.name)
+    assert result.backend == "tetwild" and "intersects itself" in result.reason
+    assert_clean_mesh(nodes, tets, result, signed_volume(obj.vertices, obj.faces), rel=0.05)

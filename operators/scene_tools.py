@@ -1,0 +1,104 @@
+"""Roles, Run All and parameter presets."""
+import bpy
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..addon import stages
+from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
+from ..core import parameters as core_parameters
+from ..core.errors import SinewError
+from .common import run_stage, selected_surfaces
+
+
+class SINEW_OT_set_role(bpy.types.Operator):
+    """Set the anatomical role of all selected mesh objects"""
+    bl_idname = "sinew.set_role"
+    bl_label = "Set Role"
+    bl_options = {"REGISTER", "UNDO"}
+
+    role: bpy.props.EnumProperty(name="Role", items=ROLE_ITEMS, default="muscle")
+
+    def execute(self, context):
+        objects = [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+        if not objects:
+            self.report({"ERROR"}, "Select one or more mesh objects")
+            return {"CANCELLED"}
+        for obj in objects:
+            obj.sinew.role = self.role
+        self.report({"INFO"}, f"{len(objects)} object(s) are now {self.role}")
+        return {"FINISHED"}
+
+
+class SINEW_OT_run_all(bpy.types.Operator):
+    """Run every stage in pipeline order on the selected surfaces (tendons only where a target is set).
+    Stops at the first stage that fails; the stages before it stay applied (one undo step)"""
+    bl_idname = "sinew.run_all"
+    bl_label = "Run All"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        objects = selected_surfaces(context)
+        if not objects:
+            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+            return {"CANCELLED"}
+        done = []
+        for stage in stages.ORDER:
+            todo = [o for o in objects if stages.applies(stage, o, context.scene)]
+            if not todo:
+                continue
+            result = run_stage(self, context, stage, todo)
+            if result != {"FINISHED"}:
+                if not done:
+                    return {"CANCELLED"}  # nothing changed yet
+                self.report({"ERROR"}, f"Run All stopped at {stage}; {', '.join(done)} stayed applied "
+                                       "(undo reverts them)")
+                return {"FINISHED"}
+            done.append(stage)
+        self.report({"INFO"}, f"Run All: {', '.join(done)} done")
+        return {"FINISHED"}
+
+
+class SINEW_OT_save_preset(bpy.types.Operator, ExportHelper):
+    """Save the pipeline parameters to a TOML preset (also accepted by `sinew run --params`)"""
+    bl_idname = "sinew.save_preset"
+    bl_label = "Save Parameters"
+    filename_ext = ".toml"
+    filter_glob: bpy.props.StringProperty(default="*.toml", options={"HIDDEN"})
+
+    def execute(self, context):
+        core_parameters.save_toml(self.filepath, parameters_of(context.scene))
+        self.report({"INFO"}, f"saved parameters to {self.filepath}")
+        return {"FINISHED"}
+
+
+class SINEW_OT_load_preset(bpy.types.Operator, ImportHelper):
+    """Load pipeline parameters from a TOML preset"""
+    bl_idname = "sinew.load_preset"
+    bl_label = "Load Parameters"
+    bl_options = {"REGISTER", "UNDO"}
+    filename_ext = ".toml"
+    filter_glob: bpy.props.StringProperty(default="*.toml", options={"HIDDEN"})
+
+    def execute(self, context):
+        try:
+            values = core_parameters.load_toml(self.filepath)
+        except SinewError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        set_parameters(context.scene, values)
+        self.report({"INFO"}, f"loaded parameters from {self.filepath}")
+        return {"FINISHED"}
+
+
+class SINEW_OT_reset_parameters(bpy.types.Operator):
+    """Reset every pipeline parameter to the paper's defaults (Appendix B, Table 1)"""
+    bl_idname = "sinew.reset_parameters"
+    bl_label = "Reset to Defaults"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        set_parameters(context.scene, core_parameters.defaults())
+        return {"FINISHED"}
+
+
+CLASSES = (SINEW_OT_set_role, SINEW_OT_run_all, SINEW_OT_save_preset, SINEW_OT_load_preset,
+           SINEW_OT_reset_parameters)
