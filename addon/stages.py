@@ -73,15 +73,17 @@ def applies(stage, obj, scene):
     return True
 
 
-def compute(stage, objects, scene, params, *, progress=None, workers=1, cancel=None):
+def compute(stage, objects, scene, params, *, progress=None, workers=1):
     """Run one stage on the objects; never raises for one object's bad input.
 
-    ``workers``/``cancel`` reach the stages that run worker processes (tet meshing)."""
+    ``workers``: worker processes for the stage that runs them (tet meshing)."""
     start = time.perf_counter()
-    run = StageRun(stage)
     if stage == "tetmesh":
-        tetmesh_parallel(run, objects, scene, params, workers=workers, cancel=cancel, progress=progress)
-    elif stage in GROUP_STAGES:
+        run = tetmesh_parallel(objects, scene, params, workers=workers, progress=progress)
+        run.seconds = time.perf_counter() - start
+        return run
+    run = StageRun(stage)
+    if stage in GROUP_STAGES:
         GROUP_STAGES[stage](run, objects, scene, params)
     else:
         for i, obj in enumerate(objects):
@@ -389,30 +391,86 @@ def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
     return Outcome(obj, record, write, changes_surface=False)
 
 
-def tetmesh_parallel(run, objects, scene, params, *, workers=1, cancel=None, progress=None):
-    """Tet meshing of several objects, ``workers`` worker processes at a time (objects are independent)."""
-    from concurrent.futures import ThreadPoolExecutor, as_completed
-    jobs = {}
-    for obj in objects:
-        try:
-            jobs[obj.name] = (obj, tetmesh_job(obj, scene, params))
-        except SinewError as err:
-            run.failures[obj.name] = str(err.with_context(obj=obj.name, stage="tetmesh"))
-    done = 0
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = {pool.submit(run_tetmesh_job, job, cancel): name for name, (_, job) in jobs.items()}
-        for future in as_completed(futures):
-            name = futures[future]
-            obj = jobs[name][0]
+class TetmeshTask:
+    """Tet meshing of several objects in the background, ``workers`` worker processes at a time.
+
+    The scene is read when the task is made and written only by :meth:`finish`, both on the main
+    thread; in between, threads wait on the worker processes, so Blender's interface stays live.
+    :meth:`cancel` kills the running workers; a cancelled task changes nothing.
+    """
+
+    def __init__(self, objects, scene, params, *, workers=1):
+        import threading
+        self.scene = scene
+        self.objects = list(objects)
+        self.failures, self.jobs, self.results = {}, {}, {}
+        for obj in self.objects:
             try:
-                run.outcomes.append(tetmesh_outcome(obj, scene, *future.result()))
+                self.jobs[obj.name] = tetmesh_job(obj, scene, params)
             except SinewError as err:
-                run.failures[name] = str(err.with_context(obj=name, stage="tetmesh"))
-            done += 1
-            if progress:
-                progress(done, len(jobs))
-    order = {o.name: i for i, o in enumerate(objects)}
-    run.outcomes.sort(key=lambda o: order[o.obj.name])
+                self.failures[obj.name] = str(err.with_context(obj=obj.name, stage="tetmesh"))
+        self.workers = max(1, workers)
+        self._cancel = threading.Event()
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self.started = time.perf_counter()
+
+    def _work(self):
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=self.workers) as pool:
+            futures = {name: pool.submit(run_tetmesh_job, job, self._cancel) for name, job in self.jobs.items()}
+            for name, future in futures.items():
+                try:
+                    self.results[name] = future.result()
+                except SinewError as err:
+                    self.results[name] = str(err.with_context(obj=name, stage="tetmesh"))
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    @property
+    def done(self):
+        return not self._thread.is_alive()
+
+    @property
+    def finished_count(self):
+        return len(self.results)
+
+    def wait(self, timeout=None):
+        self._thread.join(timeout)
+        return self.done
+
+    def cancel(self):
+        self._cancel.set()
+        self._thread.join()
+
+    @property
+    def cancelled(self):
+        return self._cancel.is_set()
+
+    def finish(self):
+        """The StageRun: outcomes to apply, or failures (all of them if cancelled)."""
+        run = StageRun("tetmesh", failures=dict(self.failures))
+        if self.cancelled:
+            for name in self.jobs:
+                run.failures[name] = f"object {name!r}, stage tetmesh: cancelled"
+            return run
+        for obj in self.objects:
+            value = self.results.get(obj.name)
+            if isinstance(value, str):
+                run.failures[obj.name] = value
+            elif value is not None:
+                run.outcomes.append(tetmesh_outcome(obj, self.scene, *value))
+        run.seconds = time.perf_counter() - self.started
+        return run
+
+
+def tetmesh_parallel(objects, scene, params, *, workers=1, progress=None):
+    task = TetmeshTask(objects, scene, params, workers=workers).start()
+    while not task.wait(0.5):
+        if progress:
+            progress(task.finished_count, len(task.jobs))
+    return task.finish()
 
 
 PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon,

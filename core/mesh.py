@@ -44,10 +44,16 @@ def edges_of(faces):
 
 
 def unique_edges(faces):
-    """Undirected edges (e, 2) with e[:,0] < e[:,1], plus for every half-edge its edge id."""
-    he = np.sort(edges_of(faces), axis=1)
-    edges, inverse = np.unique(he, axis=0, return_inverse=True)
-    return edges, inverse.reshape(-1)
+    """Undirected edges (e, 2) with e[:,0] < e[:,1], plus for every half-edge its edge id.
+
+    Edges are keyed as one int64 each (lo * n + hi): np.unique over rows is ~20x slower."""
+    he = edges_of(faces)
+    if len(he) == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+    n = int(hi.max()) + 1
+    keys, inverse = np.unique(lo * n + hi, return_inverse=True)
+    return np.stack([keys // n, keys % n], axis=1), inverse.reshape(-1)
 
 
 @dataclass
@@ -99,8 +105,14 @@ def face_adjacency_matrix(faces):
 
 def face_components(faces):
     """(count, labels) of edge-connected face components."""
-    adj = face_adjacency_matrix(faces)
-    return connected_components(adj, directed=False)
+    f = np.asarray(faces, dtype=np.int64)
+    _, inv = unique_edges(f)
+    # chain the faces around each edge: consecutive half-edges of one edge join their faces
+    order = np.argsort(inv, kind="stable")
+    same = inv[order[1:]] == inv[order[:-1]]
+    fa, fb = order[:-1][same] // 3, order[1:][same] // 3
+    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(len(f), len(f)))
+    return connected_components(graph, directed=False)
 
 
 def vertex_adjacency_matrix(faces, n_vertices):

@@ -62,9 +62,11 @@ def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None, cap_rin
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
     ring = (centre[:, None, :] + radii[:, None, 0:1] * np.cos(phi)[None, :, None] * u[:, None, :]
             + radii[:, None, 1:2] * np.sin(phi)[None, :, None] * w[:, None, :])
-    if noise:
+    if noise:  # radial noise, fading out towards the poles so the small cap rings cannot fold over
+        fade = np.concatenate([np.cos(a[::-1]), np.ones(len(centre) - 2 * cap_rings), np.cos(a)])
         radial = ring - centre[:, None, :]
-        ring += radial / np.linalg.norm(radial, axis=2, keepdims=True) * rng.normal(0, noise, ring.shape[:2])[..., None]
+        amount = rng.normal(0, noise, ring.shape[:2]) * fade[:, None]
+        ring += radial / np.linalg.norm(radial, axis=2, keepdims=True) * amount[..., None]
     ends = np.array([head[0] - tangent[0] * depth0 * (1 - np.sin(a[-1])),
                      tail[-1] + tangent[-1] * depth1 * (1 - np.sin(a[-1]))])
     k, s = len(centre), segments

@@ -326,36 +326,10 @@ def find_intersections_between(va, fa, vb, fb):
 # degenerate triangles
 
 
-def _unique_edges(f):
-    """Same as mesh.unique_edges, via int64 keys (np.unique over rows is ~20x slower)."""
-    he = mesh.edges_of(f)
-    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-    n = int(f.max()) + 1
-    keys, inverse = np.unique(lo * n + hi, return_inverse=True)
-    return np.stack([keys // n, keys % n], axis=1), inverse.reshape(-1)
-
-
-def _vertex_adjacency(f, n_vertices):
-    edges, _ = _unique_edges(f)
-    i = np.concatenate([edges[:, 0], edges[:, 1]])
-    j = np.concatenate([edges[:, 1], edges[:, 0]])
-    return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
-
-
 def _topology(f):
-    """(closed, oriented, components) of a triangle surface; fast version of mesh.topology."""
-    he = mesh.edges_of(f)
-    _, inv = _unique_edges(f)
-    count = np.bincount(inv)
-    forward = np.bincount(inv, weights=he[:, 0] < he[:, 1], minlength=len(count))
-    closed = bool((count == 2).all())
-    oriented = bool((forward[count == 2] == 1).all())
-    order = np.argsort(inv, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
-    two = np.flatnonzero(count == 2)
-    fa, fb = order[starts[two]] // 3, order[starts[two] + 1] // 3
-    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(len(f), len(f)))
-    return closed, oriented, int(connected_components(graph, directed=False)[0])
+    """(closed, oriented, components) of a triangle surface."""
+    topo = mesh.topology(f)
+    return topo.closed, topo.oriented, topo.components
 
 
 def _remove_duplicate_faces(f):
@@ -409,7 +383,7 @@ def _angles(v, f):
 
 def _collapse_round(v, f, min_edge, region):
     """One round of simultaneous, independent short-edge collapses. Returns (v, f, done, left)."""
-    edges, _ = _unique_edges(f)
+    edges, _ = mesh.unique_edges(f)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     short = length < min_edge
     if region is not None:
@@ -418,7 +392,7 @@ def _collapse_round(v, f, min_edge, region):
     if len(cand) == 0:
         return v, f, 0, 0
     n = len(v)
-    adj = _vertex_adjacency(f, n).tocsr()
+    adj = mesh.vertex_adjacency_matrix(f, n).tocsr()
     # link condition: an edge of a closed manifold may collapse iff its ends share exactly two
     # neighbours (otherwise the surface pinches)
     a, b = edges[cand, 0], edges[cand, 1]
@@ -492,7 +466,7 @@ def _flip_round(v, f, min_angle_deg, region):
     mate, mate_local = mate_he // 3, mate_he % 3
     vg = f[mate, (mate_local + 2) % 3]
     # the new edge (h, g) must not exist already, and the quad must be convex (no fold-over)
-    adj = _vertex_adjacency(f, len(v)).tocsr()
+    adj = mesh.vertex_adjacency_matrix(f, len(v)).tocsr()
     exists = np.asarray(adj[vh, vg]).ravel() > 0
     new_k = np.stack([vh, vi, vg], axis=1)
     new_m = np.stack([vg, vj, vh], axis=1)
@@ -567,7 +541,7 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
 def _close_holes(v, f):
     """Fill every boundary loop with a fan from the loop's centroid. Returns (v, f, loops)."""
     he = mesh.edges_of(f)
-    _, inv = _unique_edges(f)
+    _, inv = mesh.unique_edges(f)
     boundary = he[np.bincount(inv)[inv] == 1]
     nxt = {}
     for a, b in boundary.tolist():
@@ -603,7 +577,7 @@ def _orient_consistently(f):
     copies agree; on an orientable surface the copies fall into two mirror components per shell.
     """
     m = len(f)
-    _, inv = _unique_edges(f)
+    _, inv = mesh.unique_edges(f)
     he = mesh.edges_of(f)
     order = np.argsort(inv, kind="stable")
     pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
@@ -634,7 +608,7 @@ def _orient_consistently(f):
 def _prepare(v, f, close_holes, name):
     """Closed, edge-manifold, consistently and outward oriented; else SinewError."""
     res = SelfIntersectionResult()
-    count = np.bincount(_unique_edges(f)[1])
+    count = np.bincount(mesh.unique_edges(f)[1])
     if (count > 2).any():
         raise SinewError(f"surface has {int((count > 2).sum())} edges shared by more than two "
                          "faces; cannot resolve self-intersections", obj=name, stage=STAGE)
@@ -725,7 +699,7 @@ class _Arrangement:
         self.v, self.f, self.gtol = v, f, gtol
         m = len(f)
         self.m = m
-        self.edges, he_edge = _unique_edges(f)
+        self.edges, he_edge = mesh.unique_edges(f)
         self.fe = he_edge.reshape(m, 3)
         order = np.argsort(he_edge, kind="stable")
         self.edge_faces = (order // 3).reshape(-1, 2)
@@ -938,7 +912,7 @@ class _Arrangement:
 
 def _patches(faces):
     """Patches of a split mesh: faces connected across edges used by exactly two faces."""
-    edges, inv = _unique_edges(faces)
+    edges, inv = mesh.unique_edges(faces)
     count = np.bincount(inv, minlength=len(edges))
     order = np.argsort(inv, kind="stable")
     starts = np.concatenate([[0], np.cumsum(count)[:-1]])
@@ -969,15 +943,6 @@ def _perturb(v, faces_to_move, f, scale, rng):
     return v, idx
 
 
-def _face_components(f):
-    """(count, labels) of edge-connected components of a closed surface."""
-    _, inv = _unique_edges(f)
-    order = np.argsort(inv, kind="stable").reshape(-1, 2)
-    fa, fb = order[:, 0] // 3, order[:, 1] // 3
-    graph = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(len(f), len(f)))
-    return connected_components(graph, directed=False)
-
-
 def _signed_volumes(v, f, label, n_label):
     c = v[f].reshape(-1, 3).mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
@@ -993,7 +958,7 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     # degenerate triangles are repaired only near the intersections: elsewhere the input is kept
     near = np.zeros(len(v), dtype=bool)
     near[f[np.unique(pairs.ravel())].ravel()] = True
-    adj = _vertex_adjacency(f, len(v))
+    adj = mesh.vertex_adjacency_matrix(f, len(v))
     for _ in range(2):
         near |= (adj @ near.astype(np.float64)) > 0
     v, f, res.degenerate, used = _clean_degenerate(v, f, min_edge, min_angle_deg, near)
@@ -1043,7 +1008,7 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
         raise SinewError("seed triangle is classified inverted: orientation is inconsistent",
                          obj=name, stage=STAGE)
     valid = np.flatnonzero(valid_patch[label])
-    n_shell, shell = _face_components(split_f[valid])
+    n_shell, shell = mesh.face_components(split_f[valid])
     volume = _signed_volumes(points, split_f[valid], shell, n_shell)
     main = shell[np.searchsorted(valid, seed_split[0])]
     # the seed's shell, other outer shells (separate positive lobes), and inner shells (pockets

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
 from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology
@@ -38,6 +39,8 @@ SMOOTH_ITERATIONS = 1000
 #: 2 mm the real manifests use for proximity attachments), plus the lowest vertex's neighbours
 #: so that a pointed bottom still gives a patch, not a single vertex
 ATTACHMENT_BAND_MM = 2.0
+#: transverse scale of the tendon's end relative to the muscle's cut; see the module docstring
+END_SCALE = 0.4
 #: the cut plane goes through the widest gap between vertex heights this far below its target,
 #: so that no vertex lies on it and the split pieces are not needlessly thin
 _CUT_WINDOW_MM = 1.0
@@ -63,6 +66,8 @@ class TendonResult:
     region_faces_grown: int         # the paper's bottom region (θ growth), all below the cut
     islands_absorbed: int           # faces above the cut enclosed by the moved part (a dimple)
     theta_deg: float
+    end_scale: float                # transverse scale of the last row and the cap (1 = the paper's prism)
+    end_width_mm: float             # largest extent of the last row across (transverse plane)
     smooth: dict = field(default_factory=dict)
 
     @property
@@ -79,7 +84,8 @@ class TendonResult:
                 "row_spacing_max_mm": self.row_spacing_max_mm, "row_step_max_mm": self.row_step_max_mm,
                 "length_mm": self.length_mm, "moved_mm": self.moved_mm, "gap_to_bone_mm": self.gap_to_bone_mm,
                 "cut_height_mm": self.cut_height_mm, "region_faces_grown": self.region_faces_grown,
-                "islands_absorbed": self.islands_absorbed, "theta_deg": self.theta_deg, "smooth": self.smooth}
+                "islands_absorbed": self.islands_absorbed, "theta_deg": self.theta_deg,
+                "end_scale": self.end_scale, "end_width_mm": self.end_width_mm, "smooth": self.smooth}
 
 
 def _unit(superior):
@@ -204,7 +210,7 @@ def _moving_part(f, below, lowest, adj):
 
 
 def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THETA_DEG,
-                    row_spacing=ROW_SPACING_MM, smooth_iterations=SMOOTH_ITERATIONS,
+                    row_spacing=ROW_SPACING_MM, end_scale=END_SCALE, smooth_iterations=SMOOTH_ITERATIONS,
                     attachment_band=ATTACHMENT_BAND_MM, check_intersections=True, name=None):
     """Extrude the muscle's bottom down to ``foot_top_height``; returns ``(v, f, TendonResult)``.
 
@@ -223,6 +229,8 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
         raise SinewError(f"θ must be between 0 and 90 degrees, got {theta_deg}", obj=name, stage=STAGE)
     if not row_spacing > 0:
         raise SinewError(f"row spacing must be positive, got {row_spacing}", obj=name, stage=STAGE)
+    if not 0 < end_scale <= 1:
+        raise SinewError(f"the tendon's end scale must be in (0, 1], got {end_scale}", obj=name, stage=STAGE)
     topo = topology(f)
     if not (topo.closed and topo.oriented):
         raise SinewError("the muscle surface must be closed and oriented to grow a tendon "
@@ -238,7 +246,8 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
             bottom_faces=empty, gap_faces=empty, split_faces=empty, rows=np.zeros((0, 0), dtype=np.int64),
             row_spacing_mm=0.0, row_spacing_min_mm=0.0, row_spacing_max_mm=0.0, row_step_max_mm=0.0,
             length_mm=0.0, moved_mm=0.0, gap_to_bone_mm=drop, cut_height_mm=float(height[lowest]),
-            region_faces_grown=0, islands_absorbed=0, theta_deg=float(theta_deg))
+            region_faces_grown=0, islands_absorbed=0, theta_deg=float(theta_deg), end_scale=float(end_scale),
+            end_width_mm=0.0)
 
     region = bottom_region(v, f, s, theta_deg)
     rim = height[np.unique(f[region])]
@@ -259,9 +268,15 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
     # rows 1..n_seg appended in order, row n_seg is the moved copy of the loop
     rows = np.vstack([loop, len(cv) + np.arange(n_seg * n_loop).reshape(n_seg, n_loop)])
     t = np.arange(1, n_seg + 1) / n_seg
-    out_v = np.vstack([cv, (cv[loop][None] - (drop * t)[:, None, None] * s).reshape(-1, 3)])
+    centre = _centroid(cv[loop], s)
+    across = _transverse(cv[loop] - centre, s)
+    shrink = (1 - end_scale) * t  # the taper: row k is scaled by 1 - shrink[k] about the centre
+    out_v = np.vstack([cv, (cv[loop][None] - (drop * t)[:, None, None] * s
+                            - shrink[:, None, None] * across[None]).reshape(-1, 3)])
     moved = np.setdiff1d(np.unique(cf[part]), loop)
-    out_v[moved] -= drop * s
+    # the moved part gets the last row's transform, an affine bijection: it stays free of
+    # self-intersections and below the last row's plane
+    out_v[moved] -= drop * s + (1 - end_scale) * _transverse(cv[moved] - centre, s)
     remap = np.arange(len(cv))
     remap[loop] = rows[-1]
     out_f = cf.copy()
@@ -304,6 +319,7 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
                              obj=name, stage=STAGE)
     spacing = -np.diff(out_v[rows] @ s, axis=0).mean(axis=1)
     step = np.linalg.norm(np.diff(out_v[rows], axis=0), axis=2)
+    end_width = _width(_transverse(out_v[rows[-1]] - centre, s))
     return out_v, out_f, TendonResult(
         status="generated", tendon_vertices=np.sort(tendon), foot_attachment_vertices=attach,
         bottom_faces=np.flatnonzero(part), gap_faces=gap_faces, split_faces=split, rows=rows,
@@ -312,7 +328,36 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
         length_mm=float(step.sum(axis=0).mean()), moved_mm=drop,
         gap_to_bone_mm=float((out_v @ s).min() - foot_top_height), cut_height_mm=cut,
         region_faces_grown=int(region.sum()), islands_absorbed=islands, theta_deg=float(theta_deg),
-        smooth=smooth_record)
+        end_scale=float(end_scale), end_width_mm=end_width, smooth=smooth_record)
+
+
+def _transverse(d, s):
+    """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""
+    return d - np.outer(d @ s, s)
+
+
+def _centroid(loop, s):
+    """Area centroid of a planar loop whose plane is normal to ``s`` (a triangle fan from the
+    vertex mean, so unevenly spaced loop vertices do not pull it aside)."""
+    o = loop.mean(axis=0)
+    a, b = loop - o, np.roll(loop, -1, axis=0) - o
+    area = np.cross(a, b) @ s
+    if abs(area.sum()) <= 1e-12 * max(np.abs(area).sum(), 1e-300):
+        return o
+    return o + (area @ (a + b)) / (3 * area.sum())
+
+
+def _width(points):
+    """Largest distance between two of ``points`` (the diameter, over their convex hull)."""
+    if len(points) > 16:
+        try:
+            # 2-D hull in the points' own plane; the diameter lies between hull vertices
+            c = points - points.mean(axis=0)
+            basis = np.linalg.svd(c, full_matrices=False)[2][:2]
+            points = points[ConvexHull(c @ basis.T).vertices]
+        except QhullError:
+            pass
+    return float(np.sqrt(((points[:, None] - points[None]) ** 2).sum(axis=2).max()))
 
 
 def _crossings(v, f, new_faces):

@@ -23,6 +23,13 @@ def run_stage(operator, context, stage, objects=None):
                              progress=lambda i, n: wm.progress_update(i))
     finally:
         wm.progress_end()
+    return finish_run(operator, context, run)
+
+
+def finish_run(operator, context, run):
+    """Apply a stage's outcomes if every object succeeded, else report and change nothing."""
+    scene = context.scene
+    stage = run.stage
     if run.failures:
         first = next(iter(run.failures.values()))
         more = f" (and {len(run.failures) - 1} more)" if len(run.failures) > 1 else ""
