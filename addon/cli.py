@@ -6,6 +6,7 @@ when it runs inside the ``bpy`` module, so both take the same path.
 import argparse
 import os
 import sys
+from pathlib import Path
 
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
@@ -15,15 +16,65 @@ def _parser():
     parser = argparse.ArgumentParser(prog="sinew", description="Sinew batch pipeline")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
-    run.add_argument("source", nargs="?", help="a sinew-dataset/1 manifest (.json), a .blend whose objects "
-                     "carry roles, or 'phantom'; omitted: the .blend Blender has open")
+    run.add_argument("sources", nargs="*", metavar="SOURCE",
+                     help="sinew-dataset/1 manifests (.json), .blend files whose objects carry roles, or "
+                     "'phantom'; none: the .blend Blender has open. Several sources (a cohort) run as "
+                     "separate processes, each into OUT/<source name>/")
     run.add_argument("--out", required=True, help="output folder")
+    run.add_argument("--jobs", type=int, default=1,
+                     help="with several sources: how many run at the same time (default 1)")
     run.add_argument("--stages", help="comma-separated stages to run (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="worker processes for tet meshing (default: one per core)")
     return parser
+
+
+# a child process of the bpy module running an installed extension's command line
+_CHILD_BOOT = """
+import importlib, sys
+import bpy
+module = sys.argv[1]
+if module not in bpy.context.preferences.addons:
+    bpy.ops.preferences.addon_enable(module=module)
+sys.exit(importlib.import_module(module + ".addon.cli").main(sys.argv[2:]))
+"""
+
+
+def _child_command(source, out, options):
+    """The command that runs one source of a cohort in its own process."""
+    import bpy
+    args = ["run", source, "--out", out, *options]
+    if bpy.app.binary_path:  # a real Blender
+        return [bpy.app.binary_path, "-b", "--command", "sinew", *args]
+    package = __package__.rsplit(".", 1)[0]
+    if package.startswith("bl_ext."):  # installed extension in the bpy module
+        return [sys.executable, "-c", _CHILD_BOOT, package, *args]
+    runner = Path(__file__).resolve().parents[1] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
+    return [sys.executable, str(runner), *args]
+
+
+def run_cohort(args, options):
+    """Each source in its own process, ``--jobs`` at a time; returns the worst exit code.
+
+    On a cluster, run the same command once per source instead (e.g. a job array indexing a list
+    of manifests); each run is independent and writes only its own folder."""
+    import subprocess
+    from concurrent.futures import ThreadPoolExecutor
+    names = [Path(s).stem for s in args.sources]
+    if len(set(names)) != len(names):
+        raise SinewError("cohort sources need distinct file names (each gets OUT/<name>/)", stage="cohort")
+
+    def one(source, name):
+        out = str(Path(args.out) / name)
+        code = subprocess.run(_child_command(source, out, options)).returncode
+        print(f"[sinew] cohort: {name} finished with exit code {code}", flush=True)
+        return code
+
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        codes = list(pool.map(one, args.sources, names))
+    return max(codes)
 
 
 def main(argv):
@@ -34,10 +85,16 @@ def main(argv):
     except SystemExit as stop:  # argparse exits on --help or bad arguments
         return int(stop.code or 0)
     try:
+        if len(args.sources) > 1:
+            options = [o for o in ("--force",) if args.force]
+            options += [x for k in ("stages", "params", "workers") if getattr(args, k) is not None
+                        for x in (f"--{k}", str(getattr(args, k)))]
+            return run_cohort(args, options)
         params = core_parameters.load_toml(args.params) if args.params else None
         stages = [s.strip() for s in args.stages.split(",")] if args.stages else None
-        _, code = batch.run_batch(args.source, args.out, stage_names=stages, params=params, force=args.force,
-                                       workers=args.workers)
+        source = args.sources[0] if args.sources else None
+        _, code = batch.run_batch(source, args.out, stage_names=stages, params=params, force=args.force,
+                                  workers=args.workers)
     except SinewError as err:
         print(f"[sinew] error: {err}", file=sys.stderr)
         return 2

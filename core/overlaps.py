@@ -197,6 +197,8 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
         volume_before = a.volume
         changed = False
         for name_b in order[i + 1:]:
+            if len(a.f) == 0:  # an earlier subtraction removed it completely: nothing left to cut
+                break
             result.pairs_considered += 1
             b = state[name_b]  # not processed yet: still the original surface
             if name_b not in offsets:

@@ -175,3 +175,20 @@ def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
         entry = report["objects"][name]
         assert entry["status"] == "failed" and name in entry["error"] and "import" in entry["error"]
     assert (out / "surfaces" / "popliteus_l.ply").is_file()
+
+
+def test_cohort_of_manifests_runs_each_in_its_own_process(sinew, tmp_path):
+    from importlib import import_module
+    cli = import_module(MODULE + ".addon.cli")
+    sources = []
+    for name in ("subject_a", "subject_b"):
+        manifest = {"format": "sinew-dataset/1", "name": name, "units": "mm", "superior": "+z", "objects": [
+            {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")}]}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(manifest))
+        sources.append(str(path))
+    out = tmp_path / "cohort"
+    assert cli.main(["run", *sources, "--out", str(out), "--stages", "smooth", "--jobs", "2"]) == 0
+    for name in ("subject_a", "subject_b"):
+        report = json.loads((out / name / "report.json").read_text())
+        assert report["dataset"] == name and report["objects"]["popliteus_l"]["status"] == "ok"

@@ -116,3 +116,25 @@ def test_failing_stage_changes_nothing(phantom_scene):
         call(bpy.ops.sinew.generate_tendons)
     assert np.array_equal(mesh_coordinates(soleus), before)
     assert len(scene.objects) == n_objects
+
+
+def test_tet_meshing_runs_in_the_background_and_cancels_cleanly(phantom_scene):
+    """What the Tetrahedralize operator does between its timer events, and on Esc."""
+    import time
+    from importlib import import_module
+    stages = import_module(MODULE + ".addon.stages")
+    properties = import_module(MODULE + ".addon.properties")
+    scene = phantom_scene
+    scene.sinew.parameters.tet_backend = "tetwild"  # slow enough to cancel mid-way
+    n_objects = len(scene.objects)
+    task = stages.TetmeshTask([scene.objects["gastrocnemius"], scene.objects["soleus"]], scene,
+                              properties.parameters_of(scene), workers=2).start()
+    time.sleep(1.0)
+    assert not task.done  # the main thread is free while the workers mesh
+    started = time.perf_counter()
+    task.cancel()
+    assert task.done and time.perf_counter() - started < 10
+    run = task.finish()
+    assert not run.outcomes and set(run.failures) == {"gastrocnemius", "soleus"}
+    assert all("cancelled" in message for message in run.failures.values())
+    assert len(scene.objects) == n_objects

@@ -12,7 +12,7 @@ import pytest
 
 from core.errors import SinewError
 from core.mesh import signed_volume, topology
-from core.tendons import bottom_region, foot_top, generate_tendon, superior_from_tibia
+from core.tendons import END_SCALE, bottom_region, foot_top, generate_tendon, superior_from_tibia
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 LOWER_LEG = SHARED / "data" / "scenes" / "vhf_lower_leg_l.json"
@@ -77,6 +77,24 @@ def dimpled_muscle(bottom_z=60.0):
     return revolved(profile, segments=36)
 
 
+def diameter(points, superior):
+    """Largest distance between two points across ``superior`` (brute force)."""
+    p = points - np.outer(points @ superior, superior)
+    return float(np.sqrt(((p[:, None] - p[None]) ** 2).sum(axis=2).max()))
+
+
+def loop_centroid(points, superior):
+    """Area centroid of a planar loop in the transverse plane (shoelace in a 2-D basis)."""
+    e1 = np.cross(superior, [1.0, 0, 0] if abs(superior[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(superior, e1)
+    x, y = points @ e1, points @ e2
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    cx = ((x + np.roll(x, -1)) * cross).sum() / (3 * cross.sum())
+    cy = ((y + np.roll(y, -1)) * cross).sum() / (3 * cross.sum())
+    return cx * e1 + cy * e2 + (points @ superior).mean() * superior
+
+
 def check_generated(v0, f0, v, f, r, top, superior):
     n = len(v0)
     topo = topology(f)
@@ -97,28 +115,79 @@ def check_generated(v0, f0, v, f, r, top, superior):
     att = r.foot_attachment_vertices
     assert len(att) >= 3 and np.isin(att, r.tendon_vertices).all()
     assert np.all(h[att] - top <= 2.0 + 1e-9)
+    # the taper: the end is end_scale times as wide as the loop (1000 Taubin iterations shrink a
+    # thin tube's free end by up to ~20 %, the straight prism's too)
+    assert r.end_width_mm == pytest.approx(diameter(v[rows[-1]], superior), rel=1e-9)
+    assert r.end_width_mm == pytest.approx(r.end_scale * diameter(v[rows[0]], superior), rel=0.25)
     assert cgal_self_intersections(v, f) == 0
 
 
+def volume_below(v, f, height):
+    """Volume of the solid ``(v, f)`` below the plane z = ``height`` (manifold3d's trim)."""
+    import manifold3d as m3
+    solid = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v), tri_verts=f.astype(np.uint32)))
+    return solid.trim_by_plane([0.0, 0.0, -1.0], -height).volume()
+
+
 @pytest.mark.parametrize("theta", [45.0, 60.0])
-def test_capsule_above_box_foot(theta):
+@pytest.mark.parametrize("end_scale", [1.0, END_SCALE])
+def test_capsule_above_box_foot(theta, end_scale):
     v0, f0 = capsule_muscle()
     foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
     top = foot_top(foot, Z)
     assert top == 5.0
-    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta)
-    assert r.status == "generated"
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale)
+    assert r.status == "generated" and r.end_scale == end_scale
     check_generated(v0, f0, v, f, r, top, Z)
-    # the added volume is the loop's cross-section swept over the drop (smoothing aside)
+    # the added volume (smoothing aside): the loop's cross-section swept over the drop, its area
+    # scaled by σ² with σ going linearly from 1 to end_scale, minus what the cap lost by its
+    # transverse scaling (its volume times 1 - end_scale²)
     loop = v[r.rows[0]]
     x, y = loop[:, 0], loop[:, 1]
     area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    wall = area * r.moved_mm * (1 + end_scale + end_scale ** 2) / 3
+    cap = volume_below(v0, f0, r.cut_height_mm)
     added = signed_volume(v, f) - signed_volume(v0, f0)
-    assert added == pytest.approx(area * r.moved_mm, rel=0.15)
+    assert added == pytest.approx(wall - (1 - end_scale ** 2) * cap, rel=0.15)
     assert r.moved_mm == pytest.approx(v0[:, 2].min() - top)
     d = r.as_dict()
     assert d["status"] == "generated" and d["rows"] == len(r.rows)
     assert abs(d["gap_to_bone_mm"]) <= 2.0
+
+
+@pytest.mark.parametrize("end_scale", [1.0, 0.7, END_SCALE, 0.1])
+def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
+    v0, f0 = dimpled_muscle()  # its loop is not centred on the z axis after this shift
+    v0 = v0 * [1.0, 0.6, 1.0] + [3.0, -2.0, 0.0]
+    v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=end_scale,
+                              smooth_iterations=0)
+    rows = v[r.rows]
+    n = len(rows) - 1
+    centre = loop_centroid(rows[0], Z)
+    across = (rows[0] - centre)[:, :2]
+    sigma = 1 - (1 - end_scale) * np.arange(n + 1) / n
+    np.testing.assert_allclose(rows[..., :2] - centre[:2], sigma[:, None, None] * across, atol=1e-9)
+    heights = rows[0, 0, 2] - r.moved_mm * np.arange(n + 1) / n
+    np.testing.assert_allclose(rows[..., 2] - heights[:, None], 0.0, atol=1e-9)
+    # the moved part: down by the drop, across scaled by end_scale about the same centre; it
+    # includes the points where the cut crosses the dimple's walls, so compared with the straight
+    # extrusion (same topology) rather than with the input
+    moved = np.setdiff1d(np.unique(f[r.bottom_faces]), r.rows[-1])
+    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0,
+                                              smooth_iterations=0)
+    np.testing.assert_array_equal(f, f_straight)
+    np.testing.assert_allclose(v[moved, 2], straight[moved, 2], atol=1e-9)
+    np.testing.assert_allclose(v[moved, :2] - centre[:2], end_scale * (straight[moved, :2] - centre[:2]),
+                               atol=1e-9)
+    inputs = moved[moved < len(v0)]
+    assert len(inputs) > 10
+    np.testing.assert_allclose(straight[inputs], v0[inputs] - [0, 0, r.moved_mm], atol=1e-9)
+    assert r.end_width_mm == pytest.approx(end_scale * diameter(rows[0], Z), rel=1e-9)
+    assert v[:, 2].min() == pytest.approx(10.0, abs=1e-9)
+    topo = topology(f)
+    assert topo.closed and topo.oriented and cgal_self_intersections(v, f) == 0
+    if end_scale == 1.0:  # the paper's straight extrusion: every row a translated copy of the loop
+        np.testing.assert_array_equal(rows[..., :2], np.broadcast_to(rows[0, :, :2], rows[..., :2].shape))
 
 
 def test_bottom_region_is_the_papers_growth():
@@ -176,6 +245,9 @@ def test_bad_input_raises_sinew_error():
         generate_tendon(v0, f0, foot_top_height=5.0, superior=Z, theta_deg=95)
     with pytest.raises(SinewError, match="superior"):
         generate_tendon(v0, f0, foot_top_height=5.0, superior=[0, 0, 0])
+    for bad in (0.0, -0.2, 1.5, float("nan")):
+        with pytest.raises(SinewError, match="end scale"):
+            generate_tendon(v0, f0, foot_top_height=5.0, superior=Z, end_scale=bad)
 
 
 def test_other_shells_are_left_alone():
