@@ -22,6 +22,7 @@ KIND_ITEMS = (
     ("attachment_hull", "Attachment hull", "Region where a muscle attaches to a bone"),
     ("tendon_hull", "Tendon hull", "Region of a muscle that is tendon"),
     ("tet_mesh", "Tet mesh", "Tetrahedral mesh made from a surface"),
+    ("tet_cut", "Tet cut view", "The tets of a tet mesh on one side of a plane, for looking inside"),
     ("original", "Original", "Input kept unchanged for comparison"),
 )
 

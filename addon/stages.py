@@ -237,6 +237,7 @@ def tendon(obj, scene, params):
     new_v, new_f, result = core_tendons.generate_tendon(
         vertices, faces, foot_top_height=core_tendons.foot_top(bone_vertices, superior), superior=superior,
         theta_deg=params["tendon_theta"], row_spacing=params["tendon_row_spacing"],
+        end_scale=params["tendon_end_scale"],
         smooth_iterations=params["tendon_smooth_iterations"], name=obj.name)
     record = result.as_dict()
     record["target"] = target

@@ -80,10 +80,12 @@ def describe_slope(k):
         return "n/a"
     if k < 0.3:
         return "flat (fixed cost dominates)"
+    if k < 0.8:
+        return "sublinear (fixed cost visible)"
     if k <= 1.2:
         return "linear"
     if k <= 1.5:
-        return "n log n-ish / mildly superlinear"
+        return "mildly superlinear"
     return "SUPERLINEAR"
 
 
@@ -179,17 +181,23 @@ def measure(function, *, timeout=None, **kwargs):
     return Measured(value, seconds, peak)
 
 
-def _import_libraries():
+def import_libraries():
+    """Import every library a stage can load (so that children measured against
+    :func:`baseline_rss_mb` start from the same floor)."""
+    import CGAL.CGAL_Mesh_3  # noqa: F401
+    import CGAL.CGAL_Polyhedron_3  # noqa: F401
     import manifold3d  # noqa: F401
     import scipy.sparse  # noqa: F401
+    import core.hulls  # noqa: F401
+    import core.overlaps  # noqa: F401
     import core.self_intersections  # noqa: F401
+    import core.smooth  # noqa: F401
     import core.tetmesh  # noqa: F401
 
 
 def baseline_rss_mb():
-    """Peak RSS of a child that only imports numpy, scipy, manifold3d and core: the floor of every
-    per-stage number."""
-    return measure(_import_libraries).peak_rss_mb
+    """Peak RSS of a child that only imports the libraries (:func:`import_libraries`)."""
+    return measure(import_libraries).peak_rss_mb
 
 
 def _tree_rss_mb(root_pid):

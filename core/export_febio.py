@@ -27,7 +27,7 @@ import numpy as np
 from .errors import SinewError
 from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
                        prepare_solver_model, safe_name, solver_notes, summarize,
-                       tet_signed_volumes)
+                       tet_volumes)
 from .surface_io import atomic_write
 
 TIME_STEPS = 10
@@ -97,7 +97,7 @@ def write_feb(path, model):
             continue
         el_ids = np.arange(asm.elem_start[i], asm.elem_start[i + 1])
         tet = asm.elements[el_ids]
-        vol = tet_signed_volumes(asm.nodes, tet)
+        vol = tet_volumes(asm.nodes, tet)
         com = (asm.nodes[tet].mean(axis=1) * vol[:, None]).sum(axis=0) / vol.sum()
         rigid_name[p.name] = unique(safe_name(p.name) + "_rigid", "material")
         n = len(mat_name) + len(rigid_name)

@@ -20,6 +20,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .dataset import ROLES
 from .errors import SinewError
+from .tetmesh import tet_element_quality, tet_volumes
 
 STAGE = "export"
 GRAVITY_MM_S2 = 9810.0
@@ -48,38 +49,6 @@ MATERIALS = {
     "cartilage": Material(E=1.0, v=0.3, density=1.10e-9),
     "bone": Material(E=17000.0, v=0.3, density=1.90e-9),  # FEBio: rigid body with this density
 }
-
-
-def tet_signed_volumes(nodes, tets):
-    """Signed volume of each tet (k,); positive when d lies on the side (b-a)x(c-a) points to."""
-    a, b, c, d = (nodes[tets[:, i]] for i in range(4))
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
-
-
-def tet_quality(nodes, tets):
-    """Per tet: (min dihedral angle in degrees, circumradius / shortest edge), any orientation."""
-    a = nodes[tets[:, 0]]
-    u, v, w = nodes[tets[:, 1]] - a, nodes[tets[:, 2]] - a, nodes[tets[:, 3]] - a
-    # g_k is det * grad(barycentric k): the face opposite vertex k has outward normal -g_k
-    g1, g2, g3 = np.cross(v, w), np.cross(w, u), np.cross(u, v)
-    g = (-(g1 + g2 + g3), g1, g2, g3)
-    norm = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in g]
-    cos_max = np.full(len(tets), -1.0)
-    for i in range(4):
-        for j in range(i + 1, 4):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                c = -np.einsum("ij,ij->i", g[i], g[j]) / (norm[i] * norm[j])
-            cos_max = np.fmax(cos_max, c)
-    dihedral = np.degrees(np.arccos(np.clip(cos_max, -1.0, 1.0)))
-
-    det = np.einsum("ij,ij->i", u, g1)
-    uu, vv, ww = (np.einsum("ij,ij->i", x, x) for x in (u, v, w))
-    num = uu[:, None] * g1 + vv[:, None] * g2 + ww[:, None] * g3
-    shortest2 = np.minimum.reduce([uu, vv, ww] + [np.einsum("ij,ij->i", x, x) for x in (v - u, w - u, w - v)])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.sqrt(np.einsum("ij,ij->i", num, num) / shortest2) / np.abs(2.0 * det)
-    ratio[det == 0] = np.inf
-    return dihedral, ratio
 
 
 def elements_within(tets, node_indices, n_nodes):
@@ -159,7 +128,7 @@ class Part:
 
     def inverted(self):
         """Number of tets with volume <= 0 (inverted or flat)."""
-        return int((tet_signed_volumes(self.nodes, self.tets) <= 0).sum())
+        return int((tet_volumes(self.nodes, self.tets) <= 0).sum())
 
 
 @dataclass
@@ -346,8 +315,8 @@ def summarize(asm):
     out = {}
     for i, p in enumerate(asm.parts):
         el = asm.elements[asm.elem_start[i]:asm.elem_start[i + 1]]
-        vol = tet_signed_volumes(asm.nodes, el)
-        dihedral, ratio = tet_quality(asm.nodes, el)
+        vol = tet_volumes(asm.nodes, el)
+        dihedral, ratio = tet_element_quality(asm.nodes, el)
         out[p.name] = {
             "role": p.role,
             "materials": sorted({r for r, n in ((p.role, asm.n_body[i]), (TENDON, len(el) - asm.n_body[i])) if n}),

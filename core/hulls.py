@@ -111,8 +111,13 @@ def object_hulls(obj, *, vertices=None, grow=0.5):
 def _thicken(points):
     """Add offset copies along the directions in which ``points`` are flat, so the hull has volume."""
     centre = points.mean(axis=0)
-    _, s, axes = np.linalg.svd(points - centre, full_matrices=True)
-    s = np.concatenate([s, np.zeros(3 - len(s))])
+    # singular values/axes from the 3x3 scatter matrix: an SVD of the (n, 3) points with
+    # full_matrices builds an n x n matrix (1 GB for 11k points)
+    d = points - centre
+    eigenvalues, eigenvectors = np.linalg.eigh(d.T @ d)
+    order = np.argsort(eigenvalues)[::-1]
+    s = np.sqrt(np.clip(eigenvalues[order], 0.0, None))
+    axes = eigenvectors[:, order].T
     flat = s <= _FLAT_RELATIVE * max(s[0], 1e-12)
     if not flat.any():
         return points

@@ -33,6 +33,9 @@ PARAMETERS = (
               "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0),
     Parameter("tendon_row_spacing", 2.0, "tendon", "Row spacing", "Distance in mm between the rows of "
               "vertices that fill the gap between muscle and foot", 0.1, 50.0),
+    Parameter("tendon_end_scale", 0.4, "tendon", "End width", "The generated tendon narrows towards the foot "
+              "to this fraction of the muscle's cross-section (1: the paper's straight extrusion; narrower "
+              "tendons keep neighbouring generated tendons from overlapping)", 0.05, 1.0),
     Parameter("tendon_smooth_iterations", 50, "tendon", "Tendon smoothing", "Taubin iterations on the "
               "generated part only (the rest of the muscle stays fixed)", 0, 10000),
     Parameter("degenerate_min_edge", 0.5, "self_intersections", "Min edge ε_e", "Edges shorter than this "

@@ -48,6 +48,7 @@ class DegenerateResult:
     needles_left: int = 0
     duplicate_faces_removed: int = 0
     opposite_faces_removed: int = 0
+    sliver_faces_removed: int = 0   # faces of zero-area components (open or closed)
     faces_before: int = 0
     faces_after: int = 0
 
@@ -1036,26 +1037,74 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     Folds can also enclose small pockets of winding number 0 inside the volume; the paper's
     region growing never reaches their shells, so they are filled unless ``keep_cavities``.
     An open surface raises SinewError unless ``close_holes`` (each hole gets a fan).
-    A surface without intersections comes back unchanged (only re-oriented if it was not).
+    A surface without intersections comes back with its vertices unchanged; only repeated faces
+    and opposite face pairs (zero-volume slivers) are dropped and shells re-oriented (outward, or
+    inward for cavities) where they were not.
     """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
+    # repeated faces make non-manifold edges, and face pairs running opposite ways are the
+    # zero-volume sliver shells of real segmentations: neither bounds anything
+    f, duplicates, opposite = _remove_duplicate_faces(f)
+    # what is left of such slivers where an importer dropped one of each face pair (Blender does):
+    # open components without area
+    f, slivers = _remove_zero_area_components(v, f)
+    if len(f) == 0:
+        raise SinewError("every face is a duplicate of another one: the surface encloses no volume",
+                         obj=name, stage=STAGE)
     pairs = _self_pairs(v, f)
     v, f, res = _prepare(v, f, close_holes, name)
     res.pairs_before = len(pairs)
     res.volume_before = mesh.signed_volume(v, f)
     if len(pairs) == 0:
-        res.volume_after = res.volume_before
+        f, flipped = _orient_shells_outward(v, f)
+        res.faces_reoriented += flipped
+        res.volume_after = mesh.signed_volume(v, f)
         res.shells = _topology(f)[2]
-        return v, f, res
-    if _inside_out(v, f):
-        f = f[:, ::-1].copy()
-        res.faces_reoriented = len(f) - res.faces_reoriented
-    if res.holes_closed:
-        pairs = _self_pairs(v, f)
-    out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name, keep_cavities)
-    res.pairs_after = len(_self_pairs(out_v, out_f))
-    res.volume_after = mesh.signed_volume(out_v, out_f)
+        out_v, out_f = v, f
+    else:
+        if _inside_out(v, f):
+            f = f[:, ::-1].copy()
+            res.faces_reoriented = len(f) - res.faces_reoriented
+        if res.holes_closed:
+            pairs = _self_pairs(v, f)
+        out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name, keep_cavities)
+        res.pairs_after = len(_self_pairs(out_v, out_f))
+        res.volume_after = mesh.signed_volume(out_v, out_f)
+    res.degenerate.duplicate_faces_removed += duplicates
+    res.degenerate.opposite_faces_removed += opposite
+    res.degenerate.sliver_faces_removed += slivers
     return out_v, out_f, res
+
+
+def _remove_zero_area_components(v, f):
+    """Drop face components whose area is nil next to the whole surface's. Returns (f, removed)."""
+    n, label = mesh.face_components(f)
+    if n == 1:
+        return f, 0
+    area = np.bincount(label, weights=np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1), minlength=n)
+    sliver = (area <= 1e-9 * area.sum())[label]
+    return f[~sliver], int(sliver.sum())
+
+
+def _orient_shells_outward(v, f):
+    """Flip whole shells of a closed, consistently oriented surface without intersections so that
+    outer shells face outward and cavities (shells nested an odd number of times) inward; a
+    surface that is inside out as a whole gets turned. Returns ``(faces, faces flipped)``."""
+    n, label = mesh.face_components(f)
+    volume = _signed_volumes(v, f, label, n)
+    depth = np.zeros(n, dtype=np.int64)
+    if n > 1:  # nesting depth: how many other shells enclose a vertex of each shell
+        points = v[f[np.unique(label, return_index=True)[1], 0]]
+        for j in range(n):
+            inside = np.abs(winding_numbers(v, f[label == j], points)) > 0.5
+            inside[j] = False
+            depth += inside
+    wrong = np.where(depth % 2 == 0, volume < 0, volume > 0)[label]
+    if not wrong.any():
+        return f, 0
+    f = f.copy()
+    f[wrong] = f[wrong][:, ::-1]
+    return f, int(wrong.sum())
 
 
 def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,

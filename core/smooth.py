@@ -5,6 +5,7 @@ towards the mean of its edge neighbours, ``x += f * (mean(neighbours) - x)``, wi
 ``f = λ`` then ``f = μ``. Vertex order and count never change, so attachment indices stay
 valid. The two steps are two sparse mat-vec products over all coordinates at once.
 """
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -31,6 +32,9 @@ class SmoothResult:
     volume_before_mm3: float
     volume_after_mm3: float
     volume_change_percent: float
+    vertices: int = 0
+    faces: int = 0
+    seconds: float = 0.0
     warning: str = None
 
     def as_dict(self):
@@ -61,6 +65,7 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
     ``subset``: if given, only these vertices move; the rest act as fixed boundary, which is
     how the tendon stage smooths the part it generated.
     """
+    start = time.perf_counter()
     v, f = as_surface(vertices, faces, stage="smooth")
     if not (0 < lam and mu < -lam):
         raise SinewError(f"Taubin needs 0 < λ < -μ (got λ={lam}, μ={mu})", stage="smooth")
@@ -98,4 +103,5 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
     return out, SmoothResult(iterations=int(iterations), lam=float(lam), mu=float(mu),
                              moved_vertices=int((disp > 0).sum()), max_displacement_mm=float(disp.max(initial=0)),
                              volume_before_mm3=vol0, volume_after_mm3=vol1, volume_change_percent=float(change),
+                             vertices=int(n), faces=int(len(f)), seconds=time.perf_counter() - start,
                              warning=warning)

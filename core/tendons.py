@@ -14,6 +14,30 @@ of the grown region, and the part below that plane (containing the whole grown r
 moves. Then the rest lies above the plane, the wall between the plane and its moved copy, the
 moved part below it, and the border is one planar loop (rows are planar, exactly 2 mm apart).
 
+A second change departs from the paper on purpose: the tendon tapers. The paper's straight
+extrusion makes a prism as wide as the muscle where it is cut, ~22 x 37 mm for the real medial
+gastrocnemius (``vhf_lower_leg_l``), whereas an Achilles tendon is ~15 mm wide and ~6 mm thick.
+There the soleus's and the medial head's tendons end ~5 mm apart, so the medial head's prism
+swallowed most of the soleus's short tendon (748 of its 948 mm³, after the pipeline's smoothing),
+and the overlap stage, which cuts the larger soleus first, split the soleus in two and left its
+tendon and calcaneus attachment empty. So each row's cross-section is scaled (in the transverse
+plane) about the loop's area centroid, linearly from 1 at the muscle to ``end_scale`` at the
+moved loop, and the moved part is scaled by ``end_scale`` about the same point, transversely
+only: heights do not change, so rows stay planar and 2 mm apart and the end still reaches the
+foot's top. The moved part thus gets one affine map (a bijection), so it stays free of
+self-intersections and inside its rim; the wall's rows are shrunk copies of a simple planar
+loop, ~0.6 % apart from row to row. ``end_scale=1`` is the paper's extrusion, bit for bit.
+
+The default 0.4 was measured on ``vhf_lower_leg_l`` (smoothed as in the pipeline): the ends are
+then 15.7 x 6.1 mm (medial head, Achilles-sized), 8.7 x 3.8 (lateral head) and 2.3 x 2.0
+(soleus, whose cut is near its pointed tip); the soleus/medial-head tendon overlap falls from
+748 to 203 mm³ (of 478; from 282 to 30 mm³ in the bottom 20 mm) and after the overlap stage
+every muscle is one piece with a non-empty tendon and calcaneus attachment. Already 0.9
+avoids the split; 0.4 leaves margin and gives tendon-like proportions. What a taper about a fixed centre cannot
+remove: the gastrocnemius tendons pass straight down through the side of the soleus's lower
+belly (5200 and 1600 mm³ at 0.4, 8600 and 2600 at 1), which the overlap stage carves out as
+grooves (the soleus stays one piece of genus 0).
+
 Index contract: the first ``len(vertices)`` output vertices are the input vertices in the same
 order (attachment indices stay valid); those below the cut move, all others are unchanged. The
 points where the plane cuts edges (the border loop, on the original surface), the moved copy
@@ -221,7 +245,8 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
     region border's median and lowest heights) before a SinewError. With
     ``check_intersections`` the new part is tested against the whole surface (when the
     self-intersection stage is available; it can only fail where another lobe of the muscle
-    hangs below the cut) and a crossing is a SinewError.
+    hangs below the cut) and a crossing is a SinewError. ``end_scale`` in (0, 1] tapers the tendon
+    (see the module docstring); 1 is the paper's straight extrusion.
     """
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
     s = _unit(superior)

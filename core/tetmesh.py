@@ -66,7 +66,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .errors import SinewError
-from .mesh import as_surface, signed_volume, topology
+from .mesh import as_surface, face_components, remove_unused_vertices, signed_volume, topology
 
 STAGE = "tetmesh"
 BACKENDS = ("auto", "cgal", "tetwild")
@@ -147,7 +147,7 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
             nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
         else:
             used, reason = "cgal", "requested" if backend == "cgal" else "auto: clean closed surface"
-            nodes, tets = _mesh_cgal(poly, sizing, tmp)
+            nodes, tets = _mesh_cgal_shells(v, f, poly, sizing, tmp)
             input_faces = len(f)
     if len(tets) == 0:
         raise SinewError(f"{used} produced no tetrahedra", obj=name, stage=STAGE)
@@ -212,6 +212,45 @@ def _mesh_cgal(poly, sizing, tmp):
     out = os.path.join(tmp, "volume.mesh")
     c3t3.output_to_medit(out)
     return read_medit(out)
+
+
+def _mesh_cgal_shells(vertices, faces, poly, sizing, tmp):
+    """Mesh_3 on each outer shell (with the shells nested in it) separately, merged.
+
+    Mesh_3 seeds its refinement from a few points found by shooting rays at the whole domain; on a
+    surface of several disjoint shells it silently leaves shells without tets (two 8 mm spheres:
+    one meshed, one empty), so each outer shell gets its own domain."""
+    groups = shell_groups(vertices, faces)
+    if len(groups) == 1:
+        return _mesh_cgal(poly, sizing, tmp)
+    all_nodes, all_tets, offset = [], [], 0
+    for group in groups:
+        v, f, _ = remove_unused_vertices(vertices, faces[group])
+        nodes, tets = _mesh_cgal(_cgal_polyhedron(v, f, tmp), sizing, tmp)
+        all_nodes.append(nodes)
+        all_tets.append(tets + offset)
+        offset += len(nodes)
+    return np.vstack(all_nodes), np.vstack(all_tets)
+
+
+def shell_groups(vertices, faces):
+    """Face indices of each outer shell together with the shells that lie inside it."""
+    from .self_intersections import winding_numbers
+    n, label = face_components(faces)
+    if n == 1:
+        return [np.arange(len(faces))]
+    points = vertices[faces[np.unique(label, return_index=True)[1], 0]]
+    container = np.full(n, -1)
+    for j in range(n):
+        inside = np.abs(winding_numbers(vertices, faces[label == j], points)) > 0.5
+        inside[j] = False
+        container[inside & (container < 0)] = j
+    outer = np.flatnonzero(container < 0)
+    while (container >= 0).any() and not np.isin(container[container >= 0], outer).all():
+        nested = (container >= 0) & ~np.isin(container, outer)
+        container[nested] = container[container[nested]]  # up to the outermost shell
+    owner = np.where(container < 0, np.arange(n), container)
+    return [np.flatnonzero(owner[label] == k) for k in outer]
 
 
 def read_medit(path):
@@ -298,7 +337,8 @@ _TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def tet_volumes(nodes, tets):
-    p = np.asarray(nodes, dtype=np.float64)[tets]
+    """Signed volume of each tet (k,); positive when d lies on the side (b-a)x(c-a) points to."""
+    p = np.asarray(nodes, dtype=np.float64)[np.asarray(tets, dtype=np.int64)]
     a = p[:, 0]
     return np.einsum("ij,ij->i", p[:, 1] - a, np.cross(p[:, 2] - a, p[:, 3] - a)) / 6.0
 
@@ -363,38 +403,45 @@ def clean_tets(nodes, tets, *, min_piece_fraction=MIN_PIECE_FRACTION):
     return nodes[used], remap[tets], int(negative.sum()), loose_removed, pieces_removed
 
 
-def tet_quality(nodes, tets):
-    """``{min_dihedral_deg, max_radius_edge, inverted, volume_mm3}`` of a tet mesh.
+def tet_element_quality(nodes, tets):
+    """Per tet: (min dihedral angle in degrees, circumradius / shortest edge), any orientation.
 
-    radius-edge = circumradius / shortest edge (CGAL's criterion; 0.61 for a regular tet);
-    inverted = tets with signed volume <= 0.
-    """
-    p = np.asarray(nodes, dtype=np.float64)[np.asarray(tets, dtype=np.int64)]
-    if len(p) == 0:
+    radius-edge is CGAL's criterion (0.61 for a regular tet); a flat tet has ratio inf."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    a = nodes[tets[:, 0]]
+    u, v, w = nodes[tets[:, 1]] - a, nodes[tets[:, 2]] - a, nodes[tets[:, 3]] - a
+    # g_k is det * grad(barycentric k): the face opposite vertex k has outward normal -g_k
+    g1, g2, g3 = np.cross(v, w), np.cross(w, u), np.cross(u, v)
+    g = (-(g1 + g2 + g3), g1, g2, g3)
+    norm = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in g]
+    cos_max = np.full(len(tets), -1.0)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                c = -np.einsum("ij,ij->i", g[i], g[j]) / (norm[i] * norm[j])
+            cos_max = np.fmax(cos_max, c)
+    dihedral = np.degrees(np.arccos(np.clip(cos_max, -1.0, 1.0)))
+    det = np.einsum("ij,ij->i", u, g1)
+    uu, vv, ww = (np.einsum("ij,ij->i", x, x) for x in (u, v, w))
+    num = uu[:, None] * g1 + vv[:, None] * g2 + ww[:, None] * g3
+    shortest2 = np.minimum.reduce([uu, vv, ww] + [np.einsum("ij,ij->i", x, x) for x in (v - u, w - u, w - v)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.sqrt(np.einsum("ij,ij->i", num, num) / shortest2) / np.abs(2.0 * det)
+    ratio[det == 0] = np.inf
+    return dihedral, ratio
+
+
+def tet_quality(nodes, tets):
+    """``{min_dihedral_deg, max_radius_edge, inverted, volume_mm3}`` of a tet mesh;
+    inverted = tets with signed volume <= 0."""
+    if len(tets) == 0:
         return {"min_dihedral_deg": 0.0, "max_radius_edge": 0.0, "inverted": 0, "volume_mm3": 0.0}
-    e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    det = np.einsum("ij,ij->i", e1, np.cross(e2, e3))
-    # circumcentre relative to node 0
-    num = (np.einsum("ij,ij->i", e1, e1)[:, None] * np.cross(e2, e3)
-           + np.einsum("ij,ij->i", e2, e2)[:, None] * np.cross(e3, e1)
-           + np.einsum("ij,ij->i", e3, e3)[:, None] * np.cross(e1, e2))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        radius = np.linalg.norm(num, axis=1) / np.abs(2.0 * det)
-    edges = np.stack([e1, e2, e3, p[:, 2] - p[:, 1], p[:, 3] - p[:, 1], p[:, 3] - p[:, 2]], axis=1)
-    shortest = np.linalg.norm(edges, axis=2).min(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = radius / shortest
-    # outward face normals; the dihedral angle at the edge two faces share is pi - angle(normals)
-    n = np.stack([np.cross(p[:, j] - p[:, i], p[:, k] - p[:, i]) for i, j, k in _TET_FACES], axis=1)
-    n *= np.sign(det)[:, None, None]
-    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    a, b = np.triu_indices(4, 1)
-    cos = np.einsum("tkj,tkj->tk", n[:, a], n[:, b])
-    dihedral = 180.0 - np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return {"min_dihedral_deg": float(dihedral.min()),
+    volume = tet_volumes(nodes, tets)
+    dihedral, ratio = tet_element_quality(nodes, tets)
+    return {"min_dihedral_deg": float(np.nan_to_num(dihedral, nan=0.0).min()),
             "max_radius_edge": float(np.nan_to_num(ratio, nan=np.inf).max()),
-            "inverted": int((det <= 0).sum()),
-            "volume_mm3": float(det.sum() / 6.0)}
+            "inverted": int((volume <= 0).sum()), "volume_mm3": float(volume.sum())}
 
 
 # --- isolation in a worker process ---------------------------------------------------------------

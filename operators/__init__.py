@@ -1,10 +1,10 @@
 """Operators: one per pipeline stage on the selected objects, plus import/export."""
 import bpy
 
-from . import dataset_import, export, scene_tools, smooth, stages
+from . import dataset_import, export, scene_tools, smooth, stages, tet_view
 
 CLASSES = (dataset_import.CLASSES + smooth.CLASSES + stages.CLASSES + export.CLASSES
-           + scene_tools.CLASSES)
+           + scene_tools.CLASSES + tet_view.CLASSES)
 
 _MENUS = ((bpy.types.TOPBAR_MT_file_import, dataset_import.menu_import),
           (bpy.types.TOPBAR_MT_file_export, export.menu_export))

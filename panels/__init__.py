@@ -73,6 +73,8 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
 def _stage_panel(index, label, operator, icon, stage):
     def draw(self, context):
         self.layout.operator(operator, icon=icon)
+        if stage == "tetmesh":
+            self.layout.operator("sinew.tet_cut_view", icon="MOD_BEVEL")
         if stage == "tendon":
             self.layout.prop_search(context.scene.sinew, "tendon_target", context.scene, "objects")
             draw_generated_tendons(self.layout, context.scene)

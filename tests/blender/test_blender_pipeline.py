@@ -138,3 +138,20 @@ def test_tet_meshing_runs_in_the_background_and_cancels_cleanly(phantom_scene):
     assert not run.outcomes and set(run.failures) == {"gastrocnemius", "soleus"}
     assert all("cancelled" in message for message in run.failures.values())
     assert len(scene.objects) == n_objects
+
+
+def test_cut_view_shows_the_inside_of_a_tet_mesh(phantom_scene):
+    scene = phantom_scene
+    fibula = scene.objects["fibula"]
+    select(scene, [fibula])
+    assert call(bpy.ops.sinew.tetrahedralize) == {"FINISHED"}
+    tets = next(o for o in scene.objects if o.sinew.kind == "tet_mesh")
+    select(scene, [tets])
+    assert call(bpy.ops.sinew.tet_cut_view, axis="Y", position=0.5) == {"FINISHED"}
+    cut = scene.objects[f"{tets.name} cut"]
+    assert cut.sinew.kind == "tet_cut" and tets.hide_get()
+    v = mesh_coordinates(cut)
+    used = np.unique(np.array([list(p.vertices) for p in cut.data.polygons]))
+    centre_y = mesh_coordinates(tets)[:, 1].mean()
+    assert 0 < len(cut.data.polygons) and v[used, 1].min() < centre_y  # faces on the cut side only...
+    assert len(cut.data["sinew_tets"]) < len(tets.data["sinew_tets"])  # ...from about half of the tets

@@ -15,8 +15,9 @@ from core.errors import SinewError
 from core.export_calculix import write_inp
 from core.export_febio import write_feb
 from core.export_vtu import write_vtu
-from core.fe_model import (GRAVITY_MM_S2, MATERIALS, FEModel, Part, elements_within, tet_quality,
-                           tet_signed_volumes)
+from core.fe_model import GRAVITY_MM_S2, MATERIALS, FEModel, Part, elements_within
+from core.tetmesh import tet_element_quality as tet_quality
+from core.tetmesh import tet_volumes as tet_signed_volumes
 
 # ---------------------------------------------------------------- constructed meshes
 
