@@ -4,22 +4,24 @@ The bare run does only what any overlap removal must: build each solid, offset i
 the offsets of later objects whose boxes touch. Sinew's stage adds the per-pair before/after
 intersection volumes, the unchanged-object detection and the piece split; the ratio is that cost.
 
-    python bench/bench_overlaps.py
+    python bench/bench_overlaps.py [--quick]
+
+``--quick``: only the vastus intermedius / lateralis pair (the data's one real 6.6 mm^3 overlap).
 """
 import sys
-import time
 from pathlib import Path
 
 import manifold3d as m3
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import SCENES, best_of, parse_args, print_table, ratio  # noqa: E402
 
 from core.dataset import load_manifest  # noqa: E402
 from core.overlaps import OFFSET_MM, raw_offset, remove_overlaps  # noqa: E402
 
-KNEE = ROOT.parent / "shared" / "data" / "scenes" / "vhf_knee_l.json"
+KNEE = SCENES / "vhf_knee_l.json"
+QUICK = ("vastus_intermedius_l", "vastus_lateralis_l")
 
 
 def solid(v, f):
@@ -44,29 +46,27 @@ def bare(surfaces, order):
 
 
 def main():
+    args = parse_args(__doc__)
     ds = load_manifest(KNEE)
-    surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects}
-    roles = {o.name: o.role for o in ds.objects}
+    objects = [o for o in ds.objects if o.name in QUICK] if args.quick else ds.objects
+    surfaces = {o.name: (o.vertices, o.faces) for o in objects}
+    roles = {o.name: o.role for o in objects}
     triangles = sum(len(f) for _, f in surfaces.values())
 
-    t = time.perf_counter()
-    _, res = remove_overlaps(surfaces, roles)
-    t_stage = time.perf_counter() - t
-    order = res.order
+    t_stage, (_, res) = best_of(lambda: remove_overlaps(surfaces, roles))
+    t_bare, done = best_of(lambda: bare(surfaces, res.order))
 
-    t = time.perf_counter()
-    done = bare(surfaces, order)
-    t_bare = time.perf_counter() - t
-
-    print(f"vhf_knee_l: {len(surfaces)} objects, {triangles} triangles, offset {OFFSET_MM} mm")
-    print(f"{'run':<28}{'time_s':>8}{'subtractions':>14}{'skipped_bbox':>14}")
-    print(f"{'sinew remove_overlaps':<28}{t_stage:>8.2f}{res.subtractions:>14}{res.pairs_skipped_bbox:>14}")
-    print(f"{'bare manifold3d a - off(b)':<28}{t_bare:>8.2f}{done:>14}{'':>14}")
-    print(f"overhead: x{t_stage / t_bare:.2f} (per-pair before/after volumes, change detection, pieces)")
+    print_table(["run", "time s", "subtractions", "skipped (bbox)"],
+                [["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
+                 ["bare manifold3d a - off(b)", t_bare, done, ""]],
+                title=f"vhf_knee_l{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
+                      f"{triangles} triangles, offset {OFFSET_MM} mm")
+    print(f"bare/sinew: {ratio(t_bare, t_stage)} (< 1 is Sinew's overhead: per-pair before/after volumes, "
+          "change detection, pieces, sliver cleanup; noisy machine)")
     top = sorted(res.pairs, key=lambda p: -p.removed_mm3)[:5]
-    print(f"\n{'a':<30}{'b':<30}{'before_mm3':>11}{'after_mm3':>10}{'removed_mm3':>12}")
-    for p in top:
-        print(f"{p.a:<30}{p.b:<30}{p.volume_before_mm3:>11.3f}{p.volume_after_mm3:>10.3f}{p.removed_mm3:>12.1f}")
+    print_table(["a", "b", "before mm3", "after mm3", "removed mm3"],
+                [[p.a, p.b, p.volume_before_mm3, p.volume_after_mm3, p.removed_mm3] for p in top],
+                title="largest subtractions")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ Each stage runs in a fresh process on the previous stage's output, so its peak R
 (interpreter and libraries included: the baseline row); headless end to end is the sum of the
 stage times and the largest stage peak. Tet meshing here is sequential on one core; the end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker
 processes), timed with its whole process tree's memory. ``--quick``: three objects of the
-manifest, fewer smoothing steps, no whole leg, no batch run.
+manifest, fewer smoothing steps, coarse tets, no whole leg, no batch run.
 
 Issue 7's goal: vhf_lower_leg_l end to end under 2 minutes on 2 cores, peak memory under 4 GB.
 """
@@ -37,9 +37,11 @@ GOAL_MB = 4096.0
 STAGES = ("smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh", "export")
 BONES = ("tibia", "fibula", "talus", "calcaneus", "patella", "cuboid", "navicular", "cuneiform",
          "phalanges_metatarsals", "sacrum", "coccyx")
-# --quick: one muscle with an attachment, one with a missing tendon, its bone; fewer smoothing steps
+# --quick: one muscle with an attachment, one with a missing tendon, its bone; fewer smoothing
+# steps and coarse muscle tets
 QUICK_OBJECTS = ("popliteus_l", "gastrocnemius_lateral_head_l", "calcaneus_l")
-QUICK_SMOOTH_ITERATIONS = 100
+QUICK_PARAMS = {"smooth_iterations": 100, "muscle_facet_size": 10.0, "muscle_facet_distance": 1.5,
+                "muscle_cell_size": 10.0}
 BROKEN = {"cartilage_talus_l": "40k triangles enclosing 18 mm^3 (data README)"}
 
 
@@ -72,7 +74,7 @@ def load_state(source):
             return state_from_dataset(ds)
         ds.objects = [o for o in ds.objects if o.name in QUICK_OBJECTS]
         state = state_from_dataset(ds)
-        state["params"]["smooth_iterations"] = QUICK_SMOOTH_ITERATIONS
+        state["params"].update(QUICK_PARAMS)
         return state
     from core.dataset import Dataset, SurfaceObject
     from core.surface_io import read_surface
@@ -289,7 +291,7 @@ def main():
         ap.add_argument("--timeout", type=float, default=900.0)))
     print(f"baseline (interpreter + numpy/scipy/manifold3d/core imported): {baseline_rss_mb():.0f} MB RSS")
     if args.quick:
-        bench_dataset("quick", f"--quick: {', '.join(QUICK_OBJECTS)} (smoothing N={QUICK_SMOOTH_ITERATIONS})",
+        bench_dataset("quick", f"--quick: {', '.join(QUICK_OBJECTS)}, {QUICK_PARAMS}",
                       args.timeout)
         return
     e2e = bench_dataset("lower_leg", "vhf_lower_leg_l", args.timeout)

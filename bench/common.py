@@ -96,8 +96,16 @@ def ratio(peer_s, ours_s):
     return f"{peer_s / ours_s:.2f}"
 
 
+def _numeric(text):
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return text in ("-", "")
+
+
 def print_table(headers, rows, title=None):
-    """Right-aligned columns (the first left-aligned); floats get 3 significant-ish digits."""
+    """Numbers right-aligned, text left-aligned; floats get about 3 significant digits."""
     def cell(x):
         if isinstance(x, float):
             if math.isnan(x):
@@ -106,9 +114,10 @@ def print_table(headers, rows, title=None):
         return str(x)
     text = [[cell(x) for x in row] for row in rows]
     widths = [max([len(h)] + [len(r[i]) for r in text]) for i, h in enumerate(headers)]
+    left = [all(isinstance(r[i], str) and not _numeric(r[i]) for r in rows) for i in range(len(headers))]
 
     def line(items):
-        return "  ".join(s.ljust(w) if i == 0 else s.rjust(w) for i, (s, w) in enumerate(zip(items, widths)))
+        return "  ".join(s.ljust(w) if lft else s.rjust(w) for s, w, lft in zip(items, widths, left))
     if title:
         print(f"\n{title}")
     print(line(headers))

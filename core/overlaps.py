@@ -235,7 +235,7 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
                                          min_piece_volume, any(p.a == name_a and p.method == "failed"
                                                                for p in result.pairs))
         if result.objects[name_a].status in ("cut", "pieces"):
-            _clean_cut(a, result.objects[name_a])
+            _clean_cut(a, arrays[name_a][0], result.objects[name_a])
     new_surfaces = {}
     for name in arrays:
         record = result.objects[name]
@@ -245,13 +245,18 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
     return new_surfaces, result
 
 
-def _clean_cut(a, record):
-    """Booleans leave needle slivers (edges of 1e-4 mm) along the cut that cross each other; the
-    degenerate-triangle cleanup and self-intersection removal of stage 3.5 take them out, so the
-    tet mesher gets a clean surface."""
-    from .self_intersections import remove_self_intersections
+def _clean_cut(a, original_vertices, record):
+    """Booleans leave needle slivers (edges of 1e-4 mm) along the cut, some crossing each other and
+    more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle
+    cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
+    input), then self-intersection removal, so the tet mesher gets a clean surface."""
+    from .self_intersections import clean_degenerate, remove_self_intersections
+    rows = np.dtype((np.void, 3 * 8))
+    original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
+    made_by_cut = ~np.isin(np.ascontiguousarray(a.v, dtype=np.float64).view(rows).ravel(), original)
     try:
-        v, f, cleanup = remove_self_intersections(a.v, a.f)
+        v, f, _ = clean_degenerate(a.v, a.f, region=made_by_cut)
+        v, f, cleanup = remove_self_intersections(v, f)
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
         return

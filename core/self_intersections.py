@@ -1077,12 +1077,20 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
 
 
 def _remove_zero_area_components(v, f):
-    """Drop face components whose area is nil next to the whole surface's. Returns (f, removed)."""
+    """Drop face components without area: area below 1e-3 of their bounding-box diagonal squared
+    (a real shell has about 1; a collinear sliver stored in float32 far from the origin ~1e-5).
+    Returns ``(f, faces removed)``."""
     n, label = mesh.face_components(f)
     if n == 1:
         return f, 0
-    area = np.bincount(label, weights=np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1), minlength=n)
-    sliver = (area <= 1e-9 * area.sum())[label]
+    area = np.bincount(label, weights=np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1) / 2,
+                       minlength=n)
+    corners = v[f]
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, label, corners.min(axis=1))
+    np.maximum.at(hi, label, corners.max(axis=1))
+    sliver = (area <= 1e-3 * ((hi - lo) ** 2).sum(axis=1))[label]
     return f[~sliver], int(sliver.sum())
 
 

@@ -9,7 +9,7 @@ slot along x by :func:`corpus`, so cases never overlap each other. Expectations 
 
 - ``"ok"``: a valid result (closed, oriented surface, positive tets), nothing to repair;
 - ``"repaired"``: a valid result, and the report of ``Case.stage`` says what was repaired
-  (``Case.repaired``: a key of that stage's record that must be non-zero);
+  (:func:`repairs`: the sum of its ``Case.repaired`` counts is positive);
 - ``"fails"``: the object is marked failed with one line naming it, ``Case.stage`` and a cause
   matching the regex ``Case.cause``;
 - ``"warns"``: a valid result with a warning of ``Case.stage`` matching ``Case.cause``.
@@ -34,7 +34,7 @@ class Case:
     outcome: str                       # "ok" | "repaired" | "fails" | "warns"
     stage: str = None                  # the stage that repairs, warns or fails
     cause: str = None                  # regex the failure / warning line must match
-    repaired: str = None               # record key of ``stage`` that counts the repair
+    repaired: tuple = ()               # keys of ``stage``'s record (or its "degenerate") counting repairs
     fmt: str = "ply"
     attachments: list = field(default_factory=list)  # [{"bone": name, "vertices": [...]}]
     tendons: list = field(default_factory=list)      # [[vertex, ...]]
@@ -170,18 +170,18 @@ def inconsistent_winding():
     flip = np.flatnonzero(v[f].mean(axis=1)[:, 2] > 6.0)  # a cap of faces wound the wrong way
     f[flip] = f[flip][:, ::-1]
     return Case("inconsistent_winding", "muscle", v, f, "repaired", stage="self_intersections",
-                repaired="faces_reoriented")
+                repaired=("faces_reoriented",))
 
 
 def inverted_normals():
     v, f = icosphere(12.0, 2)
     return Case("inverted_normals", "muscle", v, f[:, ::-1].copy(), "repaired", stage="self_intersections",
-                repaired="faces_reoriented")
+                repaired=("faces_reoriented",))
 
 
 def duplicated_faces_and_slivers():
-    """Like phalanges_metatarsals_l: zero-area two-triangle sliver components (each triangle twice,
-    opposite ways) beside the main shell, plus a face repeated in the main shell's sliver."""
+    """Like phalanges_metatarsals_l: zero-area two-triangle sliver components (one triangle twice,
+    opposite ways) beside the main shell."""
     v, f = icosphere(12.0, 2)
     extra_v, extra_f = [], []
     for k in range(3):
@@ -189,7 +189,7 @@ def duplicated_faces_and_slivers():
         extra_v.append(np.array([[20.0 + k, 0, 0], [21.0 + k, 0.5, 0], [22.0 + k, 1.0, 0]]))  # collinear
         extra_f.append(np.array([[base, base + 1, base + 2], [base, base + 2, base + 1]]))
     return Case("duplicated_faces_and_slivers", "bone", np.vstack([v] + extra_v), np.vstack([f] + extra_f),
-                "repaired", stage="self_intersections", repaired="opposite_faces_removed")
+                "repaired", stage="self_intersections", repaired=("opposite_faces_removed", "sliver_faces_removed"))
 
 
 def nan_coordinates():
@@ -263,7 +263,7 @@ def tendon_target_above():
     """The 'foot' bone lies above the muscle: no tendon can grow down to it."""
     bone_v, bone_f = icosphere(8.0, 2, centre=(0.0, 0.0, 60.0))
     v, f = icosphere(10.0, 2)
-    return Case("tendon_target_above", "muscle", v, f, "warns", stage="tendon", cause=r"above",
+    return Case("tendon_target_above", "muscle", v, f, "warns", stage="tendon", cause=r"lies above the muscle",
                 missing_tendon="bone_above", companions=[Case("bone_above", "bone", bone_v, bone_f, "ok")])
 
 
@@ -318,6 +318,15 @@ def write_corpus(out_dir, cases=None, *, name="bad_inputs", real_data=None):
     return manifest
 
 
+def repairs(case, record):
+    """How many repairs ``record`` (the report of ``case.stage``) counts under ``case.repaired``.
+
+    (Blender's mesh validation drops one face of each opposite pair, so the same sliver shows up
+    as an opposite pair in core and as an open zero-area component in Blender.)"""
+    nested = record.get("degenerate", {})
+    return sum(int(record.get(key, nested.get(key, 0)) or 0) for key in case.repaired)
+
+
 def expectations(cases=None):
     """``{object name: Case}`` of every object of the corpus, companions included."""
     return {obj.name: obj for case in (cases if cases is not None else corpus()) for obj in case.objects()}
@@ -331,7 +340,7 @@ def main(argv=None):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for core
     manifest = write_corpus(args.out, real_data=args.real)
     for obj in expectations().values():
-        print(f"{obj.name:32s} {obj.outcome:9s} {obj.stage or '':20s} {obj.cause or obj.repaired or ''}")
+        print(f"{obj.name:32s} {obj.outcome:9s} {obj.stage or '':20s} {obj.cause or ','.join(obj.repaired)}")
     print(f"wrote {manifest}")
     return 0
 

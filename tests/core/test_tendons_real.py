@@ -88,3 +88,14 @@ def test_every_muscle_keeps_its_tendon_through_the_overlap_stage(pipeline):
             # the region still holds about as many surface vertices as it was made of
             assert inside >= 0.5 * len(indices), (name, what, inside, len(indices))
         assert (v_after @ ds.superior).min() - top <= 2.0 + result.offset_mm, name
+
+
+def test_cut_surfaces_stay_free_of_self_intersections_in_float32(pipeline):
+    """Blender stores float32 coordinates: the boolean's slivers must not cross after rounding."""
+    from core.self_intersections import find_self_intersections
+    _, _, _, after, result = pipeline
+    for name, (v, f) in after.items():
+        if result.objects[name].status == "unchanged":
+            continue
+        assert len(find_self_intersections(v, f)) == 0, name
+        assert len(find_self_intersections(v.astype(np.float32).astype(np.float64), f)) == 0, name
