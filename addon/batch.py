@@ -57,8 +57,29 @@ def load_source(source):
     return scene, dataset.name, import_dataset(dataset, scene), dict(dataset.problems)
 
 
-def prepare_output(out_dir, force):
+def input_files(source):
+    """The files a run reads (manifest and its surfaces, or the .blend): never to be written."""
+    if source is None or str(source) == "phantom":
+        return [Path(bpy.data.filepath)] if source is None and bpy.data.filepath else []
+    path = Path(source)
+    if path.suffix.lower() != ".json" or not path.is_file():
+        return [path]
+    try:
+        doc = json.loads(path.read_text())
+        surfaces = [path.parent / o["surface"] for o in doc.get("objects", []) if isinstance(o, dict)
+                    and isinstance(o.get("surface"), str)]
+    except (ValueError, AttributeError):
+        surfaces = []  # load_manifest reports what is wrong with it
+    return [path, *surfaces]
+
+
+def prepare_output(out_dir, force, inputs=()):
     out = Path(out_dir)
+    resolved = out.resolve()
+    inside = [p for p in inputs if p.resolve().is_relative_to(resolved)]
+    if inside:  # even with --force: a run never overwrites what it reads
+        raise SinewError(f"output folder {out} holds input files of this run ({inside[0].name}); "
+                         "choose another folder", stage="output")
     if out.exists() and any(out.iterdir()) and not force:
         raise SinewError(f"output folder {out} exists and is not empty (use --force to overwrite)",
                          stage="output")
@@ -75,7 +96,7 @@ def fresh_scene():
 def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=1, log=print):
     """Run the pipeline; returns ``(report, exit_code)``."""
     started = time.perf_counter()
-    out = prepare_output(out_dir, force)
+    out = prepare_output(out_dir, force, input_files(source))
     values = core_parameters.validated(params)
     chosen = list(stage_names or PIPELINE)
     unknown = [s for s in chosen if s not in PIPELINE]
@@ -102,8 +123,8 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
         for outcome in run.outcomes:
             outcome.apply(scene, stage)
             report["objects"][outcome.obj.name]["stages"][stage] = outcome.record
-        for name, message in run.failures.items():
-            report["objects"][name].update(status="failed", error=message)
+        for failed_name, message in run.failures.items():
+            report["objects"][failed_name].update(status="failed", error=message)
             log(f"[sinew] FAILED {message}")
         for warning in run.warnings():
             report["warnings"].append(f"{stage}: {warning}")

@@ -234,10 +234,15 @@ def tendon(obj, scene, params):
     superior = superior_of(scene)
     bone_vertices, _, _ = read_mesh(bone, scene)
     vertices, faces, _ = read_mesh(obj, scene)
+    bone_low, muscle_low = float((bone_vertices @ superior).min()), float((vertices @ superior).min())
+    if bone_low > muscle_low:  # nothing to grow down to: the muscle goes on without a tendon
+        record = {"status": "target_above", "target": target, "gap_to_bone_mm": muscle_low - bone_low}
+        return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
+                                           f"(superior is {scene.sinew.superior}); no tendon generated"])
     new_v, new_f, result = core_tendons.generate_tendon(
         vertices, faces, foot_top_height=core_tendons.foot_top(bone_vertices, superior), superior=superior,
         theta_deg=params["tendon_theta"], row_spacing=params["tendon_row_spacing"],
-        end_scale=params["tendon_end_scale"],
+        end_scale=params["tendon_end_scale"], min_end_width=params["tendon_min_end_width"],
         smooth_iterations=params["tendon_smooth_iterations"], name=obj.name)
     record = result.as_dict()
     record["target"] = target

@@ -5,6 +5,8 @@
 Inputs: the ``vhf_lower_leg_l`` manifest (11 objects, attachments, 3 missing tendons) and the
 whole real left leg (every PLY in the data folder, roles from the file names, no attachments;
 ``cartilage_talus_l`` is left out: a 40k-triangle shell enclosing 18 mm^3, see the data README).
+The whole leg stops before tet meshing unless ``--leg-tetmesh`` (62 objects take > 10 minutes on
+2 shared cores, which would break the < 25 min budget of ``./sinew bench``).
 Each stage runs in a fresh process on the previous stage's output, so its peak RSS is its own
 (interpreter and libraries included: the baseline row); headless end to end is the sum of the
 stage times and the largest stage peak. Tet meshing here is sequential on one core; the end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker
@@ -232,7 +234,7 @@ def run_stage(stage, src, dst):
     return seconds, summary(state)
 
 
-def bench_dataset(source, label, timeout, tet_backend=None):
+def bench_dataset(source, label, timeout, tet_backend=None, stages=STAGES):
     rows, failed = [], {}
     with tempfile.TemporaryDirectory(prefix="sinew_bench_pipeline_") as tmp:
         src = os.path.join(tmp, "state0.pkl")
@@ -242,7 +244,7 @@ def bench_dataset(source, label, timeout, tet_backend=None):
             return None
         info = m.result
         rows.append(["load", m.seconds, m.peak_rss_mb, info["objects"], info["triangles"], ""])
-        for i, stage in enumerate(STAGES):
+        for i, stage in enumerate(stages):
             dst = os.path.join(tmp, f"state{i + 1}.pkl")
             m = measure(run_stage, stage=stage, src=src, dst=dst, timeout=timeout)
             if m.error:
@@ -257,7 +259,7 @@ def bench_dataset(source, label, timeout, tet_backend=None):
             os.remove(src)
             src = dst
     stage_rows = [r for r in rows[1:] if not math.isnan(r[1])]
-    e2e = (sum(r[1] for r in stage_rows), max(r[2] for r in stage_rows)) if len(stage_rows) == len(STAGES) else None
+    e2e = (sum(r[1] for r in stage_rows), max(r[2] for r in stage_rows)) if len(stage_rows) == len(stages) else None
     if e2e:
         rows.append(["end to end (sum of stages, max RSS)", e2e[0], e2e[1], rows[-1][3], rows[-1][4], ""])
     print_table(["stage", "time s", "peak RSS MB", "objects", "triangles", "note"], rows,
@@ -285,6 +287,9 @@ def main():
         ap.add_argument("--skip-leg", action="store_true", help="not the whole left leg"),
         ap.add_argument("--skip-batch", action="store_true", help="not the real ./sinew run"),
         ap.add_argument("--workers", type=int, default=2),
+        ap.add_argument("--leg-tetmesh", action="store_true",
+                        help="also tet-mesh (and export) the whole leg: > 10 min on 2 shared cores, so not "
+                             "part of the default run"),
         ap.add_argument("--leg-tet-backend", default="cgal", choices=("auto", "cgal", "tetwild"),
                         help="whole leg: 'cgal' keeps the run bounded (objects CGAL refuses fail with the "
                              "reason); 'auto' sends them to fTetWild, minutes each"),
@@ -296,8 +301,9 @@ def main():
         return
     e2e = bench_dataset("lower_leg", "vhf_lower_leg_l", args.timeout)
     if not args.skip_leg:
-        bench_dataset("leg", f"whole left leg (62 objects; tet backend {args.leg_tet_backend})", args.timeout,
-                      tet_backend=args.leg_tet_backend)
+        leg_stages = STAGES if args.leg_tetmesh else STAGES[:STAGES.index("tetmesh")]
+        bench_dataset("leg", f"whole left leg (62 objects{'' if args.leg_tetmesh else ', without tet meshing'})",
+                      args.timeout, tet_backend=args.leg_tet_backend, stages=leg_stages)
     rows = []
     if e2e:
         rows.append(["headless core, 1 core (sum of stages)", e2e[0], e2e[1], "-"])

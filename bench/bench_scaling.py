@@ -15,7 +15,7 @@ of time ~ triangles^k is fitted on the log-log points (k ~ 1: linear).
 - tet meshing: CGAL with the muscle criteria of the paper's Table 1. The sizing is fixed in mm,
   so the tet count stays about the same and the growth is the cost of the finer input surface.
 
-``--quick``: popliteus_l (3k triangles) at levels 0 and 1.
+``--quick``: plantaris_l (1.9k triangles) at levels 0 and 1.
 """
 import math
 import sys
@@ -70,7 +70,7 @@ def main():
     args = parse_args(__doc__, lambda ap: (
         ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3]),
         ap.add_argument("--timeout", type=float, default=300.0)))
-    name, levels = ("popliteus_l", [0, 1]) if args.quick else ("peroneus_longus_l", args.levels)
+    name, levels = ("plantaris_l", [0, 1]) if args.quick else ("peroneus_longus_l", args.levels)
     base = baseline_rss_mb()
     print(f"{name}, midpoint-subdivided; baseline RSS {base:.0f} MB (subtracted); noisy shared machine")
     rows, summary = [], []

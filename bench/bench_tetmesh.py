@@ -6,7 +6,7 @@ Each run is a fresh worker process (core.tetmesh.tetrahedralize_in_subprocess), 
 crash of one mesher is a table row, not the end of the benchmark. Time is the whole call inside
 the worker (surface checks, meshing, cleanup, quality), without the ~1 s process start.
 The surfaces are the raw manifest ones (clean and closed), so both backends can run on them.
-``--quick``: popliteus_l only.
+``--quick``: plantaris_l only (not in the manifest: read from the data folder).
 """
 import sys
 import time
@@ -28,7 +28,7 @@ def main():
         ap.add_argument("--objects", nargs="+", default=DEFAULT),
         ap.add_argument("--backends", nargs="+", default=["cgal", "tetwild"]),
         ap.add_argument("--timeout", type=float, default=600.0)))
-    names = ["popliteus_l"] if args.quick else args.objects
+    names = ["plantaris_l"] if args.quick else args.objects
     ds = load_manifest(MANIFEST)
     rows, seconds = [], {}
     for name in names:

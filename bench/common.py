@@ -11,7 +11,6 @@ The numbers include the interpreter, numpy, scipy and the geometry libraries (se
 The machine these run on is usually shared: times are noisy, ratios within ~20 % are a tie.
 """
 import argparse
-import importlib.util
 import math
 import os
 import pickle
@@ -138,7 +137,7 @@ class Measured:
 
 
 _CHILD = """
-import importlib.util, pickle, sys, time, traceback
+import importlib.util, pickle, sys, time
 job = sys.argv[1]
 with open(job + "/in.pkl", "rb") as fh:
     path, file, function = pickle.load(fh)

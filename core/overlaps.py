@@ -262,6 +262,7 @@ def _clean_cut(a, original_vertices, record):
         return
     record.crossings_cleaned = int(cleanup.pairs_before)
     a.set_arrays(v, f)
+    record.volume_after_mm3 = float(a.volume)  # the cleanup moves vertices: measure what is returned
 
 
 def _finish(name, role, order, a, volume_before, changed, min_piece_volume, failed):

@@ -36,6 +36,8 @@ PARAMETERS = (
     Parameter("tendon_end_scale", 0.4, "tendon", "End width", "The generated tendon narrows towards the foot "
               "to this fraction of the muscle's cross-section (1: the paper's straight extrusion; narrower "
               "tendons keep neighbouring generated tendons from overlapping)", 0.05, 1.0),
+    Parameter("tendon_min_end_width", 8.0, "tendon", "Min end width", "The taper stops at this width (mm), "
+              "so that the tendon's end still holds tet nodes for its attachment to the bone", 0.0, 100.0),
     Parameter("tendon_smooth_iterations", 50, "tendon", "Tendon smoothing", "Taubin iterations on the "
               "generated part only (the rest of the muscle stays fixed)", 0, 10000),
     Parameter("degenerate_min_edge", 0.5, "self_intersections", "Min edge ε_e", "Edges shorter than this "

@@ -48,7 +48,7 @@ class DegenerateResult:
     needles_left: int = 0
     duplicate_faces_removed: int = 0
     opposite_faces_removed: int = 0
-    sliver_faces_removed: int = 0   # faces of zero-area components (open or closed)
+    sliver_faces_removed: int = 0   # faces of components enclosing no volume (slivers, specks)
     faces_before: int = 0
     faces_after: int = 0
 
@@ -1045,8 +1045,7 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     # repeated faces make non-manifold edges, and face pairs running opposite ways are the
     # zero-volume sliver shells of real segmentations: neither bounds anything
     f, duplicates, opposite = _remove_duplicate_faces(f)
-    # what is left of such slivers where an importer dropped one of each face pair (Blender does):
-    # open components without area
+    # and the rest of such slivers where an importer dropped one of each pair (Blender does)
     f, slivers = _remove_zero_area_components(v, f)
     if len(f) == 0:
         raise SinewError("every face is a duplicate of another one: the surface encloses no volume",
@@ -1077,21 +1076,17 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
 
 
 def _remove_zero_area_components(v, f):
-    """Drop face components without area: area below 1e-3 of their bounding-box diagonal squared
-    (a real shell has about 1; a collinear sliver stored in float32 far from the origin ~1e-5).
-    Returns ``(f, faces removed)``."""
+    """Drop face components that enclose nothing: |volume| below 1e-6 of the largest component's.
+    These are zero-area slivers (also open ones: an importer may have dropped one face of each
+    pair) and specks of a few 0.01 mm triangles, as in cartilage_talus_l. Returns ``(f, removed)``."""
+    if len(f) == 0:
+        return f, 0
     n, label = mesh.face_components(f)
     if n == 1:
         return f, 0
-    area = np.bincount(label, weights=np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1) / 2,
-                       minlength=n)
-    corners = v[f]
-    lo = np.full((n, 3), np.inf)
-    hi = np.full((n, 3), -np.inf)
-    np.minimum.at(lo, label, corners.min(axis=1))
-    np.maximum.at(hi, label, corners.max(axis=1))
-    sliver = (area <= 1e-3 * ((hi - lo) ** 2).sum(axis=1))[label]
-    return f[~sliver], int(sliver.sum())
+    volume = np.abs(_signed_volumes(v, f, label, n))
+    speck = (volume <= 1e-6 * volume.max())[label]
+    return f[~speck], int(speck.sum())
 
 
 def _orient_shells_outward(v, f):

@@ -53,10 +53,12 @@ from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
 from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology
+from .self_intersections import find_self_intersections
 
 STAGE = "tendon"
 THETA_DEG = 60.0
 ROW_SPACING_MM = 2.0
+MIN_END_WIDTH_MM = 8.0  # the taper stops here: the muscle tet sizing (facets up to 5 mm) must resolve it
 #: Taubin iterations for the new part: the paper's 1000 (Appendix B); ~0.5 s on a 185 mm tendon
 SMOOTH_ITERATIONS = 1000
 #: moved vertices this close (mm, along superior) to the foot's top form the foot attachment (the
@@ -234,7 +236,8 @@ def _moving_part(f, below, lowest, adj):
 
 
 def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THETA_DEG,
-                    row_spacing=ROW_SPACING_MM, end_scale=END_SCALE, smooth_iterations=SMOOTH_ITERATIONS,
+                    row_spacing=ROW_SPACING_MM, end_scale=END_SCALE, min_end_width=MIN_END_WIDTH_MM,
+                    smooth_iterations=SMOOTH_ITERATIONS,
                     attachment_band=ATTACHMENT_BAND_MM, check_intersections=True, name=None):
     """Extrude the muscle's bottom down to ``foot_top_height``; returns ``(v, f, TendonResult)``.
 
@@ -243,10 +246,10 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
     ``missing_tendon`` entries can go on. If the part below the cut through the top of the grown
     region is not a disk (the plane passes a fork of the muscle), lower cuts are tried (the
     region border's median and lowest heights) before a SinewError. With
-    ``check_intersections`` the new part is tested against the whole surface (when the
-    self-intersection stage is available; it can only fail where another lobe of the muscle
-    hangs below the cut) and a crossing is a SinewError. ``end_scale`` in (0, 1] tapers the tendon
-    (see the module docstring); 1 is the paper's straight extrusion.
+    ``check_intersections`` the new part is tested against the whole surface (it can only fail
+    where another lobe of the muscle hangs below the cut) and a crossing is a SinewError.
+    ``end_scale`` in (0, 1] tapers the tendon (see the module docstring), but never below
+    ``min_end_width`` mm across; 1 is the paper's straight extrusion.
     """
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
     s = _unit(superior)
@@ -295,6 +298,9 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
     t = np.arange(1, n_seg + 1) / n_seg
     centre = _centroid(cv[loop], s)
     across = _transverse(cv[loop] - centre, s)
+    # never narrower than min_end_width: a thinner tendon holds no tet nodes at the muscle sizing,
+    # and its attachment to the foot would be empty in the FE model
+    end_scale = float(min(1.0, max(end_scale, min_end_width / max(_width(across), 1e-9))))
     shrink = (1 - end_scale) * t  # the taper: row k is scaled by 1 - shrink[k] about the centre
     out_v = np.vstack([cv, (cv[loop][None] - (drop * t)[:, None, None] * s
                             - shrink[:, None, None] * across[None]).reshape(-1, 3)])
@@ -386,12 +392,8 @@ def _width(points):
 
 
 def _crossings(v, f, new_faces):
-    """Intersecting pairs that involve a new face (0 when the self-intersection stage is not
-    available). Only faces that can reach the new part are handed to the detector."""
-    try:
-        from .self_intersections import find_self_intersections
-    except ImportError:
-        return 0
+    """Intersecting pairs that involve a new face. Only faces that can reach the new part are
+    handed to the detector."""
     corners = v[f[new_faces]].reshape(-1, 3)
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     tri = v[f]

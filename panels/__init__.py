@@ -123,6 +123,8 @@ def summarise(stage, r):
     if stage == "hulls":
         return ", ".join(f"{k}: {n} hull(s)" for k, n in r["hulls"].items()) or "no attachment or tendon groups"
     if stage == "tendon":
+        if r["status"] == "target_above":
+            return f"{r['target']} lies above the muscle: no tendon"
         if r["status"] != "generated":
             return f"already reaches {r['target']} (gap {r['gap_to_bone_mm']:.1f} mm)"
         return (f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "

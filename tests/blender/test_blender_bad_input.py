@@ -99,9 +99,9 @@ def test_batch_run_finishes_and_exits_non_zero(corpus_run):
     ok = {n for n, c in EXPECTED.items() if c.outcome != "fails"}
     assert {n for n, o in report["objects"].items() if o["status"] == "ok"} == ok
     feb = next(out.glob("*.feb")).read_text()
-    vtu = next(out.glob("*.vtu")).read_text()
+    inp = next(out.glob("*.inp")).read_text().lower()
     for name in ("control_muscle", "control_bone"):
-        assert name in feb and name in vtu, name
+        assert name in feb and name in inp, name
     for name in set(EXPECTED) - ok:
         assert not (out / "surfaces" / f"{name}.ply").exists()
 
@@ -133,9 +133,6 @@ def test_batch_result_is_valid(corpus_run, name):
         assert bad_inputs.repairs(case, entry["stages"][case.stage]) > 0, entry["stages"][case.stage]
 
 
-@pytest.mark.xfail(strict=True, reason="addon/batch.py run_batch: the loop `for name, message in "
-                                       "run.failures.items()` overwrites the dataset name, so the outputs are "
-                                       "named after the last failed object")
 def test_batch_outputs_are_named_after_the_dataset(corpus_run):
     out = corpus_run[0]
     assert {p.name for p in out.glob("*.*") if p.suffix != ".png" and p.suffix != ".json"} == {
@@ -147,8 +144,6 @@ def test_batch_attachments_of_the_control_muscle_reach_the_model(corpus_run):
     assert entry["node_sets"].get("attachment:control_bone", 0) > 0
 
 
-@pytest.mark.xfail(strict=True, reason="addon/stages.py tendon(): a target bone lying above the muscle is "
-                                       "reported as 'already reaches' instead of saying it lies above")
 def test_batch_tendon_target_above_the_muscle_is_named(corpus_run):
     report = corpus_run[1]
     case = EXPECTED["tendon_target_above"]
@@ -204,8 +199,6 @@ def test_existing_output_folder_is_not_clobbered(sinew, small_corpus, tmp_path, 
     assert (out / "keep.txt").read_text() == "mine" and (out / "report.json").is_file()
 
 
-@pytest.mark.xfail(strict=True, reason="addon/batch.py prepare_output/write_surfaces: --out at the manifest's "
-                                       "folder with --force overwrites the input surfaces/<name>.ply")
 def test_batch_never_overwrites_input_surfaces(sinew, small_corpus):
     folder = small_corpus.parent
     before = digest(folder / "surfaces")
@@ -214,8 +207,6 @@ def test_batch_never_overwrites_input_surfaces(sinew, small_corpus):
     assert code == 2
 
 
-@pytest.mark.xfail(strict=True, reason="addon/batch.py save_blend: a run on x.blend with --out at its folder "
-                                       "and --force replaces the input x.blend by the output")
 def test_batch_never_overwrites_the_input_blend(scene, tmp_path):
     bpy.ops.mesh.primitive_ico_sphere_add(radius=0.01)
     obj = bpy.context.active_object
@@ -299,8 +290,6 @@ def test_operator_on_the_case(corpus_scene, name):
         assert bad_inputs.repairs(case, record) > 0, record
 
 
-@pytest.mark.xfail(strict=True, reason="addon/stages.py tendon(): a target bone lying above the muscle is "
-                                       "reported as 'already reaches' instead of saying it lies above")
 def test_operator_tendon_target_above_the_muscle_is_named(corpus_scene):
     case = EXPECTED["tendon_target_above"]
     select(corpus_scene, [case.name])

@@ -248,9 +248,12 @@ def test_open_surface_needs_close_holes():
 
 
 def test_non_manifold_input_is_rejected():
+    """A fin: a third face on one edge (repeated faces are repaired instead, see test_fuzz)."""
     v, f = sphere(1)
+    a, b = f[0, 0], f[0, 1]
+    fin_tip = (v[a] + v[b]) * 0.75
     with pytest.raises(SinewError, match="more than two"):
-        remove_self_intersections(v, np.vstack([f, f[:1], f[:1]]))
+        remove_self_intersections(np.vstack([v, fin_tip]), np.vstack([f, [[a, b, len(v)]]]))
 
 
 @settings(max_examples=8, deadline=None)

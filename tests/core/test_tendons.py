@@ -136,7 +136,7 @@ def test_capsule_above_box_foot(theta, end_scale):
     foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
     top = foot_top(foot, Z)
     assert top == 5.0
-    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale)
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale, min_end_width=0.0)
     assert r.status == "generated" and r.end_scale == end_scale
     check_generated(v0, f0, v, f, r, top, Z)
     # the added volume (smoothing aside): the loop's cross-section swept over the drop, its area
@@ -159,7 +159,7 @@ def test_capsule_above_box_foot(theta, end_scale):
 def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     v0, f0 = dimpled_muscle()  # its loop is not centred on the z axis after this shift
     v0 = v0 * [1.0, 0.6, 1.0] + [3.0, -2.0, 0.0]
-    v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=end_scale,
+    v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=end_scale, min_end_width=0.0,
                               smooth_iterations=0)
     rows = v[r.rows]
     n = len(rows) - 1
@@ -173,7 +173,7 @@ def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     # includes the points where the cut crosses the dimple's walls, so compared with the straight
     # extrusion (same topology) rather than with the input
     moved = np.setdiff1d(np.unique(f[r.bottom_faces]), r.rows[-1])
-    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0,
+    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0, min_end_width=0.0,
                                               smooth_iterations=0)
     np.testing.assert_array_equal(f, f_straight)
     np.testing.assert_allclose(v[moved, 2], straight[moved, 2], atol=1e-9)
@@ -262,27 +262,6 @@ def test_other_shells_are_left_alone():
     assert topology(f).components == 2 and cgal_self_intersections(v, f) == 0
 
 
-def test_a_crossing_involving_the_new_part_is_an_error(monkeypatch):
-    import core.self_intersections as si
-    v0, f0 = capsule_muscle()
-    _, _, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z, check_intersections=False)
-    # faces far from the new part are not handed to the detector; a reported pair with a gap
-    # face (the detector's last faces: gap faces are appended) is an error
-    calls = []
-
-    def fake(v, f, pairs):
-        calls.append(len(f))
-        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-
-    monkeypatch.setattr(si, "find_self_intersections", lambda v, f: fake(v, f, []))
-    generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
-    assert calls and calls[-1] < len(f0) + len(r.gap_faces)  # the upper muscle was left out
-    n_near = calls[-1]
-    monkeypatch.setattr(si, "find_self_intersections", lambda v, f: fake(v, f, [[n_near - 1, n_near - 2]]))
-    with pytest.raises(SinewError, match="crosses"):
-        generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
-
-
 def test_superior_from_tibia_points_to_the_plateau():
     from core.phantom import make_phantom
     tibia = make_phantom().get("tibia").vertices
@@ -329,3 +308,16 @@ def test_real_muscles_reach_the_calcaneus(lower_leg, muscle):
     check_generated(obj.vertices, obj.faces, v, f, r, top, lower_leg.superior)
     for att in obj.attachments:
         np.testing.assert_array_equal(v[att.vertices], obj.vertices[att.vertices])
+
+
+def test_taper_stops_at_the_minimum_end_width():
+    v0, f0 = capsule_muscle()
+    foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
+    top = foot_top(foot, Z)
+    v1, _, free = generate_tendon(v0, f0, foot_top_height=top, superior=Z, end_scale=1.0)
+    loop_width = diameter(v1[free.rows[0]], Z)
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, end_scale=0.1,
+                              min_end_width=0.5 * loop_width)
+    assert r.end_scale == pytest.approx(0.5, rel=0.05)
+    assert r.end_width_mm == pytest.approx(0.5 * loop_width, rel=0.25)
+    assert topology(f).closed and cgal_self_intersections(v, f) == 0

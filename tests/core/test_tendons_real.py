@@ -18,7 +18,7 @@ from core.mesh import topology
 from core.overlaps import remove_overlaps
 from core.parameters import defaults
 from core.smooth import taubin_smooth
-from core.tendons import END_SCALE, foot_top, generate_tendon
+from core.tendons import END_SCALE, MIN_END_WIDTH_MM, foot_top, generate_tendon
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 LOWER_LEG = SHARED / "data" / "scenes" / "vhf_lower_leg_l.json"
@@ -57,15 +57,17 @@ def test_tendons_are_tapered(pipeline):
     ds, top, generated, _, _ = pipeline
     s = ds.superior
     for name, (v, f, r) in generated.items():
-        assert r.status == "generated" and r.end_scale == END_SCALE
+        assert r.status == "generated" and END_SCALE <= r.end_scale <= 1.0
         loop, end = v[r.rows[0]], v[r.rows[-1]]
         across = end - np.outer(end @ s, s)
         width = np.sqrt(((across[:, None] - across[None]) ** 2).sum(axis=2)).max()
         assert width == pytest.approx(r.end_width_mm, rel=1e-9)
         loop_across = loop - np.outer(loop @ s, s)
         loop_width = np.sqrt(((loop_across[:, None] - loop_across[None]) ** 2).sum(axis=2)).max()
-        assert width == pytest.approx(END_SCALE * loop_width, rel=0.1)
+        assert width == pytest.approx(r.end_scale * loop_width, rel=0.1)
         assert width <= 20.0  # tendon-sized, not the muscle's ~40 mm cross-section
+        # tapered by END_SCALE unless that would be narrower than the minimum end width
+        assert r.end_scale == pytest.approx(max(END_SCALE, min(1.0, MIN_END_WIDTH_MM / loop_width)), rel=0.1)
         assert abs((v @ s).min() - top) <= 2.0
         topo = topology(f)
         assert topo.closed and topo.oriented and topo.components == 1
