@@ -2,8 +2,9 @@
 
 Workbench (no GPU compute needed in the ``bpy`` module) with material colours: muscles red,
 bones ivory and semi-transparent, tendon faces purple, attachment hulls yellow, tendon hulls
-violet. An orthographic camera looks at all surfaces from behind and to the side (where
-the calf muscles and their tendons are), with the superior axis up.
+violet. Two orthographic views side by side, superior axis up: from behind and to the side
+(where the calf muscles and their tendons are) and from the opposite side (where most
+attachments to the tibia and fibula are).
 """
 import bpy
 import numpy as np
@@ -13,7 +14,7 @@ from ..core.errors import SinewError
 from .scene_import import superior_of
 
 SHOWN_KINDS = ("surface", "attachment_hull", "tendon_hull")
-RESOLUTION = (900, 1400)
+RESOLUTION = (900, 1400)  # of each view
 
 
 def _view_direction(superior):
@@ -23,7 +24,40 @@ def _view_direction(superior):
     return d / np.linalg.norm(d)
 
 
+def _load_pixels(path):
+    image = bpy.data.images.load(str(path))
+    try:
+        w, h = image.size
+        pixels = np.empty(w * h * 4, dtype=np.float32)
+        image.pixels.foreach_get(pixels)
+        return pixels.reshape(h, w, 4)
+    finally:
+        bpy.data.images.remove(image)
+
+
 def render(scene, path, *, resolution=RESOLUTION):
+    """Both views side by side in one PNG at ``path`` (written through a temporary name)."""
+    tmp = [path.with_name(f"{path.stem}.view{i}.tmp.png") for i in (0, 1)]
+    try:
+        for i, out in enumerate(tmp):
+            render_view(scene, out, flip=bool(i), resolution=resolution)
+        both = np.concatenate([_load_pixels(t) for t in tmp], axis=1)
+        image = bpy.data.images.new("Sinew preview", both.shape[1], both.shape[0], alpha=True)
+        try:
+            image.pixels.foreach_set(both.ravel())
+            image.filepath_raw = str(tmp[0])
+            image.file_format = "PNG"
+            image.save()
+        finally:
+            bpy.data.images.remove(image)
+        tmp[0].replace(path)
+    finally:
+        for t in tmp:
+            t.unlink(missing_ok=True)
+    return path
+
+
+def render_view(scene, path, *, flip=False, resolution=RESOLUTION):
     shown = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind in SHOWN_KINDS
              and o.visible_get()]
     if not shown:
@@ -35,7 +69,8 @@ def render(scene, path, *, resolution=RESOLUTION):
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     up = superior_of(scene)
-    forward = -_view_direction(up)  # camera looks along -view direction... towards the centre
+    view = _view_direction(up)
+    forward = view if flip else -view  # the direction the camera looks in
     right = np.cross(forward, up)
     rotation = Matrix(np.stack([right, up, -forward], axis=1).tolist()).to_4x4()
 
@@ -66,10 +101,8 @@ def render(scene, path, *, resolution=RESOLUTION):
         shading.show_cavity = True
         shading.show_object_outline = True
         scene.display.render_aa = "8"
-        tmp = path.with_name(path.stem + ".tmp.png")
-        render_settings.filepath = str(tmp)
+        render_settings.filepath = str(path)
         bpy.ops.render.render(write_still=True)
-        tmp.replace(path)
     finally:
         (scene.camera, render_settings.engine, render_settings.resolution_x, render_settings.resolution_y,
          render_settings.filepath) = saved
