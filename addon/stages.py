@@ -377,6 +377,11 @@ def run_tetmesh_job(job, cancel=None):
 def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
     record = result.as_dict()
     record["node_sets"] = {k: int(len(v)) for k, v in sets.items()}
+    warnings = []
+    if obj.sinew.role != "bone" and not any(n for k, n in record["node_sets"].items()
+                                            if k.startswith(ATTACHMENT_PREFIX)):
+        warnings.append("unconstrained: no tet node lies in an attachment hull, so the FE model cannot "
+                        "hold it (it is left out of the solve)")
 
     def write():
         import bpy
@@ -394,7 +399,7 @@ def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
             set_vertex_group(t, key, idx)
         appearance.assign(t, "tet_mesh")
         t.show_wire = True
-    return Outcome(obj, record, write, changes_surface=False)
+    return Outcome(obj, record, write, warnings, changes_surface=False)
 
 
 class TetmeshTask:

@@ -9,7 +9,7 @@ of time ~ triangles^k is fitted on the log-log points (k ~ 1: linear).
 
 - smooth: Taubin, N=200 iteration pairs (the time is proportional to N; the pipeline uses 1000);
 - self-intersection detection: ``find_self_intersections`` on the (clean) surface;
-- overlaps: ``remove_overlaps`` on two copies, the second shifted by a third of the width, so
+- overlaps: ``remove_overlaps`` on two copies, the second shifted by a third of the length, so
   every size has the same overlap to subtract;
 - hulls: the attachment hull of the lowest 10 % of the vertices, and its node set on the surface;
 - tet meshing: CGAL with the muscle criteria of the paper's Table 1. The sizing is fixed in mm,
@@ -51,7 +51,8 @@ def run_case(stage, name, level):
         note = f"{len(find_self_intersections(v, f))} pairs"
     elif stage == "overlaps":
         from core.overlaps import remove_overlaps
-        shift = np.array([np.ptp(v[:, 0]) / 3, 0, 0])
+        extent = np.ptp(v, axis=0)
+        shift = np.where(extent == extent.max(), extent / 3, 0.0)  # along the length: always overlaps
         _, r = remove_overlaps({"a": (v, f), "b": (v + shift, f)}, {"a": "muscle", "b": "muscle"})
         note = f"removed {sum(p.removed_mm3 for p in r.pairs):.0f} mm3"
     elif stage == "hulls":

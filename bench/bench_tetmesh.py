@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import SCENES, parse_args, print_table, ratio  # noqa: E402
+from common import SCENES, parse_args, print_table, ratio, read_real  # noqa: E402
 
-from core.dataset import load_manifest  # noqa: E402
+from core.dataset import SurfaceObject, load_manifest  # noqa: E402
 from core.errors import SinewError  # noqa: E402
 from core.tetmesh import sizing_for_role, tetrahedralize_in_subprocess  # noqa: E402
 
@@ -28,11 +28,15 @@ def main():
         ap.add_argument("--objects", nargs="+", default=DEFAULT),
         ap.add_argument("--backends", nargs="+", default=["cgal", "tetwild"]),
         ap.add_argument("--timeout", type=float, default=600.0)))
-    names = ["plantaris_l"] if args.quick else args.objects
-    ds = load_manifest(MANIFEST)
+    if args.quick:
+        objects = [SurfaceObject("plantaris_l", "muscle", *read_real("plantaris_l"))]
+    else:
+        ds = load_manifest(MANIFEST)
+        objects = [ds.get(name) for name in args.objects]
+    names = [o.name for o in objects]
     rows, seconds = [], {}
-    for name in names:
-        obj = ds.get(name)
+    for obj in objects:
+        name = obj.name
         sizing = sizing_for_role(obj.role)
         for backend in args.backends:
             start = time.perf_counter()
