@@ -118,6 +118,10 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
     live = list(objects)
     for stage in [s for s in report["stages_run"] if s != "export"]:
         todo = [o for o in live if stages.applies(stage, o, scene)]
+        expected = stages.expected_seconds(stage, todo, values)
+        faces = sum(len(o.data.polygons) for o in todo)
+        log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
+            + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
         run = stages.compute(stage, todo, scene, values, workers=workers,
                              progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
         for outcome in run.outcomes:

@@ -28,6 +28,8 @@ KIND_ITEMS = (
 
 
 def _parameter_property(p):
+    if isinstance(p.default, bool):
+        return bpy.props.BoolProperty(name=p.label, description=p.description, default=p.default)
     if p.choices:
         return bpy.props.EnumProperty(name=p.label, description=p.description, default=p.default,
                                       items=[(c, c, "") for c in p.choices])

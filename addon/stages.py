@@ -66,6 +66,21 @@ class StageRun:
         return [f"{o.obj.name}: {w}" for o in self.outcomes for w in o.warnings]
 
 
+#: seconds per input triangle, measured by bench/bench_scaling.py on this project's 2-core machine
+#: (about linear in the triangle count); smoothing is per triangle and iteration
+SECONDS_PER_FACE = {"smooth": 3.3e-8, "self_intersections": 1.0e-5, "overlaps": 6e-6, "tendon": 2e-6,
+                    "hulls": 1e-7}
+
+
+def expected_seconds(stage, objects, params):
+    """A rough duration of ``stage`` on ``objects``, told to the user before big runs (None: unknown)."""
+    if stage not in SECONDS_PER_FACE:
+        return None
+    faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
+    factor = params["smooth_iterations"] if stage == "smooth" else 1
+    return SECONDS_PER_FACE[stage] * faces * factor
+
+
 def applies(stage, obj, scene):
     """Whether the batch run runs ``stage`` on ``obj`` (an operator runs on what is selected)."""
     if stage == "tendon":
@@ -276,7 +291,8 @@ def tendon(obj, scene, params):
 def self_intersections(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
     new_v, new_f, result = core_self_intersections.remove_self_intersections(
-        vertices, faces, min_edge=params["degenerate_min_edge"], min_angle_deg=params["degenerate_min_angle"])
+        vertices, faces, min_edge=params["degenerate_min_edge"], min_angle_deg=params["degenerate_min_angle"],
+        close_holes=params["close_holes"], name=obj.name)
     record = result.as_dict()
     unchanged = len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
         and np.array_equal(new_v, vertices)

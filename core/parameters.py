@@ -44,6 +44,8 @@ PARAMETERS = (
               "(mm) are collapsed to their midpoint", 0.0, 10.0),
     Parameter("degenerate_min_angle", 0.01, "self_intersections", "Min angle ε_α", "Triangles with an angle "
               "below this (degrees) get their longest edge flipped", 0.0, 10.0),
+    Parameter("close_holes", False, "self_intersections", "Close Holes", "Close the holes of open surfaces "
+              "(a fan from each hole's centre) instead of stopping with a message"),
     Parameter("overlap_offset", 1.0, "overlaps", "Offset λ", "Each later object is grown by this distance "
               "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
     Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "
@@ -85,7 +87,10 @@ def validated(values):
         if name not in BY_NAME:
             raise SinewError(f"unknown parameter {name!r}", stage="parameters")
         p = BY_NAME[name]
-        if p.choices:
+        if isinstance(p.default, bool):
+            if not isinstance(value, bool):
+                raise SinewError(f"parameter {name} must be true or false; got {value!r}", stage="parameters")
+        elif p.choices:
             if value not in p.choices:
                 raise SinewError(f"parameter {name} must be one of {', '.join(p.choices)}; got {value!r}",
                                  stage="parameters")
@@ -126,7 +131,8 @@ def save_toml(path, values):
         for p in PARAMETERS:
             if p.stage == stage:
                 v = values.get(p.name, p.default)
-                lines.append(f'{p.name} = "{v}"' if isinstance(v, str) else f"{p.name} = {v!r}")
+                text = f'"{v}"' if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else repr(v)
+                lines.append(f"{p.name} = {text}")
         lines.append("")
     with atomic_write(path, "w") as fh:
         fh.write("\n".join(lines))

@@ -57,6 +57,36 @@ class SINEW_OT_run_all(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class SINEW_OT_detect_superior(bpy.types.Operator):
+    """Set the scene's superior axis from the active object's principal axis (select the tibia):
+    the long axis, pointing to its wider end (the tibial plateau)"""
+    bl_idname = "sinew.detect_superior"
+    bl_label = "Superior from Tibia"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        import numpy as np
+        from ..addon.meshdata import read_mesh
+        from ..addon.scene_import import axis_name
+        from ..core.tendons import superior_from_tibia
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            self.report({"ERROR"}, "Make the tibia the active object")
+            return {"CANCELLED"}
+        try:
+            vertices, _, _ = read_mesh(obj, context.scene)
+            axis = superior_from_tibia(vertices)
+        except SinewError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        name = axis_name(axis)
+        angle = float(np.degrees(np.arccos(min(1.0, abs(axis).max()))))
+        context.scene.sinew.superior = name
+        self.report({"INFO"}, f"superior set to {name} from {obj.name} "
+                              f"(its axis is {angle:.1f}° from {name})")
+        return {"FINISHED"}
+
+
 class SINEW_OT_save_preset(bpy.types.Operator, ExportHelper):
     """Save the pipeline parameters to a TOML preset (also accepted by `sinew run --params`)"""
     bl_idname = "sinew.save_preset"
@@ -100,5 +130,5 @@ class SINEW_OT_reset_parameters(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (SINEW_OT_set_role, SINEW_OT_run_all, SINEW_OT_save_preset, SINEW_OT_load_preset,
+CLASSES = (SINEW_OT_set_role, SINEW_OT_run_all, SINEW_OT_detect_superior, SINEW_OT_save_preset, SINEW_OT_load_preset,
            SINEW_OT_reset_parameters)

@@ -192,3 +192,36 @@ def test_cohort_of_manifests_runs_each_in_its_own_process(sinew, tmp_path):
     for name in ("subject_a", "subject_b"):
         report = json.loads((out / name / "report.json").read_text())
         assert report["dataset"] == name and report["objects"]["popliteus_l"]["status"] == "ok"
+
+
+def test_superior_axis_from_the_tibia(scene):
+    import_manifest(LOWER_LEG)
+    scene.sinew.superior = "-y"
+    bpy.context.view_layer.objects.active = scene.objects["tibia_l"]
+    assert call(bpy.ops.sinew.detect_superior) == {"FINISHED"}
+    assert scene.sinew.superior == "+z"
+
+
+def test_open_surface_fails_clearly_unless_holes_are_closed(scene):
+    import bmesh
+    import_manifest(LOWER_LEG)
+    obj = scene.objects["popliteus_l"]
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=list(bm.verts[100].link_faces), context="FACES_ONLY")  # one simple hole
+    bm.to_mesh(obj.data)
+    bm.free()
+    for o in scene.objects:
+        o.select_set(o is obj)
+    before = mesh_coordinates(obj)
+    with pytest.raises(RuntimeError, match="popliteus_l.*(open|boundary|hole)"):
+        call(bpy.ops.sinew.remove_self_intersections)
+    assert np.array_equal(mesh_coordinates(obj), before)
+    scene.sinew.parameters.close_holes = True
+    assert call(bpy.ops.sinew.remove_self_intersections) == {"FINISHED"}
+    assert json.loads(scene.sinew.last_report)["objects"]["popliteus_l"]["holes_closed"] >= 1
+    loops = np.empty(len(obj.data.loops), dtype=np.int64)
+    obj.data.loops.foreach_get("vertex_index", loops)
+    from core.mesh import topology
+    assert topology(loops.reshape(-1, 3)).closed

@@ -11,6 +11,7 @@ from conftest import MODULE, SCENES
 
 from core.mesh import topology
 from core.surface_io import read_surface
+from tests.ccx import read_frd_displacements
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 
@@ -72,9 +73,9 @@ def test_calculix_solves_the_exported_model(lower_leg_run):
                          env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
     assert run.returncode == 0, run.stdout[-2000:]
     assert "*ERROR" not in run.stdout
-    dat = (work / "model.dat").read_text()
-    values = np.array([float(x) for x in re.findall(r"[-+]?\d\.\d+E[-+]\d+", dat)])
-    assert len(values) > 0 and np.isfinite(values).all()
+    displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
+    assert len(displacements) > 1000 and np.isfinite(displacements).all()
+    assert np.abs(displacements).max() > 0  # gravity moved the soft tissue
     # muscles with attachments are in the solve; the rest is reported, not exported broken
     inp = (out / "vhf_lower_leg_l.inp").read_text()
     for name, entry in report["objects"].items():

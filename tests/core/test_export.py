@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from core.errors import SinewError
+from tests.ccx import read_frd_displacements
 from core.export_calculix import write_inp
 from core.export_febio import write_feb
 from core.export_vtu import write_vtu
@@ -108,21 +109,6 @@ def inp_model(path):
                     members |= target[t.upper()] if not t.lstrip("-").isdigit() else {int(t)}
             target.setdefault(name, set()).update(members)
     return nodes, elements, elsets, nsets, blocks
-
-
-def read_frd_displacements(path):
-    """Node id -> (ux, uy, uz) from the ASCII DISP block of a CalculiX .frd file."""
-    out, lines, i = {}, open(path).read().splitlines(), 0
-    while i < len(lines):
-        if lines[i].startswith(" -4  DISP"):
-            i += 1
-            while not lines[i].startswith(" -3"):
-                line = lines[i]
-                if line.startswith(" -1"):
-                    out[int(line[3:13])] = tuple(float(line[13 + 12 * k:25 + 12 * k]) for k in range(3))
-                i += 1
-        i += 1
-    return out
 
 
 def read_vtu(path):

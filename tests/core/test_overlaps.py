@@ -154,8 +154,7 @@ def test_phantom_overlap_with_bone():
 
 @pytest.fixture(scope="module")
 def knee():
-    if not KNEE.exists():
-        pytest.skip("real data not available")
+    assert KNEE.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
     return load_manifest(KNEE)
 

@@ -218,7 +218,7 @@ def test_thin_fold():
 
 
 def test_phantom_fold():
-    phantom = pytest.importorskip("core.phantom")
+    import core.phantom as phantom
     fold = [o for o in phantom.make_phantom().objects if o.name == phantom.KNOWN["fold"]][0]
     v, f = fold.vertices, fold.faces
     assert pymeshlab_faces(v, f) > 0
@@ -339,7 +339,6 @@ def test_clean_degenerate_drops_duplicated_faces():
 # real data
 
 
-@pytest.mark.skipif(not (DATA / "cartilage_acetabulum_l.ply").exists(), reason="real data not available")
 def test_acetabulum_cartilage():
     v, f = read_surface(DATA / "cartilage_acetabulum_l.ply")
     assert mesh.topology(f).misoriented_edges == 3

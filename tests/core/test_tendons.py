@@ -285,8 +285,7 @@ def test_phantom_soleus_reaches_the_foot():
 
 @pytest.fixture(scope="module")
 def lower_leg():
-    if not LOWER_LEG.exists():
-        pytest.skip("real data not available")
+    assert LOWER_LEG.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
     return load_manifest(LOWER_LEG)
 

@@ -28,8 +28,7 @@ BONES = ("calcaneus_l", "tibia_l", "fibula_l", "talus_l")
 
 @pytest.fixture(scope="module")
 def pipeline():
-    if not LOWER_LEG.exists():
-        pytest.skip("real data not available")
+    assert LOWER_LEG.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
     ds = load_manifest(LOWER_LEG)
     p = defaults()
