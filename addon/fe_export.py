@@ -30,7 +30,7 @@ def build_model(scene, name, names=None):
         surface = scene.objects.get(t.sinew.muscle)
         nodes, tets = stages.tet_arrays(t, scene)
         hulls = stages.hull_arrays(surface, scene) if surface is not None else {}
-        sets = core_hulls.node_sets(nodes, hulls) if hulls else {}
+        sets = core_hulls.node_sets(nodes, hulls, min_nodes=core_hulls.MIN_ATTACHMENT_NODES) if hulls else {}
         parts.append(Part(t.sinew.muscle, t.sinew.role, nodes, tets, node_sets=sets))
     if not parts:
         raise SinewError("no tet meshes in the scene: run Tetrahedralize first", stage="export")

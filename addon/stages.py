@@ -386,7 +386,8 @@ def run_tetmesh_job(job, cancel=None):
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
         job["vertices"], job["faces"], sizing=job["sizing"], backend=job["backend"], name=job["name"],
         cancel=cancel)
-    sets = core_hulls.node_sets(nodes, job["hulls"]) if job["hulls"] else {}
+    sets = (core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
+            if job["hulls"] else {})
     return nodes, tets, result, sets
 
 

@@ -47,23 +47,29 @@ def region_hull(vertices, indices, *, grow=0.5, name=None):
     return hv, hf
 
 
+def _planes(hv, hf):
+    """Unit outward normals and offsets of a convex hull's face planes (sliver faces dropped)."""
+    hv = np.asarray(hv, dtype=np.float64)
+    hf = np.asarray(hf, dtype=np.int64)
+    n = np.cross(hv[hf[:, 1]] - hv[hf[:, 0]], hv[hf[:, 2]] - hv[hf[:, 0]])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 1e-12 * max(float(np.ptp(hv, axis=0).max()), 1.0) ** 2  # sliver faces have no plane
+    n = n[keep] / length[keep, None]
+    return n, np.einsum("ij,ij->i", n, hv[hf[keep, 0]])
+
+
 def points_inside(hv, hf, points):
     """Boolean mask: which ``points`` lie inside (or on) the convex hull ``(hv, hf)``.
 
     Exact for convex hulls such as :func:`region_hull` returns: a point is inside when it is on the
     inner side of every face plane.
     """
-    hv = np.asarray(hv, dtype=np.float64)
-    hf = np.asarray(hf, dtype=np.int64)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     mask = np.zeros(len(p), dtype=bool)
     if len(p) == 0 or len(hf) == 0:
         return mask
-    n = np.cross(hv[hf[:, 1]] - hv[hf[:, 0]], hv[hf[:, 2]] - hv[hf[:, 0]])
-    length = np.linalg.norm(n, axis=1)
-    keep = length > 1e-12 * max(float(np.ptp(hv, axis=0).max()), 1.0) ** 2  # sliver faces have no plane
-    n = n[keep] / length[keep, None]
-    offset = np.einsum("ij,ij->i", n, hv[hf[keep, 0]])
+    hv = np.asarray(hv, dtype=np.float64)
+    n, offset = _planes(hv, hf)
     # only points in the hull's bounding box can be inside: skips most of a muscle's nodes
     lo, hi = hv.min(axis=0) - _INSIDE_TOLERANCE, hv.max(axis=0) + _INSIDE_TOLERANCE
     candidates = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
@@ -74,20 +80,40 @@ def points_inside(hv, hf, points):
     return mask
 
 
-def node_sets(nodes, hulls):
+def _nearest_outside(hv, hf, points, count):
+    """The ``count`` points closest to the convex hull (largest plane excess smallest)."""
+    n, offset = _planes(hv, hf)
+    p = np.asarray(points, dtype=np.float64)
+    excess = np.empty(len(p))
+    step = max(1, _CHUNK // max(len(n), 1))
+    for start in range(0, len(p), step):
+        excess[start:start + step] = (p[start:start + step] @ n.T - offset).max(axis=1)
+    return np.argsort(excess, kind="stable")[:count]
+
+
+def node_sets(nodes, hulls, *, min_nodes=0):
     """``{name: int64 indices of the nodes inside that region}`` (eq. 8).
 
     ``hulls`` maps a set name (``"attachment:tibia_l"``, ``"tendon"``) to one hull ``(hv, hf)`` or
     to a list of hulls whose union forms the set (several tendons, two patches on one bone).
+    ``min_nodes``: a region smaller than the tet spacing can hold no node, and an attachment
+    without nodes binds nothing; such a region gets its ``min_nodes`` nearest nodes instead
+    (3 non-collinear nodes hold a part).
     """
     out = {}
     for name, value in hulls.items():
         regions = value if isinstance(value, list) else [value]
         inside = np.zeros(len(nodes), dtype=bool)
         for hv, hf in regions:
-            inside |= points_inside(hv, hf, nodes)
+            found = points_inside(hv, hf, nodes)
+            if found.sum() < min_nodes:
+                found[_nearest_outside(hv, hf, nodes, min_nodes)] = True
+            inside |= found
         out[name] = np.flatnonzero(inside).astype(np.int64)
     return out
+
+
+MIN_ATTACHMENT_NODES = 3
 
 
 def object_hulls(obj, *, vertices=None, grow=0.5):

@@ -164,3 +164,14 @@ def test_phantom_soleus_tet_node_sets(phantom):
         # attachment vertices were taken above z = 250: their grown hull cannot reach below
         assert nodes[got, 2].min() > obj.vertices[att.vertices, 2].min() - 0.5 - 1e-9
     assert not set(sets["attachment:tibia"]) & set(sets["attachment:fibula"])
+
+
+def test_a_region_smaller_than_the_tet_spacing_still_gets_its_nearest_nodes():
+    grid = np.stack(np.meshgrid(*[np.arange(0.0, 10.1, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    tiny = np.array([[5.0, 5.0, 5.0], [5.3, 5.0, 5.0], [5.0, 5.3, 5.0], [5.0, 5.0, 5.3]])
+    hull = region_hull(tiny, np.arange(4), grow=0.1)
+    assert len(node_sets(grid, {"attachment:bone": hull})["attachment:bone"]) == 0
+    got = node_sets(grid, {"attachment:bone": hull}, min_nodes=3)["attachment:bone"]
+    assert len(got) == 3
+    distance = np.linalg.norm(grid - tiny.mean(axis=0), axis=1)
+    assert distance[got].max() <= np.sort(distance)[7] + 1e-9  # corners of the grid cell around it
