@@ -91,10 +91,10 @@ def applies(stage, obj, scene):
 def compute(stage, objects, scene, params, *, progress=None, workers=1):
     """Run one stage on the objects; never raises for one object's bad input.
 
-    ``workers``: worker processes for the stage that runs them (tet meshing)."""
+    ``workers``: worker processes for the stages that run in them (WORKER_STAGES)."""
     start = time.perf_counter()
-    if stage == "tetmesh":
-        run = tetmesh_parallel(objects, scene, params, workers=workers, progress=progress)
+    if stage in WORKER_STAGES:
+        run = run_in_workers(stage, objects, scene, params, workers=workers, progress=progress)
         run.seconds = time.perf_counter() - start
         return run
     run = StageRun(stage)
@@ -288,17 +288,27 @@ def tendon(obj, scene, params):
                                                  after=mark_tendon_faces))
 
 
-def self_intersections(obj, scene, params):
+def self_intersections_job(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
-    new_v, new_f, result = core_self_intersections.remove_self_intersections(
-        vertices, faces, min_edge=params["degenerate_min_edge"], min_angle_deg=params["degenerate_min_angle"],
-        close_holes=params["close_holes"], name=obj.name)
-    record = result.as_dict()
-    unchanged = len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
-        and np.array_equal(new_v, vertices)
-    if unchanged:
+    return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
+            "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
+                        "close_holes": params["close_holes"]}}
+
+
+def run_self_intersections_job(job, cancel=None):
+    """In a worker process: a big mesh can take minutes, and a cancelled one changes nothing."""
+    return core_tetmesh.call_in_subprocess(core_self_intersections.remove_self_intersections_plain,
+                                           name=job["name"], stage="self_intersections", cancel=cancel,
+                                           vertices=job["vertices"], faces=job["faces"], **job["options"])
+
+
+def self_intersections_outcome(obj, scene, job, result):
+    new_v, new_f, record = result
+    vertices, faces = job["vertices"], job["faces"]
+    if len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
+            and np.array_equal(new_v, vertices):
         return Outcome(obj, record, None)
-    hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
+    hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
 
 
@@ -391,7 +401,8 @@ def run_tetmesh_job(job, cancel=None):
     return nodes, tets, result, sets
 
 
-def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
+def tetmesh_outcome(obj, scene, job, output):
+    nodes, tets, result, sets = output
     record = result.as_dict()
     record["node_sets"] = {k: int(len(v)) for k, v in sets.items()}
     warnings = []
@@ -419,24 +430,34 @@ def tetmesh_outcome(obj, scene, nodes, tets, result, sets):
     return Outcome(obj, record, write, warnings, changes_surface=False)
 
 
-class TetmeshTask:
-    """Tet meshing of several objects in the background, ``workers`` worker processes at a time.
+#: stages whose work runs in worker processes: (read the scene, run the job, make the Outcome)
+WORKER_STAGES = {
+    "self_intersections": (self_intersections_job, run_self_intersections_job, self_intersections_outcome),
+    "tetmesh": (tetmesh_job, run_tetmesh_job, tetmesh_outcome),
+}
+
+
+class WorkerTask:
+    """One stage on several objects in worker processes, ``workers`` at a time, in the background.
 
     The scene is read when the task is made and written only by :meth:`finish`, both on the main
-    thread; in between, threads wait on the worker processes, so Blender's interface stays live.
-    :meth:`cancel` kills the running workers; a cancelled task changes nothing.
+    thread; in between, threads wait on the worker processes, so Blender's interface stays live and
+    a native crash in a worker cannot take Blender down. :meth:`cancel` kills the running workers;
+    a cancelled task changes nothing.
     """
 
-    def __init__(self, objects, scene, params, *, workers=1):
+    def __init__(self, stage, objects, scene, params, *, workers=1):
         import threading
+        self.stage = stage
+        self.make_job, self.run_job, self.make_outcome = WORKER_STAGES[stage]
         self.scene = scene
         self.objects = list(objects)
         self.failures, self.jobs, self.results = {}, {}, {}
         for obj in self.objects:
             try:
-                self.jobs[obj.name] = tetmesh_job(obj, scene, params)
+                self.jobs[obj.name] = self.make_job(obj, scene, params)
             except SinewError as err:
-                self.failures[obj.name] = str(err.with_context(obj=obj.name, stage="tetmesh"))
+                self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
         self.workers = max(1, workers)
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._work, daemon=True)
@@ -445,12 +466,14 @@ class TetmeshTask:
     def _work(self):
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=self.workers) as pool:
-            futures = {name: pool.submit(run_tetmesh_job, job, self._cancel) for name, job in self.jobs.items()}
+            futures = {name: pool.submit(self.run_job, job, self._cancel) for name, job in self.jobs.items()}
             for name, future in futures.items():
                 try:
                     self.results[name] = future.result()
                 except SinewError as err:
-                    self.results[name] = str(err.with_context(obj=name, stage="tetmesh"))
+                    self.results[name] = str(err.with_context(obj=name, stage=self.stage))
+                except Exception as err:  # a bug, not bad input: still this object's failure, never silent
+                    self.results[name] = f"object {name!r}, stage {self.stage}: internal error {err!r}"
 
     def start(self):
         self._thread.start()
@@ -478,29 +501,33 @@ class TetmeshTask:
 
     def finish(self):
         """The StageRun: outcomes to apply, or failures (all of them if cancelled)."""
-        run = StageRun("tetmesh", failures=dict(self.failures))
+        run = StageRun(self.stage, failures=dict(self.failures))
         if self.cancelled:
             for name in self.jobs:
-                run.failures[name] = f"object {name!r}, stage tetmesh: cancelled"
+                run.failures[name] = f"object {name!r}, stage {self.stage}: cancelled"
             return run
         for obj in self.objects:
-            value = self.results.get(obj.name)
+            if obj.name not in self.jobs:
+                continue  # failed while reading the scene: already in failures
+            value = self.results.get(obj.name, f"object {obj.name!r}, stage {self.stage}: no result")
             if isinstance(value, str):
                 run.failures[obj.name] = value
-            elif value is not None:
-                run.outcomes.append(tetmesh_outcome(obj, self.scene, *value))
+            else:
+                try:
+                    run.outcomes.append(self.make_outcome(obj, self.scene, self.jobs[obj.name], value))
+                except SinewError as err:
+                    run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=self.stage))
         run.seconds = time.perf_counter() - self.started
         return run
 
 
-def tetmesh_parallel(objects, scene, params, *, workers=1, progress=None):
-    task = TetmeshTask(objects, scene, params, workers=workers).start()
+def run_in_workers(stage, objects, scene, params, *, workers=1, progress=None):
+    task = WorkerTask(stage, objects, scene, params, workers=workers).start()
     while not task.wait(0.5):
         if progress:
             progress(task.finished_count, len(task.jobs))
     return task.finish()
 
 
-PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon,
-                     "self_intersections": self_intersections}
+PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon}
 GROUP_STAGES = {"overlaps": overlaps}

@@ -6,6 +6,53 @@ from ..addon.properties import parameters_of
 from .common import finish_run, run_stage, selected_surfaces
 
 
+class BackgroundStage:
+    """A long stage as a modal operator: worker processes do the work while a timer polls them, the
+    interface stays live, Esc kills the workers and changes nothing. Scripts (``execute``) block."""
+    stage = None
+
+    def execute(self, context):
+        return run_stage(self, context, self.stage)
+
+    def invoke(self, context, event):
+        objects = selected_surfaces(context)
+        if not objects:
+            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+            return {"CANCELLED"}
+        scene = context.scene
+        self._task = stages.WorkerTask(self.stage, objects, scene, parameters_of(scene),
+                                       workers=scene.sinew.workers)
+        if self._task.failures:
+            self.report({"ERROR"}, next(iter(self._task.failures.values())) + "; nothing was changed")
+            return {"CANCELLED"}
+        self._task.start()
+        wm = context.window_manager
+        wm.progress_begin(0, len(self._task.jobs))
+        self._timer = wm.event_timer_add(0.25, window=context.window)
+        wm.modal_handler_add(self)
+        self.report({"INFO"}, f"{self.bl_label}: {len(self._task.jobs)} object(s) in the background; Esc cancels")
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._task.cancel()
+            self._end(context)
+            self.report({"WARNING"}, f"{self.bl_label} cancelled; nothing was changed")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        context.window_manager.progress_update(self._task.finished_count)
+        if not self._task.done:
+            return {"PASS_THROUGH"}
+        self._end(context)
+        return finish_run(self, context, self._task.finish())
+
+    def _end(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+
+
 class SINEW_OT_build_hulls(bpy.types.Operator):
     """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hull
     objects (paper 3.8), so the regions survive any later change of topology"""
@@ -28,15 +75,13 @@ class SINEW_OT_generate_tendons(bpy.types.Operator):
         return run_stage(self, context, "tendon")
 
 
-class SINEW_OT_remove_self_intersections(bpy.types.Operator):
+class SINEW_OT_remove_self_intersections(BackgroundStage, bpy.types.Operator):
     """Remove the inverted folds of the selected surfaces and clean degenerate triangles; the result
-    stays closed (paper 3.5)"""
+    stays closed (paper 3.5). Runs in the background: Esc cancels"""
     bl_idname = "sinew.remove_self_intersections"
     bl_label = "Remove Self-Intersections"
     bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        return run_stage(self, context, "self_intersections")
+    stage = "self_intersections"
 
 
 class SINEW_OT_remove_overlaps(bpy.types.Operator):
@@ -50,52 +95,13 @@ class SINEW_OT_remove_overlaps(bpy.types.Operator):
         return run_stage(self, context, "overlaps")
 
 
-class SINEW_OT_tetrahedralize(bpy.types.Operator):
+class SINEW_OT_tetrahedralize(BackgroundStage, bpy.types.Operator):
     """Make a tetrahedral mesh of each selected surface with its role's sizing (paper 3.7, Table 1);
     each appears as an object in the 'Tet Meshes' collection. Runs in the background: Esc cancels"""
     bl_idname = "sinew.tetrahedralize"
     bl_label = "Tetrahedralize"
     bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):  # scripts and the batch: blocking
-        return run_stage(self, context, "tetmesh")
-
-    def invoke(self, context, event):  # the interface: worker processes, a timer, Esc to cancel
-        objects = selected_surfaces(context)
-        if not objects:
-            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
-            return {"CANCELLED"}
-        scene = context.scene
-        self._task = stages.TetmeshTask(objects, scene, parameters_of(scene), workers=scene.sinew.workers)
-        if self._task.failures:
-            self.report({"ERROR"}, next(iter(self._task.failures.values())) + "; nothing was changed")
-            return {"CANCELLED"}
-        self._task.start()
-        wm = context.window_manager
-        wm.progress_begin(0, len(self._task.jobs))
-        self._timer = wm.event_timer_add(0.25, window=context.window)
-        wm.modal_handler_add(self)
-        self.report({"INFO"}, f"meshing {len(self._task.jobs)} object(s) in the background; Esc cancels")
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        if event.type == "ESC":
-            self._task.cancel()
-            self._end(context)
-            self.report({"WARNING"}, "Tetrahedralize cancelled; nothing was changed")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        context.window_manager.progress_update(self._task.finished_count)
-        if not self._task.done:
-            return {"PASS_THROUGH"}
-        self._end(context)
-        return finish_run(self, context, self._task.finish())
-
-    def _end(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
+    stage = "tetmesh"
 
 
 CLASSES = (SINEW_OT_build_hulls, SINEW_OT_generate_tendons, SINEW_OT_remove_self_intersections,

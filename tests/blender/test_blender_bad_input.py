@@ -452,7 +452,7 @@ def test_cancelled_meshing_changes_nothing(scene):
     params = import_module(MODULE + ".addon.properties").parameters_of(scene)
     params["tet_backend"] = "tetwild"
     before = snapshot(scene)
-    task = stages.TetmeshTask([obj], scene, params).start()
+    task = stages.WorkerTask("tetmesh", [obj], scene, params).start()
     time.sleep(0.5)
     task.cancel()
     run = task.finish()

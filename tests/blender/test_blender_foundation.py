@@ -225,3 +225,16 @@ def test_open_surface_fails_clearly_unless_holes_are_closed(scene):
     obj.data.loops.foreach_get("vertex_index", loops)
     from core.mesh import topology
     assert topology(loops.reshape(-1, 3)).closed
+
+
+def test_every_icon_the_interface_draws_exists(sinew):
+    """Panels are not drawn in the background bpy module, so a bad icon name would only show up
+    in a user's Blender (as a TypeError in the panel): check the names against Blender's list."""
+    import re
+    from pathlib import Path
+    root = Path(sinew.__file__).parent
+    used = {spec[2] for spec in sinew.panels.STAGE_PANELS}
+    for path in list((root / "panels").glob("*.py")) + list((root / "operators").glob("*.py")):
+        used |= set(re.findall(r'icon="([A-Z0-9_]+)"', path.read_text()))
+    icons = set(bpy.types.UILayout.bl_rna.functions["operator"].parameters["icon"].enum_items.keys())
+    assert len(used) > 10 and used <= icons, used - icons

@@ -127,7 +127,7 @@ def test_tet_meshing_runs_in_the_background_and_cancels_cleanly(phantom_scene):
     scene = phantom_scene
     scene.sinew.parameters.tet_backend = "tetwild"  # slow enough to cancel mid-way
     n_objects = len(scene.objects)
-    task = stages.TetmeshTask([scene.objects["gastrocnemius"], scene.objects["soleus"]], scene,
+    task = stages.WorkerTask("tetmesh", [scene.objects["gastrocnemius"], scene.objects["soleus"]], scene,
                               properties.parameters_of(scene), workers=2).start()
     time.sleep(1.0)
     assert not task.done  # the main thread is free while the workers mesh
