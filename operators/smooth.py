@@ -1,16 +1,13 @@
 import bpy
 
-from .common import run_stage
+from .stages import StageOperator
 
 
-class SINEW_OT_smooth_surfaces(bpy.types.Operator):
+class SINEW_OT_smooth_surfaces(StageOperator, bpy.types.Operator):
     """Taubin-smooth the selected surfaces (paper 3.3); vertex order is kept"""
     bl_idname = "sinew.smooth_surfaces"
     bl_label = "Smooth Surfaces"
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        return run_stage(self, context, "smooth")
+    stage = "smooth"
 
 
 CLASSES = (SINEW_OT_smooth_surfaces,)

@@ -6,13 +6,18 @@ from ..addon.properties import parameters_of
 from .common import finish_run, run_stage, selected_surfaces
 
 
-class BackgroundStage:
-    """A long stage as a modal operator: worker processes do the work while a timer polls them, the
-    interface stays live, Esc kills the workers and changes nothing. Scripts (``execute``) block."""
+class StageOperator:
+    """An operator running one pipeline stage (``stage``) on the selected surfaces."""
     stage = None
+    bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
         return run_stage(self, context, self.stage)
+
+
+class BackgroundStage(StageOperator):
+    """A long stage as a modal operator: worker processes do the work while a timer polls them, the
+    interface stays live, Esc kills the workers and changes nothing. Scripts (``execute``) block."""
 
     def invoke(self, context, event):
         objects = selected_surfaces(context)
@@ -53,26 +58,20 @@ class BackgroundStage:
         wm.progress_end()
 
 
-class SINEW_OT_build_hulls(bpy.types.Operator):
+class SINEW_OT_build_hulls(StageOperator, bpy.types.Operator):
     """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hull
     objects (paper 3.8), so the regions survive any later change of topology"""
     bl_idname = "sinew.build_hulls"
     bl_label = "Build Attachment Hulls"
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        return run_stage(self, context, "hulls")
+    stage = "hulls"
 
 
-class SINEW_OT_generate_tendons(bpy.types.Operator):
+class SINEW_OT_generate_tendons(StageOperator, bpy.types.Operator):
     """Extrude the bottom of each selected muscle down to the top of its foot bone and tag the new
     part as tendon, with an attachment to the bone (paper 3.4)"""
     bl_idname = "sinew.generate_tendons"
     bl_label = "Generate Missing Tendons"
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        return run_stage(self, context, "tendon")
+    stage = "tendon"
 
 
 class SINEW_OT_remove_self_intersections(BackgroundStage, bpy.types.Operator):
@@ -80,19 +79,15 @@ class SINEW_OT_remove_self_intersections(BackgroundStage, bpy.types.Operator):
     stays closed (paper 3.5). Runs in the background: Esc cancels"""
     bl_idname = "sinew.remove_self_intersections"
     bl_label = "Remove Self-Intersections"
-    bl_options = {"REGISTER", "UNDO"}
     stage = "self_intersections"
 
 
-class SINEW_OT_remove_overlaps(bpy.types.Operator):
+class SINEW_OT_remove_overlaps(StageOperator, bpy.types.Operator):
     """Subtract a grown copy of each later object from each earlier one among the selected
     surfaces; bones last, larger volumes first (paper 3.6)"""
     bl_idname = "sinew.remove_overlaps"
     bl_label = "Remove Overlaps"
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        return run_stage(self, context, "overlaps")
+    stage = "overlaps"
 
 
 class SINEW_OT_tetrahedralize(BackgroundStage, bpy.types.Operator):
@@ -100,7 +95,6 @@ class SINEW_OT_tetrahedralize(BackgroundStage, bpy.types.Operator):
     each appears as an object in the 'Tet Meshes' collection. Runs in the background: Esc cancels"""
     bl_idname = "sinew.tetrahedralize"
     bl_label = "Tetrahedralize"
-    bl_options = {"REGISTER", "UNDO"}
     stage = "tetmesh"
 
 
