@@ -23,6 +23,9 @@ def _parser():
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--jobs", type=int, default=1,
                      help="with several sources: how many run at the same time (default 1)")
+    run.add_argument("--task-index", type=int, metavar="K",
+                     help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
+                     "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)")
     run.add_argument("--stages", help="comma-separated stages to run (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
@@ -85,6 +88,13 @@ def main(argv):
     except SystemExit as stop:  # argparse exits on --help or bad arguments
         return int(stop.code or 0)
     try:
+        if args.task_index is not None:
+            if not 1 <= args.task_index <= len(args.sources):
+                raise SinewError(f"--task-index {args.task_index} is outside 1..{len(args.sources)} "
+                                 "(the number of sources)", stage="cohort")
+            source = args.sources[args.task_index - 1]
+            args.out = str(Path(args.out) / Path(source).stem)
+            args.sources = [source]
         if len(args.sources) > 1:
             options = [o for o in ("--force",) if args.force]
             options += [x for k in ("stages", "params", "workers") if getattr(args, k) is not None

@@ -192,6 +192,12 @@ def test_cohort_of_manifests_runs_each_in_its_own_process(sinew, tmp_path):
     for name in ("subject_a", "subject_b"):
         report = json.loads((out / name / "report.json").read_text())
         assert report["dataset"] == name and report["objects"]["popliteus_l"]["status"] == "ok"
+    # one task of a job array: the same command with --task-index runs only that source
+    array = tmp_path / "array"
+    assert cli.main(["run", *sources, "--out", str(array), "--stages", "smooth", "--task-index", "2"]) == 0
+    assert [p.name for p in array.iterdir()] == ["subject_b"]
+    assert json.loads((array / "subject_b" / "report.json").read_text())["dataset"] == "subject_b"
+    assert cli.main(["run", *sources, "--out", str(array), "--task-index", "3"]) == 2
 
 
 def test_superior_axis_from_the_tibia(scene):
