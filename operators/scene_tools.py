@@ -18,7 +18,7 @@ class SINEW_OT_set_role(bpy.types.Operator):
     role: bpy.props.EnumProperty(name="Role", items=ROLE_ITEMS, default="muscle")
 
     def execute(self, context):
-        objects = [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+        objects = selected_surfaces(context)
         if not objects:
             self.report({"ERROR"}, "Select one or more mesh objects")
             return {"CANCELLED"}

@@ -244,3 +244,28 @@ def test_every_icon_the_interface_draws_exists(sinew):
         used |= set(re.findall(r'icon="([A-Z0-9_]+)"', path.read_text()))
     icons = set(bpy.types.UILayout.bl_rna.functions["operator"].parameters["icon"].enum_items.keys())
     assert len(used) > 10 and used <= icons, used - icons
+
+
+def test_roles_and_parameter_presets(scene, tmp_path):
+    import_manifest(LOWER_LEG)
+    for o in scene.objects:
+        o.select_set(o.name in ("popliteus_l", "soleus_l"))
+    assert call(bpy.ops.sinew.set_role, role="tendon") == {"FINISHED"}
+    assert {scene.objects[n].sinew.role for n in ("popliteus_l", "soleus_l")} == {"tendon"}
+    assert scene.objects["tibia_l"].sinew.role == "bone"
+    params = scene.sinew.parameters
+    params.smooth_iterations, params.tet_backend, params.close_holes = 250, "tetwild", True
+    preset = tmp_path / "preset.toml"
+    assert call(bpy.ops.sinew.save_preset, filepath=str(preset)) == {"FINISHED"}
+    assert "smooth_iterations = 250" in preset.read_text()
+    assert call(bpy.ops.sinew.reset_parameters) == {"FINISHED"}
+    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (1000, "auto", False)
+    assert call(bpy.ops.sinew.load_preset, filepath=str(preset)) == {"FINISHED"}
+    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (250, "tetwild", True)
+    # the same file drives the batch run
+    from importlib import import_module
+    assert import_module(MODULE + ".core.parameters").load_toml(preset)["smooth_iterations"] == 250
+    preset.write_text("[smooth]\nsmooth_iterations = -5\n")
+    with pytest.raises(RuntimeError, match="smooth_iterations"):
+        call(bpy.ops.sinew.load_preset, filepath=str(preset))
+    assert params.smooth_iterations == 250
