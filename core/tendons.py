@@ -52,7 +52,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
-from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology
+from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
 from .self_intersections import find_self_intersections
 
 STAGE = "tendon"
@@ -227,8 +227,8 @@ def _moving_part(f, below, lowest, adj):
     islands = rest[pieces != np.argmax(np.bincount(pieces))] if n_parts > 1 else rest[:0]
     part[islands] = True
     he = edges_of(f[part])
-    _, inv, count = np.unique(np.sort(he, axis=1), axis=0, return_inverse=True, return_counts=True)
-    border = he[count[inv.reshape(-1)] == 1]
+    _, inv = unique_edges(f[part])
+    border = he[np.bincount(inv)[inv] == 1]
     n_faces = int(part.sum())
     if len(np.unique(f[part])) - (3 * n_faces + len(border)) // 2 + n_faces != 1:
         return None  # a handle, or more than one border loop: not a disk

@@ -16,13 +16,14 @@ def run_stage(operator, context, stage, objects=None):
     if not objects:
         operator.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
         return {"CANCELLED"}
-    expected = stages.expected_seconds(stage, objects, parameters_of(scene))
+    params = parameters_of(scene)
+    expected = stages.expected_seconds(stage, objects, params)
     if expected is not None and expected > 30:  # shown in the status bar and the info log
         operator.report({"INFO"}, f"{stage}: about {expected:.0f} s expected for {len(objects)} object(s)")
     wm = context.window_manager
     wm.progress_begin(0, len(objects))
     try:
-        run = stages.compute(stage, objects, scene, parameters_of(scene), workers=scene.sinew.workers,
+        run = stages.compute(stage, objects, scene, params, workers=scene.sinew.workers,
                              progress=lambda i, n: wm.progress_update(i))
     finally:
         wm.progress_end()

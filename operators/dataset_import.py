@@ -9,6 +9,15 @@ from ..core.mesh import as_surface
 from ..core.surface_io import read_surface
 
 
+def select_only(context, objects):
+    """Make the imported objects the selection, the first one active (ready for the stages)."""
+    for obj in context.selected_objects:
+        obj.select_set(False)
+    for obj in objects:
+        obj.select_set(True)
+    context.view_layer.objects.active = objects[0]
+
+
 class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
     """Import a sinew-dataset/1 manifest: surfaces with roles, attachments and tendons"""
     bl_idname = "sinew.import_dataset"
@@ -31,11 +40,7 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
         objects = import_dataset(dataset, context.scene)
         for problem in dataset.problems.values():
             self.report({"WARNING"}, problem)
-        for obj in context.selected_objects:
-            obj.select_set(False)
-        for obj in objects:
-            obj.select_set(True)
-        context.view_layer.objects.active = objects[0]
+        select_only(context, objects)
         self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), "
                     f"{len(dataset.problems)} skipped")
         return {"FINISHED"}
@@ -51,11 +56,7 @@ class SINEW_OT_add_phantom(bpy.types.Operator):
     def execute(self, context):
         from ..core.phantom import make_phantom
         objects = import_dataset(make_phantom(), context.scene)
-        for obj in context.selected_objects:
-            obj.select_set(False)
-        for obj in objects:
-            obj.select_set(True)
-        context.view_layer.objects.active = objects[0]
+        select_only(context, objects)
         self.report({"INFO"}, f"added the phantom: {len(objects)} objects")
         return {"FINISHED"}
 
