@@ -105,70 +105,110 @@ def _scale(v):
     return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) or 1.0
 
 
-def _bounding_spheres(v, f):
-    lo = v[f].min(axis=1)
-    hi = v[f].max(axis=1)
-    return 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1), lo, hi
+def _spheres(tri):
+    """Bounding sphere per triangle (k, 3, 3): the centroid and its largest vertex distance."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    centre = (a + b + c) / 3.0
+    r2 = np.maximum(np.maximum(((a - centre) ** 2).sum(axis=1), ((b - centre) ** 2).sum(axis=1)),
+                    ((c - centre) ** 2).sum(axis=1))
+    return centre, np.sqrt(r2)
 
 
-def _ball_pairs(tree, idx, centre, radius, reach):
-    """(query index, idx of tree point) for every tree point within radius + reach of a query."""
-    hits = tree.query_ball_point(centre, radius + reach)
-    counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
-    if counts.sum() == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    j = idx[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if len(h)])]
-    return np.repeat(np.arange(len(hits)), counts), j
+def _reach(*radii):
+    """The sphere radius most faces stay under: 2 x reach is the one fixed k-d tree query radius
+    (candidates grow with its square); larger faces are cut into pieces."""
+    both = np.concatenate(radii)
+    return min(float(np.quantile(both, 0.99)), 1.5 * float(np.median(both)))
 
 
-def _candidate_pairs(centre_a, radius_a, centre_b=None, radius_b=None):
-    """Pairs of faces whose bounding spheres overlap: (i, j), i in a, j in b (i < j when b is a).
+def _pieces(tri, owner, limit):
+    """Cut triangles at the midpoint of their longest edge until every piece's bounding sphere is
+    under ``limit``: (centres, radii, owner face) of the pieces.
 
-    Most faces are about the same size, so one fixed-radius k-d tree query covers them; the few
-    unusually large faces get ball queries of their own.
-    """
-    self_pairs = centre_b is None
-    if self_pairs:
-        centre_b, radius_b = centre_a, radius_a
-    both = np.concatenate([radius_a, radius_b])
-    # query radius 2 * typical: candidates grow with its square, ball queries with the big faces
-    typical = min(float(np.quantile(both, 0.99)), 1.5 * float(np.median(both)))
-    big_a, big_b = np.flatnonzero(radius_a > typical), np.flatnonzero(radius_b > typical)
-    ia, ib = np.flatnonzero(radius_a <= typical), np.flatnonzero(radius_b <= typical)
-    tree_a = cKDTree(centre_a[ia])
-    if self_pairs:
-        p = tree_a.query_pairs(2.0 * typical, output_type="ndarray")   # i < j already
-        found = [ia[p] if len(ia) < len(centre_a) else p]
-        tree_b = tree_a
-    else:
-        tree_b = cKDTree(centre_b[ib])
-        p = tree_a.sparse_distance_matrix(tree_b, 2.0 * typical, output_type="ndarray")
-        found = [np.stack([ia[p["i"]], ib[p["j"]]], axis=1)]
-    if len(big_a):
-        q, j = _ball_pairs(tree_b, ib, centre_a[big_a], radius_a[big_a], typical)
-        found.append(np.stack([big_a[q], j], axis=1))
-    if len(big_b) and not self_pairs:
-        q, i = _ball_pairs(tree_a, ia, centre_b[big_b], radius_b[big_b], typical)
-        found.append(np.stack([i, big_b[q]], axis=1))
-    if len(big_a) and len(big_b):
-        q, j = _ball_pairs(cKDTree(centre_b[big_b]), big_b, centre_a[big_a], radius_a[big_a],
-                           radius_b[big_b].max())
-        found.append(np.stack([big_a[q], j], axis=1))
-    if len(found) == 1:
-        return found[0].astype(np.int64, copy=False)
-    extra = np.concatenate(found[1:]).astype(np.int64)
-    if self_pairs:
-        extra = np.sort(extra, axis=1)
-        extra = extra[extra[:, 0] != extra[:, 1]]
-    key = np.unique(extra[:, 0] * len(centre_b) + extra[:, 1])
-    pairs = np.concatenate([found[0].astype(np.int64, copy=False),
-                            np.stack([key // len(centre_b), key % len(centre_b)], axis=1)])
-    return pairs
+    A long sliver (a fold's wall can be 20 mm by 1 mm) is badly bounded by one sphere, which
+    then meets thousands of faces; its pieces meet only what is near the sliver itself."""
+    centres, radii, owners = [], [], []
+    while len(tri):
+        c, r = _spheres(tri)
+        done = r <= limit
+        centres.append(c[done])
+        radii.append(r[done])
+        owners.append(owner[done])
+        tri, owner = tri[~done], owner[~done]
+        if len(tri):
+            edge = tri[:, [1, 2, 0]] - tri                     # edge k runs from vertex k to k + 1
+            k = np.einsum("kij,kij->ki", edge, edge).argmax(axis=1)
+            rows = np.arange(len(tri))
+            a, b, o = tri[rows, k], tri[rows, (k + 1) % 3], tri[rows, (k + 2) % 3]
+            m = 0.5 * (a + b)
+            tri = np.concatenate([np.stack([a, m, o], axis=1), np.stack([m, b, o], axis=1)])
+            owner = np.concatenate([owner, owner])
+    return np.concatenate(centres), np.concatenate(radii), np.concatenate(owners)
 
 
-def _box_overlap(lo_a, hi_a, lo_b, hi_b, pairs, tol):
+class _SphereSet:
+    """The faces of one surface as spheres in k-d trees, by size: faces up to ``reach`` as they
+    are (level 0), larger ones cut into pieces (:func:`_pieces`) binned by radius into levels k
+    with radii up to reach * 2^k; two levels are queried at the sum of their largest radii."""
+    LEVELS = 3   # largest pieces 8 x reach: on a folded 109k-face muscle the fastest of 1-4 levels
+
+    def __init__(self, tri, centre, radius, reach):
+        self.small = np.flatnonzero(radius <= reach)
+        self.small_radius = radius[self.small]
+        self.tree = cKDTree(centre[self.small], balanced_tree=False, compact_nodes=False)
+        self.levels = [(self.tree, self.small_radius, self.small, reach)]
+        big = np.flatnonzero(radius > reach)
+        if len(big):
+            c, r, owner = _pieces(tri[big], big, reach * 2.0 ** self.LEVELS)
+            level = np.clip(np.ceil(np.log2(r / reach)), 1, self.LEVELS).astype(np.int64)
+            for k in range(1, self.LEVELS + 1):
+                at = np.flatnonzero(level == k)
+                if len(at):
+                    self.levels.append((cKDTree(c[at], balanced_tree=False, compact_nodes=False), r[at],
+                                        owner[at], reach * 2.0 ** k))
+
+    def near(self, other):
+        """Pairs (face here, face of other) whose spheres (or pieces' spheres) overlap, owners
+        repeated; with itself, pairs within level 0 are left to the caller (they are most of
+        them, and cheaper to test for shared vertices first)."""
+        found = []
+        for a, (tree_a, radius_a, owner_a, reach_a) in enumerate(self.levels):
+            for b, (tree_b, radius_b, owner_b, reach_b) in enumerate(other.levels):
+                if other is self and b < a or other is self and a == b == 0:
+                    continue
+                if other is self and a == b:
+                    p = tree_a.query_pairs(2.0 * reach_a, output_type="ndarray")
+                    d = np.linalg.norm(tree_a.data[p[:, 0]] - tree_a.data[p[:, 1]], axis=1)
+                    found.append(owner_a[p[d <= radius_a[p[:, 0]] + radius_a[p[:, 1]]]])
+                    continue
+                q = tree_a.sparse_distance_matrix(tree_b, reach_a + reach_b, output_type="ndarray")
+                q = q[q["v"] <= radius_a[q["i"]] + radius_b[q["j"]]]
+                found.append(np.stack([owner_a[q["i"]], owner_b[q["j"]]], axis=1))
+        return found
+
+
+def _unique_pairs(parts, n, *, ordered):
+    """One copy of each pair (pieces of one face find the same partner many times); ``ordered``
+    (a surface with itself): (i, j) and (j, i) are one pair, given as i < j, and (i, i) is none."""
+    p = np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
+    if ordered:
+        p = np.sort(p, axis=1)
+        p = p[p[:, 0] != p[:, 1]]
+    key = np.unique(p[:, 0].astype(np.int64) * n + p[:, 1])
+    return np.stack([key // n, key % n], axis=1)
+
+
+def _shares_vertex(columns, pairs):
+    """Per pair of faces: do they have a vertex index in common? ``columns``: the three vertex
+    columns of the faces as separate contiguous arrays (gathering from them is twice as fast
+    as gathering rows, and this runs on a million pairs)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    return ((lo_a[i] <= hi_b[j] + tol) & (lo_b[j] <= hi_a[i] + tol)).all(axis=1)
+    b0, b1, b2 = (c[j] for c in columns)
+    share = np.zeros(len(pairs), dtype=bool)
+    for c in columns:
+        a = c[i]
+        share |= (a == b0) | (a == b1) | (a == b2)
+    return share
 
 
 def _interval(d, p):
@@ -241,61 +281,86 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
         lo_a, hi_a = _interval(d_a[k], np.einsum("kij,kj->ki", ta[k], line))
         lo_b, hi_b = _interval(d_b[k], np.einsum("kij,kj->ki", tb[k], line))
         result[sub[k]] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
-    k = np.flatnonzero(coplanar)
+    # a zero-area face has no plane of its own (its normal is zero, so everything seems to lie
+    # in it): it bounds nothing and crosses nothing; degenerate cleanup removes it
+    k = np.flatnonzero(coplanar & na[i].any(axis=1) & nb[j].any(axis=1))
     if len(k):
         result[sub[k]] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
     return result
 
 
-def _simple_stars(v, f, normals):
+def _simple_stars(f, tri, normal, n_vertices):
     """Per vertex: do its faces project one-to-one onto the plane across its normal?
 
     Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
     vertex need a test only around vertices where this fails (folds, sharp cones).
     """
     p = f.ravel()
-    area_n = np.stack([np.bincount(p, weights=np.repeat(normals[:, k], 3), minlength=len(v))
-                       for k in range(3)], axis=1)
-    length = np.linalg.norm(area_n, axis=1, keepdims=True)
-    vn = np.divide(area_n, length, out=np.zeros_like(area_n), where=length > 0)
-    e1 = v[np.roll(f, -1, axis=1).ravel()] - v[p]
-    e2 = v[np.roll(f, -2, axis=1).ravel()] - v[p]
-    n_p = vn[p]
-    e1 -= np.einsum("ij,ij->i", e1, n_p)[:, None] * n_p
-    e2 -= np.einsum("ij,ij->i", e2, n_p)[:, None] * n_p
-    angle = np.arctan2(np.einsum("ij,ij->i", np.cross(e1, e2), n_p), np.einsum("ij,ij->i", e1, e2))
-    turning = np.bincount(p, weights=angle, minlength=len(v))
-    positive = np.bincount(p, weights=angle <= 1e-9, minlength=len(v)) == 0
+    area_n = np.repeat(normal, 3, axis=0)
+    vn = np.stack([np.bincount(p, weights=area_n[:, k], minlength=n_vertices) for k in range(3)], axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", vn, vn))
+    vn /= np.where(length > 0, length, 1.0)[:, None]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    u0, u1, u2 = b - a, c - b, a - c
+    na, nb, nc = vn[f[:, 0]], vn[f[:, 1]], vn[f[:, 2]]
+
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+    # each corner's angle projected across its vertex normal n, without projecting: the two edges
+    # e1, e2 from the corner give (e1 x e2).n, and e1 x e2 is the face normal at every corner,
+    # and e1.e2 - (e1.n)(e2.n); at corner a e1 = u0, e2 = -u2, at b u1, -u0, at c u2, -u1
+    x = np.stack([dot(u0, na) * dot(u2, na) - dot(u0, u2),
+                  dot(u1, nb) * dot(u0, nb) - dot(u1, u0),
+                  dot(u2, nc) * dot(u1, nc) - dot(u2, u1)], axis=1)
+    y = np.stack([dot(normal, na), dot(normal, nb), dot(normal, nc)], axis=1)
+    angle = np.arctan2(y, x).ravel()
+    turning = np.bincount(p, weights=angle, minlength=n_vertices)
+    positive = np.bincount(p, weights=angle <= 1e-9, minlength=n_vertices) == 0
     return positive & (np.abs(turning - 2 * np.pi) < 1e-6)
+
+
+def _pairs_around(f, marked):
+    """Pairs (i < j, maybe repeated) of faces meeting at a marked vertex."""
+    corner_vertex = f.ravel()
+    corners = np.flatnonzero(marked[corner_vertex])
+    corners = corners[np.argsort(corner_vertex[corners], kind="stable")]
+    vertex, face = corner_vertex[corners], corners // 3
+    start = np.flatnonzero(np.r_[True, vertex[1:] != vertex[:-1]])
+    size = np.diff(np.r_[start, len(vertex)])
+    position = np.arange(len(vertex))
+    partners = np.repeat(start + size, size) - position - 1     # the later faces of the same vertex
+    a = np.repeat(position, partners)
+    b = a + 1 + np.arange(len(a)) - np.repeat(np.cumsum(partners) - partners, partners)
+    return np.sort(np.stack([face[a], face[b]], axis=1), axis=1)
 
 
 def _self_pairs(v, f):
     tri = v[f]
-    centre = tri.mean(axis=1)
-    radius = np.sqrt(((tri - centre[:, None, :]) ** 2).sum(axis=2).max(axis=1))
-    tol = 1e-10 * _scale(v)
-    pairs = _candidate_pairs(centre, radius)
-    f32 = f.astype(np.int32)
+    centre, radius = _spheres(tri)
+    reach = _reach(radius)
+    spheres = _SphereSet(tri, centre, radius, reach)
+    columns = [np.ascontiguousarray(f[:, k], dtype=np.int32) for k in range(3)]
+    # the fixed-radius query among ordinary faces: most of what it finds are neighbours sharing
+    # a vertex, so that (integer) test goes first and the sphere test after it
+    pairs = spheres.small[spheres.tree.query_pairs(2.0 * reach, output_type="ndarray")]
+    pairs = pairs[~_shares_vertex(columns, pairs)]
+    d = centre[pairs[:, 0]] - centre[pairs[:, 1]]
+    reach_sum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
+    parts = [pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]]
+    with_big = spheres.near(spheres)
+    if with_big:
+        pairs = _unique_pairs(with_big, len(f), ordered=True)
+        parts.append(pairs[~_shares_vertex(columns, pairs)])
+    # neighbours sharing a vertex can cross only around a vertex whose star is not simple
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    simple = _simple_stars(v, f, normal)
-    # neighbours sharing a vertex need a test only if the star of a shared vertex is not simple
-    # (column-wise comparisons: reductions over tiny axes are slow in numpy)
-    b0, b1, b2 = (f32[pairs[:, 1], k] for k in range(3))
-    n_shared = np.zeros(len(pairs), dtype=np.int8)
-    folded = np.zeros(len(pairs), dtype=bool)
-    for k in range(3):
-        a_k = f32[pairs[:, 0], k]
-        s_k = (a_k == b0) | (a_k == b1) | (a_k == b2)
-        n_shared += s_k
-        folded |= s_k & ~simple[a_k]
-    test = np.flatnonzero((n_shared == 0) | folded)
-    pairs = pairs[test]
-    close = (np.linalg.norm(centre[pairs[:, 0]] - centre[pairs[:, 1]], axis=1)
-             <= radius[pairs[:, 0]] + radius[pairs[:, 1]] + tol)
-    pairs = pairs[close]
+    around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
+    if len(around):
+        parts.append(_unique_pairs([around], len(f), ordered=True))
+    pairs = np.concatenate(parts)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     unit_n = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
     o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
+    tol = 1e-10 * _scale(v)
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
 
 
@@ -311,15 +376,15 @@ def find_intersections_between(va, fa, vb, fb):
     """Intersecting pairs (k, 2) of (face of a, face of b) between two surfaces."""
     va, fa = mesh.as_surface(va, fa, stage=STAGE)
     vb, fb = mesh.as_surface(vb, fb, stage=STAGE)
-    ca, ra, lo_a, hi_a = _bounding_spheres(va, fa)
-    cb, rb, lo_b, hi_b = _bounding_spheres(vb, fb)
+    tri_a, tri_b = va[fa], vb[fb]
+    (ca, ra), (cb, rb) = _spheres(tri_a), _spheres(tri_b)
+    reach = _reach(ra, rb)
+    near = _SphereSet(tri_a, ca, ra, reach).near(_SphereSet(tri_b, cb, rb, reach))
+    pairs = _unique_pairs(near, len(fb), ordered=False)
     tol = 1e-10 * max(_scale(va), _scale(vb))
-    pairs = _candidate_pairs(ca, ra, cb, rb)
-    pairs = pairs[_box_overlap(lo_a, hi_a, lo_b, hi_b, pairs, tol)]
     na, oa = _face_frames(va, fa)
     nb, ob = _face_frames(vb, fb)
-    pairs = pairs[_triangles_intersect(va[fa], fa, na, oa, vb[fb], fb, nb, ob, pairs, tol,
-                                       same_mesh=False)]
+    pairs = pairs[_triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh=False)]
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
