@@ -211,6 +211,14 @@ def _shares_vertex(columns, pairs):
     return share
 
 
+def _reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol):
+    """Per pair: does each face's sphere reach the other face's plane? Both must, to intersect;
+    a cheap cut for pairs with long faces, whose spheres bound them badly (3x fewer on a fold)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    return ((np.abs(np.einsum("ij,ij->i", na[i], cb[j]) - oa[i]) <= rb[j] + tol)
+            & (np.abs(np.einsum("ij,ij->i", nb[j], ca[i]) - ob[j]) <= ra[i] + tol))
+
+
 def _interval(d, p):
     """Interval, along the line of two planes, of the part of a triangle on the other plane.
 
@@ -339,6 +347,11 @@ def _self_pairs(v, f):
     centre, radius = _spheres(tri)
     reach = _reach(radius)
     spheres = _SphereSet(tri, centre, radius, reach)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    unit_n = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
+    tol = 1e-10 * _scale(v)
     columns = [np.ascontiguousarray(f[:, k], dtype=np.int32) for k in range(3)]
     # the fixed-radius query among ordinary faces: most of what it finds are neighbours sharing
     # a vertex, so that (integer) test goes first and the sphere test after it
@@ -350,17 +363,13 @@ def _self_pairs(v, f):
     with_big = spheres.near(spheres)
     if with_big:
         pairs = _unique_pairs(with_big, len(f), ordered=True)
+        pairs = pairs[_reach_planes(centre, radius, unit_n, o, centre, radius, unit_n, o, pairs, tol)]
         parts.append(pairs[~_shares_vertex(columns, pairs)])
     # neighbours sharing a vertex can cross only around a vertex whose star is not simple
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
     if len(around):
         parts.append(_unique_pairs([around], len(f), ordered=True))
     pairs = np.concatenate(parts)
-    length = np.linalg.norm(normal, axis=1, keepdims=True)
-    unit_n = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
-    o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
-    tol = 1e-10 * _scale(v)
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
 
 
@@ -384,6 +393,7 @@ def find_intersections_between(va, fa, vb, fb):
     tol = 1e-10 * max(_scale(va), _scale(vb))
     na, oa = _face_frames(va, fa)
     nb, ob = _face_frames(vb, fb)
+    pairs = pairs[_reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol)]
     pairs = pairs[_triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh=False)]
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
