@@ -588,6 +588,15 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
     f, dup, opp = _remove_duplicate_faces(f)
     res.duplicate_faces_removed += dup
     res.opposite_faces_removed += opp
+    # only faces with a vertex in the region can change (collapses and flips need both ends in
+    # it), and every face a link or fold-over test looks at has such a vertex: the rounds run on
+    # those faces alone (a few hundred along a boolean cut instead of the whole muscle), the
+    # others are put back unchanged after them
+    whole, untouched = f, np.zeros((0, 3), dtype=f.dtype)
+    if region is not None:
+        active = region[f].any(axis=1)
+        untouched, f = f[~active], f[active]
+    found = res.duplicate_faces_removed + res.opposite_faces_removed
     for _ in range(64):
         v, f, done, left = _collapse_round(v, f, min_edge, region)
         res.edges_collapsed += done
@@ -603,6 +612,9 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
         res.needles_left = left
         if flips == 0:
             break
+    changed = res.edges_collapsed + res.edges_flipped + res.duplicate_faces_removed + res.opposite_faces_removed
+    # unchanged: the faces in their input order (callers keep face indices found before)
+    f = whole if changed == found else np.concatenate([untouched, f])
     if len(f) == 0:
         raise SinewError("the surface vanished while removing degenerate triangles", stage=STAGE)
     v, f, used = mesh.remove_unused_vertices(v, f)

@@ -328,6 +328,27 @@ def test_clean_degenerate_collapses_flips_and_removes_opposite_faces():
     assert len(out_v) < len(v)
 
 
+def test_clean_degenerate_in_a_region_changes_only_that_region():
+    v, f = sphere(3)
+    edges = mesh.unique_edges(f)[0]
+    centre = v[edges].mean(axis=1)
+    near_a, near_b = np.argmin(centre[:, 0]), np.argmax(centre[:, 0])    # opposite sides
+    for a, b in edges[[near_a, near_b]]:
+        v[b] = v[a] + 0.01 * (v[b] - v[a])
+    region = v[:, 0] < v[:, 0].min() + 0.3 * np.ptp(v[:, 0])
+    out_v, out_f, res = clean_degenerate(v, f, min_edge=0.05, region=region)
+    assert res.edges_collapsed == 1 and res.short_edges_left == 0
+    assert_closed_manifold(out_v, out_f)
+    # the short edge outside the region is still there, and every face away from the region
+    # comes back with the same corner positions
+    lengths = np.linalg.norm(out_v[out_f] - out_v[np.roll(out_f, -1, axis=1)], axis=2)
+    assert np.isclose(lengths.min(), np.linalg.norm(v[edges[near_b, 0]] - v[edges[near_b, 1]]))
+    outside = ~region[f].any(axis=1)
+    before = {tuple(np.round(v[t].ravel(), 9)) for t in f[outside]}
+    after = {tuple(np.round(out_v[t].ravel(), 9)) for t in out_f}
+    assert before <= after
+
+
 def test_clean_degenerate_drops_duplicated_faces():
     v, f = sphere(2)
     out_v, out_f, res = clean_degenerate(v, np.vstack([f, f[:3]]), min_edge=0.1)
