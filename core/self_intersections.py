@@ -5,8 +5,9 @@ valid outside (eq. 5-7), grow over valid triangles, and at an intersection curve
 valid continuation, so inverted folds are left out.  Here "valid" is made precise with the
 winding number of the input: the output bounds the region where the winding number is positive.
 
-1. Intersecting triangle pairs are found with a k-d tree over face bounding spheres and a vectorised
-   Moller-style interval test.
+1. Intersecting triangle pairs are found with k-d trees over face bounding spheres (long faces cut
+   into pieces, so a fold's 20 mm walls do not meet thousands of faces), integer and plane tests
+   that drop most candidates cheaply, and a vectorised Moller-style interval test.
 2. The triangles of those pairs are split along the intersection curves (every curve point is keyed
    by what made it: an edge crossing a face, or three faces meeting), so neighbouring splits agree
    exactly and the split mesh is conforming; each split face is re-triangulated with a constrained
