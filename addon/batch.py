@@ -12,6 +12,7 @@ from pathlib import Path
 import bpy
 
 from ..core import parameters as core_parameters
+from ..core import tetmesh as core_tetmesh
 from ..core.dataset import load_manifest
 from ..core.errors import SinewError
 from ..core.mesh import summary
@@ -115,31 +116,13 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
         log(f"[sinew] FAILED {problem}")
     log(f"[sinew] {name}: {len(objects)} objects, {len(problems)} failed to load")
 
-    live = list(objects)
-    for stage in [s for s in report["stages_run"] if s != "export"]:
-        todo = [o for o in live if stages.applies(stage, o, scene)]
-        expected = stages.expected_seconds(stage, todo, values)
-        faces = sum(len(o.data.polygons) for o in todo)
-        log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
-            + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
-        run = stages.compute(stage, todo, scene, values, workers=workers,
-                             progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
-        for outcome in run.outcomes:
-            outcome.apply(scene, stage)
-            report["objects"][outcome.obj.name]["stages"][stage] = outcome.record
-        for failed_name, message in run.failures.items():
-            report["objects"][failed_name].update(status="failed", error=message)
-            log(f"[sinew] FAILED {message}")
-        for warning in run.warnings():
-            report["warnings"].append(f"{stage}: {warning}")
-            log(f"[sinew] warning {stage}: {warning}")
-        if stage == "overlaps":
-            report["overlaps"] = [{k: p[k] for k in ("a", "b", "volume_before_mm3", "volume_after_mm3",
-                                                     "removed_mm3", "method", "error")}
-                                  for p in run.extra.get("pairs", [])]
-        live = [o for o in live if o.name not in run.failures]
-        report["timings_s"][stage] = round(run.seconds, 3)
-        log(f"[sinew] {stage}: {len(run.outcomes)} done, {len(run.failures)} failed, {run.seconds:.1f} s")
+    # the same worker processes for every stage: each interpreter starts once per run
+    processes = [core_tetmesh.Worker() for _ in range(max(1, workers))]
+    try:
+        live = run_stages(report, objects, scene, values, processes, log)
+    finally:
+        for process in processes:
+            process.close()
 
     t0 = time.perf_counter()
     write_surfaces(report, live, scene, out)
@@ -157,6 +140,37 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
     log(f"[sinew] wrote {out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''})")
     return report, (1 if failed else 0)
+
+
+def run_stages(report, objects, scene, values, processes, log):
+    """The chosen stages in order; an object that fails one is left out of the later ones.
+    Returns the objects that passed them all."""
+    live = list(objects)
+    for stage in [s for s in report["stages_run"] if s != "export"]:
+        todo = [o for o in live if stages.applies(stage, o, scene)]
+        expected = stages.expected_seconds(stage, todo, values)
+        faces = sum(len(o.data.polygons) for o in todo)
+        log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
+            + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
+        run = stages.compute(stage, todo, scene, values, processes=processes,
+                             progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
+        for outcome in run.outcomes:
+            outcome.apply(scene, stage)
+            report["objects"][outcome.obj.name]["stages"][stage] = outcome.record
+        for failed_name, message in run.failures.items():
+            report["objects"][failed_name].update(status="failed", error=message)
+            log(f"[sinew] FAILED {message}")
+        for warning in run.warnings():
+            report["warnings"].append(f"{stage}: {warning}")
+            log(f"[sinew] warning {stage}: {warning}")
+        if stage == "overlaps":
+            report["overlaps"] = [{k: p[k] for k in ("a", "b", "volume_before_mm3", "volume_after_mm3",
+                                                     "removed_mm3", "method", "error")}
+                                  for p in run.extra.get("pairs", [])]
+        live = [o for o in live if o.name not in run.failures]
+        report["timings_s"][stage] = round(run.seconds, 3)
+        log(f"[sinew] {stage}: {len(run.outcomes)} done, {len(run.failures)} failed, {run.seconds:.1f} s")
+    return live
 
 
 def write_surfaces(report, objects, scene, out):

@@ -30,7 +30,8 @@ def _parser():
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                     help="worker processes for tet meshing (default: one per core)")
+                     help="worker processes for the per-object stages: smoothing, tendons, "
+                     "self-intersections, tet meshing (default: one per core)")
     return parser
 
 

@@ -71,8 +71,8 @@ class SinewSceneSettings(bpy.types.PropertyGroup):
         "(set at import from the manifest's missing_tendon)")
     workers: bpy.props.IntProperty(
         name="Workers", default=max(1, (os.cpu_count() or 2) - 1), min=1, max=64,
-        description="Objects meshed at the same time, each in its own worker process "
-                    "(one core stays free for Blender)")
+        description="Objects smoothed, given tendons, cleaned or meshed at the same time, each in its "
+                    "own worker process (one core stays free for Blender)")
     last_report: bpy.props.StringProperty(
         name="Last Report", description="JSON record of the last stage run, shown in the panel")
 

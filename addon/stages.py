@@ -19,11 +19,11 @@ from scipy.sparse.csgraph import connected_components
 from ..core import hulls as core_hulls
 from ..core import overlaps as core_overlaps
 from ..core import self_intersections as core_self_intersections
+from ..core import smooth as core_smooth
 from ..core import tendons as core_tendons
 from ..core import tetmesh as core_tetmesh
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
-from ..core.smooth import taubin_smooth
 from . import appearance
 from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object, read_mesh,
                        set_vertex_group, vertex_groups, write_coordinates, write_mesh)
@@ -88,13 +88,15 @@ def applies(stage, obj, scene):
     return True
 
 
-def compute(stage, objects, scene, params, *, progress=None, workers=1):
+def compute(stage, objects, scene, params, *, progress=None, workers=1, processes=None):
     """Run one stage on the objects; never raises for one object's bad input.
 
-    ``workers``: worker processes for the stages that run in them (WORKER_STAGES)."""
+    ``workers``: worker processes for the stages that run in them (WORKER_STAGES); ``processes``:
+    see :class:`WorkerTask`."""
     start = time.perf_counter()
     if stage in WORKER_STAGES:
-        run = run_in_workers(stage, objects, scene, params, workers=workers, progress=progress)
+        run = run_in_workers(stage, objects, scene, params, workers=workers, processes=processes,
+                             progress=progress)
         run.seconds = time.perf_counter() - start
         return run
     run = StageRun(stage)
@@ -223,14 +225,24 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
 
 # --- the stages ---------------------------------------------------------------------------
 
-def smooth(obj, scene, params):
+def smooth_job(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
-    new_vertices, result = taubin_smooth(
-        vertices, faces, lam=params["smooth_lambda"], mu=params["smooth_mu"],
-        iterations=params["smooth_iterations"], volume_warning_percent=params["smooth_volume_warning"])
-    record = result.as_dict()
-    record["triangulated_polygons"] = triangulated
-    warnings = [result.warning] if result.warning else []
+    return {"name": obj.name, "vertices": vertices, "faces": faces, "triangulated": triangulated,
+            "options": {"lam": params["smooth_lambda"], "mu": params["smooth_mu"],
+                        "iterations": params["smooth_iterations"],
+                        "volume_warning_percent": params["smooth_volume_warning"]}}
+
+
+def run_smooth_job(job, cancel=None, worker=None):
+    return core_tetmesh.call_in_subprocess(core_smooth.taubin_smooth_plain, name=job["name"], stage="smooth",
+                                           cancel=cancel, worker=worker, vertices=job["vertices"],
+                                           faces=job["faces"], **job["options"])
+
+
+def smooth_outcome(obj, scene, job, output):
+    new_vertices, record = output
+    record["triangulated_polygons"] = job["triangulated"]
+    warnings = [record["warning"]] if record["warning"] else []
     return Outcome(obj, record, lambda: write_coordinates(obj, scene, new_vertices), warnings)
 
 
@@ -238,7 +250,9 @@ def tendon_target(obj, scene):
     return scene.sinew.tendon_target or obj.sinew.tendon_towards
 
 
-def tendon(obj, scene, params):
+def tendon_job(obj, scene, params):
+    """The muscle, the foot bone's top and the parameters; ``above``: the target bone lies above the
+    muscle, so there is nothing to grow down to and no worker is started."""
     target = tendon_target(obj, scene)
     if not target:
         raise SinewError("no bone to grow a tendon to: set 'Missing Tendon To' on the object or the "
@@ -250,20 +264,36 @@ def tendon(obj, scene, params):
     bone_vertices, _, _ = read_mesh(bone, scene)
     vertices, faces, _ = read_mesh(obj, scene)
     bone_low, muscle_low = float((bone_vertices @ superior).min()), float((vertices @ superior).min())
-    if bone_low > muscle_low:  # nothing to grow down to: the muscle goes on without a tendon
-        record = {"status": "target_above", "target": target, "gap_to_bone_mm": muscle_low - bone_low}
+    return {"name": obj.name, "target": target, "vertices": vertices, "faces": faces, "params": params,
+            "above": bone_low > muscle_low, "gap_to_bone_mm": muscle_low - bone_low,
+            "options": {"foot_top_height": core_tendons.foot_top(bone_vertices, superior), "superior": superior,
+                        "theta_deg": params["tendon_theta"], "row_spacing": params["tendon_row_spacing"],
+                        "end_scale": params["tendon_end_scale"], "min_end_width": params["tendon_min_end_width"],
+                        "smooth_iterations": params["tendon_smooth_iterations"]}}
+
+
+def run_tendon_job(job, cancel=None, worker=None):
+    if job["above"]:
+        return None
+    return core_tetmesh.call_in_subprocess(core_tendons.generate_tendon_plain, name=job["name"], stage="tendon",
+                                           cancel=cancel, worker=worker, vertices=job["vertices"],
+                                           faces=job["faces"], **job["options"])
+
+
+def tendon_outcome(obj, scene, job, output):
+    target = job["target"]
+    if output is None:  # the muscle goes on without a tendon
+        record = {"status": "target_above", "target": target, "gap_to_bone_mm": job["gap_to_bone_mm"]}
         return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
                                            f"(superior is {scene.sinew.superior}); no tendon generated"])
-    new_v, new_f, result = core_tendons.generate_tendon(
-        vertices, faces, foot_top_height=core_tendons.foot_top(bone_vertices, superior), superior=superior,
-        theta_deg=params["tendon_theta"], row_spacing=params["tendon_row_spacing"],
-        end_scale=params["tendon_end_scale"], min_end_width=params["tendon_min_end_width"],
-        smooth_iterations=params["tendon_smooth_iterations"], name=obj.name)
+    new_v, new_f, fields = output
+    result = core_tendons.TendonResult(**fields)
     record = result.as_dict()
     record["target"] = target
     if result.status != "generated":
         return Outcome(obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); "
                                            "no tendon generated"])
+    vertices, faces, params = job["vertices"], job["faces"], job["params"]
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
     grow = params["hull_grow"]
     generated = {TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
@@ -295,11 +325,12 @@ def self_intersections_job(obj, scene, params):
                         "close_holes": params["close_holes"]}}
 
 
-def run_self_intersections_job(job, cancel=None):
+def run_self_intersections_job(job, cancel=None, worker=None):
     """In a worker process: a big mesh can take minutes, and a cancelled one changes nothing."""
     return core_tetmesh.call_in_subprocess(core_self_intersections.remove_self_intersections_plain,
                                            name=job["name"], stage="self_intersections", cancel=cancel,
-                                           vertices=job["vertices"], faces=job["faces"], **job["options"])
+                                           worker=worker, vertices=job["vertices"], faces=job["faces"],
+                                           **job["options"])
 
 
 def self_intersections_outcome(obj, scene, job, result):
@@ -390,12 +421,12 @@ def tetmesh_job(obj, scene, params):
             "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene)}
 
 
-def run_tetmesh_job(job, cancel=None):
+def run_tetmesh_job(job, cancel=None, worker=None):
     """Mesh in a worker process (a native crash cannot take Blender down); no bpy access, so it can
     run in a thread. ``cancel``: a threading.Event that kills the worker when set."""
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
         job["vertices"], job["faces"], sizing=job["sizing"], backend=job["backend"], name=job["name"],
-        cancel=cancel)
+        cancel=cancel, worker=worker)
     sets = (core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
             if job["hulls"] else {})
     return nodes, tets, result, sets
@@ -432,6 +463,8 @@ def tetmesh_outcome(obj, scene, job, output):
 
 #: stages whose work runs in worker processes: (read the scene, run the job, make the Outcome)
 WORKER_STAGES = {
+    "smooth": (smooth_job, run_smooth_job, smooth_outcome),
+    "tendon": (tendon_job, run_tendon_job, tendon_outcome),
     "self_intersections": (self_intersections_job, run_self_intersections_job, self_intersections_outcome),
     "tetmesh": (tetmesh_job, run_tetmesh_job, tetmesh_outcome),
 }
@@ -444,9 +477,13 @@ class WorkerTask:
     thread; in between, threads wait on the worker processes, so Blender's interface stays live and
     a native crash in a worker cannot take Blender down. :meth:`cancel` kills the running workers;
     a cancelled task changes nothing.
+
+    Each worker process takes the next object: starting an interpreter with numpy and scipy costs
+    about as much as smoothing a small muscle. ``processes``: :class:`core.tetmesh.Worker` objects
+    to use instead of ``workers`` new ones, left running for the caller's next stage (the batch).
     """
 
-    def __init__(self, stage, objects, scene, params, *, workers=1):
+    def __init__(self, stage, objects, scene, params, *, workers=1, processes=None):
         import threading
         self.stage = stage
         self.make_job, self.run_job, self.make_outcome = WORKER_STAGES[stage]
@@ -458,22 +495,44 @@ class WorkerTask:
                 self.jobs[obj.name] = self.make_job(obj, scene, params)
             except SinewError as err:
                 self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
-        self.workers = max(1, workers)
+        self._own_processes = processes is None
+        self.processes = [core_tetmesh.Worker() for _ in range(max(1, workers))] if processes is None \
+            else list(processes)
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._work, daemon=True)
         self.started = time.perf_counter()
 
     def _work(self):
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(max_workers=self.workers) as pool:
-            futures = {name: pool.submit(self.run_job, job, self._cancel) for name, job in self.jobs.items()}
-            for name, future in futures.items():
-                try:
-                    self.results[name] = future.result()
-                except SinewError as err:
-                    self.results[name] = str(err.with_context(obj=name, stage=self.stage))
-                except Exception as err:  # a bug, not bad input: still this object's failure, never silent
-                    self.results[name] = f"object {name!r}, stage {self.stage}: internal error {err!r}"
+        import queue
+        from concurrent.futures import ThreadPoolExecutor, as_completed
+        idle = queue.SimpleQueue()
+        for process in self.processes:
+            idle.put(process)
+
+        def run(job):
+            process = idle.get()
+            try:
+                return self.run_job(job, self._cancel, process)
+            finally:
+                idle.put(process)
+
+        try:
+            with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
+                # largest first, so the stage does not end waiting on one big object started last
+                order = sorted(self.jobs, key=lambda name: -len(self.jobs[name]["faces"]))
+                futures = {pool.submit(run, self.jobs[name]): name for name in order}
+                for future in as_completed(futures):
+                    name = futures[future]
+                    try:
+                        self.results[name] = future.result()
+                    except SinewError as err:
+                        self.results[name] = str(err.with_context(obj=name, stage=self.stage))
+                    except Exception as err:  # a bug, not bad input: still this object's failure, never silent
+                        self.results[name] = f"object {name!r}, stage {self.stage}: internal error {err!r}"
+        finally:
+            if self._own_processes:
+                for process in self.processes:
+                    process.close(kill=self._cancel.is_set())
 
     def start(self):
         self._thread.start()
@@ -521,13 +580,13 @@ class WorkerTask:
         return run
 
 
-def run_in_workers(stage, objects, scene, params, *, workers=1, progress=None):
-    task = WorkerTask(stage, objects, scene, params, workers=workers).start()
+def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
+    task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
     while not task.wait(0.5):
         if progress:
             progress(task.finished_count, len(task.jobs))
     return task.finish()
 
 
-PER_OBJECT_STAGES = {"smooth": smooth, "hulls": hulls, "tendon": tendon}
+PER_OBJECT_STAGES = {"hulls": hulls}
 GROUP_STAGES = {"overlaps": overlaps}

@@ -105,3 +105,10 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
                              volume_before_mm3=vol0, volume_after_mm3=vol1, volume_change_percent=float(change),
                              vertices=int(n), faces=int(len(f)), seconds=time.perf_counter() - start,
                              warning=warning)
+
+
+def taubin_smooth_plain(vertices, faces, **options):
+    """:func:`taubin_smooth` for worker processes: the result as a plain dict
+    (``SmoothResult(**record)`` rebuilds it on the caller's side)."""
+    out, result = taubin_smooth(vertices, faces, **options)
+    return out, result.as_dict()

@@ -45,7 +45,7 @@ of the loop and the gap rows are appended. Output faces start with the input fac
 (a face the plane splits keeps one piece there; ``split_faces``), then the other pieces of the
 split faces, then the gap faces.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
@@ -361,6 +361,13 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
         region_faces_grown=int(region.sum()), islands_absorbed=islands, theta_deg=float(theta_deg),
         end_scale=float(end_scale), end_width_mm=end_width, smooth=smooth_record)
 
+
+
+def generate_tendon_plain(vertices, faces, **options):
+    """:func:`generate_tendon` for worker processes: the result as a dict of its fields
+    (``TendonResult(**fields)`` rebuilds it on the caller's side)."""
+    v, f, result = generate_tendon(vertices, faces, **options)
+    return v, f, {item.name: getattr(result, item.name) for item in fields(result)}
 
 def _transverse(d, s):
     """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""

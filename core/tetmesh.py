@@ -47,12 +47,14 @@ reoriented); CGAL's come out positive. Both are checked and fixed per tet, never
 ``does_self_intersect``, 0.1 s on 60k triangles), otherwise fTetWild; the reason is in the result.
 
 Native crashes: both backends are C++; a segfault would take Blender with it.
-:func:`tetrahedralize_in_subprocess` runs the same call in a fresh Python process and turns a
-crash or a timeout into a :class:`SinewError`.
+:func:`tetrahedralize_in_subprocess` runs the same call in another Python process (a fresh one,
+or a :class:`Worker` kept for several objects) and turns a crash or a timeout into a
+:class:`SinewError`.
 """
 import os
 import pickle
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -455,14 +457,14 @@ def tet_quality(nodes, tets):
 
 def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto",
                                  tetwild_options=None, min_piece_fraction=MIN_PIECE_FRACTION,
-                                 name=None, timeout=None, cancel=None):
-    """:func:`tetrahedralize` in a fresh Python process: a native crash, ``timeout`` (seconds) or
-    ``cancel`` (a ``threading.Event``, set from another thread) kills the worker and raises
-    :class:`SinewError` instead of killing the caller (Blender)."""
+                                 name=None, timeout=None, cancel=None, worker=None):
+    """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one): a native
+    crash, ``timeout`` (seconds) or ``cancel`` (a ``threading.Event``, set from another thread)
+    kills the worker and raises :class:`SinewError` instead of killing the caller (Blender)."""
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     nodes, tets, record = call_in_subprocess(
-        _tetrahedralize_plain, timeout=timeout, cancel=cancel, name=name,
+        _tetrahedralize_plain, timeout=timeout, cancel=cancel, name=name, worker=worker,
         vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing.as_dict(),
         backend=backend, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
     return nodes, tets, TetResult(**record)
@@ -475,76 +477,140 @@ def _tetrahedralize_plain(*, sizing, **kwargs):
     return nodes, tets, result.as_dict()
 
 
-# The worker finds this package's parent directory first on sys.path and imports the target there.
+# The worker finds this package's parent directory first on sys.path and imports the targets
+# there; it runs one call per line "N" on stdin (in<N>.pkl -> out<N>.pkl) until stdin closes.
 _BOOTSTRAP = """
-import importlib, pickle, sys
+import importlib, os, pickle, sys
 job = sys.argv[1]
-with open(job + "/in.pkl", "rb") as fh:
-    path, module, function = pickle.load(fh)
-    sys.path[:0] = path
-    kwargs = pickle.load(fh)
-try:
-    out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
-except Exception as err:
-    out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
-with open(job + "/out.tmp", "wb") as fh:
-    pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
-import os
-os.replace(job + "/out.tmp", job + "/out.pkl")
+with open(job + "/path.pkl", "rb") as fh:
+    sys.path[:0] = pickle.load(fh)
+for line in iter(sys.stdin.readline, ""):
+    n = line.strip()
+    with open(f"{job}/in{n}.pkl", "rb") as fh:
+        module, function = pickle.load(fh)
+        kwargs = pickle.load(fh)
+    try:
+        out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
+    except Exception as err:
+        out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
+    del kwargs
+    with open(f"{job}/out{n}.tmp", "wb") as fh:
+        pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    del out
+    os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
 """
 
 
-def call_in_subprocess(function, *, timeout=None, cancel=None, name=None, stage=STAGE, **kwargs):
-    """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
-    data) in a new interpreter; its exceptions, a crash or a timeout raise :class:`SinewError`.
+class Worker:
+    """A worker interpreter that runs calls one after another, so its start-up (Python, numpy,
+    scipy: 0.2-0.3 s, more than smoothing a small muscle) is paid once for many objects.
 
-    The worker is ``sys.executable`` (inside Blender: its bundled Python) with the caller's
-    ``sys.path``; functions of this package are imported there as ``core.<module>``."""
-    package = __package__ or "core"
-    module = function.__module__
-    if module == package or module.startswith(package + "."):
-        module = "core" + module[len(package):]
-    root = str(Path(__file__).resolve().parents[1])
-    path = [root] + [p for p in sys.path if isinstance(p, str)]
-    with tempfile.TemporaryDirectory(prefix="sinew_worker_") as job:
-        with open(os.path.join(job, "in.pkl"), "wb") as fh:
-            pickle.dump((path, module, function.__qualname__), fh)
+    Started by the first :meth:`call`; a crash, timeout or cancel kills it (that call raises
+    :class:`SinewError`) and the next call starts a new one. :meth:`close` ends it."""
+
+    def __init__(self):
+        self._proc = None
+        self._job = None
+        self._calls = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def call(self, function, *, timeout=None, cancel=None, name=None, stage=STAGE, **kwargs):
+        """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
+        if cancel is not None and cancel.is_set():
+            raise SinewError("cancelled", obj=name, stage=stage)
+        package = __package__ or "core"
+        module = function.__module__
+        if module == package or module.startswith(package + "."):
+            module = "core" + module[len(package):]
+        if self._proc is None:
+            self._start()
+        self._calls += 1
+        request = os.path.join(self._job, f"in{self._calls}.pkl")
+        reply = os.path.join(self._job, f"out{self._calls}.pkl")
+        with open(request, "wb") as fh:
+            pickle.dump((module, function.__qualname__), fh)
             pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        with open(os.path.join(job, "log.txt"), "wb") as log:
-            proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, job], stdin=subprocess.DEVNULL,
-                                    stdout=log, stderr=subprocess.STDOUT)
-            try:
-                code = _wait(proc, timeout, cancel, name, stage)
-            finally:
-                if proc.poll() is None:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
-                    proc.kill()
-                    proc.wait()
-        result = os.path.join(job, "out.pkl")
-        if code != 0 or not os.path.exists(result):
-            raise SinewError(f"worker process {_describe_exit(code)}{_last_line(job)}", obj=name, stage=stage)
-        with open(result, "rb") as fh:
-            out = pickle.load(fh)
-    if out[0] == "error":
-        _, kind, message, err_stage = out
-        text = message if kind == "SinewError" else f"{kind}: {message}"
-        raise SinewError(text, obj=name, stage=err_stage or stage)
-    return out[1]
-
-
-def _wait(proc, timeout, cancel, name, stage):
-    deadline = None if timeout is None else time.monotonic() + timeout
-    while True:
-        step = 0.1 if cancel is not None else None
-        if deadline is not None:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise SinewError(f"worker timed out after {timeout:g} s", obj=name, stage=stage)
-            step = left if step is None else min(step, left)
         try:
-            return proc.wait(timeout=step)
-        except subprocess.TimeoutExpired:
+            try:
+                self._proc.stdin.write(f"{self._calls}\n".encode())
+                self._proc.stdin.flush()
+            except OSError:  # it died before reading the request: report how, below
+                pass
+            code = self._wait(reply, timeout, cancel, name, stage)
+        except BaseException:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
+            self.close(kill=True)
+            raise
+        if code is not None:
+            message = f"worker process {_describe_exit(code)}{_last_line(self._job)}"
+            self.close()
+            raise SinewError(message, obj=name, stage=stage)
+        with open(reply, "rb") as fh:
+            out = pickle.load(fh)
+        os.remove(request)
+        os.remove(reply)
+        if out[0] == "error":
+            _, kind, message, err_stage = out
+            text = message if kind == "SinewError" else f"{kind}: {message}"
+            raise SinewError(text, obj=name, stage=err_stage or stage)
+        return out[1]
+
+    def close(self, *, kill=False):
+        """End the worker (at once with ``kill``, else after its current call) and remove its files."""
+        if self._proc is not None:
+            if kill:
+                self._proc.kill()
+            try:
+                self._proc.stdin.close()  # end of requests: it exits
+            except OSError:
+                pass
+            self._proc.wait()
+        if self._job is not None:
+            shutil.rmtree(self._job, ignore_errors=True)
+        self._proc = self._job = None
+
+    def _start(self):
+        self._job = tempfile.mkdtemp(prefix="sinew_worker_")
+        root = str(Path(__file__).resolve().parents[1])
+        with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
+            pickle.dump([root] + [p for p in sys.path if isinstance(p, str)], fh)
+        with open(os.path.join(self._job, "log.txt"), "wb") as log:
+            self._proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, self._job], stdin=subprocess.PIPE,
+                                          stdout=log, stderr=subprocess.STDOUT)
+
+    def _wait(self, reply, timeout, cancel, name, stage):
+        """None once ``reply`` exists, or the exit code of a worker that died without it."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        delay = 0.001
+        while not os.path.exists(reply):
+            code = self._proc.poll()
+            if code is not None:
+                return None if os.path.exists(reply) else code
             if cancel is not None and cancel.is_set():
                 raise SinewError("cancelled", obj=name, stage=stage)
+            if deadline is not None and time.monotonic() > deadline:
+                raise SinewError(f"worker timed out after {timeout:g} s", obj=name, stage=stage)
+            time.sleep(delay)
+            delay = min(2 * delay, 0.005)
+        return None
+
+
+def call_in_subprocess(function, *, timeout=None, cancel=None, name=None, stage=STAGE, worker=None, **kwargs):
+    """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
+    data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds) or ``cancel`` (a
+    ``threading.Event``, set from another thread) raise :class:`SinewError`.
+
+    ``worker``: a :class:`Worker` to run it in (kept for the next call); None: a new interpreter
+    for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
+    the caller's ``sys.path``; functions of this package are imported there as ``core.<module>``."""
+    if worker is not None:
+        return worker.call(function, timeout=timeout, cancel=cancel, name=name, stage=stage, **kwargs)
+    with Worker() as one:
+        return one.call(function, timeout=timeout, cancel=cancel, name=name, stage=stage, **kwargs)
 
 
 def _describe_exit(code):

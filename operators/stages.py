@@ -66,9 +66,9 @@ class SINEW_OT_build_hulls(StageOperator, bpy.types.Operator):
     stage = "hulls"
 
 
-class SINEW_OT_generate_tendons(StageOperator, bpy.types.Operator):
+class SINEW_OT_generate_tendons(BackgroundStage, bpy.types.Operator):
     """Extrude the bottom of each selected muscle down to the top of its foot bone and tag the new
-    part as tendon, with an attachment to the bone (paper 3.4)"""
+    part as tendon, with an attachment to the bone (paper 3.4). Runs in the background: Esc cancels"""
     bl_idname = "sinew.generate_tendons"
     bl_label = "Generate Missing Tendons"
     stage = "tendon"
