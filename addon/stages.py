@@ -391,13 +391,6 @@ def overlaps(run, objects, scene, params):
                                                                   new_hulls), warnings))
 
 
-def sizing(role, params):
-    prefix = "bone" if role == "bone" else "muscle"
-    return core_tetmesh.Sizing(**{k: params[f"{prefix}_{k}"] for k in
-                                  ("facet_angle", "facet_size", "facet_distance", "cell_radius_edge",
-                                   "cell_size")})
-
-
 def tet_object_of(obj, scene):
     for t in scene.objects:
         if t.sinew.kind == "tet_mesh" and t.sinew.muscle == obj.name:
@@ -417,7 +410,7 @@ def tetmesh_job(obj, scene, params):
     if obj.sinew.role == "none":
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
-    return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": sizing(obj.sinew.role, params),
+    return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
             "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene)}
 
 

@@ -173,9 +173,7 @@ def stage_tetmesh(state):
     p = state["params"]
 
     def one(name, o):
-        prefix = "bone" if o["role"] == "bone" else "muscle"
-        sizing = tetmesh.Sizing(**{k: p[f"{prefix}_{k}"] for k in ("facet_angle", "facet_size", "facet_distance",
-                                                                    "cell_radius_edge", "cell_size")})
+        sizing = tetmesh.sizing_from_parameters(o["role"], p)
         nodes, tets, r = tetmesh.tetrahedralize(o["v"], o["f"], sizing=sizing, backend=p["tet_backend"], name=name)
         state["tets"][name] = (nodes, tets, r.backend, r.seconds)
     _per_object(state, "tetmesh", one)

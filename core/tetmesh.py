@@ -60,7 +60,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -75,25 +75,38 @@ BACKENDS = ("auto", "cgal", "tetwild")
 MIN_PIECE_FRACTION = 0.01  # pieces below this fraction of the largest piece's volume are removed
 EXUDE_TIME_LIMIT_S = 10.0  # CGAL sliver exudation: at most this long per mesh...
 EXUDE_SLIVER_BOUND_DEG = 10.0  # ...and done once every dihedral angle is above this
+PERTURB_TIME_LIMIT_S = 10.0  # CGAL sliver perturbation: at most this long per mesh
 
 
 @dataclass(frozen=True, kw_only=True)
 class Sizing:
-    """CGAL Mesh_3 criteria (angles in degrees, lengths in mm)."""
+    """CGAL Mesh_3 criteria (angles in degrees, lengths in mm) and whether CGAL's sliver
+    perturbation runs (it raises the worst dihedral angles, at a cost)."""
     facet_angle: float = 30.0
     facet_size: float
     facet_distance: float
     cell_radius_edge: float
     cell_size: float
+    perturb: bool = True
 
     def as_dict(self):
         return asdict(self)
 
 
 # Paper Appendix B, Table 1. Muscles deform, so they get the fine cells; bones are rigid bodies
-# in the simulation, so only their surface needs resolving.
+# in the simulation, so only their surface needs resolving. Their tets never deform either
+# (FEBio: rigid bodies; CalculiX: every bone node fixed), so they skip the perturbation, which on
+# their coarse, flat-celled meshes took 3-20 s per bone (tibia_l: 7 s of 7.3 s) for nothing the
+# solve uses (minimum dihedral 4-9 degrees either way; exudation still runs).
 MUSCLE_SIZING = Sizing(facet_size=5.0, facet_distance=0.5, cell_radius_edge=1.25, cell_size=3.0)
-BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0)
+BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0, perturb=False)
+
+
+def sizing_from_parameters(role, params):
+    """The sizing of a role from a parameter table (core.parameters): ``bone_*`` for bones,
+    ``muscle_*`` for the soft tissues."""
+    prefix = "bone" if role == "bone" else "muscle"
+    return Sizing(**{f.name: params[f"{prefix}_{f.name}"] for f in fields(Sizing)})
 
 
 def sizing_for_role(role):
@@ -200,8 +213,9 @@ def _cgal_polyhedron(vertices, faces, tmp):
     path = os.path.join(tmp, "surface.off")
     with open(path, "w") as fh:
         fh.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
-        np.savetxt(fh, vertices, fmt="%.17g")
-        np.savetxt(fh, np.column_stack([np.full(len(faces), 3), faces]), fmt="%d")
+        # one format call per block (np.savetxt formats row by row: 3x slower); repr round-trips
+        fh.write(("%r %r %r\n" * len(vertices)) % tuple(np.asarray(vertices, dtype=np.float64).ravel().tolist()))
+        fh.write(("3 %d %d %d\n" * len(faces)) % tuple(np.asarray(faces).ravel().tolist()))
     return Polyhedron_3(path)
 
 
@@ -217,6 +231,10 @@ def _mesh_cgal(poly, sizing, tmp):
     # most of the meshing time on loaded machines; stopping once no dihedral is below 10 degrees
     # gives the same minimum on muscles (soleus_l: 12.0 vs 12.3 degrees, 0.6 s vs 2.9 s)
     params.set_exude(EXUDE_TIME_LIMIT_S, EXUDE_SLIVER_BOUND_DEG)
+    if sizing.perturb:
+        params.set_perturb(PERTURB_TIME_LIMIT_S, 0.0)  # 0: CGAL's own sliver criterion
+    else:
+        params.no_perturb()
     c3t3 = mesh3.make_mesh_3(domain, criteria, params)
     out = os.path.join(tmp, "volume.mesh")
     c3t3.output_to_medit(out)
