@@ -125,21 +125,32 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
             process.close()
 
     t0 = time.perf_counter()
-    write_surfaces(report, live, scene, out)
+    timings = report["timings_s"]
+
+    def timed(key, write, *args):
+        start = time.perf_counter()
+        write(*args)
+        timings[f"output_{key}"] = round(time.perf_counter() - start, 3)
+
+    timed("surfaces", write_surfaces, report, live, scene, out)
     if "export" in report["stages_run"]:
-        write_fe_model(report, live, scene, out, name, log)
-    try:
-        preview.render(scene, out / "preview.png")
-    except SinewError as err:
-        report["warnings"].append(f"preview: {err}")
-        log(f"[sinew] warning preview: {err}")
-    save_blend(out / f"{name}.blend")
-    report["timings_s"]["output"] = round(time.perf_counter() - t0, 3)
+        timed("fe_model", write_fe_model, report, live, scene, out, name, log)
+    timed("preview", write_preview, report, scene, out, log)
+    timed("blend", save_blend, out / f"{name}.blend")
+    timings["output"] = round(time.perf_counter() - t0, 3)
     report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
     write_report(report, out)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
     log(f"[sinew] wrote {out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''})")
     return report, (1 if failed else 0)
+
+
+def write_preview(report, scene, out, log):
+    try:
+        preview.render(scene, out / "preview.png")
+    except SinewError as err:
+        report["warnings"].append(f"preview: {err}")
+        log(f"[sinew] warning preview: {err}")
 
 
 def run_stages(report, objects, scene, values, processes, log):

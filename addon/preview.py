@@ -100,7 +100,7 @@ def render_view(scene, path, *, flip=False, resolution=RESOLUTION):
         shading.color_type = "MATERIAL"
         shading.show_cavity = True
         shading.show_object_outline = True
-        scene.display.render_aa = "8"
+        scene.display.render_aa = "5"  # 8 took 1.6x as long for no visible difference at this size
         render_settings.filepath = str(path)
         bpy.ops.render.render(write_still=True)
     finally:
