@@ -4,8 +4,14 @@ Blender's BVHTree.  Run: python bench/bench_self_intersections.py [--quick]
 The muscle is vastus_medialis_l (27k faces) after one Loop subdivision (109k faces).  A clean copy
 measures detection cost; a copy with a fold (a band of vertices pushed through the opposite side)
 measures removal.  Blender is timed with its tree build (FromPolygons needs Python lists).
+BVHTree.overlap runs on every core, the others on one, so each detection is also timed in a
+child process bound to one CPU (``one core``): the per-core cost, which is what the batch run's
+one-object-per-worker parallelism sees.
 ``--quick``: popliteus_l (3k faces) without subdivision, one repeat.
 """
+import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -46,8 +52,33 @@ def folded(v, f):
     return v
 
 
+def detection_times(v, vf, f, repeat, have_bpy):
+    """Seconds and result of each detector on the clean and the folded copy."""
+    rows = {}
+    for label, verts in (("clean", v), ("folded", vf)):
+        t, pairs = best_of(lambda: find_self_intersections(verts, f), repeat)
+        rows[f"detect {label}: sinew"] = (t, f"{len(pairs)} pairs, {len(np.unique(pairs))} faces")
+        t, n = best_of(lambda: pymeshlab_detect(verts, f), repeat)
+        rows[f"detect {label}: pymeshlab"] = (t, f"{n} faces")
+        if have_bpy:
+            t, n = best_of(lambda: bvh_detect(verts, f), repeat)
+            rows[f"detect {label}: blender BVHTree"] = (t, f"{n} pairs")
+    return rows
+
+
+def one_core_times(args):
+    """The same detections in a child process bound to one CPU before Blender starts its
+    threads: BVHTree.overlap runs on every core, Sinew's and PyMeshLab's detection on one."""
+    command = [sys.executable, __file__, "--one-core"] + (["--quick"] if args.quick else [])
+    out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main():
-    args = parse_args(__doc__)
+    args = parse_args(__doc__, lambda ap: ap.add_argument("--one-core", action="store_true",
+                                                          help="(internal) bind to one CPU, print JSON"))
+    if args.one_core:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     repeat = 1 if args.quick else 3
     name = "popliteus_l" if args.quick else "vastus_medialis_l"
     v, f = read_real(name)
@@ -60,29 +91,28 @@ def main():
         have_bpy = True
     except ImportError:
         have_bpy = False
-
-    rows = []
-    for label, verts in (("clean", v), ("folded", vf)):
-        t_ours, pairs = best_of(lambda: find_self_intersections(verts, f), repeat)
-        t_pml, n_pml = best_of(lambda: pymeshlab_detect(verts, f), repeat)
-        rows.append((f"detect {label}: sinew", t_ours, f"{len(pairs)} pairs, {len(np.unique(pairs))} faces"))
-        rows.append((f"detect {label}: pymeshlab", t_pml, f"{n_pml} faces"))
-        if have_bpy:
-            t_bvh, n_bvh = best_of(lambda: bvh_detect(verts, f), repeat)
-            rows.append((f"detect {label}: blender BVHTree", t_bvh, f"{n_bvh} pairs"))
+    detect = detection_times(v, vf, f, repeat, have_bpy)
+    if args.one_core:
+        print(json.dumps({k: t for k, (t, _) in detect.items()}))
+        return
+    single = one_core_times(args) if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) > 1 else {}
+    rows = [(k, t, single.get(k, "-"), result) for k, (t, result) in detect.items()]
     t_rm, (ov, of, res) = best_of(lambda: remove_self_intersections(vf, f))
-    rows.append(("remove folded: sinew", t_rm,
+    rows.append(("remove folded: sinew", t_rm, "-",
                  f"{res.pairs_before} -> {res.pairs_after} pairs, {res.faces_removed} faces removed, "
                  f"{res.faces_split} split, volume {res.volume_before:.0f} -> {res.volume_after:.0f} mm3"))
 
-    print_table(["case", "time s", "result"], rows,
+    print_table(["case", "all cores s", "one core s", "result"], rows,
                 title=f"{name}{'' if args.quick else ', Loop-subdivided'}: {len(f)} faces, {len(v)} vertices")
-    by = {name: t for name, t, _ in rows}
     ratios = []
-    for label in ("clean", "folded"):
-        ours = by[f"detect {label}: sinew"]
-        ratios.append([f"detect {label}", ratio(by[f"detect {label}: pymeshlab"], ours),
-                       ratio(by[f"detect {label}: blender BVHTree"], ours) if have_bpy else "-"])
+    for cores, times in (("all cores", {k: t for k, (t, _) in detect.items()}), ("one core", single)):
+        for label in ("clean", "folded"):
+            ours = times.get(f"detect {label}: sinew")
+            if ours is None:
+                continue
+            bvh = times.get(f"detect {label}: blender BVHTree")
+            ratios.append([f"detect {label}, {cores}", ratio(times[f"detect {label}: pymeshlab"], ours),
+                           ratio(bvh, ours) if bvh else "-"])
     print_table(["", "pymeshlab/sinew", "blender/sinew"], ratios, title="ratios (> 1: Sinew faster; noisy machine)")
     topo = mesh.topology(of)
     print(f"removal output: closed {topo.closed}, oriented {topo.oriented}, components {topo.components}")

@@ -147,44 +147,66 @@ def _pieces(tri, owner, limit):
     return np.concatenate(centres), np.concatenate(radii), np.concatenate(owners)
 
 
+def _by_size(centre, radius, owner, reach, top=None):
+    """Spheres binned by radius into levels k (radii up to reach * 2^k, k >= 1, at most ``top``):
+    ``[(k-d tree, radii, owner faces, largest radius)]``; two levels are queried at the sum of
+    their largest radii, so a few large spheres do not widen the query of the many small ones."""
+    level = np.maximum(np.ceil(np.log2(radius / reach)), 1)
+    if top is not None:
+        level = np.minimum(level, top)
+    levels = []
+    for k in np.unique(level):
+        at = np.flatnonzero(level == k)
+        levels.append((cKDTree(centre[at], balanced_tree=False, compact_nodes=False), radius[at], owner[at],
+                       float(radius[at].max())))
+    return levels
+
+
+def _overlapping(level_a, level_b=None):
+    """Pairs of owner faces (repeated) whose spheres overlap, between two levels or within one."""
+    tree_a, radius_a, owner_a, reach_a = level_a
+    if level_b is None:
+        p = tree_a.query_pairs(2.0 * reach_a, output_type="ndarray")
+        d = tree_a.data[p[:, 0]] - tree_a.data[p[:, 1]]
+        s = radius_a[p[:, 0]] + radius_a[p[:, 1]]
+        return owner_a[p[np.einsum("ij,ij->i", d, d) <= s * s]]
+    tree_b, radius_b, owner_b, reach_b = level_b
+    q = tree_a.sparse_distance_matrix(tree_b, reach_a + reach_b, output_type="ndarray")
+    q = q[q["v"] <= radius_a[q["i"]] + radius_b[q["j"]]]
+    return np.stack([owner_a[q["i"]], owner_b[q["j"]]], axis=1)
+
+
 class _SphereSet:
-    """The faces of one surface as spheres in k-d trees, by size: faces up to ``reach`` as they
-    are (level 0), larger ones cut into pieces (:func:`_pieces`) binned by radius into levels k
-    with radii up to reach * 2^k; two levels are queried at the sum of their largest radii."""
-    LEVELS = 3   # largest pieces 8 x reach: on a folded 109k-face muscle the fastest of 1-4 levels
+    """The faces of one surface as spheres in k-d trees. Faces up to ``reach`` are one level.
+    Larger ones meet those as pieces (:func:`_pieces`): a long sliver's one sphere would meet
+    thousands of faces, its pieces only what is near it. Among themselves the large faces are
+    few (about 1 %) and meet whole: pieces of a fold's wall against each other made 20x the pairs."""
+    PIECE_LEVELS = 3   # pieces up to 8 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
 
     def __init__(self, tri, centre, radius, reach):
         self.small = np.flatnonzero(radius <= reach)
-        self.small_radius = radius[self.small]
         self.tree = cKDTree(centre[self.small], balanced_tree=False, compact_nodes=False)
-        self.levels = [(self.tree, self.small_radius, self.small, reach)]
+        self.small_level = (self.tree, radius[self.small], self.small, reach)
         big = np.flatnonzero(radius > reach)
+        self.pieces, self.big = [], []
         if len(big):
-            c, r, owner = _pieces(tri[big], big, reach * 2.0 ** self.LEVELS)
-            level = np.clip(np.ceil(np.log2(r / reach)), 1, self.LEVELS).astype(np.int64)
-            for k in range(1, self.LEVELS + 1):
-                at = np.flatnonzero(level == k)
-                if len(at):
-                    self.levels.append((cKDTree(c[at], balanced_tree=False, compact_nodes=False), r[at],
-                                        owner[at], reach * 2.0 ** k))
+            c, r, owner = _pieces(tri[big], big, reach * 2.0 ** self.PIECE_LEVELS)
+            self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
+            self.big = _by_size(centre[big], radius[big], big, reach)
 
     def near(self, other):
-        """Pairs (face here, face of other) whose spheres (or pieces' spheres) overlap, owners
-        repeated; with itself, pairs within level 0 are left to the caller (they are most of
-        them, and cheaper to test for shared vertices first)."""
-        found = []
-        for a, (tree_a, radius_a, owner_a, reach_a) in enumerate(self.levels):
-            for b, (tree_b, radius_b, owner_b, reach_b) in enumerate(other.levels):
-                if other is self and b < a or other is self and a == b == 0:
+        """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
+        the pairs among the small faces are left to the caller (they are most of them, and
+        cheaper to test for shared vertices first)."""
+        found = [] if other is self else [_overlapping(self.small_level, other.small_level)]
+        found += [_overlapping(piece, other.small_level) for piece in self.pieces]
+        if other is not self:
+            found += [_overlapping(self.small_level, piece) for piece in other.pieces]
+        for a, level_a in enumerate(self.big):
+            for b, level_b in enumerate(other.big):
+                if other is self and b < a:
                     continue
-                if other is self and a == b:
-                    p = tree_a.query_pairs(2.0 * reach_a, output_type="ndarray")
-                    d = np.linalg.norm(tree_a.data[p[:, 0]] - tree_a.data[p[:, 1]], axis=1)
-                    found.append(owner_a[p[d <= radius_a[p[:, 0]] + radius_a[p[:, 1]]]])
-                    continue
-                q = tree_a.sparse_distance_matrix(tree_b, reach_a + reach_b, output_type="ndarray")
-                q = q[q["v"] <= radius_a[q["i"]] + radius_b[q["j"]]]
-                found.append(np.stack([owner_a[q["i"]], owner_b[q["j"]]], axis=1))
+                found.append(_overlapping(level_a, None if other is self and a == b else level_b))
         return found
 
 
