@@ -6,7 +6,7 @@ from ..addon import stages
 from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
-from .common import run_stage, selected_surfaces
+from .common import finish_run, run_stage, selected_surfaces
 
 
 class SINEW_OT_set_role(bpy.types.Operator):
@@ -30,31 +30,111 @@ class SINEW_OT_set_role(bpy.types.Operator):
 
 class SINEW_OT_run_all(bpy.types.Operator):
     """Run every stage in pipeline order on the selected surfaces (tendons only where a target is set).
-    Stops at the first stage that fails; the stages before it stay applied (one undo step)"""
+    Runs in the background (Esc stops it after the stages done so far); stops at the first stage that
+    fails; the stages before it stay applied (one undo step)"""
     bl_idname = "sinew.run_all"
     bl_label = "Run All"
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        objects = selected_surfaces(context)
-        if not objects:
-            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+        if not self._begin(context):
             return {"CANCELLED"}
-        done = []
-        for stage in stages.ORDER:
-            todo = [o for o in objects if stages.applies(stage, o, context.scene)]
+        try:
+            while (result := self._step(context)) is None:
+                self._task.wait(0.1)
+        finally:
+            self._close()
+        return result
+
+    def invoke(self, context, event):
+        if not self._begin(context):
+            return {"CANCELLED"}
+        result = self._step(context)
+        if result is not None:
+            self._close()
+            return result
+        wm = context.window_manager
+        wm.progress_begin(0, len(stages.ORDER))
+        self._timer = wm.event_timer_add(0.25, window=context.window)
+        wm.modal_handler_add(self)
+        self.report({"INFO"}, "Run All in the background; Esc stops it")
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            stage = self._task.stage
+            self._task.cancel()
+            self._end_modal(context)
+            if not self._done:
+                self.report({"WARNING"}, f"Run All cancelled during {stage}; nothing was changed")
+                return {"CANCELLED"}
+            self.report({"WARNING"}, f"Run All cancelled during {stage}; {', '.join(self._done)} stayed "
+                                     "applied (undo reverts them)")
+            return {"FINISHED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        context.window_manager.progress_update(len(self._done))
+        result = self._step(context)
+        if result is None:
+            return {"PASS_THROUGH"}
+        self._end_modal(context)
+        return result
+
+    def _begin(self, context):
+        from ..core.tetmesh import Worker
+        self._objects = selected_surfaces(context)
+        if not self._objects:
+            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+            return False
+        # one set of worker processes for all stages: each interpreter starts once
+        self._processes = [Worker() for _ in range(max(1, context.scene.sinew.workers))]
+        self._todo = iter(stages.ORDER)
+        self._done, self._task = [], None
+        return True
+
+    def _step(self, context):
+        """Advance the pipeline: None while a background stage runs, else the operator's result."""
+        scene = context.scene
+        if self._task is not None:
+            if not self._task.done:
+                return None
+            task, self._task = self._task, None
+            if finish_run(self, context, task.finish()) != {"FINISHED"}:
+                return self._stopped(task.stage)
+            self._done.append(task.stage)
+        for stage in self._todo:
+            todo = [o for o in self._objects if stages.applies(stage, o, scene)]
             if not todo:
                 continue
-            result = run_stage(self, context, stage, todo)
-            if result != {"FINISHED"}:
-                if not done:
-                    return {"CANCELLED"}  # nothing changed yet
-                self.report({"ERROR"}, f"Run All stopped at {stage}; {', '.join(done)} stayed applied "
-                                       "(undo reverts them)")
-                return {"FINISHED"}
-            done.append(stage)
-        self.report({"INFO"}, f"Run All: {', '.join(done)} done")
+            if stage in stages.WORKER_STAGES:
+                task = stages.WorkerTask(stage, todo, scene, parameters_of(scene), processes=self._processes)
+                if task.failures:
+                    self.report({"ERROR"}, next(iter(task.failures.values())) + "; nothing was changed")
+                    return self._stopped(stage)
+                self._task = task.start()
+                return None
+            if run_stage(self, context, stage, todo) != {"FINISHED"}:
+                return self._stopped(stage)
+            self._done.append(stage)
+        self.report({"INFO"}, f"Run All: {', '.join(self._done)} done")
         return {"FINISHED"}
+
+    def _stopped(self, stage):
+        if not self._done:
+            return {"CANCELLED"}  # nothing changed yet
+        self.report({"ERROR"}, f"Run All stopped at {stage}; {', '.join(self._done)} stayed applied "
+                               "(undo reverts them)")
+        return {"FINISHED"}
+
+    def _end_modal(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        self._close()
+
+    def _close(self):
+        for process in self._processes:
+            process.close()
 
 
 class SINEW_OT_detect_superior(bpy.types.Operator):

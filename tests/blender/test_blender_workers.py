@@ -188,3 +188,27 @@ def test_run_all_on_a_muscle_and_its_bone(scene):
     for n in names:
         assert not np.array_equal(mesh_coordinates(scene.objects[n]), before[n])
     assert json.loads(scene.sinew.last_report)["stage"] == "tetmesh"
+    assert not worker_processes()  # Run All's shared worker processes end with it
+
+
+def test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones(scene):
+    # an open surface: smoothing and hulls work on it, self-intersection removal refuses it
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=0.02)
+    obj = bpy.context.active_object
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.data.polygons[0].select = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.delete(type="FACE")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.sinew.role = "muscle"
+    scene.sinew.parameters.smooth_iterations = 10
+    before = mesh_coordinates(obj)
+    select(scene, {obj.name})
+    with pytest.raises(RuntimeError, match="Run All stopped at self_intersections; smooth, hulls stayed applied"):
+        call(bpy.ops.sinew.run_all)
+    assert not np.array_equal(mesh_coordinates(obj), before)       # smoothing stayed applied
+    assert not any(t.sinew.kind == "tet_mesh" for t in scene.objects)
+    assert json.loads(scene.sinew.last_report)["stage"] == "hulls"   # the last stage that finished
+    assert not worker_processes()
