@@ -250,17 +250,19 @@ def _clean_cut(a, original_vertices, record):
     more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle
     cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
     input), then self-intersection removal, so the tet mesher gets a clean surface."""
-    from .self_intersections import clean_degenerate, remove_self_intersections
+    from .self_intersections import clean_degenerate, find_self_intersections, remove_self_intersections
     rows = np.dtype((np.void, 3 * 8))
     original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
     made_by_cut = ~np.isin(np.ascontiguousarray(a.v, dtype=np.float64).view(rows).ravel(), original)
     try:
         v, f, _ = clean_degenerate(a.v, a.f, region=made_by_cut)
-        v, f, cleanup = remove_self_intersections(v, f)
+        # manifold3d's output is closed and oriented: only crossings need the full removal
+        if len(find_self_intersections(v, f)):
+            v, f, cleanup = remove_self_intersections(v, f)
+            record.crossings_cleaned = int(cleanup.pairs_before)
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
         return
-    record.crossings_cleaned = int(cleanup.pairs_before)
     a.set_arrays(v, f)
     record.volume_after_mm3 = float(a.volume)  # the cleanup moves vertices: measure what is returned
 
