@@ -1,12 +1,12 @@
 """Every pipeline stage, headless on the core functions, on real anatomy: time and peak memory.
 
-    python bench/bench_pipeline.py [--quick] [--skip-leg] [--skip-batch] [--workers 2]
+    python bench/bench_pipeline.py [--quick] [--skip-leg] [--skip-leg-tetmesh] [--skip-batch] [--workers 2]
 
 Inputs: the ``vhf_lower_leg_l`` manifest (11 objects, attachments, 3 missing tendons) and the
 whole real left leg (every PLY in the data folder, roles from the file names, no attachments;
 ``cartilage_talus_l`` is left out: a 40k-triangle shell enclosing 18 mm^3, see the data README).
-The whole leg stops before tet meshing unless ``--leg-tetmesh`` (62 objects take > 10 minutes on
-2 shared cores, which would break the < 25 min budget of ``./sinew bench``).
+The whole leg goes through every stage, tet meshing with CGAL (62 objects, ~20 s since bones skip
+sliver perturbation; ``--skip-leg-tetmesh`` stops before it).
 Each stage runs in a fresh process on the previous stage's output, so its peak RSS is its own
 (interpreter and libraries included: the baseline row); headless end to end is the sum of the
 stage times and the largest stage peak. Tet meshing here is sequential on one core; the end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker
@@ -285,9 +285,8 @@ def main():
         ap.add_argument("--skip-leg", action="store_true", help="not the whole left leg"),
         ap.add_argument("--skip-batch", action="store_true", help="not the real ./sinew run"),
         ap.add_argument("--workers", type=int, default=2),
-        ap.add_argument("--leg-tetmesh", action="store_true",
-                        help="also tet-mesh (and export) the whole leg: > 10 min on 2 shared cores, so not "
-                             "part of the default run"),
+        ap.add_argument("--skip-leg-tetmesh", action="store_true",
+                        help="stop the whole leg before tet meshing (and export)"),
         ap.add_argument("--leg-tet-backend", default="cgal", choices=("auto", "cgal", "tetwild"),
                         help="whole leg: 'cgal' keeps the run bounded (objects CGAL refuses fail with the "
                              "reason); 'auto' sends them to fTetWild, minutes each"),
@@ -299,8 +298,8 @@ def main():
         return
     e2e = bench_dataset("lower_leg", "vhf_lower_leg_l", args.timeout)
     if not args.skip_leg:
-        leg_stages = STAGES if args.leg_tetmesh else STAGES[:STAGES.index("tetmesh")]
-        bench_dataset("leg", f"whole left leg (62 objects{'' if args.leg_tetmesh else ', without tet meshing'})",
+        leg_stages = STAGES[:STAGES.index("tetmesh")] if args.skip_leg_tetmesh else STAGES
+        bench_dataset("leg", f"whole left leg (62 objects{', without tet meshing' if args.skip_leg_tetmesh else ''})",
                       args.timeout, tet_backend=args.leg_tet_backend, stages=leg_stages)
     rows = []
     if e2e:
