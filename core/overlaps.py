@@ -130,6 +130,8 @@ def _boxes_touch(box_a, box_b):
 
 
 def _box(v):
+    if len(v) == 0:  # a removed object: its box touches nothing
+        return np.array([[np.inf] * 3, [-np.inf] * 3])
     return np.stack([v.min(axis=0), v.max(axis=0)])
 
 
@@ -137,8 +139,7 @@ class _Solid:
     """One object as arrays plus (when manifold3d accepts them) its manifold3d solid."""
 
     def __init__(self, v, f):
-        self.v, self.f = v, f
-        self.solid, self.rejected = _manifold(v, f)
+        self.set_arrays(v, f)
 
     @property
     def volume(self):
@@ -147,10 +148,12 @@ class _Solid:
     def set_solid(self, solid):
         self.solid, self.rejected = solid, None
         self.v, self.f = _arrays(solid)
+        self.box = _box(self.v)
 
     def set_arrays(self, v, f):
         self.v, self.f = v, f
         self.solid, self.rejected = _manifold(v, f)
+        self.box = _box(v)
 
 
 def _intersection_volume(x, y):
@@ -201,10 +204,15 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
                 break
             result.pairs_considered += 1
             b = state[name_b]  # not processed yet: still the original surface
+            # the offset moves no vertex further than ``offset``: b's grown box bounds it, so the
+            # offset is only built for objects that come near an earlier one
+            if not _boxes_touch(a.box, b.box + [[-offset], [offset]]):
+                result.pairs_skipped_bbox += 1
+                continue
             if name_b not in offsets:
                 offsets[name_b] = _Solid(raw_offset(b.v, b.f, offset), b.f)
             b_offset = offsets[name_b]
-            if not _boxes_touch(_box(a.v), _box(b_offset.v)):
+            if not _boxes_touch(a.box, b_offset.box):
                 result.pairs_skipped_bbox += 1
                 continue
             before = _intersection_volume(original_a, b.solid)
