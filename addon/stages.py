@@ -483,6 +483,8 @@ class WorkerTask:
         self.scene = scene
         self.objects = list(objects)
         self.failures, self.jobs, self.results = {}, {}, {}
+        # what each object was when read: the user may delete or edit it while the workers run
+        self.read_as = {obj.name: (obj, _mesh_size(obj)) for obj in self.objects}
         for obj in self.objects:
             try:
                 self.jobs[obj.name] = self.make_job(obj, scene, params)
@@ -558,19 +560,40 @@ class WorkerTask:
             for name in self.jobs:
                 run.failures[name] = f"object {name!r}, stage {self.stage}: cancelled"
             return run
-        for obj in self.objects:
-            if obj.name not in self.jobs:
+        for name, (obj, size) in self.read_as.items():
+            if name not in self.jobs:
                 continue  # failed while reading the scene: already in failures
-            value = self.results.get(obj.name, f"object {obj.name!r}, stage {self.stage}: no result")
+            changed = _changed_since(obj, name, size)
+            if changed:
+                run.failures[name] = f"object {name!r}, stage {self.stage}: {changed}"
+                continue
+            value = self.results.get(name, f"object {name!r}, stage {self.stage}: no result")
             if isinstance(value, str):
-                run.failures[obj.name] = value
+                run.failures[name] = value
             else:
                 try:
-                    run.outcomes.append(self.make_outcome(obj, self.scene, self.jobs[obj.name], value))
+                    run.outcomes.append(self.make_outcome(obj, self.scene, self.jobs[name], value))
                 except SinewError as err:
-                    run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=self.stage))
+                    run.failures[name] = str(err.with_context(obj=name, stage=self.stage))
         run.seconds = time.perf_counter() - self.started
         return run
+
+
+def _mesh_size(obj):
+    return (len(obj.data.vertices), len(obj.data.polygons)) if obj.type == "MESH" else None
+
+
+def _changed_since(obj, name, size):
+    """Why a background result no longer fits ``obj`` (None: it still does)."""
+    try:
+        now_name, now_size = obj.name, _mesh_size(obj)
+    except ReferenceError:
+        return "the object was deleted while the stage ran"
+    if now_name != name:
+        return f"the object was renamed to {now_name!r} while the stage ran; run it again"
+    if now_size != size:
+        return "the mesh was edited while the stage ran; run it again"
+    return None
 
 
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):

@@ -176,6 +176,28 @@ def test_a_cancelled_smooth_changes_nothing(scene):
     assert len(scene.objects) == n_objects
 
 
+def test_objects_deleted_or_edited_during_a_background_stage_are_not_written(scene):
+    lower_leg(scene)
+    stages, properties = addon("addon.stages"), addon("addon.properties")
+    scene.sinew.parameters.smooth_iterations = 3000
+    names = ["popliteus_l", "peroneus_longus_l", "tibialis_posterior_l"]
+    objs = [scene.objects[n] for n in names]
+    before = mesh_coordinates(scene.objects["tibialis_posterior_l"])
+    task = stages.WorkerTask("smooth", objs, scene, properties.parameters_of(scene), workers=2).start()
+    # meanwhile the user deletes one object and edits another one's mesh
+    bpy.data.objects.remove(scene.objects["popliteus_l"])
+    edited = scene.objects["peroneus_longus_l"]
+    edited.data.vertices.add(1)
+    task.wait()
+    run = task.finish()
+    assert {o.obj.name for o in run.outcomes} == {"tibialis_posterior_l"}
+    assert "deleted while the stage ran" in run.failures["popliteus_l"]
+    assert "edited while the stage ran" in run.failures["peroneus_longus_l"]
+    assert "tibialis_posterior_l" not in run.failures
+    # and the operator's rule holds: with failures nothing is applied
+    assert np.array_equal(mesh_coordinates(scene.objects["tibialis_posterior_l"]), before)
+
+
 def test_run_all_on_a_muscle_and_its_bone(scene):
     lower_leg(scene)
     scene.sinew.parameters.smooth_iterations = 100
