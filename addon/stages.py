@@ -101,7 +101,7 @@ def compute(stage, objects, scene, params, *, progress=None, workers=1, processe
         return run
     run = StageRun(stage)
     if stage in GROUP_STAGES:
-        GROUP_STAGES[stage](run, objects, scene, params)
+        GROUP_STAGES[stage](run, objects, scene, params, workers=workers, processes=processes)
     else:
         for i, obj in enumerate(objects):
             try:
@@ -343,8 +343,47 @@ def self_intersections_outcome(obj, scene, job, result):
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
 
 
-def overlaps(run, objects, scene, params):
-    """Multi-object stage: later objects' offsets are subtracted from earlier ones (paper 3.6)."""
+def each_in_workers(processes, stage):
+    """A ``run_each(function, jobs)`` for core functions of one plain-data ``job``: the jobs in the
+    worker processes, results in the jobs' order; then each process drops what the stage cached
+    (core.overlaps keeps the later objects' solids for the run)."""
+    import queue
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run_each(function, jobs):
+        idle = queue.SimpleQueue()
+        for process in processes:
+            idle.put(process)
+
+        def one(job):
+            process = idle.get()
+            try:
+                return core_tetmesh.call_in_subprocess(function, name=job["name"], stage=stage, worker=process,
+                                                       job=job)
+            finally:
+                idle.put(process)
+
+        # the biggest first (own faces and those of the objects it meets), so the stage does not
+        # end waiting on one big job started last
+        order = sorted(range(len(jobs)), key=lambda k: -(len(jobs[k]["faces"])
+                                                         + sum(len(later[2]) for later in jobs[k].get("later", ()))))
+        try:
+            with ThreadPoolExecutor(max_workers=len(processes)) as pool:
+                results = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
+        finally:
+            for process in processes:
+                try:
+                    core_tetmesh.call_in_subprocess(core_overlaps.release_cache, stage=stage, worker=process)
+                except SinewError:
+                    process.close(kill=True)
+        return [results[k] for k in range(len(jobs))]
+    return run_each
+
+
+def overlaps(run, objects, scene, params, *, workers=1, processes=None):
+    """Multi-object stage: later objects' offsets are subtracted from earlier ones (paper 3.6). The
+    objects' subtractions are independent (each needs only the later ones' originals), so with
+    more than one worker they run in worker processes, several at a time."""
     surfaces, roles, inputs = {}, {}, {}
     for obj in objects:
         try:
@@ -355,13 +394,22 @@ def overlaps(run, objects, scene, params):
         surfaces[obj.name], roles[obj.name], inputs[obj.name] = (v, f), obj.sinew.role, obj
     if not surfaces:
         return
+    own = processes is None and workers > 1
+    if own:
+        processes = [core_tetmesh.Worker() for _ in range(workers)]
     try:
-        new_surfaces, result = core_overlaps.remove_overlaps(surfaces, roles, offset=params["overlap_offset"])
+        new_surfaces, result = core_overlaps.remove_overlaps(
+            surfaces, roles, offset=params["overlap_offset"],
+            run_each=each_in_workers(processes, "overlaps") if processes else None)
     except SinewError as err:
         message = str(err.with_context(stage="overlaps"))
         for name in surfaces:
             run.failures[name] = message
         return
+    finally:
+        if own:
+            for process in processes:
+                process.close()
     run.extra = {"pairs": [p.as_dict() for p in result.pairs], "order": list(result.order),
                  "pairs_considered": result.pairs_considered, "pairs_skipped_bbox": result.pairs_skipped_bbox}
     pair_failures = {}

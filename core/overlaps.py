@@ -12,6 +12,7 @@ An object that no subtraction changed is returned as the very same arrays (verte
 attachment indices valid). A changed object comes back as manifold3d's output: closed and
 oriented, but with a new vertex order, so callers turn attachments into hulls first.
 """
+import uuid
 from dataclasses import asdict, dataclass, field
 
 import manifold3d as m3
@@ -177,11 +178,16 @@ def _fallback(a, b_offset):
     return (v, f), None
 
 
-def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_PIECE_VOLUME_MM3):
+def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_PIECE_VOLUME_MM3, run_each=None):
     """Subtract later objects' offsets from earlier ones; returns ``(new_surfaces, OverlapResult)``.
 
     ``surfaces``: name -> (vertices, faces); ``roles``: name -> role. ``new_surfaces`` has every
     object that still has volume (a removed one is only in the result, status ``"removed"``).
+
+    An earlier object depends only on the later objects' originals, so the objects' subtractions
+    (:func:`subtract_later`, on plain data) can run in any order or at once: ``run_each(function,
+    jobs) -> results in the jobs' order`` runs them (the Blender stage passes worker processes);
+    None runs them here one after another.
     """
     missing = sorted(set(surfaces) - set(roles))
     if missing:
@@ -189,68 +195,109 @@ def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_P
     if not offset >= 0:
         raise SinewError(f"the offset must be >= 0 mm, got {offset}", stage=STAGE)
     arrays = {name: as_surface(v, f, name=name, stage=STAGE) for name, (v, f) in surfaces.items()}
-    state = {name: _Solid(v, f) for name, (v, f) in arrays.items()}
-    order = processing_order([(name, roles[name], state[name].volume) for name in arrays])
+    order = processing_order([(name, roles[name], signed_volume(v, f)) for name, (v, f) in arrays.items()])
     result = OverlapResult(offset_mm=float(offset), order=order)
-    offsets = {}  # offset solids of later objects, built once each when first needed
-
+    boxes = {name: _box(v) for name, (v, _) in arrays.items()}
+    run_id = uuid.uuid4().hex
+    jobs = []
     for i, name_a in enumerate(order):
-        a = state[name_a]
-        original_a = a.solid
-        volume_before = a.volume
-        changed = False
-        for name_b in order[i + 1:]:
-            if len(a.f) == 0:  # an earlier subtraction removed it completely: nothing left to cut
-                break
-            result.pairs_considered += 1
-            b = state[name_b]  # not processed yet: still the original surface
-            # the offset moves no vertex further than ``offset``: b's grown box bounds it, so the
-            # offset is only built for objects that come near an earlier one
-            if not _boxes_touch(a.box, b.box + [[-offset], [offset]]):
-                result.pairs_skipped_bbox += 1
-                continue
-            if name_b not in offsets:
-                offsets[name_b] = _Solid(raw_offset(b.v, b.f, offset), b.f)
-            b_offset = offsets[name_b]
-            if not _boxes_touch(a.box, b_offset.box):
-                result.pairs_skipped_bbox += 1
-                continue
-            before = _intersection_volume(original_a, b.solid)
-            if a.solid is not None and b_offset.solid is not None:
-                cut = a.solid - b_offset.solid
-                removed = a.solid.volume() - cut.volume()
-                if cut.num_tri() != a.solid.num_tri() or removed > VOLUME_TOLERANCE_MM3:
-                    a.set_solid(cut)
-                    changed = True
-                result.pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
-                                                max(float(removed), 0.0), "manifold3d"))
-                continue
-            rejected = (f"manifold3d rejects {name_a} ({a.rejected})" if a.solid is None
-                        else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})")
-            volume_a = a.volume
-            out, problem = _fallback(a, b_offset)
-            if out is None:
-                result.pairs.append(OverlapPair(name_a, name_b, before, None, 0.0, "failed",
-                                                f"{rejected}; {problem}"))
-                continue
-            a.set_arrays(*out)
-            changed = True
-            result.pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
-                                            max(float(volume_a - a.volume), 0.0), "region_growing",
-                                            None if a.solid is not None else
-                                            f"{rejected}; the result is not measurable with manifold3d"))
-        result.objects[name_a] = _finish(name_a, roles[name_a], i, a, volume_before, changed,
-                                         min_piece_volume, any(p.a == name_a and p.method == "failed"
-                                                               for p in result.pairs))
-        if result.objects[name_a].status in ("cut", "pieces"):
-            _clean_cut(a, arrays[name_a][0], result.objects[name_a])
+        later = order[i + 1:]
+        # the offset moves no vertex further than ``offset``: a later object whose grown box misses
+        # this one cannot touch it, and is not even sent along
+        near = [b for b in later if _boxes_touch(boxes[name_a], boxes[b] + [[-offset], [offset]])]
+        result.pairs_considered += len(later)
+        result.pairs_skipped_bbox += len(later) - len(near)
+        jobs.append({"run": run_id, "name": name_a, "role": roles[name_a], "index": i,
+                     "vertices": arrays[name_a][0], "faces": arrays[name_a][1],
+                     "later": [(b, *arrays[b]) for b in near], "offset": float(offset),
+                     "min_piece_volume": float(min_piece_volume)})
+    if run_each is None:
+        try:
+            outputs = [subtract_later(job) for job in jobs]
+        finally:
+            release_cache()
+    else:
+        outputs = run_each(subtract_later, jobs)
     new_surfaces = {}
+    for job, (surface, record, pairs, skipped) in zip(jobs, outputs):
+        result.objects[job["name"]] = OverlapObject(**record)
+        result.pairs += [OverlapPair(**p) for p in pairs]
+        result.pairs_skipped_bbox += skipped
+        if surface is not None:
+            new_surfaces[job["name"]] = surface
     for name in arrays:
-        record = result.objects[name]
-        if record.status == "removed":
+        if result.objects[name].status == "unchanged":
+            new_surfaces[name] = arrays[name]
+    return {name: new_surfaces[name] for name in arrays if name in new_surfaces}, result
+
+
+#: solids of later objects (originals and offsets), shared by every earlier object that meets
+#: them: built once per run and process (``run`` of the job), released by :func:`release_cache`
+_SOLIDS = {"run": None, "solids": {}}
+
+
+def _later_solid(run, key, make):
+    if _SOLIDS["run"] != run:
+        _SOLIDS.update(run=run, solids={})
+    solids = _SOLIDS["solids"]
+    if key not in solids:
+        solids[key] = make()
+    return solids[key]
+
+
+def release_cache():
+    """Drop the solids kept for a run (worker processes outlive a stage)."""
+    _SOLIDS.update(run=None, solids={})
+
+
+def subtract_later(job):
+    """One object's part of :func:`remove_overlaps`, on plain data so that it can run in a worker
+    process. ``job``: ``run`` (an id), ``name``, ``role``, ``index`` (in the processing order),
+    ``vertices``, ``faces``, ``later`` (``[(name, vertices, faces)]``, originals, in processing
+    order), ``offset``, ``min_piece_volume``. Returns ``(new (vertices, faces) or None if unchanged
+    or removed, OverlapObject dict, [OverlapPair dict], pairs skipped by their boxes)``."""
+    name_a, offset, run = job["name"], job["offset"], job["run"]
+    a = _Solid(job["vertices"], job["faces"])
+    original_a = a.solid
+    volume_before = a.volume
+    changed, pairs, skipped = False, [], 0
+    for name_b, v_b, f_b in job["later"]:
+        if len(a.f) == 0:  # an earlier subtraction removed it completely: nothing left to cut
+            break
+        b = _later_solid(run, (name_b, None), lambda: _Solid(v_b, f_b))
+        b_offset = _later_solid(run, (name_b, offset), lambda: _Solid(raw_offset(v_b, f_b, offset), f_b))
+        if not _boxes_touch(a.box, b_offset.box):
+            skipped += 1
             continue
-        new_surfaces[name] = arrays[name] if record.status == "unchanged" else (state[name].v, state[name].f)
-    return new_surfaces, result
+        before = _intersection_volume(original_a, b.solid)
+        if a.solid is not None and b_offset.solid is not None:
+            cut = a.solid - b_offset.solid
+            removed = a.solid.volume() - cut.volume()
+            if cut.num_tri() != a.solid.num_tri() or removed > VOLUME_TOLERANCE_MM3:
+                a.set_solid(cut)
+                changed = True
+            pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
+                                     max(float(removed), 0.0), "manifold3d"))
+            continue
+        rejected = (f"manifold3d rejects {name_a} ({a.rejected})" if a.solid is None
+                    else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})")
+        volume_a = a.volume
+        out, problem = _fallback(a, b_offset)
+        if out is None:
+            pairs.append(OverlapPair(name_a, name_b, before, None, 0.0, "failed", f"{rejected}; {problem}"))
+            continue
+        a.set_arrays(*out)
+        changed = True
+        pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
+                                 max(float(volume_a - a.volume), 0.0), "region_growing",
+                                 None if a.solid is not None else
+                                 f"{rejected}; the result is not measurable with manifold3d"))
+    record = _finish(name_a, job["role"], job["index"], a, volume_before, changed, job["min_piece_volume"],
+                     any(p.method == "failed" for p in pairs))
+    if record.status in ("cut", "pieces"):
+        _clean_cut(a, job["vertices"], record)
+    surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
+    return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
 
 def _clean_cut(a, original_vertices, record):
