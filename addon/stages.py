@@ -66,9 +66,10 @@ class StageRun:
         return [f"{o.obj.name}: {w}" for o in self.outcomes for w in o.warnings]
 
 
-#: seconds per input triangle, measured by bench/bench_scaling.py on this project's 2-core machine
-#: (about linear in the triangle count); smoothing is per triangle and iteration
-SECONDS_PER_FACE = {"smooth": 3.3e-8, "self_intersections": 1.0e-5, "overlaps": 6e-6, "tendon": 2e-6,
+#: seconds per input triangle on one core of this project's 2-core machine, from bench_pipeline.py
+#: on vhf_lower_leg_l (the stages are about linear in the triangle count, bench_scaling.py);
+#: smoothing is per triangle and iteration, overlaps grow with the neighbours an object meets
+SECONDS_PER_FACE = {"smooth": 1.5e-8, "self_intersections": 5e-6, "overlaps": 1.5e-5, "tendon": 2.5e-6,
                     "hulls": 1e-7}
 
 
