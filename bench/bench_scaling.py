@@ -11,9 +11,11 @@ of time ~ triangles^k is fitted on the log-log points (k ~ 1: linear).
 - self-intersection detection: ``find_self_intersections`` on the (clean) surface;
 - overlaps: ``remove_overlaps`` on two copies, the second shifted by a third of the length, so
   every size has the same overlap to subtract;
+- tendon: ``generate_tendon`` down to a foot top 60 mm below the muscle (30 rows of 2 mm);
 - hulls: the attachment hull of the lowest 10 % of the vertices, and its node set on the surface;
 - tet meshing: CGAL with the muscle criteria of the paper's Table 1. The sizing is fixed in mm,
   so the tet count stays about the same and the growth is the cost of the finer input surface.
+  The export writes those tets, so it does not grow with the input surface and is not here.
 
 ``--quick``: plantaris_l (1.9k triangles) at levels 0 and 1.
 """
@@ -29,7 +31,7 @@ from common import (baseline_rss_mb, describe_slope, import_libraries, log_log_s
                     parse_args, print_table, read_real, subdivided)
 
 SMOOTH_ITERATIONS = 200
-STAGES = ("smooth", "self_intersections", "overlaps", "hulls", "tetmesh")
+STAGES = ("smooth", "self_intersections", "tendon", "overlaps", "hulls", "tetmesh")
 
 
 def _mesh(name, level):
@@ -55,6 +57,11 @@ def run_case(stage, name, level):
         shift = np.where(extent == extent.max(), extent / 3, 0.0)  # along the length: always overlaps
         _, r = remove_overlaps({"a": (v, f), "b": (v + shift, f)}, {"a": "muscle", "b": "muscle"})
         note = f"removed {sum(p.removed_mm3 for p in r.pairs):.0f} mm3"
+    elif stage == "tendon":
+        from core.tendons import generate_tendon
+        _, new_f, r = generate_tendon(v, f, foot_top_height=float(v[:, 2].min()) - 60.0,
+                                      superior=np.array([0.0, 0.0, 1.0]))
+        note = f"{r.status}, {len(new_f) - len(f)} faces added"
     elif stage == "hulls":
         from core.hulls import node_sets, region_hull
         low = np.argsort(v[:, 2])[: max(4, len(v) // 10)]
