@@ -344,30 +344,39 @@ def self_intersections_outcome(obj, scene, job, result):
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
 
 
+def _lent(processes, call):
+    """``call(job, process)`` as a function of ``job`` that borrows an idle worker process for it:
+    for a thread pool of ``len(processes)`` threads, so each process runs one job at a time."""
+    import queue
+    idle = queue.SimpleQueue()
+    for process in processes:
+        idle.put(process)
+
+    def run(job):
+        process = idle.get()
+        try:
+            return call(job, process)
+        finally:
+            idle.put(process)
+    return run
+
+
+def _size(job):
+    """How big a job is (its faces and those of the objects it meets): the biggest start first, so
+    a stage does not end waiting on one big job started last."""
+    return len(job["faces"]) + sum(len(later[2]) for later in job.get("later", ()))
+
+
 def each_in_workers(processes, stage):
     """A ``run_each(function, jobs)`` for core functions of one plain-data ``job``: the jobs in the
     worker processes, results in the jobs' order; then each process drops what the stage cached
     (core.overlaps keeps the later objects' solids for the run)."""
-    import queue
     from concurrent.futures import ThreadPoolExecutor
 
     def run_each(function, jobs):
-        idle = queue.SimpleQueue()
-        for process in processes:
-            idle.put(process)
-
-        def one(job):
-            process = idle.get()
-            try:
-                return core_tetmesh.call_in_subprocess(function, name=job["name"], stage=stage, worker=process,
-                                                       job=job)
-            finally:
-                idle.put(process)
-
-        # the biggest first (own faces and those of the objects it meets), so the stage does not
-        # end waiting on one big job started last
-        order = sorted(range(len(jobs)), key=lambda k: -(len(jobs[k]["faces"])
-                                                         + sum(len(later[2]) for later in jobs[k].get("later", ()))))
+        one = _lent(processes, lambda job, process: core_tetmesh.call_in_subprocess(
+            function, name=job["name"], stage=stage, worker=process, job=job))
+        order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
         try:
             with ThreadPoolExecutor(max_workers=len(processes)) as pool:
                 results = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
@@ -547,23 +556,11 @@ class WorkerTask:
         self.started = time.perf_counter()
 
     def _work(self):
-        import queue
         from concurrent.futures import ThreadPoolExecutor, as_completed
-        idle = queue.SimpleQueue()
-        for process in self.processes:
-            idle.put(process)
-
-        def run(job):
-            process = idle.get()
-            try:
-                return self.run_job(job, self._cancel, process)
-            finally:
-                idle.put(process)
-
+        run = _lent(self.processes, lambda job, process: self.run_job(job, self._cancel, process))
         try:
             with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
-                # largest first, so the stage does not end waiting on one big object started last
-                order = sorted(self.jobs, key=lambda name: -len(self.jobs[name]["faces"]))
+                order = sorted(self.jobs, key=lambda name: -_size(self.jobs[name]))
                 futures = {pool.submit(run, self.jobs[name]): name for name in order}
                 for future in as_completed(futures):
                     name = futures[future]
