@@ -97,7 +97,7 @@ class Sizing:
 # in the simulation, so only their surface needs resolving. Their tets never deform either
 # (FEBio: rigid bodies; CalculiX: every bone node fixed), so they skip the perturbation, which on
 # their coarse, flat-celled meshes took 3-20 s per bone (tibia_l: 7 s of 7.3 s) for nothing the
-# solve uses (minimum dihedral 4-9 degrees either way; exudation still runs).
+# solve uses (minimum dihedral 2-6 degrees instead of 6-11; exudation still runs).
 MUSCLE_SIZING = Sizing(facet_size=5.0, facet_distance=0.5, cell_radius_edge=1.25, cell_size=3.0)
 BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0, perturb=False)
 
