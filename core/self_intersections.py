@@ -96,12 +96,16 @@ class _NotGeneric(Exception):
 # detection
 
 
+def _planes(normal, corner):
+    """Unit normals (zero for zero-area faces) and plane offsets from area normals and one corner
+    per face."""
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    unit = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    return unit, np.einsum("ij,ij->i", unit, corner)
+
+
 def _face_frames(v, f):
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    n = np.cross(b - a, c - a)
-    length = np.linalg.norm(n, axis=1)
-    n = np.divide(n, length[:, None], out=np.zeros_like(n), where=length[:, None] > 0)
-    return n, np.einsum("ij,ij->i", n, a)
+    return _planes(mesh.face_normals(v, f, unit=False), v[f[:, 0]])
 
 
 def _scale(v):
@@ -411,9 +415,7 @@ def _self_pairs(v, f):
 
     def planes_and_stars():
         normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        length = np.linalg.norm(normal, axis=1, keepdims=True)
-        unit_n = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
-        o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
+        unit_n, o = _planes(normal, tri[:, 0])
         # neighbours sharing a vertex can cross only around a vertex whose star is not simple
         around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
         return unit_n, o, _unique_pairs([around], len(f), ordered=True)
