@@ -5,6 +5,9 @@ from ..addon import stages
 from ..addon.properties import parameters_of
 
 
+NOTHING_SELECTED = "Select one or more Sinew surface objects (mesh objects with a role)"
+
+
 def selected_surfaces(context):
     return [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
 
@@ -14,7 +17,7 @@ def run_stage(operator, context, stage, objects=None):
     scene = context.scene
     objects = selected_surfaces(context) if objects is None else objects
     if not objects:
-        operator.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+        operator.report({"ERROR"}, NOTHING_SELECTED)
         return {"CANCELLED"}
     params = parameters_of(scene)
     expected = stages.expected_seconds(stage, objects, params)

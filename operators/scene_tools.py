@@ -6,7 +6,7 @@ from ..addon import stages
 from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
-from .common import finish_run, run_stage, selected_surfaces
+from .common import NOTHING_SELECTED, finish_run, run_stage, selected_surfaces
 
 
 class SINEW_OT_set_role(bpy.types.Operator):
@@ -84,7 +84,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
         from ..core.tetmesh import Worker
         self._objects = selected_surfaces(context)
         if not self._objects:
-            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+            self.report({"ERROR"}, NOTHING_SELECTED)
             return False
         # one set of worker processes for all stages: each interpreter starts once
         self._processes = [Worker() for _ in range(max(1, context.scene.sinew.workers))]

@@ -3,7 +3,7 @@ import bpy
 
 from ..addon import stages
 from ..addon.properties import parameters_of
-from .common import finish_run, run_stage, selected_surfaces
+from .common import NOTHING_SELECTED, finish_run, run_stage, selected_surfaces
 
 
 class StageOperator:
@@ -22,7 +22,7 @@ class BackgroundStage(StageOperator):
     def invoke(self, context, event):
         objects = selected_surfaces(context)
         if not objects:
-            self.report({"ERROR"}, "Select one or more Sinew surface objects (mesh objects with a role)")
+            self.report({"ERROR"}, NOTHING_SELECTED)
             return {"CANCELLED"}
         scene = context.scene
         self._task = stages.WorkerTask(self.stage, objects, scene, parameters_of(scene),

@@ -83,6 +83,12 @@ def mesh_coordinates(obj):
     return co.reshape(-1, 3)
 
 
+def select(scene, names):
+    """Select exactly the objects with these names."""
+    for o in scene.objects:
+        o.select_set(o.name in names)
+
+
 def group_members(obj, name):
     index = obj.vertex_groups[name].index
     return sorted(v.index for v in obj.data.vertices if any(g.group == index for g in v.groups))

@@ -18,7 +18,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from conftest import DATA, MODULE, REPO, call, viewport
+from conftest import DATA, MODULE, REPO, call, select, viewport
 
 sys.path.insert(0, str(REPO / "tests"))
 import bad_inputs  # noqa: E402
@@ -252,11 +252,6 @@ def corpus_scene(scene, corpus_dir):
     p.smooth_iterations, p.muscle_cell_size, p.muscle_facet_size, p.muscle_facet_distance = 20, 6.0, 6.0, 1.0
     p.bone_facet_size, p.bone_facet_distance, p.bone_cell_size, p.bone_cell_radius_edge = 10.0, 1.0, 10.0, 2.0
     return scene
-
-
-def select(scene, names):
-    for o in scene.objects:
-        o.select_set(o.name in names)
 
 
 def test_import_operator_skips_bad_objects_and_keeps_the_rest(corpus_scene):

@@ -4,7 +4,7 @@ import json
 import bpy
 import manifold3d as m3
 import numpy as np
-from conftest import DATA, MODULE, SCENES, call, mesh_coordinates, viewport
+from conftest import DATA, MODULE, SCENES, call, mesh_coordinates, select, viewport
 
 from core.mesh import topology
 
@@ -12,11 +12,6 @@ from core.mesh import topology
 def read(obj, scene):
     from importlib import import_module
     return import_module(MODULE + ".addon.meshdata").read_mesh(obj, scene)[:2]
-
-
-def select(scene, names):
-    for o in scene.objects:
-        o.select_set(o.name in names)
 
 
 def last_report(scene):

@@ -9,7 +9,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from conftest import MODULE, SCENES, call, group_members, mesh_coordinates
+from conftest import MODULE, SCENES, call, group_members, mesh_coordinates, select
 
 from core.smooth import taubin_smooth
 from core.tendons import foot_top, generate_tendon
@@ -26,11 +26,6 @@ def lower_leg(scene):
     assert call(bpy.ops.sinew.import_dataset, filepath=str(LOWER_LEG)) == {"FINISHED"}
     scene.sinew.workers = 2
     return scene
-
-
-def select(scene, names):
-    for o in scene.objects:
-        o.select_set(o.name in names)
 
 
 def read(obj, scene):
