@@ -5,8 +5,8 @@
 Inputs: the ``vhf_lower_leg_l`` manifest (11 objects, attachments, 3 missing tendons) and the
 whole real left leg (every PLY in the data folder, roles from the file names, no attachments;
 ``cartilage_talus_l`` is left out: a 40k-triangle shell enclosing 18 mm^3, see the data README).
-The whole leg goes through every stage, tet meshing with CGAL (62 objects, ~20 s since bones skip
-sliver perturbation; ``--skip-leg-tetmesh`` stops before it).
+The whole leg goes through every stage, tet meshing with CGAL (62 objects, ~20 s since bones stop their
+sliver perturbation at 5 degrees; ``--skip-leg-tetmesh`` stops before it).
 Each stage runs in a fresh process on the previous stage's output, so its peak RSS is its own
 (interpreter and libraries included: the baseline row); headless end to end is the sum of the
 stage times and the largest stage peak. Tet meshing here is sequential on one core; the end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker

@@ -62,8 +62,9 @@ PARAMETERS = (
               "circumradius / shortest edge, soft tissue", 1.0, 10.0),
     Parameter("muscle_cell_size", 3.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), soft "
               "tissue", 0.1, 1000.0),
-    Parameter("muscle_perturb", True, "tetmesh", "Perturb slivers", "Run CGAL's sliver perturbation on soft "
-              "tissue meshes (raises the worst dihedral angles; at most 10 s per object)"),
+    Parameter("muscle_perturb_bound", 0.0, "tetmesh", "Perturb to", "CGAL's sliver perturbation raises the "
+              "worst dihedral angles of soft tissue meshes and stops once all are above this (degrees; 0: as "
+              "far as it gets, at most 10 s per object)", 0.0, 30.0),
     Parameter("bone_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
               "(degrees) for bones", 1.0, 30.0),
     Parameter("bone_facet_size", 15.0, "tetmesh", "Facet size", "Upper bound of surface facet radius (mm) "
@@ -74,8 +75,9 @@ PARAMETERS = (
               "circumradius / shortest edge, bones", 1.0, 10.0),
     Parameter("bone_cell_size", 100.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), bones "
               "(rigid, so coarse)", 0.1, 10000.0),
-    Parameter("bone_perturb", False, "tetmesh", "Perturb slivers", "Run CGAL's sliver perturbation on bone "
-              "meshes; off because bones are rigid (their tets never deform) and it took seconds per bone"),
+    Parameter("bone_perturb_bound", 5.0, "tetmesh", "Perturb to", "CGAL's sliver perturbation on bone meshes "
+              "stops once every dihedral angle is above this (degrees; 0: as far as it gets). Bones are rigid, "
+              "their tets never deform, and perturbing further took seconds per bone", 0.0, 30.0),
 )
 BY_NAME = {p.name: p for p in PARAMETERS}
 

@@ -80,14 +80,15 @@ PERTURB_TIME_LIMIT_S = 10.0  # CGAL sliver perturbation: at most this long per m
 
 @dataclass(frozen=True, kw_only=True)
 class Sizing:
-    """CGAL Mesh_3 criteria (angles in degrees, lengths in mm) and whether CGAL's sliver
-    perturbation runs (it raises the worst dihedral angles, at a cost)."""
+    """CGAL Mesh_3 criteria (angles in degrees, lengths in mm) and where CGAL's sliver
+    perturbation (it raises the worst dihedral angles, at a cost) may stop: once every dihedral
+    angle is above ``perturb_bound`` degrees (0: CGAL's own criterion, as far as it gets)."""
     facet_angle: float = 30.0
     facet_size: float
     facet_distance: float
     cell_radius_edge: float
     cell_size: float
-    perturb: bool = True
+    perturb_bound: float = 0.0
 
     def as_dict(self):
         return asdict(self)
@@ -95,11 +96,12 @@ class Sizing:
 
 # Paper Appendix B, Table 1. Muscles deform, so they get the fine cells; bones are rigid bodies
 # in the simulation, so only their surface needs resolving. Their tets never deform either
-# (FEBio: rigid bodies; CalculiX: every bone node fixed), so they skip the perturbation, which on
-# their coarse, flat-celled meshes took 3-20 s per bone (tibia_l: 7 s of 7.3 s) for nothing the
-# solve uses (minimum dihedral 2-6 degrees instead of 6-11; exudation still runs).
+# (FEBio: rigid bodies; CalculiX: every bone node fixed), so their perturbation stops at 5 degrees:
+# run to the end on their coarse, flat-celled meshes it took 3-20 s per bone (tibia_l: 7 s of
+# 7.3 s) for 6-11 degrees; stopped at 5 it takes 0.03-0.2 s (without it: 2-6 degrees).
 MUSCLE_SIZING = Sizing(facet_size=5.0, facet_distance=0.5, cell_radius_edge=1.25, cell_size=3.0)
-BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0, perturb=False)
+BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0,
+                     perturb_bound=5.0)
 
 
 def sizing_from_parameters(role, params):
@@ -231,10 +233,7 @@ def _mesh_cgal(poly, sizing, tmp):
     # most of the meshing time on loaded machines; stopping once no dihedral is below 10 degrees
     # gives the same minimum on muscles (soleus_l: 12.0 vs 12.3 degrees, 0.6 s vs 2.9 s)
     params.set_exude(EXUDE_TIME_LIMIT_S, EXUDE_SLIVER_BOUND_DEG)
-    if sizing.perturb:
-        params.set_perturb(PERTURB_TIME_LIMIT_S, 0.0)  # 0: CGAL's own sliver criterion
-    else:
-        params.no_perturb()
+    params.set_perturb(PERTURB_TIME_LIMIT_S, sizing.perturb_bound)
     c3t3 = mesh3.make_mesh_3(domain, criteria, params)
     out = os.path.join(tmp, "volume.mesh")
     c3t3.output_to_medit(out)
