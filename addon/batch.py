@@ -6,6 +6,7 @@ left out of later stages; the others go on. What succeeded is always written, an
 code is non-zero when anything failed.
 """
 import json
+import os
 import time
 from pathlib import Path
 
@@ -13,14 +14,15 @@ import bpy
 
 from ..core import parameters as core_parameters
 from ..core import tetmesh as core_tetmesh
-from ..core.dataset import load_manifest
-from ..core.errors import SinewError
+from ..core.dataset import load_manifest, output_names
+from ..core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
 from ..core.mesh import summary
+from ..core.output_folder import REPORT, OutputFolder
 from ..core.phantom import make_phantom
 from ..core.self_intersections import find_self_intersections
 from ..core.surface_io import atomic_write, write_ply
 from . import fe_export, preview, stages
-from .meshdata import read_mesh
+from .meshdata import ATTACHMENT_PREFIX, read_mesh
 from .scene_import import import_dataset
 
 #: stages in pipeline order (paper Fig. 1), then the export of the FE model
@@ -28,12 +30,14 @@ PIPELINE = stages.ORDER + ("export",)
 
 
 def load_source(source):
-    """Put the objects of ``source`` into the scene: ``(scene, name, objects, problems)``.
+    """Put the objects of ``source`` into the scene: ``(scene, dataset name, objects, problems,
+    warnings, names)``.
 
     ``source``: a ``sinew-dataset/1`` manifest (.json), ``'phantom'``, a .blend whose surface
     objects carry roles, or None for the file Blender has open (``blender -b file.blend
     --command sinew run``). ``problems``: object name -> one-line reason it is not in the run.
-    """
+    ``names``: each name of the source -> its file and solver name (``core.dataset.output_names``),
+    which the objects in the scene carry."""
     if source is None or Path(str(source)).suffix.lower() == ".blend":
         if source is not None:
             if not Path(source).is_file():
@@ -46,7 +50,9 @@ def load_source(source):
             raise SinewError(f"{bpy.data.filepath or 'the open file'} has no surface objects with a Sinew "
                              "role", stage="import")
         name = Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name
-        return scene, name, objects, {}
+        names = output_names([o.name for o in objects])
+        rename_objects(scene, names)
+        return scene, name, objects, {}, [], names
     if str(source) == "phantom":
         dataset = make_phantom()
     elif Path(str(source)).suffix.lower() == ".json":
@@ -54,8 +60,32 @@ def load_source(source):
     else:
         raise SinewError(f"cannot run on {source!r}: give a .json manifest, a .blend or 'phantom'",
                          stage="import")
+    names = output_names(dataset.names)
     scene = fresh_scene()
-    return scene, dataset.name, import_dataset(dataset, scene), dict(dataset.problems)
+    objects = import_dataset(dataset.renamed(names), scene)
+    return scene, dataset.name, objects, dict(dataset.problems), list(dataset.warnings), names
+
+
+def rename_objects(scene, names):
+    """Give a .blend's surface objects their file and solver names, and the vertex groups and
+    objects that point at them the same."""
+    changed = {old: new for old, new in names.items() if old != new}
+    if not changed:
+        return
+    renamed = [scene.objects[old] for old in changed]
+    for i, obj in enumerate(renamed):  # through placeholders first: a new name may be an old one
+        obj.name = f"sinew-renaming-{i}"
+    for obj, new in zip(renamed, changed.values()):
+        obj.name = new
+    for obj in scene.objects:
+        if obj.sinew.muscle in changed:
+            obj.sinew.muscle = changed[obj.sinew.muscle]
+        if obj.sinew.tendon_towards in changed:
+            obj.sinew.tendon_towards = changed[obj.sinew.tendon_towards]
+        for group in obj.vertex_groups:
+            bone = group.name[len(ATTACHMENT_PREFIX):]
+            if group.name.startswith(ATTACHMENT_PREFIX) and bone in changed:
+                group.name = ATTACHMENT_PREFIX + changed[bone]
 
 
 def input_files(source):
@@ -66,26 +96,12 @@ def input_files(source):
     if path.suffix.lower() != ".json" or not path.is_file():
         return [path]
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(encoding="utf-8"))
         surfaces = [path.parent / o["surface"] for o in doc.get("objects", []) if isinstance(o, dict)
                     and isinstance(o.get("surface"), str)]
-    except (ValueError, AttributeError):
+    except (ValueError, AttributeError, TypeError, OSError):
         surfaces = []  # load_manifest reports what is wrong with it
     return [path, *surfaces]
-
-
-def prepare_output(out_dir, force, inputs=()):
-    out = Path(out_dir)
-    resolved = out.resolve()
-    inside = [p for p in inputs if p.resolve().is_relative_to(resolved)]
-    if inside:  # even with --force: a run never overwrites what it reads
-        raise SinewError(f"output folder {out} holds input files of this run ({inside[0].name}); "
-                         "choose another folder", stage="output")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise SinewError(f"output folder {out} exists and is not empty (use --force to overwrite)",
-                         stage="output")
-    (out / "surfaces").mkdir(parents=True, exist_ok=True)
-    return out
 
 
 def fresh_scene():
@@ -94,30 +110,89 @@ def fresh_scene():
     return bpy.context.scene
 
 
-def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=1, log=print):
-    """Run the pipeline; returns ``(report, exit_code)``."""
-    started = time.perf_counter()
-    out = prepare_output(out_dir, force, input_files(source))
-    values = core_parameters.validated(params)
+def check_stages(stage_names):
+    """The chosen stages in pipeline order; a typo is refused before anything runs."""
     chosen = list(stage_names or PIPELINE)
     unknown = [s for s in chosen if s not in PIPELINE]
-    if unknown:
-        raise SinewError(f"unknown stage(s) {', '.join(unknown)}; stages are {', '.join(PIPELINE)}",
-                         stage="parameters")
+    if unknown or not chosen:
+        raise SinewError(f"unknown stage(s) {', '.join(one_line(repr(s), 40) for s in unknown) or 'none given'}; "
+                         f"stages are {', '.join(PIPELINE)}", stage="parameters")
+    return [s for s in PIPELINE if s in chosen]
 
-    scene, name, objects, problems = load_source(source)
-    report = {"dataset": name, "source": str(source), "parameters": values,
-              "stages_run": [s for s in PIPELINE if s in chosen],
-              "objects": {}, "overlaps": [], "warnings": [], "timings_s": {}}
-    for obj in objects:
-        report["objects"][obj.name] = {"role": obj.sinew.role, "status": "ok", "error": None, "stages": {}}
-    for failed_name, problem in problems.items():
-        report["objects"][failed_name] = {"role": None, "status": "failed", "error": problem, "stages": {}}
-        log(f"[sinew] FAILED {problem}")
-    log(f"[sinew] {name}: {len(objects)} objects, {len(problems)} failed to load")
 
+def worker_count(requested, n_objects, log):
+    """Worker processes to start (``requested``, None: one per core): never more than objects or
+    cores; a request above that is capped with one line."""
+    cores = os.cpu_count() or 1
+    count = max(1, min(requested or cores, cores, n_objects))
+    if requested is not None and count < requested:
+        log(f"[sinew] workers: {count}, not {requested}: at most one per object and per core "
+            f"({n_objects} objects, {cores} cores)")
+    return count
+
+
+def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=None, log=print):
+    """Run the pipeline; returns ``(report, exit_code)``.
+
+    Bad input (manifest, stages, parameters, output folder) raises SinewError before anything is
+    written; the outputs appear in ``out_dir`` all at once at the end (see core.output_folder)."""
+    started = time.perf_counter()
+    log = one_line_log(log)
+    stages_run = check_stages(stage_names)
+    values = core_parameters.validated(params)
+    folder = OutputFolder(out_dir, force=force, inputs=input_files(source))
+    folder.check()
+    scene, name, objects, problems, load_warnings, names = load_source(source)
+    file_name = output_names([name])[name]
+    report = {"dataset": name, "source": str(source), "parameters": values, "stages_run": stages_run,
+              "objects": {}, "overlaps": [], "warnings": [], "timings_s": {},
+              "names": {"dataset": {name: file_name}, "objects": names}}
+    staging = folder.start()
+    try:
+        for note in folder.notes:
+            log(f"[sinew] note: {note}")
+        changed = {k: v for k, v in names.items() if k != v}
+        if changed or file_name != name:
+            log("[sinew] names: " + ", ".join(f"{k!r} -> {v}" for k, v in
+                                              ({name: file_name} | changed).items() if k != v))
+        for obj in objects:
+            report["objects"][obj.name] = {"role": obj.sinew.role, "status": "ok", "error": None,
+                                           "stages": {}}
+        for problem in problems.values():
+            log(f"[sinew] FAILED {problem}")
+        for warning in load_warnings:
+            report["warnings"].append(f"import: {warning}")
+            log(f"[sinew] warning import: {warning}")
+        log(f"[sinew] {name}: {len(objects)} objects, {len(problems)} failed to load")
+        code = run_into(staging, report, scene, objects, values, file_name,
+                        worker_count(workers, len(objects), log), log)
+        report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
+        # keyed by the source's names; what each was written as is its "file_name"
+        inverse = {v: k for k, v in names.items()}
+        report["objects"] = {inverse[k]: dict(v, file_name=k) for k, v in report["objects"].items()}
+        report["objects"].update({k: {"role": None, "status": "failed", "error": problem, "stages": {}}
+                                  for k, problem in problems.items()})
+        report["outputs"] = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*")
+                                   if p.is_file()) + [REPORT]
+        write_report(report, staging)
+        folder.publish()
+    finally:
+        folder.discard()
+    failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
+    log(f"[sinew] wrote {folder.out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''}"
+        f"{'; export failed' if report.get('export_failed') else ''})")
+    return report, max(code, EXIT_OBJECTS_FAILED if problems else EXIT_OK)
+
+
+def one_line_log(log):
+    """``log`` that never prints a control character (a name with a newline stays on its line)."""
+    return lambda text: log(one_line(text, 2000))
+
+
+def run_into(out, report, scene, objects, values, file_name, workers, log):
+    """The stages and the outputs, written into ``out``; returns the exit code."""
     # the same worker processes for every stage: each interpreter starts once per run
-    processes = [core_tetmesh.Worker() for _ in range(max(1, workers))]
+    processes = [core_tetmesh.Worker() for _ in range(workers)]
     try:
         live = run_stages(report, objects, scene, values, processes, log)
     finally:
@@ -132,17 +207,15 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
         write(*args)
         timings[f"output_{key}"] = round(time.perf_counter() - start, 3)
 
+    (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
     if "export" in report["stages_run"]:
-        timed("fe_model", write_fe_model, report, live, scene, out, name, log)
+        timed("fe_model", write_fe_model, report, live, scene, out, file_name, log)
     timed("preview", write_preview, report, scene, out, log)
-    timed("blend", save_blend, out / f"{name}.blend")
+    timed("blend", save_blend, out / f"{file_name}.blend")
     timings["output"] = round(time.perf_counter() - t0, 3)
-    report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
-    write_report(report, out)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
-    log(f"[sinew] wrote {out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''})")
-    return report, (1 if failed else 0)
+    return EXIT_OBJECTS_FAILED if failed or report.get("export_failed") else EXIT_OK
 
 
 def write_preview(report, scene, out, log):
@@ -205,17 +278,21 @@ def write_fe_model(report, objects, scene, out, name, log):
         return
     for part, bone in dropped:
         report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
+        log(f"[sinew] warning export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
     report["files"] = {}
     for fmt in fe_export.WRITERS:
         try:
             result = fe_export.export(model, out / f"{name}.{fmt}", fmt)
         except SinewError as err:
             report["warnings"].append(f"export {fmt}: {err}")
+            report.setdefault("export_failed", []).append(fmt)
             log(f"[sinew] FAILED export {fmt}: {err}")
             continue
         report["files"][fmt] = result.as_dict()
-        for reason in result.left_out.items():
-            report["warnings"].append(f"export {fmt}: {reason[0]} left out: {reason[1]}")
+        for part, why in result.left_out.items():
+            report["warnings"].append(f"export {fmt}: {part} left out: {why}")
+            if fmt == "inp":  # the same parts for each solver format: said once
+                log(f"[sinew] warning export: {part} left out of the solve: {why}")
         if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
             for part, entry in result.parts.items():
                 obj = report["objects"][part]

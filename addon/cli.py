@@ -4,16 +4,40 @@ Registered with ``bpy.utils.register_cli_command``; the launcher calls :func:`ma
 when it runs inside the ``bpy`` module, so both take the same path.
 """
 import argparse
-import os
 import sys
+import traceback
 from pathlib import Path
 
 from ..core import parameters as core_parameters
-from ..core.errors import SinewError
+from ..core.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    SinewError,
+    one_line,
+)
+from ..core.output_folder import ERROR_LOG
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose bad-invocation message is one line (and exit code 2)."""
+
+    def error(self, message):
+        raise SinewError(f"{message} (see sinew run --help)")
+
+
+def _positive(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{one_line(repr(text), 40)} is not a whole number")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is less than 1")
+    return value
 
 
 def _parser():
-    parser = argparse.ArgumentParser(prog="sinew", description="Sinew batch pipeline")
+    parser = _Parser(prog="sinew", description="Sinew batch pipeline")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
     run.add_argument("sources", nargs="*", metavar="SOURCE",
@@ -21,17 +45,17 @@ def _parser():
                      "'phantom'; none: the .blend Blender has open. Several sources (a cohort) run as "
                      "separate processes, each into OUT/<source name>/")
     run.add_argument("--out", required=True, help="output folder")
-    run.add_argument("--jobs", type=int, default=1,
+    run.add_argument("--jobs", type=_positive, default=1,
                      help="with several sources: how many run at the same time (default 1)")
-    run.add_argument("--task-index", type=int, metavar="K",
+    run.add_argument("--task-index", type=_positive, metavar="K",
                      help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
                      "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)")
     run.add_argument("--stages", help="comma-separated stages to run (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
-    run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+    run.add_argument("--workers", type=_positive, default=None,
                      help="worker processes for the per-object stages: smoothing, tendons, "
-                     "self-intersections, tet meshing (default: one per core)")
+                     "self-intersections, overlaps, tet meshing (default and most: one per core and per object)")
     return parser
 
 
@@ -82,31 +106,57 @@ def run_cohort(args, options):
 
 
 def main(argv):
-    """Entry point; returns the process exit code."""
-    from . import batch
+    """Entry point; returns the process exit code: 0 all ok, 1 some objects failed, 2 bad invocation
+    or input (nothing written), 3 internal error (traceback in OUT/sinew-error.log), 130 Ctrl-C."""
+    args = None
     try:
         args = _parser().parse_args(argv)
-    except SystemExit as stop:  # argparse exits on --help or bad arguments
-        return int(stop.code or 0)
-    try:
-        if args.task_index is not None:
-            if not 1 <= args.task_index <= len(args.sources):
-                raise SinewError(f"--task-index {args.task_index} is outside 1..{len(args.sources)} "
-                                 "(the number of sources)", stage="cohort")
-            source = args.sources[args.task_index - 1]
-            args.out = str(Path(args.out) / Path(source).stem)
-            args.sources = [source]
-        if len(args.sources) > 1:
-            options = [o for o in ("--force",) if args.force]
-            options += [x for k in ("stages", "params", "workers") if getattr(args, k) is not None
-                        for x in (f"--{k}", str(getattr(args, k)))]
-            return run_cohort(args, options)
-        params = core_parameters.load_toml(args.params) if args.params else None
-        stages = [s.strip() for s in args.stages.split(",")] if args.stages else None
-        source = args.sources[0] if args.sources else None
-        _, code = batch.run_batch(source, args.out, stage_names=stages, params=params, force=args.force,
-                                  workers=args.workers)
+        return _run(args)
+    except SystemExit as stop:  # --help
+        return int(stop.code or 0) if isinstance(stop.code, int) or stop.code is None else EXIT_BAD_INPUT
     except SinewError as err:
-        print(f"[sinew] error: {err}", file=sys.stderr)
-        return 2
+        print(f"[sinew] error: {err}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        where = f"; {args.out} was left as it was" if args is not None else ""
+        print(f"[sinew] interrupted{one_line(where)}", file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    except Exception as err:  # noqa: BLE001  (a bug: one line here, the traceback in the output folder)
+        print(f"[sinew] internal error: {one_line(f'{type(err).__name__}: {err}', 300)}"
+              f"{_write_error_log(args)}", file=sys.stderr, flush=True)
+        return EXIT_INTERNAL
+
+
+def _write_error_log(args):
+    """Write the traceback into ``OUT/sinew-error.log``; returns where it went, for the message."""
+    text = traceback.format_exc()
+    try:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / ERROR_LOG).write_text(text)
+        return one_line(f"; traceback in {out / ERROR_LOG} (please report it)")
+    except (OSError, AttributeError, TypeError):
+        return " (the traceback could not be written: " + one_line(text.strip().splitlines()[-1], 200) + ")"
+
+
+def _run(args):
+    from . import batch
+    if args.task_index is not None:
+        if not 1 <= args.task_index <= len(args.sources):
+            raise SinewError(f"--task-index {args.task_index} is outside 1..{len(args.sources)} "
+                             "(the number of sources)", stage="cohort")
+        source = args.sources[args.task_index - 1]
+        args.out = str(Path(args.out) / Path(source).stem)
+        args.sources = [source]
+    stages = [s.strip() for s in args.stages.split(",")] if args.stages is not None else None
+    batch.check_stages(stages)  # a typo is refused before anything is read or written
+    params = core_parameters.load_toml(args.params) if args.params else None
+    if len(args.sources) > 1:
+        options = [o for o in ("--force",) if args.force]
+        options += [x for k in ("stages", "params", "workers") if getattr(args, k) is not None
+                    for x in (f"--{k}", str(getattr(args, k)))]
+        return run_cohort(args, options)
+    source = args.sources[0] if args.sources else None
+    _, code = batch.run_batch(source, args.out, stage_names=stages, params=params, force=args.force,
+                              workers=args.workers)
     return code

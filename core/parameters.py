@@ -103,6 +103,8 @@ def validated(values):
         else:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise SinewError(f"parameter {name} must be a number; got {value!r}", stage="parameters")
+            if isinstance(p.default, int) and not float(value).is_integer():
+                raise SinewError(f"parameter {name} must be a whole number; got {value!r}", stage="parameters")
             if not (p.minimum <= value <= p.maximum):
                 raise SinewError(f"parameter {name}={value} outside {p.minimum}..{p.maximum}", stage="parameters")
             value = type(p.default)(value)
@@ -111,21 +113,47 @@ def validated(values):
 
 
 def load_toml(path):
-    """Parameters from a TOML file: flat ``name = value`` or grouped in tables by stage."""
+    """Parameters from a TOML file: flat ``name = value`` or grouped in tables by stage
+    (``[smooth]``, ``[tetmesh]``, ...: a name must sit under its own stage's table)."""
+    label = f"parameter file {path}"
     try:
         with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
+            data = fh.read(1 << 20)
     except FileNotFoundError:
         raise SinewError(f"parameter file not found: {path}", stage="parameters")
+    except IsADirectoryError:
+        raise SinewError(f"{label} is a folder, not a file", stage="parameters")
+    except OSError as err:
+        raise SinewError(f"{label}: cannot read it ({err.strerror})", stage="parameters")
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise SinewError(f"{label} is not UTF-8 (byte 0x{data[err.start]:02x} at offset {err.start}); "
+                         "save it as UTF-8", stage="parameters")
     except tomllib.TOMLDecodeError as err:
-        raise SinewError(f"parameter file {path} is not valid TOML: {err}", stage="parameters")
+        raise SinewError(f"{label} is not valid TOML: {err}", stage="parameters")
+    stages = {p.stage for p in PARAMETERS}
     flat = {}
     for key, value in doc.items():
         if isinstance(value, dict):
-            flat.update(value)
+            if key not in stages:
+                raise SinewError(f"{label}: unknown table [{key}] (tables are the stages: "
+                                 f"{', '.join(sorted(stages))})", stage="parameters")
+            for name, item in value.items():
+                if name in BY_NAME and BY_NAME[name].stage != key:
+                    raise SinewError(f"{label}: {name} belongs under [{BY_NAME[name].stage}], not [{key}]",
+                                     stage="parameters")
+                if name in flat:
+                    raise SinewError(f"{label}: {name} is given twice", stage="parameters")
+                flat[name] = item
+        elif key in flat:
+            raise SinewError(f"{label}: {key} is given twice", stage="parameters")
         else:
             flat[key] = value
-    return validated(flat)
+    try:
+        return validated(flat)
+    except SinewError as err:
+        raise SinewError(f"{label}: {err.message}", stage="parameters")
 
 
 def save_toml(path, values):

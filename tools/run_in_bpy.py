@@ -20,8 +20,17 @@ def load_extension():
     return module
 
 
-if __name__ == "__main__":
-    import bpy  # noqa: F401  (the bpy module must be imported before the extension)
-    sinew = load_extension()
+def run(argv):
+    """``cli.main(argv)``; Ctrl-C while the bpy module loads is one line too (exit 130)."""
+    try:
+        import bpy  # noqa: F401  (the bpy module must be imported before the extension)
+        load_extension()
+    except KeyboardInterrupt:
+        print("[sinew] interrupted", file=sys.stderr)
+        return 130
     from sinew.addon import cli
-    sys.exit(cli.main(sys.argv[1:]))
+    return cli.main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(run(sys.argv[1:]))

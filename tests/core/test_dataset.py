@@ -38,6 +38,7 @@ def test_bad_objects_are_reported_one_line_each(tmp_path):
     popliteus = str(DATA / "popliteus_l.ply")
     path = _write_manifest(tmp_path, [
         {"name": "good", "role": "muscle", "surface": popliteus},
+        {"name": "tibia_l", "role": "bone", "surface": popliteus},
         {"name": "missing", "role": "muscle", "surface": "nowhere.ply"},
         {"name": "strange", "role": "skin", "surface": popliteus},
         {"name": "outofrange", "role": "muscle", "surface": popliteus,
@@ -45,7 +46,7 @@ def test_bad_objects_are_reported_one_line_each(tmp_path):
         {"name": "quads", "role": "muscle", "surface": "quad.obj"},
     ])
     ds = load_manifest(path)
-    assert ds.names == ["good"]
+    assert ds.names == ["good", "tibia_l"]
     assert set(ds.problems) == {"missing", "strange", "outofrange", "quads"}
     assert "not found" in ds.problems["missing"]
     assert "unknown role 'skin'" in ds.problems["strange"]

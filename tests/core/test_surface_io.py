@@ -37,9 +37,9 @@ def test_ascii_ply_and_obj_and_stl(tmp_path):
 def test_bad_files(tmp_path):
     with pytest.raises(SinewError, match="not found"):
         read_surface(tmp_path / "none.ply")
-    (tmp_path / "x.off").write_text("OFF")
+    (tmp_path / "x.xyz").write_text("0 0 0")
     with pytest.raises(SinewError, match="unsupported"):
-        read_surface(tmp_path / "x.off")
+        read_surface(tmp_path / "x.xyz")
     (tmp_path / "x.ply").write_text("garbage")
     with pytest.raises(SinewError):
         read_surface(tmp_path / "x.ply")
