@@ -299,7 +299,7 @@ def _load_object(entry, name, root, scale, roles):
 def _list_of_objects(entry, key, known):
     items = entry.get(key, [])
     if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
-        raise SinewError(f"{key!r} must be a list of objects like {{{', '.join(map(repr, sorted(known)))}: ...}}")
+        raise SinewError(f"{key!r} must be a list of objects with the keys {', '.join(sorted(known))}")
     for item in items:
         if set(item) - known:
             raise SinewError(f"unknown key {one_line(repr(min(set(item) - known)), 80)} in {key!r} "
