@@ -1,0 +1,295 @@
+"""The hostile-input corpus (tests/hostile_inputs.py, issue 17) through the command line.
+
+Each case: its one line, its exit code (0 ok, 1 some objects failed, 2 bad invocation or input,
+3 internal error, 130 Ctrl-C), the files written, nothing written outside ``--out``, no
+temporary folder or worker process left behind.
+"""
+import contextlib
+import io
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import import_module
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import MODULE, REPO
+
+sys.path.insert(0, str(REPO / "tests"))
+import hostile_inputs as hostile  # noqa: E402
+
+from core.dataset import load_manifest, output_names  # noqa: E402
+
+FAST = "smooth_iterations = 5\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n" \
+       "bone_cell_size = 10.0\nbone_facet_size = 10.0\n"
+
+
+def cli(*args):
+    """``sinew run ...`` in this process: (exit code, stdout, stderr) of Sinew's own lines."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = import_module(MODULE + ".addon.cli").main([str(a) for a in args])
+    return code, out.getvalue(), err.getvalue()
+
+
+def listing(folder, skip=None):
+    """Every path under ``folder`` (files, folders, links), but not under ``skip``."""
+    folder = Path(folder)
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                  if skip is None or not (p == skip or skip in p.parents))
+
+
+def worker_folders():
+    return {p.name for p in Path(tempfile.gettempdir()).glob("sinew_worker_*")}
+
+
+@pytest.fixture(scope="module")
+def fast_params(tmp_path_factory):
+    path = tmp_path_factory.mktemp("params") / "fast.toml"
+    path.write_text(FAST)
+    return path
+
+
+@pytest.fixture(scope="module")
+def object_run(sinew, tmp_path_factory, fast_params):
+    root = tmp_path_factory.mktemp("hostile")
+    manifest = hostile.write_object_corpus(root / "in")
+    before, workers = listing(root.parent), worker_folders()
+    out = root / "out"
+    code, stdout, stderr = cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params,
+                               "--workers", "1000")
+    report = json.loads((out / "report.json").read_text())
+    return {"root": root, "out": out, "code": code, "stdout": stdout, "stderr": stderr, "report": report,
+            "before": before, "workers": workers, "manifest": manifest}
+
+
+def test_object_run_exits_1_and_writes_only_into_out(object_run):
+    run = object_run
+    assert run["code"] == 1
+    assert listing(run["root"].parent, skip=run["out"]) == run["before"] and run["out"].is_dir()
+    assert not Path("/tmp/sinew_absolute_escape.ply").exists()
+    assert worker_folders() <= run["workers"], "worker temp folders left behind"
+    written = listing(run["out"])
+    assert [p for p in written if "." in p] == sorted(run["report"]["outputs"])
+    assert "Traceback" not in run["stdout"] + run["stderr"]
+
+
+@pytest.mark.parametrize("case", hostile.OBJECT_CASES, ids=lambda c: c.name)
+def test_bad_object_fails_with_its_line(object_run, case):
+    entry = object_run["report"]["objects"][hostile.object_key(case)]
+    assert entry["status"] == "failed" and re.search(case.message, entry["error"]), entry["error"]
+    line = f"[sinew] FAILED {entry['error']}"
+    assert "\n" not in entry["error"] and line.replace("\n", "\\n") in object_run["stdout"].splitlines()
+
+
+def test_good_objects_run_under_safe_unique_names(object_run):
+    report, out = object_run["report"], object_run["out"]
+    loaded = load_manifest(object_run["manifest"]).names
+    expected = output_names(loaded)
+    assert report["names"]["objects"] == expected
+    for name in loaded:
+        entry = report["objects"][name]
+        assert entry["status"] == "ok", entry["error"]
+        assert entry["file_name"] == expected[name]
+        assert (out / "surfaces" / f"{expected[name]}.ply").is_file()
+    assert len(list((out / "surfaces").iterdir())) == len(loaded)
+    assert "[sinew] names: '../../escape' -> escape" in object_run["stdout"]
+
+
+def test_workers_are_capped_with_one_line(object_run):
+    assert re.search(r"^\[sinew\] workers: [12], not 1000: at most one per object and per core",
+                     object_run["stdout"], re.M), object_run["stdout"]
+
+
+def test_far_object_is_warned_about(object_run):
+    warnings = object_run["report"]["warnings"]
+    assert any(re.search(hostile.WARNINGS["far_away"], w) for w in warnings), warnings
+    assert "[sinew] warning import: far_away: lies" in object_run["stdout"]
+
+
+def test_names_that_collide_when_solver_safe_all_reach_the_fe_model(sinew, tmp_path, fast_params):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    entries = hostile.healthy(folder)
+    for i, name in enumerate(("Soleus", "soleus", "a b", "a_b")):
+        side = np.array([[0.0, 1, 0], [0, -1, 0], [1, 0, 0], [-1, 0, 0]][i])
+        surface = hostile.sphere_ply(folder, f"m{i}", 5.0, tuple(16.0 * side))
+        v, _ = hostile.icosphere(5.0, 1, centre=16.0 * side)
+        facing = np.flatnonzero((v - 16.0 * side) @ -side > 3.0)  # the vertices facing the bone
+        entries.append({"name": name, "role": "muscle", "surface": surface,
+                        "attachments": [{"bone": hostile.GOOD_BONE, "vertices": facing.tolist()}]})
+    entries[0]["name"] = "../../Tibia"
+    for entry in entries[1:]:
+        entry["attachments"][0]["bone"] = "../../Tibia"
+    manifest = folder / "m.json"
+    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "../../x", "objects": entries}))
+    out = tmp_path / "out"
+    code, stdout, _ = cli("run", manifest, "--out", out, "--stages", "smooth,hulls,tetmesh,export",
+                          "--params", fast_params)
+    report = json.loads((out / "report.json").read_text())
+    assert code == 0, [e["error"] for e in report["objects"].values()]
+    assert sorted(p.name for p in out.glob("x.*")) == ["x.blend", "x.feb", "x.inp", "x.vtu"]
+    assert not (tmp_path.parent / "x.feb").exists() and not list(tmp_path.parent.glob("*Tibia*"))
+    inp = (out / "x.inp").read_text()
+    names = report["names"]["objects"]
+    for name in ("Soleus", "soleus", "a b", "a_b"):
+        assert f"*ELSET, ELSET={names[name].upper()}" in inp.upper() or names[name].upper() in inp.upper()
+        assert report["objects"][name]["node_sets"].get(f"attachment:{names['../../Tibia']}", 0) > 0
+    assert len({names[n].upper() for n in names}) == len(names)
+
+
+@pytest.mark.parametrize("case", hostile.MANIFEST_CASES, ids=lambda c: c.name)
+def test_bad_manifest_exit_2_and_nothing_written(sinew, tmp_path, case):
+    (tmp_path / "in").mkdir()
+    manifest = case.build(tmp_path / "in")
+    before = listing(tmp_path)
+    code, stdout, stderr = cli("run", manifest, "--out", tmp_path / "out")
+    assert code == 2
+    (line,) = stderr.splitlines()
+    assert line.startswith("[sinew] error: ") and re.search(case.message, line), line
+    assert listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("case", hostile.PARAMS_CASES, ids=lambda c: c.name)
+def test_bad_parameter_file_exit_2_and_nothing_written(sinew, tmp_path, case):
+    (tmp_path / "in").mkdir()
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    params = case.build(tmp_path)
+    before = listing(tmp_path)
+    code, _, stderr = cli("run", manifest, "--out", tmp_path / "out", "--params", params)
+    (line,) = stderr.splitlines()
+    assert code == 2 and re.search(case.message, line), line
+    assert listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("case", hostile.CLI_CASES, ids=lambda c: c.name)
+def test_bad_command_line_exit_2_and_nothing_written(sinew, tmp_path, case):
+    (tmp_path / "in").mkdir()
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    options = case.build(tmp_path)
+    before = listing(tmp_path)
+    code, _, stderr = cli("run", manifest, "--out", tmp_path / "out", *options)
+    (line,) = stderr.splitlines()
+    assert code == 2 and line.startswith("[sinew] error: ") and re.search(case.message, line), line
+    assert listing(tmp_path) == before
+
+
+def test_corrected_rerun_after_a_typo_runs(sinew, tmp_path, fast_params):
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    out = tmp_path / "out"
+    assert cli("run", manifest, "--out", out, "--stages", "smoth")[0] == 2
+    assert not out.exists()
+    assert cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params)[0] == 0
+
+
+def test_force_rerun_of_another_manifest_replaces_only_the_old_outputs(sinew, tmp_path, fast_params):
+    first = hostile.write_object_corpus(tmp_path / "a", cases=(), name="first")
+    second = tmp_path / "b" / "second.json"
+    second.parent.mkdir()
+    doc = json.loads(first.read_text())
+    doc["name"], doc["objects"] = "second", doc["objects"][:1]
+    for entry in doc["objects"]:
+        entry["surface"] = str(first.parent / entry["surface"])
+    second.write_text(json.dumps(doc))
+    out = tmp_path / "out"
+    assert cli("run", first, "--out", out, "--stages", "smooth", "--params", fast_params)[0] == 0
+    (out / "notes.txt").write_text("mine")
+    code, _, stderr = cli("run", second, "--out", out, "--stages", "smooth", "--params", fast_params)
+    assert code == 2 and "exists and is not empty (use --force" in stderr
+    assert cli("run", second, "--out", out, "--stages", "smooth", "--params", fast_params, "--force")[0] == 0
+    report = json.loads((out / "report.json").read_text())
+    assert sorted(listing(out)) == sorted(["notes.txt", "surfaces", *report["outputs"]])
+    assert not (out / "first.blend").exists() and (out / "second.blend").is_file()
+    assert not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
+
+
+def test_internal_error_exit_3_traceback_in_out(sinew, tmp_path, fast_params, monkeypatch):
+    """A bug (here: the surface writer raising what no input can make it raise) is exit code 3,
+    one line, the traceback in OUT/sinew-error.log; the rerun is not refused for that log."""
+    batch = import_module(MODULE + ".addon.batch")
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    out = tmp_path / "out"
+
+    def broken(*args):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(batch, "write_surfaces", broken)
+    code, _, stderr = cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params)
+    assert code == 3
+    (line,) = stderr.splitlines()
+    assert line == f"[sinew] internal error: ZeroDivisionError: a bug; traceback in {out / 'sinew-error.log'} " \
+                   "(please report it)"
+    assert listing(out) == ["sinew-error.log"] and "Traceback" in (out / "sinew-error.log").read_text()
+    assert not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
+    monkeypatch.undo()
+    assert cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params)[0] == 0
+    assert not (out / "sinew-error.log").exists()
+
+
+# --- interrupted runs, in a process of their own --------------------------------------------------
+
+def _session_processes(sid):
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            if int(fields[3]) == sid and fields[0] != "Z":
+                found.append(int(pid))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
+def _start_slow_run(tmp_path, out):
+    """``tools/run_in_bpy.py run`` of a slow smoothing (in its own session); returns the process
+    once the smoothing has begun."""
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    params = tmp_path / "slow.toml"
+    params.write_text("smooth_iterations = 100000\n")
+    proc = subprocess.Popen([sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", str(manifest), "--out",
+                             str(out), "--stages", "smooth", "--params", str(params)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    lines = []
+    deadline = time.monotonic() + 120
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("[sinew] smooth: 0/") or time.monotonic() > deadline:
+            break
+    time.sleep(1.0)  # the workers are smoothing
+    return proc, lines
+
+
+def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(sinew, tmp_path):
+    out = tmp_path / "out"
+    workers = worker_folders()
+    proc, _ = _start_slow_run(tmp_path, out)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stdout + stderr
+    assert [line for line in stderr.splitlines() if "[sinew]" in line] == [
+        f"[sinew] interrupted; {out} was left as it was"]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
+    assert not _session_processes(proc.pid), "worker processes left running"
+    assert worker_folders() <= workers
+
+
+def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_params):
+    out = tmp_path / "out"
+    proc, _ = _start_slow_run(tmp_path, out)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=60)
+    (left,) = [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
+    assert not out.exists()
+    code, stdout, _ = cli("run", tmp_path / "in" / "hostile.json", "--out", out, "--stages", "smooth",
+                          "--params", fast_params)
+    assert code == 0
+    assert f"[sinew] note: an earlier run into {out} was interrupted (pid {proc.pid}); removed its temporary " \
+           f"folder {left.name}" in stdout
+    assert not left.exists() and (out / "report.json").is_file()
