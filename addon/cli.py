@@ -97,7 +97,7 @@ def run_cohort(args, options):
     def one(source, name):
         out = str(Path(args.out) / name)
         code = subprocess.run(_child_command(source, out, options)).returncode
-        print(f"[sinew] cohort: {name} finished with exit code {code}", flush=True)
+        print(one_line(f"[sinew] cohort: {name} finished with exit code {code}"), flush=True)
         return code
 
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:

@@ -52,7 +52,7 @@ class OutputFolder:
     folder to write into), :meth:`publish` (move it into place), :meth:`discard`."""
 
     def __init__(self, out, *, force=False, inputs=()):
-        self.out = Path(out)
+        self.out = Path(os.path.abspath(out))  # "." or "a/.." name a folder with a parent too
         self.force = force
         self.inputs = [Path(p) for p in inputs]
         self.staging = None
@@ -83,9 +83,11 @@ class OutputFolder:
         if out.is_dir() and not self.force and self._foreign_or_old(out):
             raise SinewError(f"output folder {out} exists and is not empty (use --force to overwrite)",
                              stage=_STAGE)
-        parent = out.parent if out.parent != Path("") else Path(".")
-        if parent.exists() and not parent.is_dir():
-            raise SinewError(f"--out {out}: {parent} is a file, not a folder", stage=_STAGE)
+        for parent in out.parents:  # the first one that exists must be a folder
+            if parent.exists():
+                if not parent.is_dir():
+                    raise SinewError(f"--out {out}: {parent} is a file, not a folder", stage=_STAGE)
+                break
 
     def _marker_text(self):
         try:
