@@ -169,7 +169,7 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
         report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
         # keyed by the source's names; what each was written as is its "file_name"
         inverse = {v: k for k, v in names.items()}
-        report["objects"] = {inverse[k]: dict(v, file_name=k) for k, v in report["objects"].items()}
+        report["objects"] = {inverse.get(k, k): dict(v, file_name=k) for k, v in report["objects"].items()}
         report["objects"].update({k: {"role": None, "status": "failed", "error": problem, "stages": {}}
                                   for k, problem in problems.items()})
         report["outputs"] = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*")

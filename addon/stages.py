@@ -371,17 +371,24 @@ def each_in_workers(processes, stage):
     """A ``run_each(function, jobs)`` for core functions of one plain-data ``job``: the jobs in the
     worker processes, results in the jobs' order; then each process drops what the stage cached
     (core.overlaps keeps the later objects' solids for the run)."""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     def run_each(function, jobs):
+        interrupted = threading.Event()
         one = _lent(processes, lambda job, process: core_tetmesh.call_in_subprocess(
-            function, name=job["name"], stage=stage, worker=process, job=job))
+            function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted))
         order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
         try:
             with ThreadPoolExecutor(max_workers=len(processes)) as pool:
-                results = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
+                try:
+                    results = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
+                except BaseException:  # Ctrl-C: no job may start a new worker after it
+                    interrupted.set()
+                    pool.shutdown(cancel_futures=True)
+                    raise
         finally:
-            for process in processes:
+            for process in processes if not interrupted.is_set() else ():
                 try:
                     core_tetmesh.call_in_subprocess(core_overlaps.release_cache, stage=stage, worker=process)
                 except SinewError:
@@ -644,9 +651,13 @@ def _changed_since(obj, name, size):
 
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
     task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
-    while not task.wait(0.5):
-        if progress:
-            progress(task.finished_count, len(task.jobs))
+    try:
+        while not task.wait(0.5):
+            if progress:
+                progress(task.finished_count, len(task.jobs))
+    except BaseException:  # Ctrl-C: stop the workers, and no job may start a new one
+        task.cancel()
+        raise
     return task.finish()
 
 

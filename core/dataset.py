@@ -282,6 +282,11 @@ def _load_object(entry, name, root, scale, roles):
         raise SinewError("unknown key in 'missing_tendon' (known: towards)")
     if towards is not None and (not isinstance(towards, str) or not towards):
         raise SinewError(f"'missing_tendon' must be {{\"towards\": bone name}}; got {one_line(repr(missing), 80)}")
+    if towards == name:
+        raise SinewError("missing_tendon: a tendon cannot grow towards the object itself")
+    if towards in roles and roles[towards] != "bone":
+        raise SinewError(f"missing_tendon towards {towards!r}: that object is a {one_line(roles[towards], 40)}, "
+                         "not a bone")
 
     v, f = read_surface(root / surface, name=name)
     v, f = as_surface(v * scale, f, name=name, stage="import")

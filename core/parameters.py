@@ -119,6 +119,8 @@ def load_toml(path):
     try:
         with open(path, "rb") as fh:
             data = fh.read(1 << 20)
+            if fh.read(1):
+                raise SinewError(f"{label} is more than 1 MiB: not a parameter file", stage="parameters")
     except FileNotFoundError:
         raise SinewError(f"parameter file not found: {path}", stage="parameters")
     except IsADirectoryError:

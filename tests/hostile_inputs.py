@@ -214,6 +214,10 @@ OBJECT_CASES = (
          _with_sphere("attached_to_a_muscle", attachments=[{"bone": GOOD_MUSCLE, "vertices": [1]}])),
     Case("missing_tendon_a_number", r"'missing_tendon' must be \{\"towards\": bone name\}; got 5",
          _with_sphere("missing_tendon_a_number", missing_tendon=5)),
+    Case("tendon_towards_itself", r"missing_tendon: a tendon cannot grow towards the object itself",
+         _with_sphere("tendon_towards_itself", missing_tendon={"towards": "tendon_towards_itself"})),
+    Case("tendon_towards_a_muscle", r"missing_tendon towards 'good_muscle': that object is a muscle, not a bone",
+         _with_sphere("tendon_towards_a_muscle", missing_tendon={"towards": GOOD_MUSCLE})),
     Case("duplicate_name", r"object 'good_bone', stage import: the name is already used by entry 1",
          _raw({"name": GOOD_BONE, "role": "bone", "surface": "x.ply"}), key=f"{GOOD_BONE} (entry 3)"),
 )
@@ -339,6 +343,8 @@ PARAMS_CASES = (
     Case("params_twice", r"p\.toml: smooth_iterations is given twice",
          lambda folder: _params(folder, b"smooth_iterations = 5\n[smooth]\nsmooth_iterations = 6\n")),
     Case("params_not_toml", r"p\.toml is not valid TOML", lambda folder: _params(folder, b"= = =\n")),
+    Case("params_huge", r"p\.toml is more than 1 MiB: not a parameter file",
+         lambda folder: _params(folder, b"#" * (2 << 20))),
 )
 
 
