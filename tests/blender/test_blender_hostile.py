@@ -104,7 +104,7 @@ def test_good_objects_run_under_safe_unique_names(object_run):
 
 def test_workers_are_capped_with_one_line(object_run):
     assert re.search(r"^\[sinew\] workers: [12], not 1000: at most one per object and per core",
-                     object_run["stdout"], re.M), object_run["stdout"]
+                     object_run["stdout"], re.MULTILINE), object_run["stdout"]
 
 
 def test_far_object_is_warned_about(object_run):
@@ -130,7 +130,7 @@ def test_names_that_collide_when_solver_safe_all_reach_the_fe_model(sinew, tmp_p
     manifest = folder / "m.json"
     manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "../../x", "objects": entries}))
     out = tmp_path / "out"
-    code, stdout, _ = cli("run", manifest, "--out", out, "--stages", "smooth,hulls,tetmesh,export",
+    code, _, _ = cli("run", manifest, "--out", out, "--stages", "smooth,hulls,tetmesh,export",
                           "--params", fast_params)
     report = json.loads((out / "report.json").read_text())
     assert code == 0, [e["error"] for e in report["objects"].values()]
@@ -149,7 +149,7 @@ def test_bad_manifest_exit_2_and_nothing_written(sinew, tmp_path, case):
     (tmp_path / "in").mkdir()
     manifest = case.build(tmp_path / "in")
     before = listing(tmp_path)
-    code, stdout, stderr = cli("run", manifest, "--out", tmp_path / "out")
+    code, _, stderr = cli("run", manifest, "--out", tmp_path / "out")
     assert code == 2
     (line,) = stderr.splitlines()
     assert line.startswith("[sinew] error: ") and re.search(case.message, line), line
