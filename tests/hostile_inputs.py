@@ -16,8 +16,11 @@ Kinds of case:
 Every case writes its files with :func:`write` into a folder of its own; the surfaces are small
 icospheres (``bad_inputs.icosphere``) so a run of the whole corpus takes seconds.
 """
+import contextlib
 import json
+import os
 import struct
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -365,6 +368,23 @@ CLI_CASES = (
     Case("out_is_a_file", r"--out .*taken\.txt is an existing file, not a folder",
          lambda folder: (Path(folder) / "taken.txt").write_text("mine") and ["--out", str(Path(folder) / "taken.txt")]),
 )
+
+
+@contextlib.contextmanager
+def read_only(folder):
+    """``folder`` made unwritable for this process, even as root (``chattr +i``: root ignores modes)."""
+    folder = Path(folder)
+    if os.geteuid() == 0:
+        subprocess.run(["chattr", "+i", str(folder)], check=True)
+    else:
+        folder.chmod(0o555)
+    try:
+        yield folder
+    finally:
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "-i", str(folder)], check=True)
+        else:
+            folder.chmod(0o755)
 
 
 def main(argv=None):

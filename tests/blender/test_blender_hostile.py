@@ -180,6 +180,19 @@ def test_bad_command_line_exit_2_and_nothing_written(sinew, tmp_path, case):
     assert listing(tmp_path) == before
 
 
+def test_read_only_out_exit_2_before_any_stage(sinew, tmp_path):
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    out = tmp_path / "out"
+    out.mkdir()
+    with hostile.read_only(out):
+        before = listing(tmp_path)
+        code, stdout, stderr = cli("run", manifest, "--out", out, "--force")
+    (line,) = stderr.splitlines()
+    assert code == 2 and re.fullmatch(rf"\[sinew\] error: stage output: cannot write {out}: "
+                                      r"(Operation not permitted|Permission denied)", line), line
+    assert "smooth" not in stdout and listing(tmp_path) == before
+
+
 def test_corrected_rerun_after_a_typo_runs(sinew, tmp_path, fast_params):
     manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
     out = tmp_path / "out"

@@ -219,16 +219,20 @@ def test_output_folder_refusals_create_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "in"]
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_read_only_output_folder_is_refused_before_the_run(tmp_path):
-    out = tmp_path / "ro"
+    parent = tmp_path / "ro"
+    parent.mkdir()
+    with hostile.read_only(parent):
+        with pytest.raises(SinewError, match=r"cannot write .*ro/out: (Operation not permitted|Permission denied)"):
+            OutputFolder(parent / "out").start()
+    assert not any(parent.iterdir())
+    out = tmp_path / "existing"
     out.mkdir()
-    out.chmod(0o555)
-    try:
-        with pytest.raises(SinewError, match="cannot write"):
-            OutputFolder(out / "x").start()
-    finally:
-        out.chmod(0o755)
+    with hostile.read_only(out):
+        folder = OutputFolder(out, force=True)
+        with pytest.raises(SinewError, match=r"cannot write .*existing: (Operation not permitted|Permission denied)"):
+            folder.start()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["existing", "ro"]  # its temporary folder is gone
 
 
 def test_surface_readers_never_allocate_what_a_header_claims(tmp_path):
