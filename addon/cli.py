@@ -9,6 +9,7 @@ import traceback
 from pathlib import Path
 
 from ..core import parameters as core_parameters
+from ..core.dataset import output_names
 from ..core.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -83,6 +84,15 @@ def _child_command(source, out, options):
     return [sys.executable, str(runner), *args]
 
 
+def cohort_folders(sources):
+    """The folder of each source of a cohort under OUT: its file name made a safe file name."""
+    stems = [Path(s).stem for s in sources]
+    if len(set(stems)) != len(stems):
+        raise SinewError("cohort sources need distinct file names (each gets OUT/<name>/)", stage="cohort")
+    folders = output_names(stems)
+    return [folders[stem] for stem in stems]
+
+
 def run_cohort(args, options):
     """Each source in its own process, ``--jobs`` at a time; returns the worst exit code.
 
@@ -90,9 +100,7 @@ def run_cohort(args, options):
     of manifests); each run is independent and writes only its own folder."""
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
-    names = [Path(s).stem for s in args.sources]
-    if len(set(names)) != len(names):
-        raise SinewError("cohort sources need distinct file names (each gets OUT/<name>/)", stage="cohort")
+    names = cohort_folders(args.sources)
 
     def one(source, name):
         out = str(Path(args.out) / name)
@@ -146,7 +154,7 @@ def _run(args):
             raise SinewError(f"--task-index {args.task_index} is outside 1..{len(args.sources)} "
                              "(the number of sources)", stage="cohort")
         source = args.sources[args.task_index - 1]
-        args.out = str(Path(args.out) / Path(source).stem)
+        args.out = str(Path(args.out) / cohort_folders(args.sources)[args.task_index - 1])
         args.sources = [source]
     stages = [s.strip() for s in args.stages.split(",")] if args.stages is not None else None
     batch.check_stages(stages)  # a typo is refused before anything is read or written

@@ -27,6 +27,8 @@ MANIFEST_KEYS = {"format", "name", "units", "superior", "objects", "attachments_
 OBJECT_KEYS = {"name", "role", "surface", "attachments", "tendons", "missing_tendon"}
 #: coordinates beyond this (mm from the origin) are wrong units or a corrupt file, not anatomy
 MAX_COORDINATE_MM = 1e6
+#: a surface whose vertices all lie closer than this (mm) is a point, not an object
+MIN_EXTENT_MM = 1e-3
 #: an object whose bounding box is this far (mm) from every other object's gets a warning
 FAR_FROM_OTHERS_MM = 1000.0
 MAX_MANIFEST_BYTES = 256 << 20
@@ -294,6 +296,9 @@ def _load_object(entry, name, root, scale, roles):
     if reach >= MAX_COORDINATE_MM:
         raise SinewError(f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
                          "span: wrong units or a corrupt file")
+    if float(np.ptp(v, axis=0).max()) < MIN_EXTENT_MM:
+        raise SinewError(f"all {len(v)} vertices lie within {MIN_EXTENT_MM:g} mm of each other: the surface has "
+                         "no extent")
     atts = [Attachment(a["bone"], check_indices(a.get("vertices"), len(v), what=f"attachment to {a['bone']!r}",
                                                 name=name)) for a in attachments]
     tendon_sets = [check_indices(t.get("vertices"), len(v), what="tendon", name=name) for t in tendons]

@@ -180,6 +180,9 @@ OBJECT_CASES = (
          _with_file("stl_1e30_coordinates", _stl_binary(1e30), suffix=".stl")),
     Case("stl_1e39_coordinates", r"coordinates reach 1e\+39 mm", _with_file(
         "stl_1e39_coordinates", _stl_ascii(1e39), suffix=".stl")),
+    Case("all_vertices_coincide", r"all 4 vertices lie within 0\.001 mm of each other: the surface has no extent",
+         _with_file("all_vertices_coincide", b"v 5 5 5\nv 5 5 5\nv 5 5 5\nv 5 5 5\nf 1 2 3\nf 1 3 4\nf 1 4 2\n"
+                    b"f 2 4 3\n", suffix=".obj")),
     Case("obj_bad_number", r"cannot read obj_bad_number\.obj: ValueError", _with_file(
         "obj_bad_number", b"v 0 0 0\nv 1 0 x\nv 0 1 0\nf 1 2 3\n", suffix=".obj")),
     Case("off_lying_counts", r"the header promises 50 vertices but the file ends before them",

@@ -222,16 +222,15 @@ def test_output_folder_refusals_create_nothing(tmp_path):
 def test_read_only_output_folder_is_refused_before_the_run(tmp_path):
     parent = tmp_path / "ro"
     parent.mkdir()
-    with hostile.read_only(parent):
-        with pytest.raises(SinewError, match=r"cannot write .*ro/out: (Operation not permitted|Permission denied)"):
-            OutputFolder(parent / "out").start()
+    refused = r"cannot write .*ro/out: (Operation not permitted|Permission denied)"
+    with hostile.read_only(parent), pytest.raises(SinewError, match=refused):
+        OutputFolder(parent / "out").start()
     assert not any(parent.iterdir())
     out = tmp_path / "existing"
     out.mkdir()
-    with hostile.read_only(out):
-        folder = OutputFolder(out, force=True)
-        with pytest.raises(SinewError, match=r"cannot write .*existing: (Operation not permitted|Permission denied)"):
-            folder.start()
+    with hostile.read_only(out), pytest.raises(SinewError, match=r"cannot write .*existing: (Operation not "
+                                                               r"permitted|Permission denied)"):
+        OutputFolder(out, force=True).start()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["existing", "ro"]  # its temporary folder is gone
 
 
