@@ -306,3 +306,31 @@ def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_param
     assert f"[sinew] note: an earlier run into {out} was interrupted (pid {proc.pid}); removed its temporary " \
            f"folder {left.name}" in stdout
     assert not left.exists() and (out / "report.json").is_file()
+
+
+def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params):
+    """A .blend's objects keep their names in the scene's file only: what is written, and the
+    attachment groups pointing at a renamed bone, take the output_names() names."""
+    import bpy
+    meshdata = import_module(MODULE + ".addon.meshdata")
+    bone_v, bone_f = hostile.icosphere(12.0, 1)
+    bone = meshdata.new_mesh_object("Tibia L", scene, bone_v, bone_f, scene.collection)
+    bone.sinew.role, bone.sinew.kind = "bone", "surface"
+    for i, name in enumerate(("Soleus", "soleus")):
+        v, f = hostile.icosphere(5.0, 1, centre=(0.0, 0.0, 16.0 + 12.0 * i))
+        muscle = meshdata.new_mesh_object(name, scene, v, f, scene.collection)
+        muscle.sinew.role, muscle.sinew.kind = "muscle", "surface"
+        meshdata.set_vertex_group(muscle, meshdata.ATTACHMENT_PREFIX + "Tibia L", np.flatnonzero(v[:, 2] < 13.0))
+    source = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(source), copy=True)
+    out = tmp_path / "out"
+    code, stdout, _ = cli("run", source, "--out", out, "--stages", "smooth", "--params", fast_params)
+    report = json.loads((out / "report.json").read_text())
+    assert code == 0, report
+    names = report["names"]["objects"]
+    assert names["Tibia L"] == "Tibia_L" and names["Soleus"] == "Soleus" and names["soleus"].startswith("soleus_")
+    assert sorted(p.name for p in (out / "surfaces").iterdir()) == sorted(f"{n}.ply" for n in names.values())
+    assert {report["objects"][n]["file_name"] for n in names} == set(names.values())
+    bpy.ops.wm.open_mainfile(filepath=str(out / "scene.blend"))
+    written = bpy.context.scene.objects
+    assert {g.name for g in written[names["soleus"]].vertex_groups} == {meshdata.ATTACHMENT_PREFIX + "Tibia_L"}
