@@ -324,7 +324,7 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
     source = tmp_path / "scene.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(source), copy=True)
     out = tmp_path / "out"
-    code, stdout, _ = cli("run", source, "--out", out, "--stages", "smooth", "--params", fast_params)
+    code, _, _ = cli("run", source, "--out", out, "--stages", "smooth", "--params", fast_params)
     report = json.loads((out / "report.json").read_text())
     assert code == 0, report
     names = report["names"]["objects"]
