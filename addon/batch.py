@@ -3,7 +3,10 @@
 Runs the same stage functions as the operators (``stages.py``) on every object of a dataset.
 An object that fails a stage is marked failed with a one-line error naming the stage and is
 left out of later stages; the others go on. What succeeded is always written, and the exit
-code is non-zero when anything failed.
+code is non-zero when anything failed. Bad input as a whole (manifest, stages, parameters, output
+folder) is refused before anything is written; the outputs are written beside ``--out`` and
+moved into it at the end (``core.output_folder``), under the names ``core.dataset.output_names``
+gives the objects and the dataset.
 """
 import json
 import os
