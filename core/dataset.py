@@ -262,7 +262,7 @@ def _load_object(entry, name, root, scale, roles):
         raise SinewError(f"unknown role {one_line(repr(role), 80)} (one of {', '.join(ROLES)})")
     surface = entry.get("surface")
     if not isinstance(surface, str) or not surface.strip():
-        raise SinewError("no surface file given" if surface is None else
+        raise SinewError("no surface file given" if surface is None or surface == "" else
                          f"'surface' must be a file name, not {_kind(surface)}")
     if one_line(surface) != surface:
         raise SinewError("the surface file name contains control characters")

@@ -5,6 +5,7 @@ the batch run reads overrides from a TOML file into it, and report.json records 
 """
 import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 
 from .errors import SinewError
 
@@ -117,6 +118,8 @@ def load_toml(path):
     (``[smooth]``, ``[tetmesh]``, ...: a name must sit under its own stage's table)."""
     label = f"parameter file {path}"
     try:
+        if Path(path).exists() and not Path(path).is_dir() and not Path(path).is_file():
+            raise SinewError(f"{label} is not a regular file", stage="parameters")  # a FIFO would block
         with open(path, "rb") as fh:
             data = fh.read(1 << 20)
             if fh.read(1):

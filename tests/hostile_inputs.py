@@ -113,6 +113,13 @@ def _symlink_loop(name):
     return build
 
 
+def _fifo(name):
+    def build(folder):
+        os.mkfifo(Path(folder) / f"{name}.ply")  # reading it would wait for a writer forever
+        return [_entry(name, f"{name}.ply")]
+    return build
+
+
 def _folder_surface(name):
     def build(folder):
         (Path(folder) / f"{name}.ply").mkdir()
@@ -169,6 +176,13 @@ OBJECT_CASES = (
     Case("surface_symlink_loop", r"surface_symlink_loop\.ply is a symlink loop", _symlink_loop("surface_symlink_loop")),
     Case("surface_is_a_folder", r"surface_is_a_folder\.ply is a folder, not a file",
          _folder_surface("surface_is_a_folder")),
+    Case("surface_is_a_fifo", r"surface .*surface_is_a_fifo\.ply is not a regular file", _fifo("surface_is_a_fifo")),
+    Case("surface_empty_name", r"no surface file given", _raw({"name": "surface_empty_name", "role": "muscle",
+                                                               "surface": ""})),
+    Case("surface_name_with_newline", r"the surface file name contains control characters",
+         _raw({"name": "surface_name_with_newline", "role": "muscle", "surface": "a\nb.ply"})),
+    Case("ply_bad_format_line", r"the second header line must be 'format ascii\|binary_little_endian",
+         _with_file("ply_bad_format_line", b"ply\nformat binary_middle_endian 1.0\nend_header\n")),
     Case("surface_missing", r"surface file not found: .*nowhere\.ply", _raw(_entry("surface_missing", "nowhere.ply"))),
     Case("surface_unsupported", r"unsupported surface format '\.xyz'", _with_file(
         "surface_unsupported", b"0 0 0\n", suffix=".xyz")),
@@ -298,6 +312,11 @@ def _doc(**changes):
 _DROP = object()
 
 
+def _loop(path):
+    path.symlink_to(path.name)
+    return path
+
+
 def _manifest_folder(folder):
     path = Path(folder) / "folder.json"
     path.mkdir()
@@ -318,6 +337,12 @@ MANIFEST_CASES = (
     Case("latin1", r"is not UTF-8 \(byte 0xe9 at offset \d+; Latin-1 or Windows-1252\?\); save it as UTF-8",
          _manifest(_doc(name="fémur").encode("latin-1"))),
     Case("manifest_is_a_folder", r"manifest .*folder\.json is a folder, not a file", _manifest_folder),
+    Case("manifest_symlink_loop", r"manifest .*loop\.json: cannot open it \(Too many levels of symbolic links\)",
+         lambda folder: _loop(Path(folder) / "loop.json")),
+    Case("manifest_fifo", r"manifest .*fifo\.json is not a regular file",
+         lambda folder: os.mkfifo(Path(folder) / "fifo.json") or Path(folder) / "fifo.json"),
+    Case("manifest_empty", r"manifest m\.json is not valid JSON: Expecting value", _manifest(b"")),
+    Case("manifest_nested_too_deeply", r"manifest m\.json: nested too deeply", _manifest("[" * 100000)),
     Case("manifest_missing", r"manifest not found: .*absent\.json", lambda folder: Path(folder) / "absent.json"),
     Case("invalid_json", r"manifest m\.json is not valid JSON: Expecting", _manifest('{"format": ')),
     Case("nan_constant", r"manifest m\.json: NaN is not a JSON number", _manifest(_doc()[:-1] + ', "x": NaN}')),
@@ -349,6 +374,8 @@ PARAMS_CASES = (
     Case("params_twice", r"p\.toml: smooth_iterations is given twice",
          lambda folder: _params(folder, b"smooth_iterations = 5\n[smooth]\nsmooth_iterations = 6\n")),
     Case("params_not_toml", r"p\.toml is not valid TOML", lambda folder: _params(folder, b"= = =\n")),
+    Case("params_fifo", r"parameter file .*p\.toml is not a regular file",
+         lambda folder: os.mkfifo(Path(folder) / "p.toml") or Path(folder) / "p.toml"),
     Case("params_huge", r"p\.toml is more than 1 MiB: not a parameter file",
          lambda folder: _params(folder, b"#" * (2 << 20))),
 )

@@ -246,3 +246,14 @@ def test_surface_readers_never_allocate_what_a_header_claims(tmp_path):
     with pytest.raises(SinewError, match=r"not a triangle mesh \(faces with \[0\] vertices\)"):
         read_surface(sparse)  # the hole's zeros: a face of 0 vertices
     assert time.perf_counter() - start < 5
+
+
+def test_utf8_manifest_with_a_byte_order_mark_loads(tmp_path):
+    entries = hostile.healthy(tmp_path)
+    entries[0]["name"] = "fémur"
+    entries[1]["attachments"][0]["bone"] = "fémur"
+    path = tmp_path / "m.json"
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps({"format": "sinew-dataset/1", "objects": entries},
+                                                   ensure_ascii=False).encode())
+    ds = load_manifest(path)
+    assert ds.problems == {} and ds.names == ["fémur", hostile.GOOD_MUSCLE] and ds.name == "m"
