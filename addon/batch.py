@@ -102,7 +102,7 @@ def input_files(source):
         doc = json.loads(path.read_text(encoding="utf-8"))
         surfaces = [path.parent / o["surface"] for o in doc.get("objects", []) if isinstance(o, dict)
                     and isinstance(o.get("surface"), str)]
-    except (ValueError, AttributeError, TypeError, OSError):
+    except (ValueError, AttributeError, TypeError, OSError, RecursionError):
         surfaces = []  # load_manifest reports what is wrong with it
     return [path, *surfaces]
 
