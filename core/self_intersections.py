@@ -10,8 +10,9 @@ winding number of the input: the output bounds the region where the winding numb
    that drop most candidates cheaply, and a vectorised Moller-style interval test.
 2. The triangles of those pairs are split along the intersection curves (every curve point is keyed
    by what made it: an edge crossing a face, or three faces meeting), so neighbouring splits agree
-   exactly and the split mesh is conforming; each split face is re-triangulated with a constrained
-   Delaunay triangulation (CGAL) in its own parameter space.
+   exactly and the split mesh is conforming; each split face is re-triangulated with an exact
+   constrained Delaunay triangulation in its own parameter space (:mod:`core.cdt`, the same
+   triangles CGAL's ``Constrained_Delaunay_triangulation_2`` gives, in pure Python).
 3. The split mesh falls apart into patches bounded by the curves.  One generalised winding number
    per patch tells on which side of it the input's inside lies; patches with winding 0 in front and
    1 behind bound the positive-winding region and are valid.
@@ -31,6 +32,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from . import mesh
+from .cdt import ConstraintsCross, OutsideTriangle, triangulate
 from .errors import SinewError
 
 STAGE = "self_intersections"
@@ -1031,9 +1033,6 @@ class _Arrangement:
         for pair, line in polylines.items():
             for face in pair:
                 lines_of.setdefault(face, []).append(line)
-        from CGAL.CGAL_Kernel import Point_2
-        from CGAL.CGAL_Triangulation_2 import Constrained_Delaunay_triangulation_2
-
         new_faces, parents = [], []
         for face in split_faces.tolist():
             c0, c1, c2 = self.corner[face]
@@ -1059,25 +1058,20 @@ class _Arrangement:
                     uv[pid] = (s, t)
             if len(set(uv.values())) != len(uv):
                 raise _NotGeneric([face])
-            cdt = Constrained_Delaunay_triangulation_2()
-            handle = {pid: cdt.insert(Point_2(*xy)) for pid, xy in uv.items()}
+            order = list(uv)                   # the corners first, counter-clockwise
+            local_id = {pid: k for k, pid in enumerate(order)}
+            segments = []
             for local in range(3):
                 chain = [ids[local]] + [p for _, p in sorted(along[local])] + [ids[(local + 1) % 3]]
-                for p, q in zip(chain[:-1], chain[1:]):
-                    cdt.insert_constraint(handle[p], handle[q])
+                segments += [(local_id[p], local_id[q]) for p, q in zip(chain[:-1], chain[1:])]
             for line in lines_of.get(face, []):
-                for p, q in zip(line[:-1], line[1:]):
-                    cdt.insert_constraint(handle[p], handle[q])
-            if cdt.number_of_vertices() != len(uv):
-                raise _NotGeneric([face])      # constraints crossed where no curve point was computed
-            back = {xy: pid for pid, xy in uv.items()}
-            for fc in cdt.finite_faces():
-                tri = []
-                for k in range(3):
-                    pt = fc.vertex(k).point()
-                    tri.append(back[(pt.x(), pt.y())])
-                new_faces.append(tri)
-                parents.append(face)
+                segments += [(local_id[p], local_id[q]) for p, q in zip(line[:-1], line[1:])]
+            try:
+                triangles = triangulate([uv[pid] for pid in order], segments)
+            except (ConstraintsCross, OutsideTriangle):    # curves crossing where no curve point
+                raise _NotGeneric([face]) from None         # was computed, or a point off the face
+            new_faces += [[order[a], order[b], order[c]] for a, b, c in triangles]
+            parents += [face] * len(triangles)
         keep = np.ones(m, dtype=bool)
         keep[split_faces] = False
         out_f = np.vstack([f[keep], np.asarray(new_faces, dtype=np.int64).reshape(-1, 3)])
