@@ -5,8 +5,8 @@ triangulated in its own (u, v) parameter space, a few to a few tens of points, s
 Python tuned for small inputs (no per-call set-up beyond a few dicts), not a general mesher.
 
 - Predicates are exact: a floating-point filter with Shewchuk's error bounds, and where the filter
-  cannot decide, the same determinant in rational arithmetic (floats are dyadic rationals, so
-  ``fractions.Fraction`` of them is exact).
+  cannot decide, the same determinant in integer arithmetic (floats are dyadic rationals: scaled
+  to one common power of two they are Python integers, so the determinant is exact).
 - Ties (four cocircular points) are broken by the symbolic perturbation CGAL's triangulations use
   (Devillers & Teillaud's, points ranked lexicographically by (x, y)): the perturbed in-circle
   test is consistent, so the constrained Delaunay triangulation is unique and equals CGAL's
@@ -18,7 +18,6 @@ Python tuned for small inputs (no per-call set-up beyond a few dicts), not a gen
 - A constraint crossing another one away from a given point raises :class:`ConstraintsCross`
   (CGAL would insert the crossing as a new vertex).
 """
-from fractions import Fraction
 from typing import Sequence
 
 _EPS = 2.0 ** -53
@@ -39,8 +38,15 @@ class OutsideTriangle(ValueError):
 # predicates
 
 
+def _integers(*coords):
+    """The floats as integers on one common dyadic scale: exact, and cheaper than Fractions."""
+    ratios = [c.as_integer_ratio() for c in coords]
+    top = max(d for _, d in ratios).bit_length()
+    return [n << (top - d.bit_length()) for n, d in ratios]
+
+
 def _orient_exact(ax, ay, bx, by, cx, cy):
-    ax, ay, bx, by, cx, cy = map(Fraction, (ax, ay, bx, by, cx, cy))
+    ax, ay, bx, by, cx, cy = _integers(ax, ay, bx, by, cx, cy)
     det = (ax - cx) * (by - cy) - (ay - cy) * (bx - cx)
     return (det > 0) - (det < 0)
 
@@ -61,7 +67,7 @@ def orient(ax, ay, bx, by, cx, cy):
 
 
 def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy):
-    ax, ay, bx, by, cx, cy, dx, dy = map(Fraction, (ax, ay, bx, by, cx, cy, dx, dy))
+    ax, ay, bx, by, cx, cy, dx, dy = _integers(ax, ay, bx, by, cx, cy, dx, dy)
     adx, ady, bdx, bdy, cdx, cdy = ax - dx, ay - dy, bx - dx, by - dy, cx - dx, cy - dy
     det = ((adx * adx + ady * ady) * (bdx * cdy - cdx * bdy)
            + (bdx * bdx + bdy * bdy) * (cdx * ady - adx * cdy)
