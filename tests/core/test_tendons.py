@@ -1,13 +1,16 @@
 """Tendon generation (paper 3.4): constructed muscles, the phantom and the real lower leg.
 
-Self-intersections are checked independently of Sinew's own detector, with CGAL's exact
-``Polygon_mesh_processing.self_intersections``.
+Self-intersections are checked independently of Sinew's own detector: PyMeshLab's per-face
+self-intersection selection (wheels for Python 3.11 and 3.13, where CGAL has none) finds the
+candidates; its floating-point test also flags faces that only come close (MeshLab issue 50,
+seen here on tapered tendons), so each flagged pair is confirmed with an exact edge-triangle test.
 """
-import os
-import tempfile
+from fractions import Fraction
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
+import pymeshlab
 import pytest
 
 from core.errors import SinewError
@@ -19,21 +22,39 @@ LOWER_LEG = SHARED / "data" / "scenes" / "vhf_lower_leg_l.json"
 Z = np.array([0.0, 0.0, 1.0])
 
 
-def cgal_self_intersections(v, f):
-    from CGAL import CGAL_Polygon_mesh_processing as pmp
-    from CGAL.CGAL_Polyhedron_3 import Polyhedron_3
-    with tempfile.NamedTemporaryFile("w", suffix=".off", delete=False) as fh:
-        fh.write(f"OFF\n{len(v)} {len(f)} 0\n")
-        np.savetxt(fh, v, fmt="%.17g")
-        np.savetxt(fh, np.hstack([np.full((len(f), 1), 3), f]), fmt="%d")
-    try:
-        poly = Polyhedron_3(fh.name)
-    finally:
-        os.unlink(fh.name)
-    assert poly.size_of_facets() == len(f)
-    pairs = []
-    pmp.self_intersections(poly, pairs)
-    return len(pairs)
+def _orient3d(a, b, c, d):
+    """Exact sign of the volume of tetrahedron (a, b, c, d)."""
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = ([Fraction(x) - Fraction(y) for x, y in zip(p, d)]
+                                                for p in (a, b, c))
+    det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+    return (det > 0) - (det < 0)
+
+
+def _edge_meets_triangle(p, q, tri):
+    """Does segment p-q meet the closed triangle (not coplanar with it)?"""
+    sp, sq = _orient3d(*tri, p), _orient3d(*tri, q)
+    if sp * sq > 0 or sp == sq == 0:
+        return False
+    sides = [_orient3d(p, q, tri[k], tri[(k + 1) % 3]) for k in range(3)]
+    return min(sides) >= 0 or max(sides) <= 0
+
+
+def self_intersecting_pairs(v, f):
+    """Pairs of faces without a common vertex that intersect: PyMeshLab's candidates, confirmed
+    exactly (an edge of one meets the other triangle)."""
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int32)))
+    assert ms.current_mesh().face_number() == len(f)
+    ms.compute_selection_by_self_intersections_per_face()
+    flagged = np.flatnonzero(ms.current_mesh().face_selection_array())
+    pairs = 0
+    for i, j in combinations(flagged.tolist(), 2):
+        if set(f[i]) & set(f[j]):
+            continue
+        ti, tj = v[f[i]].tolist(), v[f[j]].tolist()
+        pairs += any(_edge_meets_triangle(a, b, tj) for a, b in zip(ti, ti[1:] + ti[:1])) or \
+            any(_edge_meets_triangle(a, b, ti) for a, b in zip(tj, tj[1:] + tj[:1]))
+    return pairs
 
 
 def revolved(profile, segments=32):
@@ -75,6 +96,17 @@ def dimpled_muscle(bottom_z=60.0):
                (9.0, bottom_z + 0.5), (10.0, bottom_z + 4.0)]
     profile += [(10.0, bottom_z + 4.0 + 3.0 * i) for i in range(1, 20)]
     return revolved(profile, segments=36)
+
+
+def test_the_independent_check_sees_a_fold():
+    """The self-intersection check is not vacuous: a band of a capsule pushed through its
+    opposite wall is found, the clean capsule is not."""
+    v, f = capsule_muscle()
+    assert self_intersecting_pairs(v, f) == 0
+    band = (np.abs(v[:, 2] - 100.0) < 3.0) & (v[:, 0] > 0)
+    v = v.copy()
+    v[band, 0] -= 25.0
+    assert self_intersecting_pairs(v, f) > 0
 
 
 def diameter(points, superior):
@@ -119,7 +151,7 @@ def check_generated(v0, f0, v, f, r, top, superior):
     # thin tube's free end by up to ~20 %, the straight prism's too)
     assert r.end_width_mm == pytest.approx(diameter(v[rows[-1]], superior), rel=1e-9)
     assert r.end_width_mm == pytest.approx(r.end_scale * diameter(v[rows[0]], superior), rel=0.25)
-    assert cgal_self_intersections(v, f) == 0
+    assert self_intersecting_pairs(v, f) == 0
 
 
 def volume_below(v, f, height):
@@ -185,7 +217,7 @@ def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     assert r.end_width_mm == pytest.approx(end_scale * diameter(rows[0], Z), rel=1e-9)
     assert v[:, 2].min() == pytest.approx(10.0, abs=1e-9)
     topo = topology(f)
-    assert topo.closed and topo.oriented and cgal_self_intersections(v, f) == 0
+    assert topo.closed and topo.oriented and self_intersecting_pairs(v, f) == 0
     if end_scale == 1.0:  # the paper's straight extrusion: every row a translated copy of the loop
         np.testing.assert_array_equal(rows[..., :2], np.broadcast_to(rows[0, :, :2], rows[..., :2].shape))
 
@@ -259,7 +291,7 @@ def test_other_shells_are_left_alone():
     np.testing.assert_array_equal(v[len(low):len(v0)], high)
     tv = r.tendon_vertices
     assert not ((tv >= len(low)) & (tv < len(v0))).any()
-    assert topology(f).components == 2 and cgal_self_intersections(v, f) == 0
+    assert topology(f).components == 2 and self_intersecting_pairs(v, f) == 0
 
 
 def test_superior_from_tibia_points_to_the_plateau():
@@ -319,4 +351,4 @@ def test_taper_stops_at_the_minimum_end_width():
                               min_end_width=0.5 * loop_width)
     assert r.end_scale == pytest.approx(0.5, rel=0.05)
     assert r.end_width_mm == pytest.approx(0.5 * loop_width, rel=0.25)
-    assert topology(f).closed and cgal_self_intersections(v, f) == 0
+    assert topology(f).closed and self_intersecting_pairs(v, f) == 0
