@@ -273,3 +273,25 @@ def read_real(name):
     """A real surface of the left leg: ``(vertices, faces)``."""
     from core.surface_io import read_surface
     return read_surface(DATA / f"{name}.ply")
+
+
+def cgal_triangulate(points, segments):
+    """:func:`core.cdt.triangulate` done by CGAL's ``Constrained_Delaunay_triangulation_2`` (exact
+    predicates), as self-intersection removal did before core.cdt: the reference it is compared
+    with and timed against.  Raises ImportError without the ``cgal`` package (none for Python 3.13)."""
+    from CGAL.CGAL_Kernel import Point_2
+    from CGAL.CGAL_Triangulation_2 import Constrained_Delaunay_triangulation_2
+
+    from core.cdt import ConstraintsCross
+    cdt = Constrained_Delaunay_triangulation_2()
+    handle = [cdt.insert(Point_2(*xy)) for xy in points]
+    for p, q in segments:
+        cdt.insert_constraint(handle[p], handle[q])
+    if cdt.number_of_vertices() != len(points):
+        raise ConstraintsCross("CGAL inserted a vertex where two constraints cross")
+    back = {xy: k for k, xy in enumerate(points)}
+    triangles = []
+    for face in cdt.finite_faces():
+        corners = [face.vertex(k).point() for k in range(3)]
+        triangles.append(tuple(back[(p.x(), p.y())] for p in corners))
+    return triangles
