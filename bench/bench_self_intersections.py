@@ -7,6 +7,8 @@ measures removal.  Blender is timed with its tree build (FromPolygons needs Pyth
 BVHTree.overlap runs on every core, the others on one, so each detection is also timed in a
 child process bound to one CPU (``one core``): the per-core cost, which is what the batch run's
 one-object-per-worker parallelism sees.
+The split of the folded copy's intersecting faces is timed with core.cdt's triangulation and,
+where the ``cgal`` package imports (not on Python 3.13), with CGAL's, which it replaced.
 ``--quick``: popliteus_l (3k faces) without subdivision, one repeat.
 """
 import json
@@ -19,8 +21,9 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import best_of, parse_args, print_table, ratio, read_real  # noqa: E402
+from common import best_of, cgal_triangulate, parse_args, print_table, ratio, read_real  # noqa: E402
 
+import core.self_intersections as si  # noqa: E402
 from core import mesh  # noqa: E402
 from core.self_intersections import find_self_intersections, remove_self_intersections  # noqa: E402
 
@@ -66,6 +69,38 @@ def detection_times(v, vf, f, repeat, have_bpy):
     return rows
 
 
+def split_times(v, f, repeat):
+    """Seconds of the split step of removing the fold (the last ``_Arrangement`` the removal made,
+    split again) with core.cdt and, if it imports, CGAL; interleaved, best of ``repeat``."""
+    made = []
+    init = si._Arrangement.__init__
+
+    def keep(self, *args):
+        init(self, *args)
+        made.append(self)
+
+    si._Arrangement.__init__ = keep
+    try:
+        remove_self_intersections(v, f)
+    finally:
+        si._Arrangement.__init__ = init
+    try:
+        import CGAL  # noqa: F401
+        candidates = {"core.cdt": si.triangulate, "CGAL": cgal_triangulate}
+    except ImportError:
+        candidates = {"core.cdt": si.triangulate}
+    own, best = si.triangulate, {}
+    try:
+        for _ in range(max(repeat, 5)):
+            for label, fn in candidates.items():
+                si.triangulate = fn
+                t, out = best_of(made[-1].split)
+                best[label] = min(best.get(label, t), t)
+    finally:
+        si.triangulate = own
+    return best, len(out[3])
+
+
 def one_core_times(args):
     """The same detections in a child process bound to one CPU before Blender starts its
     threads: BVHTree.overlap runs on every core, Sinew's and PyMeshLab's detection on one."""
@@ -102,6 +137,9 @@ def main():
                  f"{res.pairs_before} -> {res.pairs_after} pairs, {res.faces_removed} faces removed, "
                  f"{res.faces_split} split, volume {res.volume_before:.0f} -> {res.volume_after:.0f} mm3"))
 
+    splits, n_split = split_times(vf, f, repeat)
+    rows += [(f"split folded: {label}", t, "-", f"{n_split} faces re-triangulated") for label, t in splits.items()]
+
     print_table(["case", "all cores s", "one core s", "result"], rows,
                 title=f"{name}{'' if args.quick else ', Loop-subdivided'}: {len(f)} faces, {len(v)} vertices")
     ratios = []
@@ -114,6 +152,8 @@ def main():
             ratios.append([f"detect {label}, {cores}", ratio(times[f"detect {label}: pymeshlab"], ours),
                            ratio(bvh, ours) if bvh else "-"])
     print_table(["", "pymeshlab/sinew", "blender/sinew"], ratios, title="ratios (> 1: Sinew faster; noisy machine)")
+    if "CGAL" in splits:
+        print(f"split folded, CGAL / core.cdt: {ratio(splits['CGAL'], splits['core.cdt'])}")
     topo = mesh.topology(of)
     print(f"removal output: closed {topo.closed}, oriented {topo.oriented}, components {topo.components}")
 
