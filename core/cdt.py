@@ -97,6 +97,8 @@ class _Triangulation:
 
     def __init__(self, points):
         n = len(points)
+        if n < 3:
+            raise ValueError("at least the three corners of the triangle are needed")
         self.n = n
         self.xs = [float(p[0]) for p in points]
         self.ys = [float(p[1]) for p in points]

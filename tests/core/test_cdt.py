@@ -8,7 +8,6 @@ test_self_intersections.py and two folded real muscles, and on the whole removal
 """
 import random
 import sys
-from collections import Counter
 from fractions import Fraction
 from pathlib import Path
 
@@ -217,6 +216,8 @@ def test_bad_input():
         triangulate(DOMAIN + [(0.2, 0.2), (0.2, 0.2)])
     with pytest.raises(ValueError, match="counter-clockwise"):
         triangulate(DOMAIN[::-1])
+    with pytest.raises(ValueError, match="corners"):
+        triangulate(DOMAIN[:2])
     with pytest.raises(ValueError, match="length"):
         triangulate(DOMAIN + [(0.2, 0.2)], [(3, 3)])
 
