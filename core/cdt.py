@@ -221,10 +221,7 @@ class _Triangulation:
     def _around(self, p):
         """The triangles (p, x, y) around vertex p."""
         n, apex = self.n, self.apex
-        x0 = self.out[p]
-        if p * n + x0 not in apex:            # stale (cannot happen while out is maintained)
-            x0 = next(k % n for k in apex if k // n == p)
-        x = x0
+        x0 = x = self.out[p]                  # valid: every change re-adds its triangles' corners
         while True:                           # counter-clockwise until back or at the hull
             y = apex[p * n + x]
             yield x, y
