@@ -230,8 +230,9 @@ def smooth_job(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "triangulated": triangulated,
             "options": {"lam": params["smooth_lambda"], "mu": params["smooth_mu"],
-                        "iterations": params["smooth_iterations"],
-                        "volume_warning_percent": params["smooth_volume_warning"]}}
+                        "iterations": params["smooth_iterations"], "keep_volume": params["smooth_keep_volume"],
+                        "volume_warning_percent": params["smooth_volume_warning"],
+                        "max_volume_change_percent": params["smooth_max_volume_change"]}}
 
 
 def run_smooth_job(job, cancel=None, worker=None):

@@ -27,8 +27,17 @@ PARAMETERS = (
     Parameter("smooth_mu", -0.331, "smooth", "μ", "Taubin inflate factor μ (< -λ): the second step of each "
               "iteration moves vertices back out, which keeps the volume", -1.0, -0.0001),
     Parameter("smooth_iterations", 1000, "smooth", "Iterations", "Number N of λ|μ iteration pairs", 0, 100000),
+    Parameter("smooth_keep_volume", True, "smooth", "Keep Volume", "After the λ|μ iterations, give back along "
+              "the normals the broad part of what they moved (a low-pass of each vertex's normal displacement), "
+              "then close the rest of the gap with a uniform offset, so that each object keeps its volume "
+              "(plain Taubin shrinks small or coarse objects: gemellus −26 %, lateral collateral ligament "
+              "−48 %); off: the paper's plain Taubin"),
     Parameter("smooth_volume_warning", 1.0, "smooth", "Volume warning %", "Warn when smoothing changes an "
               "object's volume by more than this percentage", 0.0, 100.0),
+    Parameter("smooth_max_volume_change", 90.0, "smooth", "Max volume change %", "Smoothing fails for an "
+              "object whose λ|μ iterations change its volume by more than this percentage, before any is given "
+              "back: the surface has collapsed or blown up (too many iterations for its size or resolution; "
+              "at N=1000 the real surfaces change by at most 48 %)", 1.0, 1000.0),
     Parameter("tendon_theta", 60.0, "tendon", "Bottom angle θ", "Faces whose normal is within θ degrees of "
               "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0),
     Parameter("tendon_row_spacing", 2.0, "tendon", "Row spacing", "Distance in mm between the rows of "

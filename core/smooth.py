@@ -1,9 +1,35 @@
-"""Stage 1: Taubin λ|μ smoothing (paper 3.3; defaults from Appendix B).
+"""Stage 1: Taubin λ|μ smoothing (paper 3.3; defaults from Appendix B), then keeping the volume.
 
 Uniform ("umbrella") Laplacian weights as in Taubin's paper: each step moves a vertex
 towards the mean of its edge neighbours, ``x += f * (mean(neighbours) - x)``, with
 ``f = λ`` then ``f = μ``. Vertex order and count never change, so attachment indices stay
 valid. The two steps are two sparse mat-vec products over all coordinates at once.
+
+Keeping the volume (``keep_volume``, parameter ``smooth_keep_volume``, on by default) departs
+from the paper. With λ=0.33, μ=-0.331 the filter passes only frequencies below
+k = 1/λ + 1/μ ≈ 0.009 of the uniform Laplacian; it removes the high band (noise, the staircase of
+thick slices) completely and damps a middle band partly. On a small or coarse object the middle
+band is the shape itself, so 1000 iterations shrink it: on ``../shared/data``, the lateral
+collateral ligament by 48 %, the gemelli by 25-26 %, extensor hallucis longus by 20 % (fine
+muscles by < 0.5 %). What is lost is broad: every vertex of a thin muscle went inwards along
+its normal by about the same amount, while on a staircase the displacement alternates (convex
+step edges in, concave ones out) every few vertices. So after the iterations each vertex's
+displacement along its normal is averaged over its neighbourhood (``RESTORE_AVERAGING_STEPS``
+steps ``s <- (s + mean(s of neighbours)) / 2``, a low-pass that cancels the alternating part)
+and given back along the normals; a uniform offset along the normals, solved exactly (the
+volume is a cubic in the offset), closes the remaining gap. Measured against the original
+surfaces (tests/core/test_smooth_volume.py, README): the volume is kept to 1e-9, the distance to
+the original shrinks (gemellus inferior, mean 0.71 -> 0.40 mm), and the staircase of a
+1 x 1 x 4 mm scan-like surface goes as with plain Taubin (mean distance to the original
+0.32 -> 0.14 mm on tibialis anterior). A uniform offset alone keeps the volume as well but puts
+the lost volume back where none was lost (up to 5-10 mm on coarse meshes; mean distance to the
+original 0.52 -> 0.40 mm worse on the gemellus).
+
+The stage checks its own output: iterations that change the volume by more than
+``max_volume_change_percent`` (a small object collapsing to a point; far too many iterations,
+which first amplify the lowest frequencies: N=100000 grows a cuneiform by 63 % and shrinks a
+42-vertex sphere to 4e-3 mm³) raise a :class:`SinewError` instead of passing garbage on, and so
+does a volume that could not be kept.
 """
 import time
 from dataclasses import asdict, dataclass
@@ -13,13 +39,24 @@ import scipy.sparse as sp
 
 from .errors import SinewError
 from .mesh import as_surface, signed_volume, vertex_adjacency_matrix
+from .parameters import BY_NAME
 
-LAMBDA = 0.33
-MU = -0.331
-ITERATIONS = 1000
+LAMBDA = BY_NAME["smooth_lambda"].default
+MU = BY_NAME["smooth_mu"].default
+ITERATIONS = BY_NAME["smooth_iterations"].default
+KEEP_VOLUME = BY_NAME["smooth_keep_volume"].default
 #: the report warns when smoothing changes an object's volume by more than this (percent):
-#: fine meshes change by < 0.5 %, coarse small ones (popliteus, 1.5k vertices) by ~4 %.
-VOLUME_WARNING_PERCENT = 1.0
+#: with plain Taubin fine meshes change by < 0.5 %, coarse small ones (popliteus, 1.5k vertices) by ~4 %
+VOLUME_WARNING_PERCENT = BY_NAME["smooth_volume_warning"].default
+MAX_VOLUME_CHANGE_PERCENT = BY_NAME["smooth_max_volume_change"].default
+#: averaging steps on the normal displacement before it is given back. Measured on scan-like
+#: surfaces (1 x 1 x 2.5/4/6 mm) of eight real structures: 30 steps give the smallest distance to
+#: the original but bring back a little staircase on flat faces (area within 10° of the slice
+#: plane: gemellus 15.4 % against 13.4 % after plain Taubin), 50 steps keep that at plain
+#: Taubin's level with distances within 0.01-0.02 mm of 30's, 80 drift back towards plain Taubin.
+RESTORE_AVERAGING_STEPS = 50
+#: the kept volume must be this close to the input's (relative; it is met to ~1e-13)
+VOLUME_TOLERANCE = 1e-6
 
 
 @dataclass
@@ -36,6 +73,13 @@ class SmoothResult:
     faces: int = 0
     seconds: float = 0.0
     warning: str = None
+    keep_volume: bool = False
+    #: the λ|μ iterations' own volume change, before any was given back
+    taubin_volume_change_percent: float = 0.0
+    #: how far the volume keeping moved vertices along their normals (mean, max, the uniform part)
+    restore_mean_mm: float = 0.0
+    restore_max_mm: float = 0.0
+    restore_uniform_mm: float = 0.0
 
     def as_dict(self):
         return asdict(self)
@@ -57,20 +101,108 @@ def _mask(indices, n, what):
     return mask
 
 
+#: faces per block in the volume polynomial, which bounds its temporaries (~100 MB)
+FACE_BLOCK = 1 << 18
+
+
+def _cross(x, y):
+    """Row-wise cross product (numpy's general ``cross`` is ~2x slower on (n, 3) arrays)."""
+    out = np.empty_like(x)
+    out[:, 0] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
+    out[:, 1] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
+    out[:, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
+    return out
+
+
+def _area_normals(v, f):
+    """Unit vertex normals weighted by face area: the direction in which moving a vertex changes
+    the enclosed volume fastest."""
+    fn = _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        vn += np.stack([np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for c in range(3)], axis=1)
+    length = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, length, out=np.zeros_like(vn), where=length > 0)
+
+
+def _volume_polynomial(v, f, direction, apex):
+    """Coefficients (t³, t², t, 1) of the volume of ``v + t * direction``: the cones from ``apex``
+    over the faces (the enclosed volume when the surface is closed)."""
+    coefficients = np.zeros(4)
+    for first in range(0, len(f), FACE_BLOCK):
+        block = f[first:first + FACE_BLOCK]
+        a, b, c = (v[block[:, k]] - apex for k in range(3))
+        wa, wb, wc = (direction[block[:, k]] for k in range(3))
+        bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
+        coefficients[3] += np.einsum("ij,ij->", a, bc)
+        coefficients[2] += np.einsum("ij,ij->", wa, bc) + np.einsum("ij,ij->", wb, ca) + np.einsum("ij,ij->", wc, ab)
+        del bc, ca, ab
+        wbc, wca = _cross(wb, wc), _cross(wc, wa)
+        coefficients[1] += (np.einsum("ij,ij->", a, wbc) + np.einsum("ij,ij->", b, wca)
+                            + np.einsum("ij,ij->", c, _cross(wa, wb)))
+        coefficients[0] += np.einsum("ij,ij->", wa, wbc)
+    return coefficients / 6.0
+
+
+def _cone_volume(v, f, apex):
+    return float(sum(np.einsum("ij,ij->", v[block[:, 0]] - apex, _cross(v[block[:, 1]] - apex, v[block[:, 2]] - apex))
+                     for block in (f[i:i + FACE_BLOCK] for i in range(0, len(f), FACE_BLOCK))) / 6.0)
+
+
+def _offset_for_volume(v, f, direction, apex, target):
+    """The t nearest 0 with volume(v + t * direction) = target (the volume is a cubic in t);
+    None when there is none."""
+    cubic = _volume_polynomial(v, f, direction, apex)
+    cubic[3] -= target
+    if not np.isfinite(cubic).all() or not np.any(cubic[:3]):
+        return None
+    roots = np.roots(np.trim_zeros(cubic, "f"))
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
+    if not len(real):
+        return None
+    t = float(real[np.argmin(np.abs(real))])
+    # the root must give the volume: a check against rounding in an ill-conditioned cubic
+    return t if abs(np.polyval(cubic, t)) <= VOLUME_TOLERANCE * abs(target) else None
+
+
+def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
+    """Move the movable vertices of ``v_out`` along their normals: the low-passed normal
+    displacement from ``v_in``, then a uniform offset to reach the ``target`` volume.
+    Returns (vertices, per-vertex offset in mm, the uniform part in mm) or None."""
+    normal = _area_normals(v_out, f)
+    inward = np.einsum("ij,ij->i", v_in - v_out, normal)  # 0 where nothing moved
+    for _ in range(RESTORE_AVERAGING_STEPS):
+        inward = 0.5 * (inward + average @ inward)
+    inward[~movable] = 0.0
+    out = v_out + inward[:, None] * normal
+    normal = _area_normals(out, f)
+    normal[~movable] = 0.0
+    uniform = _offset_for_volume(out, f, normal, apex, target)
+    if uniform is None or not np.isfinite(uniform):
+        return None
+    out += uniform * normal
+    return out, np.linalg.norm(out - v_out, axis=1), uniform
+
+
 def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, fixed=None, subset=None,
-                  volume_warning_percent=VOLUME_WARNING_PERCENT):
+                  keep_volume=KEEP_VOLUME, volume_warning_percent=VOLUME_WARNING_PERCENT,
+                  max_volume_change_percent=MAX_VOLUME_CHANGE_PERCENT, name=None):
     """Smooth a triangle surface; returns ``(new_vertices, SmoothResult)``.
 
     ``fixed``: vertices that stay in place (indices or a boolean mask).
     ``subset``: if given, only these vertices move; the rest act as fixed boundary, which is
-    how the tendon stage smooths the part it generated.
+    how the tendon stage smooths the part it generated. Keeping the volume moves only the
+    vertices that smoothing may move.
+    ``keep_volume``: give the volume the iterations lost back (module docstring); False is the
+    paper's plain Taubin. The volume is that of the cones from the input's centroid over the
+    faces: the enclosed volume for a closed surface, a stand-in for an open one.
     """
     start = time.perf_counter()
-    v, f = as_surface(vertices, faces, stage="smooth")
+    v, f = as_surface(vertices, faces, name=name, stage="smooth")
     if not (0 < lam and mu < -lam):
-        raise SinewError(f"Taubin needs 0 < λ < -μ (got λ={lam}, μ={mu})", stage="smooth")
+        raise SinewError(f"Taubin needs 0 < λ < -μ (got λ={lam}, μ={mu})", obj=name, stage="smooth")
     if iterations < 0:
-        raise SinewError("iterations must be >= 0", stage="smooth")
+        raise SinewError("iterations must be >= 0", obj=name, stage="smooth")
     n = len(v)
     movable = ~_mask(fixed, n, "fixed")
     if subset is not None:
@@ -94,6 +226,26 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
             for step in steps:
                 out[rows] = step @ out
     vol0, vol1 = signed_volume(v, f), signed_volume(out, f)
+    taubin_change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
+    if not np.isfinite(out).all() or abs(taubin_change) > max_volume_change_percent:
+        what = "collapsed" if taubin_change < 0 else "blew up"
+        raise SinewError(f"smoothing {what}: {iterations} λ|μ iterations took the volume from {vol0:.3g} to "
+                         f"{vol1:.3g} mm³ ({taubin_change:+.1f} %, more than the {max_volume_change_percent:g} % "
+                         "allowed); use fewer iterations (smooth_iterations) or a finer surface",
+                         obj=name, stage="smooth")
+    restore = (0.0, 0.0, 0.0)
+    if keep_volume and vol0 and len(rows) and iterations:
+        # the same apex as signed_volume's for the input, so that the target is vol0
+        apex = v[f].mean(axis=(0, 1))
+        average = mean_op if len(rows) == n else sp.diags(1.0 / np.maximum(degree, 1)) @ adjacency
+        kept = _give_back_volume(v, out, f, movable, average, apex, vol0)
+        if kept is None:
+            raise SinewError(f"smoothing could not keep the volume ({taubin_change:+.1f} % after the λ|μ "
+                             "iterations and no offset along the normals restores it); use fewer iterations "
+                             "(smooth_iterations) or turn smooth_keep_volume off", obj=name, stage="smooth")
+        out, offset, uniform = kept
+        restore = (float(offset[rows].mean()), float(offset.max()), float(uniform))
+        vol1 = _cone_volume(out, f, apex)
     change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
     warning = None
     if abs(change) > volume_warning_percent:
@@ -103,8 +255,10 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
     return out, SmoothResult(iterations=int(iterations), lam=float(lam), mu=float(mu),
                              moved_vertices=int((disp > 0).sum()), max_displacement_mm=float(disp.max(initial=0)),
                              volume_before_mm3=vol0, volume_after_mm3=vol1, volume_change_percent=float(change),
-                             vertices=int(n), faces=int(len(f)), seconds=time.perf_counter() - start,
-                             warning=warning)
+                             vertices=int(n), faces=len(f), seconds=time.perf_counter() - start,
+                             warning=warning, keep_volume=bool(keep_volume),
+                             taubin_volume_change_percent=float(taubin_change), restore_mean_mm=restore[0],
+                             restore_max_mm=restore[1], restore_uniform_mm=restore[2])
 
 
 def taubin_smooth_plain(vertices, faces, **options):

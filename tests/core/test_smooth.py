@@ -27,11 +27,14 @@ def test_real_muscles_keep_volume_within_half_percent(name):
     assert result.warning is None
 
 
-def test_coarse_object_shrinks_and_warns():
+def test_coarse_object_shrinks_and_warns_with_plain_taubin():
     v, f = real_surface("popliteus_l")
-    out, result = taubin_smooth(v, f)
+    out, result = taubin_smooth(v, f, keep_volume=False)
     assert -6.0 < result.volume_change_percent < -2.0  # ~4 % with uniform weights
     assert result.warning and "volume changed" in result.warning
+    out, result = taubin_smooth(v, f)  # the default gives the volume back
+    assert abs(result.volume_change_percent) < 1e-6 and result.warning is None
+    assert -6.0 < result.taubin_volume_change_percent < -2.0
 
 
 def test_noise_is_removed_on_the_phantom(phantom):
@@ -64,7 +67,7 @@ def test_one_step_matches_the_definition():
     """x + λ(mean - x) then x + μ(mean - x), computed by hand on a tetrahedron."""
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    out, _ = taubin_smooth(v, f, iterations=1)
+    out, _ = taubin_smooth(v, f, iterations=1, keep_volume=False)
     x = v.copy()
     for factor in (0.33, -0.331):
         mean = np.array([(x.sum(0) - x[i]) / 3 for i in range(4)])
