@@ -3,8 +3,9 @@
     python bench/bench_smooth.py [--quick]
 
 trimesh's ``filter_taubin`` counts single steps (λ, μ alternating) as iterations, so it gets
-2N to do the same work. Prints seconds and each peer's time relative to Sinew (>1: Sinew faster).
-``--quick``: popliteus_l only, N=50.
+2N to do the same work. Sinew is timed twice: plain Taubin (``keep_volume=False``, what the
+peers do) and the default, which then gives the lost volume back. Prints seconds and each peer's
+time relative to Sinew's default (>1: Sinew faster). ``--quick``: popliteus_l only, N=50.
 """
 import sys
 from pathlib import Path
@@ -27,14 +28,17 @@ def main():
                           (f"soleus_l x16 ({len(v2) // 1000}k vertices)", v2, f2)]
     rows = []
     for name, v, f in cases:
+        t_plain, _ = best_of(lambda: taubin_smooth(v, f, iterations=n, keep_volume=False))
         t_sinew, _ = best_of(lambda: taubin_smooth(v, f, iterations=n))
         mesh = trimesh.Trimesh(v.copy(), f, process=False)
         t_trimesh, _ = best_of(lambda: trimesh.smoothing.filter_taubin(mesh, lamb=0.33, nu=0.331, iterations=2 * n))
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(v, f))
         t_pml, _ = best_of(lambda: ms.apply_coord_taubin_smoothing(lambda_=0.33, mu=-0.331, stepsmoothnum=n))
-        rows.append([name, len(v), t_sinew, t_trimesh, t_pml, ratio(t_trimesh, t_sinew), ratio(t_pml, t_sinew)])
-    print_table(["mesh", "vertices", "sinew s", "trimesh s", "pymeshlab s", "trimesh/sinew", "pymeshlab/sinew"],
+        rows.append([name, len(v), t_plain, t_sinew, t_trimesh, t_pml, ratio(t_sinew, t_plain),
+                     ratio(t_trimesh, t_sinew), ratio(t_pml, t_sinew)])
+    print_table(["mesh", "vertices", "sinew plain s", "sinew s", "trimesh s", "pymeshlab s", "sinew/plain",
+                 "trimesh/sinew", "pymeshlab/sinew"],
                 rows, title=f"Taubin N={n} (ratios > 1: Sinew faster; shared machine, noisy)")
 
 

@@ -29,10 +29,10 @@ def test_real_muscles_keep_volume_within_half_percent(name):
 
 def test_coarse_object_shrinks_and_warns_with_plain_taubin():
     v, f = real_surface("popliteus_l")
-    out, result = taubin_smooth(v, f, keep_volume=False)
+    _, result = taubin_smooth(v, f, keep_volume=False)
     assert -6.0 < result.volume_change_percent < -2.0  # ~4 % with uniform weights
     assert result.warning and "volume changed" in result.warning
-    out, result = taubin_smooth(v, f)  # the default gives the volume back
+    _, result = taubin_smooth(v, f)  # the default gives the volume back
     assert abs(result.volume_change_percent) < 1e-6 and result.warning is None
     assert -6.0 < result.taubin_volume_change_percent < -2.0
 

@@ -232,7 +232,7 @@ def test_coarse_versions_keep_their_volume_and_come_closer_to_the_original(name)
     v, f = real_surface(name)
     cv, cf = decimated(name, 600)
     plain, r_plain = taubin_smooth(cv, cf, keep_volume=False)
-    kept, r_kept = taubin_smooth(cv, cf)
+    kept, _ = taubin_smooth(cv, cf)
     assert r_plain.volume_change_percent < -10
     assert volume_change(cv, kept, cf) < 0.01
 
@@ -256,7 +256,7 @@ def test_open_surface_keeps_the_volume_of_its_cones():
     v, f = real_surface("plantaris_l")
     f = f[v[f].mean(axis=1)[:, 2] < np.median(v[:, 2])]
     assert topology(f).boundary_edges > 0
-    out, result = taubin_smooth(v, f)
+    out, _ = taubin_smooth(v, f)
     apex = v[f].mean(axis=(0, 1))
 
     def cones(x):
@@ -272,7 +272,7 @@ def test_open_surface_keeps_the_volume_of_its_cones():
 def test_scan_staircase_is_removed_and_the_volume_kept(scans, name):
     v, f, sv, sf = scans[name]
     plain, _ = taubin_smooth(sv, sf, keep_volume=False)
-    kept, result = taubin_smooth(sv, sf)
+    kept, _ = taubin_smooth(sv, sf)
     assert volume_change(sv, kept, sf) < 0.01
     before, after, after_plain = (distance_to_surface(x, v, f) for x in (sv, kept, plain))
     # nearer the original: mean and 95th percentile at least 35 % down, as much as plain Taubin
@@ -301,10 +301,10 @@ def test_plain_taubin_is_trimesh_filter_taubin():
 def test_fixed_and_subset_stay_put_while_the_rest_keeps_the_volume():
     v, f = real_surface("plantaris_l")
     fixed = np.arange(0, len(v), 5)
-    out, result = taubin_smooth(v, f, fixed=fixed)
+    out, _ = taubin_smooth(v, f, fixed=fixed)
     assert np.array_equal(out[fixed], v[fixed]) and volume_change(v, out, f) < 1e-6
     subset = np.flatnonzero(v[:, 2] < np.median(v[:, 2]))
-    out, result = taubin_smooth(v, f, subset=subset)
+    out, _ = taubin_smooth(v, f, subset=subset)
     others = np.setdiff1d(np.arange(len(v)), subset)
     assert np.array_equal(out[others], v[others]) and volume_change(v, out, f) < 1e-6
 
