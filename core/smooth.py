@@ -18,18 +18,19 @@ displacement along its normal is averaged over its neighbourhood (``RESTORE_AVER
 steps ``s <- (s + mean(s of neighbours)) / 2``, a low-pass that cancels the alternating part)
 and given back along the normals; a uniform offset along the normals, solved exactly (the
 volume is a cubic in the offset), closes the remaining gap. Measured against the original
-surfaces (tests/core/test_smooth_volume.py, README): the volume is kept to 1e-9, the distance to
-the original shrinks (gemellus inferior, mean 0.71 -> 0.40 mm), and the staircase of a
-1 x 1 x 4 mm scan-like surface goes as with plain Taubin (mean distance to the original
-0.32 -> 0.14 mm on tibialis anterior). A uniform offset alone keeps the volume as well but puts
-the lost volume back where none was lost (up to 5-10 mm on coarse meshes; mean distance to the
-original 0.52 -> 0.40 mm worse on the gemellus).
+surfaces (tests/core/test_smooth_volume.py, README): the volume is kept to 1e-8 (relative), the
+result lies nearer its input than plain Taubin's (gemellus inferior, mean 0.71 -> 0.40 mm), and
+the staircase of a 1 x 1 x 4 mm scan-like surface goes as with plain Taubin (mean distance to
+the original 0.32 -> 0.14 mm on tibialis anterior, plain Taubin 0.15). A uniform offset alone keeps the
+volume as well but puts it back where none was lost: 5.5-10.7 mm on 300-vertex versions of
+tibialis anterior, soleus and tibia, and the gemellus ends 0.52 mm from its input on average
+instead of 0.40.
 
 The stage checks its own output: iterations that change the volume by more than
-``max_volume_change_percent`` (a small object collapsing to a point; far too many iterations,
-which first amplify the lowest frequencies: N=100000 grows a cuneiform by 63 % and shrinks a
-42-vertex sphere to 4e-3 mm³) raise a :class:`SinewError` instead of passing garbage on, and so
-does a volume that could not be kept.
+``max_volume_change_percent`` (a small object collapsing to a point: 1000 iterations leave a
+42-vertex sphere 0.01 % of its volume; very many iterations also amplify the lowest frequencies:
+N=100000 grows a cuneiform by 63 %, under the default bound) raise a :class:`SinewError` instead of passing garbage on,
+and so does a volume that could not be kept.
 """
 import time
 from dataclasses import asdict, dataclass

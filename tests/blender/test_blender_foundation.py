@@ -76,8 +76,10 @@ def test_smooth_operator_volume_order_groups_and_undo(scene):
         assert report["objects"][o.name]["volume_change_percent"] == pytest.approx(100 * change, abs=1e-3)
     assert abs(report["objects"]["soleus_l"]["volume_change_percent"]) < 0.5
     assert abs(report["objects"]["vastus_lateralis_l"]["volume_change_percent"]) < 0.5
-    assert report["objects"]["popliteus_l"]["volume_change_percent"] < -2.0
-    assert any(w.startswith("popliteus_l") for w in report["warnings"])
+    # the coarse popliteus: the λ|μ iterations shrink it by ~4 %, which smoothing gives back
+    assert report["objects"]["popliteus_l"]["taubin_volume_change_percent"] < -2.0
+    assert abs(report["objects"]["popliteus_l"]["volume_change_percent"]) < 1e-3
+    assert not any(w.startswith("popliteus_l") for w in report.get("warnings", []))
     # originals kept hidden, once
     assert "soleus_l (original)" in bpy.data.collections["Originals"].objects
     with viewport():
@@ -146,7 +148,10 @@ def test_batch_command_on_real_manifest(sinew, tmp_path):
         assert (out / "surfaces" / f"{name}.ply").is_file()
         assert "volume_change_percent" in entry["stages"]["smooth"]
     assert abs(report["objects"]["soleus_l"]["stages"]["smooth"]["volume_change_percent"]) < 0.5
-    assert any("popliteus_l" in w for w in report["warnings"])
+    # every object keeps its volume, the coarse popliteus too (the λ|μ iterations alone: ~-4 %)
+    for entry in report["objects"].values():
+        assert abs(entry["stages"]["smooth"]["volume_change_percent"]) < 1e-3
+    assert report["objects"]["popliteus_l"]["stages"]["smooth"]["taubin_volume_change_percent"] < -2.0
     assert (out / "vhf_lower_leg_l.blend").is_file()
     assert report["timings_s"]["smooth"] > 0
     # an existing output folder is not clobbered without --force
