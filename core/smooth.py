@@ -176,7 +176,8 @@ def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
         inward = 0.5 * (inward + average @ inward)
     inward[~movable] = 0.0
     out = v_out + inward[:, None] * normal
-    normal = _area_normals(out, f)
+    # the uniform part moves along the same normals: the give-back hardly turns them, and the
+    # cubic is exact for any direction
     normal[~movable] = 0.0
     uniform = _offset_for_volume(out, f, normal, apex, target)
     if uniform is None or not np.isfinite(uniform):
