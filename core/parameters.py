@@ -44,8 +44,16 @@ PARAMETERS = (
               "(mm) are collapsed to their midpoint", 0.0, 10.0),
     Parameter("degenerate_min_angle", 0.01, "self_intersections", "Min angle ε_α", "Triangles with an angle "
               "below this (degrees) get their longest edge flipped", 0.0, 10.0),
-    Parameter("close_holes", False, "self_intersections", "Close Holes", "Close the holes of open surfaces "
-              "(a fan from each hole's centre) instead of stopping with a message"),
+    Parameter("close_holes", True, "self_intersections", "Close Holes", "Cap the holes of open surfaces "
+              "(each boundary loop triangulated in its best-fit plane); nearly planar caps are cuts of the "
+              "scan's field of view and kept as regions cut:<n>. Off: an open surface stops with a message"),
+    Parameter("cut_flatness", 0.1, "self_intersections", "Cut flatness", "A hole whose rim lies within "
+              "this fraction of its radius from one plane is a cut of the field of view (its cap becomes a "
+              "region cut:<n> for boundary conditions)", 0.0, 1.0),
+    Parameter("min_piece_volume", 10.0, "self_intersections", "Min piece volume", "Pieces of a surface "
+              "enclosing less than this (mm^3) are dropped as segmentation noise (the largest piece is "
+              "always kept): 2.5 voxels of a 1 x 1 x 4 mm scan, less than one tet of the muscle sizing "
+              "(14 mm^3)", 0.0, 1e6),
     Parameter("overlap_offset", 1.0, "overlaps", "Offset λ", "Each later object is grown by this distance "
               "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
     Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "

@@ -31,9 +31,12 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from . import mesh
+from .repair import RepairResult, repair_surface
 from .errors import SinewError
+from .parameters import defaults
 
 STAGE = "self_intersections"
+DEFAULT = defaults()
 _MAX_ROUNDS = 12          # perturbation rounds before giving up on a degenerate configuration
 _PERTURB = 1e-5           # perturbation, as a fraction of the median edge length
 _GENERIC = 1e-3           # "too close to call" band, as a fraction of the perturbation
@@ -77,10 +80,12 @@ class SelfIntersectionResult:
     volume_before: float = 0.0
     volume_after: float = 0.0
     degenerate: DegenerateResult = field(default_factory=DegenerateResult)
+    repair: RepairResult = field(default_factory=RepairResult)  # split, holes, pieces
 
     def as_dict(self):
         d = asdict(self)
         d["degenerate"] = self.degenerate.as_dict()
+        d["repair"] = self.repair.as_dict()
         return d
 
 
@@ -717,87 +722,13 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
 # preparing the input: holes, orientation
 
 
-def _close_holes(v, f):
-    """Fill every boundary loop with a fan from the loop's centroid. Returns (v, f, loops)."""
-    he = mesh.edges_of(f)
-    _, inv = mesh.unique_edges(f)
-    boundary = he[np.bincount(inv)[inv] == 1]
-    nxt = {}
-    for a, b in boundary.tolist():
-        if a in nxt:
-            raise SinewError("cannot close holes: boundary loops touch at a vertex", stage=STAGE)
-        nxt[a] = b
-    new_v, new_f, loops = [], [], 0
-    seen = set()
-    for start in list(nxt):
-        if start in seen:
-            continue
-        loop = [start]
-        seen.add(start)
-        while nxt.get(loop[-1]) is not None and nxt[loop[-1]] != start:
-            loop.append(nxt[loop[-1]])
-            if loop[-1] in seen:
-                raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
-            seen.add(loop[-1])
-        if nxt.get(loop[-1]) != start:
-            raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
-        centre = len(v) + len(new_v)
-        new_v.append(v[loop].mean(axis=0))
-        ring = np.asarray(loop)
-        new_f.append(np.stack([np.roll(ring, -1), ring, np.full(len(ring), centre)], axis=1))
-        loops += 1
-    return np.vstack([v, np.asarray(new_v)]), np.vstack([f] + new_f), loops
-
-
-def _orient_consistently(f):
-    """Flip the fewest faces so every interior edge is used once each way. Returns (f, flipped).
-
-    Two copies of every face (kept, flipped) are linked across each edge so that the linked
-    copies agree; on an orientable surface the copies fall into two mirror components per shell.
-    """
-    m = len(f)
-    _, inv = mesh.unique_edges(f)
-    he = mesh.edges_of(f)
-    order = np.argsort(inv, kind="stable")
-    pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
-    fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
-    same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
-    # node x: face x kept, node m + x: face x flipped.  Faces running an edge opposite ways agree
-    # as (kept, kept) or (flipped, flipped); the same way, as (kept, flipped) or (flipped, kept)
-    dst = np.where(same_way, fb + m, fb)
-    rows = np.concatenate([fa, fa + m])
-    cols = np.concatenate([dst, (dst + m) % (2 * m)])
-    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m, 2 * m))
-    _, label = connected_components(graph, directed=False)
-    if (label[:m] == label[m:]).any():
-        raise SinewError("surface is not orientable (Moebius-like twist)", stage=STAGE)
-    # per pair of mirror components, keep the orientation most faces already have
-    kept_label = label[:m]
-    flipped_label = label[m:]
-    size = np.bincount(label, minlength=2 * m)
-    flip = size[flipped_label] > size[kept_label]
-    flip |= (size[flipped_label] == size[kept_label]) & (flipped_label < kept_label)
-    if not flip.any():
-        return f, 0
-    f = f.copy()
-    f[flip] = f[flip][:, ::-1]
-    return f, int(flip.sum())
-
-
-def _prepare(v, f, close_holes, name):
-    """Closed, edge-manifold, consistently and outward oriented; else SinewError."""
+def _prepare(v, f, close_holes, name, min_piece_volume=0.0, cut_flatness=DEFAULT["cut_flatness"]):
+    """Closed, edge-manifold, consistently and outward oriented (core.repair); else SinewError."""
     res = SelfIntersectionResult()
-    count = np.bincount(mesh.unique_edges(f)[1])
-    if (count > 2).any():
-        raise SinewError(f"surface has {int((count > 2).sum())} edges shared by more than two "
-                         "faces; cannot resolve self-intersections", obj=name, stage=STAGE)
-    if (count == 1).any():
-        if not close_holes:
-            raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
-                             "the holes first or pass close_holes=True", obj=name, stage=STAGE)
-        v, f, res.holes_closed = _close_holes(v, f)
-    if not _topology(f)[1]:
-        f, res.faces_reoriented = _orient_consistently(f)
+    v, f, res.repair, res.faces_reoriented = repair_surface(
+        v, f, close_holes=close_holes, min_piece_volume=min_piece_volume, cut_flatness=cut_flatness,
+        name=name)
+    res.holes_closed = res.repair.holes_closed
     return v, f, res
 
 
@@ -1207,15 +1138,19 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
 
 
 def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.01,
-                              close_holes=False, keep_cavities=False, name=None):
+                              close_holes=DEFAULT["close_holes"],
+                              min_piece_volume=DEFAULT["min_piece_volume"],
+                              cut_flatness=DEFAULT["cut_flatness"], keep_cavities=False, name=None):
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
     faces away from the intersections keep their vertex positions.  Returns (v, f, result).
 
     Folds can also enclose small pockets of winding number 0 inside the volume; the paper's
     region growing never reaches their shells, so they are filled unless ``keep_cavities``.
-    An open surface raises SinewError unless ``close_holes`` (each hole gets a fan).
-    A surface without intersections comes back with its vertices unchanged; only repeated faces
+    The input is first repaired (:func:`core.repair.repair_surface`): non-manifold edges and
+    vertices are split into sheets, holes capped (an open surface raises SinewError if
+    ``close_holes`` is off; planar caps are reported as cuts of the scan), pieces enclosing less
+    than ``min_piece_volume`` mm^3 dropped.  A surface without intersections comes back with its vertices unchanged; only repeated faces
     and opposite face pairs (zero-volume slivers) are dropped and shells re-oriented (outward, or
     inward for cavities) where they were not.
     """
@@ -1228,8 +1163,8 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     if len(f) == 0:
         raise SinewError("every face is a duplicate of another one: the surface encloses no volume",
                          obj=name, stage=STAGE)
+    v, f, res = _prepare(v, f, close_holes, name, min_piece_volume, cut_flatness)
     pairs = _self_pairs(v, f)
-    v, f, res = _prepare(v, f, close_holes, name)
     res.pairs_before = len(pairs)
     res.volume_before = mesh.signed_volume(v, f)
     if len(pairs) == 0:
@@ -1242,8 +1177,6 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
         if _inside_out(v, f):
             f = f[:, ::-1].copy()
             res.faces_reoriented = len(f) - res.faces_reoriented
-        if res.holes_closed:
-            pairs = _self_pairs(v, f)
         out_v, out_f = _resolve(v, f, pairs, res, None, min_edge, min_angle_deg, name, keep_cavities)
         res.pairs_after = len(_self_pairs(out_v, out_f))
         res.volume_after = mesh.signed_volume(out_v, out_f)
@@ -1291,7 +1224,10 @@ def _orient_shells_outward(v, f):
 def remove_self_intersections_plain(vertices, faces, **options):
     """:func:`remove_self_intersections` with a plain-dict record, for worker processes."""
     v, f, result = remove_self_intersections(vertices, faces, **options)
-    return v, f, result.as_dict()
+    record = result.as_dict()
+    # the cut caps' rims, for the cut regions' hulls (popped before the record is reported)
+    record["cut_rims"] = {c.name: c.rim for c in result.repair.cuts}
+    return v, f, record
 
 
 def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,

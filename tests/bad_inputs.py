@@ -143,25 +143,25 @@ def empty_mesh():
 def one_triangle():
     v = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0]])
     return Case("one_triangle", "muscle", v, np.array([[0, 1, 2]]), "fails", stage="self_intersections",
-                cause=r"open \(3 boundary edges\)")
+                cause=r"encloses no volume")
 
 
 def open_with_holes():
     v, f = icosphere(12.0, 2)
     centroids = v[f].mean(axis=1)
     keep = ~((centroids[:, 2] > 10.5) | (centroids[:, 0] > 10.5))  # two holes: top cap, one side
-    return Case("open_with_holes", "muscle", v, f[keep], "fails", stage="self_intersections",
-                cause=r"open \(\d+ boundary edges\)")
+    return Case("open_with_holes", "muscle", v, f[keep], "repaired", stage="self_intersections",
+                repaired=("holes_closed",))
 
 
 def nonmanifold_edge():
-    """A fin: a third face on one edge of a closed sphere."""
+    """A fin: a third face on one edge of a closed sphere (split off, capped onto itself, dropped)."""
     v, f = icosphere(12.0, 2)
     a, b = f[0, 0], f[0, 1]
     tip = len(v)
     v = np.vstack([v, (v[a] + v[b]) / 2 * 1.5])
-    return Case("nonmanifold_edge", "muscle", v, np.vstack([f, [[a, b, tip]]]), "fails",
-                stage="self_intersections", cause=r"1 edges shared by more than two faces")
+    return Case("nonmanifold_edge", "muscle", v, np.vstack([f, [[a, b, tip]]]), "repaired",
+                stage="self_intersections", repaired=("nonmanifold_edges",))
 
 
 def inconsistent_winding():
@@ -323,7 +323,7 @@ def repairs(case, record):
 
     (Blender's mesh validation drops one face of each opposite pair, so the same sliver shows up
     as an opposite pair in core and as an open zero-area component in Blender.)"""
-    nested = record.get("degenerate", {})
+    nested = {**record.get("degenerate", {}), **record.get("repair", {})}
     return sum(int(record.get(key, nested.get(key, 0)) or 0) for key in case.repaired)
 
 

@@ -238,22 +238,25 @@ def test_surface_without_intersections_is_unchanged():
     assert res.pairs_before == res.pairs_after == 0 and res.faces_removed == 0
 
 
-def test_open_surface_needs_close_holes():
+def test_open_surface_is_closed_unless_close_holes_is_off():
     v, f = sphere(2)
-    with pytest.raises(SinewError, match="open"):
-        remove_self_intersections(v, f[1:])
-    out_v, out_f, res = remove_self_intersections(v, f[1:], close_holes=True)
-    assert res.holes_closed == 1
+    with pytest.raises(SinewError, match=r"open \(3 boundary edges\)"):
+        remove_self_intersections(v, f[1:], close_holes=False)
+    out_v, out_f, res = remove_self_intersections(v, f[1:])
+    assert res.holes_closed == 1 and res.repair.holes_closed == 1
     assert_closed_manifold(out_v, out_f)
 
 
-def test_non_manifold_input_is_rejected():
-    """A fin: a third face on one edge (repeated faces are repaired instead, see test_fuzz)."""
+def test_fin_on_an_edge_is_split_off_and_dropped():
+    """A fin: a third face on one edge. It is split off into its own sheet, capped onto itself
+    (enclosing nothing) and dropped; the sphere comes back whole."""
     v, f = sphere(1)
     a, b = f[0, 0], f[0, 1]
     fin_tip = (v[a] + v[b]) * 0.75
-    with pytest.raises(SinewError, match="more than two"):
-        remove_self_intersections(np.vstack([v, fin_tip]), np.vstack([f, [[a, b, len(v)]]]))
+    out_v, out_f, res = remove_self_intersections(np.vstack([v, fin_tip]), np.vstack([f, [[a, b, len(v)]]]))
+    assert res.repair.nonmanifold_edges == 1 and res.repair.pieces_dropped == 1
+    assert_closed_manifold(out_v, out_f)
+    assert len(out_f) == len(f)
 
 
 @settings(max_examples=8, deadline=None)

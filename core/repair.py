@@ -1,0 +1,470 @@
+"""Topology repair of segmented surfaces before self-intersection removal (paper 3.5's input).
+
+What segmentations give, whatever their source: edges and vertices where two sheets touch
+(non-manifold), surfaces open where the scan's field of view ends, and small spurious pieces.
+
+1. **Non-manifold edges and vertices are split into manifold sheets.** Around an edge shared by
+   more than two faces, the faces are sorted by angle about the edge and paired by orientation:
+   a face running the edge hi->lo (its solid lies on the side of increasing angle) is paired with
+   the next face in angle running it lo->hi, so each pair bounds one solid wedge. Then every
+   vertex gets one copy per fan of faces still connected around it through paired edges
+   (connected components of a corner graph); a vertex where two sheets meet in one point
+   (two cones tip to tip, two boundary loops touching) falls apart the same way. Copies of a split
+   vertex are moved into their own solid by :data:`SEPARATION` of the median edge length, so the
+   sheets no longer touch: self-intersection removal then sees separate shells (or resolves the
+   crossings where sheets pass through each other).
+2. **Holes are closed.** Each boundary loop is projected to its best-fit plane and ear-clipped in
+   2-D (the ear with the largest smallest angle first), which handles non-convex and non-planar
+   loops; a loop whose projection overlaps itself still gets closed, and the crossing parts are
+   cleaned by self-intersection removal. A loop that is nearly planar (max distance to its plane
+   below ``cut_flatness`` times its radius) and not a pinhole is a **cut** of the scan's field of
+   view: its cap is kept as a named region ``cut:<n>`` (numbered from the top down).
+3. **Small pieces** (closed components enclosing less than ``min_piece_volume``) are dropped:
+   islands of a few voxels are segmentation noise, and they could not be meshed with the role's
+   sizing anyway. The largest piece is always kept.
+
+Everything is vectorised except the per-loop ear clipping (vectorised within a loop) and the
+pairing of faces around edges whose sheets cross (rare; a short loop each).
+"""
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from . import mesh
+from .errors import SinewError
+
+STAGE = "self_intersections"
+SEPARATION = 1e-2        # split vertex copies move this fraction of the median edge into their solid
+CUT_MIN_EDGES = 8        # a planar hole with fewer rim edges is a pinhole, not a cut of the scan
+CUT_PREFIX = "cut:"
+
+
+@dataclass
+class Cut:
+    name: str                 # "cut:1", "cut:2", ... from the top (largest z) down
+    area: float               # mm^2 of the cap
+    rim: np.ndarray           # (k, 3) positions of the rim, mm (the cap has no other vertices)
+    normal: list              # outward unit normal of the cap's plane
+
+    def as_dict(self):
+        return {"name": self.name, "area_mm2": float(self.area), "rim_vertices": int(len(self.rim)),
+                "normal": [float(x) for x in self.normal]}
+
+
+@dataclass
+class RepairResult:
+    nonmanifold_edges: int = 0      # edges shared by more than two faces, split into sheets
+    vertices_split: int = 0         # vertices duplicated (ends of those edges, pinch points)
+    holes_closed: int = 0
+    hole_area: float = 0.0          # mm^2 of all caps
+    cuts: list = field(default_factory=list)   # Cut per hole that is a cut of the field of view
+    pieces_dropped: int = 0
+    volume_dropped: float = 0.0     # mm^3 enclosed by the dropped pieces
+    pieces_kept: int = 0
+
+    def as_dict(self):
+        d = asdict(self)
+        d["cuts"] = [c.as_dict() for c in self.cuts]
+        return d
+
+    def report_lines(self):
+        lines = []
+        if self.nonmanifold_edges or self.vertices_split:
+            lines.append(f"split {self.nonmanifold_edges} non-manifold edges and {self.vertices_split} "
+                         "vertices into manifold sheets")
+        if self.holes_closed:
+            lines.append(f"closed {self.holes_closed} holes ({self.hole_area:.1f} mm^2)"
+                         + (f", {len(self.cuts)} of them cuts of the scan kept as "
+                            + ", ".join(c.name for c in self.cuts) if self.cuts else ""))
+        if self.pieces_dropped:
+            lines.append(f"dropped {self.pieces_dropped} small pieces ({self.volume_dropped:.1f} mm^3), "
+                         f"kept {self.pieces_kept}")
+        return lines
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. non-manifold edges and vertices
+
+
+def _next_in_face(h):
+    return 3 * (h // 3) + (h % 3 + 1) % 3
+
+
+def _pair_half_edges(v, f, he, inv, count):
+    """``mate[h]``: the half-edge across which half-edge h's face continues, or -1 (boundary)."""
+    mate = np.full(len(he), -1, dtype=np.int64)
+    order = np.argsort(inv, kind="stable")
+    start = np.concatenate([[0], np.cumsum(count)])
+    two = np.flatnonzero(count == 2)
+    a, b = order[start[two]], order[start[two] + 1]
+    mate[a], mate[b] = b, a
+    many = np.flatnonzero(count > 2)
+    if len(many) == 0:
+        return mate, 0
+    k = count[many]
+    group = np.repeat(np.arange(len(many)), k)
+    hs = order[start[many][group] + (np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k))]
+    lo = np.minimum(he[hs, 0], he[hs, 1])
+    hi = np.maximum(he[hs, 0], he[hs, 1])
+    third = f[hs // 3, (hs % 3 + 2) % 3]
+    axis = v[hi] - v[lo]
+    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
+    d = v[third] - v[lo]
+    d -= np.einsum("ij,ij->i", d, axis)[:, None] * axis
+    first = np.cumsum(k) - k
+    ref = d[first][group]
+    ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-300)
+    # angle about the edge from the group's first face, in [0, 2 pi): the cyclic order from it
+    angle = np.mod(np.arctan2(np.einsum("ij,ij->i", d, np.cross(axis, ref)), np.einsum("ij,ij->i", d, ref)),
+                   2 * np.pi)
+    angle[first] = -1.0
+    srt = np.lexsort((angle, group))
+    hs, group = hs[srt], group[srt]
+    # a face running the edge hi->lo has its solid on the side of increasing angle
+    opens = he[hs, 0] == hi[srt]
+    pos = np.arange(len(hs)) - first[group]
+    offset = np.where(opens[first], 0, 1)[group]
+    q = (pos - offset) % k[group]
+    partner_q = q ^ 1
+    partner = (partner_q + offset) % k[group] + first[group]
+    has = partner_q < k[group]
+    # touching sheets alternate (hi->lo, lo->hi, ...) and pair with their neighbour in angle;
+    # where sheets cross they do not, and an odd count has a loose sheet (a fin): those few
+    # groups are matched one by one below
+    alternating = k % 2 == 0
+    bad = has & (opens == opens[partner])
+    alternating[np.unique(group[bad])] = False
+    sel = has & alternating[group]
+    mate[hs[sel]] = hs[partner[sel]]
+    irregular = np.flatnonzero(~alternating)
+    if len(irregular):
+        sheet_size = _sheet_sizes(mate, len(f))
+        for g in irregular:
+            _match_around_edge(mate, hs[first[g]:first[g] + k[g]], opens[first[g]:first[g] + k[g]], sheet_size)
+    return mate, int(len(many))
+
+
+def _sheet_sizes(mate, n_faces):
+    """Faces per sheet: components of the faces linked across the edges paired so far."""
+    h = np.flatnonzero(mate >= 0)
+    graph = sp.coo_matrix((np.ones(len(h)), (h // 3, mate[h] // 3)), shape=(n_faces, n_faces))
+    _, label = connected_components(graph, directed=False)
+    return np.bincount(label)[label]
+
+
+def _match_around_edge(mate, hs, opens, sheet_size):
+    """Pair the half-edges ``hs`` (sorted by angle about their edge) like brackets: an opening one
+    (hi->lo) with the next closing one (lo->hi) in angle. With an odd count the half-edge of the
+    smallest sheet (a fin) is left out and becomes a boundary, capped later."""
+    hs, opens = list(hs), list(opens)
+    if len(hs) % 2:
+        drop = int(np.argmin(sheet_size[np.asarray(hs) // 3]))
+        del hs[drop], opens[drop]
+    # start where the running count of open brackets is lowest, so none wraps round
+    depth = np.cumsum(np.where(opens, 1, -1))
+    start = (int(np.argmin(depth)) + 1) % len(hs)
+    order = list(range(start, len(hs))) + list(range(start))
+    stack, loose = [], []
+    for r in order:
+        if opens[r]:
+            stack.append(r)
+        elif stack:
+            s = stack.pop()
+            mate[hs[s]], mate[hs[r]] = hs[r], hs[s]
+        else:
+            loose.append(r)
+    # misoriented input: what is left is paired in angle order (orientation is fixed later)
+    loose = sorted(loose + stack)
+    for s, r in zip(loose[0::2], loose[1::2]):
+        mate[hs[s]], mate[hs[r]] = hs[r], hs[s]
+
+
+def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Split edges shared by more than two faces and vertices whose faces form several fans.
+
+    Returns ``(v, f, edges_split, vertices_split)``; the output is edge- and vertex-manifold (an
+    open surface stays open). Faces keep their order; vertex ``i`` of the input stays vertex ``i``
+    (its first copy), new copies are appended.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    he = mesh.edges_of(f)
+    _, inv = mesh.unique_edges(f)
+    count = np.bincount(inv)
+    mate, edges_split = _pair_half_edges(v, f, he, inv, count)
+    # corners are half-edges (corner h sits at vertex he[h, 0] of face h // 3); across each paired
+    # edge the corners at its two ends are linked
+    h1 = np.flatnonzero(mate >= 0)
+    h1 = h1[h1 < mate[h1]]
+    h2 = mate[h1]
+    a, b = he[h1, 0], he[h1, 1]
+    n1a, n1b = h1, _next_in_face(h1)
+    n2a = np.where(he[h2, 0] == a, h2, _next_in_face(h2))
+    n2b = np.where(he[h2, 0] == b, h2, _next_in_face(h2))
+    rows = np.concatenate([n1a, n1b])
+    cols = np.concatenate([n2a, n2b])
+    n_c = len(he)
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_c, n_c))
+    n_lab, label = connected_components(graph, directed=False)
+    corner_vertex = he[:, 0]
+    # one output vertex per label; the first label met of each input vertex keeps its index
+    first_label = np.full(len(v), -1, dtype=np.int64)
+    rev = np.arange(n_c)[::-1]
+    first_label[corner_vertex[rev]] = label[rev]
+    lab_vertex = np.zeros(n_lab, dtype=np.int64)
+    lab_vertex[label] = corner_vertex
+    keeps = np.zeros(n_lab, dtype=bool)
+    keeps[first_label[first_label >= 0]] = True
+    new_index = np.empty(n_lab, dtype=np.int64)
+    new_index[keeps] = lab_vertex[keeps]
+    extra = np.flatnonzero(~keeps)
+    new_index[extra] = len(v) + np.arange(len(extra))
+    out_f = new_index[label].reshape(-1, 3)
+    if len(extra) == 0:
+        return v, f, edges_split, 0
+    out_v = np.vstack([v, v[lab_vertex[extra]]])
+    # move every copy of a split vertex into its own solid (against its fan's normal)
+    split = np.zeros(len(v), dtype=bool)
+    split[lab_vertex[extra]] = True
+    moved = np.flatnonzero(np.concatenate([split, np.ones(len(extra), dtype=bool)]))
+    fn = mesh.face_normals(out_v, out_f, unit=False)
+    vn = np.zeros_like(out_v)
+    for j in range(3):
+        np.add.at(vn, out_f[:, j], fn)
+    vn = vn[moved]
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    step = SEPARATION * float(np.median(np.linalg.norm(v[he[:, 1]] - v[he[:, 0]], axis=1)))
+    out_v[moved] -= step * vn
+    return out_v, out_f, edges_split, int(split.sum())
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. holes
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Boundary loops of a vertex-manifold surface, each as vertex indices in the direction of the
+    faces' boundary half-edges (the cap must run the other way)."""
+    f = np.asarray(faces, dtype=np.int64)
+    he = mesh.edges_of(f)
+    _, inv = mesh.unique_edges(f)
+    boundary = he[np.bincount(inv)[inv] == 1]
+    if len(boundary) == 0:
+        return []
+    if len(np.unique(boundary[:, 0])) != len(boundary):
+        raise SinewError("cannot close holes: boundary loops touch at a vertex", stage=STAGE)
+    nxt = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
+    loops, seen = [], set()
+    for s in boundary[:, 0].tolist():
+        if s in seen:
+            continue
+        loop = [s]
+        seen.add(s)
+        x = nxt[s]
+        while x != s:
+            if x in seen or x not in nxt:
+                raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
+            loop.append(x)
+            seen.add(x)
+            x = nxt[x]
+        loops.append(np.asarray(loop, dtype=np.int64))
+    return loops
+
+
+def _plane_frame(points):
+    centre = points.mean(axis=0)
+    d = points - centre
+    w, vec = np.linalg.eigh(d.T @ d)
+    return centre, vec[:, 2], vec[:, 1], vec[:, 0]   # centre, in-plane u, v, normal
+
+
+def _cross2(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def ear_clip(points2d: np.ndarray) -> np.ndarray:
+    """Triangles (n-2, 3) of indices into a counter-clockwise polygon, best ear first.
+
+    An ear is a convex corner whose triangle holds no other polygon vertex; the ear with the
+    largest smallest angle is cut each step (no tiny slivers). If no ear is left (a polygon that
+    overlaps itself) the best convex corner, or any corner, is cut anyway.
+    """
+    p = np.asarray(points2d, dtype=np.float64)
+    idx = np.arange(len(p))
+    tris = []
+    while len(idx) > 3:
+        q = p[idx]
+        prv, nxt = np.roll(q, 1, axis=0), np.roll(q, -1, axis=0)
+        turn = _cross2(q - prv, nxt - q)
+        convex = turn > 0
+        reflex = np.flatnonzero(~convex)
+        ear = convex.copy()
+        if len(reflex):
+            r = q[reflex][None, :, :]
+            a, b, c = prv[:, None, :], q[:, None, :], nxt[:, None, :]
+            inside = ((_cross2(b - a, r - a) >= 0) & (_cross2(c - b, r - b) >= 0)
+                      & (_cross2(a - c, r - c) >= 0))
+            # the triangle's own corners are not "inside"
+            n = len(idx)
+            own = (reflex[None, :] == (np.arange(n)[:, None] - 1) % n) | \
+                  (reflex[None, :] == (np.arange(n)[:, None] + 1) % n) | (reflex[None, :] == np.arange(n)[:, None])
+            ear &= ~(inside & ~own).any(axis=1)
+        e1, e2, e3 = nxt - q, prv - nxt, q - prv
+        l1, l2, l3 = (np.linalg.norm(e, axis=1) for e in (e1, e2, e3))
+        area2 = np.abs(turn)
+        # smallest angle's sine ~ 2 area / (product of the two longest sides)
+        quality = area2 / np.maximum(np.maximum(l1 * l2, np.maximum(l2 * l3, l1 * l3)), 1e-300)
+        pool = ear if ear.any() else (convex if convex.any() else np.ones(len(idx), dtype=bool))
+        j = int(np.flatnonzero(pool)[np.argmax(quality[pool])])
+        n = len(idx)
+        tris.append((idx[(j - 1) % n], idx[j], idx[(j + 1) % n]))
+        idx = np.delete(idx, j)
+    tris.append(tuple(idx))
+    return np.asarray(tris, dtype=np.int64)
+
+
+def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 0.1
+                ) -> tuple[np.ndarray, np.ndarray, RepairResult]:
+    """Cap every boundary loop of a vertex-manifold surface (see the module notes).
+
+    Returns ``(v, f, result)`` with ``holes_closed``, ``hole_area`` and ``cuts`` filled in; no
+    vertices are added.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    res = RepairResult()
+    caps, cuts = [], []
+    for loop in boundary_loops(f):
+        ring = loop[::-1]                       # the cap runs against the surface's boundary
+        pts = v[ring]
+        centre, u, w, normal = _plane_frame(pts)
+        xy = np.stack([(pts - centre) @ u, (pts - centre) @ w], axis=1)
+        if _cross2(xy, np.roll(xy, -1, axis=0)).sum() < 0:
+            w = -w
+            xy[:, 1] *= -1
+        normal = np.cross(u, w)
+        # the ring is now counter-clockwise about `normal`, so the cap's faces point along it
+        tri = ring[ear_clip(xy)] if len(ring) > 3 else ring[None, :]
+        caps.append(tri)
+        area = mesh.surface_area(v, tri)
+        res.hole_area += area
+        radius = float(np.sqrt((xy ** 2).sum(axis=1).mean()))
+        flat = float(np.abs((pts - centre) @ normal).max())
+        if len(ring) >= CUT_MIN_EDGES and flat <= cut_flatness * radius:
+            cuts.append(Cut("", area, pts.copy(), normal.tolist()))
+    res.holes_closed = len(caps)
+    for n, c in enumerate(sorted(cuts, key=lambda c: -float(c.rim[:, 2].mean())), start=1):
+        c.name = f"{CUT_PREFIX}{n}"
+        res.cuts.append(c)
+    if caps:
+        f = np.vstack([f] + caps)
+    return v, f, res
+
+
+# ----------------------------------------------------------------------------------------------
+# orientation, small pieces
+
+
+def orient_consistently(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Flip the fewest faces so every interior edge of a closed edge-manifold surface is used
+    once each way. Returns ``(faces, flipped)``.
+
+    Two copies of every face (kept, flipped) are linked across each edge so that the linked
+    copies agree; on an orientable surface the copies fall into two mirror components per shell.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    _, inv = mesh.unique_edges(f)
+    he = mesh.edges_of(f)
+    order = np.argsort(inv, kind="stable")
+    pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
+    fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
+    same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
+    # node x: face x kept, node m + x: face x flipped.  Faces running an edge opposite ways agree
+    # as (kept, kept) or (flipped, flipped); the same way, as (kept, flipped) or (flipped, kept)
+    dst = np.where(same_way, fb + m, fb)
+    rows = np.concatenate([fa, fa + m])
+    cols = np.concatenate([dst, (dst + m) % (2 * m)])
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m, 2 * m))
+    _, label = connected_components(graph, directed=False)
+    if (label[:m] == label[m:]).any():
+        raise SinewError("surface is not orientable (Moebius-like twist)", stage=STAGE)
+    # per pair of mirror components, keep the orientation most faces already have
+    kept_label = label[:m]
+    flipped_label = label[m:]
+    size = np.bincount(label, minlength=2 * m)
+    flip = size[flipped_label] > size[kept_label]
+    flip |= (size[flipped_label] == size[kept_label]) & (flipped_label < kept_label)
+    if not flip.any():
+        return f, 0
+    f = f.copy()
+    f[flip] = f[flip][:, ::-1]
+    return f, int(flip.sum())
+
+
+def piece_volumes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(label per face, |enclosed volume| per face component)`` of a closed oriented surface."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n, label = mesh.face_components(f)
+    c = v[f].reshape(-1, 3).mean(axis=0)
+    a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
+    vol = np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0, minlength=n)
+    return label, np.abs(vol)
+
+
+def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float
+                      ) -> tuple[np.ndarray, np.ndarray, int, float, int]:
+    """Drop closed components enclosing less than ``min_volume`` mm^3 (never the largest), and
+    those enclosing nothing (below 1e-6 of the largest).
+
+    Returns ``(v, f, dropped, volume dropped, kept)``; unused vertices are removed only when
+    something was dropped.
+    """
+    label, vol = piece_volumes(vertices, faces)
+    # pieces enclosing nothing (a fin or a sheet capped onto itself) go whatever the threshold
+    small = vol < max(min_volume, 1e-6 * vol.max())
+    small[np.argmax(vol)] = False
+    if not small.any():
+        return vertices, faces, 0, 0.0, int(len(vol))
+    v, f, _ = mesh.remove_unused_vertices(vertices, np.asarray(faces)[~small[label]])
+    return v, f, int(small.sum()), float(vol[small].sum()), int((~small).sum())
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool = True,
+                   min_piece_volume: float = 20.0, cut_flatness: float = 0.1, name: str = None
+                   ) -> tuple[np.ndarray, np.ndarray, RepairResult, int]:
+    """Split non-manifold edges/vertices, close holes, orient, drop small pieces.
+
+    Returns ``(v, f, result, faces_reoriented)``: a closed, edge-manifold, consistently oriented
+    surface (it may still intersect itself). An open surface with ``close_holes`` off raises
+    SinewError.
+    """
+    v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
+    v, f, edges_split, vertices_split = split_nonmanifold(v, f)
+    res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split)
+    count = np.bincount(mesh.unique_edges(f)[1])
+    if (count == 1).any():
+        if not close_holes:
+            raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
+                             "the holes first or pass close_holes=True", obj=name, stage=STAGE)
+        try:
+            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness)
+        except SinewError as err:
+            raise err.with_context(obj=name)
+        res.holes_closed, res.hole_area, res.cuts = holes.holes_closed, holes.hole_area, holes.cuts
+    try:
+        f, flipped = orient_consistently(f)
+    except SinewError as err:
+        raise err.with_context(obj=name)
+    v, f, res.pieces_dropped, res.volume_dropped, res.pieces_kept = drop_small_pieces(v, f, min_piece_volume)
+    size = float(np.ptp(v[f].reshape(-1, 3), axis=0).max())
+    if np.abs(piece_volumes(v, f)[1]).max() <= 1e-9 * size ** 3:
+        raise SinewError("the surface encloses no volume (a sheet, not a solid); segment the structure "
+                         "as a closed surface", obj=name, stage=STAGE)
+    return v, f, res, flipped
