@@ -14,6 +14,7 @@ from ..core.errors import SinewError
 
 ATTACHMENT_PREFIX = "attachment:"
 TENDON_GROUP = "tendon"
+CUT_PREFIX = "cut:"    # caps where the scan's field of view cut a structure (core.repair)
 
 
 def mm_per_unit(scene):
@@ -101,9 +102,9 @@ def new_mesh_object(name, scene, vertices_mm, faces, collection):
 
 
 def vertex_groups(obj):
-    """``{group name: int64 vertex indices}`` for Sinew's groups (attachments and tendon)."""
+    """``{group name: int64 vertex indices}`` for Sinew's groups (attachments, tendon, cuts)."""
     wanted = {g.index: g.name for g in obj.vertex_groups
-              if g.name.startswith(ATTACHMENT_PREFIX) or g.name == TENDON_GROUP}
+              if g.name.startswith((ATTACHMENT_PREFIX, CUT_PREFIX)) or g.name == TENDON_GROUP}
     members = {name: [] for name in wanted.values()}
     if not wanted:
         return {}

@@ -13,7 +13,7 @@ from mathutils import Matrix, Vector
 from ..core.errors import SinewError
 from .scene_import import superior_of
 
-SHOWN_KINDS = ("surface", "attachment_hull", "tendon_hull")
+SHOWN_KINDS = ("surface", "attachment_hull", "tendon_hull", "cut_hull")
 RESOLUTION = (900, 1400)  # of each view
 
 

@@ -21,6 +21,8 @@ KIND_ITEMS = (
     ("surface", "Surface", "A segmented surface of the model"),
     ("attachment_hull", "Attachment hull", "Region where a muscle attaches to a bone"),
     ("tendon_hull", "Tendon hull", "Region of a muscle that is tendon"),
+    ("cut_hull", "Cut hull", "Cap where the scan's field of view cut the structure: a region (node set) "
+     "for boundary conditions"),
     ("tet_mesh", "Tet mesh", "Tetrahedral mesh made from a surface"),
     ("tet_cut", "Tet cut view", "The tets of a tet mesh on one side of a plane, for looking inside"),
     ("original", "Original", "Input kept unchanged for comparison"),

@@ -25,7 +25,8 @@ from ..core import tetmesh as core_tetmesh
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object, read_mesh,
+from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object,
+                       read_mesh,
                        set_vertex_group, vertex_groups, write_coordinates, write_mesh)
 from .scene_import import superior_of
 
@@ -117,14 +118,20 @@ def compute(stage, objects, scene, params, *, progress=None, workers=1, processe
 
 # --- hulls: attachment / tendon regions as geometry -----------------------------------------
 
+HULL_KINDS = ("attachment_hull", "tendon_hull", "cut_hull")
+
+
+def _hull_key(h):
+    if h.sinew.kind == "attachment_hull":
+        return ATTACHMENT_PREFIX + h.sinew.bone
+    if h.sinew.kind == "cut_hull":
+        return h.get("sinew_region", CUT_PREFIX)
+    return TENDON_GROUP
+
+
 def hull_objects(obj, scene):
     """Hull objects of a surface: ``[(group key, hull object)]``."""
-    out = []
-    for h in scene.objects:
-        if h.sinew.kind in ("attachment_hull", "tendon_hull") and h.sinew.muscle == obj.name:
-            key = ATTACHMENT_PREFIX + h.sinew.bone if h.sinew.kind == "attachment_hull" else TENDON_GROUP
-            out.append((key, h))
-    return out
+    return [(_hull_key(h), h) for h in scene.objects if h.sinew.kind in HULL_KINDS and h.sinew.muscle == obj.name]
 
 
 def hull_arrays(obj, scene):
@@ -167,13 +174,16 @@ def _hull_writer(obj, scene, hulls, *, replace):
         for key, regions in hulls.items():
             for hv, hf in regions:
                 is_attachment = key.startswith(ATTACHMENT_PREFIX)
-                kind = "attachment_hull" if is_attachment else "tendon_hull"
+                kind = ("attachment_hull" if is_attachment else "cut_hull" if key.startswith(CUT_PREFIX)
+                        else "tendon_hull")
                 h = new_mesh_object(f"{obj.name} {key}", scene, hv, hf, coll)
                 h.sinew.kind = kind
                 h.sinew.role = "none"
                 h.sinew.muscle = obj.name
                 h.sinew.bone = key[len(ATTACHMENT_PREFIX):] if is_attachment else ""
                 h["sinew_kind"], h["sinew_muscle"], h["sinew_bone"] = kind, obj.name, h.sinew.bone
+                if kind == "cut_hull":
+                    h["sinew_region"] = key
                 appearance.assign(h, kind)
                 h.display_type = "SOLID"
                 h.show_wire = True
@@ -335,14 +345,32 @@ def run_self_intersections_job(job, cancel=None, worker=None):
                                            **job["options"])
 
 
+def cut_hulls(cut_rims, grow):
+    """``{"cut:<n>": [grown hull of the cap's rim]}``: a cut cap is planar, so the grown hull of its
+    rim holds the cap's vertices and, after tet meshing, the nodes on it (eq. 8, as attachments)."""
+    return {name: [core_hulls.region_hull(rim, np.arange(len(rim)), grow=grow)] for name, rim in cut_rims.items()}
+
+
 def self_intersections_outcome(obj, scene, job, result):
     new_v, new_f, record = result
+    cuts = cut_hulls(record.pop("cut_rims", {}), job["params"]["hull_grow"])
+    # what the repair did (split sheets, closed holes, dropped pieces) is reported to the user
+    warnings = list(record.get("repair", {}).get("report", []))
     vertices, faces = job["vertices"], job["faces"]
     if len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
             and np.array_equal(new_v, vertices):
-        return Outcome(obj, record, None)
+        return Outcome(obj, record, None, warnings)
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
-    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
+    # a re-run replaces the object's cut regions: the new caps are where the surface is now open
+    hulls_by_key = {k: v for k, v in hulls_by_key.items() if not k.startswith(CUT_PREFIX)} | cuts
+    cut_writer = _hull_writer(obj, scene, cuts, replace=False) if cuts else None
+
+    def write_hulls():
+        if new_hulls:
+            new_hulls()
+        if cut_writer:
+            cut_writer()
+    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_hulls), warnings)
 
 
 def _lent(processes, call):

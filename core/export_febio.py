@@ -6,7 +6,9 @@ Layout (FEBio 4.0 user manual, chapter 3):
   its material, so bones must not share one).
 - Mesh: per part a ``Nodes`` section (``<part>_nodes``) and an ``Elements type="tet4"``
   section for its non-tendon elements (``<part>``) and one for its tendon elements
-  (``<part>_tendon``); NodeSets ``<part>_attach_<bone>`` and ``<part>_tendon_nodes``.
+  (``<part>_tendon``); NodeSets ``<part>_attach_<bone>`` and ``<part>_tendon_nodes``; for each
+  cut of the scan's field of view (``cut:<n>``, core.repair) a NodeSet ``<part>_cut_<n>`` and a
+  Surface of the same name (the tet faces on the cut) to put a boundary condition or load on.
 - MeshDomains: one SolidDomain per Elements section, bound to its material by name.
 - Boundary: each attachment node set bound to its bone's rigid body (``bc type="rigid"``).
 - Rigid: every bone fixed in all six rigid degrees of freedom (``rigid_fixed``).
@@ -29,8 +31,28 @@ from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_
                        prepare_solver_model, safe_name, solver_notes, summarize,
                        tet_volumes)
 from .surface_io import atomic_write
+from .tetmesh import tet_boundary_faces
 
 TIME_STEPS = 10
+CUT = "cut:"
+
+
+def _cut_faces(nodes, tets, node_ids):
+    """Outward boundary faces of ``tets`` on a cut: all three nodes in ``node_ids`` and facing
+    within 30 degrees of the set's best-fit plane (the set, a grown hull's nodes, also holds
+    nodes of the side wall just next to the rim)."""
+    faces = tet_boundary_faces(tets)
+    member = np.zeros(len(nodes), dtype=bool)
+    member[node_ids] = True
+    faces = faces[member[faces].all(axis=1)]
+    if len(faces) == 0:
+        return faces
+    p = nodes[np.unique(faces)]
+    d = p - p.mean(axis=0)
+    plane_normal = np.linalg.eigh(d.T @ d)[1][:, 0]
+    n = np.cross(nodes[faces[:, 1]] - nodes[faces[:, 0]], nodes[faces[:, 2]] - nodes[faces[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return faces[np.abs(n @ plane_normal) > np.cos(np.radians(30.0))]
 
 
 def _sub(parent, tag, text=None, **attrib):
@@ -128,7 +150,7 @@ def write_feb(path, model):
         fh.write(_xml(material))
 
         fh.write("  <Mesh>\n")
-        node_sets = []
+        node_sets, surfaces = [], []
         bound = np.zeros(len(asm.nodes), dtype=bool)  # parts own disjoint node ranges
         for i, p in enumerate(asm.parts):
             base = safe_name(p.name)
@@ -183,9 +205,20 @@ def write_feb(path, model):
                 else:
                     name = f"{base}_tendon_nodes" if key == TENDON else f"{base}_{safe_name(key)}"
                     node_sets.append((unique(name), ids))
+                    if key.startswith(CUT):
+                        facets = _cut_faces(asm.nodes, asm.elements[np.concatenate([asm.body(i), asm.tendon(i)])],
+                                            ids)
+                        if len(facets):
+                            surfaces.append((unique(name + "_surface"), facets))
         for name, ids in node_sets:
             fh.write(f'    <NodeSet name="{name}">\n')
             fh.write(",\n".join(id_lines(ids + 1, 16, ",", "      ")) + "\n    </NodeSet>\n")
+        for name, facets in surfaces:
+            fh.write(f'    <Surface name="{name}">\n')
+            rows = np.column_stack([np.arange(1, len(facets) + 1), facets + 1])
+            for text in format_rows('      <tri3 id="%d">%d,%d,%d</tri3>\n', rows):
+                fh.write(text)
+            fh.write("    </Surface>\n")
         fh.write("  </Mesh>\n")
 
         for section in (domains, boundary, rigid, loads):

@@ -34,11 +34,13 @@ from scipy.sparse.csgraph import connected_components
 
 from . import mesh
 from .errors import SinewError
+from .parameters import defaults
 
 STAGE = "self_intersections"
 SEPARATION = 1e-2        # split vertex copies move this fraction of the median edge into their solid
 CUT_MIN_EDGES = 8        # a planar hole with fewer rim edges is a pinhole, not a cut of the scan
 CUT_PREFIX = "cut:"
+DEFAULT = defaults()
 
 
 @dataclass
@@ -67,6 +69,7 @@ class RepairResult:
     def as_dict(self):
         d = asdict(self)
         d["cuts"] = [c.as_dict() for c in self.cuts]
+        d["report"] = self.report_lines()
         return d
 
     def report_lines(self):
@@ -276,7 +279,7 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
 def _plane_frame(points):
     centre = points.mean(axis=0)
     d = points - centre
-    w, vec = np.linalg.eigh(d.T @ d)
+    vec = np.linalg.eigh(d.T @ d)[1]
     return centre, vec[:, 2], vec[:, 1], vec[:, 0]   # centre, in-plane u, v, normal
 
 
@@ -325,8 +328,8 @@ def ear_clip(points2d: np.ndarray) -> np.ndarray:
     return np.asarray(tris, dtype=np.int64)
 
 
-def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 0.1
-                ) -> tuple[np.ndarray, np.ndarray, RepairResult]:
+def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = DEFAULT["cut_flatness"]
+              ) -> tuple[np.ndarray, np.ndarray, RepairResult]:
     """Cap every boundary loop of a vertex-manifold surface (see the module notes).
 
     Returns ``(v, f, result)`` with ``holes_closed``, ``hole_area`` and ``cuts`` filled in; no
@@ -436,8 +439,9 @@ def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float
 # ----------------------------------------------------------------------------------------------
 
 
-def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool = True,
-                   min_piece_volume: float = 20.0, cut_flatness: float = 0.1, name: str = None
+def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool = DEFAULT["close_holes"],
+                   min_piece_volume: float = DEFAULT["min_piece_volume"],
+                   cut_flatness: float = DEFAULT["cut_flatness"], name: str | None = None
                    ) -> tuple[np.ndarray, np.ndarray, RepairResult, int]:
     """Split non-manifold edges/vertices, close holes, orient, drop small pieces.
 

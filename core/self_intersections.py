@@ -1150,9 +1150,9 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     The input is first repaired (:func:`core.repair.repair_surface`): non-manifold edges and
     vertices are split into sheets, holes capped (an open surface raises SinewError if
     ``close_holes`` is off; planar caps are reported as cuts of the scan), pieces enclosing less
-    than ``min_piece_volume`` mm^3 dropped.  A surface without intersections comes back with its vertices unchanged; only repeated faces
-    and opposite face pairs (zero-volume slivers) are dropped and shells re-oriented (outward, or
-    inward for cavities) where they were not.
+    than ``min_piece_volume`` mm^3 dropped.  A surface without intersections comes back with its
+    vertices unchanged; only repeated faces and opposite face pairs (zero-volume slivers) are
+    dropped and shells re-oriented (outward, or inward for cavities) where they were not.
     """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
     # repeated faces make non-manifold edges, and face pairs running opposite ways are the

@@ -18,7 +18,7 @@ from core.repair import CUT_PREFIX, cap_holes, ear_clip, repair_surface, split_n
 from core.self_intersections import remove_self_intersections
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import scanlike  # noqa: E402
+import scanlike
 
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data not present")
 
@@ -132,7 +132,8 @@ def test_ear_clip_of_a_comb_covers_its_area():
     tri = ear_clip(poly)
     assert len(tri) == len(poly) - 2
     a = poly[tri]
-    cross = (a[:, 1, 0] - a[:, 0, 0]) * (a[:, 2, 1] - a[:, 0, 1]) - (a[:, 2, 0] - a[:, 0, 0]) * (a[:, 1, 1] - a[:, 0, 1])
+    e1, e2 = a[:, 1] - a[:, 0], a[:, 2] - a[:, 0]
+    cross = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
     assert (cross > 0).all()
     shoelace = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
     assert cross.sum() / 2 == pytest.approx(shoelace)
@@ -145,7 +146,7 @@ def test_planar_cut_is_a_named_region_and_a_pinhole_is_not():
     pin = np.flatnonzero(centroid[:, 2] < -9.9)[:1]   # one triangle: a pinhole
     keep = ~top
     keep[pin] = False
-    out_v, out_f, res = cap_holes(v, f[keep])
+    res = cap_holes(v, f[keep])[2]
     assert res.holes_closed == 2
     assert [c.name for c in res.cuts] == [CUT_PREFIX + "1"]
     cut = res.cuts[0]
@@ -162,7 +163,7 @@ def test_small_pieces_are_dropped_and_large_ones_kept():
     other_v, other_f = sphere(2, 5.0)          # 520 mm^3: a second real piece
     v = np.vstack([big_v, small_v + 30, other_v - 30])
     f = np.vstack([big_f, small_f + len(big_v), other_f + len(big_v) + len(small_v)])
-    out_v, out_f, res, _ = repair_surface(v, f, min_piece_volume=10.0)
+    _, out_f, res, _ = repair_surface(v, f, min_piece_volume=10.0)
     assert res.pieces_dropped == 1 and res.pieces_kept == 2
     assert res.volume_dropped == pytest.approx(mesh.signed_volume(small_v, small_f))
     assert len(out_f) == len(big_f) + len(other_f)
@@ -226,3 +227,86 @@ def test_scanlike_cut_leg_is_repaired_close_to_the_original():
               f"{'; '.join(res.repair.report_lines())}")
         assert mean < 0.4 and p95 < 1.0
         assert 0.97 < kept < 1.01
+
+
+Z_CUT = 460.0
+
+
+@pytest.fixture(scope="module")
+def cut_model(tmp_path_factory):
+    """A scan-like popliteus cut by the field of view at Z_CUT, repaired and tet-meshed; its cap's
+    region cut:1 as node set (grown hull of the cap's rim, eq. 8, as for attachments); exported
+    to .inp and .feb. Returns (folder, tet nodes, node sets)."""
+    from core.export_calculix import write_inp
+    from core.export_febio import write_feb
+    from core.fe_model import FEModel, Part
+    from core.hulls import node_sets, region_hull
+    from core.tetmesh import Sizing, tetrahedralize
+    from tests.core.test_export import box_tets
+
+    if not DATA.is_dir():
+        pytest.skip("../shared/data not present")
+    s = scanlike.scan_like({"popliteus_l": real_surface("popliteus_l")}, z_max=Z_CUT)
+    v, f, res = remove_self_intersections(*s.surfaces["popliteus_l"], name="popliteus_l")
+    cut = res.repair.cuts
+    assert [c.name for c in cut] == ["cut:1"]
+    hulls = {"cut:1": [region_hull(cut[0].rim, np.arange(len(cut[0].rim)), grow=0.5)]}
+    coarse = Sizing(facet_size=6.0, facet_distance=1.0, cell_radius_edge=2.0, cell_size=6.0)
+    nodes, tets, _ = tetrahedralize(v, f, sizing=coarse, name="popliteus_l")
+    low = np.flatnonzero(nodes[:, 2] < nodes[:, 2].min() + 4.0)
+    sets = node_sets(nodes, hulls, min_nodes=3) | {"attachment:tibia_l": low}
+    bone_n, bone_t = box_tets((2, 2, 2), (20.0, 20.0, 10.0), nodes.min(axis=0) - (0, 0, 30))
+    model = FEModel("cut", [Part("tibia_l", "bone", bone_n, bone_t),
+                            Part("popliteus_l", "muscle", nodes, tets, sets)])
+    assert model.constraint_problems() == {}
+    folder = tmp_path_factory.mktemp("cut")
+    write_inp(folder / "cut.inp", model)
+    write_feb(folder / "cut.feb", model)
+    return folder, nodes, sets
+
+
+def test_cut_region_holds_the_nodes_on_the_cut(cut_model):
+    _, nodes, sets = cut_model
+    on_cut = np.flatnonzero(np.abs(nodes[:, 2] - Z_CUT) < 1e-6)
+    assert len(on_cut) >= 10 and set(on_cut) <= set(sets["cut:1"])
+    assert np.abs(nodes[sets["cut:1"], 2] - Z_CUT).max() <= 0.5 + 1e-3   # within the hull's growth
+
+
+def test_cut_region_reaches_the_inp_and_ccx_solves(cut_model):
+    from tests.core.test_export import inp_model, run_ccx
+
+    folder, _, sets = cut_model
+    inp_nodes, _, _, nsets, _ = inp_model(folder / "cut.inp")
+    cut_set = nsets["POPLITEUS_L_CUT_1"]
+    assert len(cut_set) == len(sets["cut:1"])
+    assert all(abs(inp_nodes[k][2] - Z_CUT) <= 0.5 + 1e-3 for k in cut_set)
+    proc = run_ccx(folder, "cut")
+    assert proc.returncode == 0 and "*ERROR" not in proc.stdout, (proc.stdout + proc.stderr)[-2000:]
+
+
+def test_cut_region_in_the_inp_read_by_meshio(cut_model):
+    meshio = pytest.importorskip("meshio")
+    folder, _, sets = cut_model
+    m = meshio.read(folder / "cut.inp")
+    cut_set = m.point_sets["POPLITEUS_L_CUT_1"]
+    assert len(cut_set) == len(sets["cut:1"])
+    assert np.abs(m.points[cut_set, 2] - Z_CUT).max() <= 0.5 + 1e-3
+
+
+def test_cut_region_reaches_the_feb_as_node_set_and_surface(cut_model):
+    import xml.etree.ElementTree as ET
+
+    folder, _, sets = cut_model
+    root = ET.parse(folder / "cut.feb").getroot()
+    feb_nodes = {int(n.get("id")): np.array([float(x) for x in n.text.split(",")]) for n in root.iter("node")}
+    feb_set = [el for el in root.iter("NodeSet") if el.get("name") == "popliteus_l_cut_1"]
+    assert len(feb_set) == 1
+    assert len([t for t in feb_set[0].text.replace(",", " ").split()]) == len(sets["cut:1"])
+    surface = [el for el in root.iter("Surface") if el.get("name") == "popliteus_l_cut_1_surface"]
+    assert len(surface) == 1
+    facets = np.array([[int(x) for x in t.text.split(",")] for t in surface[0].iter("tri3")])
+    pts = np.array([[feb_nodes[k] for k in row] for row in facets])
+    assert len(facets) >= 10 and np.abs(pts[:, :, 2] - Z_CUT).max() < 0.5
+    assert np.median(np.abs(pts[:, :, 2] - Z_CUT)) < 1e-6          # the cap's facets, on the cut plane
+    normal = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
+    assert (normal[:, 2] > 0).all()                                    # outward: up, off the cut
