@@ -334,7 +334,7 @@ def self_intersections_job(obj, scene, params):
     return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
             "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
                         "close_holes": params["close_holes"], "cut_flatness": params["cut_flatness"],
-                        "min_piece_volume": params["min_piece_volume"]}}
+                        "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}}
 
 
 def run_self_intersections_job(job, cancel=None, worker=None):

@@ -48,8 +48,11 @@ PARAMETERS = (
               "(each boundary loop triangulated in its best-fit plane); nearly planar caps are cuts of the "
               "scan's field of view and kept as regions cut:<n>. Off: an open surface stops with a message"),
     Parameter("cut_flatness", 0.1, "self_intersections", "Cut flatness", "A hole whose rim lies within "
-              "this fraction of its radius from one plane is a cut of the field of view (its cap becomes a "
-              "region cut:<n> for boundary conditions)", 0.0, 1.0),
+              "this fraction of its radius from one plane, with the whole surface on one side of it, is a cut "
+              "of the field of view (its cap becomes a region cut:<n> for boundary conditions)", 0.0, 1.0),
+    Parameter("cut_min_area", 10.0, "self_intersections", "Cut min area", "Smaller planar holes (mm^2) are "
+              "defects, not cuts of the field of view: the thinnest structures a 1 mm in-plane scan resolves "
+              "(tendons of ~4 mm) still have 12 mm^2 or more", 0.0, 1e6),
     Parameter("min_piece_volume", 10.0, "self_intersections", "Min piece volume", "Pieces of a surface "
               "enclosing less than this (mm^3) are dropped as segmentation noise (the largest piece is "
               "always kept): 2.5 voxels of a 1 x 1 x 4 mm scan, less than one tet of the muscle sizing "

@@ -38,7 +38,6 @@ from .parameters import defaults
 
 STAGE = "self_intersections"
 SEPARATION = 1e-2        # split vertex copies move this fraction of the median edge into their solid
-CUT_MIN_EDGES = 8        # a planar hole with fewer rim edges is a pinhole, not a cut of the scan
 CUT_PREFIX = "cut:"
 DEFAULT = defaults()
 
@@ -232,11 +231,11 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     split = np.zeros(len(v), dtype=bool)
     split[lab_vertex[extra]] = True
     moved = np.flatnonzero(np.concatenate([split, np.ones(len(extra), dtype=bool)]))
-    fn = mesh.face_normals(out_v, out_f, unit=False)
-    vn = np.zeros_like(out_v)
-    for j in range(3):
-        np.add.at(vn, out_f[:, j], fn)
-    vn = vn[moved]
+    near = np.flatnonzero(np.isin(out_f, moved).any(axis=1))
+    fn = mesh.face_normals(out_v, out_f[near], unit=False)
+    corner = out_f[near].ravel()
+    vn = np.stack([np.bincount(corner, weights=np.repeat(fn[:, k], 3), minlength=len(out_v)) for k in range(3)],
+                  axis=1)[moved]
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
     step = SEPARATION * float(np.median(np.linalg.norm(v[he[:, 1]] - v[he[:, 0]], axis=1)))
     out_v[moved] -= step * vn
@@ -247,32 +246,39 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 # 2. holes
 
 
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+def boundary_loops(faces: np.ndarray, edge_of_half_edge: np.ndarray | None = None) -> list[np.ndarray]:
     """Boundary loops of a vertex-manifold surface, each as vertex indices in the direction of the
-    faces' boundary half-edges (the cap must run the other way)."""
+    faces' boundary half-edges (the cap must run the other way). ``edge_of_half_edge``: the
+    second output of :func:`core.mesh.unique_edges`, if at hand."""
     f = np.asarray(faces, dtype=np.int64)
     he = mesh.edges_of(f)
-    _, inv = mesh.unique_edges(f)
+    inv = mesh.unique_edges(f)[1] if edge_of_half_edge is None else edge_of_half_edge
     boundary = he[np.bincount(inv)[inv] == 1]
     if len(boundary) == 0:
         return []
     if len(np.unique(boundary[:, 0])) != len(boundary):
         raise SinewError("cannot close holes: boundary loops touch at a vertex", stage=STAGE)
-    nxt = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
-    loops, seen = [], set()
-    for s in boundary[:, 0].tolist():
-        if s in seen:
-            continue
-        loop = [s]
-        seen.add(s)
-        x = nxt[s]
-        while x != s:
-            if x in seen or x not in nxt:
-                raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
-            loop.append(x)
-            seen.add(x)
-            x = nxt[x]
-        loops.append(np.asarray(loop, dtype=np.int64))
+    # loops are the cycles of the successor map; each is walked by repeated lookups in arrays
+    local = {int(x): i for i, x in enumerate(boundary[:, 0].tolist())}
+    try:
+        succ = np.fromiter((local[x] for x in boundary[:, 1].tolist()), dtype=np.int64, count=len(boundary))
+    except KeyError:
+        raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
+    n_loops, which = connected_components(
+        sp.coo_matrix((np.ones(len(succ)), (np.arange(len(succ)), succ)), shape=(len(succ),) * 2), directed=True,
+        connection="weak")
+    loops = []
+    for k in range(n_loops):
+        start = int(np.flatnonzero(which == k)[0])
+        size = int((which == k).sum())
+        order = np.empty(size, dtype=np.int64)
+        x = start
+        for i in range(size):
+            order[i] = x
+            x = succ[x]
+        if x != start:
+            raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
+        loops.append(boundary[order, 0])
     return loops
 
 
@@ -328,9 +334,14 @@ def ear_clip(points2d: np.ndarray) -> np.ndarray:
     return np.asarray(tris, dtype=np.int64)
 
 
-def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = DEFAULT["cut_flatness"]
+def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = DEFAULT["cut_flatness"],
+              cut_min_area: float = DEFAULT["cut_min_area"], edge_of_half_edge: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, RepairResult]:
     """Cap every boundary loop of a vertex-manifold surface (see the module notes).
+
+    A loop is a cut of the field of view when its rim is planar (within ``cut_flatness`` of its
+    radius), the surface lies on one side of that plane (the scan ends there: a supporting plane,
+    within the same tolerance) and the cap is not a pinhole (``cut_min_area`` mm^2 or more).
 
     Returns ``(v, f, result)`` with ``holes_closed``, ``hole_area`` and ``cuts`` filled in; no
     vertices are added.
@@ -339,7 +350,8 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
     f = np.asarray(faces, dtype=np.int64)
     res = RepairResult()
     caps, cuts = [], []
-    for loop in boundary_loops(f):
+    used = np.unique(f)
+    for loop in boundary_loops(f, edge_of_half_edge):
         ring = loop[::-1]                       # the cap runs against the surface's boundary
         pts = v[ring]
         centre, u, w, normal = _plane_frame(pts)
@@ -353,9 +365,9 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
         caps.append(tri)
         area = mesh.surface_area(v, tri)
         res.hole_area += area
-        radius = float(np.sqrt((xy ** 2).sum(axis=1).mean()))
+        tolerance = cut_flatness * float(np.sqrt((xy ** 2).sum(axis=1).mean()))
         flat = float(np.abs((pts - centre) @ normal).max())
-        if len(ring) >= CUT_MIN_EDGES and flat <= cut_flatness * radius:
+        if area >= cut_min_area and flat <= tolerance and float(((v[used] - centre) @ normal).max()) <= tolerance:
             cuts.append(Cut("", area, pts.copy(), normal.tolist()))
     res.holes_closed = len(caps)
     for n, c in enumerate(sorted(cuts, key=lambda c: -float(c.rim[:, 2].mean())), start=1):
@@ -370,21 +382,27 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
 # orientation, small pieces
 
 
-def orient_consistently(faces: np.ndarray) -> tuple[np.ndarray, int]:
+def _edge_pairs(f):
+    """The two half-edges of every edge of a closed edge-manifold surface, ``(e, 2)``."""
+    _, inv = mesh.unique_edges(f)
+    return np.argsort(inv, kind="stable").reshape(-1, 2)
+
+
+def orient_consistently(faces: np.ndarray, pairs: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Flip the fewest faces so every interior edge of a closed edge-manifold surface is used
-    once each way. Returns ``(faces, flipped)``.
+    once each way. Returns ``(faces, flipped)``. ``pairs``: :func:`_edge_pairs` of the faces.
 
     Two copies of every face (kept, flipped) are linked across each edge so that the linked
     copies agree; on an orientable surface the copies fall into two mirror components per shell.
     """
     f = np.asarray(faces, dtype=np.int64)
     m = len(f)
-    _, inv = mesh.unique_edges(f)
+    pair_he = _edge_pairs(f) if pairs is None else pairs
     he = mesh.edges_of(f)
-    order = np.argsort(inv, kind="stable")
-    pair_he = order.reshape(-1, 2)          # closed 2-manifold: every edge has two half-edges
     fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
     same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
+    if not same_way.any():                  # already consistent
+        return f, 0
     # node x: face x kept, node m + x: face x flipped.  Faces running an edge opposite ways agree
     # as (kept, kept) or (flipped, flipped); the same way, as (kept, flipped) or (flipped, kept)
     dst = np.where(same_way, fb + m, fb)
@@ -407,33 +425,37 @@ def orient_consistently(faces: np.ndarray) -> tuple[np.ndarray, int]:
     return f, int(flip.sum())
 
 
-def piece_volumes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(label per face, |enclosed volume| per face component)`` of a closed oriented surface."""
+def piece_volumes(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``(label per face, |enclosed volume| per face component)`` of a closed oriented surface;
+    ``pairs``: :func:`_edge_pairs` of the faces."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    n, label = mesh.face_components(f)
+    pair_he = _edge_pairs(f) if pairs is None else pairs
+    graph = sp.coo_matrix((np.ones(len(pair_he)), (pair_he[:, 0] // 3, pair_he[:, 1] // 3)), shape=(len(f), len(f)))
+    n, label = connected_components(graph, directed=False)
     c = v[f].reshape(-1, 3).mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
     vol = np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0, minlength=n)
     return label, np.abs(vol)
 
 
-def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float
-                      ) -> tuple[np.ndarray, np.ndarray, int, float, int]:
+def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float, pairs: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, int, float, int, float]:
     """Drop closed components enclosing less than ``min_volume`` mm^3 (never the largest), and
     those enclosing nothing (below 1e-6 of the largest).
 
-    Returns ``(v, f, dropped, volume dropped, kept)``; unused vertices are removed only when
-    something was dropped.
+    Returns ``(v, f, dropped, volume dropped, kept, largest volume)``; unused vertices are removed
+    only when something was dropped.
     """
-    label, vol = piece_volumes(vertices, faces)
+    label, vol = piece_volumes(vertices, faces, pairs)
     # pieces enclosing nothing (a fin or a sheet capped onto itself) go whatever the threshold
     small = vol < max(min_volume, 1e-6 * vol.max())
     small[np.argmax(vol)] = False
     if not small.any():
-        return vertices, faces, 0, 0.0, int(len(vol))
+        return vertices, faces, 0, 0.0, int(len(vol)), float(vol.max())
     v, f, _ = mesh.remove_unused_vertices(vertices, np.asarray(faces)[~small[label]])
-    return v, f, int(small.sum()), float(vol[small].sum()), int((~small).sum())
+    return v, f, int(small.sum()), float(vol[small].sum()), int((~small).sum()), float(vol.max())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -441,7 +463,8 @@ def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float
 
 def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool = DEFAULT["close_holes"],
                    min_piece_volume: float = DEFAULT["min_piece_volume"],
-                   cut_flatness: float = DEFAULT["cut_flatness"], name: str | None = None
+                   cut_flatness: float = DEFAULT["cut_flatness"], cut_min_area: float = DEFAULT["cut_min_area"],
+                   name: str | None = None
                    ) -> tuple[np.ndarray, np.ndarray, RepairResult, int]:
     """Split non-manifold edges/vertices, close holes, orient, drop small pieces.
 
@@ -452,23 +475,26 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
     v, f, edges_split, vertices_split = split_nonmanifold(v, f)
     res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split)
-    count = np.bincount(mesh.unique_edges(f)[1])
+    inv = mesh.unique_edges(f)[1]
+    count = np.bincount(inv)
     if (count == 1).any():
         if not close_holes:
             raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
                              "the holes first or pass close_holes=True", obj=name, stage=STAGE)
         try:
-            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness)
+            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edge_of_half_edge=inv)
         except SinewError as err:
             raise err.with_context(obj=name)
         res.holes_closed, res.hole_area, res.cuts = holes.holes_closed, holes.hole_area, holes.cuts
+    pairs = _edge_pairs(f)          # orientation keeps the edges: one pairing for both steps
     try:
-        f, flipped = orient_consistently(f)
+        f, flipped = orient_consistently(f, pairs)
     except SinewError as err:
         raise err.with_context(obj=name)
-    v, f, res.pieces_dropped, res.volume_dropped, res.pieces_kept = drop_small_pieces(v, f, min_piece_volume)
+    v, f, res.pieces_dropped, res.volume_dropped, res.pieces_kept, largest = drop_small_pieces(
+        v, f, min_piece_volume, pairs)
     size = float(np.ptp(v[f].reshape(-1, 3), axis=0).max())
-    if np.abs(piece_volumes(v, f)[1]).max() <= 1e-9 * size ** 3:
+    if largest <= 1e-9 * size ** 3:
         raise SinewError("the surface encloses no volume (a sheet, not a solid); segment the structure "
                          "as a closed surface", obj=name, stage=STAGE)
     return v, f, res, flipped

@@ -722,12 +722,13 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
 # preparing the input: holes, orientation
 
 
-def _prepare(v, f, close_holes, name, min_piece_volume=0.0, cut_flatness=DEFAULT["cut_flatness"]):
+def _prepare(v, f, close_holes, name, min_piece_volume=0.0, cut_flatness=DEFAULT["cut_flatness"],
+             cut_min_area=DEFAULT["cut_min_area"]):
     """Closed, edge-manifold, consistently and outward oriented (core.repair); else SinewError."""
     res = SelfIntersectionResult()
     v, f, res.repair, res.faces_reoriented = repair_surface(
         v, f, close_holes=close_holes, min_piece_volume=min_piece_volume, cut_flatness=cut_flatness,
-        name=name)
+        cut_min_area=cut_min_area, name=name)
     res.holes_closed = res.repair.holes_closed
     return v, f, res
 
@@ -1140,7 +1141,8 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
 def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.01,
                               close_holes=DEFAULT["close_holes"],
                               min_piece_volume=DEFAULT["min_piece_volume"],
-                              cut_flatness=DEFAULT["cut_flatness"], keep_cavities=False, name=None):
+                              cut_flatness=DEFAULT["cut_flatness"], cut_min_area=DEFAULT["cut_min_area"],
+                              keep_cavities=False, name=None):
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
     faces away from the intersections keep their vertex positions.  Returns (v, f, result).
@@ -1163,7 +1165,7 @@ def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.
     if len(f) == 0:
         raise SinewError("every face is a duplicate of another one: the surface encloses no volume",
                          obj=name, stage=STAGE)
-    v, f, res = _prepare(v, f, close_holes, name, min_piece_volume, cut_flatness)
+    v, f, res = _prepare(v, f, close_holes, name, min_piece_volume, cut_flatness, cut_min_area)
     pairs = _self_pairs(v, f)
     res.pairs_before = len(pairs)
     res.volume_before = mesh.signed_volume(v, f)

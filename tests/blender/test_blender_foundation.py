@@ -221,10 +221,11 @@ def test_open_surface_fails_clearly_unless_holes_are_closed(scene):
     for o in scene.objects:
         o.select_set(o is obj)
     before = mesh_coordinates(obj)
+    scene.sinew.parameters.close_holes = False
     with pytest.raises(RuntimeError, match="popliteus_l.*(open|boundary|hole)"):
         call(bpy.ops.sinew.remove_self_intersections)
     assert np.array_equal(mesh_coordinates(obj), before)
-    scene.sinew.parameters.close_holes = True
+    scene.sinew.parameters.close_holes = True   # the default
     assert call(bpy.ops.sinew.remove_self_intersections) == {"FINISHED"}
     assert json.loads(scene.sinew.last_report)["objects"]["popliteus_l"]["holes_closed"] >= 1
     loops = np.empty(len(obj.data.loops), dtype=np.int64)
@@ -254,14 +255,14 @@ def test_roles_and_parameter_presets(scene, tmp_path):
     assert {scene.objects[n].sinew.role for n in ("popliteus_l", "soleus_l")} == {"tendon"}
     assert scene.objects["tibia_l"].sinew.role == "bone"
     params = scene.sinew.parameters
-    params.smooth_iterations, params.tet_backend, params.close_holes = 250, "tetwild", True
+    params.smooth_iterations, params.tet_backend, params.close_holes = 250, "tetwild", False
     preset = tmp_path / "preset.toml"
     assert call(bpy.ops.sinew.save_preset, filepath=str(preset)) == {"FINISHED"}
     assert "smooth_iterations = 250" in preset.read_text()
     assert call(bpy.ops.sinew.reset_parameters) == {"FINISHED"}
-    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (1000, "auto", False)
+    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (1000, "auto", True)
     assert call(bpy.ops.sinew.load_preset, filepath=str(preset)) == {"FINISHED"}
-    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (250, "tetwild", True)
+    assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (250, "tetwild", False)
     # the same file drives the batch run
     from importlib import import_module
     assert import_module(MODULE + ".core.parameters").load_toml(preset)["smooth_iterations"] == 250

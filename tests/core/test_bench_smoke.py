@@ -11,7 +11,7 @@ SCRIPTS = sorted((ROOT / "bench").glob("bench_*.py"))
 
 def test_every_script_is_covered():
     assert {p.stem for p in SCRIPTS} >= {"bench_smooth", "bench_self_intersections", "bench_overlaps",
-                                         "bench_tetmesh", "bench_pipeline", "bench_scaling"}
+                                         "bench_tetmesh", "bench_pipeline", "bench_scaling", "bench_repair"}
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
