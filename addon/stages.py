@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..core import hulls as core_hulls
 from ..core import overlaps as core_overlaps
+from ..core import repair as core_repair
 from ..core import self_intersections as core_self_intersections
 from ..core import smooth as core_smooth
 from ..core import tendons as core_tendons
@@ -238,10 +239,14 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
 
 def smooth_job(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
+    # the rims of an open surface (a cut of the scan's field of view) stay where the scan ended:
+    # with neighbours on one side only, smoothing would pull them into the solid and bend the cut
+    rims = core_repair.boundary_vertices(faces)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "triangulated": triangulated,
             "options": {"lam": params["smooth_lambda"], "mu": params["smooth_mu"],
                         "iterations": params["smooth_iterations"],
-                        "volume_warning_percent": params["smooth_volume_warning"]}}
+                        "volume_warning_percent": params["smooth_volume_warning"],
+                        **({"fixed": rims} if len(rims) else {})}}
 
 
 def run_smooth_job(job, cancel=None, worker=None):
@@ -280,7 +285,14 @@ def tendon_job(obj, scene, params):
             "options": {"foot_top_height": core_tendons.foot_top(bone_vertices, superior), "superior": superior,
                         "theta_deg": params["tendon_theta"], "row_spacing": params["tendon_row_spacing"],
                         "end_scale": params["tendon_end_scale"], "min_end_width": params["tendon_min_end_width"],
-                        "smooth_iterations": params["tendon_smooth_iterations"]}}
+                        "smooth_iterations": params["tendon_smooth_iterations"],
+                        "repair_options": _repair_options(params)}}
+
+
+def _repair_options(params):
+    """Options of core.repair.repair_surface from the parameters (stage 4's, used by stage 3 too)."""
+    return {"close_holes": params["close_holes"], "cut_flatness": params["cut_flatness"],
+            "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}
 
 
 def run_tendon_job(job, cancel=None, worker=None):
@@ -298,14 +310,31 @@ def tendon_outcome(obj, scene, job, output):
         return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
                                            f"(superior is {scene.sinew.superior}); no tendon generated"])
     new_v, new_f, fields = output
+    repair = fields.pop("repair", None)
+    cuts = cut_hulls(fields.pop("cut_rims", {}), job["params"]["hull_grow"])
     result = core_tendons.TendonResult(**fields)
     record = result.as_dict()
     record["target"] = target
-    if result.status != "generated":
+    warnings = []
+    if repair:   # the open or non-manifold muscle was repaired first (as stage 4 would)
+        record["repair"] = repair
+        warnings = list(repair["report"])
+    elif result.status != "generated":
         return Outcome(obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); "
                                            "no tendon generated"])
     vertices, faces, params = job["vertices"], job["faces"], job["params"]
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
+    hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
+    if result.status != "generated":
+        warnings.append(f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); no tendon generated")
+
+        def write_repaired_hulls():
+            if new_hulls:
+                new_hulls()
+            if cut_writer:
+                cut_writer()
+        return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_repaired_hulls),
+                       warnings)
     grow = params["hull_grow"]
     generated = {TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
                  ATTACHMENT_PREFIX + target: [core_hulls.region_hull(new_v, result.foot_attachment_vertices,
@@ -323,18 +352,19 @@ def tendon_outcome(obj, scene, job, output):
     def write_new_hulls():
         if new_hulls:
             new_hulls()
+        if cut_writer:
+            cut_writer()
         generated_writer()
 
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_new_hulls,
-                                                 after=mark_tendon_faces))
+                                                 after=mark_tendon_faces), warnings)
 
 
 def self_intersections_job(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
             "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
-                        "close_holes": params["close_holes"], "cut_flatness": params["cut_flatness"],
-                        "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}}
+                        **_repair_options(params)}}
 
 
 def run_self_intersections_job(job, cancel=None, worker=None):
@@ -351,6 +381,24 @@ def cut_hulls(cut_rims, grow):
     return {name: [core_hulls.region_hull(rim, np.arange(len(rim)), grow=grow)] for name, rim in cut_rims.items()}
 
 
+def _with_cuts(obj, scene, hulls_by_key, cuts):
+    """``(hulls by key, writer)`` with the cut regions a repair just found: they replace the
+    object's earlier cut regions (the surface is open where it is open now); no new cuts: the
+    earlier ones stay (a surface repaired by the tendon stage comes to stage 4 closed)."""
+    if not cuts:
+        return hulls_by_key, None
+    kept = {k: v for k, v in hulls_by_key.items() if not k.startswith(CUT_PREFIX)} | cuts
+    add = _hull_writer(obj, scene, cuts, replace=False)
+
+    def write():
+        import bpy
+        for key, h in hull_objects(obj, scene):
+            if key.startswith(CUT_PREFIX):
+                bpy.data.objects.remove(h)
+        add()
+    return kept, write
+
+
 def self_intersections_outcome(obj, scene, job, result):
     new_v, new_f, record = result
     cuts = cut_hulls(record.pop("cut_rims", {}), job["params"]["hull_grow"])
@@ -361,9 +409,7 @@ def self_intersections_outcome(obj, scene, job, result):
             and np.array_equal(new_v, vertices):
         return Outcome(obj, record, None, warnings)
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
-    # a re-run replaces the object's cut regions: the new caps are where the surface is now open
-    hulls_by_key = {k: v for k, v in hulls_by_key.items() if not k.startswith(CUT_PREFIX)} | cuts
-    cut_writer = _hull_writer(obj, scene, cuts, replace=False) if cuts else None
+    hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
 
     def write_hulls():
         if new_hulls:

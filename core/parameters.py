@@ -47,7 +47,7 @@ PARAMETERS = (
     Parameter("close_holes", True, "self_intersections", "Close Holes", "Cap the holes of open surfaces "
               "(each boundary loop triangulated in its best-fit plane); nearly planar caps are cuts of the "
               "scan's field of view and kept as regions cut:<n>. Off: an open surface stops with a message"),
-    Parameter("cut_flatness", 0.1, "self_intersections", "Cut flatness", "A hole whose rim lies within "
+    Parameter("cut_flatness", 0.25, "self_intersections", "Cut flatness", "A hole whose rim lies within "
               "this fraction of its radius from one plane, with the whole surface on one side of it, is a cut "
               "of the field of view (its cap becomes a region cut:<n> for boundary conditions)", 0.0, 1.0),
     Parameter("cut_min_area", 10.0, "self_intersections", "Cut min area", "Smaller planar holes (mm^2) are "

@@ -246,6 +246,15 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 # 2. holes
 
 
+def boundary_vertices(faces: np.ndarray) -> np.ndarray:
+    """Indices of the vertices on edges that only one face uses (the rims of holes)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros(0, dtype=np.int64)
+    edges, inv = mesh.unique_edges(f)
+    return np.unique(edges[np.bincount(inv) == 1])
+
+
 def boundary_loops(faces: np.ndarray, edge_of_half_edge: np.ndarray | None = None) -> list[np.ndarray]:
     """Boundary loops of a vertex-manifold surface, each as vertex indices in the direction of the
     faces' boundary half-edges (the cap must run the other way). ``edge_of_half_edge``: the

@@ -794,9 +794,12 @@ def seed_face(vertices, faces, candidates=None):
     vn = mesh.vertex_normals(v, f)                                # eq. 6
     u = v[hull] - centre
     u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
-    best = hull[np.argmax(np.einsum("ij,ij->i", vn[hull], u))]    # eq. 7
+    k = np.argmax(np.einsum("ij,ij->i", vn[hull], u))
+    best = hull[k]                                                # eq. 7
     around = np.flatnonzero((f == best).any(axis=1) & (True if candidates is None else candidates))
-    return int(around[0])
+    # of the faces around it, the one facing most outward: next to a sharp or curled rim (a
+    # smoothed cut, before its cap) a face around the best vertex can face inward
+    return int(around[np.argmax(mesh.face_normals(v, f[around]) @ u[k])])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1112,7 +1115,11 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     res.patches, res.patches_kept = int(n_patch), int(valid_patch.sum())
     # region growing from the seed over valid triangles: across a curve only the valid
     # continuation takes part, so the inverted parts are never entered
-    seed = seed_face(v, f, seed_faces)
+    # the seed is taken away from the intersections: on a face they cut (a cap crossing the
+    # curled rim of a smoothed cut, say) none of its pieces may be valid
+    away = np.ones(len(f), dtype=bool) if seed_faces is None else seed_faces.copy()
+    away[np.unique(pairs.ravel())] = False
+    seed = seed_face(v, f, away if away.any() else seed_faces)
     res.seed_face = seed
     seed_split = np.flatnonzero((parent == seed) & valid_patch[label])
     if len(seed_split) == 0:

@@ -363,11 +363,22 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
 
 
 
-def generate_tendon_plain(vertices, faces, **options):
+def generate_tendon_plain(vertices, faces, repair_options=None, **options):
     """:func:`generate_tendon` for worker processes: the result as a dict of its fields
-    (``TendonResult(**fields)`` rebuilds it on the caller's side)."""
+    (``TendonResult(**fields)`` rebuilds it on the caller's side).
+
+    ``repair_options``: a muscle that is open or non-manifold (a segmentation cut by the scan) is
+    first repaired with :func:`core.repair.repair_surface` and these options; its record and the
+    cut caps' rims come back under ``"repair"`` and ``"cut_rims"``."""
+    extra = {}
+    if repair_options is not None:
+        topo = topology(np.asarray(faces, dtype=np.int64))
+        if not (topo.closed and topo.oriented):
+            from .repair import repair_surface
+            vertices, faces, repaired, _ = repair_surface(vertices, faces, **repair_options)
+            extra = {"repair": repaired.as_dict(), "cut_rims": {c.name: c.rim for c in repaired.cuts}}
     v, f, result = generate_tendon(vertices, faces, **options)
-    return v, f, {item.name: getattr(result, item.name) for item in fields(result)}
+    return v, f, {item.name: getattr(result, item.name) for item in fields(result)} | extra
 
 def _transverse(d, s):
     """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""

@@ -333,3 +333,87 @@ def volume_in_slab(v, f, z_min=-np.inf, z_max=np.inf):
     tri = cv[cf]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # twice the area, outward
     return float((0.5 * n[:, 0] * tri[:, :, 0].mean(axis=1)).sum())
+
+
+# ----------------------------------------------------------------------------------------------
+# a scan-like dataset for ./sinew run
+
+
+def _mapped(indices, original_v, scan_v, tree, reach):
+    """Original vertex indices -> the scan-like vertices nearest to them (within ``reach`` mm)."""
+    d, idx = tree.query(original_v[np.asarray(indices, dtype=np.int64)])
+    return sorted(set(idx[d <= reach].tolist()))
+
+
+def write_dataset(manifest_path, out_dir, *, z_min=-np.inf, z_max=np.inf, specks=2, touching=2, reach=3.0):
+    """Write the scan-like version of a ``sinew-dataset/1`` manifest into ``out_dir``: PLY surfaces
+    and a manifest whose attachments and tendons are moved to the nearest scan-like vertices.
+    Objects outside the field of view are left out, and so are attachments and missing tendons
+    towards them. Returns the manifest's path."""
+    import json
+    from pathlib import Path
+
+    from core.dataset import load_manifest
+    from core.surface_io import write_ply
+
+    manifest_path = Path(manifest_path)
+    data = load_manifest(manifest_path)
+    doc = json.loads(manifest_path.read_text())
+    entries = {e["name"]: e for e in doc["objects"]}
+    s = scan_like({o.name: (o.vertices, o.faces) for o in data.objects}, z_min=z_min, z_max=z_max,
+                  specks=specks, touching=touching)
+    present = {n for n in s.names if len(s.surfaces[n][1])}
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    objects = []
+    for obj in data.objects:
+        if obj.name not in present:
+            continue
+        v, f = s.surfaces[obj.name]
+        write_ply(out_dir / f"{obj.name}.ply", v, f)
+        tree = cKDTree(v)
+        entry = {"name": obj.name, "role": obj.role, "surface": f"{obj.name}.ply"}
+        attachments = [{"bone": a.bone, "vertices": _mapped(a.vertices, obj.vertices, v, tree, reach)}
+                       for a in obj.attachments if a.bone in present]
+        attachments = [a for a in attachments if len(a["vertices"]) >= 4]
+        if attachments:
+            entry["attachments"] = attachments
+        tendons = [{"vertices": _mapped(t, obj.vertices, v, tree, reach)} for t in obj.tendons]
+        tendons = [t for t in tendons if len(t["vertices"]) >= 4]
+        if tendons:
+            entry["tendons"] = tendons
+        towards = entries[obj.name].get("missing_tendon", {}).get("towards")
+        if towards in present:
+            entry["missing_tendon"] = {"towards": towards}
+        objects.append(entry)
+    name = f"{doc['name']}_scan"
+    out = {"format": doc["format"], "name": name, "units": doc.get("units", "mm"),
+           "superior": doc.get("superior", "+z"),
+           "scan_like": {"from": doc["name"], "spacing_mm": list(MRI_SPACING),
+                         "field_of_view_z_mm": [None if not np.isfinite(z) else float(z) for z in (z_min, z_max)],
+                         "specks": specks, "touching": touching}, "objects": objects}
+    path = out_dir / f"{name}.json"
+    path.write_text(json.dumps(out, indent=1))
+    return path
+
+
+def main(argv=None):
+    import argparse
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    ap = argparse.ArgumentParser(description="Write a scan-like (1 x 1 x 4 mm) version of a dataset manifest")
+    ap.add_argument("manifest")
+    ap.add_argument("out_dir")
+    ap.add_argument("--z-min", type=float, default=-np.inf)
+    ap.add_argument("--z-max", type=float, default=np.inf)
+    ap.add_argument("--specks", type=int, default=2)
+    ap.add_argument("--touching", type=int, default=2)
+    args = ap.parse_args(argv)
+    print(write_dataset(args.manifest, args.out_dir, z_min=args.z_min, z_max=args.z_max, specks=args.specks,
+                        touching=args.touching))
+
+
+if __name__ == "__main__":
+    main()
