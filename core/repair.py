@@ -58,6 +58,7 @@ class Cut:
 class RepairResult:
     nonmanifold_edges: int = 0      # edges shared by more than two faces, split into sheets
     vertices_split: int = 0         # vertices duplicated (ends of those edges, pinch points)
+    pinch_faces_removed: int = 0    # faces removed where a fan touches itself (holes then capped)
     holes_closed: int = 0
     hole_area: float = 0.0          # mm^2 of all caps
     cuts: list = field(default_factory=list)   # Cut per hole that is a cut of the field of view
@@ -75,7 +76,9 @@ class RepairResult:
         lines = []
         if self.nonmanifold_edges or self.vertices_split:
             lines.append(f"split {self.nonmanifold_edges} non-manifold edges and {self.vertices_split} "
-                         "vertices into manifold sheets")
+                         "vertices into manifold sheets"
+                         + (f" ({self.pinch_faces_removed} faces removed where a fan touched itself)"
+                            if self.pinch_faces_removed else ""))
         if self.holes_closed:
             lines.append(f"closed {self.holes_closed} holes ({self.hole_area:.1f} mm^2)"
                          + (f", {len(self.cuts)} of them cuts of the scan kept as "
@@ -183,15 +186,43 @@ def _match_around_edge(mate, hs, opens, sheet_size):
         mate[hs[s]], mate[hs[r]] = hs[r], hs[s]
 
 
-def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int, int]:
     """Split edges shared by more than two faces and vertices whose faces form several fans.
 
-    Returns ``(v, f, edges_split, vertices_split)``; the output is edge- and vertex-manifold (an
-    open surface stays open). Faces keep their order; vertex ``i`` of the input stays vertex ``i``
-    (its first copy), new copies are appended.
+    Returns ``(v, f, edges_split, vertices_split, faces_removed)``; the output is edge- and
+    vertex-manifold (an open surface stays open). Vertex ``i`` of the input stays vertex ``i``
+    (its first copy), new copies are appended; faces keep their order.
+
+    Where the fan around a vertex touches itself (its link passes through the other end of a
+    non-manifold edge twice, as in thin structures a voxel or two across), no vertex copy can
+    separate the sheets: there the faces beyond one opposite pair on the edge are removed, which
+    leaves a small hole the capping closes.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
+    edges_split = vertices_split = removed = 0
+    for _ in range(4):
+        v, f, e, n = _split_once(v, f)
+        edges_split, vertices_split = edges_split + e, vertices_split + n
+        he = mesh.edges_of(f)
+        _, inv = mesh.unique_edges(f)
+        count = np.bincount(inv)
+        if (count <= 2).all():
+            break
+        # on each edge still shared by more than two faces keep its first half-edge of each
+        # direction and remove the other faces
+        hs = np.flatnonzero(count[inv] > 2)
+        hs = hs[np.lexsort((hs, he[hs, 0] < he[hs, 1], inv[hs]))]
+        key = inv[hs] * 2 + (he[hs, 0] < he[hs, 1])
+        first = np.concatenate([[True], key[1:] != key[:-1]])
+        drop = np.unique(hs[~first] // 3)
+        f = np.delete(f, drop, axis=0)
+        removed += len(drop)
+    return v, f, edges_split, vertices_split, removed
+
+
+def _split_once(v, f):
+    """One pass of :func:`split_nonmanifold`: pair, then one vertex per fan."""
     he = mesh.edges_of(f)
     _, inv = mesh.unique_edges(f)
     count = np.bincount(inv)
@@ -302,8 +333,13 @@ def _cross2(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def ear_clip(points2d: np.ndarray) -> np.ndarray:
+def ear_clip(points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.ndarray | None = None,
+             width: int = 0) -> np.ndarray:
     """Triangles (n-2, 3) of indices into a counter-clockwise polygon, best ear first.
+
+    ``ids`` (vertex id per polygon corner) and ``edge_keys`` (sorted ``lo * width + hi`` keys of
+    the surface's edges): an ear whose new diagonal is already an edge of the surface is cut last (it
+    would make that edge non-manifold: a hole around a narrow neck).
 
     An ear is a convex corner whose triangle holds no other polygon vertex; the ear with the
     largest smallest angle is cut each step (no tiny slivers). If no ear is left (a polygon that
@@ -334,6 +370,13 @@ def ear_clip(points2d: np.ndarray) -> np.ndarray:
         area2 = np.abs(turn)
         # smallest angle's sine ~ 2 area / (product of the two longest sides)
         quality = area2 / np.maximum(np.maximum(l1 * l2, np.maximum(l2 * l3, l1 * l3)), 1e-300)
+        if edge_keys is not None and len(idx) > 3:
+            a_id, b_id = ids[np.roll(idx, 1)], ids[np.roll(idx, -1)]
+            key = np.minimum(a_id, b_id) * width + np.maximum(a_id, b_id)
+            pos = np.minimum(np.searchsorted(edge_keys, key), len(edge_keys) - 1)
+            existing = edge_keys[pos] == key
+            if (ear & ~existing).any():
+                ear &= ~existing
         pool = ear if ear.any() else (convex if convex.any() else np.ones(len(idx), dtype=bool))
         j = int(np.flatnonzero(pool)[np.argmax(quality[pool])])
         n = len(idx)
@@ -352,14 +395,17 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
     radius), the surface lies on one side of that plane (the scan ends there: a supporting plane,
     within the same tolerance) and the cap is not a pinhole (``cut_min_area`` mm^2 or more).
 
-    Returns ``(v, f, result)`` with ``holes_closed``, ``hole_area`` and ``cuts`` filled in; no
-    vertices are added.
+    Returns ``(v, f, result)`` with ``holes_closed``, ``hole_area`` and ``cuts`` filled in; a
+    vertex is added only for a loop every triangulation of which would reuse an edge.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     res = RepairResult()
-    caps, cuts = [], []
+    caps, cuts, extra = [], [], []
     used = np.unique(f)
+    edges = mesh.unique_edges(f)[0]
+    width = int(max(f.max(), 0)) + 1
+    edge_keys = np.sort(edges[:, 0] * width + edges[:, 1])
     for loop in boundary_loops(f, edge_of_half_edge):
         ring = loop[::-1]                       # the cap runs against the surface's boundary
         pts = v[ring]
@@ -370,9 +416,19 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
             xy[:, 1] *= -1
         normal = np.cross(u, w)
         # the ring is now counter-clockwise about `normal`, so the cap's faces point along it
-        tri = ring[ear_clip(xy)] if len(ring) > 3 else ring[None, :]
+        tri = ring[ear_clip(xy, ring, edge_keys, width)] if len(ring) > 3 else ring[None, :]
+        inner = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+        inner_keys = inner[:, 0] * width + inner[:, 1]
+        pos = np.minimum(np.searchsorted(edge_keys, inner_keys), len(edge_keys) - 1)
+        rim_keys = np.sort(np.stack([ring, np.roll(ring, -1)], 1), axis=1) @ np.array([width, 1])
+        if (np.isin(inner_keys[edge_keys[pos] == inner_keys], rim_keys, invert=True)).any():
+            # every triangulation of this loop reuses an edge of the surface (a hole around a
+            # narrow neck): a fan from a new vertex at its centroid does not
+            centre_id = len(v) + len(extra)
+            extra.append(pts.mean(axis=0))
+            tri = np.stack([ring, np.roll(ring, -1), np.full(len(ring), centre_id)], axis=1)
         caps.append(tri)
-        area = mesh.surface_area(v, tri)
+        area = mesh.surface_area(np.vstack([v] + [np.asarray(extra).reshape(-1, 3)]), tri)
         res.hole_area += area
         tolerance = cut_flatness * float(np.sqrt((xy ** 2).sum(axis=1).mean()))
         flat = float(np.abs((pts - centre) @ normal).max())
@@ -384,6 +440,8 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
         res.cuts.append(c)
     if caps:
         f = np.vstack([f] + caps)
+    if extra:
+        v = np.vstack([v, np.asarray(extra)])
     return v, f, res
 
 
@@ -482,19 +540,37 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
     SinewError.
     """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
-    v, f, edges_split, vertices_split = split_nonmanifold(v, f)
-    res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split)
+    v, f, edges_split, vertices_split, pinch_faces = split_nonmanifold(v, f)
+    res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split, pinch_faces_removed=pinch_faces)
     inv = mesh.unique_edges(f)[1]
     count = np.bincount(inv)
-    if (count == 1).any():
-        if not close_holes:
-            raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
-                             "the holes first or pass close_holes=True", obj=name, stage=STAGE)
+    if (count == 1).any() and not close_holes:
+        raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
+                         "the holes first or pass close_holes=True", obj=name, stage=STAGE)
+    for _ in range(6):
+        if not (count == 1).any():
+            break
         try:
             v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edge_of_half_edge=inv)
         except SinewError as err:
             raise err.with_context(obj=name)
-        res.holes_closed, res.hole_area, res.cuts = holes.holes_closed, holes.hole_area, holes.cuts
+        res.holes_closed += holes.holes_closed
+        res.hole_area += holes.hole_area
+        res.cuts += holes.cuts
+        inv = mesh.unique_edges(f)[1]
+        count = np.bincount(inv)
+        if (count > 2).any():
+            # a cap's diagonal can be an edge the surface already has (a hole around a narrow
+            # neck): split those sheets too, and cap what that opens
+            v, f, e, n, p = split_nonmanifold(v, f)
+            res.nonmanifold_edges += e
+            res.vertices_split += n
+            res.pinch_faces_removed += p
+            inv = mesh.unique_edges(f)[1]
+            count = np.bincount(inv)
+    if (count != 2).any():
+        raise SinewError(f"could not repair the surface into a closed manifold ({int((count == 1).sum())} open, "
+                         f"{int((count > 2).sum())} non-manifold edges left)", obj=name, stage=STAGE)
     pairs = _edge_pairs(f)          # orientation keeps the edges: one pairing for both steps
     try:
         f, flipped = orient_consistently(f, pairs)

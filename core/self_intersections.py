@@ -1075,9 +1075,14 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     adj = mesh.vertex_adjacency_matrix(f, len(v))
     for _ in range(2):
         near |= (adj @ near.astype(np.float64)) > 0
-    v, f, res.degenerate, used = _clean_degenerate(v, f, min_edge, min_angle_deg, near)
-    if not _topology(f)[0]:
-        raise SinewError("removing degenerate triangles opened the surface", obj=name, stage=STAGE)
+    cleaned_v, cleaned_f, res.degenerate, used = _clean_degenerate(v, f, min_edge, min_angle_deg, near)
+    if not _topology(cleaned_f)[0]:
+        # collapsing short edges between sheets a repair has just split apart (0.01 edge lengths
+        # away) can pinch the surface; the intersections are then resolved without the cleanup
+        cleaned_v, cleaned_f, res.degenerate, used = _clean_degenerate(v, f, 0.0, 0.0, near)
+        if not _topology(cleaned_f)[0]:
+            raise SinewError("removing degenerate triangles opened the surface", obj=name, stage=STAGE)
+    v, f = cleaned_v, cleaned_f
     seed_faces = None if seed_mark is None else seed_mark[used][f].all(axis=1)
     step = _PERTURB * float(np.median(_edge_lengths(v, f)))
     gtol = _GENERIC * step

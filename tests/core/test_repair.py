@@ -84,8 +84,8 @@ def _pymeshlab_topology(v, f):
 def test_split_keeps_a_manifold_surface_untouched():
     s = trimesh.creation.icosphere(3)
     v, f = np.asarray(s.vertices), np.asarray(s.faces)
-    out_v, out_f, edges, verts = split_nonmanifold(v, f)
-    assert (edges, verts) == (0, 0) and out_v is v and np.array_equal(out_f, f)
+    out_v, out_f, edges, verts, removed = split_nonmanifold(v, f)
+    assert (edges, verts, removed) == (0, 0, 0) and out_v is v and np.array_equal(out_f, f)
 
 
 def sphere(subdivisions=4, radius=10.0):
