@@ -310,3 +310,44 @@ def test_cut_region_reaches_the_feb_as_node_set_and_surface(cut_model):
     assert np.median(np.abs(pts[:, :, 2] - Z_CUT)) < 1e-6          # the cap's facets, on the cut plane
     normal = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
     assert (normal[:, 2] > 0).all()                                    # outward: up, off the cut
+
+
+@needs_data
+def test_thin_scanlike_structures_are_repaired():
+    """Cartilage and a ligament a few voxels thick: surface nets gives dozens of edges of four faces
+    and fans that touch themselves; each comes back a valid closed surface near the original."""
+    names = ("cartilage_patella_l", "ligament_mcl_l")
+    originals = {n: real_surface(n) for n in names}
+    s = scanlike.scan_like(originals, specks=1)
+    for n in names:
+        v, f = s.surfaces[n]
+        assert mesh.topology(f).nonmanifold_edges > 0
+        out_v, out_f, res = remove_self_intersections(v, f, min_piece_volume=10.0, name=n)
+        assert_valid(out_v, out_f)
+        mean, p95 = scanlike.distances(out_v, out_f, *originals[n])
+        kept = mesh.signed_volume(out_v, out_f) / mesh.signed_volume(*originals[n])
+        # the repair's own share: against the (non-manifold) input's divergence-theorem volume
+        kept_by_repair = mesh.signed_volume(out_v, out_f) / mesh.signed_volume(v, f)
+        print(f"{n}: distance mean {mean:.3f} mm, p95 {p95:.3f} mm, volume kept {kept:.3f} of the "
+              f"original, {kept_by_repair:.4f} of the scan's; " + "; ".join(res.repair.report_lines()))
+        assert mean < 0.5 and p95 < 1.5
+        assert 0.85 < kept < 1.1          # thin at 4 mm slices: the segmentation itself loses ~10 %
+        assert 0.99 < kept_by_repair < 1.01
+
+
+@needs_data
+def test_tendon_stage_repairs_an_open_muscle_first():
+    """A muscle cut at the top by the field of view and missing its tendon: the tendon stage
+    repairs it first (as stage 4 would) and hands back the cut's rim."""
+    from core.tendons import generate_tendon_plain
+
+    v0, f0 = real_surface("gastrocnemius_lateral_head_l")
+    s = scanlike.scan_like({"g": (v0, f0)}, z_max=480.0)
+    v, f = s.surfaces["g"]
+    out_v, out_f, fields = generate_tendon_plain(
+        v, f, repair_options={"min_piece_volume": 10.0}, foot_top_height=150.0,
+        superior=np.array([0.0, 0.0, 1.0]))
+    assert fields["status"] == "generated" and fields["repair"]["holes_closed"] == 1
+    assert list(fields["cut_rims"]) == ["cut:1"]
+    assert np.ptp(fields["cut_rims"]["cut:1"][:, 2]) < 1e-6
+    assert mesh.topology(out_f).closed and out_v[:, 2].min() < 151.0
