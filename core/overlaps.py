@@ -311,10 +311,18 @@ def _clean_cut(a, original_vertices, record):
     made_by_cut = ~np.isin(np.ascontiguousarray(a.v, dtype=np.float64).view(rows).ravel(), original)
     try:
         v, f, _ = clean_degenerate(a.v, a.f, region=made_by_cut)
-        # manifold3d's output is closed and oriented: only crossings need the full removal
-        if len(find_self_intersections(v, f)):
-            v, f, cleanup = remove_self_intersections(v, f)
-            record.crossings_cleaned = int(cleanup.pairs_before)
+        # manifold3d's output is closed and oriented: only crossings need the full removal. The
+        # scene stores float32: slivers that cross only once rounded are removed on the rounded
+        # coordinates (a scan-like tibialis posterior had 3 such pairs after its cut)
+        for _ in range(3):
+            if not len(find_self_intersections(v, f)):
+                break
+            v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0)
+            record.crossings_cleaned += int(cleanup.pairs_before)
+            rounded = v.astype(np.float32).astype(np.float64)
+            if not len(find_self_intersections(rounded, f)):
+                break
+            v = rounded
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
         return
