@@ -198,6 +198,11 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     separate the sheets: there the faces beyond one opposite pair on the edge are removed, which
     leaves a small hole the capping closes.
     """
+    return _split_nonmanifold(vertices, faces)[:5]
+
+
+def _split_nonmanifold(vertices, faces):
+    """:func:`split_nonmanifold`, plus the output's ``mesh.unique_edges`` (edges, edge per half-edge)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     edges_split = vertices_split = removed = 0
@@ -205,7 +210,7 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
         v, f, e, n = _split_once(v, f)
         edges_split, vertices_split = edges_split + e, vertices_split + n
         he = mesh.edges_of(f)
-        _, inv = mesh.unique_edges(f)
+        edges, inv = mesh.unique_edges(f)
         count = np.bincount(inv)
         if (count <= 2).all():
             break
@@ -218,7 +223,7 @@ def split_nonmanifold(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
         drop = np.unique(hs[~first] // 3)
         f = np.delete(f, drop, axis=0)
         removed += len(drop)
-    return v, f, edges_split, vertices_split, removed
+    return v, f, edges_split, vertices_split, removed, edges, inv
 
 
 def _split_once(v, f):
@@ -387,8 +392,8 @@ def ear_clip(points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.
 
 
 def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = DEFAULT["cut_flatness"],
-              cut_min_area: float = DEFAULT["cut_min_area"], edge_of_half_edge: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray, RepairResult]:
+              cut_min_area: float = DEFAULT["cut_min_area"], edges: np.ndarray | None = None,
+              edge_of_half_edge: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, RepairResult]:
     """Cap every boundary loop of a vertex-manifold surface (see the module notes).
 
     A loop is a cut of the field of view when its rim is planar (within ``cut_flatness`` of its
@@ -403,7 +408,8 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
     res = RepairResult()
     caps, cuts, extra = [], [], []
     used = np.unique(f)
-    edges = mesh.unique_edges(f)[0]
+    if edges is None or edge_of_half_edge is None:
+        edges, edge_of_half_edge = mesh.unique_edges(f)
     width = int(max(f.max(), 0)) + 1
     edge_keys = np.sort(edges[:, 0] * width + edges[:, 1])
     for loop in boundary_loops(f, edge_of_half_edge):
@@ -449,9 +455,9 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
 # orientation, small pieces
 
 
-def _edge_pairs(f):
+def _edge_pairs(f, edge_of_half_edge=None):
     """The two half-edges of every edge of a closed edge-manifold surface, ``(e, 2)``."""
-    _, inv = mesh.unique_edges(f)
+    inv = mesh.unique_edges(f)[1] if edge_of_half_edge is None else edge_of_half_edge
     return np.argsort(inv, kind="stable").reshape(-1, 2)
 
 
@@ -540,9 +546,8 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
     SinewError.
     """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
-    v, f, edges_split, vertices_split, pinch_faces = split_nonmanifold(v, f)
+    v, f, edges_split, vertices_split, pinch_faces, edges, inv = _split_nonmanifold(v, f)
     res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split, pinch_faces_removed=pinch_faces)
-    inv = mesh.unique_edges(f)[1]
     count = np.bincount(inv)
     if (count == 1).any() and not close_holes:
         raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
@@ -551,27 +556,27 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
         if not (count == 1).any():
             break
         try:
-            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edge_of_half_edge=inv)
+            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edges=edges,
+                                    edge_of_half_edge=inv)
         except SinewError as err:
             raise err.with_context(obj=name)
         res.holes_closed += holes.holes_closed
         res.hole_area += holes.hole_area
         res.cuts += holes.cuts
-        inv = mesh.unique_edges(f)[1]
+        edges, inv = mesh.unique_edges(f)
         count = np.bincount(inv)
         if (count > 2).any():
             # a cap's diagonal can be an edge the surface already has (a hole around a narrow
             # neck): split those sheets too, and cap what that opens
-            v, f, e, n, p = split_nonmanifold(v, f)
+            v, f, e, n, p, edges, inv = _split_nonmanifold(v, f)
             res.nonmanifold_edges += e
             res.vertices_split += n
             res.pinch_faces_removed += p
-            inv = mesh.unique_edges(f)[1]
             count = np.bincount(inv)
     if (count != 2).any():
         raise SinewError(f"could not repair the surface into a closed manifold ({int((count == 1).sum())} open, "
                          f"{int((count > 2).sum())} non-manifold edges left)", obj=name, stage=STAGE)
-    pairs = _edge_pairs(f)          # orientation keeps the edges: one pairing for both steps
+    pairs = _edge_pairs(f, inv)     # orientation keeps the edges: one pairing for both steps
     try:
         f, flipped = orient_consistently(f, pairs)
     except SinewError as err:
