@@ -4,7 +4,7 @@ import json
 import bpy
 import manifold3d as m3
 import numpy as np
-from conftest import DATA, MODULE, SCENES, call, mesh_coordinates, select, viewport
+from conftest import DATA, MODULE, SCENES, call, group_members, mesh_coordinates, select, viewport
 
 from core.mesh import topology
 
@@ -90,3 +90,36 @@ def test_tetrahedralize_a_real_muscle_with_its_attachment_nodes(scene, tmp_path)
     assert call(bpy.ops.sinew.export_fe_model, filepath=str(path), file_format="inp") == {"FINISHED"}
     text = path.read_text()
     assert "C3D4" in text and "POPLITEUS" in text.upper()
+
+
+def test_a_cut_of_the_field_of_view_becomes_a_region_through_to_the_fe_model(scene, tmp_path):
+    """popliteus_l cut by a plane, as a scan's field of view cuts it: self-intersection removal caps
+    it and keeps the cap as region cut:1 (a cut hull and a vertex group); tet meshing gives it a
+    node set, and the exported .inp and .feb carry it."""
+    import bmesh
+    assert call(bpy.ops.sinew.import_dataset, filepath=str(SCENES / "vhf_lower_leg_l.json")) == {"FINISHED"}
+    obj = scene.objects["popliteus_l"]
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    z_cut = float(np.mean([v.co.z for v in bm.verts]))
+    bmesh.ops.bisect_plane(bm, geom=bm.verts[:] + bm.edges[:] + bm.faces[:], plane_co=(0.0, 0.0, z_cut),
+                           plane_no=(0.0, 0.0, 1.0), clear_outer=True)
+    bmesh.ops.triangulate(bm, faces=bm.faces[:])
+    bm.to_mesh(obj.data)
+    bm.free()
+    select(scene, {"popliteus_l"})
+    assert call(bpy.ops.sinew.remove_self_intersections) == {"FINISHED"}
+    record = last_report(scene)["objects"]["popliteus_l"]
+    assert record["repair"]["holes_closed"] == 1 and [c["name"] for c in record["repair"]["cuts"]] == ["cut:1"]
+    hulls = [o for o in scene.objects if o.sinew.kind == "cut_hull" and o.sinew.muscle == "popliteus_l"]
+    assert len(hulls) == 1 and hulls[0]["sinew_region"] == "cut:1"
+    assert len(group_members(obj, "cut:1")) >= 10
+    select(scene, {"popliteus_l", "tibia_l"})
+    assert call(bpy.ops.sinew.build_hulls) == {"FINISHED"}
+    assert call(bpy.ops.sinew.tetrahedralize) == {"FINISHED"}
+    assert last_report(scene)["objects"]["popliteus_l"]["node_sets"]["cut:1"] >= 10
+    inp, feb = tmp_path / "cut.inp", tmp_path / "cut.feb"
+    assert call(bpy.ops.sinew.export_fe_model, filepath=str(inp), file_format="inp") == {"FINISHED"}
+    assert call(bpy.ops.sinew.export_fe_model, filepath=str(feb), file_format="feb") == {"FINISHED"}
+    assert "NSET=POPLITEUS_L_CUT_1" in inp.read_text()
+    assert '<Surface name="popliteus_l_cut_1_surface">' in feb.read_text()
