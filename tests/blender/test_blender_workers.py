@@ -209,7 +209,8 @@ def test_run_all_on_a_muscle_and_its_bone(scene):
 
 
 def test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones(scene):
-    # an open surface: smoothing and hulls work on it, self-intersection removal refuses it
+    # an open surface: smoothing and hulls work on it, self-intersection removal refuses it when
+    # holes are not to be closed (close_holes is on by default)
     bpy.ops.mesh.primitive_uv_sphere_add(radius=0.02)
     obj = bpy.context.active_object
     bpy.ops.object.mode_set(mode="EDIT")
@@ -221,6 +222,7 @@ def test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones(scene):
     bpy.ops.object.mode_set(mode="OBJECT")
     obj.sinew.role = "muscle"
     scene.sinew.parameters.smooth_iterations = 10
+    scene.sinew.parameters.close_holes = False
     before = mesh_coordinates(obj)
     select(scene, {obj.name})
     with pytest.raises(RuntimeError, match="Run All stopped at self_intersections; smooth, hulls stayed applied"):
