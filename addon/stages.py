@@ -224,12 +224,22 @@ def _rederive_groups(obj, vertices, hulls_by_key):
         set_vertex_group(obj, key, np.flatnonzero(inside))
 
 
-def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None):
+def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
+    """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
+    cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
     def write():
         if new_hulls_writer:
             new_hulls_writer()
-        write_mesh(obj, scene, vertices, faces)
-        _rederive_groups(obj, vertices, hulls_by_key)
+        v = vertices
+        write_mesh(obj, scene, v, faces)
+        if stored_clean:
+            for _ in range(3):
+                stored_v, stored_f, _ = read_mesh(obj, scene)
+                if not len(core_self_intersections.find_self_intersections(stored_v, stored_f)):
+                    break
+                v, f, _ = core_self_intersections.remove_self_intersections(stored_v, stored_f, min_piece_volume=0.0)
+                write_mesh(obj, scene, v, f)
+        _rederive_groups(obj, v, hulls_by_key)
         if after:
             after()
     return write
@@ -521,7 +531,7 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         new_v, new_f = new_surfaces[name]
         hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, v, f, params)
         run.outcomes.append(Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key,
-                                                                  new_hulls), warnings))
+                                                                  new_hulls, stored_clean=True), warnings))
 
 
 def tet_object_of(obj, scene):
