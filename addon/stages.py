@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..core import hulls as core_hulls
 from ..core import overlaps as core_overlaps
+from ..core import repair as core_repair
 from ..core import self_intersections as core_self_intersections
 from ..core import smooth as core_smooth
 from ..core import tendons as core_tendons
@@ -25,7 +26,8 @@ from ..core import tetmesh as core_tetmesh
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object, read_mesh,
+from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object,
+                       read_mesh,
                        set_vertex_group, vertex_groups, write_coordinates, write_mesh)
 from .scene_import import superior_of
 
@@ -117,14 +119,20 @@ def compute(stage, objects, scene, params, *, progress=None, workers=1, processe
 
 # --- hulls: attachment / tendon regions as geometry -----------------------------------------
 
+HULL_KINDS = ("attachment_hull", "tendon_hull", "cut_hull")
+
+
+def _hull_key(h):
+    if h.sinew.kind == "attachment_hull":
+        return ATTACHMENT_PREFIX + h.sinew.bone
+    if h.sinew.kind == "cut_hull":
+        return h.get("sinew_region", CUT_PREFIX)
+    return TENDON_GROUP
+
+
 def hull_objects(obj, scene):
     """Hull objects of a surface: ``[(group key, hull object)]``."""
-    out = []
-    for h in scene.objects:
-        if h.sinew.kind in ("attachment_hull", "tendon_hull") and h.sinew.muscle == obj.name:
-            key = ATTACHMENT_PREFIX + h.sinew.bone if h.sinew.kind == "attachment_hull" else TENDON_GROUP
-            out.append((key, h))
-    return out
+    return [(_hull_key(h), h) for h in scene.objects if h.sinew.kind in HULL_KINDS and h.sinew.muscle == obj.name]
 
 
 def hull_arrays(obj, scene):
@@ -167,13 +175,16 @@ def _hull_writer(obj, scene, hulls, *, replace):
         for key, regions in hulls.items():
             for hv, hf in regions:
                 is_attachment = key.startswith(ATTACHMENT_PREFIX)
-                kind = "attachment_hull" if is_attachment else "tendon_hull"
+                kind = ("attachment_hull" if is_attachment else "cut_hull" if key.startswith(CUT_PREFIX)
+                        else "tendon_hull")
                 h = new_mesh_object(f"{obj.name} {key}", scene, hv, hf, coll)
                 h.sinew.kind = kind
                 h.sinew.role = "none"
                 h.sinew.muscle = obj.name
                 h.sinew.bone = key[len(ATTACHMENT_PREFIX):] if is_attachment else ""
                 h["sinew_kind"], h["sinew_muscle"], h["sinew_bone"] = kind, obj.name, h.sinew.bone
+                if kind == "cut_hull":
+                    h["sinew_region"] = key
                 appearance.assign(h, kind)
                 h.display_type = "SOLID"
                 h.show_wire = True
@@ -213,12 +224,22 @@ def _rederive_groups(obj, vertices, hulls_by_key):
         set_vertex_group(obj, key, np.flatnonzero(inside))
 
 
-def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None):
+def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
+    """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
+    cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
     def write():
         if new_hulls_writer:
             new_hulls_writer()
-        write_mesh(obj, scene, vertices, faces)
-        _rederive_groups(obj, vertices, hulls_by_key)
+        v = vertices
+        write_mesh(obj, scene, v, faces)
+        if stored_clean:
+            for _ in range(3):
+                stored_v, stored_f, _ = read_mesh(obj, scene)
+                if not len(core_self_intersections.find_self_intersections(stored_v, stored_f)):
+                    break
+                v, f, _ = core_self_intersections.remove_self_intersections(stored_v, stored_f, min_piece_volume=0.0)
+                write_mesh(obj, scene, v, f)
+        _rederive_groups(obj, v, hulls_by_key)
         if after:
             after()
     return write
@@ -228,11 +249,15 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
 
 def smooth_job(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
+    # the rims of an open surface (a cut of the scan's field of view) stay where the scan ended:
+    # with neighbours on one side only, smoothing would pull them into the solid and bend the cut
+    rims = core_repair.boundary_vertices(faces)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "triangulated": triangulated,
             "options": {"lam": params["smooth_lambda"], "mu": params["smooth_mu"],
                         "iterations": params["smooth_iterations"], "keep_volume": params["smooth_keep_volume"],
                         "volume_warning_percent": params["smooth_volume_warning"],
-                        "max_volume_change_percent": params["smooth_max_volume_change"]}}
+                        "max_volume_change_percent": params["smooth_max_volume_change"],
+                        **({"fixed": rims} if len(rims) else {})}}
 
 
 def run_smooth_job(job, cancel=None, worker=None):
@@ -271,7 +296,14 @@ def tendon_job(obj, scene, params):
             "options": {"foot_top_height": core_tendons.foot_top(bone_vertices, superior), "superior": superior,
                         "theta_deg": params["tendon_theta"], "row_spacing": params["tendon_row_spacing"],
                         "end_scale": params["tendon_end_scale"], "min_end_width": params["tendon_min_end_width"],
-                        "smooth_iterations": params["tendon_smooth_iterations"]}}
+                        "smooth_iterations": params["tendon_smooth_iterations"],
+                        "repair_options": _repair_options(params)}}
+
+
+def _repair_options(params):
+    """Options of core.repair.repair_surface from the parameters (stage 4's, used by stage 3 too)."""
+    return {"close_holes": params["close_holes"], "cut_flatness": params["cut_flatness"],
+            "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}
 
 
 def run_tendon_job(job, cancel=None, worker=None):
@@ -289,14 +321,31 @@ def tendon_outcome(obj, scene, job, output):
         return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
                                            f"(superior is {scene.sinew.superior}); no tendon generated"])
     new_v, new_f, fields = output
+    repair = fields.pop("repair", None)
+    cuts = cut_hulls(fields.pop("cut_rims", {}), job["params"]["hull_grow"])
     result = core_tendons.TendonResult(**fields)
     record = result.as_dict()
     record["target"] = target
-    if result.status != "generated":
+    warnings = []
+    if repair:   # the open or non-manifold muscle was repaired first (as stage 4 would)
+        record["repair"] = repair
+        warnings = list(repair["report"])
+    elif result.status != "generated":
         return Outcome(obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); "
                                            "no tendon generated"])
     vertices, faces, params = job["vertices"], job["faces"], job["params"]
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
+    hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
+    if result.status != "generated":
+        warnings.append(f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); no tendon generated")
+
+        def write_repaired_hulls():
+            if new_hulls:
+                new_hulls()
+            if cut_writer:
+                cut_writer()
+        return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_repaired_hulls),
+                       warnings)
     grow = params["hull_grow"]
     generated = {TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
                  ATTACHMENT_PREFIX + target: [core_hulls.region_hull(new_v, result.foot_attachment_vertices,
@@ -314,17 +363,19 @@ def tendon_outcome(obj, scene, job, output):
     def write_new_hulls():
         if new_hulls:
             new_hulls()
+        if cut_writer:
+            cut_writer()
         generated_writer()
 
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_new_hulls,
-                                                 after=mark_tendon_faces))
+                                                 after=mark_tendon_faces), warnings)
 
 
 def self_intersections_job(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
             "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
-                        "close_holes": params["close_holes"]}}
+                        **_repair_options(params)}}
 
 
 def run_self_intersections_job(job, cancel=None, worker=None):
@@ -335,14 +386,48 @@ def run_self_intersections_job(job, cancel=None, worker=None):
                                            **job["options"])
 
 
+def cut_hulls(cut_rims, grow):
+    """``{"cut:<n>": [grown hull of the cap's rim]}``: a cut cap is planar, so the grown hull of its
+    rim holds the cap's vertices and, after tet meshing, the nodes on it (eq. 8, as attachments)."""
+    return {name: [core_hulls.region_hull(rim, np.arange(len(rim)), grow=grow)] for name, rim in cut_rims.items()}
+
+
+def _with_cuts(obj, scene, hulls_by_key, cuts):
+    """``(hulls by key, writer)`` with the cut regions a repair just found: they replace the
+    object's earlier cut regions (the surface is open where it is open now); no new cuts: the
+    earlier ones stay (a surface repaired by the tendon stage comes to stage 4 closed)."""
+    if not cuts:
+        return hulls_by_key, None
+    kept = {k: v for k, v in hulls_by_key.items() if not k.startswith(CUT_PREFIX)} | cuts
+    add = _hull_writer(obj, scene, cuts, replace=False)
+
+    def write():
+        import bpy
+        for key, h in hull_objects(obj, scene):
+            if key.startswith(CUT_PREFIX):
+                bpy.data.objects.remove(h)
+        add()
+    return kept, write
+
+
 def self_intersections_outcome(obj, scene, job, result):
     new_v, new_f, record = result
+    cuts = cut_hulls(record.pop("cut_rims", {}), job["params"]["hull_grow"])
+    # what the repair did (split sheets, closed holes, dropped pieces) is reported to the user
+    warnings = list(record.get("repair", {}).get("report", []))
     vertices, faces = job["vertices"], job["faces"]
     if len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
             and np.array_equal(new_v, vertices):
-        return Outcome(obj, record, None)
+        return Outcome(obj, record, None, warnings)
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
-    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls))
+    hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
+
+    def write_hulls():
+        if new_hulls:
+            new_hulls()
+        if cut_writer:
+            cut_writer()
+    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_hulls), warnings)
 
 
 def _lent(processes, call):
@@ -454,7 +539,7 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         new_v, new_f = new_surfaces[name]
         hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, v, f, params)
         run.outcomes.append(Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key,
-                                                                  new_hulls), warnings))
+                                                                  new_hulls, stored_clean=True), warnings))
 
 
 def tet_object_of(obj, scene):
