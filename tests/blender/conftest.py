@@ -23,11 +23,50 @@ os.environ["BLENDER_USER_RESOURCES"] = _USER_RESOURCES
 import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES is set)
 
 
+# The Blender tests that `./sinew test` also runs against the second bpy (5.2.3, Python 3.13):
+# install and enable, every operator once, the batch on the phantom and one real scene. The rest
+# would repeat the bpy 5.0.1 run. Listed here (not decorated in place) so the list is one place.
+EVERY_BLENDER = {
+    "test_blender_foundation.py": [
+        "test_registers_and_unregisters_twice",       # install from the zip, enable, disable
+        "test_import_real_manifest",                  # import_dataset
+        "test_superior_axis_from_the_tibia",          # detect_superior
+        "test_roles_and_parameter_presets",           # set_role, save/load/reset presets
+        "test_batch_command_on_real_manifest",        # the batch on a real scene (lower leg)
+    ],
+    "test_blender_pipeline.py": [
+        "test_stages_in_order_on_the_phantom",        # add_phantom and every stage operator, export
+        "test_cut_view_shows_the_inside_of_a_tet_mesh",  # tet_cut_view
+    ],
+    "test_blender_real_operators.py": [
+        "test_import_surfaces_and_remove_self_intersections_of_the_acetabulum",  # import_surfaces
+    ],
+    "test_blender_workers.py": ["test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones"],  # run_all
+    "test_blender_phantom_batch.py": ["test_batch_on_the_phantom"],
+    "test_blender_install.py": ["test_the_zip_for_the_other_python_is_refused_in_one_line",
+                                "test_a_missing_bundled_wheel_is_named_in_one_line_at_enable"],
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    collected = {(item.path.name, item.originalname) for item in items}
+    for item in items:
+        if item.originalname in EVERY_BLENDER.get(item.path.name, ()):
+            item.add_marker(pytest.mark.every_blender)
+    # a renamed test must not silently drop out of the second Blender's run
+    files = {name for name, _ in collected}
+    missing = [f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests if (f, t) not in collected]
+    if missing and not config.getoption("-k") and not config.getoption("--deselect"):
+        raise pytest.UsageError(f"EVERY_BLENDER in tests/blender/conftest.py names missing tests: {missing}")
+
+
 def built_zip():
-    zips = sorted((REPO / "dist").glob("sinew-*-linux_x64.zip"))
+    """The Linux zip for this Python (py311 for bpy 5.0, py313 for bpy 5.2), built if missing."""
+    pattern = f"sinew-*-py{sys.version_info[0]}{sys.version_info[1]}-linux_x64.zip"
+    zips = sorted((REPO / "dist").glob(pattern))
     if not zips:
         subprocess.run([sys.executable, str(REPO / "tools" / "build.py"), "--quiet"], check=True)
-        zips = sorted((REPO / "dist").glob("sinew-*-linux_x64.zip"))
+        zips = sorted((REPO / "dist").glob(pattern))
     return zips[-1]
 
 
