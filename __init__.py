@@ -5,6 +5,16 @@ imported, so ``core`` stays importable (and testable) without Blender.
 """
 from pathlib import Path
 
+# Read only by Blender 4.1 and older, which install the zip as a legacy add-on (its one folder,
+# sinew/); Blender 4.2+ reads blender_manifest.toml and ignores this. It makes the add-on list
+# show Sinew there, so that enabling it says in one line that it needs Blender 4.2.
+bl_info = {
+    "name": "Sinew (needs Blender 4.2 or newer)",
+    "blender": (4, 2, 0),
+    "category": "Mesh",
+    "description": "Segmented muscle and bone surfaces to FE tetrahedral models; a Blender 4.2+ extension",
+}
+EXTENSION_INSTALL = "Edit > Preferences > Get Extensions > Install from Disk"
 # import name of a bundled wheel's distribution where the two differ
 _IMPORT_NAMES = {"cgal": "CGAL"}
 
@@ -45,8 +55,22 @@ def missing_package_message():
     return None
 
 
+def install_problem():
+    """One line saying why Sinew cannot run in this Blender, or None."""
+    import bpy
+    if bpy.app.version < (4, 2, 0):
+        return (f"Sinew needs Blender 4.2 or newer (this is Blender {bpy.app.version_string}); "
+                f"in Blender 4.2+ install the zip with {EXTENSION_INSTALL}.")
+    if not __name__.startswith("bl_ext."):
+        if Path(__file__).parent.parent.name != "addons":
+            return None  # a source checkout loaded by tools/run_in_bpy.py: the venv has the packages
+        return (f"Sinew is an extension, installed here as a legacy add-on (without its bundled "
+                f"packages): remove it and install the zip with {EXTENSION_INSTALL}.")
+    return missing_package_message()
+
+
 def register():
-    if message := missing_package_message():
+    if message := install_problem():
         raise ImportError(message) from None
     from .addon import register as register_addon
     register_addon()

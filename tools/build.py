@@ -187,6 +187,19 @@ def stage(python, quiet):
     return staging
 
 
+def wrap_in_folder(source, target, folder):
+    """The zip with its files under one folder: Blender 4.2+ finds the manifest there as well,
+    and Blender 4.1 and older then install the folder as an add-on whose register() says that
+    it needs 4.2 (Blender's own build puts the files at the top, which the legacy installer
+    refuses or spreads over its add-ons folder)."""
+    with zipfile.ZipFile(source) as src, zipfile.ZipFile(target, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            info.filename = f"{folder}/{info.filename}"
+            dst.writestr(info, data, compress_type=info.compress_type)
+    source.unlink()
+
+
 def build(quiet):
     DIST.mkdir(exist_ok=True)
     WHEELS.mkdir(exist_ok=True)
@@ -200,12 +213,15 @@ def build(quiet):
         if out.returncode != 0:
             raise SystemExit(f"extension build failed:\n{out.stdout}\n{out.stderr}")
         for z in sorted(staging.glob("sinew-*.zip")):
-            check = subprocess.run([sys.executable, str(EXT_TOOL), "validate", str(z)], capture_output=True, text=True)
-            if check.returncode != 0:
-                raise SystemExit(f"validation of {z.name} failed:\n{check.stdout}\n{check.stderr}")
             # sinew-0.1.0-linux_x64.zip -> sinew-0.1.0-py311-linux_x64.zip
             name, version, platform = z.name.split("-", 2)
-            zips.append(z.rename(DIST / f"{name}-{version}-py{python.replace('.', '')}-{platform}"))
+            target = DIST / f"{name}-{version}-py{python.replace('.', '')}-{platform}"
+            wrap_in_folder(z, target, name)
+            check = subprocess.run([sys.executable, str(EXT_TOOL), "validate", str(target)], capture_output=True,
+                                   text=True)
+            if check.returncode != 0:
+                raise SystemExit(f"validation of {target.name} failed:\n{check.stdout}\n{check.stderr}")
+            zips.append(target)
         shutil.rmtree(staging)
     if not quiet:
         for z in zips:

@@ -44,7 +44,9 @@ EVERY_BLENDER = {
     "test_blender_workers.py": ["test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones"],  # run_all
     "test_blender_phantom_batch.py": ["test_batch_on_the_phantom"],
     "test_blender_install.py": ["test_the_zip_for_the_other_python_is_refused_in_one_line",
-                                "test_a_missing_bundled_wheel_is_named_in_one_line_at_enable"],
+                                "test_a_missing_bundled_wheel_is_named_in_one_line_at_enable",
+                                "test_the_legacy_add_on_installer_gets_one_line",
+                                "test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it"],
 }
 
 
@@ -56,7 +58,8 @@ def pytest_collection_modifyitems(config, items):
     # a renamed test must not silently drop out of the second Blender's run
     files = {name for name, _ in collected}
     missing = [f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests if (f, t) not in collected]
-    if missing and not config.getoption("-k") and not config.getoption("--deselect"):
+    narrowed = config.getoption("-k") or config.getoption("--deselect") or any("::" in a for a in config.args)
+    if missing and not narrowed:
         raise pytest.UsageError(f"EVERY_BLENDER in tests/blender/conftest.py names missing tests: {missing}")
 
 

@@ -18,6 +18,18 @@ import json, os, shutil, sys, glob
 zip_path, remove = sys.argv[1], sys.argv[2]
 import bpy
 result = {"python": list(sys.version_info[:2]), "blender": list(bpy.app.version)}
+if remove == "legacy":
+    # the zip given to the legacy add-on installer, as in Blender 4.1 and older
+    result["install"] = sorted(bpy.ops.preferences.addon_install(filepath=zip_path))
+    try:  # then its checkbox in the add-on list
+        result["enable"] = sorted(bpy.ops.preferences.addon_enable(module="sinew"))
+    except RuntimeError as ex:
+        result["enable_error"] = str(ex)
+    result["legacy_installed"] = sorted(os.listdir(os.path.join(os.environ["BLENDER_USER_RESOURCES"], "scripts",
+                                                                "addons")))
+    result["enabled"] = "sinew" in bpy.context.preferences.addons
+    print("RESULT " + json.dumps(result))
+    sys.exit(0)
 try:
     result["install"] = sorted(bpy.ops.extensions.package_install_files(
         filepath=zip_path, repo="user_default", enable_on_install=not remove))
@@ -75,7 +87,7 @@ def test_the_zip_for_the_other_python_is_refused_in_one_line():
     # Blender's install operator prints the reason and installs nothing (it returns FINISHED)
     errors = [ln for ln in output.splitlines() if ln.startswith("ERROR sinew:")]
     assert len(errors) == 1, output[-3000:]
-    limit = "minimum supported version (5.1.0)" if other == "py313" else "maximum supported version (5.1.0)"
+    limit = "minimum supported version (5.1.0)" if other == "py313" else "less than the maximum version (5.1.0)"
     assert limit in errors[0], errors
     assert "Traceback" not in output, output[-3000:]
     assert not result["installed"], result
@@ -91,3 +103,38 @@ def test_a_missing_bundled_wheel_is_named_in_one_line_at_enable():
     assert not result["enabled"]
     # Blender prints the exception of register() with its frame; nothing from deeper imports
     assert "During handling" not in output and output.count("File \"") <= 2, output[-3000:]
+
+
+def test_the_legacy_add_on_installer_gets_one_line():
+    """Blender 4.1 and older only have this installer: the zip's one folder becomes an add-on whose
+    enabling says what to do (on 4.1 the same register() says that Sinew needs 4.2)."""
+    result, output = child(built_zip(), remove="legacy")
+    assert result["legacy_installed"] == ["sinew"], result  # one folder, nothing spread over addons/
+    error = result.get("enable_error", "").strip().removeprefix("Error: ")
+    assert error.startswith("Sinew is an extension, installed here as a legacy add-on"), (error, output[-2000:])
+    assert "Get Extensions > Install from Disk" in error and len(error.splitlines()) == 1
+    assert not result["enabled"]
+
+
+def test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it(sinew):
+    """gmsh.py looks for its library next to itself or in ../lib; Blender leaves a wheel's
+    .data/data/lib unmapped, hence the repacked wheel (tools/build.py). The venv's own gmsh
+    would shadow the bundled one on import, so the bundled file is loaded by path."""
+    import importlib.util
+    import os
+    site = (f"{os.environ['BLENDER_USER_RESOURCES']}/extensions/.local/lib/"
+            f"python{sys.version_info[0]}.{sys.version_info[1]}/site-packages")
+    spec = importlib.util.spec_from_file_location("gmsh_bundled", f"{site}/gmsh.py")
+    gmsh = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gmsh)
+    assert os.path.dirname(gmsh.libpath) == site, gmsh.libpath
+    gmsh.initialize(readConfigFiles=False)
+    try:
+        gmsh.model.occ.addBox(0, 0, 0, 1, 1, 1)
+        gmsh.model.occ.synchronize()
+        gmsh.option.setNumber("General.Verbosity", 0)
+        gmsh.model.mesh.generate(3)
+        types, tags, _ = gmsh.model.mesh.getElements(3)
+        assert len(tags) == 1 and len(tags[0]) > 0  # tetrahedra of the unit box
+    finally:
+        gmsh.finalize()
