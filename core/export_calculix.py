@@ -1,5 +1,11 @@
 """Abaqus / CalculiX ``.inp`` export: C3D4 tets, one element set per part, a gravity step.
 
+Two flavours of the same model: ``"calculix"`` (default) picks CalculiX's equation solver with
+``*STATIC, SOLVER=...``, a parameter Abaqus does not have; ``"abaqus"`` writes only keywords
+and parameters both programs accept (Abaqus's default direct solver; ccx solves it too).
+Sets are written as id lists, never as lists of other sets, so that readers which do not
+resolve set names (meshio) still get every member.
+
 Mechanics, equivalent to the FEBio export: bones are fixed (every bone node, all three
 translations); attachment nodes are fixed in place too, which is what binding them to a
 fixed rigid bone does. Soft tissue is linear elastic with the small-strain E and v of its
@@ -22,6 +28,7 @@ from .surface_io import atomic_write
 
 MAX_NAME = 80
 SOLVERS = ("ITERATIVE CHOLESKY", "SPOOLES", "PARDISO", "ITERATIVE SCALING")
+FLAVOURS = ("calculix", "abaqus")
 IDS_PER_LINE = 10  # 10 ids of up to 10 digits plus ", " stay under ccx's 132-character lines
 
 
@@ -37,14 +44,22 @@ def _id_lines(ids):
     return "".join(line + "\n" for line in id_lines(np.asarray(ids) + 1, IDS_PER_LINE, ", "))
 
 
-def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
+def write_inp(path, model, *, flavour="calculix", solver=None):
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 
-    ``solver`` is the *STATIC equation solver. The default preconditioned conjugate gradient
+    ``flavour`` is ``"calculix"`` or ``"abaqus"`` (see the module docstring). ``solver`` is
+    CalculiX's *STATIC equation solver, ``"ITERATIVE CHOLESKY"`` when not given. The default preconditioned conjugate gradient
     needs a fraction of a direct solver's memory and time on these models (144k tets with
     tendon elements 10^4 times stiffer than muscle: 3.5 s / 130 MB against SPOOLES's 23 s /
     1 GB, same displacements to 2e-5 mm); ``"SPOOLES"`` is the direct fallback."""
-    if solver not in SOLVERS:
+    if flavour not in FLAVOURS:
+        raise SinewError(f"unknown .inp flavour {flavour!r} (one of {', '.join(FLAVOURS)})", stage=STAGE)
+    if flavour == "abaqus" and solver is not None:
+        raise SinewError(f"solver {solver!r} is a CalculiX choice; the abaqus flavour uses Abaqus's default",
+                         stage=STAGE)
+    if flavour == "calculix":
+        solver = solver or "ITERATIVE CHOLESKY"
+    if flavour == "calculix" and solver not in SOLVERS:
         raise SinewError(f"unknown CalculiX solver {solver!r} (one of {', '.join(SOLVERS)})", stage=STAGE)
     asm, left_out = prepare_solver_model(model)
     mats = model.materials
@@ -59,7 +74,7 @@ def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
         used_names.add(name)
         return name
 
-    sections, soft_sets, fixed_sets = [], [], []
+    sections, soft_elements, fixed_nodes = [], [], []
     with atomic_write(path, "w") as fh:
         fh.write(f"** Sinew export of {safe_name(model.name)}: units mm, N, MPa, tonne/mm^3, s\n")
         fh.write("** bones and attachment nodes fixed; soft tissue linear elastic; gravity step\n")
@@ -74,7 +89,6 @@ def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
         for i, p in enumerate(asm.parts):
             base = unique(_name(p.name))
             groups = [("BODY", asm.body(i), p.role), ("TENDON", asm.tendon(i), TENDON)]
-            written = []
             for suffix, elems, role in groups:
                 if not len(elems):
                     continue
@@ -83,24 +97,23 @@ def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
                 rows = np.column_stack([elems + 1, asm.elements[elems] + 1])
                 for text in format_rows("%d, %d, %d, %d, %d\n", rows):
                     fh.write(text)
-                written.append(elset)
                 sections.append((elset, role))
                 if p.soft:
-                    soft_sets.append(elset)
-            fh.write(f"*ELSET, ELSET={base}\n" + "".join(f"{s}\n" for s in written))
+                    soft_elements.append(elems)
+            fh.write(f"*ELSET, ELSET={base}\n" + _id_lines(np.concatenate([g[1] for g in groups])))
 
             nset = unique(_name(p.name, "N"))
             lo, hi = asm.node_start[i], asm.node_start[i + 1]
             fh.write(f"*NSET, NSET={nset}, GENERATE\n{lo + 1}, {hi}, 1\n")
             if p.role == "bone":
-                fixed_sets.append(nset)
+                fixed_nodes.append(np.arange(lo, hi))
             for key, ids in asm.node_sets[i].items():
                 if not len(ids):
                     continue
                 if key.startswith(ATTACHMENT):
                     set_name = unique(_name(p.name, "ATTACH", key[len(ATTACHMENT):]))
                     if p.soft:
-                        fixed_sets.append(set_name)
+                        fixed_nodes.append(np.asarray(ids))
                 elif key == TENDON:
                     set_name = unique(_name(p.name, "TENDON", "N"))
                 else:
@@ -114,14 +127,14 @@ def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
         for elset, role in sections:
             fh.write(f"*SOLID SECTION, ELSET={elset}, MATERIAL={_name(role)}\n")
 
-        if soft_sets:
-            fh.write(f"*ELSET, ELSET={unique('SOFT_TISSUE')}\n" + "".join(f"{s}\n" for s in soft_sets))
-        if fixed_sets:
-            fh.write(f"*NSET, NSET={unique('FIXED')}\n" + "".join(f"{s}\n" for s in fixed_sets))
+        if soft_elements:
+            fh.write(f"*ELSET, ELSET={unique('SOFT_TISSUE')}\n" + _id_lines(np.concatenate(soft_elements)))
+        if fixed_nodes:
+            fh.write(f"*NSET, NSET={unique('FIXED')}\n" + _id_lines(np.unique(np.concatenate(fixed_nodes))))
             fh.write("*BOUNDARY\nFIXED, 1, 3\n")
 
-        fh.write(f"*STEP\n*STATIC, SOLVER={solver}\n")
-        if soft_sets and g_mag > 0:
+        fh.write("*STEP\n*STATIC" + (f", SOLVER={solver}\n" if flavour == "calculix" else "\n"))
+        if soft_elements and g_mag > 0:
             d = g / g_mag
             fh.write(f"*DLOAD\nSOFT_TISSUE, GRAV, {g_mag:.12g}, {d[0]:.12g}, {d[1]:.12g}, {d[2]:.12g}\n")
         fh.write("*NODE FILE\nU\n*EL FILE\nS\n*END STEP\n")
@@ -130,4 +143,4 @@ def write_inp(path, model, *, solver="ITERATIVE CHOLESKY"):
                         summarize(asm), left_out,
                         notes=["bones and attachment nodes fixed (*BOUNDARY 1-3)",
                                "soft tissue linear elastic (neo-Hookean small-strain E, v)",
-                               f"equation solver {solver}"] + solver_notes(asm))
+                               f"{flavour} flavour" + (f", equation solver {solver}" if solver else "")] + solver_notes(asm))

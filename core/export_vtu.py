@@ -7,12 +7,14 @@ base64 of a UInt64 byte count followed by the little-endian values (VTK's uncomp
 
 - Points: Float64 (mm), in the exporters' shared Assembly order.
 - Cells: tetra (VTK type 10), connectivity/offsets Int64.
-- CellData: ``object_id`` (index into FieldData ``object_names``), ``role_id`` (index into
-  ``role_names``), ``tendon`` (1 for tendon-material elements), ``in_solve``.
+- CellData: ``object_id`` and ``role_id`` (ids named in FieldData), ``tendon`` (1 for
+  tendon-material elements), ``in_solve``.
 - PointData: ``nodeset_<key>`` (UInt8 0/1) for every node-set key of any part, e.g.
   ``nodeset_attachment:tibia_l``, ``nodeset_tendon``.
-- FieldData: ``object_names``, ``role_names`` as VTK String arrays (ascii: each string's
-  character codes followed by 0).
+- FieldData: one Int32 array per name, holding its id: ``object_id:soleus_l`` = [3],
+  ``role_id:muscle`` = [1]. Names live in the array names because meshio rejects VTK's
+  ``String`` arrays ("Illegal data type"); VTK, ParaView and meshio all read integer
+  field data, and ParaView lists these arrays with their values.
 """
 import base64
 from pathlib import Path
@@ -38,13 +40,13 @@ def _array(name, values, components=1):
     data = values.astype(values.dtype.newbyteorder("<"), copy=False).tobytes()
     payload = base64.b64encode(np.uint64(len(data)).tobytes() + data).decode("ascii")
     return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" '
-            f'NumberOfComponents="{components}" format="binary">{payload}</DataArray>\n').encode("ascii")
+            f'NumberOfComponents="{components}" NumberOfTuples="{values.size // components}" '
+            f'format="binary">{payload}</DataArray>\n').encode("utf-8")
 
 
-def _string_array(name, strings):
-    codes = " ".join(" ".join(map(str, s.encode("utf-8"))) + " 0" if s else "0" for s in strings)
-    return (f'<DataArray type="String" Name="{_attr(name)}" NumberOfTuples="{len(strings)}" '
-            f'format="ascii">{codes}</DataArray>\n').encode("utf-8")
+def _name_table(prefix, names):
+    """FieldData arrays ``<prefix>:<name>`` = [id], one per name, id = position in ``names``."""
+    return b"".join(_array(f"{prefix}:{name}", np.array([i], dtype=np.int32)) for i, name in enumerate(names))
 
 
 def write_vtu(path, model):
@@ -71,8 +73,8 @@ def write_vtu(path, model):
         fh.write(b'<?xml version="1.0" encoding="UTF-8"?>\n'
                  b'<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" '
                  b'header_type="UInt64">\n<UnstructuredGrid>\n<FieldData>\n')
-        fh.write(_string_array("object_names", [p.name for p in asm.parts]))
-        fh.write(_string_array("role_names", list(ROLES)))
+        fh.write(_name_table("object_id", [p.name for p in asm.parts]))
+        fh.write(_name_table("role_id", ROLES))
         fh.write(b"</FieldData>\n")
         fh.write(f'<Piece NumberOfPoints="{len(asm.nodes)}" NumberOfCells="{len(asm.elements)}">\n'
                  .encode("ascii"))

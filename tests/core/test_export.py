@@ -119,16 +119,6 @@ def read_vtu(path):
     dtypes = {"Float64": "<f8", "Int64": "<i8", "Int32": "<i4", "UInt8": "u1"}
 
     def decode(el):
-        if el.get("type") == "String":
-            codes = [int(t) for t in el.text.split()]
-            words, cur = [], []
-            for c in codes:
-                if c == 0:
-                    words.append(bytes(cur).decode("utf-8"))
-                    cur = []
-                else:
-                    cur.append(c)
-            return words
         raw = base64.b64decode(el.text.strip())
         nbytes = int(np.frombuffer(raw[:8], "<u8")[0])
         assert nbytes == len(raw) - 8, "header byte count does not match the data"
@@ -143,6 +133,14 @@ def read_vtu(path):
         out[section] = {a.get("Name"): decode(a) for a in piece.find(section)}
     out["FieldData"] = {a.get("Name"): decode(a) for a in grid.find("FieldData")}
     return out
+
+
+def id_names(field_data, prefix):
+    """Names by id from FieldData arrays ``<prefix>:<name>`` = [id] (the .vtu's name tables)."""
+    table = {int(np.asarray(v).ravel()[0]): k.split(":", 1)[1] for k, v in field_data.items()
+             if k.startswith(prefix + ":")}
+    assert sorted(table) == list(range(len(table))), "ids are not 0..n-1"
+    return [table[i] for i in range(len(table))]
 
 
 def run_ccx(workdir, job):
@@ -433,8 +431,8 @@ def test_vtu_reads_back_with_names_roles_and_node_sets(tmp_path):
     model = hanging_model()
     result = write_vtu(tmp_path / "m.vtu", model)
     vtu = read_vtu(tmp_path / "m.vtu")
-    assert vtu["FieldData"]["object_names"] == [p.name for p in model.parts]
-    roles = vtu["FieldData"]["role_names"]
+    assert id_names(vtu["FieldData"], "object_id") == [p.name for p in model.parts]
+    roles = id_names(vtu["FieldData"], "role_id")
     points, cells = vtu["Points"]["Points"], vtu["Cells"]
     assert points.shape == (vtu["n_points"], 3) == (result.nodes, 3)
     assert (cells["types"] == 10).all() and len(cells["types"]) == vtu["n_cells"] == result.elements
