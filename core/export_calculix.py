@@ -81,10 +81,12 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
         for name, why in left_out.items():
             fh.write(f"** left out of the solve, unconstrained: {safe_name(name)} ({why})\n")
         fh.write(f"*HEADING\nSinew model {safe_name(model.name)}\n")
-        fh.write("*NODE, NSET=NALL\n")
+        fh.write("*NODE\n")
         for text in format_rows("%d, %.12g, %.12g, %.12g\n",
                                 np.column_stack([np.arange(1, len(asm.nodes) + 1), asm.nodes])):
             fh.write(text)
+        # NALL as its own *NSET: meshio ignores the NSET parameter of *NODE
+        fh.write(f"*NSET, NSET={unique('NALL')}, GENERATE\n1, {len(asm.nodes)}, 1\n")
 
         for i, p in enumerate(asm.parts):
             base = unique(_name(p.name))

@@ -39,8 +39,11 @@ def _array(name, values, components=1):
     values = np.ascontiguousarray(values)
     data = values.astype(values.dtype.newbyteorder("<"), copy=False).tobytes()
     payload = base64.b64encode(np.uint64(len(data)).tobytes() + data).decode("ascii")
-    return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" '
-            f'NumberOfComponents="{components}" NumberOfTuples="{values.size // components}" '
+    # NumberOfComponents only for vectors: VTK's default is 1, and meshio makes an explicit 1
+    # an (n, 1) array
+    ncomp = f'NumberOfComponents="{components}" ' if components > 1 else ""
+    return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" {ncomp}'
+            f'NumberOfTuples="{values.size // components}" '
             f'format="binary">{payload}</DataArray>\n').encode("utf-8")
 
 

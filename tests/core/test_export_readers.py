@@ -1,0 +1,145 @@
+"""The export files read by tools Sinew did not write: meshio (.vtu, .inp) and VTK (.vtu), and
+ccx for both .inp flavours. Skipped with the reason when meshio or vtk is not installed."""
+import numpy as np
+import pytest
+
+from core.errors import SinewError
+from core.export_calculix import write_inp
+from core.export_vtu import write_vtu
+from core.fe_model import assemble
+from tests.ccx import read_frd_displacements
+from tests.core.test_export import hanging_model, id_names, inp_model, read_vtu, run_ccx
+
+CELL_ARRAYS = ("object_id", "role_id", "tendon", "in_solve")
+
+
+def _meshio():
+    return pytest.importorskip("meshio", reason="meshio not installed (pip install meshio==5.3.5)")
+
+
+def _vtk_reader(path):
+    pytest.importorskip("vtkmodules", reason="vtk not installed (pip install vtk)")
+    from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridReader
+    reader = vtkXMLUnstructuredGridReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    assert reader.GetErrorCode() == 0
+    return reader.GetOutput()
+
+
+def _sorted_rows(points):
+    return points[np.lexsort(points.T[::-1])]
+
+
+@pytest.fixture
+def vtu(tmp_path):
+    model = hanging_model()
+    path = tmp_path / "m.vtu"
+    result = write_vtu(path, model)
+    return model, result, path, read_vtu(path)
+
+
+def test_meshio_reads_the_vtu_with_every_array_and_the_names(vtu):
+    meshio = _meshio()
+    model, result, path, own = vtu
+    mesh = meshio.read(path)
+    assert [block.type for block in mesh.cells] == ["tetra"]
+    assert len(mesh.cells[0].data) == result.elements == sum(len(p.tets) for p in model.parts)
+    assert np.array_equal(mesh.cells[0].data, own["Cells"]["connectivity"].reshape(-1, 4))
+    assert np.array_equal(mesh.points, own["Points"]["Points"])
+    assert sorted(mesh.cell_data) == sorted(CELL_ARRAYS)
+    for name in CELL_ARRAYS:
+        assert np.array_equal(mesh.cell_data[name][0], own["CellData"][name])
+    assert sorted(mesh.point_data) == sorted(own["PointData"]) == ["nodeset_attachment:tibia_l", "nodeset_tendon"]
+    soleus = model.get("soleus_l")
+    for key in ("attachment:tibia_l", "tendon"):
+        marked = mesh.point_data[f"nodeset_{key}"] == 1
+        assert marked.sum() == len(soleus.node_sets[key]) > 0
+        assert np.allclose(_sorted_rows(mesh.points[marked]), _sorted_rows(soleus.nodes[soleus.node_sets[key]]))
+    objects = id_names(mesh.field_data, "object_id")
+    assert objects == [p.name for p in model.parts]
+    roles = id_names(mesh.field_data, "role_id")
+    object_id, role_id = mesh.cell_data["object_id"][0], mesh.cell_data["role_id"][0]
+    for i, part in enumerate(model.parts):
+        assert (object_id == i).sum() == len(part.tets)
+        assert {roles[r] for r in role_id[object_id == i]} == {part.role}
+
+
+def test_vtk_reads_the_vtu_with_every_array_and_the_names(vtu):
+    model, result, path, own = vtu
+    grid = _vtk_reader(path)
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    assert grid.GetNumberOfCells() == result.elements and grid.GetNumberOfPoints() == result.nodes
+    assert {grid.GetCellType(k) for k in range(grid.GetNumberOfCells())} == {10}
+    assert np.array_equal(vtk_to_numpy(grid.GetPoints().GetData()), own["Points"]["Points"])
+    assert np.array_equal(vtk_to_numpy(grid.GetCells().GetConnectivityArray()), own["Cells"]["connectivity"])
+
+    def arrays(data):
+        return {data.GetArrayName(k): vtk_to_numpy(data.GetArray(k)) for k in range(data.GetNumberOfArrays())}
+
+    cell, point, field = arrays(grid.GetCellData()), arrays(grid.GetPointData()), arrays(grid.GetFieldData())
+    assert sorted(cell) == sorted(CELL_ARRAYS) and sorted(point) == sorted(own["PointData"])
+    for name in CELL_ARRAYS:
+        assert np.array_equal(cell[name], own["CellData"][name])
+    for name, values in point.items():
+        assert np.array_equal(values, own["PointData"][name]) and values.sum() > 0
+    assert id_names(field, "object_id") == [p.name for p in model.parts]
+    roles = id_names(field, "role_id")
+    assert [roles[r] for r in np.unique(cell["role_id"])] == sorted({p.role for p in model.parts},
+                                                                    key=roles.index)
+
+
+@pytest.mark.parametrize("flavour", ["calculix", "abaqus"])
+def test_meshio_reads_the_inp_with_every_set_filled(tmp_path, flavour):
+    meshio = _meshio()
+    model = hanging_model()
+    path = tmp_path / "m.inp"
+    result = write_inp(path, model, flavour=flavour)
+    mesh = meshio.read(path, file_format="abaqus")
+    assert len(mesh.points) == result.nodes
+    assert [block.type for block in mesh.cells] == ["tetra"] * len(mesh.cells)
+    assert sum(len(block.data) for block in mesh.cells) == result.elements
+    nodes, elements, elsets, nsets, _ = inp_model(path)
+    # every node set is non-empty in meshio and holds what the set-resolving reader finds
+    assert sorted(mesh.point_sets) == sorted(nsets)
+    for name, members in nsets.items():
+        got = mesh.point_sets[name]
+        assert len(got) == len(members) > 0, name
+        assert set((np.asarray(got) + 1).tolist()) == members, name
+    # FIXED = the bone's nodes and the soleus attachment, by position (Sinew's own sets)
+    parts = [p for p in model.parts if p.name not in result.left_out]
+    soleus = model.get("soleus_l")
+    expected = np.vstack([model.get("tibia_l").nodes, soleus.nodes[soleus.node_sets["attachment:tibia_l"]]])
+    assert np.allclose(_sorted_rows(mesh.points[mesh.point_sets["FIXED"]]), _sorted_rows(expected))
+    tendon_n = mesh.point_sets["SOLEUS_L_TENDON_N"]
+    assert np.allclose(_sorted_rows(mesh.points[tendon_n]), _sorted_rows(soleus.nodes[soleus.node_sets["tendon"]]))
+    # element sets: the per-part set, its tendon part and the gravity set, all filled
+    asm = assemble(parts)
+    counts = {name: sum(len(ids) for ids in blocks) for name, blocks in mesh.cell_sets.items()}
+    assert counts["SOLEUS_L"] == len(soleus.tets) and counts["TIBIA_L"] == len(model.get("tibia_l").tets)
+    assert counts["SOLEUS_L_TENDON"] == result.parts["soleus_l"]["tendon_elements"] > 0
+    assert counts["SOFT_TISSUE"] == len(soleus.tets) == asm.elem_start[-1] - asm.elem_start[1]
+    assert len(elements) == result.elements and len(nodes) == result.nodes
+
+
+def test_only_the_calculix_flavour_has_calculix_keywords_and_ccx_solves_both(tmp_path):
+    model = hanging_model()
+    u = {}
+    for job, options in (("calculix", {}), ("spooles", {"solver": "SPOOLES"}), ("abaqus", {"flavour": "abaqus"})):
+        write_inp(tmp_path / f"{job}.inp", model, **options)
+        text = (tmp_path / f"{job}.inp").read_text().upper()
+        assert ("SOLVER=" in text) == (job != "abaqus")
+        proc = run_ccx(tmp_path, job)
+        assert proc.returncode == 0 and "*ERROR" not in proc.stdout, (proc.stdout + proc.stderr)[-2000:]
+        disp = read_frd_displacements(tmp_path / f"{job}.frd")
+        u[job] = np.array([disp[k] for k in sorted(disp)])
+    # the abaqus flavour gets ccx's default direct solver: the same answer as SPOOLES asked by name
+    assert np.abs(u["abaqus"]).max() > 0
+    assert np.allclose(u["abaqus"], u["spooles"], rtol=0, atol=1e-6 * np.abs(u["spooles"]).max())
+    # the default iterative solver agrees on the sag (its lateral sway of the stiff tendon
+    # end is not converged to the direct answer, so only the axial component is compared)
+    assert u["calculix"][:, 2].min() == pytest.approx(u["abaqus"][:, 2].min(), rel=0.01)
+    with pytest.raises(SinewError, match="CalculiX choice"):
+        write_inp(tmp_path / "x.inp", model, flavour="abaqus", solver="SPOOLES")
+    with pytest.raises(SinewError, match="unknown .inp flavour"):
+        write_inp(tmp_path / "x.inp", model, flavour="nastran")
