@@ -44,7 +44,7 @@ def _array(name, values, components=1):
     ncomp = f'NumberOfComponents="{components}" ' if components > 1 else ""
     return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" {ncomp}'
             f'NumberOfTuples="{values.size // components}" '
-            f'format="binary">{payload}</DataArray>\n').encode("utf-8")
+            f'format="binary">{payload}</DataArray>\n').encode()
 
 
 def _name_table(prefix, names):

@@ -99,7 +99,7 @@ def test_meshio_reads_the_inp_with_every_set_filled(tmp_path, flavour):
     assert len(mesh.points) == result.nodes
     assert [block.type for block in mesh.cells] == ["tetra"] * len(mesh.cells)
     assert sum(len(block.data) for block in mesh.cells) == result.elements
-    nodes, elements, elsets, nsets, _ = inp_model(path)
+    nodes, elements, _, nsets, _ = inp_model(path)
     # every node set is non-empty in meshio and holds what the set-resolving reader finds
     assert sorted(mesh.point_sets) == sorted(nsets)
     for name, members in nsets.items():
