@@ -143,3 +143,60 @@ def test_only_the_calculix_flavour_has_calculix_keywords_and_ccx_solves_both(tmp
         write_inp(tmp_path / "x.inp", model, flavour="abaqus", solver="SPOOLES")
     with pytest.raises(SinewError, match="unknown .inp flavour"):
         write_inp(tmp_path / "x.inp", model, flavour="nastran")
+
+
+def test_meshio_and_vtk_read_the_phantom_exports_with_sinews_node_sets(tmp_path, phantom):
+    """Phantom parts with node sets from the hulls: every part's cells and every node set of
+    every part come out of the .vtu (meshio and VTK) and the .inp (meshio) as Sinew has them."""
+    meshio = _meshio()
+    from core.fe_model import FEModel, Part
+    from core.hulls import node_sets, object_hulls
+    from core.tetmesh import Sizing, tetrahedralize
+
+    coarse = Sizing(facet_size=10.0, facet_distance=1.5, cell_radius_edge=2.0, cell_size=8.0)
+    parts = []
+    for obj in phantom.objects:
+        if obj.name == "gastrocnemius":  # the fold makes it a tetwild case, which is slow
+            continue
+        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, backend="cgal", name=obj.name)
+        sets = node_sets(nodes, object_hulls(obj)) if obj.role != "bone" else {}
+        parts.append(Part(obj.name, obj.role, nodes, tets, sets))
+    model = FEModel.with_superior(phantom.name, parts, phantom.superior)
+    write_vtu(tmp_path / "p.vtu", model)
+    write_inp(tmp_path / "p.inp", model, flavour="abaqus")
+    n_sets = sum(len(ids) > 0 for p in parts for ids in p.node_sets.values())
+    assert n_sets >= 4
+
+    mesh = meshio.read(tmp_path / "p.vtu")
+    grid = _vtk_reader(tmp_path / "p.vtu")
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    vtk_object_id = vtk_to_numpy(grid.GetCellData().GetArray("object_id"))
+    assert np.array_equal(vtk_object_id, mesh.cell_data["object_id"][0])
+    names = id_names(mesh.field_data, "object_id")
+    assert names == [p.name for p in parts]
+    for i, part in enumerate(parts):
+        assert (vtk_object_id == i).sum() == len(part.tets) > 0
+        for key, ids in part.node_sets.items():
+            if not len(ids):
+                continue
+            vtk_marks = vtk_to_numpy(grid.GetPointData().GetArray(f"nodeset_{key}"))
+            assert np.array_equal(vtk_marks, mesh.point_data[f"nodeset_{key}"])
+            mine = np.unique(mesh.cells[0].data[mesh.cell_data["object_id"][0] == i])
+            marked = mine[vtk_marks[mine] == 1]
+            assert np.allclose(_sorted_rows(mesh.points[marked]), _sorted_rows(part.nodes[ids])), (part.name, key)
+
+    inp = meshio.read(tmp_path / "p.inp", file_format="abaqus")
+    assert sum(len(b.data) for b in inp.cells) == sum(len(p.tets) for p in parts)
+    assert all(len(s) > 0 for s in inp.point_sets.values())
+    for part in parts:
+        for key, ids in part.node_sets.items():
+            if key.startswith("attachment:") and len(ids):
+                name = f"{part.name}_ATTACH_{key.split(':', 1)[1]}".upper()
+                got = inp.points[inp.point_sets[name]]
+                assert np.allclose(_sorted_rows(got), _sorted_rows(part.nodes[ids])), name
+    bones = np.vstack([p.nodes for p in parts if p.role == "bone"])
+    attached = [p.nodes[np.unique(np.concatenate([ids for k, ids in p.node_sets.items()
+                                                  if k.startswith("attachment:")] or [[]]).astype(int))]
+                for p in parts if p.role != "bone"]
+    expected = np.vstack([bones, *attached])
+    assert np.allclose(_sorted_rows(inp.points[inp.point_sets["FIXED"]]), _sorted_rows(expected))
