@@ -18,7 +18,7 @@ def _meshio():
 
 
 def _vtk_reader(path):
-    pytest.importorskip("vtkmodules", reason="vtk not installed (pip install vtk)")
+    pytest.importorskip("vtkmodules", reason="vtk not installed (pip install vtk==9.7.1)")
     from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridReader
     reader = vtkXMLUnstructuredGridReader()
     reader.SetFileName(str(path))
