@@ -51,6 +51,7 @@ Native crashes: both backends are C++; a segfault would take Blender with it.
 or a :class:`Worker` kept for several objects) and turns a crash or a timeout into a
 :class:`SinewError`.
 """
+import importlib.util
 import os
 import pickle
 import re
@@ -61,6 +62,7 @@ import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
+from math import sqrt
 from pathlib import Path
 
 import numpy as np
@@ -68,14 +70,31 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .errors import SinewError
-from .mesh import as_surface, face_components, remove_unused_vertices, signed_volume, topology
+from .mesh import (
+    as_surface,
+    face_components,
+    face_normals,
+    remove_unused_vertices,
+    signed_volume,
+    topology,
+    unique_edges,
+)
 
 STAGE = "tetmesh"
-BACKENDS = ("auto", "cgal", "tetwild")
+BACKENDS = ("auto", "gmsh", "cgal", "tetwild")
 MIN_PIECE_FRACTION = 0.01  # pieces below this fraction of the largest piece's volume are removed
 EXUDE_TIME_LIMIT_S = 10.0  # CGAL sliver exudation: at most this long per mesh...
 EXUDE_SLIVER_BOUND_DEG = 10.0  # ...and done once every dihedral angle is above this
 PERTURB_TIME_LIMIT_S = 10.0  # CGAL sliver perturbation: at most this long per mesh
+# gmsh path (see surface_edge_length and remesh_surface)
+CURVATURE_PERCENTILE = 10     # the facet distance bound uses this percentile of the vertices' radii
+MIN_CURVATURE_EDGE_MM = 1.0   # creases (boolean cuts) have radius ~0: they do not set the edge alone
+MIN_EDGE_MM = 0.2
+REMESH_ITERATIONS = 5         # 10 gives the same tet quality (soleus_l) at 1.5x the time
+PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many times the target triangles
+PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
+THIN_REFINEMENTS = 3          # halvings of the edge for surfaces that yield no or too few tets
+THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,6 +157,8 @@ class TetResult:
     surface_volume_mm3: float
     seconds: float
     sizing: dict = field(default_factory=dict)
+    surface_edge_mm: float = 0.0  # gmsh: edge length of the remeshed surface (0: not remeshed)
+    refinement: str = ""          # gmsh: what was done for a thin structure ("": nothing needed)
 
     def as_dict(self):
         return asdict(self)
@@ -155,19 +176,22 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
                          obj=name, stage=STAGE)
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
-    with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
-        problem, poly = _cgal_check(v, f, tmp) if backend != "tetwild" else (None, None)
-        if backend == "cgal" and problem:
-            raise SinewError(f"CGAL needs a clean closed surface, but it {problem}; "
-                             "use the tetwild backend", obj=name, stage=STAGE)
-        if backend == "tetwild" or problem:
-            used = "tetwild"
-            reason = "requested" if backend == "tetwild" else f"auto: surface {problem}"
-            nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
-        else:
-            used, reason = "cgal", "requested" if backend == "cgal" else "auto: clean closed surface"
-            nodes, tets = _mesh_cgal_shells(v, f, poly, sizing, tmp)
-            input_faces = len(f)
+    problem = surface_problem(v, f) if backend != "tetwild" else None
+    if backend in ("gmsh", "cgal") and problem:
+        raise SinewError(f"{backend} needs a clean closed surface, but it {problem}; "
+                         "use the tetwild backend", obj=name, stage=STAGE)
+    used, reason = backend, "requested"
+    if backend == "auto":
+        used, reason = _auto_choice(problem)
+    refinement, surface_edge = "", 0.0
+    if used == "tetwild":
+        nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
+    elif used == "gmsh":
+        nodes, tets, input_faces, surface_edge, refinement = _mesh_gmsh(v, f, sizing, name)
+    else:
+        with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
+            nodes, tets = _mesh_cgal_shells(v, f, sizing, tmp, name)
+        input_faces = len(f)
     if len(tets) == 0:
         raise SinewError(f"{used} produced no tetrahedra", obj=name, stage=STAGE)
     nodes, tets, reoriented, loose, pieces = clean_tets(nodes, tets, min_piece_fraction=min_piece_fraction)
@@ -179,36 +203,281 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
                        loose_removed=loose, pieces_removed=pieces, min_dihedral_deg=q["min_dihedral_deg"],
                        max_radius_edge=q["max_radius_edge"], volume_mm3=q["volume_mm3"],
                        surface_volume_mm3=signed_volume(v, f), seconds=time.perf_counter() - start,
-                       sizing=sizing.as_dict())
+                       sizing=sizing.as_dict(), surface_edge_mm=float(surface_edge), refinement=refinement)
     return nodes, tets, result
 
 
+def _auto_choice(problem):
+    """``(backend, reason)`` of the 'auto' choice: gmsh for clean surfaces, fTetWild for defects;
+    CGAL (if installed), then fTetWild, when gmsh cannot be loaded (the reason says why)."""
+    if problem:
+        return "tetwild", f"auto: surface {problem}"
+    missing = gmsh_unavailable()
+    if missing is None:
+        return "gmsh", "auto: clean closed surface"
+    if cgal_available():
+        return "cgal", f"auto: clean closed surface, gmsh unavailable ({missing})"
+    return "tetwild", f"auto: clean closed surface, but gmsh unavailable ({missing}): fTetWild, slower"
+
+
 def surface_problem(vertices, faces):
-    """``None`` if CGAL can mesh the surface, else what is wrong with it (for messages)."""
+    """``None`` if gmsh or CGAL can mesh the surface (closed, oriented, manifold, free of
+    self-intersections), else what is wrong with it (for messages)."""
+    from .self_intersections import find_self_intersections
     v, f = as_surface(vertices, faces, stage=STAGE)
-    with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
-        return _cgal_check(v, f, tmp)[0]
-
-
-# --- CGAL Mesh_3 ----------------------------------------------------------------------------------
-
-def _cgal_check(vertices, faces, tmp):
-    """``(problem or None, Polyhedron_3 or None)``."""
-    topo = topology(faces)
+    topo = topology(f)
     if topo.boundary_edges:
-        return f"has {topo.boundary_edges} boundary edges (holes)", None
+        return f"has {topo.boundary_edges} boundary edges (holes)"
     if topo.nonmanifold_edges:
-        return f"has {topo.nonmanifold_edges} non-manifold edges", None
+        return f"has {topo.nonmanifold_edges} non-manifold edges"
     if topo.misoriented_edges:
-        return f"has {topo.misoriented_edges} inconsistently oriented edges", None
-    poly = _cgal_polyhedron(vertices, faces, tmp)
-    if poly.size_of_facets() != len(faces):
-        return "is not a polyhedral 2-manifold (non-manifold vertices or duplicated faces)", None
-    from CGAL.CGAL_Polygon_mesh_processing import does_self_intersect
-    if does_self_intersect(poly):
-        return "intersects itself", None
-    return None, poly
+        return f"has {topo.misoriented_edges} inconsistently oriented edges"
+    pinched = nonmanifold_vertices(f)
+    if pinched:
+        return f"has {pinched} non-manifold vertices (sheets touching at a vertex)"
+    if len(find_self_intersections(v, f)):
+        return "intersects itself"
+    return None
 
+
+def nonmanifold_vertices(faces):
+    """Vertices whose faces form more than one fan (umbrella), on an edge-manifold surface: the
+    corners of a vertex are joined across the edges they share, one component per fan."""
+    f = np.asarray(faces, dtype=np.int64)
+    _, inv = unique_edges(f)
+    corner = np.arange(3 * len(f)).reshape(-1, 3)
+    # half-edge k of face i runs f[i, k] -> f[i, k+1]; its two ends are corners k and k+1
+    start_corner, end_corner = corner.ravel(), np.roll(corner, -1, axis=1).ravel()
+    order = np.argsort(inv, kind="stable")
+    same = inv[order[1:]] == inv[order[:-1]]
+    a, b = order[:-1][same], order[1:][same]   # the two half-edges of each interior edge
+    # opposite half-edges: a's start vertex is b's end vertex
+    rows = np.concatenate([start_corner[a], end_corner[a]])
+    cols = np.concatenate([end_corner[b], start_corner[b]])
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * len(f), 3 * len(f)))
+    fans = connected_components(graph, directed=False)[0]
+    return int(fans - len(np.unique(f)))
+
+
+def cgal_available():
+    try:
+        import CGAL.CGAL_Mesh_3  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# --- gmsh -----------------------------------------------------------------------------------------
+
+def surface_edge_length(vertices, faces, sizing):
+    """``(edge length in mm, what bounds it)`` of the remeshed surface for gmsh, from the sizing:
+
+    - ``facet_size`` is CGAL's bound on the radius of a surface facet's Delaunay ball; an
+      equilateral triangle of circumradius r has edges sqrt(3) r;
+    - ``cell_size`` bounds a tet's circumradius; a regular tet of edge a has circumradius
+      0.61 a, so edges of ``cell_size`` keep it with room for the shapes a mesher makes (muscle:
+      3 mm, which gives CGAL's tet count on the real muscles, below);
+    - ``facet_distance``: a chord of length h on a radius R is sqrt(h^2/(8R)) deep, so
+      h = sqrt(8 R facet_distance), with R the 10th percentile of the local radii of curvature;
+    - thin structures: the edge is at most the mean thickness 2V/A (a slab of thickness t: t),
+      so that a cartilage a few voxels thick still gets tets across it."""
+    bounds = {"facet size": sqrt(3.0) * sizing.facet_size, "cell size": sizing.cell_size}
+    radius = np.percentile(curvature_radii(vertices, faces), CURVATURE_PERCENTILE)
+    bounds["facet distance"] = max(MIN_CURVATURE_EDGE_MM, sqrt(8.0 * radius * sizing.facet_distance))
+    bounds["thickness"] = 2.0 * signed_volume(vertices, faces) / surface_area(vertices, faces)
+    why = min(bounds, key=bounds.get)
+    return max(MIN_EDGE_MM, bounds[why]), why
+
+
+def surface_area(vertices, faces):
+    return 0.5 * float(np.linalg.norm(face_normals(vertices, faces, unit=False), axis=1).sum())
+
+
+def curvature_radii(vertices, faces):
+    """Per vertex, the smallest radius of curvature over its edges: edge length / angle between
+    the two vertex normals (area-weighted)."""
+    normals = vertex_normals(vertices, faces)
+    edges, _ = unique_edges(faces)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", normals[edges[:, 0]], normals[edges[:, 1]]), -1.0, 1.0))
+    curvature = np.zeros(len(vertices))
+    k = angle / np.maximum(length, 1e-12)
+    np.maximum.at(curvature, edges[:, 0], k)
+    np.maximum.at(curvature, edges[:, 1], k)
+    return 1.0 / np.maximum(curvature[np.unique(faces)], 1e-9)
+
+
+def vertex_normals(vertices, faces):
+    n = face_normals(vertices, faces, unit=False)
+    out = np.zeros_like(np.asarray(vertices, dtype=np.float64))
+    for k in range(3):
+        np.add.at(out, faces[:, k], n)
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.where(length > 0, length, 1.0)
+
+
+def remesh_surface(vertices, faces, edge, facet_distance):
+    """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox's C++ implementation: split, collapse,
+    flip, tangential relaxation, projection onto the input) to triangles of edge ``edge``, then a
+    uniform offset along the vertex normals that gives back the input's volume (the projected
+    vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``)."""
+    from gpytoolbox_bindings import _remesh_botsch_cpp_impl
+    v, f = vertices, faces
+    if len(faces) > PRESIMPLIFY_FACTOR * surface_area(vertices, faces) / (0.43 * edge * edge):
+        # far finer than the target: a cheap error-bounded simplification first (tibia_l: remeshing
+        # 59k triangles took 2.2 s, the 2.4k-triangle simplification 0.2 s)
+        v, f = simplify_surface(vertices, faces, facet_distance * PRESIMPLIFY_DISTANCE)
+    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int32),
+                                   REMESH_ITERATIONS, float(edge), np.zeros(0, dtype=np.int32),
+                                   np.zeros((0, 2), dtype=np.int32), True)
+    u, g = np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
+    if len(g) == 0:
+        return u, g
+    u, g, _ = remove_unused_vertices(u, g)
+    offset = (signed_volume(vertices, faces) - signed_volume(u, g)) / surface_area(u, g)
+    return u + np.clip(offset, -facet_distance, facet_distance) * vertex_normals(u, g), g
+
+
+def gmsh_unavailable():
+    """``None`` if gmsh and the remesher load, else why not (one line)."""
+    try:
+        import_gmsh()
+        import gpytoolbox_bindings  # noqa: F401
+    except SinewError as err:
+        return err.message
+    except ImportError as err:
+        return f"gpytoolbox: {err}"
+    return None
+
+
+_GMSH = None
+
+
+def import_gmsh():
+    """The ``gmsh`` module, with its shared library found where Blender put it.
+
+    The gmsh wheel holds ``gmsh.py`` and, in ``gmsh-<version>.data/data/lib/``, the library
+    (libgmsh.so.4.15, libgmsh.4.15.dylib, gmsh-4.15.dll). pip moves that folder to ``<prefix>/lib``,
+    where gmsh.py looks; Blender's extension installer extracts the wheel as it is, so the library
+    stays under ``site-packages/gmsh-<version>.data/data/lib/`` and gmsh.py, not finding it, would
+    load nothing (Linux: every call fails; Windows: the import fails). When gmsh.py's own places
+    hold no library, ``ctypes.util.find_library`` is answered with that path during the import."""
+    global _GMSH
+    if _GMSH is not None:
+        return _GMSH
+    import ctypes.util
+    spec = importlib.util.find_spec("gmsh")
+    if spec is None or spec.origin is None:
+        raise SinewError("the gmsh package is not installed", stage=STAGE)
+    library = _gmsh_library(Path(spec.origin).parent)
+    original = ctypes.util.find_library
+    if library is not None:
+        ctypes.util.find_library = lambda name: str(library) if "gmsh" in name else original(name)
+    try:
+        import gmsh
+    except OSError as err:  # a system library it links to is missing (Linux: libGLU, libXft, ...)
+        raise SinewError(f"gmsh's library does not load: {err}", stage=STAGE)
+    finally:
+        ctypes.util.find_library = original
+    if not hasattr(gmsh, "lib") or gmsh.lib is None or not hasattr(gmsh.lib, "gmshInitialize"):
+        raise SinewError("gmsh's library was not found next to gmsh.py", stage=STAGE)
+    _GMSH = gmsh
+    return gmsh
+
+
+def _gmsh_library(site):
+    """The gmsh shared library in a ``gmsh-*.data/data/lib`` folder of ``site``, or None."""
+    patterns = {"win32": "gmsh-*.dll", "darwin": "libgmsh*.dylib"}
+    pattern = patterns.get(sys.platform, "libgmsh.so*")
+    for folder in sorted(site.glob("gmsh-*.data/data/lib"), reverse=True):
+        found = sorted(folder.glob(pattern))
+        if found:
+            return found[0]
+    return None
+
+
+def _mesh_gmsh(vertices, faces, sizing, name):
+    """``(nodes, tets, surface triangles meshed, edge length, refinement note)``.
+
+    The surface is remeshed to the edge of :func:`surface_edge_length`, then gmsh's HXT fills it
+    (Delaunay refinement and optimisation, one thread: the objects run in parallel processes).
+    A surface that yields no tets or loses volume (thin: the remesher collapsed it, or the tets are
+    flat) is remeshed at half the edge, up to THIN_REFINEMENTS times; the note says so."""
+    missing = gmsh_unavailable()
+    if missing:
+        raise SinewError(f"the gmsh backend is unavailable: {missing}", obj=name, stage=STAGE)
+    gmsh = import_gmsh()
+    edge, why = surface_edge_length(vertices, faces, sizing)
+    interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
+    surface_volume = signed_volume(vertices, faces)
+    notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
+    for attempt in range(THIN_REFINEMENTS + 1):
+        v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance)
+        problem = _remeshed_problem(v, f, faces)
+        if problem is None:
+            try:
+                nodes, tets = _gmsh_volume(gmsh, v, f, interior if attempt == 0 else edge)
+            except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
+                problem = f"gmsh: {str(err)[:80]}"
+            else:
+                kept = abs(tet_volumes(nodes, tets)).sum() / surface_volume if len(tets) else 0.0
+                if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
+                    return nodes, tets, len(f), edge, "; ".join(notes)
+                problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
+        if attempt == THIN_REFINEMENTS:
+            raise SinewError(f"gmsh could not mesh it ({problem}) even at {edge:.2g} mm edges; "
+                             "try the tetwild backend", obj=name, stage=STAGE)
+        notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
+        edge /= 2.0
+        interior = edge
+
+
+def _remeshed_problem(v, f, input_faces):
+    if len(f) == 0:
+        return "remeshing left no triangles"
+    topo = topology(f)
+    if not (topo.closed and topo.oriented):
+        return "remeshed surface not closed"
+    if topo.components < face_components(input_faces)[0]:
+        return "remeshing collapsed a shell"
+    return None
+
+
+def _gmsh_volume(gmsh, vertices, faces, max_edge):
+    """gmsh HXT on the closed surface: one discrete surface per shell, one volume per outer shell
+    with the shells nested in it as holes. ``(nodes, tets)`` (tets in any orientation)."""
+    label, groups = shell_nesting(vertices, faces)
+    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.NumThreads", 1)
+        gmsh.model.add("sinew")
+        loops = {}
+        for component in range(label.max() + 1):
+            f = faces[label == component]
+            used = np.unique(f)
+            tag = gmsh.model.addDiscreteEntity(2)
+            gmsh.model.mesh.addNodes(2, tag, used + 1, vertices[used].ravel())
+            gmsh.model.mesh.addElementsByType(tag, 2, [], (f + 1).ravel())
+            loops[component] = gmsh.model.geo.addSurfaceLoop([tag])
+        for group in groups:
+            gmsh.model.geo.addVolume([loops[c] for c in group])
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", float(max_edge))
+        gmsh.option.setNumber("Mesh.Algorithm3D", 10)  # HXT: 5-10x faster than Delaunay here, better angles
+        gmsh.model.mesh.generate(3)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        _, element_nodes = gmsh.model.mesh.getElementsByType(4)
+    finally:
+        gmsh.finalize()
+    tags = np.asarray(tags, dtype=np.int64)
+    index = np.full(int(tags.max()) + 1 if len(tags) else 1, -1, dtype=np.int64)
+    index[tags] = np.arange(len(tags))
+    tets = index[np.asarray(element_nodes, dtype=np.int64).reshape(-1, 4)]
+    return np.asarray(coords, dtype=np.float64).reshape(-1, 3), tets
+
+
+# --- CGAL Mesh_3 (optional) -----------------------------------------------------------------------
 
 def _cgal_polyhedron(vertices, faces, tmp):
     from CGAL.CGAL_Polyhedron_3 import Polyhedron_3
@@ -240,17 +509,17 @@ def _mesh_cgal(poly, sizing, tmp):
     return read_medit(out)
 
 
-def _mesh_cgal_shells(vertices, faces, poly, sizing, tmp):
+def _mesh_cgal_shells(vertices, faces, sizing, tmp, name):
     """Mesh_3 on each outer shell (with the shells nested in it) separately, merged.
 
     Mesh_3 seeds its refinement from a few points found by shooting rays at the whole domain; on a
     surface of several disjoint shells it silently leaves shells without tets (two 8 mm spheres:
     one meshed, one empty), so each outer shell gets its own domain."""
-    groups = shell_groups(vertices, faces)
-    if len(groups) == 1:
-        return _mesh_cgal(poly, sizing, tmp)
+    if not cgal_available():
+        raise SinewError("the cgal backend needs the optional package 'cgal' (no wheels for "
+                         "Python 3.13); use the gmsh backend", obj=name, stage=STAGE)
     all_nodes, all_tets, offset = [], [], 0
-    for group in groups:
+    for group in shell_groups(vertices, faces):
         v, f, _ = remove_unused_vertices(vertices, faces[group])
         nodes, tets = _mesh_cgal(_cgal_polyhedron(v, f, tmp), sizing, tmp)
         all_nodes.append(nodes)
@@ -261,10 +530,17 @@ def _mesh_cgal_shells(vertices, faces, poly, sizing, tmp):
 
 def shell_groups(vertices, faces):
     """Face indices of each outer shell together with the shells that lie inside it."""
+    label, groups = shell_nesting(vertices, faces)
+    return [np.flatnonzero(np.isin(label, group)) for group in groups]
+
+
+def shell_nesting(vertices, faces):
+    """``(label (m,) component of each face, groups)``: one list of components per outer shell,
+    the outer shell first, then the shells nested inside it (cavities, islands in them)."""
     from .self_intersections import winding_numbers
     n, label = face_components(faces)
     if n == 1:
-        return [np.arange(len(faces))]
+        return label, [[0]]
     points = vertices[faces[np.unique(label, return_index=True)[1], 0]]
     container = np.full(n, -1)
     for j in range(n):
@@ -275,8 +551,7 @@ def shell_groups(vertices, faces):
     while (container >= 0).any() and not np.isin(container[container >= 0], outer).all():
         nested = (container >= 0) & ~np.isin(container, outer)
         container[nested] = container[container[nested]]  # up to the outermost shell
-    owner = np.where(container < 0, np.arange(n), container)
-    return [np.flatnonzero(owner[label] == k) for k in outer]
+    return label, [[int(k)] + np.flatnonzero(container == k).tolist() for k in outer]
 
 
 def read_medit(path):
