@@ -50,32 +50,36 @@ PARAMETERS = (
               "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
     Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "
               "distance (mm) so that nodes on their surface count as inside", 0.0, 20.0),
-    Parameter("tet_backend", "auto", "tetmesh", "Mesher", "auto: CGAL Mesh_3 for clean closed surfaces, "
-              "fTetWild (pytetwild) where defects remain; or force one", choices=("auto", "cgal", "tetwild")),
+    Parameter("tet_backend", "auto", "tetmesh", "Mesher", "auto: gmsh (surface remeshed to the sizing below, "
+              "then HXT) for clean closed surfaces, fTetWild (pytetwild) where defects remain; or force one (cgal: "
+              "CGAL Mesh_3, only where the optional cgal package is installed)",
+              choices=("auto", "gmsh", "cgal", "tetwild")),
     Parameter("muscle_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
-              "(degrees) for soft tissue", 1.0, 30.0),
-    Parameter("muscle_facet_size", 5.0, "tetmesh", "Facet size", "Upper bound of surface facet radius (mm) "
-              "for soft tissue", 0.1, 1000.0),
+              "(degrees) for soft tissue (CGAL; gmsh's remeshed triangles are near-equilateral anyway)", 1.0, 30.0),
+    Parameter("muscle_facet_size", 5.0, "tetmesh", "Facet size", "Upper bound of the surface triangles' "
+              "circumradius (mm) for soft tissue", 0.1, 1000.0),
     Parameter("muscle_facet_distance", 0.5, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
-              "between facets and the input surface, soft tissue", 0.01, 100.0),
+              "between the surface triangles and the input surface, soft tissue (gmsh: sets the edge length "
+              "from the surface's curvature)", 0.01, 100.0),
     Parameter("muscle_cell_radius_edge", 1.25, "tetmesh", "Radius-edge", "Upper bound of the tets' "
-              "circumradius / shortest edge, soft tissue", 1.0, 10.0),
-    Parameter("muscle_cell_size", 3.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), soft "
-              "tissue", 0.1, 1000.0),
-    Parameter("muscle_perturb_bound", 0.0, "tetmesh", "Perturb to", "CGAL's sliver perturbation raises the "
+              "circumradius / shortest edge, soft tissue (CGAL)", 1.0, 10.0),
+    Parameter("muscle_cell_size", 3.0, "tetmesh", "Cell size", "Upper bound of tet size (mm), soft tissue: "
+              "CGAL bounds the circumradius, gmsh the edge length", 0.1, 1000.0),
+    Parameter("muscle_perturb_bound", 0.0, "tetmesh", "Perturb to", "CGAL only: its sliver perturbation raises the "
               "worst dihedral angles of soft tissue meshes and stops once all are above this (degrees; 0: as "
               "far as it gets, at most 10 s per object)", 0.0, 30.0),
     Parameter("bone_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
-              "(degrees) for bones", 1.0, 30.0),
-    Parameter("bone_facet_size", 15.0, "tetmesh", "Facet size", "Upper bound of surface facet radius (mm) "
-              "for bones", 0.1, 1000.0),
+              "(degrees) for bones (CGAL)", 1.0, 30.0),
+    Parameter("bone_facet_size", 15.0, "tetmesh", "Facet size", "Upper bound of the surface triangles' "
+              "circumradius (mm) for bones", 0.1, 1000.0),
     Parameter("bone_facet_distance", 0.75, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
-              "between facets and the input surface, bones", 0.01, 100.0),
+              "between the surface triangles and the input surface, bones (gmsh: sets the edge length from "
+              "the surface's curvature)", 0.01, 100.0),
     Parameter("bone_cell_radius_edge", 4.0, "tetmesh", "Radius-edge", "Upper bound of the tets' "
-              "circumradius / shortest edge, bones", 1.0, 10.0),
-    Parameter("bone_cell_size", 100.0, "tetmesh", "Cell size", "Upper bound of tet circumradius (mm), bones "
-              "(rigid, so coarse)", 0.1, 10000.0),
-    Parameter("bone_perturb_bound", 5.0, "tetmesh", "Perturb to", "CGAL's sliver perturbation on bone meshes "
+              "circumradius / shortest edge, bones (CGAL)", 1.0, 10.0),
+    Parameter("bone_cell_size", 100.0, "tetmesh", "Cell size", "Upper bound of tet size (mm), bones (rigid, "
+              "so coarse): CGAL bounds the circumradius, gmsh the edge length", 0.1, 10000.0),
+    Parameter("bone_perturb_bound", 5.0, "tetmesh", "Perturb to", "CGAL only: its sliver perturbation on bone meshes "
               "stops once every dihedral angle is above this (degrees; 0: as far as it gets). Bones are rigid, "
               "their tets never deform, and perturbing further took seconds per bone", 0.0, 30.0),
 )

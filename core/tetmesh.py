@@ -93,7 +93,7 @@ MIN_EDGE_MM = 0.2
 REMESH_ITERATIONS = 5         # 10 gives the same tet quality (soleus_l) at 1.5x the time
 PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many times the target triangles
 PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
-THIN_REFINEMENTS = 3          # halvings of the edge for surfaces that yield no or too few tets
+THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
 THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
 
 
@@ -187,7 +187,13 @@ def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tet
     if used == "tetwild":
         nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
     elif used == "gmsh":
-        nodes, tets, input_faces, surface_edge, refinement = _mesh_gmsh(v, f, sizing, name)
+        try:
+            nodes, tets, input_faces, surface_edge, refinement = _mesh_gmsh(v, f, sizing, name)
+        except SinewError as err:
+            if backend != "auto":
+                raise
+            used, reason = "tetwild", f"auto: {err.message}"
+            nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
     else:
         with tempfile.TemporaryDirectory(prefix="sinew_tetmesh_") as tmp:
             nodes, tets = _mesh_cgal_shells(v, f, sizing, tmp, name)
@@ -408,15 +414,15 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         raise SinewError(f"the gmsh backend is unavailable: {missing}", obj=name, stage=STAGE)
     gmsh = import_gmsh()
     edge, why = surface_edge_length(vertices, faces, sizing)
-    interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
+    interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = signed_volume(vertices, faces)
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
     for attempt in range(THIN_REFINEMENTS + 1):
         v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance)
-        problem = _remeshed_problem(v, f, faces)
+        problem = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
         if problem is None:
             try:
-                nodes, tets = _gmsh_volume(gmsh, v, f, interior if attempt == 0 else edge)
+                nodes, tets = _gmsh_volume(gmsh, v, f, interior)
             except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
                 problem = f"gmsh: {str(err)[:80]}"
             else:
@@ -425,21 +431,40 @@ def _mesh_gmsh(vertices, faces, sizing, name):
                     return nodes, tets, len(f), edge, "; ".join(notes)
                 problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
         if attempt == THIN_REFINEMENTS:
-            raise SinewError(f"gmsh could not mesh it ({problem}) even at {edge:.2g} mm edges; "
-                             "try the tetwild backend", obj=name, stage=STAGE)
+            break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
         edge /= 2.0
         interior = edge
+    # the input surface itself is clean and closed: gmsh fills it as it is (its triangles, finer)
+    notes.append(f"edge {edge:.2g} mm: {problem}; meshed the input surface as it is")
+    try:
+        nodes, tets = _gmsh_volume(gmsh, vertices, faces, first_interior)
+    except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
+        raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})",
+                         obj=name, stage=STAGE)
+    return nodes, tets, len(faces), 0.0, "; ".join(notes)
 
 
-def _remeshed_problem(v, f, input_faces):
+def _remeshed_problem(v, f, input_vertices, input_faces, reach):
+    """Why the remeshed surface does not stand for the input, or None. ``reach``: edge + facet
+    distance, the farthest an input point may be from the nearest remeshed vertex."""
+    from scipy.spatial import cKDTree
     if len(f) == 0:
         return "remeshing left no triangles"
     topo = topology(f)
     if not (topo.closed and topo.oriented):
         return "remeshed surface not closed"
-    if topo.components < face_components(input_faces)[0]:
-        return "remeshing collapsed a shell"
+    # a part thinner than the edge can shrink to a sliver that still closes: input vertices then lie
+    # far from every remeshed vertex (on a faithful remesh: ~0.6 edge + the facet distance)
+    samples = np.concatenate([input_vertices[np.unique(input_faces)], input_vertices[input_faces].mean(axis=1)])
+    far = np.isinf(cKDTree(v).query(samples, distance_upper_bound=reach)[0])
+    if far.any():
+        return f"{int(far.sum())} input points farther than {reach:.2g} mm from the remeshed surface"
+    if topo.components != face_components(input_faces)[0]:
+        return "remeshing cut a thin part through or collapsed a shell"
+    from .self_intersections import find_self_intersections
+    if len(find_self_intersections(v, f)):  # a part thinner than the edge folded onto itself
+        return "remeshed surface intersects itself"
     return None
 
 

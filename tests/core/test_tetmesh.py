@@ -13,9 +13,14 @@ from scipy.spatial import ConvexHull, Delaunay
 from core.errors import SinewError
 from core.mesh import signed_volume, topology
 from core.phantom import swept_tube
-from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, call_in_subprocess, clean_tets,
-                          sizing_for_role, surface_problem, tet_boundary_faces, tet_quality,
-                          tetrahedralize, tetrahedralize_in_subprocess)
+from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, call_in_subprocess, cgal_available, clean_tets,
+                          gmsh_unavailable, nonmanifold_vertices, sizing_for_role, surface_problem,
+                          tet_boundary_faces, tet_element_quality, tet_quality, tetrahedralize,
+                          tetrahedralize_in_subprocess)
+
+needs_cgal = pytest.mark.skipif(not cgal_available(), reason="the optional cgal package is not installed "
+                                "(no wheels for Python 3.13)")
+needs_gmsh = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
 
 
 # --- independent checks ---------------------------------------------------------------------------
@@ -140,27 +145,164 @@ def test_boundary_faces_of_one_tet_point_outward():
     assert (np.einsum("ij,ij->i", n, centre_to_face) > 0).all()
 
 
-# --- CGAL -----------------------------------------------------------------------------------------
+# --- surface checks (no mesher needed) ------------------------------------------------------------
+
+def test_surface_problem_names_each_defect():
+    v, f = sphere(10.0, n=200)
+    assert surface_problem(v, f) is None
+    assert "boundary edges" in surface_problem(v, f[1:])
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert "inconsistently oriented" in surface_problem(v, flipped)
+    # two spheres sharing one vertex: edge-manifold, but the shared vertex has two fans
+    vb, fb = sphere(10.0, n=200, centre=(0, 0, 0))
+    top = np.argmax(v[:, 2])
+    vb = vb - vb[np.argmin(vb[:, 2])] + v[top]
+    both_v = np.concatenate([v, vb])
+    fb2 = fb + len(v)
+    fb2[fb2 == np.argmin(vb[:, 2]) + len(v)] = top
+    both_f = np.concatenate([f, fb2])
+    assert nonmanifold_vertices(both_f) == 1 and nonmanifold_vertices(f) == 0
+    assert "non-manifold vertices" in surface_problem(both_v, both_f)
+    va, fa = sphere(10.0, n=200, centre=(8, 0, 0))
+    assert surface_problem(np.concatenate([v, va]), np.concatenate([f, fa + len(v)])) == "intersects itself"
+
+
+# --- gmsh (the default) ---------------------------------------------------------------------------
 
 FINE = Sizing(facet_size=3.0, facet_distance=0.1, cell_radius_edge=1.25, cell_size=3.0)
 
 
-def test_cgal_sphere():
+@needs_gmsh
+def test_gmsh_is_the_auto_choice_on_a_sphere():
     v, f = sphere(15.0)
     nodes, tets, result = tetrahedralize(v, f, sizing=FINE)
-    assert result.backend == "cgal" and result.reason.startswith("auto")
+    assert result.backend == "gmsh" and result.reason == "auto: clean closed surface"
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.01)
+    assert result.min_dihedral_deg > 12 and 2.0 < result.surface_edge_mm <= 3.0
+    assert result.refinement == ""
+
+
+@needs_gmsh
+def test_gmsh_meshes_every_shell_and_keeps_a_cavity():
+    va, fa = sphere(10.0, n=400)
+    vb, fb = sphere(10.0, n=400, centre=(40, 0, 0))
+    vc, fc = sphere(4.0, n=200, centre=(40, 0, 0))
+    v = np.concatenate([va, vb, vc])
+    f = np.concatenate([fa, fb + len(va), fc[:, ::-1] + len(va) + len(vb)])   # the small one a cavity
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
+    assert result.backend == "gmsh" and n_components(tets) == 2
+    expected = signed_volume(v, f)  # the cavity's inward shell counts negative
+    assert volumes(nodes, tets).sum() == pytest.approx(expected, rel=0.02)
+    centre = nodes[tets].mean(axis=1)
+    assert not (np.linalg.norm(centre - [40, 0, 0], axis=1) < 3.5).any()   # nothing inside the cavity
+
+
+@needs_gmsh
+@pytest.mark.parametrize("name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)),
+                                                  ("tibia_l", BONE_SIZING, (1500, 15000))])
+def test_gmsh_real_surfaces(name, sizing, elements):
+    v, f = real_surface(name)
+    nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name)
+    assert result.backend == "gmsh"
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.01)
+    assert elements[0] < len(tets) < elements[1]
+    dihedral, _ = tet_element_quality(nodes, tets)
+    assert result.min_dihedral_deg > 12 and np.percentile(dihedral, 1) > 15
+    assert result.input_faces < len(f)  # remeshed coarser than the segmentation's triangles
+
+
+@needs_gmsh
+@pytest.mark.parametrize("thickness", [0.6, 0.3])
+def test_gmsh_thin_slab_gets_tets_across_it(thickness):
+    """A slab 40 x 30 mm and `thickness` thin at most (a cartilage after the 1 mm overlap offset):
+    the soft-tissue edge (3 mm) is far thicker than it; the edge follows the thickness instead."""
+    v, f = sphere(1.0, n=2000)
+    v = v * [20.0, 15.0, thickness]
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="cartilage")
+    assert result.backend == "gmsh" and "thickness" in result.refinement
+    assert result.surface_edge_mm <= 2 * thickness
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.02)
+    assert result.min_dihedral_deg > 10
+
+
+@needs_gmsh
+def test_gmsh_real_cartilage_thinned_by_an_offset():
+    """cartilage_tibia_distal_l (1.4 mm mean thickness) moved 0.4 mm inwards, cleaned by stage 4 as
+    the pipeline would: it still gets tets keeping its volume."""
+    from core.overlaps import raw_offset
+    from core.self_intersections import remove_self_intersections
+    v, f = real_surface("cartilage_tibia_distal_l")
+    v, f, _ = remove_self_intersections(raw_offset(v, f, -0.4), f)
+    assert surface_problem(v, f) is None
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="cartilage_tibia_distal_l")
+    assert result.backend == "gmsh" and result.surface_edge_mm < MUSCLE_SIZING.cell_size
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
+
+
+@needs_gmsh
+def test_gmsh_refuses_a_surface_with_a_hole():
+    v, f = sphere(15.0)
+    with pytest.raises(SinewError, match="gmsh needs a clean closed surface.*boundary edges"):
+        tetrahedralize(v, f[3:], backend="gmsh")
+
+
+def test_gmsh_loads_from_the_layout_blender_extracts(tmp_path):
+    """Blender's extension installer extracts a wheel as it is (Root-Is-Purelib: true), so gmsh.py
+    sits in site-packages and its library in gmsh-<version>.data/data/lib/, where gmsh.py does not
+    look: import_gmsh finds it there."""
+    import subprocess
+    import sys
+    gmsh_spec = __import__("importlib").util.find_spec("gmsh")
+    if gmsh_spec is None:
+        pytest.skip("gmsh is not installed")
+    import glob
+    import os
+    import shutil
+    prefix = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(gmsh_spec.origin))))
+    libraries = glob.glob(os.path.join(prefix, "lib", "*gmsh*.so*")) + glob.glob(os.path.join(prefix, "lib", "*gmsh*.dylib")) \
+        + glob.glob(os.path.join(prefix, "Lib", "gmsh-*.dll"))
+    if not libraries:
+        pytest.skip("gmsh's library is not in <prefix>/lib")
+    site = tmp_path / "site-packages"
+    lib = site / "gmsh-4.15.2.data" / "data" / "lib"
+    lib.mkdir(parents=True)
+    shutil.copy(gmsh_spec.origin, site / "gmsh.py")
+    os.symlink(libraries[0], lib / os.path.basename(libraries[0]))
+    root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), root]))
+    plain = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path[:0] = {[str(site)]!r}; import gmsh; "
+                            "gmsh.initialize()"], capture_output=True, text=True, env=env)
+    assert plain.returncode != 0   # gmsh.py alone does not find it
+    ours = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path[:0] = {[str(site), root]!r}; "
+                           "from core.tetmesh import import_gmsh; g = import_gmsh(); g.initialize(); "
+                           "print(g.__file__, g.option.getString('General.Version'))"],
+                          capture_output=True, text=True, env=env)
+    assert ours.returncode == 0, ours.stderr
+    assert str(site) in ours.stdout and "4.15" in ours.stdout
+
+
+# --- CGAL (optional) ------------------------------------------------------------------------------
+
+@needs_cgal
+def test_cgal_sphere():
+    v, f = sphere(15.0)
+    nodes, tets, result = tetrahedralize(v, f, sizing=FINE, backend="cgal")
+    assert result.backend == "cgal" and result.reason == "requested"
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.02)
     assert result.min_dihedral_deg > 5 and result.max_radius_edge < 3
     assert np.linalg.norm(nodes, axis=1).max() < 15.0 + 1e-6  # inscribed in the input surface
 
 
+@needs_cgal
 def test_table_1_muscle_sizing_loses_little_volume_on_a_small_sphere():
     v, f = sphere(15.0)
-    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, backend="cgal")
     # facet distance 0.5 mm on a 15 mm radius: the inscribed mesh loses a few percent, never gains
     assert 0.95 < volumes(nodes, tets).sum() / signed_volume(v, f) < 1.0
 
 
+@needs_cgal
 def test_cgal_cylinder_from_the_phantom_sweep():
     t = np.linspace(0, 1, 40)
     centre = np.c_[0 * t, 0 * t, 60 * t]
@@ -172,11 +314,12 @@ def test_cgal_cylinder_from_the_phantom_sweep():
     assert result.volume_mm3 < signed_volume(v, f)
 
 
+@needs_cgal
 @pytest.mark.parametrize("name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)),
                                                   ("tibia_l", BONE_SIZING, (1500, 6000))])
 def test_cgal_real_surfaces(name, sizing, elements):
     v, f = real_surface(name)
-    nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name)
+    nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name, backend="cgal")
     assert result.backend == "cgal"
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
     assert elements[0] < len(tets) < elements[1]
@@ -185,6 +328,7 @@ def test_cgal_real_surfaces(name, sizing, elements):
     assert d["surface_volume_mm3"] == pytest.approx(signed_volume(v, f)) and d["sizing"]["cell_size"] == sizing.cell_size
 
 
+@needs_cgal
 def test_cgal_refuses_a_surface_with_a_hole():
     v, f = sphere(15.0)
     with pytest.raises(SinewError, match="boundary edges"):
@@ -194,7 +338,7 @@ def test_cgal_refuses_a_surface_with_a_hole():
 def test_bad_arguments_raise_sinew_error():
     v, f = sphere(10.0, n=100)
     with pytest.raises(SinewError, match="backend"):
-        tetrahedralize(v, f, backend="gmsh")
+        tetrahedralize(v, f, backend="netgen")
     with pytest.raises(SinewError, match="unknown tetwild option"):
         tetrahedralize(v, f, backend="tetwild", tetwild_options={"speed": 11})
     with pytest.raises(SinewError, match="Sizing"):
@@ -293,12 +437,12 @@ def test_worker_cancel_event_kills_it():
 def test_tetrahedralize_in_subprocess_matches_in_process():
     v, f = sphere(12.0, n=300)
     nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, timeout=120)
-    assert result.backend == "cgal"
+    assert result.backend in ("gmsh", "cgal")
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
     _, _, result2 = tetrahedralize(v, f, sizing=FINE)
     assert result.volume_mm3 == pytest.approx(result2.volume_mm3, rel=0.01)
     with pytest.raises(SinewError, match="boundary edges"):
-        tetrahedralize_in_subprocess(v, f[2:], backend="cgal", sizing=Sizing(
+        tetrahedralize_in_subprocess(v, f[2:], backend="gmsh", sizing=Sizing(
             facet_size=5, facet_distance=0.5, cell_radius_edge=2, cell_size=4))
 
 
