@@ -287,8 +287,8 @@ def main():
         ap.add_argument("--workers", type=int, default=2),
         ap.add_argument("--skip-leg-tetmesh", action="store_true",
                         help="stop the whole leg before tet meshing (and export)"),
-        ap.add_argument("--leg-tet-backend", default="cgal", choices=("auto", "cgal", "tetwild"),
-                        help="whole leg: 'cgal' keeps the run bounded (objects CGAL refuses fail with the "
+        ap.add_argument("--leg-tet-backend", default="gmsh", choices=("auto", "gmsh", "cgal", "tetwild"),
+                        help="whole leg: 'gmsh' keeps the run bounded (objects it refuses fail with the "
                              "reason); 'auto' sends them to fTetWild, minutes each"),
         ap.add_argument("--timeout", type=float, default=900.0)))
     print(f"baseline (interpreter + numpy/scipy/manifold3d/core imported): {baseline_rss_mb():.0f} MB RSS")

@@ -37,7 +37,7 @@ def test_every_object_finishes_with_a_valid_tet_mesh(lower_leg_run):
         assert len(v) == surface["vertices"] and topology(f).closed
         tets = entry["tets"]
         assert tets["elements"] > 100 and tets["inverted"] == 0 and tets["min_dihedral_deg"] > 0, name
-        assert entry["stages"]["tetmesh"]["backend"] == "cgal", (name, entry["stages"]["tetmesh"]["reason"])
+        assert entry["stages"]["tetmesh"]["backend"] == "gmsh", (name, entry["stages"]["tetmesh"]["reason"])
     for pair in report["overlaps"]:
         assert pair["volume_after_mm3"] == pytest.approx(0.0, abs=1e-3), pair
     for fmt in ("feb", "inp", "vtu", "blend"):

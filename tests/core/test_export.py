@@ -481,7 +481,7 @@ def test_reports_count_what_the_files_hold(tmp_path):
 
 
 def test_calculix_solves_the_exported_phantom(tmp_path, phantom):
-    """Phantom objects CGAL can mesh (coarse sizing for speed), node sets from the hulls, all three
+    """Phantom objects the default mesher meshes (coarse sizing for speed), node sets from the hulls, all three
     files written; ccx must end normally with finite displacements and the bones held still."""
     from core.hulls import node_sets, object_hulls
     from core.tetmesh import Sizing, tetrahedralize
@@ -491,7 +491,7 @@ def test_calculix_solves_the_exported_phantom(tmp_path, phantom):
     for obj in phantom.objects:
         if obj.name == "gastrocnemius":  # the fold makes it a tetwild case, which is slow
             continue
-        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, backend="cgal", name=obj.name)
+        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, name=obj.name)
         sets = node_sets(nodes, object_hulls(obj)) if obj.role != "bone" else {}
         parts.append(Part(obj.name, obj.role, nodes, tets, sets))
     model = FEModel.with_superior(phantom.name, parts, phantom.superior)

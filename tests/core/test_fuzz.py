@@ -223,12 +223,15 @@ TINY = tetmesh.Sizing(facet_size=4.0, facet_distance=0.5, cell_radius_edge=2.0, 
 @FEW
 @given(st.one_of(closed_meshes(max_subdivisions=1), closed_meshes(max_subdivisions=1),
                  broken_meshes(max_subdivisions=1)))
-def test_tetmesh_cgal(mesh):
+@pytest.mark.parametrize("backend", [
+    pytest.param("gmsh", marks=pytest.mark.skipif(tetmesh.gmsh_unavailable() is not None, reason="gmsh unavailable")),
+    pytest.param("cgal", marks=pytest.mark.skipif(not tetmesh.cgal_available(), reason="cgal not installed"))])
+def test_tetmesh_clean_surface_backends(backend, mesh):
     v, f = mesh
     scale = np.ptp(np.asarray(v)[np.isfinite(v).all(axis=1)], axis=0).max(initial=1.0) / 20.0
     sizing = tetmesh.Sizing(facet_size=4.0 * scale, facet_distance=0.5 * scale, cell_radius_edge=2.0,
                             cell_size=4.0 * scale)
-    out = run(lambda: tetmesh.tetrahedralize(v, f, sizing=sizing, backend="cgal"))
+    out = run(lambda: tetmesh.tetrahedralize(v, f, sizing=sizing, backend=backend))
     if out is not None:
         nodes, tets, result = out
         p = nodes[tets]
@@ -238,13 +241,13 @@ def test_tetmesh_cgal(mesh):
 
 
 def test_tetmesh_meshes_every_shell():
-    """CGAL Mesh_3 alone left one of two disjoint spheres without tets."""
+    """CGAL Mesh_3 alone left one of two disjoint spheres without tets; the default mesher must not."""
     a = icosphere(8.0, 2, centre=(0, -15, 0))
     b = icosphere(5.0, 2, centre=(0, 15, 0))
     c = icosphere(3.0, 2, centre=(0, -15, 0))  # a cavity inside a
     v = np.vstack([a[0], b[0], c[0]])
     f = np.vstack([a[1], b[1] + len(a[0]), c[1][:, ::-1] + len(a[0]) + len(b[0])])
-    nodes, tets, result = tetmesh.tetrahedralize(v, f, sizing=TINY, backend="cgal")
+    nodes, tets, result = tetmesh.tetrahedralize(v, f, sizing=TINY)
     centroid = nodes[tets].mean(axis=1)
     assert (centroid[:, 1] > 0).sum() > 10 and (centroid[:, 1] < 0).sum() > 10
     assert not (np.linalg.norm(centroid - (0, -15, 0), axis=1) < 2.5).any()  # the cavity stays empty
