@@ -68,6 +68,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .errors import SinewError
 from .mesh import (
@@ -322,19 +323,28 @@ def vertex_normals(vertices, faces):
     return out / np.where(length > 0, length, 1.0)
 
 
-def remesh_surface(vertices, faces, edge, facet_distance):
+def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
     """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox's C++ implementation: split, collapse,
     flip, tangential relaxation, projection onto the input) to triangles of edge ``edge``, then a
     uniform offset along the vertex normals that gives back the input's volume (the projected
-    vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``)."""
+    vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``).
+    ``keep``: indices of input vertices that stay as they are (with the input's triangles between
+    them), for parts thinner than the edge."""
     from gpytoolbox_bindings import _remesh_botsch_cpp_impl
     v, f = vertices, faces
-    if len(faces) > PRESIMPLIFY_FACTOR * surface_area(vertices, faces) / (0.43 * edge * edge):
+    fixed = np.zeros(0, dtype=np.int32)
+    if keep is not None and len(keep):
+        # the remesher keeps its first len(fixed) vertices: put them first
+        order = np.concatenate([keep, np.setdiff1d(np.arange(len(vertices)), keep)])
+        position = np.empty(len(vertices), dtype=np.int64)
+        position[order] = np.arange(len(vertices))
+        v, f, fixed = vertices[order], position[faces], np.arange(len(keep), dtype=np.int32)
+    elif len(faces) > PRESIMPLIFY_FACTOR * surface_area(vertices, faces) / (0.43 * edge * edge):
         # far finer than the target: a cheap error-bounded simplification first (tibia_l: remeshing
         # 59k triangles took 2.2 s, the 2.4k-triangle simplification 0.2 s)
         v, f = simplify_surface(vertices, faces, facet_distance * PRESIMPLIFY_DISTANCE)
     u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int32),
-                                   REMESH_ITERATIONS, float(edge), np.zeros(0, dtype=np.int32),
+                                   REMESH_ITERATIONS, float(edge), fixed,
                                    np.zeros((0, 2), dtype=np.int32), True)
     u, g = np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
     if len(g) == 0:
@@ -372,7 +382,10 @@ def import_gmsh():
     if _GMSH is not None:
         return _GMSH
     import ctypes.util
-    spec = importlib.util.find_spec("gmsh")
+    try:
+        spec = importlib.util.find_spec("gmsh")
+    except ValueError:  # sys.modules["gmsh"] is None: imports of it are blocked
+        spec = None
     if spec is None or spec.origin is None:
         raise SinewError("the gmsh package is not installed", stage=STAGE)
     library = _gmsh_library(Path(spec.origin).parent)
@@ -407,8 +420,15 @@ def _mesh_gmsh(vertices, faces, sizing, name):
 
     The surface is remeshed to the edge of :func:`surface_edge_length`, then gmsh's HXT fills it
     (Delaunay refinement and optimisation, one thread: the objects run in parallel processes).
-    A surface that yields no tets or loses volume (thin: the remesher collapsed it, or the tets are
-    flat) is remeshed at half the edge, up to THIN_REFINEMENTS times; the note says so."""
+    Thin parts, in the order tried (the note in TetResult.refinement says what was done):
+
+    1. a part thinner than the edge that the remesher shrank (input points far from the remeshed
+       surface): the input's vertices around it are kept as they are (local refinement: the
+       segmentation's own ~1 mm triangles there) and the rest remeshed again at the same edge;
+    2. a remesh that still does not stand for the input (folded, cut through) or tets that do not
+       keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times;
+    3. the input surface as it is (clean and closed: gmsh fills its own triangles).
+    """
     missing = gmsh_unavailable()
     if missing:
         raise SinewError(f"the gmsh backend is unavailable: {missing}", obj=name, stage=STAGE)
@@ -417,9 +437,10 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = signed_volume(vertices, faces)
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    for attempt in range(THIN_REFINEMENTS + 1):
-        v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance)
-        problem = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
+    keep, halvings = None, 0
+    while True:
+        v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance, keep=keep)
+        problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
         if problem is None:
             try:
                 nodes, tets = _gmsh_volume(gmsh, v, f, interior)
@@ -430,11 +451,14 @@ def _mesh_gmsh(vertices, faces, sizing, name):
                 if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
                     return nodes, tets, len(f), edge, "; ".join(notes)
                 problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
-        if attempt == THIN_REFINEMENTS:
+        if far is not None and keep is None:
+            keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
+            notes.append(f"edge {edge:.2g} mm: {problem}; kept the input's {len(keep)} vertices there")
+            continue
+        if halvings == THIN_REFINEMENTS:
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
-        edge /= 2.0
-        interior = edge
+        edge, interior, keep, halvings = edge / 2.0, edge / 2.0, None, halvings + 1
     # the input surface itself is clean and closed: gmsh fills it as it is (its triangles, finer)
     notes.append(f"edge {edge:.2g} mm: {problem}; meshed the input surface as it is")
     try:
@@ -446,26 +470,29 @@ def _mesh_gmsh(vertices, faces, sizing, name):
 
 
 def _remeshed_problem(v, f, input_vertices, input_faces, reach):
-    """Why the remeshed surface does not stand for the input, or None. ``reach``: edge + facet
-    distance, the farthest an input point may be from the nearest remeshed vertex."""
-    from scipy.spatial import cKDTree
+    """``(why the remeshed surface does not stand for the input or None, input vertices far from
+    it or None)``. ``reach``: edge + facet distance, the farthest an input point may be from the
+    nearest remeshed vertex."""
     if len(f) == 0:
-        return "remeshing left no triangles"
+        return "remeshing left no triangles", None
     topo = topology(f)
     if not (topo.closed and topo.oriented):
-        return "remeshed surface not closed"
-    # a part thinner than the edge can shrink to a sliver that still closes: input vertices then lie
+        return "remeshed surface not closed", None
+    # a part thinner than the edge can shrink to a sliver that still closes: input points then lie
     # far from every remeshed vertex (on a faithful remesh: ~0.6 edge + the facet distance)
-    samples = np.concatenate([input_vertices[np.unique(input_faces)], input_vertices[input_faces].mean(axis=1)])
-    far = np.isinf(cKDTree(v).query(samples, distance_upper_bound=reach)[0])
-    if far.any():
-        return f"{int(far.sum())} input points farther than {reach:.2g} mm from the remeshed surface"
+    tree = cKDTree(v)
+    used = np.unique(input_faces)
+    far_vertices = used[np.isinf(tree.query(input_vertices[used], distance_upper_bound=reach)[0])]
+    far_faces = np.isinf(tree.query(input_vertices[input_faces].mean(axis=1), distance_upper_bound=reach)[0])
+    if len(far_vertices) or far_faces.any():
+        far = np.union1d(far_vertices, input_faces[far_faces].ravel())
+        return f"{len(far)} input vertices farther than {reach:.2g} mm from the remeshed surface", far
     if topo.components != face_components(input_faces)[0]:
-        return "remeshing cut a thin part through or collapsed a shell"
+        return "remeshing cut a thin part through or collapsed a shell", None
     from .self_intersections import find_self_intersections
     if len(find_self_intersections(v, f)):  # a part thinner than the edge folded onto itself
-        return "remeshed surface intersects itself"
-    return None
+        return "remeshed surface intersects itself", None
+    return None, None
 
 
 def _gmsh_volume(gmsh, vertices, faces, max_edge):

@@ -2,6 +2,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,6 +239,46 @@ def test_gmsh_real_cartilage_thinned_by_an_offset():
     nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="cartilage_tibia_distal_l")
     assert result.backend == "gmsh" and result.surface_edge_mm < MUSCLE_SIZING.cell_size
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.03)
+
+
+@needs_gmsh
+def test_gmsh_keeps_the_input_triangles_of_a_thin_plate_between_two_balls():
+    """Two 10 mm balls joined by a 36 x 12 x 0.8 mm plate: the 2V/A thickness is large, so the
+    3 mm muscle edge applies, and the remesher shrinks the plate to a sliver. The plate's input
+    vertices are kept (or the edge halved) so the plate keeps its tets."""
+    import manifold3d
+    ball = manifold3d.Manifold.sphere(10.0, 96)
+    solid = ball.translate([-18, 0, 0]) + ball.translate([18, 0, 0]) + manifold3d.Manifold.cube([36, 12, 0.8], True)
+    mesh = solid.refine_to_length(1.0).to_mesh()
+    v = np.asarray(mesh.vert_properties)[:, :3].astype(np.float64)
+    f = np.asarray(mesh.tri_verts).astype(np.int64)
+    assert surface_problem(v, f) is None
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="dumbbell")
+    assert result.backend == "gmsh" and "kept the input's" in result.refinement
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.02)
+    centre = nodes[tets].mean(axis=1)
+    in_plate = (np.abs(centre[:, 0]) < 6) & (np.abs(centre[:, 1]) < 5)
+    assert in_plate.sum() > 50 and np.abs(centre[in_plate, 2]).max() < 0.5
+    assert result.min_dihedral_deg > 5
+
+
+def test_auto_without_gmsh_says_so():
+    """With gmsh blocked, 'auto' still meshes a clean surface (CGAL if installed, else fTetWild)
+    and the reason names what is missing."""
+    import subprocess
+    import sys
+    root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
+    code = ("import sys; sys.modules['gmsh'] = None; sys.path[:0] = [%r, %r]\n"
+            "from test_tetmesh import sphere\n"
+            "from core.tetmesh import tetrahedralize, MUSCLE_SIZING\n"
+            "v, f = sphere(8.0, n=200)\n"
+            "nodes, tets, r = tetrahedralize(v, f, sizing=MUSCLE_SIZING)\n"
+            "print(r.backend, len(tets), r.inverted, '|', r.reason)\n") % (root, str(Path(__file__).parent))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    backend, count, inverted, _, reason = out.stdout.split(maxsplit=4)
+    assert backend in ("cgal", "tetwild") and int(count) > 0 and inverted == "0"
+    assert "gmsh unavailable (the gmsh package is not installed)" in reason
 
 
 @needs_gmsh
