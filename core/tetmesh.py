@@ -1,4 +1,4 @@
-"""Tetrahedral meshing of one closed surface (paper 3.7), with two backends behind one function.
+"""Tetrahedral meshing of one closed surface (paper 3.7), with three backends behind one function.
 
 ``tetrahedralize(vertices, faces, sizing=...)`` returns ``(nodes, tets, TetResult)``; every tet
 has positive signed volume (``det[b-a, c-a, d-a] > 0``), no tet has fewer than two face
@@ -6,11 +6,28 @@ neighbours, tiny disconnected pieces are gone and every node is used.
 
 Backends
 --------
-``cgal``: CGAL Mesh_3 (the paper's mesher) on a ``Polyhedral_mesh_domain_3``, criteria from
-:class:`Sizing` (paper Table 1). Needs a closed, consistently oriented, self-intersection-free
-surface. The Polyhedron_3 is built by writing an OFF file and letting CGAL read it (0.1 s for 28k
+``gmsh`` (the default): the surface is remeshed to near-equilateral triangles of one edge length
+(Botsch-Kobbelt isotropic remeshing, gpytoolbox's C++ ``remesh_botsch``, MIT), offset along its
+normals so that it encloses the input's volume again, and gmsh 4.15's HXT (GPL-2.0-or-later) fills
+it with tets (Delaunay refinement plus its optimiser). The edge follows Table 1
+(:func:`surface_edge_length`): at most sqrt(3) x facet size, cell size, sqrt(8 R x facet distance)
+(R: the 10th percentile of the local radii of curvature) and the mean thickness 2V/A. Why not gmsh's
+own re-parametrisation (``classifySurfaces`` + ``createGeometry``, curvature sizing) took 4-16 s
+per object and lost 7 % of tibia_l's volume; gmsh on the segmentation's own ~1 mm triangles gives
+4-200x Table 1's tet count (soleus_l 224k, tibia_l 598k). Thin structures: see :func:`_mesh_gmsh`
+(the edge from the thickness; a part the remesher shrank keeps the input's vertices; halving;
+the input surface as it is), reported in ``TetResult.refinement``. Wheels: gmsh py3-none for
+linux-x64, windows-x64 and macos-arm64 (any Python), gpytoolbox cp311 and cp313 for all three.
+:func:`import_gmsh` finds gmsh's library where Blender's extension installer leaves it.
+
+``cgal`` (optional, only where the ``cgal`` package imports: it has no wheels for Python 3.13):
+CGAL Mesh_3 (the paper's mesher) on a ``Polyhedral_mesh_domain_3``, criteria from :class:`Sizing`
+(paper Table 1). The Polyhedron_3 is built by writing an OFF file and letting CGAL read it (0.1 s for 28k
 triangles; the Python-level incremental builder would cost a SWIG call per vertex index), the
 result is read back from CGAL's Medit output with numpy (0.1 s), not by iterating cells in Python.
+
+Both need a closed, consistently oriented, manifold surface free of self-intersections
+(:func:`surface_problem`: Sinew's own checks and the detector of stage 4, 0.03-0.4 s).
 
 ``tetwild``: fTetWild through pytetwild 0.2.3, which accepts surfaces with holes, self-intersections
 or non-manifold edges. Its run time grows steeply with the number of input triangles (tibia_l,
@@ -28,25 +45,37 @@ tets, 28 s; edge 3 mm, 72k tets, 122 s). The defaults (:func:`tetwild_parameters
 - pytetwild's own ``stop_energy=10, num_opt_iter=80``: the cheaper 20/10 saves a third of the
   time on soleus_l but leaves slivers (min dihedral 3 deg instead of 9 deg), bad for a solver.
 
-Measured with ``bench/bench_tetmesh.py`` (2 shared cores, busy; CGAL on soleus_l alone: 3.2 s):
+Measured with ``bench/bench_tetmesh.py`` (2 shared cores, busy; Table 1 sizing per role; "1%":
+the 1st percentile of the dihedral angles; vol: tets / input surface):
 
-    object               backend  in tris  time s   tets  min dih  max r/e  vol/surf
-    soleus_l             cgal       28452    11.1  54105    12.25     1.38    0.9955
-    soleus_l             tetwild     4402    61.0  44364     9.02     3.62    0.9924
-    tibia_l              cgal       59456     4.1   3044     5.47     4.08    0.9786
-    tibia_l              tetwild     2358     7.8   1773     8.78     4.34    0.9686
-    fibula_l             cgal       18918     7.2   1889    12.00     3.09    0.9172
-    fibula_l             tetwild     1312     3.8    863     9.18     3.87    0.8865
-    tibialis_anterior_l  cgal       12420     3.7  15002    12.35     1.34    0.9886
-    tibialis_anterior_l  tetwild     2346    21.0  11424    10.58     3.90    0.9824
+    object               mesher   time s   tets    min dih  1% dih  vol
+    soleus_l             gmsh       3.3    49828    14.7    20.1   1.000
+    soleus_l             cgal       3.5    56382    12.0    16.2   0.996
+    soleus_l             tetwild  363.9    43926     9.8    23.3   0.992
+    soleus_l             tetgen    11.3    80982     1.4    13.4   1.000   (input triangles)
+    tibia_l              gmsh       2.6     7403    14.9    20.0   0.999
+    tibia_l              cgal       6.2     3270     5.0     7.4   0.980
+    tibia_l              tetwild   26.4     1761     8.5    11.2   0.968
+    fibula_l             gmsh       1.2     2429    14.7    19.9   0.996
+    fibula_l             cgal       1.1     1941     5.2    10.1   0.920
+    tibialis_anterior_l  gmsh       3.0    13659    14.4    19.9   1.000
+    tibialis_anterior_l  cgal       4.1    15360    12.0    16.2   0.989
+    gastrocnemius_med.   gmsh       5.0    31907    13.9    20.2   1.000
+    gastrocnemius_med.   cgal      11.2    35063    12.0    16.4   0.994
+
+gmsh on the input's own triangles: 1.7-6.9x gmsh's time on tibia_l/soleus_l, 4-80x the tets; TetGen
+on the remeshed surface: min dihedral 1.8-3.1 degrees (its quality switch does not remove slivers).
+gmsh was chosen: wheels for every platform and Python, as fast as CGAL or faster, better angles
+and volume, GPL-2.0-or-later (TetGen: AGPL; fTetWild: 9-110x slower; CGAL: no 3.13 wheels).
 
 fTetWild's raw tets all come out with negative volume (checked on every run above: all
-reoriented); CGAL's come out positive. Both are checked and fixed per tet, never assumed.
+reoriented); CGAL's come out positive, gmsh's either way. Both are checked and fixed per tet, never assumed.
 
-`auto` picks CGAL when the surface is closed, oriented and free of self-intersections (CGAL's own
-``does_self_intersect``, 0.1 s on 60k triangles), otherwise fTetWild; the reason is in the result.
+`auto` picks gmsh when the surface is clean, otherwise fTetWild; when gmsh cannot be loaded, CGAL
+(if installed), else fTetWild; the reason is in the result. A surface gmsh cannot mesh at all
+goes to fTetWild too.
 
-Native crashes: both backends are C++; a segfault would take Blender with it.
+Native crashes: every backend is C++; a segfault would take Blender with it.
 :func:`tetrahedralize_in_subprocess` runs the same call in another Python process (a fresh one,
 or a :class:`Worker` kept for several objects) and turns a crash or a timeout into a
 :class:`SinewError`.
