@@ -125,6 +125,7 @@ PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many time
 PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
 THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
 THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
+THIN_MIN_DIHEDRAL_DEG = 5.0   # ...with no dihedral angle below this, else a finer remesh is tried
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -466,7 +467,7 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = signed_volume(vertices, faces)
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    keep, halvings = None, 0
+    keep, halvings, best = None, 0, None
     while True:
         v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance, keep=keep)
         problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
@@ -478,8 +479,15 @@ def _mesh_gmsh(vertices, faces, sizing, name):
             else:
                 kept = abs(tet_volumes(nodes, tets)).sum() / surface_volume if len(tets) else 0.0
                 if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
-                    return nodes, tets, len(f), edge, "; ".join(notes)
-                problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
+                    worst = float(np.nan_to_num(tet_element_quality(nodes, tets)[0], nan=0.0).min())
+                    if worst >= THIN_MIN_DIHEDRAL_DEG:
+                        return nodes, tets, len(f), edge, "; ".join(notes)
+                    # kept input triangles of poor shape make slivers: a finer remesh may do better
+                    if best is None or worst > best[0]:
+                        best = (worst, nodes, tets, len(f), edge, len(notes))
+                    problem = f"slivers (min dihedral {worst:.2g} degrees)"
+                else:
+                    problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
         if far is not None and keep is None:
             keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
             notes.append(f"edge {edge:.2g} mm: {problem}; kept the input's {len(keep)} vertices there")
@@ -488,6 +496,10 @@ def _mesh_gmsh(vertices, faces, sizing, name):
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
         edge, interior, keep, halvings = edge / 2.0, edge / 2.0, None, halvings + 1
+    if best is not None:
+        worst, nodes, tets, count, edge, at = best
+        notes = notes[:at] + [f"kept the mesh at {edge:.2g} mm (min dihedral {worst:.2g} degrees)"]
+        return nodes, tets, count, edge, "; ".join(notes)
     # the input surface itself is clean and closed: gmsh fills it as it is (its triangles, finer)
     notes.append(f"edge {edge:.2g} mm: {problem}; meshed the input surface as it is")
     try:

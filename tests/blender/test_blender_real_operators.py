@@ -84,7 +84,7 @@ def test_tetrahedralize_a_real_muscle_with_its_attachment_nodes(scene, tmp_path)
     assert call(bpy.ops.sinew.build_hulls) == {"FINISHED"}
     assert call(bpy.ops.sinew.tetrahedralize) == {"FINISHED"}
     report = last_report(scene)["objects"]
-    assert report["popliteus_l"]["backend"] == "cgal" and report["popliteus_l"]["inverted"] == 0
+    assert report["popliteus_l"]["backend"] == "gmsh" and report["popliteus_l"]["inverted"] == 0
     assert report["popliteus_l"]["node_sets"]["attachment:tibia_l"] > 0
     path = tmp_path / "knee.inp"
     assert call(bpy.ops.sinew.export_fe_model, filepath=str(path), file_format="inp") == {"FINISHED"}

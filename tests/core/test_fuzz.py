@@ -283,8 +283,8 @@ def _parent(pid):
 
 def test_mesher_error_in_worker_is_a_sinew_error():
     v, f = icosphere(10.0, 1)
-    with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: CGAL needs a clean closed surface"):
-        tetmesh.tetrahedralize_in_subprocess(v, f[1:], sizing=TINY, backend="cgal", name="m")
+    with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: gmsh needs a clean closed surface"):
+        tetmesh.tetrahedralize_in_subprocess(v, f[1:], sizing=TINY, backend="gmsh", name="m")
     with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: unknown tetwild option"):
         tetmesh.tetrahedralize_in_subprocess(v, f, sizing=TINY, backend="tetwild", name="m",
                                              tetwild_options={"no_such_option": 1})

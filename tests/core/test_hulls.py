@@ -154,7 +154,7 @@ def test_phantom_soleus_tet_node_sets(phantom):
     from core.tetmesh import MUSCLE_SIZING, tetrahedralize
     obj = phantom.get("soleus")
     hulls = object_hulls(obj)
-    nodes, _, _ = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING, backend="cgal")
+    nodes, _, _ = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING)
     sets = node_sets(nodes, hulls)
     for att in obj.attachments:
         got = sets[f"attachment:{att.bone}"]

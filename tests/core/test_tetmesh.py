@@ -233,6 +233,7 @@ def test_gmsh_real_cartilage_thinned_by_an_offset():
     the pipeline would: it still gets tets keeping its volume."""
     from core.overlaps import raw_offset
     from core.self_intersections import remove_self_intersections
+    pytest.importorskip("CGAL", reason="stage 4's splitting of intersecting faces still uses CGAL here")
     v, f = real_surface("cartilage_tibia_distal_l")
     v, f, _ = remove_self_intersections(raw_offset(v, f, -0.4), f)
     assert surface_problem(v, f) is None
