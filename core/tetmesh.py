@@ -69,7 +69,7 @@ gmsh was chosen: wheels for every platform and Python, as fast as CGAL or faster
 and volume, GPL-2.0-or-later (TetGen: AGPL; fTetWild: 9-110x slower; CGAL: no 3.13 wheels).
 
 fTetWild's raw tets all come out with negative volume (checked on every run above: all
-reoriented); CGAL's come out positive, gmsh's either way. Both are checked and fixed per tet, never assumed.
+reoriented); CGAL's and gmsh's come out positive. All are checked and fixed per tet, never assumed.
 
 `auto` picks gmsh when the surface is clean, otherwise fTetWild; when gmsh cannot be loaded, CGAL
 (if installed), else fTetWild; the reason is in the result. A surface gmsh cannot mesh at all

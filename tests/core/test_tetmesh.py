@@ -216,10 +216,10 @@ def test_gmsh_real_surfaces(name, sizing, elements):
 @needs_gmsh
 @pytest.mark.parametrize("thickness", [0.6, 0.3])
 def test_gmsh_thin_slab_gets_tets_across_it(thickness):
-    """A slab 40 x 30 mm and `thickness` thin at most (a cartilage after the 1 mm overlap offset):
+    """A slab 24 x 16 mm and `thickness` thin at most (a cartilage after the 1 mm overlap offset):
     the soft-tissue edge (3 mm) is far thicker than it; the edge follows the thickness instead."""
-    v, f = sphere(1.0, n=2000)
-    v = v * [20.0, 15.0, thickness]
+    v, f = sphere(1.0, n=1200)
+    v = v * [12.0, 8.0, thickness]
     nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="cartilage")
     assert result.backend == "gmsh" and "thickness" in result.refinement
     assert result.surface_edge_mm <= 2 * thickness
@@ -269,12 +269,12 @@ def test_auto_without_gmsh_says_so():
     import subprocess
     import sys
     root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
-    code = ("import sys; sys.modules['gmsh'] = None; sys.path[:0] = [%r, %r]\n"
+    code = (f"import sys; sys.modules['gmsh'] = None; sys.path[:0] = [{root!r}, {str(Path(__file__).parent)!r}]\n"
             "from test_tetmesh import sphere\n"
             "from core.tetmesh import tetrahedralize, MUSCLE_SIZING\n"
             "v, f = sphere(8.0, n=200)\n"
             "nodes, tets, r = tetrahedralize(v, f, sizing=MUSCLE_SIZING)\n"
-            "print(r.backend, len(tets), r.inverted, '|', r.reason)\n") % (root, str(Path(__file__).parent))
+            "print(r.backend, len(tets), r.inverted, '|', r.reason)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     backend, count, inverted, _, reason = out.stdout.split(maxsplit=4)
@@ -313,13 +313,15 @@ def test_gmsh_loads_from_the_layout_blender_extracts(tmp_path):
     os.symlink(libraries[0], lib / os.path.basename(libraries[0]))
     root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), root]))
-    plain = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path[:0] = {[str(site)]!r}; import gmsh; "
-                            "gmsh.initialize()"], capture_output=True, text=True, env=env)
+    plain = subprocess.run([sys.executable, "-I", "-c", (f"import sys; sys.path[:0] = {[str(site)]!r}; import gmsh; "
+                                                          "gmsh.initialize()")],
+                           capture_output=True, text=True, env=env, check=False)
     assert plain.returncode != 0   # gmsh.py alone does not find it
-    ours = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path[:0] = {[str(site), root]!r}; "
-                           "from core.tetmesh import import_gmsh; g = import_gmsh(); g.initialize(); "
-                           "print(g.__file__, g.option.getString('General.Version'))"],
-                          capture_output=True, text=True, env=env)
+    ours = subprocess.run([sys.executable, "-I", "-c", (f"import sys; sys.path[:0] = {[str(site), root]!r}; "
+                                                         "from core.tetmesh import import_gmsh; g = import_gmsh(); "
+                                                         "g.initialize(); print(g.__file__, "
+                                                         "g.option.getString('General.Version'))")],
+                          capture_output=True, text=True, env=env, check=False)
     assert ours.returncode == 0, ours.stderr
     assert str(site) in ours.stdout and "4.15" in ours.stdout
 
