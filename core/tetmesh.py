@@ -126,6 +126,8 @@ PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
 THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
 THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
 THIN_MIN_DIHEDRAL_DEG = 5.0   # ...with no dihedral angle below this, else a finer remesh is tried
+SLIVER_HALVINGS = 1           # halvings tried for slivers (each: 8x the tets)
+FAR_FRACTION = 0.01           # this fraction of input vertices off the remesh is a rounded corner
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -471,7 +473,10 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     while True:
         v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance, keep=keep)
         problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
-        if problem is None:
+        off = f"{len(far)} input vertices farther than {edge + sizing.facet_distance:.2g} mm from the remesh"
+        # a few far vertices are a rounded corner (a tendon's cut end): meshed, as a candidate
+        few = len(far) <= FAR_FRACTION * len(vertices)
+        if problem is None and (len(far) == 0 or (keep is None and few)):
             try:
                 nodes, tets = _gmsh_volume(gmsh, v, f, interior)
             except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
@@ -480,25 +485,32 @@ def _mesh_gmsh(vertices, faces, sizing, name):
                 kept = abs(tet_volumes(nodes, tets)).sum() / surface_volume if len(tets) else 0.0
                 if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
                     worst = float(np.nan_to_num(tet_element_quality(nodes, tets)[0], nan=0.0).min())
-                    if worst >= THIN_MIN_DIHEDRAL_DEG:
+                    if worst >= THIN_MIN_DIHEDRAL_DEG and len(far) == 0:
                         return nodes, tets, len(f), edge, "; ".join(notes)
-                    # kept input triangles of poor shape make slivers: a finer remesh may do better
-                    if best is None or worst > best[0]:
-                        best = (worst, nodes, tets, len(f), edge, len(notes))
-                    problem = f"slivers (min dihedral {worst:.2g} degrees)"
+                    # kept input triangles of poor shape make slivers; a rounded corner is off by
+                    # more than the facet distance: kept as candidates, the best angles win
+                    if best is None:  # the coarsest: finer ones are taken only if they pass
+                        best = (worst, nodes, tets, len(f), edge, len(notes), off if len(far) else "")
+                    problem = off if len(far) else f"slivers (min dihedral {worst:.2g} degrees)"
                 else:
                     problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
-        if far is not None and keep is None:
+        elif problem is None:
+            problem = off
+        if len(far) and keep is None:
             keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
             notes.append(f"edge {edge:.2g} mm: {problem}; kept the input's {len(keep)} vertices there")
             continue
-        if halvings == THIN_REFINEMENTS:
+        # halving the edge everywhere multiplies the tets by 8: once for slivers, more only when no
+        # remesh gave a mesh keeping the volume (gastrocnemius_medial_head_l after the pipeline, a
+        # sliver of 1.1 degrees at a crevice: 1.6 at half the edge, 12.5 at a quarter: 2.3M tets, 80 s)
+        if halvings == THIN_REFINEMENTS or (best is not None and halvings >= SLIVER_HALVINGS):
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
         edge, interior, keep, halvings = edge / 2.0, edge / 2.0, None, halvings + 1
     if best is not None:
-        worst, nodes, tets, count, edge, at = best
-        notes = notes[:at] + [f"kept the mesh at {edge:.2g} mm (min dihedral {worst:.2g} degrees)"]
+        worst, nodes, tets, count, edge, at, off = best
+        why = f"{off}, " if off else ""
+        notes = notes[:at] + [f"used the remesh at {edge:.2g} mm ({why}min dihedral {worst:.2g} degrees)"]
         return nodes, tets, count, edge, "; ".join(notes)
     # the input surface itself is clean and closed: gmsh fills it as it is (its triangles, finer)
     notes.append(f"edge {edge:.2g} mm: {problem}; meshed the input surface as it is")
@@ -511,32 +523,30 @@ def _mesh_gmsh(vertices, faces, sizing, name):
 
 
 def _remeshed_problem(v, f, input_vertices, input_faces, reach):
-    """``(why the remeshed surface does not stand for the input or None, input vertices far from
-    it or None)``. ``reach``: edge + facet distance, the farthest an input point may be from the
-    nearest remeshed vertex."""
+    """``(why the remeshed surface cannot be meshed or None, input vertices far from it)``.
+    ``reach``: edge + facet distance, the farthest an input point may be from the nearest
+    remeshed vertex on a faithful remesh (~0.6 edge + the facet distance)."""
     if len(f) == 0:
-        return "remeshing left no triangles", None
+        return "remeshing left no triangles", np.zeros(0, dtype=np.int64)
     topo = topology(f)
     if not (topo.closed and topo.oriented):
-        return "remeshed surface not closed", None
+        return "remeshed surface not closed", np.zeros(0, dtype=np.int64)
     # a part thinner than the edge can shrink to a sliver that still closes: input points then lie
-    # far from every remeshed vertex (on a faithful remesh: ~0.6 edge + the facet distance)
+    # far from every remeshed vertex
     tree = cKDTree(v)
     used = np.unique(input_faces)
     far_vertices = used[np.isinf(tree.query(input_vertices[used], distance_upper_bound=reach)[0])]
     far_faces = np.isinf(tree.query(input_vertices[input_faces].mean(axis=1), distance_upper_bound=reach)[0])
-    if len(far_vertices) or far_faces.any():
-        far = np.union1d(far_vertices, input_faces[far_faces].ravel())
-        return f"{len(far)} input vertices farther than {reach:.2g} mm from the remeshed surface", far
+    far = np.union1d(far_vertices, input_faces[far_faces].ravel())
     if topo.components != face_components(input_faces)[0]:
-        return "remeshing cut a thin part through or collapsed a shell", None
+        return "remeshing cut a thin part through or collapsed a shell", far
     from .self_intersections import find_self_intersections
     if len(find_self_intersections(v, f)):  # a part thinner than the edge folded onto itself
-        return "remeshed surface intersects itself", None
-    return None, None
+        return "remeshed surface intersects itself", far
+    return None, far
 
 
-def _gmsh_volume(gmsh, vertices, faces, max_edge):
+def _gmsh_volume(gmsh, vertices, faces, max_edge, *, netgen=False):
     """gmsh HXT on the closed surface: one discrete surface per shell, one volume per outer shell
     with the shells nested in it as holes. ``(nodes, tets)`` (tets in any orientation)."""
     label, groups = shell_nesting(vertices, faces)
@@ -559,6 +569,8 @@ def _gmsh_volume(gmsh, vertices, faces, max_edge):
         gmsh.option.setNumber("Mesh.MeshSizeMax", float(max_edge))
         gmsh.option.setNumber("Mesh.Algorithm3D", 10)  # HXT: 5-10x faster than Delaunay here, better angles
         gmsh.model.mesh.generate(3)
+        if netgen:  # Netgen's optimiser swaps edges and faces: it removes slivers HXT leaves
+            gmsh.model.mesh.optimize("Netgen")
         tags, coords, _ = gmsh.model.mesh.getNodes()
         _, element_nodes = gmsh.model.mesh.getElementsByType(4)
     finally:
