@@ -457,8 +457,11 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     1. a part thinner than the edge that the remesher shrank (input points far from the remeshed
        surface): the input's vertices around it are kept as they are (local refinement: the
        segmentation's own ~1 mm triangles there) and the rest remeshed again at the same edge;
+       when only a few (FAR_FRACTION) are off, a rounded corner, the plain remesh is a candidate;
     2. a remesh that still does not stand for the input (folded, cut through) or tets that do not
-       keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times;
+       keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times; tets with a
+       dihedral angle below THIN_MIN_DIHEDRAL_DEG: half the edge once (SLIVER_HALVINGS), else
+       the first (coarsest) mesh that kept the volume;
     3. the input surface as it is (clean and closed: gmsh fills its own triangles).
     """
     missing = gmsh_unavailable()
