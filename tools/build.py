@@ -65,6 +65,7 @@ def bundled_requirements(python):
             elif m := re.match(r"([\w.-]+)==(\S+)\s+# bundled", line):
                 pins.append((m[1], m[2]))
     read(ROOT / f"requirements-py{python.replace('.', '')}.txt")
+    read(ROOT / "requirements-nodeps.txt")
     return pins
 
 
