@@ -16,7 +16,8 @@ bl_info = {
 }
 EXTENSION_INSTALL = "Edit > Preferences > Get Extensions > Install from Disk"
 # import name of a bundled wheel's distribution where the two differ
-_IMPORT_NAMES = {"cgal": "CGAL"}
+# (gpytoolbox: only its C++ binding is used; its Python package needs scikit-image)
+_IMPORT_NAMES = {"cgal": "CGAL", "gpytoolbox": "gpytoolbox_bindings"}
 
 
 def bundled_packages():

@@ -133,7 +133,7 @@ def _stl_ascii(value):
     v = v.copy()
     v[0] = value
     for tri in f:
-        lines += ["facet normal 0 0 0", "outer loop", *(f"vertex {x!r} {y!r} {z!r}" for x, y, z in v[tri]),
+        lines += ["facet normal 0 0 0", "outer loop", *(f"vertex {x!r} {y!r} {z!r}" for x, y, z in v[tri].tolist()),
                   "endloop", "endfacet"]
     return ("\n".join(lines + ["endsolid s"]) + "\n").encode()
 
@@ -148,7 +148,7 @@ def _stl_binary(value):
 
 def _off_sphere(folder, name):
     v, f = icosphere(6.0, 1, centre=(-40.0, 0.0, 0.0))
-    text = [f"OFF\n{len(v)} {len(f)} 0"] + [f"{x!r} {y!r} {z!r}" for x, y, z in v] + [f"3 {a} {b} {c}" for a, b, c in f]
+    text = [f"OFF\n{len(v)} {len(f)} 0"] + [f"{x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"3 {a} {b} {c}" for a, b, c in f]
     (Path(folder) / f"{name}.off").write_text("\n".join(text) + "\n")
     return f"{name}.off"
 

@@ -158,7 +158,7 @@ def test_meshio_and_vtk_read_the_phantom_exports_with_sinews_node_sets(tmp_path,
     for obj in phantom.objects:
         if obj.name == "gastrocnemius":  # the fold makes it a tetwild case, which is slow
             continue
-        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, backend="cgal", name=obj.name)
+        nodes, tets, _ = tetrahedralize(obj.vertices, obj.faces, sizing=coarse, name=obj.name)
         sets = node_sets(nodes, object_hulls(obj)) if obj.role != "bone" else {}
         parts.append(Part(obj.name, obj.role, nodes, tets, sets))
     model = FEModel.with_superior(phantom.name, parts, phantom.superior)
