@@ -51,6 +51,12 @@ PARAMETERS = (
               "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
     Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "
               "distance (mm) so that nodes on their surface count as inside", 0.0, 20.0),
+    Parameter("labelmap_attachment_distance", 1.0, "labelmap", "Attachment distance", "A label map's muscle "
+              "surface vertex whose outside voxel lies within this distance (mm) of a bone label is attached to "
+              "that bone (0: only where muscle and bone voxels touch)", 0.0, 50.0),
+    Parameter("labelmap_tendon_gap", 12.0, "labelmap", "Tendon gap", "A label map's muscle whose inferior end "
+              "lies farther than this (mm) from every bone gets a tendon generated towards the bone below it",
+              0.0, 1000.0),
     Parameter("tet_backend", "auto", "tetmesh", "Mesher", "auto: CGAL Mesh_3 for clean closed surfaces, "
               "fTetWild (pytetwild) where defects remain; or force one", choices=("auto", "cgal", "tetwild")),
     Parameter("muscle_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
