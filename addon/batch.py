@@ -19,11 +19,13 @@ from ..core import parameters as core_parameters
 from ..core import tetmesh as core_tetmesh
 from ..core.dataset import load_manifest, output_names
 from ..core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
+from ..core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
 from ..core.mesh import summary
 from ..core.output_folder import REPORT, OutputFolder
 from ..core.phantom import make_phantom
 from ..core.self_intersections import find_self_intersections
 from ..core.surface_io import atomic_write, write_ply
+from ..core.volume_io import volume_kind
 from . import fe_export, preview, stages
 from .meshdata import ATTACHMENT_PREFIX, read_mesh
 from .scene_import import import_dataset
@@ -32,15 +34,23 @@ from .scene_import import import_dataset
 PIPELINE = stages.ORDER + ("export",)
 
 
-def load_source(source):
-    """Put the objects of ``source`` into the scene: ``(scene, dataset name, objects, problems,
-    warnings, names)``.
+def is_labelmap(source):
+    """A label map source: a NIfTI or NRRD file, or a folder (of one-structure NIfTI files)."""
+    return source is not None and str(source) != "phantom" and (volume_kind(source) is not None
+                                                                or Path(str(source)).is_dir())
 
-    ``source``: a ``sinew-dataset/1`` manifest (.json), ``'phantom'``, a .blend whose surface
-    objects carry roles, or None for the file Blender has open (``blender -b file.blend
-    --command sinew run``). ``problems``: object name -> one-line reason it is not in the run.
-    ``names``: each name of the source -> its file and solver name (``core.dataset.output_names``),
-    which the objects in the scene carry."""
+
+def load_source(source, params=None):
+    """Put the objects of ``source`` into the scene: ``(scene, dataset name, objects, problems,
+    warnings, names, dataset)``.
+
+    ``source``: a ``sinew-dataset/1`` manifest (.json), a label map (``.nii``, ``.nii.gz``,
+    ``.seg.nrrd``, ``.nrrd`` or a folder of NIfTI files, see core.labelmap), ``'phantom'``, a .blend
+    whose surface objects carry roles, or None for the file Blender has open (``blender -b
+    file.blend --command sinew run``). ``problems``: object name -> one-line reason it is not in
+    the run. ``names``: each name of the source -> its file and solver name
+    (``core.dataset.output_names``), which the objects in the scene carry. ``dataset``: the
+    core Dataset (None for a .blend)."""
     if source is None or Path(str(source)).suffix.lower() == ".blend":
         if source is not None:
             if not Path(source).is_file():
@@ -55,18 +65,21 @@ def load_source(source):
         name = Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name
         names = output_names([o.name for o in objects])
         rename_objects(scene, names)
-        return scene, name, objects, {}, [], names
+        return scene, name, objects, {}, [], names, None
     if str(source) == "phantom":
         dataset = make_phantom()
     elif Path(str(source)).suffix.lower() == ".json":
-        dataset = load_manifest(Path(source))
+        dataset = load_manifest(Path(source), params)
+    elif is_labelmap(source):
+        dataset = load_labelmap_dataset(Path(source), params=params).dataset
     else:
-        raise SinewError(f"cannot run on {source!r}: give a .json manifest, a .blend or 'phantom'",
+        raise SinewError(f"cannot run on {one_line(repr(str(source)), 200)}: give a .json manifest, a label "
+                         "map (.nii, .nii.gz, .seg.nrrd, a folder of .nii.gz), a .blend or 'phantom'",
                          stage="import")
     names = output_names(dataset.names)
     scene = fresh_scene()
     objects = import_dataset(dataset.renamed(names), scene)
-    return scene, dataset.name, objects, dict(dataset.problems), list(dataset.warnings), names
+    return scene, dataset.name, objects, dict(dataset.problems), list(dataset.warnings), names, dataset
 
 
 def rename_objects(scene, names):
@@ -96,6 +109,9 @@ def input_files(source):
     if source is None or str(source) == "phantom":
         return [Path(bpy.data.filepath)] if source is None and bpy.data.filepath else []
     path = Path(source)
+    if is_labelmap(path):
+        table = table_path_beside(path) if path.is_file() else None
+        return [path] + ([table] if table else [])
     if path.suffix.lower() != ".json" or not path.is_file():
         return [path]
     try:
@@ -145,7 +161,7 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
     values = core_parameters.validated(params)
     folder = OutputFolder(out_dir, force=force, inputs=input_files(source))
     folder.check()
-    scene, name, objects, problems, load_warnings, names = load_source(source)
+    scene, name, objects, problems, load_warnings, names, dataset = load_source(source, values)
     file_name = output_names([name])[name]
     report = {"dataset": name, "source": str(source), "parameters": values, "stages_run": stages_run,
               "objects": {}, "overlaps": [], "warnings": [], "timings_s": {},
@@ -154,6 +170,13 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
     try:
         for note in folder.notes:
             log(f"[sinew] note: {note}")
+        if dataset is not None and dataset.labelmap is not None:
+            manifest = write_manifest(dataset.labelmap, staging / "labelmap")
+            report["labelmap"] = {"manifest": manifest.relative_to(staging).as_posix(),
+                                  "files": [str(p) for p in dataset.labelmap.labelmap.source_files],
+                                  "structures": dataset.labelmap.notes}
+            log(f"[sinew] label map: {len(dataset.objects)} surfaces extracted; the manifest used is "
+                f"{manifest.relative_to(staging).as_posix()} (edit and re-run it)")
         changed = {k: v for k, v in names.items() if k != v}
         if changed or file_name != name:
             log("[sinew] names: " + ", ".join(f"{k!r} -> {v}" for k, v in
@@ -266,7 +289,7 @@ def write_surfaces(report, objects, scene, out):
         vertices, faces, _ = read_mesh(obj, scene)
         write_ply(out / "surfaces" / f"{obj.name}.ply", vertices, faces)
         record = summary(vertices, faces)
-        record["self_intersections"] = int(len(find_self_intersections(vertices, faces)))
+        record["self_intersections"] = len(find_self_intersections(vertices, faces))
         report["objects"][obj.name]["surface"] = record
 
 

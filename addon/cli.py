@@ -42,7 +42,9 @@ def _parser():
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
     run.add_argument("sources", nargs="*", metavar="SOURCE",
-                     help="sinew-dataset/1 manifests (.json), .blend files whose objects carry roles, or "
+                     help="sinew-dataset/1 manifests (.json), label maps (.nii, .nii.gz with a label table "
+                     "beside it, .seg.nrrd, or a folder of one-structure .nii.gz), .blend files whose objects "
+                     "carry roles, or "
                      "'phantom'; none: the .blend Blender has open. Several sources (a cohort) run as "
                      "separate processes, each into OUT/<source name>/")
     run.add_argument("--out", required=True, help="output folder")

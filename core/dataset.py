@@ -23,7 +23,8 @@ ROLES = ("bone", "muscle", "tendon", "ligament", "cartilage")
 _UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _AXES = {"x": 0, "y": 1, "z": 2}
 #: the keys a manifest and its entries may have (a misspelt key would silently drop data)
-MANIFEST_KEYS = {"format", "name", "units", "superior", "objects", "attachments_derived", "description"}
+MANIFEST_KEYS = {"format", "name", "units", "superior", "objects", "attachments_derived", "description",
+                 "labelmap", "label_table"}
 OBJECT_KEYS = {"name", "role", "surface", "attachments", "tendons", "missing_tendon"}
 #: coordinates beyond this (mm from the origin) are wrong units or a corrupt file, not anatomy
 MAX_COORDINATE_MM = 1e6
@@ -62,6 +63,7 @@ class Dataset:
     objects: list = field(default_factory=list)
     problems: dict = field(default_factory=dict)  # object name -> one-line reason it did not load
     warnings: list = field(default_factory=list)  # one-line warnings about objects that loaded
+    labelmap: object = None  # core.labelmap.LabelMapResult when the objects come from a label map
 
     def get(self, name):
         for obj in self.objects:
@@ -191,7 +193,9 @@ def _read_document(path):
         raise SinewError(f"manifest {path.name}: nested too deeply", stage="import")
 
 
-def load_manifest(path):
+def load_manifest(path, params=None):
+    """The :class:`Dataset` of a manifest; ``params`` (core.parameters) matter only for a manifest
+    whose ``labelmap`` names a label map instead of surfaces (core.labelmap)."""
     path = Path(path)
     doc = _read_document(path)
 
@@ -215,6 +219,8 @@ def load_manifest(path):
         superior = parse_axis(doc.get("superior", "+z"))
     except SinewError as err:
         fail(err.message)
+    if "labelmap" in doc or "label_table" in doc:
+        return _labelmap_manifest(doc, path, name, fail, params)
     entries = doc.get("objects")
     if not isinstance(entries, list):
         fail(f"'objects' must be a list of objects, not {_kind(entries)}" if "objects" in doc
@@ -239,6 +245,29 @@ def load_manifest(path):
             ds.problems[problem_key] = str(err.with_context(obj=problem_key, stage="import"))
     ds.warnings = _far_objects(ds.objects)
     return ds
+
+
+def _labelmap_manifest(doc, path, name, fail, params):
+    """A manifest naming a label map (and optionally its label table) instead of surfaces."""
+    from .labelmap import load_labelmap_dataset
+    files = {}
+    for key in ("labelmap", "label_table"):
+        value = doc.get(key)
+        if key in doc and (not isinstance(value, str) or not value.strip() or one_line(value) != value):
+            fail(f"{key!r} must be a file name relative to the manifest; got {one_line(repr(value), 80)}")
+        files[key] = path.parent / value if value else None
+    if files["labelmap"] is None:
+        fail("'label_table' without 'labelmap'")
+    if "objects" in doc:
+        fail("a manifest gives either 'labelmap' or 'objects', not both (the objects come from the label map)")
+    if doc.get("units", "mm") != "mm" or doc.get("superior", "+z") != "+z":
+        fail("with 'labelmap', units and superior come from the label map's affine (RAS+ mm); leave them out")
+    try:
+        result = load_labelmap_dataset(files["labelmap"], table=files["label_table"], params=params)
+    except SinewError as err:
+        fail(err.message)
+    result.dataset.name = name if "name" in doc else result.dataset.name
+    return result.dataset
 
 
 def _entry_key(entry, i):

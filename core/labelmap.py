@@ -39,6 +39,8 @@ INFERIOR_END_MM = 10.0
 #: an attachment with fewer vertices than this is a touch, not an attachment
 MIN_ATTACHMENT_VERTICES = 10
 MAX_TABLE_BYTES = 16 << 20
+#: Gaussian (voxels) whose blurred mask places the vertices between voxel centres (see label_surface)
+BLUR_VOXELS = 0.8
 
 _BONES = ("tibia", "fibula", "talus", "calcaneus", "calcaneum", "femur", "patella", "pelvis", "hip", "ilium",
           "ischium", "pubis", "sacrum", "coccyx", "navicular", "cuboid", "cuneiform", "metatarsal",
@@ -91,7 +93,7 @@ class LabelMap:
 def table_path_beside(path):
     """``labels.json`` or ``labels.tsv`` next to ``labels.nii.gz`` (or None)."""
     path = Path(path)
-    stem = re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", path.name, flags=re.I)
+    stem = re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", path.name, flags=re.IGNORECASE)
     for suffix in (".json", ".tsv", ".txt", ".csv"):
         candidate = path.with_name(stem + suffix)
         if candidate.is_file() and candidate != path:
@@ -174,7 +176,7 @@ def read_label_table(path):
 
 
 def _strip_volume_suffix(name):
-    return re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", name, flags=re.I)
+    return re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", name, flags=re.IGNORECASE)
 
 
 def load_labelmap(path, *, table=None):
@@ -316,12 +318,14 @@ class LabelSurface:
     dropped_faces: int = 0     # faces of smaller separate pieces left out
 
 
-def label_surface(mask, affine, *, offset=(0, 0, 0)):
+def label_surface(mask, affine, *, offset=(0, 0, 0), blur=BLUR_VOXELS):
     """The closed, outward-oriented surface of a boolean voxel mask, in the affine's world frame.
 
     Marching tetrahedra on the mask padded by one voxel (so a structure touching the volume's
     border is closed too); each vertex sits halfway along a lattice edge from an inside to an
-    outside voxel centre. Cavities are filled and only the largest piece is kept.
+    outside voxel centre, moved along that edge to where the mask blurred by a Gaussian of
+    ``blur`` voxels crosses 1/2 (sub-voxel placement: the staircase of thick slices is halved; the
+    surface's topology is the mask's, whatever the blur). Cavities are filled and only the largest piece is kept.
     ``offset``: the mask's first voxel in the full volume (``outside_voxel`` is in full-volume
     indices)."""
     mask = ndimage.binary_fill_holes(np.asarray(mask, dtype=bool))
@@ -360,7 +364,14 @@ def label_surface(mask, affine, *, offset=(0, 0, 0)):
     in_point, out_point = a.reshape(-1)[first], b.reshape(-1)[first]
     in_ijk = np.stack(np.unravel_index(in_point, padded.shape), axis=1)
     out_ijk = np.stack(np.unravel_index(out_point, padded.shape), axis=1)
-    local = 0.5 * (in_ijk + out_ijk)  # padded voxel index space
+    t = np.full(len(unique), 0.5)
+    if blur > 0:
+        level = ndimage.gaussian_filter(padded.astype(np.float32), blur, mode="constant").reshape(-1)
+        f_in, f_out = level[in_point].astype(np.float64), level[out_point].astype(np.float64)
+        crossing = (f_in > 0.5) & (f_out < 0.5)
+        t[crossing] = (f_in[crossing] - 0.5) / (f_in[crossing] - f_out[crossing])
+        t = np.clip(t, 0.1, 0.9)  # never onto a lattice point: distinct edges keep distinct vertices
+    local = in_ijk + t[:, None] * (out_ijk - in_ijk)  # padded voxel index space
     # outward: each triangle's normal points from its tet's inside corners to its outside ones
     tri = local[faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -427,24 +438,24 @@ def labelmap_dataset(labelmap, params=None):
             ds.warnings.append(f"{structure.name}: {surface.dropped_faces} faces of separate small pieces "
                                "(stray voxels) left out; the largest piece is kept")
     bones = {n: s for n, (st, s) in extracted.items() if st.role == "bone"}
-    bone_distance = {}
-    sampling = labelmap.spacing
-    for name in bones:
-        structure = extracted[name][0]
-        bone_distance[name] = ndimage.distance_transform_edt(~labelmap.mask(structure), sampling=sampling)
+    bone_distance = {name: _distance_near(labelmap, extracted[name][0], distance) for name in bones}
+    from scipy.spatial import cKDTree
+    bone_trees = {name: cKDTree(s.vertices) for name, s in bones.items()}
     for name, (structure, surface) in extracted.items():
         obj = SurfaceObject(name=name, role=structure.role, vertices=surface.vertices, faces=surface.faces)
         if structure.role == "muscle":
             voxel = surface.outside_voxel
             within = np.all((voxel >= 0) & (voxel < np.array(shape)), axis=1)
-            for bone, dist in bone_distance.items():
+            for bone, (box_lo, dist) in bone_distance.items():
+                rel = voxel - box_lo
+                inbox = within & np.all((rel >= 0) & (rel < np.array(dist.shape)), axis=1)
                 near = np.zeros(len(voxel), dtype=bool)
-                near[within] = dist[tuple(voxel[within].T)] <= distance
+                near[inbox] = dist[tuple(rel[inbox].T)] <= distance
                 if near.sum() >= MIN_ATTACHMENT_VERTICES:
                     obj.attachments.append(Attachment(bone, np.flatnonzero(near).astype(np.int64)))
             height = surface.vertices @ ds.superior
             end = surface.vertices[height <= height.min() + INFERIOR_END_MM]
-            end_gap = min((float(_distance_to(bones[b].vertices, end)) for b in bones), default=np.inf)
+            end_gap = min((float(tree.query(end)[0].min()) for tree in bone_trees.values()), default=np.inf)
             notes[name]["inferior_gap_mm"] = round(end_gap, 2) if np.isfinite(end_gap) else None
             if structure.towards:
                 obj.missing_tendon = structure.towards
@@ -454,9 +465,16 @@ def labelmap_dataset(labelmap, params=None):
     return LabelMapResult(dataset=ds, labelmap=labelmap, notes=notes)
 
 
-def _distance_to(points, queries):
-    from scipy.spatial import cKDTree
-    return cKDTree(points).query(queries)[0].min()
+def _distance_near(labelmap, structure, distance):
+    """``(box start, mm distance to the structure's voxels)`` over its bounding box grown by
+    ``distance``: voxels outside the box are farther than that."""
+    mask = labelmap.mask(structure)
+    box = ndimage.find_objects(mask.astype(np.uint8))[0]
+    grow = np.ceil(distance / labelmap.spacing).astype(int) + 1
+    lo = np.maximum([b.start - g for b, g in zip(box, grow)], 0)
+    hi = np.minimum([b.stop + g for b, g in zip(box, grow)], mask.shape)
+    sub = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    return lo, ndimage.distance_transform_edt(~sub, sampling=labelmap.spacing)
 
 
 def _bone_below(end, bottom, bones, superior):
@@ -475,6 +493,14 @@ def _bone_below(end, bottom, bones, superior):
         if best_key is None or key < best_key:
             best, best_key = name, key
     return best
+
+
+def load_labelmap_dataset(path, *, table=None, params=None):
+    """:func:`load_labelmap` then :func:`labelmap_dataset`: the Dataset of a label map source, with
+    ``dataset.labelmap`` the :class:`LabelMapResult` (for :func:`write_manifest`)."""
+    result = labelmap_dataset(load_labelmap(path, table=table), params)
+    result.dataset.labelmap = result
+    return result
 
 
 def write_manifest(result, folder):
