@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse.csgraph import connected_components
 
 from . import parameters as core_parameters
 from .dataset import FORMAT, ROLES, Attachment, Dataset, SurfaceObject
 from .errors import SinewError, one_line
-from .mesh import face_components, signed_volume
+from .mesh import face_components, signed_volume, vertex_adjacency_matrix
 from .surface_io import atomic_write, write_ply
 from .volume_io import read_volume, volume_kind
 
@@ -38,6 +39,8 @@ SUPERIOR_RAS = np.array([0.0, 0.0, 1.0])
 INFERIOR_END_MM = 10.0
 #: an attachment with fewer vertices than this is a touch, not an attachment
 MIN_ATTACHMENT_VERTICES = 10
+#: an attachment patch of fewer vertices is a speck (a stray touching voxel) and is dropped
+MIN_PATCH_VERTICES = 6
 MAX_TABLE_BYTES = 16 << 20
 #: Gaussian (voxels) whose blurred mask places the vertices between voxel centres (see label_surface)
 BLUR_VOXELS = 0.8
@@ -444,6 +447,7 @@ def labelmap_dataset(labelmap, params=None):
     for name, (structure, surface) in extracted.items():
         obj = SurfaceObject(name=name, role=structure.role, vertices=surface.vertices, faces=surface.faces)
         if structure.role == "muscle":
+            adjacency = vertex_adjacency_matrix(surface.faces, len(surface.vertices))
             voxel = surface.outside_voxel
             within = np.all((voxel >= 0) & (voxel < np.array(shape)), axis=1)
             for bone, (box_lo, dist) in bone_distance.items():
@@ -451,6 +455,7 @@ def labelmap_dataset(labelmap, params=None):
                 inbox = within & np.all((rel >= 0) & (rel < np.array(dist.shape)), axis=1)
                 near = np.zeros(len(voxel), dtype=bool)
                 near[inbox] = dist[tuple(rel[inbox].T)] <= distance
+                near = _without_specks(near, adjacency)
                 if near.sum() >= MIN_ATTACHMENT_VERTICES:
                     obj.attachments.append(Attachment(bone, np.flatnonzero(near).astype(np.int64)))
             height = surface.vertices @ ds.superior
@@ -463,6 +468,19 @@ def labelmap_dataset(labelmap, params=None):
                 obj.missing_tendon = _bone_below(end, float(height.min()), bones, ds.superior)
         ds.objects.append(obj)
     return LabelMapResult(dataset=ds, labelmap=labelmap, notes=notes)
+
+
+def _without_specks(selected, adjacency):
+    """``selected`` without its edge-connected patches of fewer than MIN_PATCH_VERTICES vertices
+    (single touching voxels: too small for an attachment hull)."""
+    index = np.flatnonzero(selected)
+    if len(index) == 0:
+        return selected
+    count, labels = connected_components(adjacency[index][:, index], directed=False)
+    sizes = np.bincount(labels, minlength=count)
+    out = np.zeros_like(selected)
+    out[index[sizes[labels] >= MIN_PATCH_VERTICES]] = True
+    return out
 
 
 def _distance_near(labelmap, structure, distance):

@@ -98,10 +98,13 @@ def scene_labelmap(manifest_path, spacing=SPACING, margin=3):
                          surfaces=surfaces, manifest=doc)
 
 
-def distances(vertices, faces, reference):
-    """(mean, 95th percentile) distance (mm) of ``vertices`` to the reference surface, sampled densely
-    (its vertices and face centres: reference edges are ~1 mm)."""
+def distances(vertices, faces, reference, steps=6):
+    """(mean, 95th percentile) distance (mm) of ``vertices`` to the reference surface, sampled on a
+    barycentric grid of ``steps`` per edge in each reference triangle (edges ~1 mm: samples
+    ~0.2 mm apart, so the sampling adds ~0.05 mm)."""
     rv, rf = reference
-    points = np.concatenate([rv, rv[rf].mean(axis=1)])
+    ij = np.array([(i, j) for i in range(steps + 1) for j in range(steps + 1 - i)], dtype=np.float64) / steps
+    weights = np.column_stack([1.0 - ij.sum(axis=1), ij])           # (samples, 3)
+    points = np.einsum("sk,tkd->tsd", weights, rv[rf]).reshape(-1, 3)
     d = cKDTree(points).query(vertices)[0]
     return float(d.mean()), float(np.percentile(d, 95))

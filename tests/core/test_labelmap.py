@@ -80,13 +80,13 @@ def test_surfaces_land_on_the_originals(scene, extracted):
     for obj in ds.objects:
         mean, p95 = distances(obj.vertices, obj.faces, scene.surfaces[obj.name])
         rows[obj.name] = (mean, p95)
-        assert mean < 0.6 and p95 < 1.3, (obj.name, mean, p95)
+        assert mean < 0.45 and p95 < 1.2, (obj.name, mean, p95)
         top = topology(obj.faces)
         assert top.closed and top.oriented, obj.name
         assert signed_volume(obj.vertices, obj.faces) > 0, obj.name  # outward
     print("mean / p95 distance to the originals (mm):",
           {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
-    assert np.mean([m for m, _ in rows.values()]) < 0.5
+    assert np.mean([m for m, _ in rows.values()]) < 0.32
 
 
 def test_roles_from_names(scene, extracted):

@@ -1,0 +1,91 @@
+"""Issue 14's acceptance: the lower leg as a label map (1 x 1 x 4 mm, rotated and mirrored grid,
+.nii.gz with a label table beside it) run by ``sinew run`` into an FE model that CalculiX solves."""
+import json
+import shutil
+import subprocess
+from importlib import import_module
+
+import numpy as np
+import pytest
+from conftest import MODULE, SCENES
+
+from core.surface_io import read_surface
+from core.volume_io import write_nifti
+from tests.ccx import read_frd_displacements
+from tests.labelmap_data import distances, scene_labelmap
+
+LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
+COARSE = """[tetmesh]
+muscle_facet_size = 8.0
+muscle_cell_size = 8.0
+muscle_facet_distance = 1.0
+bone_facet_size = 20.0
+bone_facet_distance = 1.5
+"""
+
+
+@pytest.fixture(scope="module")
+def labelmap_run(sinew, tmp_path_factory):
+    work = tmp_path_factory.mktemp("labelmap")
+    scene = scene_labelmap(LOWER_LEG)
+    write_nifti(work / "leg.nii.gz", scene.data, scene.affine)
+    (work / "leg.tsv").write_text("value\tname\n" + "".join(f"{i + 1}\t{n}\n" for i, n in enumerate(scene.names)))
+    (work / "coarse.toml").write_text(COARSE)
+    out = work / "out"
+    cli = import_module(MODULE + ".addon.cli")
+    code = cli.main(["run", str(work / "leg.nii.gz"), "--out", str(out), "--params", str(work / "coarse.toml"),
+                     "--workers", "2"])
+    return scene, out, json.loads((out / "report.json").read_text()), code
+
+
+def test_every_structure_ok_and_near_its_original(labelmap_run):
+    scene, out, report, code = labelmap_run
+    assert code == 0, [o["error"] for o in report["objects"].values() if o["error"]]
+    assert set(report["objects"]) == set(scene.names)
+    rows = {}
+    for name, entry in report["objects"].items():
+        assert entry["status"] == "ok" and entry["surface"]["closed"], name
+        assert entry["tets"]["elements"] > 100 and entry["tets"]["inverted"] == 0, name
+        v, f = read_surface(out / "surfaces" / f"{name}.ply")
+        original = scene.surfaces[name]
+        keep = v[:, 2] >= original[0][:, 2].min()  # a generated tendon lies below the original muscle
+        rows[name] = distances(v[keep], f, original)
+        assert rows[name][0] < 0.5, (name, rows[name])
+    print("output surface to original, mean / p95 (mm):",
+          {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
+
+
+def test_tendons_reach_the_calcaneus(labelmap_run):
+    _, out, report, _ = labelmap_run
+    calcaneus, _ = read_surface(out / "surfaces" / "calcaneus_l.ply")
+    for muscle in ("soleus_l", "gastrocnemius_medial_head_l", "gastrocnemius_lateral_head_l"):
+        tendon = report["objects"][muscle]["stages"]["tendon"]
+        assert tendon["status"] == "generated" and abs(tendon["gap_to_bone_mm"]) < 2.0, muscle
+        v, _ = read_surface(out / "surfaces" / f"{muscle}.ply")
+        assert v[:, 2].min() < calcaneus[:, 2].max() + 2.0
+        assert report["objects"][muscle]["node_sets"].get("attachment:calcaneus_l", 0) > 0
+
+
+def test_the_manifest_used_is_written_and_loads(labelmap_run):
+    scene, out, report, _ = labelmap_run
+    manifest = out / report["labelmap"]["manifest"]
+    doc = json.loads(manifest.read_text())
+    assert doc["format"] == "sinew-dataset/1" and [o["name"] for o in doc["objects"]] == scene.names
+    towards = {o["name"]: o.get("missing_tendon", {}).get("towards") for o in doc["objects"]}
+    assert towards == {o["name"]: o.get("missing_tendon", {}).get("towards") for o in scene.manifest["objects"]}
+    for entry in doc["objects"]:
+        assert (manifest.parent / entry["surface"]).is_file()
+
+
+def test_calculix_solves_it(labelmap_run):
+    _, out, _, _ = labelmap_run
+    ccx = shutil.which("ccx")
+    assert ccx, "CalculiX (ccx) is not installed; ./sinew installs calculix-ccx"
+    work = out / "ccx"
+    work.mkdir()
+    shutil.copy(out / "leg.inp", work / "model.inp")
+    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
+                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
+    assert run.returncode == 0 and "*ERROR" not in run.stdout, run.stdout[-2000:]
+    displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
+    assert len(displacements) > 1000 and np.isfinite(displacements).all() and np.abs(displacements).max() > 0
