@@ -95,9 +95,55 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+class SINEW_OT_import_segmentation(bpy.types.Operator, ImportHelper):
+    """Import a segmentation label map (NIfTI with a label table beside it, 3D Slicer .seg.nrrd):
+    one surface object per label, with its role, attachment groups and missing tendon"""
+    bl_idname = "sinew.import_segmentation"
+    bl_label = "Import Segmentation"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: bpy.props.StringProperty(default="*.nii;*.nii.gz;*.nrrd", options={"HIDDEN"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+
+    def execute(self, context):
+        from ..addon.properties import parameters_of
+        from ..core.dataset import output_names
+        from ..core.labelmap import load_labelmap_dataset
+        try:
+            dataset = load_labelmap_dataset(self.filepath, params=parameters_of(context.scene)).dataset
+        except SinewError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        if not dataset.objects:
+            self.report({"ERROR"}, f"{dataset.name}: no structure could be extracted; "
+                        + "; ".join(dataset.problems.values()))
+            return {"CANCELLED"}
+        objects = import_dataset(dataset.renamed(output_names(dataset.names)), context.scene)
+        for problem in dataset.problems.values():
+            self.report({"WARNING"}, problem)
+        select_only(context, objects)
+        self.report({"INFO"}, f"{dataset.name}: {len(objects)} structure(s) imported, "
+                    f"{len(dataset.problems)} skipped")
+        return {"FINISHED"}
+
+
+class SINEW_FH_segmentation(bpy.types.FileHandler):
+    """Drag and drop of a label map onto the 3D viewport"""
+    bl_idname = "SINEW_FH_segmentation"
+    bl_label = "Sinew Segmentation"
+    bl_import_operator = SINEW_OT_import_segmentation.bl_idname
+    bl_file_extensions = ".nii;.gz;.nrrd"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return context.area is not None and context.area.type == "VIEW_3D"
+
+
 def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_dataset.bl_idname, text="Sinew Dataset (.json)")
     self.layout.operator(SINEW_OT_import_surfaces.bl_idname, text="Sinew Surfaces (.ply/.obj/.stl)")
+    self.layout.operator(SINEW_OT_import_segmentation.bl_idname, text="Segmentation (.nii.gz/.seg.nrrd)")
 
 
-CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces)
+CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces, SINEW_OT_import_segmentation,
+           SINEW_FH_segmentation)

@@ -89,3 +89,26 @@ def test_calculix_solves_it(labelmap_run):
     assert run.returncode == 0 and "*ERROR" not in run.stdout, run.stdout[-2000:]
     displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
     assert len(displacements) > 1000 and np.isfinite(displacements).all() and np.abs(displacements).max() > 0
+
+
+def test_file_import_segmentation(scene, tmp_path):
+    """File > Import > Segmentation: one object per label, with role, attachment group and tendon."""
+    import bpy
+    from conftest import viewport
+    data = np.zeros((30, 30, 40), dtype=np.uint8)
+    data[10:20, 10:20, 0:5] = 1       # calcaneus, low
+    data[10:20, 5:25, 28:40] = 2      # tibia, beside the muscle's upper part
+    data[10:20, 25:29, 15:38] = 3     # soleus: touches the tibia, its lower end far from every bone
+    affine = np.diag([-1.0, 1.0, 2.0, 1.0])
+    affine[:3, 3] = (40, -10, 100)
+    write_nifti(tmp_path / "seg.nii.gz", data, affine)
+    (tmp_path / "seg.json").write_text(json.dumps({"1": "calcaneus_r", "2": "tibia_r", "3": "soleus_r"}))
+    with viewport():
+        assert bpy.ops.sinew.import_segmentation(filepath=str(tmp_path / "seg.nii.gz")) == {"FINISHED"}
+    objects = {o.name: o for o in bpy.data.objects if o.sinew.kind == "surface"}
+    assert {n: o.sinew.role for n, o in objects.items()} == {"calcaneus_r": "bone", "tibia_r": "bone",
+                                                            "soleus_r": "muscle"}
+    soleus = objects["soleus_r"]
+    assert "attachment:tibia_r" in soleus.vertex_groups and soleus.sinew.tendon_towards == "calcaneus_r"
+    z = np.array([v.co.z for v in objects["tibia_r"].data.vertices])
+    assert abs(z.min() - 155.0) < 1.0 and abs(z.max() - 179.0) < 1.0  # slices 28..39 at 2 mm from z=100
