@@ -57,15 +57,16 @@ def main():
             box = ndimage.find_objects(mask.astype(np.uint8))[0]
             masks.append((name, mask[box], np.array([s.start for s in box])))
 
-        def ours():
-            return [label_surface(m, scene.affine, offset=o) for _, m, o in masks]
+        def ours(masks=masks, affine=scene.affine):
+            return [label_surface(m, affine, offset=o) for _, m, o in masks]
 
         t_ours, surfaces = best_of(ours)
-        d_ours = np.mean([distances(s.vertices, s.faces, scene.surfaces[n])[0] for (n, _, _), s in zip(masks, surfaces)])
+        d_ours = np.mean([distances(s.vertices, s.faces, scene.surfaces[n])[0]
+                          for (n, _, _), s in zip(masks, surfaces)])
         row = [f"{spacing[0]:g}x{spacing[1]:g}x{spacing[2]:g} mm", int(scene.data.size), t_ours,
                sum(len(s.faces) for s in surfaces), round(float(d_ours), 3)]
         for name, run in others.items():
-            t_peer, results = best_of(lambda run=run: [run(np.pad(m, 1)) for _, m, _ in masks])
+            t_peer, results = best_of(lambda run=run, masks=masks: [run(np.pad(m, 1)) for _, m, _ in masks])
             placed = [_placed(np.asarray(v, float), np.asarray(f), scene.affine, o)
                       for (_, _, o), (v, f) in zip(masks, results)]
             d_peer = np.mean([distances(v, f, scene.surfaces[n])[0] for (n, _, _), (v, f) in zip(masks, placed)])
