@@ -260,3 +260,24 @@ def test_bad_file_in_a_folder_leaves_the_others(tmp_path):
     assert sorted(result.dataset.names) == ["soleus", "tibia"]
     assert set(result.dataset.problems) == {"empty", "moved", "broken"}
     assert "no voxels" in result.dataset.problems["empty"] and "grid" in result.dataset.problems["moved"]
+
+
+def test_reader_and_writer_agree_with_nibabel_and_pynrrd(scene, nifti_source, tmp_path):
+    """Independent check (when nibabel / pynrrd are installed, test-only: nibabel 5.3.2, pynrrd 1.1.1)."""
+    nib = pytest.importorskip("nibabel")
+    image = nib.load(str(nifti_source))
+    assert np.allclose(image.affine, read_volume(nifti_source).affine, atol=1e-4)
+    assert np.array_equal(np.asarray(image.dataobj), scene.data)
+    for sform, qform in ((1, 0), (0, 1)):  # nibabel writes, we read; an oblique mirrored affine
+        out = nib.Nifti1Image(scene.data, scene.affine)
+        out.set_sform(scene.affine if sform else None, code=sform)
+        out.set_qform(scene.affine if qform else None, code=qform)
+        nib.save(out, str(tmp_path / f"nib{sform}{qform}.nii.gz"))
+        back = read_volume(tmp_path / f"nib{sform}{qform}.nii.gz")
+        assert np.abs(back.affine - scene.affine).max() < 1e-3 and np.array_equal(back.data, scene.data)
+    nrrd = pytest.importorskip("nrrd")
+    write_nrrd(tmp_path / "leg.seg.nrrd", scene.data, scene.affine, header={"Segment0_Name": "tibia_l"})
+    data, header = nrrd.read(str(tmp_path / "leg.seg.nrrd"))
+    assert np.array_equal(data, scene.data) and header["Segment0_Name"] == "tibia_l"
+    lps = np.diag([-1.0, -1.0, 1.0]) @ scene.affine[:3]
+    assert np.allclose(header["space directions"], lps[:, :3].T) and np.allclose(header["space origin"], lps[:, 3])
