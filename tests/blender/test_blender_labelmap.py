@@ -110,5 +110,23 @@ def test_file_import_segmentation(scene, tmp_path):
                                                             "soleus_r": "muscle"}
     soleus = objects["soleus_r"]
     assert "attachment:tibia_r" in soleus.vertex_groups and soleus.sinew.tendon_towards == "calcaneus_r"
-    z = np.array([v.co.z for v in objects["tibia_r"].data.vertices])
+    mm = 1000.0 * bpy.context.scene.unit_settings.scale_length  # one Blender unit in mm
+    z = np.array([v.co.z for v in objects["tibia_r"].data.vertices]) * mm
     assert abs(z.min() - 155.0) < 1.0 and abs(z.max() - 179.0) < 1.0  # slices 28..39 at 2 mm from z=100
+
+
+@pytest.mark.parametrize("case", ["float", "missing", "header", "empty_folder"])
+def test_bad_label_map_is_one_line_and_exit_2(sinew, tmp_path, capsys, case):
+    source = tmp_path / ("v.nii.gz" if case != "empty_folder" else "structures")
+    if case == "float":
+        write_nifti(source, np.full((4, 4, 4), 0.5, dtype=np.float32), np.eye(4))
+    elif case == "header":
+        source.write_bytes(b"\x1f\x8b" + bytes(40))
+    elif case == "empty_folder":
+        source.mkdir()
+    cli = import_module(MODULE + ".addon.cli")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(source), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("[sinew] error:") and "Traceback" not in err[0], err
+    assert not out.exists() or not any(out.iterdir())
