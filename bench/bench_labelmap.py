@@ -8,7 +8,7 @@ blurred-mask vertex placement, largest piece) against ``skimage.measure.marching
 ``mcubes.marching_cubes`` on the same padded mask (level 0.5, no blur), both placed with the same
 affine. Printed: seconds for all structures, ratios (> 1: Sinew faster), faces, and the mean
 distance of each result to the original surfaces. Peers that are not installed are left out.
-``--quick``: 1 x 1 x 4 mm, three structures.
+``--quick``: 1 x 1 x 4 mm only.
 """
 import sys
 from pathlib import Path
@@ -50,7 +50,7 @@ def main():
     rows = []
     for spacing in spacings:
         scene = scene_labelmap(SCENES / "vhf_lower_leg_l.json", spacing=np.array(spacing))
-        labels = list(enumerate(scene.names, 1))[:3] if args.quick else list(enumerate(scene.names, 1))
+        labels = list(enumerate(scene.names, 1))
         masks = []
         for value, name in labels:
             mask = scene.data == value

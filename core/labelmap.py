@@ -291,9 +291,13 @@ for _a, _b, _c in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1,
 _TETS = np.array(_TETS)  # (6, 4) corner indices, each tet's corners ordered along the diagonal
 
 
-def _case_table():
-    """For each of the 16 inside/outside cases of a tet: triangles as triples of tet edges (i, j)."""
-    table = []
+def _case_tables():
+    """Per tet case (16: which corners are inside): its triangles as pairs of tet corners
+    ``(inside, outside)``, as arrays ``(corner_in[16, 2, 3], corner_out[16, 2, 3], count[16])``;
+    and per cube case (256: which of the 8 corners are inside) the case of each of its 6 tets."""
+    corner_in = np.zeros((16, 2, 3), dtype=np.int64)
+    corner_out = np.zeros((16, 2, 3), dtype=np.int64)
+    count = np.zeros(16, dtype=np.int64)
     for case in range(16):
         inside = [i for i in range(4) if case >> i & 1]
         outside = [i for i in range(4) if not case >> i & 1]
@@ -306,11 +310,16 @@ def _case_table():
             tris = [[(a, c), (a, d), (b, d)], [(a, c), (b, d), (b, c)]]
         else:
             tris = []
-        table.append(tris)
-    return table
+        count[case] = len(tris)
+        for t, tri in enumerate(tris):
+            corner_in[case, t] = [i for i, _ in tri]
+            corner_out[case, t] = [o for _, o in tri]
+    cube = np.array([[sum(((code >> int(_TETS[t, i])) & 1) << i for i in range(4)) for t in range(6)]
+                     for code in range(256)], dtype=np.int64)
+    return corner_in, corner_out, count, cube
 
 
-_CASES = _case_table()
+_CORNER_IN, _CORNER_OUT, _TRIANGLES, _CUBE_TETS = _case_tables()
 
 
 @dataclass
@@ -336,29 +345,27 @@ def label_surface(mask, affine, *, offset=(0, 0, 0), blur=BLUR_VOXELS):
     inside = padded.reshape(-1)
     shape = np.array(padded.shape)
     strides = np.array([shape[1] * shape[2], shape[2], 1])
-    # cubes with both inside and outside corners
-    corner_values = [padded[i:shape[0] - 1 + i, j:shape[1] - 1 + j, k:shape[2] - 1 + k] for i, j, k in _CORNERS]
-    any_in = np.logical_or.reduce(corner_values)
-    all_in = np.logical_and.reduce(corner_values)
-    cubes = np.argwhere(any_in & ~all_in)
+    # each cube's case: bit c set when its corner c is inside
+    code = np.zeros(tuple(shape - 1), dtype=np.uint8)
+    for c, (i, j, k) in enumerate(_CORNERS):
+        code |= padded[i:shape[0] - 1 + i, j:shape[1] - 1 + j, k:shape[2] - 1 + k].astype(np.uint8) << c
+    cubes = np.flatnonzero((code != 0) & (code != 255))
     if len(cubes) == 0:
         raise SinewError("the structure has no voxels", stage=STAGE)
-    base = cubes @ strides
+    cube_ijk = np.stack(np.unravel_index(cubes, code.shape), axis=1)
+    cases = _CUBE_TETS[code.reshape(-1)[cubes]].reshape(-1)   # (cubes * 6) tet cases
+    rows = np.flatnonzero(_TRIANGLES[cases] > 0)
+    base = (cube_ijk @ strides)[rows // 6]
+    tet, case = rows % 6, cases[rows]
     corner_offsets = _CORNERS @ strides
-    tet_points = base[:, None, None] + corner_offsets[_TETS][None]          # (cubes, 6, 4) linear indices
-    tet_points = tet_points.reshape(-1, 4)
-    tet_inside = inside[tet_points]
-    cases = (tet_inside * (1 << np.arange(4))).sum(axis=1)
-    edge_a, edge_b = [], []
-    for case in range(1, 15):
-        rows = np.flatnonzero(cases == case)
-        if len(rows) == 0:
-            continue
-        for tri in _CASES[case]:
-            edge_a.append(np.stack([tet_points[rows, i] for i, _ in tri], axis=1))
-            edge_b.append(np.stack([tet_points[rows, j] for _, j in tri], axis=1))
-    a = np.concatenate(edge_a)  # (faces, 3) inside lattice point of each corner's edge
-    b = np.concatenate(edge_b)  # (faces, 3) outside lattice point
+    second = _TRIANGLES[case] == 2
+    pieces_in, pieces_out = [], []
+    for t, chosen in ((0, slice(None)), (1, second)):
+        tet_t, case_t = tet[chosen][:, None], case[chosen]
+        pieces_in.append(base[chosen][:, None] + corner_offsets[_TETS[tet_t, _CORNER_IN[case_t, t]]])
+        pieces_out.append(base[chosen][:, None] + corner_offsets[_TETS[tet_t, _CORNER_OUT[case_t, t]]])
+    a = np.concatenate(pieces_in)   # (faces, 3) inside lattice point of each corner's edge
+    b = np.concatenate(pieces_out)  # (faces, 3) outside lattice point
     keys = np.minimum(a, b) * inside.size + np.maximum(a, b)
     unique, inverse = np.unique(keys.reshape(-1), return_inverse=True)
     faces = inverse.reshape(-1, 3).astype(np.int64)
