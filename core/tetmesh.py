@@ -123,6 +123,7 @@ MIN_EDGE_MM = 0.2
 REMESH_ITERATIONS = 5         # 10 gives the same tet quality (soleus_l) at 1.5x the time
 PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many times the target triangles
 PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
+REMESH_MIN_ANGLE_DEG = 20.0   # a remesh with a smaller triangle angle failed (a good one: 33-41)
 THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
 THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
 THIN_MIN_DIHEDRAL_DEG = 5.0   # ...with no dihedral angle below this, else a finer remesh is tried
@@ -362,8 +363,7 @@ def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
     vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``).
     ``keep``: indices of input vertices that stay as they are (with the input's triangles between
     them), for parts thinner than the edge."""
-    from gpytoolbox_bindings import _remesh_botsch_cpp_impl
-    v, f = vertices, faces
+    v, f, simplified = vertices, faces, False
     fixed = np.zeros(0, dtype=np.int32)
     if keep is not None and len(keep):
         # the remesher keeps its first len(fixed) vertices: put them first
@@ -375,15 +375,35 @@ def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
         # far finer than the target: a cheap error-bounded simplification first (tibia_l: remeshing
         # 59k triangles took 2.2 s, the 2.4k-triangle simplification 0.2 s)
         v, f = simplify_surface(vertices, faces, facet_distance * PRESIMPLIFY_DISTANCE)
-    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int32),
-                                   REMESH_ITERATIONS, float(edge), fixed,
-                                   np.zeros((0, 2), dtype=np.int32), True)
-    u, g = np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
+        simplified = True
+    u, g = _remesh_botsch(v, f, edge, fixed)
+    if simplified and len(g) and min_triangle_angle(u, g) < REMESH_MIN_ANGLE_DEG:
+        # the simplification can leave needles the remesher does not undo: a generated tendon's
+        # wall (planar rows 2 mm apart) became 0.06-degree triangles on gastrocnemius_medial_head_l
+        # after the pipeline, the remesh kept 0.3-degree ones, and HXT took 171 s for 50k tets
+        # with 5137 dihedral angles below 10 degrees (min 0.18); from the input: 0.2 s, 15 degrees
+        u, g = _remesh_botsch(vertices, faces, edge, fixed)
     if len(g) == 0:
         return u, g
     u, g, _ = remove_unused_vertices(u, g)
     offset = (signed_volume(vertices, faces) - signed_volume(u, g)) / surface_area(u, g)
     return u + np.clip(offset, -facet_distance, facet_distance) * vertex_normals(u, g), g
+
+
+def _remesh_botsch(vertices, faces, edge, fixed):
+    from gpytoolbox_bindings import _remesh_botsch_cpp_impl
+    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(vertices, dtype=np.float64),
+                                   np.ascontiguousarray(faces, dtype=np.int32), REMESH_ITERATIONS, float(edge),
+                                   fixed, np.zeros((0, 2), dtype=np.int32), True)
+    return np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
+
+
+def min_triangle_angle(vertices, faces):
+    """The smallest interior angle of the triangles, in degrees."""
+    p = np.asarray(vertices, dtype=np.float64)[faces]
+    e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
+    cross = np.linalg.norm(np.cross(e_next, e_prev), axis=2)
+    return float(np.degrees(np.arctan2(cross, np.einsum("kij,kij->ki", e_next, e_prev))).min())
 
 
 def gmsh_unavailable():

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from conftest import real_surface
+from conftest import SCENES, real_surface
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, Delaunay
 
@@ -212,6 +212,40 @@ def test_gmsh_real_surfaces(name, sizing, elements):
     assert result.min_dihedral_deg > 12 and np.percentile(dihedral, 1) > 15
     assert result.input_faces < len(f)  # remeshed coarser than the segmentation's triangles
 
+
+
+@needs_gmsh
+def test_gmsh_generated_tendon_of_the_real_medial_gastrocnemius():
+    """The pipeline's stages on the real data (Taubin smoothing, tendon generation): the medial
+    head's tendon wall (planar rows 2 mm apart) simplified to needles the remesher kept (0.2
+    degrees), and HXT left slivers of 0.2 degrees and took minutes; halving the edge gave 288k
+    tets. The remesh now starts from the input when the simplified one has such needles."""
+    from core.dataset import load_manifest
+    from core.parameters import defaults
+    from core.smooth import taubin_smooth
+    from core.tendons import foot_top, generate_tendon
+    from core.tetmesh import REMESH_MIN_ANGLE_DEG, min_triangle_angle, remesh_surface
+    ds, p = load_manifest(SCENES / "vhf_lower_leg_l.json"), defaults()
+    smoothed = {}
+    for name in ("gastrocnemius_medial_head_l", "calcaneus_l"):
+        obj = ds.get(name)
+        smoothed[name] = taubin_smooth(obj.vertices, obj.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"],
+                                       iterations=p["smooth_iterations"])[0], obj.faces
+    v, f, tendon = generate_tendon(*smoothed["gastrocnemius_medial_head_l"], superior=ds.superior,
+                                   foot_top_height=foot_top(smoothed["calcaneus_l"][0], ds.superior),
+                                   theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
+                                   smooth_iterations=p["tendon_smooth_iterations"], name="gastrocnemius")
+    assert tendon.status == "generated" and surface_problem(v, f) is None
+    u, g = remesh_surface(v, f, MUSCLE_SIZING.cell_size, MUSCLE_SIZING.facet_distance)
+    assert min_triangle_angle(u, g) > REMESH_MIN_ANGLE_DEG
+    start = time.perf_counter()
+    nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING, name="gastrocnemius_medial_head_l")
+    assert time.perf_counter() - start < 30
+    assert result.backend == "gmsh" and result.refinement == ""
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.01)
+    assert 20000 < len(tets) < 60000
+    dihedral, _ = tet_element_quality(nodes, tets)
+    assert result.min_dihedral_deg > 12 and np.percentile(dihedral, 1) > 15
 
 @needs_gmsh
 @pytest.mark.parametrize("thickness", [0.6, 0.3])
