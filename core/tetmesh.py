@@ -475,8 +475,8 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     Thin parts, in the order tried (the note in TetResult.refinement says what was done):
 
     1. a part thinner than the edge that the remesher shrank (input points far from the remeshed
-       surface): the input's vertices around it are kept as they are (local refinement: the
-       segmentation's own ~1 mm triangles there) and the rest remeshed again at the same edge;
+       surface): the vertices around it of a remesh at half the edge, else the input's own
+       (:func:`_local_refinements`), are kept as they are and the rest remeshed at the edge;
        when only a few (FAR_FRACTION) are off, a rounded corner, the plain remesh is a candidate;
     2. a remesh that still does not stand for the input (folded, cut through) or tets that do not
        keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times; tets with a
@@ -492,9 +492,9 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = signed_volume(vertices, faces)
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    keep, halvings, best = None, 0, None
+    keep, source, refinements, halvings, best = None, (vertices, faces), [], 0, None
     while True:
-        v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance, keep=keep)
+        v, f = remesh_surface(*source, edge, sizing.facet_distance, keep=keep)
         problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
         off = f"{len(far)} input vertices farther than {edge + sizing.facet_distance:.2g} mm from the remesh"
         # a few far vertices are a rounded corner (a tendon's cut end): meshed, as a candidate
@@ -520,16 +520,19 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         elif problem is None:
             problem = off
         if len(far) and keep is None:
-            keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
-            notes.append(f"edge {edge:.2g} mm: {problem}; kept the input's {len(keep)} vertices there")
+            refinements = _local_refinements(vertices, faces, far, edge, sizing.facet_distance)
+        if refinements:
+            source, keep, kept = refinements.pop(0)
+            notes.append(f"edge {edge:.2g} mm: {problem}; kept {kept} there")
             continue
         # halving the edge everywhere multiplies the tets by 8: once for slivers, more only when no
-        # remesh gave a mesh keeping the volume (gastrocnemius_medial_head_l after the pipeline, a
-        # sliver of 1.1 degrees at a crevice: 1.6 at half the edge, 12.5 at a quarter: 2.3M tets, 80 s)
+        # remesh gave a mesh keeping the volume (gastrocnemius_medial_head_l after the pipeline,
+        # before remesh_surface caught the needles of its presimplification: slivers of 1.1 degrees,
+        # 1.6 at half the edge, 12.5 at a quarter: 2.3M tets, 80 s)
         if halvings == THIN_REFINEMENTS or (best is not None and halvings >= SLIVER_HALVINGS):
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
-        edge, interior, keep, halvings = edge / 2.0, edge / 2.0, None, halvings + 1
+        edge, interior, keep, source, halvings = edge / 2.0, edge / 2.0, None, (vertices, faces), halvings + 1
     if best is not None:
         worst, nodes, tets, count, edge, at, off = best
         why = f"{off}, " if off else ""
@@ -543,6 +546,28 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})",
                          obj=name, stage=STAGE)
     return nodes, tets, len(faces), 0.0, "; ".join(notes)
+
+
+def _local_refinements(vertices, faces, far, edge, facet_distance):
+    """Local refinements to try, in order, around the input vertices ``far`` that a remesh at
+    ``edge`` left far off (a part thinner than the edge, shrunk): ``[(surface, indices of its
+    vertices to keep, what they are)]``; the rest is remeshed from that surface at the edge.
+
+    First a remesh at half the edge, if it stands for the whole input: its near-equilateral
+    triangles are kept there. Then the input's own vertices and triangles: after Taubin smoothing
+    these have angles down to 0.01 degrees and can make slivers (soleus_l after the pipeline, its
+    tendon's 2.3 x 2 mm end: 4.2 degrees, then halving the edge everywhere gave 395k tets; from
+    the half-edge remesh: 51k tets, 14.8 degrees), but they hold a plate thinner than half the
+    edge, which the half-edge remesh meshes with slivers."""
+    fine = edge / 2.0
+    u, g = remesh_surface(vertices, faces, fine, facet_distance)
+    problem, fine_far = _remeshed_problem(u, g, vertices, faces, fine + facet_distance)
+    refinements = []
+    if problem is None and len(fine_far) == 0:
+        keep = np.unique(np.concatenate(cKDTree(u).query_ball_point(vertices[far], 2.0 * edge)))
+        refinements.append(((u, g), keep, f"the {len(keep)} vertices of a remesh at {fine:.2g} mm"))
+    keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
+    return refinements + [((vertices, faces), keep, f"the input's {len(keep)} vertices")]
 
 
 def _remeshed_problem(v, f, input_vertices, input_faces, reach):
