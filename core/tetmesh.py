@@ -15,8 +15,8 @@ it with tets (Delaunay refinement plus its optimiser). The edge follows Table 1
 own re-parametrisation (``classifySurfaces`` + ``createGeometry``, curvature sizing) took 4-16 s
 per object and lost 7 % of tibia_l's volume; gmsh on the segmentation's own ~1 mm triangles gives
 4-200x Table 1's tet count (soleus_l 224k, tibia_l 598k). Thin structures: see :func:`_mesh_gmsh`
-(the edge from the thickness; a part the remesher shrank keeps the input's vertices; halving;
-the input surface as it is), reported in ``TetResult.refinement``. Wheels: gmsh py3-none for
+(the edge from the thickness; a part the remesher shrank keeps a half-edge remesh's or the
+input's vertices; halving; the input surface as it is), reported in ``TetResult.refinement``. Wheels: gmsh py3-none for
 linux-x64, windows-x64 and macos-arm64 (any Python), gpytoolbox cp311 and cp313 for all three.
 :func:`import_gmsh` finds gmsh's library where Blender's extension installer leaves it.
 
