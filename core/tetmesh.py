@@ -15,8 +15,8 @@ it with tets (Delaunay refinement plus its optimiser). The edge follows Table 1
 own re-parametrisation (``classifySurfaces`` + ``createGeometry``, curvature sizing) took 4-16 s
 per object and lost 7 % of tibia_l's volume; gmsh on the segmentation's own ~1 mm triangles gives
 4-200x Table 1's tet count (soleus_l 224k, tibia_l 598k). Thin structures: see :func:`_mesh_gmsh`
-(the edge from the thickness; a part the remesher shrank keeps the input's vertices; halving;
-the input surface as it is), reported in ``TetResult.refinement``. Wheels: gmsh py3-none for
+(the edge from the thickness; a part the remesher shrank keeps a half-edge remesh's or the
+input's vertices; halving; the input surface as it is), reported in ``TetResult.refinement``. Wheels: gmsh py3-none for
 linux-x64, windows-x64 and macos-arm64 (any Python), gpytoolbox cp311 and cp313 for all three.
 :func:`import_gmsh` finds gmsh's library where Blender's extension installer leaves it.
 
@@ -123,6 +123,7 @@ MIN_EDGE_MM = 0.2
 REMESH_ITERATIONS = 5         # 10 gives the same tet quality (soleus_l) at 1.5x the time
 PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many times the target triangles
 PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
+REMESH_MIN_ANGLE_DEG = 20.0   # a remesh with a smaller triangle angle failed (a good one: 33-41)
 THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
 THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
 THIN_MIN_DIHEDRAL_DEG = 5.0   # ...with no dihedral angle below this, else a finer remesh is tried
@@ -362,8 +363,7 @@ def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
     vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``).
     ``keep``: indices of input vertices that stay as they are (with the input's triangles between
     them), for parts thinner than the edge."""
-    from gpytoolbox_bindings import _remesh_botsch_cpp_impl
-    v, f = vertices, faces
+    v, f, simplified = vertices, faces, False
     fixed = np.zeros(0, dtype=np.int32)
     if keep is not None and len(keep):
         # the remesher keeps its first len(fixed) vertices: put them first
@@ -375,15 +375,35 @@ def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
         # far finer than the target: a cheap error-bounded simplification first (tibia_l: remeshing
         # 59k triangles took 2.2 s, the 2.4k-triangle simplification 0.2 s)
         v, f = simplify_surface(vertices, faces, facet_distance * PRESIMPLIFY_DISTANCE)
-    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int32),
-                                   REMESH_ITERATIONS, float(edge), fixed,
-                                   np.zeros((0, 2), dtype=np.int32), True)
-    u, g = np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
+        simplified = True
+    u, g = _remesh_botsch(v, f, edge, fixed)
+    if simplified and len(g) and min_triangle_angle(u, g) < REMESH_MIN_ANGLE_DEG:
+        # the simplification can leave needles the remesher does not undo: a generated tendon's
+        # wall (planar rows 2 mm apart) became 0.06-degree triangles on gastrocnemius_medial_head_l
+        # after the pipeline, the remesh kept 0.3-degree ones, and HXT took 171 s for 50k tets
+        # with 5137 dihedral angles below 10 degrees (min 0.18); from the input: 0.2 s, 15 degrees
+        u, g = _remesh_botsch(vertices, faces, edge, fixed)
     if len(g) == 0:
         return u, g
     u, g, _ = remove_unused_vertices(u, g)
     offset = (signed_volume(vertices, faces) - signed_volume(u, g)) / surface_area(u, g)
     return u + np.clip(offset, -facet_distance, facet_distance) * vertex_normals(u, g), g
+
+
+def _remesh_botsch(vertices, faces, edge, fixed):
+    from gpytoolbox_bindings import _remesh_botsch_cpp_impl
+    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(vertices, dtype=np.float64),
+                                   np.ascontiguousarray(faces, dtype=np.int32), REMESH_ITERATIONS, float(edge),
+                                   fixed, np.zeros((0, 2), dtype=np.int32), True)
+    return np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
+
+
+def min_triangle_angle(vertices, faces):
+    """The smallest interior angle of the triangles, in degrees."""
+    p = np.asarray(vertices, dtype=np.float64)[faces]
+    e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
+    cross = np.linalg.norm(np.cross(e_next, e_prev), axis=2)
+    return float(np.degrees(np.arctan2(cross, np.einsum("kij,kij->ki", e_next, e_prev))).min())
 
 
 def gmsh_unavailable():
@@ -455,8 +475,8 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     Thin parts, in the order tried (the note in TetResult.refinement says what was done):
 
     1. a part thinner than the edge that the remesher shrank (input points far from the remeshed
-       surface): the input's vertices around it are kept as they are (local refinement: the
-       segmentation's own ~1 mm triangles there) and the rest remeshed again at the same edge;
+       surface): the vertices around it of a remesh at half the edge, else the input's own
+       (:func:`_local_refinements`), are kept as they are and the rest remeshed at the edge;
        when only a few (FAR_FRACTION) are off, a rounded corner, the plain remesh is a candidate;
     2. a remesh that still does not stand for the input (folded, cut through) or tets that do not
        keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times; tets with a
@@ -472,9 +492,9 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = signed_volume(vertices, faces)
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    keep, halvings, best = None, 0, None
+    keep, source, refinements, halvings, best = None, (vertices, faces), [], 0, None
     while True:
-        v, f = remesh_surface(vertices, faces, edge, sizing.facet_distance, keep=keep)
+        v, f = remesh_surface(*source, edge, sizing.facet_distance, keep=keep)
         problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
         off = f"{len(far)} input vertices farther than {edge + sizing.facet_distance:.2g} mm from the remesh"
         # a few far vertices are a rounded corner (a tendon's cut end): meshed, as a candidate
@@ -500,16 +520,19 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         elif problem is None:
             problem = off
         if len(far) and keep is None:
-            keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
-            notes.append(f"edge {edge:.2g} mm: {problem}; kept the input's {len(keep)} vertices there")
+            refinements = _local_refinements(vertices, faces, far, edge, sizing.facet_distance)
+        if refinements:
+            source, keep, kept = refinements.pop(0)
+            notes.append(f"edge {edge:.2g} mm: {problem}; kept {kept} there")
             continue
         # halving the edge everywhere multiplies the tets by 8: once for slivers, more only when no
-        # remesh gave a mesh keeping the volume (gastrocnemius_medial_head_l after the pipeline, a
-        # sliver of 1.1 degrees at a crevice: 1.6 at half the edge, 12.5 at a quarter: 2.3M tets, 80 s)
+        # remesh gave a mesh keeping the volume (gastrocnemius_medial_head_l after the pipeline,
+        # before remesh_surface caught the needles of its presimplification: slivers of 1.1 degrees,
+        # 1.6 at half the edge, 12.5 at a quarter: 2.3M tets, 80 s)
         if halvings == THIN_REFINEMENTS or (best is not None and halvings >= SLIVER_HALVINGS):
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
-        edge, interior, keep, halvings = edge / 2.0, edge / 2.0, None, halvings + 1
+        edge, interior, keep, source, halvings = edge / 2.0, edge / 2.0, None, (vertices, faces), halvings + 1
     if best is not None:
         worst, nodes, tets, count, edge, at, off = best
         why = f"{off}, " if off else ""
@@ -523,6 +546,28 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})",
                          obj=name, stage=STAGE)
     return nodes, tets, len(faces), 0.0, "; ".join(notes)
+
+
+def _local_refinements(vertices, faces, far, edge, facet_distance):
+    """Local refinements to try, in order, around the input vertices ``far`` that a remesh at
+    ``edge`` left far off (a part thinner than the edge, shrunk): ``[(surface, indices of its
+    vertices to keep, what they are)]``; the rest is remeshed from that surface at the edge.
+
+    First a remesh at half the edge, if it stands for the whole input: its near-equilateral
+    triangles are kept there. Then the input's own vertices and triangles: after Taubin smoothing
+    these have angles down to 0.01 degrees and can make slivers (soleus_l after the pipeline, its
+    tendon's 2.3 x 2 mm end: 4.2 degrees, then halving the edge everywhere gave 395k tets; from
+    the half-edge remesh: 51k tets, 14.8 degrees), but they hold a plate thinner than half the
+    edge, which the half-edge remesh meshes with slivers."""
+    fine = edge / 2.0
+    u, g = remesh_surface(vertices, faces, fine, facet_distance)
+    problem, fine_far = _remeshed_problem(u, g, vertices, faces, fine + facet_distance)
+    refinements = []
+    if problem is None and len(fine_far) == 0:
+        keep = np.unique(np.concatenate(cKDTree(u).query_ball_point(vertices[far], 2.0 * edge)))
+        refinements.append(((u, g), keep, f"the {len(keep)} vertices of a remesh at {fine:.2g} mm"))
+    keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
+    return refinements + [((vertices, faces), keep, f"the input's {len(keep)} vertices")]
 
 
 def _remeshed_problem(v, f, input_vertices, input_faces, reach):
