@@ -28,6 +28,8 @@ MIN_PIECE_VOLUME_MM3 = 1.0
 #: an intersection volume at or below this counts as none (manifold3d works in doubles; its own
 #: tolerance on these meshes is ~1e-9 mm, so a real overlap is many orders above this)
 VOLUME_TOLERANCE_MM3 = 1e-6
+#: the cleaned result may differ from the boolean's volume by this fraction, more is a wrong solid
+CHECK_TOLERANCE = 0.02
 
 
 def raw_offset(vertices, faces, distance):
@@ -70,6 +72,7 @@ class OverlapObject:
     volume_before_mm3: float
     volume_after_mm3: float
     pieces: int = 1             # pieces kept (all in one surface)
+    cavities: int = 0           # shells inside a kept piece (a later object enclosed by this one)
     dropped_pieces: int = 0     # slivers below MIN_PIECE_VOLUME_MM3
     dropped_volume_mm3: float = 0.0
     crossings_cleaned: int = 0  # crossing sliver pairs the boolean left, removed afterwards
@@ -295,7 +298,9 @@ def subtract_later(job):
     record = _finish(name_a, job["role"], job["index"], a, volume_before, changed, job["min_piece_volume"],
                      any(p.method == "failed" for p in pairs))
     if record.status in ("cut", "pieces"):
+        boolean_volume = record.volume_after_mm3
         _clean_cut(a, job["vertices"], record)
+        _check_volume(record, boolean_volume)
     surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
     return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
@@ -317,7 +322,7 @@ def _clean_cut(a, original_vertices, record):
         for _ in range(3):
             if not len(find_self_intersections(v, f)):
                 break
-            v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0)
+            v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0, keep_cavities=True)
             record.crossings_cleaned += int(cleanup.pairs_before)
             rounded = v.astype(np.float32).astype(np.float64)
             if not len(find_self_intersections(rounded, f)):
@@ -330,8 +335,27 @@ def _clean_cut(a, original_vertices, record):
     record.volume_after_mm3 = float(a.volume)  # the cleanup moves vertices: measure what is returned
 
 
+def _check_volume(record, boolean_volume):
+    """The stage's own output check: a subtraction never adds volume, and the returned surface
+    holds what the boolean left (the cleanup only moves sliver vertices): otherwise the object fails
+    by name instead of passing on a wrong solid as ``ok``."""
+    after, before = record.volume_after_mm3, record.volume_before_mm3
+    if after > before * (1 + 1e-6) + VOLUME_TOLERANCE_MM3:
+        problem = f"grew from {before:.6g} to {after:.6g} mm^3"
+    elif abs(after - boolean_volume) > CHECK_TOLERANCE * max(abs(boolean_volume), 1.0):
+        problem = f"the returned surface holds {after:.6g} mm^3, the boolean left {boolean_volume:.6g} mm^3"
+    else:
+        return
+    record.status = "failed"
+    record.error = f"the result fails its volume check ({problem}); the surface is not passed on"
+
+
 def _finish(name, role, order, a, volume_before, changed, min_piece_volume, failed):
-    """Status of one object after all its subtractions; splits off slivers of a cut object."""
+    """Status of one object after all its subtractions; splits off slivers of a cut object.
+
+    manifold3d's ``decompose`` gives every shell as its own solid, a cavity (a bone's offset
+    subtracted from inside a muscle) as one of negative volume: a cavity goes with the piece that
+    encloses it (kept or dropped with it), never on its own, else the muscle would come back solid."""
     record = OverlapObject(name=name, role=role, order=order, status="unchanged",
                            volume_before_mm3=float(volume_before), volume_after_mm3=float(volume_before))
     if failed:
@@ -345,16 +369,39 @@ def _finish(name, role, order, a, volume_before, changed, min_piece_volume, fail
         return record
     pieces = a.solid.decompose()
     volumes = np.array([p.volume() for p in pieces])
-    keep = volumes >= min_piece_volume
-    record.pieces = int(keep.sum())
-    record.dropped_pieces = int((~keep).sum())
-    record.dropped_volume_mm3 = float(volumes[~keep].sum())
+    owner = _enclosing_pieces(pieces, volumes)
+    net = volumes.copy()
+    np.add.at(net, owner[volumes < 0], volumes[volumes < 0])  # each outer piece less its cavities
+    keep_outer = (volumes >= 0) & (net >= min_piece_volume)
+    keep = np.where(volumes >= 0, keep_outer, keep_outer[np.maximum(owner, 0)] & (owner >= 0))
+    record.pieces = int(keep_outer.sum())
+    record.cavities = int((keep & (volumes < 0)).sum())
+    record.dropped_pieces = int(((volumes >= 0) & ~keep_outer).sum())
+    record.dropped_volume_mm3 = float(net[(volumes >= 0) & ~keep_outer].sum())
     record.volume_after_mm3 = float(volumes[keep].sum())
-    if not keep.any():
+    if not keep_outer.any():
         record.status = "removed"
         return record
-    if record.dropped_pieces:
+    if not keep.all():
         a.set_solid(m3.Manifold.compose([p for p, k in zip(pieces, keep) if k]))
     if not failed:
         record.status = "pieces" if record.pieces > 1 else "cut"
     return record
+
+
+def _enclosing_pieces(pieces, volumes):
+    """For each cavity (negative volume) the index of the smallest outer piece around it (-1: none,
+    which a valid solid never has); -1 for the outer pieces themselves."""
+    owner = np.full(len(pieces), -1)
+    outers = [i for i in np.argsort(volumes) if volumes[i] >= 0]  # smallest first: the innermost
+    if len(outers) == len(pieces):
+        return owner
+    from .self_intersections import winding_numbers
+    arrays = {i: _arrays(pieces[i]) for i in outers}
+    for j in np.flatnonzero(volumes < 0):
+        point = _arrays(pieces[j])[0][:1]
+        for i in outers:
+            if abs(winding_numbers(*arrays[i], point)[0]) > 0.5:
+                owner[j] = i
+                break
+    return owner

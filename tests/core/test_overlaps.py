@@ -210,3 +210,21 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
             rank1, rank2 = np.empty_like(order1), np.empty_like(order2)
             rank1[order1], rank2[order2] = np.arange(len(v1)), np.arange(len(v2))
             assert np.array_equal(oriented_faces(v1, rank1[f1]), oriented_faces(v2, rank2[f2])), name
+
+
+def test_bone_inside_a_muscle_leaves_a_cavity():
+    """Issue 17: the cavity the bone's offset leaves was dropped as a "piece" and the muscle
+    written back solid. manifold3d re-measures the output: the muscle less the offset bone."""
+    muscle = sphere([0, 0, 0], 20.0)
+    bone = box([-5, -5, -5], [5, 5, 5])
+    new, res = remove_overlaps({"muscle": muscle, "bone": bone}, {"muscle": "muscle", "bone": "bone"})
+    record = res.objects["muscle"]
+    assert record.status == "cut" and record.cavities == 1 and record.pieces == 1
+    out = solid(*new["muscle"])
+    assert out.status() == m3.Error.NoError
+    expected = solid(*muscle) - solid(raw_offset(*bone, 1.0), bone[1])
+    assert out.volume() == pytest.approx(expected.volume(), rel=1e-3)
+    assert out.volume() < solid(*muscle).volume() - 1000.0  # the bone's 1000 mm^3 (and more) are gone
+    assert overlap_volume(new["muscle"], bone) < 1e-6
+    assert len(out.decompose()) == 2  # the outer shell and the cavity's
+    assert record.volume_after_mm3 == pytest.approx(out.volume(), rel=1e-6)
