@@ -16,7 +16,7 @@ from pathlib import Path
 import bpy
 
 from ..core import parameters as core_parameters
-from ..core import tetmesh as core_tetmesh
+from ..core import workers as core_workers
 from ..core.dataset import load_manifest, output_names
 from ..core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
 from ..core.mesh import summary
@@ -195,7 +195,7 @@ def one_line_log(log):
 def run_into(out, report, scene, objects, values, file_name, workers, log):
     """The stages and the outputs, written into ``out``; returns the exit code."""
     # the same worker processes for every stage: each interpreter starts once per run
-    processes = [core_tetmesh.Worker() for _ in range(workers)]
+    processes = [core_workers.Worker() for _ in range(workers)]
     try:
         live = run_stages(report, objects, scene, values, processes, log)
     finally:

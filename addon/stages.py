@@ -23,6 +23,7 @@ from ..core import self_intersections as core_self_intersections
 from ..core import smooth as core_smooth
 from ..core import tendons as core_tendons
 from ..core import tetmesh as core_tetmesh
+from ..core import workers as core_workers
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
@@ -257,12 +258,14 @@ def smooth_job(obj, scene, params):
                         "iterations": params["smooth_iterations"], "keep_volume": params["smooth_keep_volume"],
                         "volume_warning_percent": params["smooth_volume_warning"],
                         "max_volume_change_percent": params["smooth_max_volume_change"],
-                        **({"fixed": rims} if len(rims) else {})}}
+                        **({"fixed": rims} if len(rims) else {})},
+            "limits": core_workers.limits_from_parameters(params)}
 
 
 def run_smooth_job(job, cancel=None, worker=None):
-    return core_tetmesh.call_in_subprocess(core_smooth.taubin_smooth_plain, name=job["name"], stage="smooth",
-                                           cancel=cancel, worker=worker, vertices=job["vertices"],
+    return core_workers.call_in_subprocess(core_smooth.taubin_smooth_plain, name=job["name"], stage="smooth",
+                                           cancel=cancel, worker=worker, doing="smoothing", **job["limits"],
+                                           vertices=job["vertices"],
                                            faces=job["faces"], **job["options"])
 
 
@@ -297,7 +300,8 @@ def tendon_job(obj, scene, params):
                         "theta_deg": params["tendon_theta"], "row_spacing": params["tendon_row_spacing"],
                         "end_scale": params["tendon_end_scale"], "min_end_width": params["tendon_min_end_width"],
                         "smooth_iterations": params["tendon_smooth_iterations"],
-                        "repair_options": _repair_options(params)}}
+                        "repair_options": _repair_options(params)},
+            "limits": core_workers.limits_from_parameters(params)}
 
 
 def _repair_options(params):
@@ -309,8 +313,9 @@ def _repair_options(params):
 def run_tendon_job(job, cancel=None, worker=None):
     if job["above"]:
         return None
-    return core_tetmesh.call_in_subprocess(core_tendons.generate_tendon_plain, name=job["name"], stage="tendon",
-                                           cancel=cancel, worker=worker, vertices=job["vertices"],
+    return core_workers.call_in_subprocess(core_tendons.generate_tendon_plain, name=job["name"], stage="tendon",
+                                           cancel=cancel, worker=worker, doing="generating the tendon",
+                                           **job["limits"], vertices=job["vertices"],
                                            faces=job["faces"], **job["options"])
 
 
@@ -375,14 +380,16 @@ def self_intersections_job(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
             "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
-                        **_repair_options(params)}}
+                        **_repair_options(params)},
+            "limits": core_workers.limits_from_parameters(params)}
 
 
 def run_self_intersections_job(job, cancel=None, worker=None):
     """In a worker process: a big mesh can take minutes, and a cancelled one changes nothing."""
-    return core_tetmesh.call_in_subprocess(core_self_intersections.remove_self_intersections_plain,
+    return core_workers.call_in_subprocess(core_self_intersections.remove_self_intersections_plain,
                                            name=job["name"], stage="self_intersections", cancel=cancel,
-                                           worker=worker, vertices=job["vertices"], faces=job["faces"],
+                                           worker=worker, doing="removing self-intersections", **job["limits"],
+                                           vertices=job["vertices"], faces=job["faces"],
                                            **job["options"])
 
 
@@ -453,17 +460,19 @@ def _size(job):
     return len(job["faces"]) + sum(len(later[2]) for later in job.get("later", ()))
 
 
-def each_in_workers(processes, stage):
+def each_in_workers(processes, stage, limits=None):
     """A ``run_each(function, jobs)`` for core functions of one plain-data ``job``: the jobs in the
     worker processes, results in the jobs' order; then each process drops what the stage cached
-    (core.overlaps keeps the later objects' solids for the run)."""
+    (core.overlaps keeps the later objects' solids for the run). ``limits``: the time and memory
+    limits of each job (:func:`core.workers.limits_from_parameters`)."""
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
     def run_each(function, jobs):
         interrupted = threading.Event()
-        one = _lent(processes, lambda job, process: core_tetmesh.call_in_subprocess(
-            function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted))
+        one = _lent(processes, lambda job, process: core_workers.call_in_subprocess(
+            function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted,
+            doing=f"subtracting {len(job.get('later', ()))} later objects", **(limits or {})))
         order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
         try:
             with ThreadPoolExecutor(max_workers=len(processes)) as pool:
@@ -476,7 +485,7 @@ def each_in_workers(processes, stage):
         finally:
             for process in processes if not interrupted.is_set() else ():
                 try:
-                    core_tetmesh.call_in_subprocess(core_overlaps.release_cache, stage=stage, worker=process)
+                    core_workers.call_in_subprocess(core_overlaps.release_cache, stage=stage, worker=process)
                 except SinewError:
                     process.close(kill=True)
         return [results[k] for k in range(len(jobs))]
@@ -499,11 +508,12 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         return
     own = processes is None and workers > 1
     if own:
-        processes = [core_tetmesh.Worker() for _ in range(workers)]
+        processes = [core_workers.Worker() for _ in range(workers)]
     try:
         new_surfaces, result = core_overlaps.remove_overlaps(
             surfaces, roles, offset=params["overlap_offset"],
-            run_each=each_in_workers(processes, "overlaps") if processes else None)
+            run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params))
+            if processes else None)
     except SinewError as err:
         message = str(err.with_context(stage="overlaps"))
         for name in surfaces:
@@ -562,7 +572,9 @@ def tetmesh_job(obj, scene, params):
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
-            "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene)}
+            "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene),
+            "sizing_prefix": "bone" if obj.sinew.role == "bone" else "muscle", "max_tets": params["tet_max_count"],
+            "limits": core_workers.limits_from_parameters(params)}
 
 
 def run_tetmesh_job(job, cancel=None, worker=None):
@@ -570,7 +582,7 @@ def run_tetmesh_job(job, cancel=None, worker=None):
     run in a thread. ``cancel``: a threading.Event that kills the worker when set."""
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
         job["vertices"], job["faces"], sizing=job["sizing"], backend=job["backend"], name=job["name"],
-        cancel=cancel, worker=worker)
+        cancel=cancel, worker=worker, max_tets=job["max_tets"], sizing_prefix=job["sizing_prefix"], **job["limits"])
     sets = (core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
             if job["hulls"] else {})
     return nodes, tets, result, sets
@@ -623,7 +635,7 @@ class WorkerTask:
     a cancelled task changes nothing.
 
     Each worker process takes the next object: starting an interpreter with numpy and scipy costs
-    about as much as smoothing a small muscle. ``processes``: :class:`core.tetmesh.Worker` objects
+    about as much as smoothing a small muscle. ``processes``: :class:`core.workers.Worker` objects
     to use instead of ``workers`` new ones, left running for the caller's next stage (the batch).
     """
 
@@ -642,7 +654,7 @@ class WorkerTask:
             except SinewError as err:
                 self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
         self._own_processes = processes is None
-        self.processes = [core_tetmesh.Worker() for _ in range(max(1, workers))] if processes is None \
+        self.processes = [core_workers.Worker() for _ in range(max(1, workers))] if processes is None \
             else list(processes)
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._work, daemon=True)

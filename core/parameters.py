@@ -103,6 +103,16 @@ PARAMETERS = (
     Parameter("bone_perturb_bound", 5.0, "tetmesh", "Perturb to", "CGAL only: its sliver perturbation on bone meshes "
               "stops once every dihedral angle is above this (degrees; 0: as far as it gets). Bones are rigid, "
               "their tets never deform, and perturbing further took seconds per bone", 0.0, 30.0),
+    Parameter("tet_max_count", 2_000_000, "tetmesh", "Max tets", "An object whose sizing would make more "
+              "tets than this (estimated from its volume and the edge length before meshing) is refused with a "
+              "message naming the sizing to raise, instead of growing a worker until memory runs out (the Table 1 "
+              "muscle sizing gives soleus_l 50k tets)", 1000, 1_000_000_000),
+    Parameter("worker_time_limit", 1800, "limits", "Time limit (s)", "A worker process that runs one stage on "
+              "one object for longer than this (seconds) is stopped and that object fails (0: no limit; "
+              "the slowest default run, fTetWild on soleus_l, takes ~6 min)", 0, 604800),
+    Parameter("worker_memory_limit", 8192, "limits", "Memory limit (MB)", "Each worker process may allocate at "
+              "most this much address space (MB; Linux and macOS): beyond it the object fails, not the machine "
+              "(0: no limit)", 0, 1_048_576),
 )
 BY_NAME = {p.name: p for p in PARAMETERS}
 

@@ -76,17 +76,13 @@ reoriented); CGAL's and gmsh's come out positive. All are checked and fixed per 
 goes to fTetWild too.
 
 Native crashes: every backend is C++; a segfault would take Blender with it.
-:func:`tetrahedralize_in_subprocess` runs the same call in another Python process (a fresh one,
-or a :class:`Worker` kept for several objects) and turns a crash or a timeout into a
-:class:`SinewError`.
+:func:`tetrahedralize_in_subprocess` checks the input (:func:`check_mesh_input`) and runs the
+same call in another Python process (:mod:`core.workers`), which turns a crash, a timeout or
+running out of memory into a :class:`SinewError`.
 """
 import importlib.util
 import os
-import pickle
 import re
-import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -855,19 +851,96 @@ def tet_quality(nodes, tets):
 
 # --- isolation in a worker process ---------------------------------------------------------------
 
+#: estimated tets above this refuse the object before meshing (parameter tet_max_count)
+MAX_TETS = 2_000_000
+#: gmsh's tets at edge a per volume a^3 / (6 sqrt 2) of a regular tet of that edge (its tets are
+#: larger than regular ones: measured 0.51-0.55 on spheres of radius 12-20 mm at edges of 3-5 mm)
+TETS_PER_REGULAR_TET = 0.55
+#: the tets' volume over the surface's: outside these bounds the mesh is wrong, not coarse (gmsh
+#: keeps 99.6-100 %, CGAL 92-99.6 %); fTetWild meshes surfaces whose own volume is unreliable
+#: (self-intersections count twice), so only a collapse or a blow-up fails there
+TET_VOLUME_BOUNDS = {"gmsh": (0.75, 1.25), "cgal": (0.75, 1.25), "tetwild": (0.5, 2.0)}
+_SIZING_FIELD = {"facet size": "facet_size", "cell size": "cell_size", "facet distance": "facet_distance"}
+
+
+def expected_tets(vertices, faces, sizing):
+    """``(tets, edge mm, what bounds the edge)``: about how many tets the sizing gives this closed
+    surface: its volume over the volume of a tet of the gmsh edge (:func:`surface_edge_length`)."""
+    edge, why = surface_edge_length(vertices, faces, sizing)
+    volume = abs(signed_volume(vertices, faces))
+    return TETS_PER_REGULAR_TET * volume / (edge ** 3 / (6.0 * sqrt(2.0))), edge, why
+
+
+def check_mesh_input(vertices, faces, *, sizing, max_tets=MAX_TETS, sizing_prefix=None, name=None):
+    """Refuse, with one line, what would crash or swamp a native mesher: coordinates that are not
+    finite or beyond 1e6 mm (1e30 kept tetmesh running forever, 1e39 crashed CGAL), fewer than four
+    distinct vertices or no enclosed volume (all-duplicate vertices crashed CGAL), and sizings that
+    would make more than ``max_tets`` tets (the smallest sizes grew a worker to 14 GB)."""
+    from .dataset import MAX_COORDINATE_MM
+    v, f = as_surface(vertices, faces, name=name, stage=STAGE)
+    reach = float(np.abs(v).max())
+    if reach >= MAX_COORDINATE_MM:
+        raise SinewError(f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
+                         "span: check the surface's units", obj=name, stage=STAGE)
+    used = v[np.unique(f)]
+    distinct = len(np.unique(used, axis=0))
+    if distinct < 4:
+        raise SinewError(f"the surface has {distinct} distinct vertex position(s): it encloses no volume",
+                         obj=name, stage=STAGE)
+    extent = float(np.ptp(used, axis=0).max())
+    volume = abs(signed_volume(v, f))
+    if volume <= 1e-9 * extent ** 3:
+        raise SinewError(f"the surface encloses no volume ({volume:.3g} mm^3 in a box of {extent:.3g} mm)",
+                         obj=name, stage=STAGE)
+    if max_tets:
+        tets, edge, why = expected_tets(v, f, sizing)
+        if tets > max_tets:
+            field_name = _SIZING_FIELD.get(why)
+            prefix = f"{sizing_prefix}_" if sizing_prefix else ""
+            change = (f"raise {prefix}{field_name}" if field_name else
+                      "the object is thinner than the sizing (its mean thickness sets the edge)")
+            raise SinewError(f"the sizing would make about {tets:.3g} tets ({volume:.4g} mm^3 at a {edge:.3g} mm "
+                             f"edge, set by the {why}), more than tet_max_count = {int(max_tets)}: {change}, "
+                             "or raise tet_max_count", obj=name, stage=STAGE)
+
+
+def check_tet_output(nodes, tets, vertices, faces, backend, *, name=None):
+    """The stage's own output check: no inverted tet, and the tets hold the surface's volume
+    within :data:`TET_VOLUME_BOUNDS`; otherwise the object fails by name instead of being ``ok``."""
+    volumes = tet_volumes(nodes, tets)
+    inverted = int((volumes <= 0).sum())
+    if inverted:
+        raise SinewError(f"{backend} left {inverted} inverted tets; the mesh is not passed on", obj=name, stage=STAGE)
+    tet_volume, surface_volume = float(volumes.sum()), abs(signed_volume(vertices, faces))
+    low, high = TET_VOLUME_BOUNDS.get(backend, TET_VOLUME_BOUNDS["tetwild"])
+    if not low * surface_volume <= tet_volume <= high * surface_volume:
+        raise SinewError(f"the tets hold {tet_volume:.4g} mm^3, the surface {surface_volume:.4g} mm^3 "
+                         f"({100 * tet_volume / surface_volume:.0f} %, outside {100 * low:.0f}-{100 * high:.0f} %): "
+                         f"{backend} made a wrong mesh; try another tet_backend", obj=name, stage=STAGE)
+
+
 def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto",
                                  tetwild_options=None, min_piece_fraction=MIN_PIECE_FRACTION,
-                                 name=None, timeout=None, cancel=None, worker=None):
-    """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one): a native
-    crash, ``timeout`` (seconds) or ``cancel`` (a ``threading.Event``, set from another thread)
-    kills the worker and raises :class:`SinewError` instead of killing the caller (Blender)."""
+                                 name=None, timeout=None, memory_limit_mb=None, cancel=None, worker=None,
+                                 max_tets=MAX_TETS, sizing_prefix=None):
+    """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one,
+    :mod:`core.workers`): a native crash, ``timeout`` (seconds), ``memory_limit_mb`` or ``cancel``
+    (a ``threading.Event``, set from another thread) ends the worker and raises
+    :class:`SinewError` instead of killing the caller (Blender). The input is checked first
+    (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names)."""
+    from .workers import call_in_subprocess
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
+    check_mesh_input(vertices, faces, sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
+    doing = f"tetrahedralizing {len(faces)} triangles (backend {backend})"
     nodes, tets, record = call_in_subprocess(
-        _tetrahedralize_plain, timeout=timeout, cancel=cancel, name=name, worker=worker,
+        _tetrahedralize_plain, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
+        name=name, worker=worker, doing=doing,
         vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing.as_dict(),
         backend=backend, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
-    return nodes, tets, TetResult(**record)
+    result = TetResult(**record)
+    check_tet_output(nodes, tets, vertices, faces, result.backend, name=name)
+    return nodes, tets, result
 
 
 def _tetrahedralize_plain(*, sizing, **kwargs):
@@ -875,153 +948,3 @@ def _tetrahedralize_plain(*, sizing, **kwargs):
     # bl_ext.<repo>.sinew.core, in the worker as top-level ``core``, so their classes differ
     nodes, tets, result = tetrahedralize(sizing=Sizing(**sizing), **kwargs)
     return nodes, tets, result.as_dict()
-
-
-# The worker finds this package's parent directory first on sys.path and imports the targets
-# there; it runs one call per line "N" on stdin (in<N>.pkl -> out<N>.pkl) until stdin closes.
-_BOOTSTRAP = """
-import importlib, os, pickle, sys
-job = sys.argv[1]
-with open(job + "/path.pkl", "rb") as fh:
-    sys.path[:0] = pickle.load(fh)
-for line in iter(sys.stdin.readline, ""):
-    n = line.strip()
-    with open(f"{job}/in{n}.pkl", "rb") as fh:
-        module, function = pickle.load(fh)
-        kwargs = pickle.load(fh)
-    try:
-        out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
-    except Exception as err:
-        out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
-    del kwargs
-    with open(f"{job}/out{n}.tmp", "wb") as fh:
-        pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    del out
-    os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
-"""
-
-
-class Worker:
-    """A worker interpreter that runs calls one after another, so its start-up (Python, numpy,
-    scipy: 0.2-0.3 s, more than smoothing a small muscle) is paid once for many objects.
-
-    Started by the first :meth:`call`; a crash, timeout or cancel kills it (that call raises
-    :class:`SinewError`) and the next call starts a new one. :meth:`close` ends it."""
-
-    def __init__(self):
-        self._proc = None
-        self._job = None
-        self._calls = 0
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def call(self, function, *, timeout=None, cancel=None, name=None, stage=STAGE, **kwargs):
-        """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
-        if cancel is not None and cancel.is_set():
-            raise SinewError("cancelled", obj=name, stage=stage)
-        package = __package__ or "core"
-        module = function.__module__
-        if module == package or module.startswith(package + "."):
-            module = "core" + module[len(package):]
-        if self._proc is None:
-            self._start()
-        self._calls += 1
-        request = os.path.join(self._job, f"in{self._calls}.pkl")
-        reply = os.path.join(self._job, f"out{self._calls}.pkl")
-        with open(request, "wb") as fh:
-            pickle.dump((module, function.__qualname__), fh)
-            pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        try:
-            try:
-                self._proc.stdin.write(f"{self._calls}\n".encode())
-                self._proc.stdin.flush()
-            except OSError:  # it died before reading the request: report how, below
-                pass
-            code = self._wait(reply, timeout, cancel, name, stage)
-        except BaseException:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
-            self.close(kill=True)
-            raise
-        if code is not None:
-            message = f"worker process {_describe_exit(code)}{_last_line(self._job)}"
-            self.close()
-            raise SinewError(message, obj=name, stage=stage)
-        with open(reply, "rb") as fh:
-            out = pickle.load(fh)
-        os.remove(request)
-        os.remove(reply)
-        if out[0] == "error":
-            _, kind, message, err_stage = out
-            text = message if kind == "SinewError" else f"{kind}: {message}"
-            raise SinewError(text, obj=name, stage=err_stage or stage)
-        return out[1]
-
-    def close(self, *, kill=False):
-        """End the worker (at once with ``kill``, else after its current call) and remove its files."""
-        if self._proc is not None:
-            if kill:
-                self._proc.kill()
-            try:
-                self._proc.stdin.close()  # end of requests: it exits
-            except OSError:
-                pass
-            self._proc.wait()
-        if self._job is not None:
-            shutil.rmtree(self._job, ignore_errors=True)
-        self._proc = self._job = None
-
-    def _start(self):
-        self._job = tempfile.mkdtemp(prefix="sinew_worker_")
-        root = str(Path(__file__).resolve().parents[1])
-        with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
-            pickle.dump([root] + [p for p in sys.path if isinstance(p, str)], fh)
-        with open(os.path.join(self._job, "log.txt"), "wb") as log:
-            self._proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, self._job], stdin=subprocess.PIPE,
-                                          stdout=log, stderr=subprocess.STDOUT)
-
-    def _wait(self, reply, timeout, cancel, name, stage):
-        """None once ``reply`` exists, or the exit code of a worker that died without it."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        delay = 0.001
-        while not os.path.exists(reply):
-            code = self._proc.poll()
-            if code is not None:
-                return None if os.path.exists(reply) else code
-            if cancel is not None and cancel.is_set():
-                raise SinewError("cancelled", obj=name, stage=stage)
-            if deadline is not None and time.monotonic() > deadline:
-                raise SinewError(f"worker timed out after {timeout:g} s", obj=name, stage=stage)
-            time.sleep(delay)
-            delay = min(2 * delay, 0.005)
-        return None
-
-
-def call_in_subprocess(function, *, timeout=None, cancel=None, name=None, stage=STAGE, worker=None, **kwargs):
-    """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
-    data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds) or ``cancel`` (a
-    ``threading.Event``, set from another thread) raise :class:`SinewError`.
-
-    ``worker``: a :class:`Worker` to run it in (kept for the next call); None: a new interpreter
-    for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
-    the caller's ``sys.path``; functions of this package are imported there as ``core.<module>``."""
-    if worker is not None:
-        return worker.call(function, timeout=timeout, cancel=cancel, name=name, stage=stage, **kwargs)
-    with Worker() as one:
-        return one.call(function, timeout=timeout, cancel=cancel, name=name, stage=stage, **kwargs)
-
-
-def _describe_exit(code):
-    if code < 0:
-        try:
-            return f"crashed ({signal.Signals(-code).name})"
-        except ValueError:
-            return f"crashed (signal {-code})"
-    return f"exited with code {code}"
-
-
-def _last_line(job):
-    lines = Path(job, "log.txt").read_text(errors="replace").strip().splitlines()
-    return f": {lines[-1][:200]}" if lines else ""

@@ -81,7 +81,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
         return result
 
     def _begin(self, context):
-        from ..core.tetmesh import Worker
+        from ..core.workers import Worker
         self._objects = selected_surfaces(context)
         if not self._objects:
             self.report({"ERROR"}, NOTHING_SELECTED)

@@ -65,6 +65,7 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
         row.operator("sinew.detect_superior", text="", icon="EMPTY_SINGLE_ARROW")
         col.prop(scene.sinew, "keep_originals")
         col.prop(scene.sinew, "workers")
+        draw_parameters(col, scene, "limits")
         layout.operator("sinew.run_all", icon="PLAY")
         row = layout.row(align=True)
         row.operator("sinew.load_preset", text="Load", icon="FILEBROWSER")

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/, for bad_inputs
 from bad_inputs import icosphere  # noqa: E402
 
-from core import hulls, overlaps, self_intersections, smooth, tendons, tetmesh  # noqa: E402
+from core import hulls, overlaps, self_intersections, smooth, tendons, tetmesh, workers  # noqa: E402
 from core.errors import SinewError  # noqa: E402
 
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
@@ -259,15 +259,18 @@ def test_tetmesh_meshes_every_shell():
 
 def test_native_crash_in_worker_is_a_sinew_error():
     import faulthandler
-    with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: worker process crashed \(SIGSEGV\)"):
-        tetmesh.call_in_subprocess(faulthandler._sigsegv, name="m")
-    with pytest.raises(SinewError, match=r"crashed \(SIGABRT\)"):
-        tetmesh.call_in_subprocess(os.abort, name="m")
+    with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: worker process crashed \(SIGSEGV: "
+                                         r"segmentation fault.*\) while running faulthandler._sigsegv"):
+        workers.call_in_subprocess(faulthandler._sigsegv, stage="tetmesh", name="m")
+    with pytest.raises(SinewError, match=r"object 'm', stage smooth: worker process crashed \(SIGABRT"):
+        workers.call_in_subprocess(os.abort, stage="smooth", name="m")
 
 
 def test_mesher_timeout_kills_the_worker():
     v, f = icosphere(10.0, 3)
-    with pytest.raises(SinewError, match=r"object 'slow', stage tetmesh: worker timed out after 0.5 s"):
+    with pytest.raises(SinewError, match=r"object 'slow', stage tetmesh: stopped after 0.5 s while "
+                                         r"tetrahedralizing 1280 triangles \(backend tetwild\): the time limit per "
+                                         r"object \(parameter worker_time_limit\)"):
         tetmesh.tetrahedralize_in_subprocess(v, f, sizing=tetmesh.MUSCLE_SIZING, backend="tetwild", name="slow",
                                              tetwild_options={"edge_length_abs": 0.2}, timeout=0.5)
     children = [int(p) for p in os.listdir("/proc") if p.isdigit() and _parent(p) == os.getpid()]

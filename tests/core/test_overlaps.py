@@ -177,7 +177,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
     """Each earlier object needs only the later ones' originals: running the jobs backwards, each in
     a worker process, gives the same result as running them here in order."""
     from core.phantom import make_phantom
-    from core.tetmesh import Worker, call_in_subprocess
+    from core.workers import Worker, call_in_subprocess
     ds = make_phantom()
     surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects}
     roles = {o.name: o.role for o in ds.objects}
@@ -186,7 +186,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
 
     def backwards_in_a_worker(function, jobs):
         with Worker() as worker:
-            out = [call_in_subprocess(function, worker=worker, job=job) for job in reversed(jobs)]
+            out = [call_in_subprocess(function, stage='overlaps', worker=worker, job=job) for job in reversed(jobs)]
         return out[::-1]
 
     def oriented_faces(v, f):

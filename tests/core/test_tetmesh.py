@@ -14,10 +14,11 @@ from scipy.spatial import ConvexHull, Delaunay
 from core.errors import SinewError
 from core.mesh import signed_volume, topology
 from core.phantom import swept_tube
-from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, call_in_subprocess, cgal_available, clean_tets,
-                          gmsh_unavailable, nonmanifold_vertices, sizing_for_role, surface_problem,
+from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, cgal_available, check_tet_output, clean_tets,
+                          expected_tets, gmsh_unavailable, nonmanifold_vertices, sizing_for_role, surface_problem,
                           tet_boundary_faces, tet_element_quality, tet_quality, tetrahedralize,
                           tetrahedralize_in_subprocess)
+from core.workers import call_in_subprocess
 
 needs_cgal = pytest.mark.skipif(not cgal_available(), reason="the optional cgal package is not installed "
                                 "(no wheels for Python 3.13)")
@@ -448,24 +449,24 @@ def _hook_double(x):
 
 
 def test_worker_returns_results_and_forwards_errors():
-    out = call_in_subprocess(_hook_double, x=np.arange(3))
+    out = call_in_subprocess(_hook_double, stage='tetmesh', x=np.arange(3))
     np.testing.assert_array_equal(out["x"], [0, 2, 4])
     with pytest.raises(SinewError, match="the hook refuses") as err:
-        call_in_subprocess(_hook_raise, name="m")
+        call_in_subprocess(_hook_raise, stage="tetmesh", name="m")
     assert err.value.stage == "hook" and err.value.obj == "m"
 
 
 @pytest.mark.parametrize("hook,signame", [(_hook_kill_self, "SIGKILL"), (_hook_segfault, "SIGSEGV")])
 def test_worker_crash_becomes_sinew_error(hook, signame):
-    with pytest.raises(SinewError, match=f"crashed \\({signame}\\)") as err:
-        call_in_subprocess(hook, name="soleus")
+    with pytest.raises(SinewError, match=f"crashed \\({signame}: ") as err:
+        call_in_subprocess(hook, stage="tetmesh", name="soleus")
     assert err.value.obj == "soleus" and err.value.stage == "tetmesh"
 
 
 def test_worker_timeout_becomes_sinew_error():
     start = time.perf_counter()
-    with pytest.raises(SinewError, match="timed out"):
-        call_in_subprocess(_hook_sleep, timeout=2)
+    with pytest.raises(SinewError, match="stopped after 2 s"):
+        call_in_subprocess(_hook_sleep, stage="tetmesh", timeout=2)
     assert time.perf_counter() - start < 20
 
 
@@ -474,7 +475,7 @@ def test_worker_cancel_event_kills_it():
     threading.Timer(0.5, cancel.set).start()
     start = time.perf_counter()
     with pytest.raises(SinewError, match="cancelled"):
-        call_in_subprocess(_hook_sleep, cancel=cancel, timeout=50)
+        call_in_subprocess(_hook_sleep, stage='tetmesh', cancel=cancel, timeout=50)
     assert time.perf_counter() - start < 20
 
 
@@ -496,3 +497,59 @@ def test_phantom_fold_goes_to_tetwild(phantom):
     nodes, tets, result = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING, name=obj.name)
     assert result.backend == "tetwild" and "intersects itself" in result.reason
     assert_clean_mesh(nodes, tets, result, signed_volume(obj.vertices, obj.faces), rel=0.05)
+
+
+# --- checks before the native mesher (issue 17) -----------------------------------------------
+
+TETRA_V = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10.0]])
+TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+
+
+@pytest.mark.parametrize("scale,message", [
+    (1e38, r"^object 'm', stage tetmesh: coordinates reach 1e\+39 mm, beyond the 1e\+06 mm a body can span: "
+           r"check the surface's units$"),
+    (1e29, r"coordinates reach 1e\+30 mm")])
+def test_huge_coordinates_are_refused_before_meshing(scale, message):
+    with pytest.raises(SinewError, match=message):
+        tetrahedralize_in_subprocess(TETRA_V * scale, TETRA_F, name="m")
+
+
+def test_all_duplicate_vertices_are_refused_before_meshing():
+    v, f = sphere(10.0, n=100)
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the surface has 1 distinct vertex position\(s\): "
+                                         r"it encloses no volume$"):
+        tetrahedralize_in_subprocess(np.zeros_like(v) + 5.0, f, name="m")
+    flat = v.copy()
+    flat[:, 2] = 0.0
+    with pytest.raises(SinewError, match=r"the surface encloses no volume \(0 mm\^3 in a box of 19\.8 mm\)"):
+        tetrahedralize_in_subprocess(flat, f, name="m")
+
+
+def test_a_four_triangle_tetrahedron_is_meshed():
+    nodes, tets, result = tetrahedralize_in_subprocess(TETRA_V, TETRA_F, name="m", timeout=120)
+    assert len(tets) >= 1 and result.inverted == 0
+    assert result.volume_mm3 == pytest.approx(1000 / 6, rel=1e-6)
+
+
+def test_a_sizing_that_would_swamp_the_mesher_is_refused_with_its_name():
+    v, f = sphere(20.0, n=300)
+    tiny = Sizing(facet_size=0.1, facet_distance=0.01, cell_radius_edge=1.25, cell_size=0.1)
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the sizing would make about 1\.9\de\+07 tets "
+                                         r"\(3\.2\d+e\+04 mm\^3 at a 0\.2 mm edge, set by the cell size\), more than "
+                                         r"tet_max_count = 2000000: raise muscle_cell_size, or raise tet_max_count$"):
+        tetrahedralize_in_subprocess(v, f, sizing=tiny, name="m", sizing_prefix="muscle")
+    # the estimate is near what gmsh makes (the check must not refuse what would work)
+    nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, name="m", timeout=120)
+    estimate = expected_tets(v, f, FINE)[0]
+    assert 0.7 < len(tets) / estimate < 1.4
+
+
+def test_tet_output_check_names_a_mesh_that_does_not_fill_its_surface():
+    small, big = sphere(10.0, n=300), sphere(20.0, n=300)
+    nodes, tets, result = tetrahedralize(*small, sizing=FINE)
+    check_tet_output(nodes, tets, *small, result.backend)  # the mesh of this surface passes
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the tets hold 4\d{3} mm\^3, the surface "
+                                         r"3\.\d+e\+04 mm\^3 \(1[23] %, outside 75-125 %\): gmsh made a wrong mesh"):
+        check_tet_output(nodes, tets, *big, "gmsh", name="m")
+    with pytest.raises(SinewError, match=r"gmsh left \d+ inverted tets"):
+        check_tet_output(nodes, tets[:, [1, 0, 2, 3]], *small, "gmsh", name="m")

@@ -1,0 +1,270 @@
+"""Worker processes: every stage's native code (manifold3d, gmsh, fTetWild, CGAL, numpy on big
+meshes) runs in another Python interpreter, so a crash, a hang or a runaway allocation ends one
+object's stage with a :class:`SinewError`, never the caller (Blender) or the machine.
+
+:func:`call_in_subprocess` runs one call, in a fresh interpreter or in a :class:`Worker` kept for
+several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per call:
+
+- ``timeout`` (seconds, the parameter ``worker_time_limit``): the worker is killed and the
+  object fails with a line naming the limit and the parameter to raise;
+- ``memory_limit_mb`` (``worker_memory_limit``): the worker's address space is capped
+  (``RLIMIT_AS``, where the platform has it), so an allocation beyond it fails inside the worker
+  (a MemoryError, or a native abort) instead of growing until the kernel kills something;
+- a worker that dies by a signal is named with the signal, what it was doing and its peak memory;
+- ``cancel`` (a ``threading.Event``): killed at once (Esc in Blender, Ctrl-C in the batch).
+
+A worker whose parent died (``kill -9``) notices within :data:`PARENT_POLL_S` seconds, removes
+its ``sinew_worker_*`` folder and exits.
+"""
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .errors import SinewError
+
+TIME_LIMIT_PARAMETER = "worker_time_limit"
+MEMORY_LIMIT_PARAMETER = "worker_memory_limit"
+PARENT_POLL_S = 0.5
+FOLDER_PREFIX = "sinew_worker_"
+
+# The worker finds this package's parent directory first on sys.path and imports the targets
+# there; it runs one call per line "N" on stdin (in<N>.pkl -> out<N>.pkl) until stdin closes. A
+# thread watches the parent: once it is gone (its pid is no longer our parent), the folder goes too.
+_BOOTSTRAP = """
+import importlib, os, pickle, shutil, sys, threading, time
+job, parent = sys.argv[1], int(sys.argv[2])
+try:
+    import resource
+except ImportError:
+    resource = None
+
+def orphaned():
+    return os.getppid() != parent
+
+def watch_parent():
+    while not orphaned():
+        time.sleep(%(poll)r)
+    shutil.rmtree(job, ignore_errors=True)
+    os._exit(70)
+
+threading.Thread(target=watch_parent, daemon=True).start()
+with open(job + "/path.pkl", "rb") as fh:
+    sys.path[:0] = pickle.load(fh)
+for line in iter(sys.stdin.readline, ""):
+    n = line.strip()
+    with open(f"{job}/in{n}.pkl", "rb") as fh:
+        module, function, memory = pickle.load(fh)
+        kwargs = pickle.load(fh)
+    if resource is not None and hasattr(resource, "RLIMIT_AS"):
+        hard = resource.getrlimit(resource.RLIMIT_AS)[1]
+        soft = hard if memory is None else memory if hard == resource.RLIM_INFINITY else min(memory, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+    try:
+        out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
+    except MemoryError:
+        out = ("memory",)
+    except Exception as err:
+        out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
+    del kwargs
+    with open(f"{job}/out{n}.tmp", "wb") as fh:
+        pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    del out
+    os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
+if orphaned():
+    shutil.rmtree(job, ignore_errors=True)
+""" % {"poll": PARENT_POLL_S}
+
+
+class Worker:
+    """A worker interpreter that runs calls one after another, so its start-up (Python, numpy,
+    scipy: 0.2-0.3 s, more than smoothing a small muscle) is paid once for many objects.
+
+    Started by the first :meth:`call`; a crash, timeout or cancel kills it (that call raises
+    :class:`SinewError`) and the next call starts a new one. :meth:`close` ends it."""
+
+    def __init__(self):
+        self._proc = None
+        self._job = None
+        self._calls = 0
+        self._peak_kb = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def pid(self):
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def folder(self):
+        return self._job
+
+    def call(self, function, *, stage, name=None, timeout=None, memory_limit_mb=None, cancel=None, doing=None,
+             **kwargs):
+        """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
+        if cancel is not None and cancel.is_set():
+            raise SinewError("cancelled", obj=name, stage=stage)
+        package = __package__ or "core"
+        module = function.__module__
+        if module == package or module.startswith(package + "."):
+            module = "core" + module[len(package):]
+        doing = doing or f"running {module}.{function.__qualname__}"
+        if self._proc is None:
+            self._start()
+        self._calls += 1
+        request = os.path.join(self._job, f"in{self._calls}.pkl")
+        reply = os.path.join(self._job, f"out{self._calls}.pkl")
+        memory = None if memory_limit_mb is None else int(memory_limit_mb * 2 ** 20)
+        with open(request, "wb") as fh:
+            pickle.dump((module, function.__qualname__, memory), fh)
+            pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            try:
+                self._proc.stdin.write(f"{self._calls}\n".encode())
+                self._proc.stdin.flush()
+            except OSError:  # it died before reading the request: report how, below
+                pass
+            code = self._wait(reply, timeout, cancel, name, stage, doing)
+        except BaseException:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
+            self.close(kill=True)
+            raise
+        if code is not None:
+            message = f"worker process {describe_exit(code)} while {doing}{self._peak(memory_limit_mb)}" \
+                      f"{_last_line(self._job)}"
+            self.close()
+            raise SinewError(message, obj=name, stage=stage)
+        with open(reply, "rb") as fh:
+            out = pickle.load(fh)
+        os.remove(request)
+        os.remove(reply)
+        if out[0] == "memory":
+            raise SinewError(f"ran out of memory while {doing}: more than the worker's limit of "
+                             f"{memory_limit_mb:g} MB (parameter {MEMORY_LIMIT_PARAMETER})"
+                             if memory_limit_mb is not None else f"ran out of memory while {doing}",
+                             obj=name, stage=stage)
+        if out[0] == "error":
+            _, kind, message, err_stage = out
+            text = message if kind == "SinewError" else f"{kind}: {message}"
+            raise SinewError(text, obj=name, stage=err_stage or stage)
+        return out[1]
+
+    def close(self, *, kill=False):
+        """End the worker (at once with ``kill``, else after its current call) and remove its files."""
+        if self._proc is not None:
+            if kill and self._proc.returncode is None:
+                self._proc.kill()
+            try:
+                self._proc.stdin.close()  # end of requests: it exits
+            except OSError:
+                pass
+            self._proc.wait()
+        if self._job is not None:
+            shutil.rmtree(self._job, ignore_errors=True)
+        self._proc = self._job = None
+
+    def _start(self):
+        self._job = tempfile.mkdtemp(prefix=FOLDER_PREFIX)
+        self._peak_kb = None
+        root = str(Path(__file__).resolve().parents[1])
+        with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
+            pickle.dump([root] + [p for p in sys.path if isinstance(p, str)], fh)
+        with open(os.path.join(self._job, "log.txt"), "wb") as log:
+            self._proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, self._job, str(os.getpid())],
+                                          stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT)
+
+    def _poll(self):
+        """The worker's exit code, or None while it runs. On POSIX reaped with ``wait4``, which
+        also gives its peak memory for the message."""
+        if self._proc.returncode is not None or not hasattr(os, "wait4"):
+            return self._proc.poll()
+        try:
+            pid, status, usage = os.wait4(self._proc.pid, os.WNOHANG)
+        except ChildProcessError:
+            return self._proc.poll()
+        if pid == 0:
+            return None
+        self._peak_kb = usage.ru_maxrss if sys.platform != "darwin" else usage.ru_maxrss / 1024
+        self._proc.returncode = os.waitstatus_to_exitcode(status)
+        return self._proc.returncode
+
+    def _peak(self, limit_mb):
+        if self._peak_kb is None:
+            return ""
+        limit = f" (limit {limit_mb:g} MB, parameter {MEMORY_LIMIT_PARAMETER})" if limit_mb is not None else ""
+        return f"; its peak memory was {self._peak_kb / 1024:.0f} MB{limit}"
+
+    def _wait(self, reply, timeout, cancel, name, stage, doing):
+        """None once ``reply`` exists, or the exit code of a worker that died without it."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        delay = 0.001
+        while not os.path.exists(reply):
+            code = self._poll()
+            if code is not None:
+                return None if os.path.exists(reply) else code
+            if cancel is not None and cancel.is_set():
+                raise SinewError("cancelled", obj=name, stage=stage)
+            if deadline is not None and time.monotonic() > deadline:
+                raise SinewError(f"stopped after {timeout:g} s while {doing}: the time limit per object "
+                                 f"(parameter {TIME_LIMIT_PARAMETER})", obj=name, stage=stage)
+            time.sleep(delay)
+            delay = min(2 * delay, 0.005)
+        return None
+
+
+def call_in_subprocess(function, *, stage, name=None, timeout=None, memory_limit_mb=None, cancel=None, doing=None,
+                       worker=None, **kwargs):
+    """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
+    data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds), running out of
+    ``memory_limit_mb`` or ``cancel`` (a ``threading.Event``, set from another thread) raise
+    :class:`SinewError` for object ``name`` in ``stage`` (the caller's stage: the error names it).
+    ``doing`` says what the call does, for the message of a crash or a timeout.
+
+    ``worker``: a :class:`Worker` to run it in (kept for the next call); None: a new interpreter
+    for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
+    the caller's ``sys.path``; functions of this package are imported there as ``core.<module>``."""
+    options = {"stage": stage, "name": name, "timeout": timeout, "memory_limit_mb": memory_limit_mb,
+               "cancel": cancel, "doing": doing}
+    if worker is not None:
+        return worker.call(function, **options, **kwargs)
+    with Worker() as one:
+        return one.call(function, **options, **kwargs)
+
+
+def limits_from_parameters(params):
+    """``{timeout, memory_limit_mb}`` for :func:`call_in_subprocess` from the parameter table's
+    values (0: no limit)."""
+    timeout = params[TIME_LIMIT_PARAMETER]
+    memory = params[MEMORY_LIMIT_PARAMETER]
+    return {"timeout": float(timeout) if timeout else None, "memory_limit_mb": float(memory) if memory else None}
+
+
+_SIGNAL_MEANING = {"SIGSEGV": "segmentation fault: invalid memory access in native code",
+                   "SIGBUS": "bus error in native code", "SIGABRT": "aborted by native code",
+                   "SIGFPE": "arithmetic fault in native code", "SIGILL": "illegal instruction",
+                   "SIGKILL": "killed from outside, e.g. by the kernel when memory ran out"}
+
+
+def describe_exit(code):
+    """``crashed (SIGSEGV: segmentation fault ...)`` or ``exited with code N``."""
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            return f"crashed (signal {-code})"
+        meaning = _SIGNAL_MEANING.get(name)
+        return f"crashed ({name}: {meaning})" if meaning else f"crashed ({name})"
+    return f"exited with code {code}"
+
+
+def _last_line(job):
+    lines = Path(job, "log.txt").read_text(errors="replace").strip().splitlines()
+    return f"; its last output: {lines[-1][:200]}" if lines else ""
