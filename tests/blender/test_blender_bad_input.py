@@ -429,7 +429,7 @@ def test_worker_killed_by_a_signal_fails_the_operator_cleanly(scene):
     killer.start()
     try:
         with pytest.raises(RuntimeError, match=r"object 'victim', stage tetmesh: worker process crashed "
-                                               r"\(SIGKILL\).*nothing was changed"):
+                                               r"\(SIGKILL: .*nothing was changed"):
             call(bpy.ops.sinew.tetrahedralize)
     finally:
         killed.append(None)

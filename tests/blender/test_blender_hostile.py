@@ -334,3 +334,59 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
     bpy.ops.wm.open_mainfile(filepath=str(out / "scene.blend"))
     written = bpy.context.scene.objects
     assert {g.name for g in written[names["soleus"]].vertex_groups} == {meshdata.ATTACHMENT_PREFIX + "Tibia_L"}
+
+
+# --- limits (issue 17): the object fails with the parameter to raise, the run goes on -------------
+
+def _healthy_manifest(folder):
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest = folder / "pair.json"
+    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "pair", "units": "mm", "superior": "+z",
+                                    "objects": hostile.healthy(folder)}))
+    return manifest
+
+
+def test_time_limit_fails_each_object_with_one_line(sinew, tmp_path):
+    params = tmp_path / "slow.toml"
+    params.write_text("smooth_iterations = 100000\n[limits]\nworker_time_limit = 1\n")
+    workers = worker_folders()
+    code, stdout, _ = cli("run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages", "smooth",
+                          "--params", params)
+    assert code == 1
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    for name in (hostile.GOOD_BONE, hostile.GOOD_MUSCLE):
+        line = (f"object {name!r}, stage smooth: stopped after 1 s while smoothing: the time limit per object "
+                "(parameter worker_time_limit)")
+        assert report["objects"][name]["error"] == line
+        assert f"[sinew] FAILED {line}" in stdout.splitlines()
+    assert worker_folders() <= workers
+
+
+def test_a_sizing_above_the_tet_limit_is_refused_before_meshing(sinew, tmp_path):
+    params = tmp_path / "fine.toml"
+    params.write_text("[tetmesh]\nmuscle_cell_size = 0.1\nmuscle_facet_size = 0.1\nmuscle_facet_distance = 0.01\n"
+                      "tet_max_count = 100000\n")
+    started = time.perf_counter()
+    code, stdout, _ = cli("run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages",
+                          "tetmesh", "--params", params)
+    assert code == 1 and time.perf_counter() - started < 120
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["objects"][hostile.GOOD_BONE]["status"] == "ok"  # bones keep their own sizing
+    error = report["objects"][hostile.GOOD_MUSCLE]["error"]
+    assert re.fullmatch(rf"object {hostile.GOOD_MUSCLE!r}, stage tetmesh: the sizing would make about [\d.e+]+ "
+                        r"tets \([\d.e+]+ mm\^3 at a 0\.2 mm edge, set by the cell size\), more than tet_max_count = "
+                        r"100000: raise muscle_cell_size, or raise tet_max_count", error), error
+
+
+def test_workers_of_a_killed_run_exit_and_remove_their_folders(sinew, tmp_path):
+    """``kill -9`` of the run alone (not its process group): its workers notice and go."""
+    workers = worker_folders()
+    proc, _ = _start_slow_run(tmp_path, tmp_path / "out")
+    assert _session_processes(proc.pid) != [proc.pid] and worker_folders() - workers
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=60)
+    deadline = time.monotonic() + 15
+    while (_session_processes(proc.pid) or worker_folders() - workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _session_processes(proc.pid), "worker processes left running"
+    assert worker_folders() <= workers
