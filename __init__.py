@@ -16,7 +16,9 @@ bl_info = {
 }
 EXTENSION_INSTALL = "Edit > Preferences > Get Extensions > Install from Disk"
 # import name of a bundled wheel's distribution where the two differ
-_IMPORT_NAMES = {"cgal": "CGAL"}
+# gpytoolbox is bundled without its dependencies (scikit-image, ...): Sinew uses only its C++
+# bindings, so those are what must load
+_IMPORT_NAMES = {"cgal": "CGAL", "gpytoolbox": "gpytoolbox_bindings"}
 
 
 def bundled_packages():
