@@ -470,9 +470,16 @@ def each_in_workers(processes, stage, limits=None):
 
     def run_each(function, jobs):
         interrupted = threading.Event()
-        one = _lent(processes, lambda job, process: core_workers.call_in_subprocess(
-            function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted,
-            doing=f"subtracting {len(job.get('later', ()))} later objects", **(limits or {})))
+        def call(job, process):
+            try:
+                return core_workers.call_in_subprocess(
+                    function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted,
+                    doing=f"subtracting {len(job.get('later', ()))} later objects", **(limits or {}))
+            except SinewError as err:
+                if interrupted.is_set():
+                    raise
+                return core_overlaps.failed_job(job, err.message)  # this object fails, the others go on
+        one = _lent(processes, call)
         order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
         try:
             with ThreadPoolExecutor(max_workers=len(processes)) as pool:
@@ -506,14 +513,13 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         surfaces[obj.name], roles[obj.name], inputs[obj.name] = (v, f), obj.sinew.role, obj
     if not surfaces:
         return
-    own = processes is None and workers > 1
+    own = processes is None  # always in worker processes: a native crash or a runaway boolean ends one object
     if own:
-        processes = [core_workers.Worker() for _ in range(workers)]
+        processes = [core_workers.Worker() for _ in range(max(1, workers))]
     try:
         new_surfaces, result = core_overlaps.remove_overlaps(
             surfaces, roles, offset=params["overlap_offset"],
-            run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params))
-            if processes else None)
+            run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params)))
     except SinewError as err:
         message = str(err.with_context(stage="overlaps"))
         for name in surfaces:

@@ -305,6 +305,15 @@ def subtract_later(job):
     return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
 
+def failed_job(job, error):
+    """What :func:`subtract_later` returns for a job that could not run (its worker crashed or
+    hit a limit): the object fails with ``error``, unchanged, and the others go on."""
+    volume = float(signed_volume(job["vertices"], job["faces"]))
+    record = OverlapObject(name=job["name"], role=job["role"], order=job["index"], status="failed",
+                           volume_before_mm3=volume, volume_after_mm3=volume, error=error)
+    return None, record.as_dict(), [], 0
+
+
 def _clean_cut(a, original_vertices, record):
     """Booleans leave needle slivers (edges of 1e-4 mm) along the cut, some crossing each other and
     more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle

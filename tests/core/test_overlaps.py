@@ -228,3 +228,31 @@ def test_bone_inside_a_muscle_leaves_a_cavity():
     assert overlap_volume(new["muscle"], bone) < 1e-6
     assert len(out.decompose()) == 2  # the outer shell and the cavity's
     assert record.volume_after_mm3 == pytest.approx(out.volume(), rel=1e-6)
+
+
+def test_a_job_that_fails_in_its_worker_fails_that_object_only():
+    """The Blender stage turns a worker's crash or limit into core.overlaps.failed_job: that object
+    is reported failed and left out, the others are cut as usual."""
+    from core.errors import SinewError
+    from core.overlaps import failed_job
+    from core.workers import Worker, call_in_subprocess
+    surfaces = {"big": sphere([0, 0, 0], 10.0), "small": sphere([0, 0, -20], 5.0),  # the bone pokes into it
+                "bone": box([-4, -4, -30], [4, 4, -6])}
+    roles = {"big": "muscle", "small": "muscle", "bone": "bone"}
+
+    def in_a_worker(function, jobs):
+        out = []
+        with Worker() as worker:
+            for job in jobs:
+                try:  # the big muscle gets no time at all
+                    out.append(call_in_subprocess(function, stage="overlaps", name=job["name"], worker=worker,
+                                                  timeout=0.0 if job["name"] == "big" else None, job=job))
+                except SinewError as err:
+                    out.append(failed_job(job, err.message))
+        return out
+    new, res = remove_overlaps(surfaces, roles, run_each=in_a_worker)
+    assert res.objects["big"].status == "failed" and "big" not in new
+    assert res.objects["big"].error.startswith("stopped after 0 s while running core.overlaps.subtract_later: the "
+                                               "time limit per object (parameter worker_time_limit)")
+    assert res.objects["small"].status == "pieces" and overlap_volume(new["small"], surfaces["bone"]) < 1e-6
+    assert res.objects["bone"].status == "unchanged"
