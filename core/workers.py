@@ -8,7 +8,7 @@ several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per c
 - ``timeout`` (seconds, the parameter ``worker_time_limit``): the worker is killed and the
   object fails with a line naming the limit and the parameter to raise;
 - ``memory_limit_mb`` (``worker_memory_limit``): the worker's address space is capped
-  (``RLIMIT_AS``, where the platform has it), so an allocation beyond it fails inside the worker
+  (``RLIMIT_AS``, where the platform has it and accepts the value: Linux; not Windows), so an allocation beyond it fails inside the worker
   (a MemoryError, or a native abort) instead of growing until the kernel kills something;
 - a worker that dies by a signal is named with the signal, what it was doing and its peak memory;
 - ``cancel`` (a ``threading.Event``): killed at once (Esc in Blender, Ctrl-C in the batch).
@@ -64,7 +64,10 @@ for line in iter(sys.stdin.readline, ""):
     if resource is not None and hasattr(resource, "RLIMIT_AS"):
         hard = resource.getrlimit(resource.RLIMIT_AS)[1]
         soft = hard if memory is None else memory if hard == resource.RLIM_INFINITY else min(memory, hard)
-        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+        try:
+            resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+        except (ValueError, OSError):  # macOS refuses some values: the call runs without the cap
+            pass
     try:
         out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
     except MemoryError:
