@@ -380,13 +380,17 @@ def test_a_sizing_above_the_tet_limit_is_refused_before_meshing(sinew, tmp_path)
 
 def test_workers_of_a_killed_run_exit_and_remove_their_folders(sinew, tmp_path):
     """``kill -9`` of the run alone (not its process group): its workers notice and go."""
-    workers = worker_folders()
     proc, _ = _start_slow_run(tmp_path, tmp_path / "out")
-    assert _session_processes(proc.pid) != [proc.pid] and worker_folders() - workers
+    folders = set()  # each worker's folder is its command line's last but one argument
+    for pid in _session_processes(proc.pid):
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if len(argv) > 3 and b"sinew_worker_" in argv[-3]:
+            folders.add(Path(argv[-3].decode()))
+    assert folders and all(folder.is_dir() for folder in folders)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
     deadline = time.monotonic() + 15
-    while (_session_processes(proc.pid) or worker_folders() - workers) and time.monotonic() < deadline:
+    while (_session_processes(proc.pid) or any(f.exists() for f in folders)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not _session_processes(proc.pid), "worker processes left running"
-    assert worker_folders() <= workers
+    assert not [f for f in folders if f.exists()]
