@@ -8,7 +8,8 @@ several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per c
 - ``timeout`` (seconds, the parameter ``worker_time_limit``): the worker is killed and the
   object fails with a line naming the limit and the parameter to raise;
 - ``memory_limit_mb`` (``worker_memory_limit``): the worker's address space is capped
-  (``RLIMIT_AS``, where the platform has it and accepts the value: Linux; not Windows), so an allocation beyond it fails inside the worker
+  (``RLIMIT_AS``, where the platform has it and accepts the value: Linux; not Windows), so an
+  allocation beyond it fails inside the worker
   (a MemoryError, or a native abort) instead of growing until the kernel kills something;
 - a worker that dies by a signal is named with the signal, what it was doing and its peak memory;
 - ``cancel`` (a ``threading.Event``): killed at once (Esc in Blender, Ctrl-C in the batch).

@@ -516,8 +516,8 @@ def test_huge_coordinates_are_refused_before_meshing(scale, message):
 
 def test_all_duplicate_vertices_are_refused_before_meshing():
     v, f = sphere(10.0, n=100)
-    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the surface has 1 distinct vertex position\(s\): "
-                                         r"it encloses no volume$"):
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the surface has 1 distinct vertex "
+                                         r"position\(s\): it encloses no volume$"):
         tetrahedralize_in_subprocess(np.zeros_like(v) + 5.0, f, name="m")
     flat = v.copy()
     flat[:, 2] = 0.0
