@@ -112,7 +112,7 @@ PARAMETERS = (
               "the slowest default run, fTetWild on soleus_l, takes ~6 min)", 0, 604800),
     Parameter("worker_memory_limit", 8192, "limits", "Memory limit (MB)", "Each worker process may allocate at "
               "most this much address space (MB; Linux and macOS): beyond it the object fails, not the machine "
-              "(0: no limit)", 0, 1_048_576),
+              "(0: no limit; below ~1000 MB numpy and the meshers cannot even load)", 0, 1_048_576),
 )
 BY_NAME = {p.name: p for p in PARAMETERS}
 

@@ -150,6 +150,8 @@ class Worker:
             out = pickle.load(fh)
         os.remove(request)
         os.remove(reply)
+        if out[0] == "error" and "bad_alloc" in str(out[2]):  # C++ (gmsh, CGAL) out of memory, as an exception
+            out = ("memory",)
         if out[0] == "memory":
             raise SinewError(f"ran out of memory while {doing}: more than the worker's limit of "
                              f"{memory_limit_mb:g} MB (parameter {MEMORY_LIMIT_PARAMETER})"

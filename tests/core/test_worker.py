@@ -125,3 +125,13 @@ def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder():
         time.sleep(0.1)
     assert not Path(folder).exists()
     assert not _alive(pid) or Path(f"/proc/{pid}/stat").read_text().split(")")[1].split()[0] == "Z"
+
+
+def _native_bad_alloc():
+    raise RuntimeError("std::bad_alloc")  # what gmsh's and CGAL's bindings raise when malloc fails
+
+
+def test_a_native_allocation_failure_is_named_as_memory():
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: ran out of memory while meshing: more than "
+                                         r"the worker's limit of 1000 MB \(parameter worker_memory_limit\)$"):
+        call_in_subprocess(_native_bad_alloc, stage="tetmesh", name="m", memory_limit_mb=1000, doing="meshing")
