@@ -16,7 +16,8 @@ bl_info = {
 }
 EXTENSION_INSTALL = "Edit > Preferences > Get Extensions > Install from Disk"
 # import name of a bundled wheel's distribution where the two differ
-# (gpytoolbox: only its C++ binding is used; its Python package needs scikit-image)
+# gpytoolbox is bundled without its dependencies (scikit-image, ...): Sinew uses only its C++
+# bindings, so those are what must load
 _IMPORT_NAMES = {"cgal": "CGAL", "gpytoolbox": "gpytoolbox_bindings"}
 
 

@@ -177,7 +177,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
     """Each earlier object needs only the later ones' originals: running the jobs backwards, each in
     a worker process, gives the same result as running them here in order."""
     from core.phantom import make_phantom
-    from core.tetmesh import Worker, call_in_subprocess
+    from core.workers import Worker, call_in_subprocess
     ds = make_phantom()
     surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects}
     roles = {o.name: o.role for o in ds.objects}
@@ -186,7 +186,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
 
     def backwards_in_a_worker(function, jobs):
         with Worker() as worker:
-            out = [call_in_subprocess(function, worker=worker, job=job) for job in reversed(jobs)]
+            out = [call_in_subprocess(function, stage='overlaps', worker=worker, job=job) for job in reversed(jobs)]
         return out[::-1]
 
     def oriented_faces(v, f):
@@ -210,3 +210,49 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
             rank1, rank2 = np.empty_like(order1), np.empty_like(order2)
             rank1[order1], rank2[order2] = np.arange(len(v1)), np.arange(len(v2))
             assert np.array_equal(oriented_faces(v1, rank1[f1]), oriented_faces(v2, rank2[f2])), name
+
+
+def test_bone_inside_a_muscle_leaves_a_cavity():
+    """Issue 17: the cavity the bone's offset leaves was dropped as a "piece" and the muscle
+    written back solid. manifold3d re-measures the output: the muscle less the offset bone."""
+    muscle = sphere([0, 0, 0], 20.0)
+    bone = box([-5, -5, -5], [5, 5, 5])
+    new, res = remove_overlaps({"muscle": muscle, "bone": bone}, {"muscle": "muscle", "bone": "bone"})
+    record = res.objects["muscle"]
+    assert record.status == "cut" and record.cavities == 1 and record.pieces == 1
+    out = solid(*new["muscle"])
+    assert out.status() == m3.Error.NoError
+    expected = solid(*muscle) - solid(raw_offset(*bone, 1.0), bone[1])
+    assert out.volume() == pytest.approx(expected.volume(), rel=1e-3)
+    assert out.volume() < solid(*muscle).volume() - 1000.0  # the bone's 1000 mm^3 (and more) are gone
+    assert overlap_volume(new["muscle"], bone) < 1e-6
+    assert len(out.decompose()) == 2  # the outer shell and the cavity's
+    assert record.volume_after_mm3 == pytest.approx(out.volume(), rel=1e-6)
+
+
+def test_a_job_that_fails_in_its_worker_fails_that_object_only():
+    """The Blender stage turns a worker's crash or limit into core.overlaps.failed_job: that object
+    is reported failed and left out, the others are cut as usual."""
+    from core.errors import SinewError
+    from core.overlaps import failed_job
+    from core.workers import Worker, call_in_subprocess
+    surfaces = {"big": sphere([0, 0, 0], 10.0), "small": sphere([0, 0, -20], 5.0),  # the bone pokes into it
+                "bone": box([-4, -4, -30], [4, 4, -6])}
+    roles = {"big": "muscle", "small": "muscle", "bone": "bone"}
+
+    def in_a_worker(function, jobs):
+        out = []
+        with Worker() as worker:
+            for job in jobs:
+                try:  # the big muscle gets no time at all
+                    out.append(call_in_subprocess(function, stage="overlaps", name=job["name"], worker=worker,
+                                                  timeout=0.0 if job["name"] == "big" else None, job=job))
+                except SinewError as err:
+                    out.append(failed_job(job, err.message))
+        return out
+    new, res = remove_overlaps(surfaces, roles, run_each=in_a_worker)
+    assert res.objects["big"].status == "failed" and "big" not in new
+    assert res.objects["big"].error.startswith("stopped after 0 s while running core.overlaps.subtract_later: the "
+                                               "time limit per object (parameter worker_time_limit)")
+    assert res.objects["small"].status == "pieces" and overlap_volume(new["small"], surfaces["bone"]) < 1e-6
+    assert res.objects["bone"].status == "unchanged"
