@@ -15,8 +15,9 @@ bl_info = {
     "description": "Segmented muscle and bone surfaces to FE tetrahedral models; a Blender 4.2+ extension",
 }
 EXTENSION_INSTALL = "Edit > Preferences > Get Extensions > Install from Disk"
-# import name of a bundled wheel's distribution where the two differ
-_IMPORT_NAMES = {"cgal": "CGAL"}
+# import name of a bundled wheel's distribution where the two differ; gpytoolbox is bundled without
+# its dependencies (scikit-image...), so only its C++ binding, the part core/tetmesh.py uses, imports
+_IMPORT_NAMES = {"cgal": "CGAL", "gpytoolbox": "gpytoolbox_bindings"}
 
 
 def bundled_packages():
