@@ -6,9 +6,9 @@ reverse, as in Molecular Nodes and the 3D-Print Toolbox.
 import bpy
 
 from .. import operators, panels
-from . import cli, properties
+from . import cli, preferences, properties
 
-CLASSES = properties.CLASSES + operators.CLASSES + panels.CLASSES
+CLASSES = preferences.CLASSES + properties.CLASSES + operators.CLASSES + panels.CLASSES
 _cli_handle = None
 
 

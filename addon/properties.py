@@ -3,8 +3,6 @@
 The scene's parameter properties are generated from ``core.parameters.PARAMETERS`` so the panel,
 the batch run and the report share one table of names, defaults and tooltips.
 """
-import os
-
 import bpy
 
 from ..core import parameters as core_parameters
@@ -30,16 +28,20 @@ KIND_ITEMS = (
 
 
 def _parameter_property(p):
+    """A property for one row of the parameter table. The values are millimetres whatever the
+    scene's unit scale, so a length is labelled "(mm)" rather than given Blender's DISTANCE subtype
+    (which would show 2.0 as 2 m, or 2000 mm, in a metre scene); a percentage gets the PERCENTAGE
+    subtype, which only adds the sign."""
+    name = p.label if p.unit in (None, "%") else f"{p.label} ({p.unit})"
+    common = {"name": name, "description": p.description, "default": p.default}
     if isinstance(p.default, bool):
-        return bpy.props.BoolProperty(name=p.label, description=p.description, default=p.default)
+        return bpy.props.BoolProperty(**common)
     if p.choices:
-        return bpy.props.EnumProperty(name=p.label, description=p.description, default=p.default,
-                                      items=[(c, c, "") for c in p.choices])
+        return bpy.props.EnumProperty(items=[(c, c, "") for c in p.choices], **common)
     if isinstance(p.default, int):
-        return bpy.props.IntProperty(name=p.label, description=p.description, default=p.default,
-                                     min=int(p.minimum), max=int(p.maximum))
-    return bpy.props.FloatProperty(name=p.label, description=p.description, default=p.default,
-                                   min=p.minimum, max=p.maximum, precision=3)
+        return bpy.props.IntProperty(min=int(p.minimum), max=int(p.maximum), **common)
+    return bpy.props.FloatProperty(min=p.minimum, max=p.maximum, precision=3,
+                                   subtype="PERCENTAGE" if p.unit == "%" else "NONE", **common)
 
 
 SinewParameters = type("SinewParameters", (bpy.types.PropertyGroup,), {
@@ -71,12 +73,11 @@ class SinewSceneSettings(bpy.types.PropertyGroup):
     tendon_target: bpy.props.StringProperty(
         name="Foot Bone", description="Bone the generated tendons reach; empty: each muscle's own target "
         "(set at import from the manifest's missing_tendon)")
-    workers: bpy.props.IntProperty(
-        name="Workers", default=max(1, (os.cpu_count() or 2) - 1), min=1, max=64,
-        description="Objects smoothed, given tendons, cleaned or meshed at the same time, each in its "
-                    "own worker process (one core stays free for Blender)")
     last_report: bpy.props.StringProperty(
         name="Last Report", description="JSON record of the last stage run, shown in the panel")
+    stage_states: bpy.props.StringProperty(
+        name="Stage States", description="JSON: each stage run in this scene, done or failed, with its "
+        "one-line report (shown in the stage's panel)")
 
 
 class SinewObjectSettings(bpy.types.PropertyGroup):

@@ -29,6 +29,7 @@ from . import appearance
 from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object,
                        read_mesh,
                        set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from .preferences import mesher_for
 from .scene_import import superior_of
 
 #: stages in pipeline order (paper Fig. 1); hulls come right after smoothing, before the first
@@ -562,7 +563,7 @@ def tetmesh_job(obj, scene, params):
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
-            "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene)}
+            "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene)}
 
 
 def run_tetmesh_job(job, cancel=None, worker=None):

@@ -20,6 +20,7 @@ class Parameter:
     minimum: float = None
     maximum: float = None
     choices: tuple = None  # for text parameters with a fixed set of values
+    unit: str = None  # what the number is in: "mm", "mm²", "mm³", "°" or "%" (shown beside the label)
 
 
 PARAMETERS = (
@@ -33,27 +34,27 @@ PARAMETERS = (
               "then close the rest of the gap with a uniform offset, so that each object keeps its volume "
               "(plain Taubin shrinks small or coarse objects: gemellus −26 %, lateral collateral ligament "
               "−48 %); off: the paper's plain Taubin"),
-    Parameter("smooth_volume_warning", 1.0, "smooth", "Volume warning %", "Warn when smoothing changes an "
-              "object's volume by more than this percentage", 0.0, 100.0),
-    Parameter("smooth_max_volume_change", 90.0, "smooth", "Max volume change %", "Smoothing fails for an "
+    Parameter("smooth_volume_warning", 1.0, "smooth", "Volume warning", "Warn when smoothing changes an "
+              "object's volume by more than this percentage", 0.0, 100.0, unit="%"),
+    Parameter("smooth_max_volume_change", 90.0, "smooth", "Max volume change", "Smoothing fails for an "
               "object whose λ|μ iterations change its volume by more than this percentage, before any is given "
               "back: the surface has collapsed or blown up (too many iterations for its size or resolution; "
-              "at N=1000 the real surfaces change by at most 48 %)", 1.0, 1000.0),
+              "at N=1000 the real surfaces change by at most 48 %)", 1.0, 1000.0, unit="%"),
     Parameter("tendon_theta", 60.0, "tendon", "Bottom angle θ", "Faces whose normal is within θ degrees of "
-              "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0),
+              "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0, unit="°"),
     Parameter("tendon_row_spacing", 2.0, "tendon", "Row spacing", "Distance in mm between the rows of "
-              "vertices that fill the gap between muscle and foot", 0.1, 50.0),
+              "vertices that fill the gap between muscle and foot", 0.1, 50.0, unit="mm"),
     Parameter("tendon_end_scale", 0.4, "tendon", "End width", "The generated tendon narrows towards the foot "
               "to this fraction of the muscle's cross-section (1: the paper's straight extrusion; narrower "
               "tendons keep neighbouring generated tendons from overlapping)", 0.05, 1.0),
     Parameter("tendon_min_end_width", 8.0, "tendon", "Min end width", "The taper stops at this width (mm), "
-              "so that the tendon's end still holds tet nodes for its attachment to the bone", 0.0, 100.0),
+              "so that the tendon's end still holds tet nodes for its attachment to the bone", 0.0, 100.0, unit="mm"),
     Parameter("tendon_smooth_iterations", 50, "tendon", "Tendon smoothing", "Taubin iterations on the "
               "generated part only (the rest of the muscle stays fixed)", 0, 10000),
     Parameter("degenerate_min_edge", 0.5, "self_intersections", "Min edge ε_e", "Edges shorter than this "
-              "(mm) are collapsed to their midpoint", 0.0, 10.0),
+              "(mm) are collapsed to their midpoint", 0.0, 10.0, unit="mm"),
     Parameter("degenerate_min_angle", 0.01, "self_intersections", "Min angle ε_α", "Triangles with an angle "
-              "below this (degrees) get their longest edge flipped", 0.0, 10.0),
+              "below this (degrees) get their longest edge flipped", 0.0, 10.0, unit="°"),
     Parameter("close_holes", True, "self_intersections", "Close Holes", "Cap the holes of open surfaces "
               "(each boundary loop triangulated in its best-fit plane); nearly planar caps are cuts of the "
               "scan's field of view and kept as regions cut:<n>. Off: an open surface stops with a message"),
@@ -62,47 +63,47 @@ PARAMETERS = (
               "of the field of view (its cap becomes a region cut:<n> for boundary conditions)", 0.0, 1.0),
     Parameter("cut_min_area", 10.0, "self_intersections", "Cut min area", "Smaller planar holes (mm^2) are "
               "defects, not cuts of the field of view: the thinnest structures a 1 mm in-plane scan resolves "
-              "(tendons of ~4 mm) still have 12 mm^2 or more", 0.0, 1e6),
+              "(tendons of ~4 mm) still have 12 mm^2 or more", 0.0, 1e6, unit="mm²"),
     Parameter("min_piece_volume", 10.0, "self_intersections", "Min piece volume", "Pieces of a surface "
               "enclosing less than this (mm^3) are dropped as segmentation noise (the largest piece is "
               "always kept): 2.5 voxels of a 1 x 1 x 4 mm scan, less than one tet of the muscle sizing "
-              "(14 mm^3)", 0.0, 1e6),
+              "(14 mm^3)", 0.0, 1e6, unit="mm³"),
     Parameter("overlap_offset", 1.0, "overlaps", "Offset λ", "Each later object is grown by this distance "
-              "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0),
+              "(mm) before it is subtracted from an earlier one, leaving a gap", 0.0, 20.0, unit="mm"),
     Parameter("hull_grow", 0.5, "hulls", "Hull growth", "Attachment and tendon hulls are grown by this "
-              "distance (mm) so that nodes on their surface count as inside", 0.0, 20.0),
+              "distance (mm) so that nodes on their surface count as inside", 0.0, 20.0, unit="mm"),
     Parameter("tet_backend", "auto", "tetmesh", "Mesher", "auto: gmsh (surface remeshed to the sizing below, "
               "then HXT) for clean closed surfaces, fTetWild (pytetwild) where defects remain; or force one (cgal: "
               "CGAL Mesh_3, only where the optional cgal package is installed)",
               choices=("auto", "gmsh", "cgal", "tetwild")),
     Parameter("muscle_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
-              "(degrees) for soft tissue (CGAL; gmsh's remeshed triangles are near-equilateral anyway)", 1.0, 30.0),
+              "(degrees) for soft tissue (CGAL; gmsh's remeshed triangles are near-equilateral anyway)", 1.0, 30.0, unit="°"),
     Parameter("muscle_facet_size", 5.0, "tetmesh", "Facet size", "Upper bound of the surface triangles' "
-              "circumradius (mm) for soft tissue", 0.1, 1000.0),
+              "circumradius (mm) for soft tissue", 0.1, 1000.0, unit="mm"),
     Parameter("muscle_facet_distance", 0.5, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
               "between the surface triangles and the input surface, soft tissue (gmsh: sets the edge length "
-              "from the surface's curvature)", 0.01, 100.0),
+              "from the surface's curvature)", 0.01, 100.0, unit="mm"),
     Parameter("muscle_cell_radius_edge", 1.25, "tetmesh", "Radius-edge", "Upper bound of the tets' "
               "circumradius / shortest edge, soft tissue (CGAL)", 1.0, 10.0),
     Parameter("muscle_cell_size", 3.0, "tetmesh", "Cell size", "Upper bound of tet size (mm), soft tissue: "
-              "CGAL bounds the circumradius, gmsh the edge length", 0.1, 1000.0),
+              "CGAL bounds the circumradius, gmsh the edge length", 0.1, 1000.0, unit="mm"),
     Parameter("muscle_perturb_bound", 0.0, "tetmesh", "Perturb to", "CGAL only: its sliver perturbation raises the "
               "worst dihedral angles of soft tissue meshes and stops once all are above this (degrees; 0: as "
-              "far as it gets, at most 10 s per object)", 0.0, 30.0),
+              "far as it gets, at most 10 s per object)", 0.0, 30.0, unit="°"),
     Parameter("bone_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
-              "(degrees) for bones (CGAL)", 1.0, 30.0),
+              "(degrees) for bones (CGAL)", 1.0, 30.0, unit="°"),
     Parameter("bone_facet_size", 15.0, "tetmesh", "Facet size", "Upper bound of the surface triangles' "
-              "circumradius (mm) for bones", 0.1, 1000.0),
+              "circumradius (mm) for bones", 0.1, 1000.0, unit="mm"),
     Parameter("bone_facet_distance", 0.75, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "
               "between the surface triangles and the input surface, bones (gmsh: sets the edge length from "
-              "the surface's curvature)", 0.01, 100.0),
+              "the surface's curvature)", 0.01, 100.0, unit="mm"),
     Parameter("bone_cell_radius_edge", 4.0, "tetmesh", "Radius-edge", "Upper bound of the tets' "
               "circumradius / shortest edge, bones (CGAL)", 1.0, 10.0),
     Parameter("bone_cell_size", 100.0, "tetmesh", "Cell size", "Upper bound of tet size (mm), bones (rigid, "
-              "so coarse): CGAL bounds the circumradius, gmsh the edge length", 0.1, 10000.0),
+              "so coarse): CGAL bounds the circumradius, gmsh the edge length", 0.1, 10000.0, unit="mm"),
     Parameter("bone_perturb_bound", 5.0, "tetmesh", "Perturb to", "CGAL only: its sliver perturbation on bone meshes "
               "stops once every dihedral angle is above this (degrees; 0: as far as it gets). Bones are rigid, "
-              "their tets never deform, and perturbing further took seconds per bone", 0.0, 30.0),
+              "their tets never deform, and perturbing further took seconds per bone", 0.0, 30.0, unit="°"),
 )
 BY_NAME = {p.name: p for p in PARAMETERS}
 

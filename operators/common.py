@@ -1,15 +1,54 @@
-"""What every stage operator does: selected surfaces -> ``stages.compute`` -> apply or cancel."""
+"""What every stage operator does: selected surfaces -> ``stages.compute`` -> apply or cancel.
+
+Also the ``poll`` checks shared by the operators: each says why an operator is greyed out
+(``poll_message_set``, shown in the button's tooltip and raised by ``bpy.ops`` calls).
+"""
 import json
 
 from ..addon import stages
+from ..addon.preferences import preferences
 from ..addon.properties import parameters_of
 
-
 NOTHING_SELECTED = "Select one or more Sinew surface objects (mesh objects with a role)"
+NO_MESH_SELECTED = "The selection holds no mesh object: select the surface meshes to process"
+NOT_OBJECT_MODE = "Switch to Object Mode first (the stages read and replace whole meshes)"
+NO_ROLE = ("None of the selected surfaces has a role: set bone, muscle, tendon, ligament or cartilage "
+           "(Set Role of Selected)")
+#: stages that need a role on their objects (the role picks the sizing or the order)
+ROLE_STAGES = ("overlaps", "tetmesh")
 
 
 def selected_surfaces(context):
     return [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+
+
+def poll_object_mode(cls, context):
+    if context.mode != "OBJECT":
+        cls.poll_message_set(NOT_OBJECT_MODE)
+        return False
+    return True
+
+
+def poll_surfaces(cls, context, stage=None):
+    """True when the selection holds a surface the stage can run on, else False with the reason."""
+    if not poll_object_mode(cls, context):
+        return False
+    selected = context.selected_objects
+    if not selected:
+        cls.poll_message_set(NOTHING_SELECTED)
+        return False
+    if not any(o.type == "MESH" for o in selected):
+        cls.poll_message_set(NO_MESH_SELECTED)
+        return False
+    surfaces = selected_surfaces(context)
+    if not surfaces:
+        cls.poll_message_set("The selected meshes are Sinew results (hulls, tet meshes, originals), not "
+                             "surfaces: select the surface objects")
+        return False
+    if stage in ROLE_STAGES and all(o.sinew.role == "none" for o in surfaces):
+        cls.poll_message_set(NO_ROLE)
+        return False
+    return True
 
 
 def run_stage(operator, context, stage, objects=None):
@@ -26,11 +65,23 @@ def run_stage(operator, context, stage, objects=None):
     wm = context.window_manager
     wm.progress_begin(0, len(objects))
     try:
-        run = stages.compute(stage, objects, scene, params, workers=scene.sinew.workers,
+        run = stages.compute(stage, objects, scene, params, workers=preferences(context).workers,
                              progress=lambda i, n: wm.progress_update(i))
     finally:
         wm.progress_end()
     return finish_run(operator, context, run)
+
+
+def set_stage_state(scene, stage, state, message):
+    """Record a stage's state (``done`` / ``failed``) and its one-line report for the panel."""
+    states = json.loads(scene.sinew.stage_states or "{}")
+    states[stage] = {"state": state, "message": message}
+    scene.sinew.stage_states = json.dumps(states)
+
+
+def stage_states(scene):
+    """``{stage: {"state": "done" | "failed", "message": ...}}``; a stage not in it has not run."""
+    return json.loads(scene.sinew.stage_states or "{}")
 
 
 def finish_run(operator, context, run):
@@ -41,6 +92,7 @@ def finish_run(operator, context, run):
         first = next(iter(run.failures.values()))
         more = f" (and {len(run.failures) - 1} more)" if len(run.failures) > 1 else ""
         operator.report({"ERROR"}, f"{first}{more}; nothing was changed")
+        set_stage_state(scene, stage, "failed", f"{first}{more}")
         return {"CANCELLED"}
     for outcome in run.outcomes:
         outcome.apply(scene, stage)
@@ -48,5 +100,7 @@ def finish_run(operator, context, run):
                                          default=float)
     for warning in run.warnings():
         operator.report({"WARNING"}, warning)
-    operator.report({"INFO"}, f"{stage}: {len(run.outcomes)} object(s) done")
+    done = f"{len(run.outcomes)} object(s) done in {run.seconds:.1f} s"
+    set_stage_state(scene, stage, "done", done + (f", {len(run.warnings())} warning(s)" if run.warnings() else ""))
+    operator.report({"INFO"}, f"{stage}: {done}")
     return {"FINISHED"}

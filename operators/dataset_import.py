@@ -7,6 +7,7 @@ from ..core.dataset import ROLES, Dataset, SurfaceObject, load_manifest, parse_a
 from ..core.errors import SinewError
 from ..core.mesh import as_surface
 from ..core.surface_io import read_surface
+from .common import poll_object_mode
 
 
 def select_only(context, objects):
@@ -26,6 +27,10 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
 
     filename_ext = ".json"
     filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return poll_object_mode(cls, context)
 
     def execute(self, context):
         try:
@@ -47,11 +52,14 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
 
 
 class SINEW_OT_add_phantom(bpy.types.Operator):
-    """Add Sinew's procedural lower-leg phantom: three bones, three muscles with noise, an overlap,
-    a self-intersecting fold and a missing tendon (the demo's input)"""
+    """Add the demo's lower-leg phantom: 3 bones, 3 noisy muscles, an overlap, a fold and a missing tendon"""
     bl_idname = "sinew.add_phantom"
     bl_label = "Add Phantom"
     bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return poll_object_mode(cls, context)
 
     def execute(self, context):
         from ..core.phantom import make_phantom
@@ -62,7 +70,7 @@ class SINEW_OT_add_phantom(bpy.types.Operator):
 
 
 class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
-    """Import PLY/OBJ/STL triangle surfaces as Sinew objects with a role, keeping the files' vertex order"""
+    """Import PLY/OBJ/STL/OFF triangle surfaces as Sinew objects with a role, keeping the files' vertex order"""
     bl_idname = "sinew.import_surfaces"
     bl_label = "Import Surfaces"
     bl_options = {"REGISTER", "UNDO"}
@@ -73,6 +81,10 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     role: bpy.props.EnumProperty(name="Role", items=[r for r in ROLE_ITEMS if r[0] in ROLES], default="muscle")
     units: bpy.props.EnumProperty(name="File Units", default="mm", items=[
         ("mm", "Millimetres", ""), ("cm", "Centimetres", ""), ("m", "Metres", "")])
+
+    @classmethod
+    def poll(cls, context):
+        return poll_object_mode(cls, context)
 
     def execute(self, context):
         import os

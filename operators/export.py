@@ -18,6 +18,13 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
                ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
                ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data")])
 
+    @classmethod
+    def poll(cls, context):
+        if not any(o.sinew.kind == "tet_mesh" for o in context.scene.objects):
+            cls.poll_message_set("The scene has no tet mesh to export: run Tetrahedralize first")
+            return False
+        return True
+
     def check(self, context):
         self.filename_ext = "." + self.file_format
         return super().check(context)

@@ -6,7 +6,9 @@ from ..addon import stages
 from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
-from .common import NOTHING_SELECTED, finish_run, run_stage, selected_surfaces
+from ..addon.preferences import apply_temp_folder, preferences
+from .common import (NO_MESH_SELECTED, NOTHING_SELECTED, finish_run, poll_object_mode, poll_surfaces, run_stage,
+                     selected_surfaces)
 
 
 class SINEW_OT_set_role(bpy.types.Operator):
@@ -16,6 +18,15 @@ class SINEW_OT_set_role(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     role: bpy.props.EnumProperty(name="Role", items=ROLE_ITEMS, default="muscle")
+
+    @classmethod
+    def poll(cls, context):
+        if not poll_object_mode(cls, context):
+            return False
+        if not any(o.type == "MESH" for o in context.selected_objects):
+            cls.poll_message_set(NO_MESH_SELECTED)
+            return False
+        return True
 
     def execute(self, context):
         objects = selected_surfaces(context)
@@ -29,12 +40,16 @@ class SINEW_OT_set_role(bpy.types.Operator):
 
 
 class SINEW_OT_run_all(bpy.types.Operator):
-    """Run every stage in pipeline order on the selected surfaces (tendons only where a target is set).
-    Runs in the background (Esc stops it after the stages done so far); stops at the first stage that
-    fails; the stages before it stay applied (one undo step)"""
+    """Run every stage in order on the selected surfaces, in the background (Esc stops); stops at a failed stage"""
     bl_idname = "sinew.run_all"
     bl_label = "Run All"
     bl_options = {"REGISTER", "UNDO"}
+    bl_description = (__doc__ + "; the stages before it stay applied (one undo step). Tendons only where a "
+                      "target is set. Reads each object with its modifiers and transform")
+
+    @classmethod
+    def poll(cls, context):
+        return poll_surfaces(cls, context)
 
     def execute(self, context):
         if not self._begin(context):
@@ -87,7 +102,8 @@ class SINEW_OT_run_all(bpy.types.Operator):
             self.report({"ERROR"}, NOTHING_SELECTED)
             return False
         # one set of worker processes for all stages: each interpreter starts once
-        self._processes = [Worker() for _ in range(max(1, context.scene.sinew.workers))]
+        apply_temp_folder(context)
+        self._processes = [Worker() for _ in range(max(1, preferences(context).workers))]
         self._todo = iter(stages.ORDER)
         self._done, self._task = [], None
         return True
@@ -138,11 +154,20 @@ class SINEW_OT_run_all(bpy.types.Operator):
 
 
 class SINEW_OT_detect_superior(bpy.types.Operator):
-    """Set the scene's superior axis from the active object's principal axis (select the tibia):
-    the long axis, pointing to its wider end (the tibial plateau)"""
+    """Set the scene's superior axis from the active tibia: its long axis, towards its wider end (the plateau)"""
     bl_idname = "sinew.detect_superior"
     bl_label = "Superior from Tibia"
     bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        if not poll_object_mode(cls, context):
+            return False
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            cls.poll_message_set("Make the tibia (a mesh) the active object")
+            return False
+        return True
 
     def execute(self, context):
         import numpy as np
@@ -150,9 +175,6 @@ class SINEW_OT_detect_superior(bpy.types.Operator):
         from ..addon.scene_import import axis_name
         from ..core.tendons import superior_from_tibia
         obj = context.active_object
-        if obj is None or obj.type != "MESH":
-            self.report({"ERROR"}, "Make the tibia the active object")
-            return {"CANCELLED"}
         try:
             vertices, _, _ = read_mesh(obj, context.scene)
             axis = superior_from_tibia(vertices)

@@ -3,7 +3,12 @@ import bpy
 
 from ..addon import stages
 from ..addon.properties import parameters_of
-from .common import NOTHING_SELECTED, finish_run, run_stage, selected_surfaces
+from ..addon.preferences import apply_temp_folder, preferences
+from .common import NOTHING_SELECTED, finish_run, poll_surfaces, run_stage, selected_surfaces
+
+#: said in every stage's tooltip: what a stage reads and what becomes of the modifiers
+READS = (". Reads each object as the viewport shows it (modifiers and transform applied); where the stage "
+         "replaces the mesh, those modifiers are removed")
 
 
 class StageOperator:
@@ -11,7 +16,12 @@ class StageOperator:
     stage = None
     bl_options = {"REGISTER", "UNDO"}
 
+    @classmethod
+    def poll(cls, context):
+        return poll_surfaces(cls, context, cls.stage)
+
     def execute(self, context):
+        apply_temp_folder(context)
         return run_stage(self, context, self.stage)
 
 
@@ -25,8 +35,9 @@ class BackgroundStage(StageOperator):
             self.report({"ERROR"}, NOTHING_SELECTED)
             return {"CANCELLED"}
         scene = context.scene
+        apply_temp_folder(context)
         self._task = stages.WorkerTask(self.stage, objects, scene, parameters_of(scene),
-                                       workers=scene.sinew.workers)
+                                       workers=preferences(context).workers)
         if self._task.failures:
             self.report({"ERROR"}, next(iter(self._task.failures.values())) + "; nothing was changed")
             return {"CANCELLED"}
@@ -59,40 +70,35 @@ class BackgroundStage(StageOperator):
 
 
 class SINEW_OT_build_hulls(StageOperator, bpy.types.Operator):
-    """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hull
-    objects (paper 3.8), so the regions survive any later change of topology"""
+    """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hulls (paper 3.8)"""
     bl_idname = "sinew.build_hulls"
     bl_label = "Build Attachment Hulls"
     stage = "hulls"
 
 
 class SINEW_OT_generate_tendons(BackgroundStage, bpy.types.Operator):
-    """Extrude the bottom of each selected muscle down to the top of its foot bone and tag the new
-    part as tendon, with an attachment to the bone (paper 3.4). Runs in the background: Esc cancels"""
+    """Extrude each selected muscle's bottom to its foot bone, tagged as tendon with an attachment (paper 3.4)"""
     bl_idname = "sinew.generate_tendons"
     bl_label = "Generate Missing Tendons"
     stage = "tendon"
 
 
 class SINEW_OT_remove_self_intersections(BackgroundStage, bpy.types.Operator):
-    """Remove the inverted folds of the selected surfaces and clean degenerate triangles; the result
-    stays closed (paper 3.5). Runs in the background: Esc cancels"""
+    """Repair the selected surfaces, remove their inverted folds and degenerate triangles (paper 3.5)"""
     bl_idname = "sinew.remove_self_intersections"
     bl_label = "Remove Self-Intersections"
     stage = "self_intersections"
 
 
 class SINEW_OT_remove_overlaps(StageOperator, bpy.types.Operator):
-    """Subtract a grown copy of each later object from each earlier one among the selected
-    surfaces; bones last, larger volumes first (paper 3.6)"""
+    """Subtract a grown copy of each later selected object from each earlier one, bones last (paper 3.6)"""
     bl_idname = "sinew.remove_overlaps"
     bl_label = "Remove Overlaps"
     stage = "overlaps"
 
 
 class SINEW_OT_tetrahedralize(BackgroundStage, bpy.types.Operator):
-    """Make a tetrahedral mesh of each selected surface with its role's sizing (paper 3.7, Table 1);
-    each appears as an object in the 'Tet Meshes' collection. Runs in the background: Esc cancels"""
+    """Tet-mesh each selected surface with its role's sizing into 'Tet Meshes' (paper 3.7, Table 1)"""
     bl_idname = "sinew.tetrahedralize"
     bl_label = "Tetrahedralize"
     stage = "tetmesh"

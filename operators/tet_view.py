@@ -5,13 +5,13 @@ import numpy as np
 from ..addon import appearance, stages
 from ..addon.meshdata import collection, new_mesh_object
 from ..core.tetmesh import tet_boundary_faces
+from .common import poll_object_mode
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
 class SINEW_OT_tet_cut_view(bpy.types.Operator):
-    """Show the selected tet meshes cut by a plane: the tets whose centres lie below it, as an object
-    in the 'Tet Cut Views' collection (the tet mesh itself is hidden meanwhile)"""
+    """Show the tets of the selected tet meshes on one side of a plane, in 'Tet Cut Views' (the mesh is hidden)"""
     bl_idname = "sinew.tet_cut_view"
     bl_label = "Cut View of Tets"
     bl_options = {"REGISTER", "UNDO"}
@@ -20,6 +20,15 @@ class SINEW_OT_tet_cut_view(bpy.types.Operator):
                                                                  for a in _AXES])
     position: bpy.props.FloatProperty(name="Position", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
                                       description="Where the plane lies between the mesh's extremes")
+
+    @classmethod
+    def poll(cls, context):
+        if not poll_object_mode(cls, context):
+            return False
+        if not any(o.sinew.kind == "tet_mesh" for o in context.selected_objects):
+            cls.poll_message_set("Select one or more tet meshes (Tetrahedralize makes them, in 'Tet Meshes')")
+            return False
+        return True
 
     def execute(self, context):
         scene = context.scene

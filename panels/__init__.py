@@ -4,6 +4,7 @@ import json
 import bpy
 
 from ..core import parameters as core_parameters
+from ..operators.common import stage_states
 
 # (panel label, operator, icon, parameter stage)
 STAGE_PANELS = (
@@ -16,9 +17,15 @@ STAGE_PANELS = (
 )
 
 
+STATE_ICONS = {"done": "CHECKMARK", "failed": "CANCEL"}
+
+
 def draw_parameters(layout, scene, stage):
+    """The stage's parameters in Blender's style (label column, value column, no keyframe dots)."""
     props = scene.sinew.parameters
-    col = layout.column(align=True)
+    layout.use_property_split = True
+    layout.use_property_decorate = False
+    col = layout.column()
     section = None
     for p in core_parameters.PARAMETERS:
         if p.stage != stage:
@@ -26,8 +33,20 @@ def draw_parameters(layout, scene, stage):
         group = p.name.split("_")[0] if stage == "tetmesh" else None
         if group in ("muscle", "bone") and group != section:
             section = group
-            col.label(text="Soft tissue" if group == "muscle" else "Bones")
+            col = layout.column()
+            col.label(text="Soft Tissue" if group == "muscle" else "Bones")
         col.prop(props, p.name)
+
+
+def draw_stage_state(layout, scene, stage):
+    """Not run / done / failed, with the stage's last one-line report."""
+    state = stage_states(scene).get(stage)
+    if state is None:
+        layout.label(text="Not run", icon="RADIOBUT_OFF")
+        return
+    col = layout.column(align=True)
+    col.label(text=state["state"].capitalize(), icon=STATE_ICONS[state["state"]])
+    col.label(text=state["message"])
 
 
 class SinewPanel:
@@ -50,6 +69,8 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
         obj = context.active_object
         if obj is not None and obj.type == "MESH":
             box = layout.box()
+            box.use_property_split = True
+            box.use_property_decorate = False
             box.label(text=obj.name, icon="OBJECT_DATA")
             if obj.sinew.kind == "surface":
                 box.prop(obj.sinew, "role")
@@ -59,12 +80,19 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
                                f"of {obj.sinew.muscle}" + (f" on {obj.sinew.bone}" if obj.sinew.bone else ""))
             row = box.row(align=True)
             row.operator_menu_enum("sinew.set_role", "role", text="Set Role of Selected")
-        col = layout.column(align=True)
+        col = layout.column()
+        col.use_property_split = True
+        col.use_property_decorate = False
         row = col.row(align=True)
         row.prop(scene.sinew, "superior")
         row.operator("sinew.detect_superior", text="", icon="EMPTY_SINGLE_ARROW")
         col.prop(scene.sinew, "keep_originals")
-        col.prop(scene.sinew, "workers")
+        # the stage order at a glance: each stage's state
+        states = stage_states(scene)
+        grid = layout.column(align=True)
+        for label, _, _, stage in STAGE_PANELS:
+            state = states.get(stage, {}).get("state")
+            grid.label(text=f"{label}: {state or 'not run'}", icon=STATE_ICONS.get(state, "RADIOBUT_OFF"))
         layout.operator("sinew.run_all", icon="PLAY")
         row = layout.row(align=True)
         row.operator("sinew.load_preset", text="Load", icon="FILEBROWSER")
@@ -77,13 +105,15 @@ def _stage_panel(index, label, operator, icon, stage):
         self.layout.operator(operator, icon=icon)
         if stage == "tetmesh":
             self.layout.operator("sinew.tet_cut_view", icon="MOD_BEVEL")
+        draw_stage_state(self.layout.box(), context.scene, stage)
         if stage == "tendon":
             self.layout.prop_search(context.scene.sinew, "tendon_target", context.scene, "objects")
             draw_generated_tendons(self.layout, context.scene)
         draw_parameters(self.layout, context.scene, stage)
+    # the first stage's panel is open, the others closed: the sidebar shows the order, not 27 fields
     return type(f"SINEW_PT_stage_{stage}", (SinewPanel, bpy.types.Panel), {
         "bl_label": label, "bl_idname": f"SINEW_PT_stage_{stage}", "bl_parent_id": "SINEW_PT_main",
-        "bl_order": index, "draw": draw})
+        "bl_order": index, "bl_options": set() if index == 0 else {"DEFAULT_CLOSED"}, "draw": draw})
 
 
 def draw_generated_tendons(layout, scene):
@@ -102,6 +132,7 @@ class SINEW_PT_report(SinewPanel, bpy.types.Panel):
     bl_idname = "SINEW_PT_report"
     bl_parent_id = "SINEW_PT_main"
     bl_order = 100
+    bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
         text = context.scene.sinew.last_report

@@ -24,7 +24,7 @@ def addon(name):
 
 def lower_leg(scene):
     assert call(bpy.ops.sinew.import_dataset, filepath=str(LOWER_LEG)) == {"FINISHED"}
-    scene.sinew.workers = 2
+    bpy.context.preferences.addons[MODULE].preferences.workers = 2
     return scene
 
 
