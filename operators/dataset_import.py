@@ -19,35 +19,53 @@ def select_only(context, objects):
     context.view_layer.objects.active = objects[0]
 
 
+def dropped_paths(operator):
+    """The files of a drop or a multiple selection (``directory`` + ``files``), else ``filepath``."""
+    from pathlib import Path
+    return [Path(operator.directory) / f.name for f in operator.files if f.name] or [Path(operator.filepath)]
+
+
 class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
-    """Import a sinew-dataset/1 manifest: surfaces with roles, attachments and tendons"""
+    """Import sinew-dataset/1 manifests (.json): surfaces with roles, attachments and tendons"""
     bl_idname = "sinew.import_dataset"
     bl_label = "Import Sinew Dataset"
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".json"
     filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
+    files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
 
     @classmethod
     def poll(cls, context):
         return poll_object_mode(cls, context)
 
+    def invoke(self, context, event):
+        if self.directory or self.properties.is_property_set("filepath"):  # dropped: nothing to ask
+            return self.execute(context)
+        return super().invoke(context, event)
+
     def execute(self, context):
-        try:
-            dataset = load_manifest(self.filepath)
-        except SinewError as err:
-            self.report({"ERROR"}, str(err))
+        imported = []
+        for path in dropped_paths(self):
+            try:
+                dataset = load_manifest(path)
+            except SinewError as err:
+                self.report({"ERROR"}, str(err))
+                continue
+            if not dataset.objects:
+                self.report({"ERROR"}, f"{dataset.name}: no object could be loaded; "
+                            + "; ".join(dataset.problems.values()))
+                continue
+            objects = import_dataset(dataset, context.scene)
+            for problem in dataset.problems.values():
+                self.report({"WARNING"}, problem)
+            imported += objects
+            self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), "
+                        f"{len(dataset.problems)} skipped")
+        if not imported:
             return {"CANCELLED"}
-        if not dataset.objects:
-            self.report({"ERROR"}, f"{dataset.name}: no object could be loaded; "
-                        + "; ".join(dataset.problems.values()))
-            return {"CANCELLED"}
-        objects = import_dataset(dataset, context.scene)
-        for problem in dataset.problems.values():
-            self.report({"WARNING"}, problem)
-        select_only(context, objects)
-        self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), "
-                    f"{len(dataset.problems)} skipped")
+        select_only(context, imported)
         return {"FINISHED"}
 
 
@@ -75,7 +93,7 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     bl_label = "Import Surfaces"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: bpy.props.StringProperty(default="*.ply;*.obj;*.stl", options={"HIDDEN"})
+    filter_glob: bpy.props.StringProperty(default="*.ply;*.obj;*.stl;*.off", options={"HIDDEN"})
     files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
     directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
     role: bpy.props.EnumProperty(name="Role", items=[r for r in ROLE_ITEMS if r[0] in ROLES], default="muscle")
@@ -86,11 +104,16 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     def poll(cls, context):
         return poll_object_mode(cls, context)
 
+    def invoke(self, context, event):
+        if self.directory or self.properties.is_property_set("filepath"):  # dropped: ask role and units
+            return self.invoke_popup(context)
+        return super().invoke(context, event)
+
     def execute(self, context):
         import os
         from pathlib import Path
         scale = {"mm": 1.0, "cm": 10.0, "m": 1000.0}[self.units]
-        paths = [Path(self.directory) / f.name for f in self.files if f.name] or [Path(self.filepath)]
+        paths = dropped_paths(self)
         items = []
         try:  # read every file before creating anything: one bad file changes nothing
             for path in paths:
@@ -103,13 +126,14 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         objects = import_dataset(Dataset("Surfaces", parse_axis(context.scene.sinew.superior), items),
                                  context.scene, collection_name="Surfaces")
+        select_only(context, objects)
         self.report({"INFO"}, f"imported {len(objects)} surface(s) as {self.role}")
         return {"FINISHED"}
 
 
 def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_dataset.bl_idname, text="Sinew Dataset (.json)")
-    self.layout.operator(SINEW_OT_import_surfaces.bl_idname, text="Sinew Surfaces (.ply/.obj/.stl)")
+    self.layout.operator(SINEW_OT_import_surfaces.bl_idname, text="Sinew Surfaces (.ply/.obj/.stl/.off)")
 
 
 CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces)

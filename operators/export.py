@@ -17,6 +17,8 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
         items=[("feb", "FEBio (.feb)", "FEBio 4.0: rigid bones, neo-Hookean soft tissue, attachments bound"),
                ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
                ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data")])
+    # set by a collection exporter (Collection properties > Exporters): only that collection's model
+    collection: bpy.props.StringProperty(name="Collection", options={"HIDDEN"})
 
     @classmethod
     def poll(cls, context):
@@ -31,8 +33,17 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
 
     def execute(self, context):
         scene = context.scene
+        names = None
+        if self.collection:
+            coll = bpy.data.collections.get(self.collection)
+            members = list(coll.all_objects) if coll is not None else []
+            names = ({o.sinew.muscle for o in members if o.sinew.kind == "tet_mesh"}
+                     | {o.name for o in members if o.sinew.kind == "surface"})
+            if not names:
+                self.report({"ERROR"}, f"collection {self.collection!r} holds no Sinew surface or tet mesh")
+                return {"CANCELLED"}
         try:
-            model, dropped = fe_export.build_model(scene, scene.name)
+            model, dropped = fe_export.build_model(scene, self.collection or scene.name, names)
             result = fe_export.export(model, self.filepath, self.file_format)
         except SinewError as err:
             self.report({"ERROR"}, str(err))

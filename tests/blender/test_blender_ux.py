@@ -6,7 +6,7 @@ from importlib import import_module
 import bpy
 import numpy as np
 import pytest
-from conftest import MODULE, SCENES, call, mesh_coordinates, select, viewport
+from conftest import DATA, MODULE, SCENES, call, mesh_coordinates, select, viewport
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 
@@ -115,3 +115,81 @@ def test_stage_state_done_and_failed_with_its_report(scene):
     state = common.stage_states(scene)["tendon"]
     assert state["state"] == "failed" and "no_such_bone" in state["message"]
     assert "hulls" not in common.stage_states(scene)
+
+
+def test_preferences_hold_the_machine_settings(scene, sinew, tmp_path):
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    preferences = addon("addon.preferences")
+    assert preferences.PACKAGE == MODULE
+    import os
+    assert prefs.workers == max(1, os.cpu_count() - 1) and prefs.mesher == "auto"
+    assert not hasattr(scene.sinew, "workers")  # a machine setting, not the model's
+    prefs.temp_folder = str(tmp_path)
+    prefs.mesher = "tetwild"
+    try:
+        preferences.apply_temp_folder()
+        import tempfile
+        assert tempfile.gettempdir() == str(tmp_path)
+        worker = import_module(MODULE + ".core.tetmesh").Worker()
+        try:
+            worker._start()  # the worker's exchange folder lands in the chosen folder
+            assert os.path.dirname(worker._job) == str(tmp_path)
+        finally:
+            worker.close()
+        assert preferences.mesher_for("auto") == "tetwild" and preferences.mesher_for("gmsh") == "gmsh"
+    finally:
+        prefs.temp_folder, prefs.mesher = "", "auto"
+        preferences.apply_temp_folder()
+    assert tempfile.gettempdir() != str(tmp_path)
+
+
+def test_dropping_a_manifest_and_surfaces_on_the_viewport(scene):
+    dataset, surfaces = bpy.types.SINEW_FH_dataset, bpy.types.SINEW_FH_surfaces
+    assert dataset.bl_import_operator == "sinew.import_dataset"
+    assert surfaces.bl_import_operator == "sinew.import_surfaces"
+    assert dataset.bl_file_extensions == ".json"
+    assert set(surfaces.bl_file_extensions.split(";")) == {".ply", ".stl", ".obj", ".off"}
+    with viewport():
+        assert dataset.poll_drop(bpy.context) and surfaces.poll_drop(bpy.context)
+    win = bpy.context.window_manager.windows[0]
+    outliner = next(a for a in win.screen.areas if a.type == "OUTLINER")
+    with bpy.context.temp_override(window=win, screen=win.screen, area=outliner):
+        assert not dataset.poll_drop(bpy.context)  # dropped on the outliner: not Sinew's
+    # a drop calls the import operator with the folder and the file names
+    assert call(bpy.ops.sinew.import_dataset, directory=str(SCENES), files=[{"name": LOWER_LEG.name}]) \
+        == {"FINISHED"}
+    doc = json.loads(LOWER_LEG.read_text())
+    assert {o.name for o in scene.objects} == {o["name"] for o in doc["objects"]}
+    assert {o.name for o in bpy.context.selected_objects} == {o["name"] for o in doc["objects"]}
+    with viewport():  # invoked as the drop does: no file browser, no question
+        assert bpy.ops.sinew.import_dataset("INVOKE_DEFAULT", directory=str(SCENES),
+                                            files=[{"name": "vhf_knee_l.json"}]) == {"FINISHED"}
+    assert "vastus_lateralis_l" in scene.objects
+    # a surface set, two files at once, with the role chosen in the drop's dialog
+    folder = DATA
+    names = sorted(p.name for p in folder.glob("*.ply"))[:2]
+    assert call(bpy.ops.sinew.import_surfaces, directory=str(folder), files=[{"name": n} for n in names],
+                role="bone") == {"FINISHED"}
+    for n in names:
+        obj = scene.objects[n.rsplit(".", 1)[0]]
+        assert obj.sinew.role == "bone" and len(obj.data.polygons) > 100
+
+
+@pytest.mark.skipif("bl_export_operator" not in bpy.types.FileHandler.bl_rna.properties,
+                    reason="collection exporters need Blender 4.2+")
+def test_fe_model_is_a_collection_exporter(scene, tmp_path):
+    """Collection properties > Exporters > Sinew FE Model: the exporter keeps its own format and
+    exports only the collection's model."""
+    coll = bpy.data.collections.new("Leg")
+    scene.collection.children.link(coll)
+    with viewport(), bpy.context.temp_override(collection=coll):
+        assert bpy.ops.collection.exporter_add(name="SINEW_FH_fe_model") == {"FINISHED"}
+    exporter = coll.exporters[0]
+    assert exporter.export_properties.file_format == "feb"
+    exporter.export_properties.file_format = "inp"
+    box = cube(scene)
+    tets = cube(scene, "cube tets")
+    tets.sinew.kind, tets.sinew.muscle = "tet_mesh", box.name  # the scene has a model to export
+    with pytest.raises(RuntimeError, match="collection 'Leg' holds no Sinew surface or tet mesh"):
+        call(bpy.ops.sinew.export_fe_model, filepath=str(tmp_path / "leg.inp"), collection="Leg")
+    assert not (tmp_path / "leg.inp").exists()
