@@ -6,7 +6,14 @@ divides by it (a default metre scene gets real-size objects: a 400 mm tibia is 0
 a scene set up with scale 0.001 keeps the millimetre numbers as they are.
 Object transforms (parents included) are applied on read (``matrix_world``) and undone on
 write, so objects keep their transforms and nothing assumes identity matrices.
+
+Modifiers: the stages read what the viewport shows, the evaluated mesh (a Remesh or Smooth the
+user added is part of the input). A stage that replaces the surface first makes the evaluated mesh
+the object's data and removes the modifiers it applied (``apply_modifiers``), in the stage's undo
+step, and says so; otherwise they would apply a second time on top of the result.
 """
+from contextlib import contextmanager
+
 import bpy
 import numpy as np
 
@@ -25,14 +32,55 @@ def _matrix(obj):
     return np.array(obj.matrix_world, dtype=np.float64)
 
 
-def read_mesh(obj, scene):
-    """World-space ``(vertices mm (n,3), triangles (m,3), triangulated polygon count)``.
+def active_modifiers(obj):
+    """Names of the modifiers the viewport shows on ``obj`` (those the stages read through)."""
+    return [m.name for m in obj.modifiers if m.show_viewport]
+
+
+@contextmanager
+def source_mesh(obj, evaluated=True):
+    """The mesh the stages read: the evaluated one (modifiers applied) where ``obj`` has active
+    modifiers, else ``obj.data`` itself (no copy)."""
+    if not (evaluated and active_modifiers(obj)):
+        yield obj.data
+        return
+    shown = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    try:
+        yield shown.to_mesh()
+    finally:
+        shown.to_mesh_clear()
+
+
+def apply_modifiers(obj):
+    """Make the evaluated mesh ``obj``'s data and remove the modifiers; their names (none: nothing done)."""
+    applied = active_modifiers(obj)
+    if not applied:
+        return []
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    baked = bpy.data.meshes.new_from_object(obj.evaluated_get(depsgraph), preserve_all_data_layers=True,
+                                            depsgraph=depsgraph)
+    old = obj.data
+    obj.data = baked
+    baked.name = old.name
+    if old.users == 0:
+        bpy.data.meshes.remove(old)
+    obj.modifiers.clear()  # the hidden ones too: they were not part of what the stage read
+    return applied
+
+
+def read_mesh(obj, scene, *, evaluated=True):
+    """World-space ``(vertices mm (n,3), triangles (m,3), triangulated polygon count)`` of the
+    evaluated mesh (``evaluated=False``: of ``obj.data``, as for tet meshes whose tets index it).
 
     Quads and n-gons are triangulated (Blender's loop triangles); the count is reported.
     """
     if obj.type != "MESH":
         raise SinewError(f"is a {obj.type.lower()}, not a mesh", obj=obj.name)
-    mesh = obj.data
+    with source_mesh(obj, evaluated) as mesh:
+        return _read(obj, scene, mesh)
+
+
+def _read(obj, scene, mesh):
     n = len(mesh.vertices)
     co = np.empty(n * 3, dtype=np.float64)
     mesh.vertices.foreach_get("co", co)
@@ -108,11 +156,12 @@ def vertex_groups(obj):
     members = {name: [] for name in wanted.values()}
     if not wanted:
         return {}
-    for v in obj.data.vertices:  # Blender exposes memberships only per vertex
-        for g in v.groups:
-            name = wanted.get(g.group)
-            if name is not None and g.weight > 0:
-                members[name].append(v.index)
+    with source_mesh(obj) as mesh:  # the vertices read_mesh reads
+        for v in mesh.vertices:  # Blender exposes memberships only per vertex
+            for g in v.groups:
+                name = wanted.get(g.group)
+                if name is not None and g.weight > 0:
+                    members[name].append(v.index)
     return {name: np.asarray(idx, dtype=np.int64) for name, idx in members.items()}
 
 

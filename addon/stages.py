@@ -26,9 +26,8 @@ from ..core import tetmesh as core_tetmesh
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object,
-                       read_mesh,
-                       set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
+                       new_mesh_object, read_mesh, set_vertex_group, vertex_groups, write_coordinates, write_mesh)
 from .preferences import mesher_for
 from .scene_import import superior_of
 
@@ -51,6 +50,11 @@ class Outcome:
             return
         if scene.sinew.keep_originals and self.changes_surface and self.obj.sinew.kind == "surface":
             keep_original(self.obj, scene, stage)
+        if self.changes_surface:  # the result was made from the evaluated mesh: apply, do not stack
+            applied = apply_modifiers(self.obj)
+            if applied:
+                self.warnings.append(f"modifiers applied and removed (the stage read them): {', '.join(applied)}")
+                self.record["modifiers_applied"] = applied
         self.write()
 
 
@@ -552,7 +556,7 @@ def tet_object_of(obj, scene):
 
 def tet_arrays(tet_obj, scene):
     """``(nodes mm, tets)`` of a tet-mesh object (tets stored in ``obj['sinew_tets']``)."""
-    nodes, _, _ = read_mesh(tet_obj, scene)
+    nodes, _, _ = read_mesh(tet_obj, scene, evaluated=False)  # the tets index the mesh's own vertices
     tets = np.frombuffer(memoryview(tet_obj.data["sinew_tets"]), dtype=np.int32).reshape(-1, 4)
     return nodes, tets.astype(np.int64)
 
@@ -562,8 +566,8 @@ def tetmesh_job(obj, scene, params):
     if obj.sinew.role == "none":
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
-    return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
-            "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene)}
+    return {"name": obj.name, "vertices": vertices, "faces": faces,
+            "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params), "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene)}
 
 
 def run_tetmesh_job(job, cancel=None, worker=None):

@@ -193,3 +193,41 @@ def test_fe_model_is_a_collection_exporter(scene, tmp_path):
     with pytest.raises(RuntimeError, match="collection 'Leg' holds no Sinew surface or tet mesh"):
         call(bpy.ops.sinew.export_fe_model, filepath=str(tmp_path / "leg.inp"), collection="Leg")
     assert not (tmp_path / "leg.inp").exists()
+
+
+def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
+    """A Subdivision modifier the user added is part of the input: smoothing works on the subdivided
+    surface, which becomes the object's mesh, and the modifier goes (one undo step brings it back)."""
+    from core.smooth import taubin_smooth
+    meshdata = addon("addon.meshdata")
+    box = cube(scene)
+    box.location = (0.05, 0.0, 0.0)  # the world transform is applied too (50 mm along x)
+    raw_vertices = len(box.data.vertices)
+    box.modifiers.new("Subdivision", "SUBSURF").levels = 1
+    bpy.context.view_layer.update()
+    shown, faces, _ = meshdata.read_mesh(box, scene)
+    assert len(shown) > raw_vertices and shown[:, 0].min() > 35.0
+    expected, _ = taubin_smooth(shown, faces, iterations=3)
+    scene.sinew.parameters.smooth_iterations = 3
+    select(scene, [box.name])
+    bpy.ops.ed.undo_push(message="cube with a modifier")
+    assert call(bpy.ops.sinew.smooth_surfaces) == {"FINISHED"}
+    assert len(box.data.vertices) == len(shown) and not box.modifiers
+    result, _, _ = meshdata.read_mesh(box, scene)
+    assert np.allclose(result, expected, atol=1e-3)
+    report = json.loads(scene.sinew.last_report)
+    assert report["objects"]["cube"]["modifiers_applied"] == ["Subdivision"]
+    assert any("modifiers applied and removed" in w and "Subdivision" in w for w in report["warnings"])
+    with viewport():
+        bpy.ops.ed.undo()
+    scene = bpy.context.scene  # undo reloads the scene
+    box = scene.objects["cube"]
+    select(scene, [box.name])
+    assert [m.name for m in box.modifiers] == ["Subdivision"] and len(box.data.vertices) == raw_vertices
+    # a stage that only adds objects reads the evaluated mesh and leaves the modifier alone
+    box.vertex_groups.new(name="attachment:bone").add(list(range(raw_vertices)), 1.0, "REPLACE")
+    assert call(bpy.ops.sinew.build_hulls) == {"FINISHED"}
+    assert [m.name for m in box.modifiers] == ["Subdivision"]
+    hull = next(o for o in scene.objects if o.sinew.kind == "attachment_hull")
+    hull_vertices, _, _ = meshdata.read_mesh(hull, scene)
+    assert hull_vertices[:, 0].max() == pytest.approx(shown[:, 0].max() + 0.5, abs=0.3)
