@@ -567,7 +567,8 @@ def tetmesh_job(obj, scene, params):
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
     return {"name": obj.name, "vertices": vertices, "faces": faces,
-            "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params), "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene)}
+            "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
+            "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene)}
 
 
 def run_tetmesh_job(job, cancel=None, worker=None):

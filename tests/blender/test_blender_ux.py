@@ -6,7 +6,7 @@ from importlib import import_module
 import bpy
 import numpy as np
 import pytest
-from conftest import DATA, MODULE, SCENES, call, mesh_coordinates, select, viewport
+from conftest import DATA, MODULE, SCENES, call, select, viewport
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 
