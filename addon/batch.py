@@ -11,6 +11,7 @@ gives the objects and the dataset.
 import json
 import os
 import time
+from contextlib import redirect_stdout
 from pathlib import Path
 
 import bpy
@@ -26,6 +27,7 @@ from ..core.self_intersections import find_self_intersections
 from ..core.surface_io import atomic_write, write_ply
 from . import fe_export, preview, stages
 from .meshdata import ATTACHMENT_PREFIX, read_mesh
+from .native_log import LOG_NAME, native_output_to
 from .scene_import import import_dataset
 
 #: stages in pipeline order (paper Fig. 1), then the export of the FE model
@@ -214,8 +216,11 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     timed("surfaces", write_surfaces, report, live, scene, out)
     if "export" in report["stages_run"]:
         timed("fe_model", write_fe_model, report, live, scene, out, file_name, log)
-    timed("preview", write_preview, report, scene, out, log)
-    timed("blend", save_blend, out / f"{file_name}.blend")
+    with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
+        timed("preview", write_preview, report, scene, out, log)
+        # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
+        with open(blender_log, "a") as fh, redirect_stdout(fh):
+            timed("blend", save_blend, out / f"{file_name}.blend")
     timings["output"] = round(time.perf_counter() - t0, 3)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
     return EXIT_OBJECTS_FAILED if failed or report.get("export_failed") else EXIT_OK
@@ -229,6 +234,21 @@ def write_preview(report, scene, out, log):
         log(f"[sinew] warning preview: {err}")
 
 
+def progress_log(stage, log):
+    """A ``progress(i, n)`` that logs a line when ``i`` changed, with the time since the stage
+    began and, from the second object on, an estimate of the time left."""
+    started, last = time.perf_counter(), [0]
+
+    def progress(i, n):
+        if i == last[0]:
+            return
+        last[0] = i
+        elapsed = time.perf_counter() - started
+        left = f", about {elapsed / i * (n - i):.0f} s left" if 1 < i < n else ""
+        log(f"[sinew] {stage}: {i}/{n} objects done, {elapsed:.1f} s{left}")
+    return progress
+
+
 def run_stages(report, objects, scene, values, processes, log):
     """The chosen stages in order; an object that fails one is left out of the later ones.
     Returns the objects that passed them all."""
@@ -240,7 +260,7 @@ def run_stages(report, objects, scene, values, processes, log):
         log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
             + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
         run = stages.compute(stage, todo, scene, values, processes=processes,
-                             progress=lambda i, n, s=stage: log(f"[sinew] {s}: {i}/{n}"))
+                             progress=progress_log(stage, log))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)
             report["objects"][outcome.obj.name]["stages"][stage] = outcome.record

@@ -743,10 +743,12 @@ def _changed_since(obj, name, size):
 
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
     task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
+    reported = 0
     try:
         while not task.wait(0.5):
-            if progress:
-                progress(task.finished_count, len(task.jobs))
+            if progress and task.finished_count != reported:  # only news: one call per finished object
+                reported = task.finished_count
+                progress(reported, len(task.jobs))
     except BaseException:  # Ctrl-C: stop the workers, and no job may start a new one
         task.cancel()
         raise

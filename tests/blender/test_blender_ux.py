@@ -231,3 +231,26 @@ def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
     hull = next(o for o in scene.objects if o.sinew.kind == "attachment_hull")
     hull_vertices, _, _ = meshdata.read_mesh(hull, scene)
     assert hull_vertices[:, 0].max() == pytest.approx(shown[:, 0].max() + 0.5, abs=0.3)
+
+
+def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
+    """What a user's terminal shows of a batch run: a progress line per finished object, with the
+    time; Blender's and the GPU driver's own lines go to blender.log in the output folder."""
+    import re
+    import subprocess
+    import sys
+    from conftest import REPO
+    params = tmp_path / "params.toml"
+    params.write_text("[smooth]\nsmooth_iterations = 50\n")
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", "phantom", "--out", str(out),
+                           "--stages", "smooth", "--params", str(params), "--workers", "1"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    terminal = (done.stdout + done.stderr).splitlines()
+    assert not [line for line in terminal if "EGL" in line or "Saved" in line or ".tmp." in line], terminal
+    progress = [line for line in terminal if re.match(r"\[sinew\] smooth: \d+/6 objects done, [\d.]+ s", line)]
+    assert progress and len(progress) == len({line.split(",")[0] for line in progress}) <= 6, progress
+    log = (out / "blender.log").read_text()
+    assert "preview.view0.tmp.png" in log and "Saved copy as" in log
+    assert "blender.log" in json.loads((out / "report.json").read_text())["outputs"]
