@@ -14,6 +14,8 @@ NO_MESH_SELECTED = "The selection holds no mesh object: select the surface meshe
 NOT_OBJECT_MODE = "Switch to Object Mode first (the stages read and replace whole meshes)"
 NO_ROLE = ("None of the selected surfaces has a role: set bone, muscle, tendon, ligament or cartilage "
            "(Set Role of Selected)")
+NO_TENDON_TARGET = ("No selected muscle has a bone to grow a tendon to: set its Missing Tendon To, or the "
+                    "Foot Bone in this panel")
 #: stages that need a role on their objects (the role picks the sizing or the order)
 ROLE_STAGES = ("overlaps", "tetmesh")
 
@@ -47,6 +49,9 @@ def poll_surfaces(cls, context, stage=None):
         return False
     if stage in ROLE_STAGES and all(o.sinew.role == "none" for o in surfaces):
         cls.poll_message_set(NO_ROLE)
+        return False
+    if stage == "tendon" and not (context.scene.sinew.tendon_target or any(o.sinew.tendon_towards for o in surfaces)):
+        cls.poll_message_set(NO_TENDON_TARGET)
         return False
     return True
 

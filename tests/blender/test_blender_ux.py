@@ -76,6 +76,8 @@ def test_poll_says_why_an_operator_is_greyed_out(scene):
     for op in (bpy.ops.sinew.tetrahedralize, bpy.ops.sinew.remove_overlaps):
         with pytest.raises(RuntimeError, match="has a role"):
             call(op)
+    with pytest.raises(RuntimeError, match="No selected muscle has a bone to grow a tendon to"):
+        call(bpy.ops.sinew.generate_tendons)
     with viewport():  # smoothing needs no role, and now polls
         assert bpy.ops.sinew.smooth_surfaces.poll()
         bpy.context.view_layer.objects.active = box
