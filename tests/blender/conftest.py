@@ -41,6 +41,11 @@ EVERY_BLENDER = {
     "test_blender_real_operators.py": [
         "test_import_surfaces_and_remove_self_intersections_of_the_acetabulum",  # import_surfaces
     ],
+    "test_blender_ux.py": ["test_poll_says_why_an_operator_is_greyed_out",
+                           "test_preferences_hold_the_machine_settings",
+                           "test_dropping_a_manifest_and_surfaces_on_the_viewport",
+                           "test_fe_model_is_a_collection_exporter",
+                           "test_stages_read_the_evaluated_mesh_and_apply_its_modifiers"],
     "test_blender_workers.py": ["test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones"],  # run_all
     "test_blender_phantom_batch.py": ["test_batch_on_the_phantom"],
     "test_blender_install.py": ["test_the_zip_for_the_other_python_is_refused_in_one_line",
@@ -96,8 +101,12 @@ def viewport():
 
 @pytest.fixture
 def scene(sinew):
-    """A fresh default scene with an undo stack (read_homefile initialises it)."""
+    """A fresh default scene with an undo stack (read_homefile initialises it), and Sinew's
+    preferences at their defaults."""
     bpy.ops.wm.read_homefile(use_empty=False)
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    for name in ("workers", "temp_folder", "mesher"):  # machine settings outlive the scene: reset
+        prefs.property_unset(name)
     with viewport():
         for obj in list(bpy.data.objects):
             bpy.data.objects.remove(obj)
