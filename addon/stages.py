@@ -27,9 +27,9 @@ from ..core import workers as core_workers
 from ..core.errors import SinewError
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, collection, keep_original, new_mesh_object,
-                       read_mesh,
-                       set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
+                       new_mesh_object, read_mesh, set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from .preferences import mesher_for
 from .scene_import import superior_of
 
 #: stages in pipeline order (paper Fig. 1); hulls come right after smoothing, before the first
@@ -51,6 +51,11 @@ class Outcome:
             return
         if scene.sinew.keep_originals and self.changes_surface and self.obj.sinew.kind == "surface":
             keep_original(self.obj, scene, stage)
+        if self.changes_surface:  # the result was made from the evaluated mesh: apply, do not stack
+            applied = apply_modifiers(self.obj)
+            if applied:
+                self.warnings.append(f"modifiers applied and removed (the stage read them): {', '.join(applied)}")
+                self.record["modifiers_applied"] = applied
         self.write()
 
 
@@ -567,7 +572,7 @@ def tet_object_of(obj, scene):
 
 def tet_arrays(tet_obj, scene):
     """``(nodes mm, tets)`` of a tet-mesh object (tets stored in ``obj['sinew_tets']``)."""
-    nodes, _, _ = read_mesh(tet_obj, scene)
+    nodes, _, _ = read_mesh(tet_obj, scene, evaluated=False)  # the tets index the mesh's own vertices
     tets = np.frombuffer(memoryview(tet_obj.data["sinew_tets"]), dtype=np.int32).reshape(-1, 4)
     return nodes, tets.astype(np.int64)
 
@@ -577,8 +582,9 @@ def tetmesh_job(obj, scene, params):
     if obj.sinew.role == "none":
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
-    return {"name": obj.name, "vertices": vertices, "faces": faces, "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
-            "backend": params["tet_backend"], "hulls": hull_arrays(obj, scene),
+    return {"name": obj.name, "vertices": vertices, "faces": faces,
+            "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
+            "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene),
             "sizing_prefix": "bone" if obj.sinew.role == "bone" else "muscle", "max_tets": params["tet_max_count"],
             "limits": core_workers.limits_from_parameters(params)}
 
@@ -755,10 +761,12 @@ def _changed_since(obj, name, size):
 
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
     task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
+    reported = 0
     try:
         while not task.wait(0.5):
-            if progress:
-                progress(task.finished_count, len(task.jobs))
+            if progress and task.finished_count != reported:  # only news: one call per finished object
+                reported = task.finished_count
+                progress(reported, len(task.jobs))
     except BaseException:  # Ctrl-C: stop the workers, and no job may start a new one
         task.cancel()
         raise
