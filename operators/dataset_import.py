@@ -132,8 +132,7 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
 
 
 class SINEW_OT_import_segmentation(bpy.types.Operator, ImportHelper):
-    """Import a segmentation label map (NIfTI with a label table beside it, 3D Slicer .seg.nrrd):
-    one surface object per label, with its role, attachment groups and missing tendon"""
+    """Import a label map (NIfTI, 3D Slicer .seg.nrrd): one object per label, with role and attachments"""
     bl_idname = "sinew.import_segmentation"
     bl_label = "Import Segmentation"
     bl_options = {"REGISTER", "UNDO"}

@@ -136,7 +136,7 @@ def test_batch_result_is_valid(corpus_run, name):
 def test_batch_outputs_are_named_after_the_dataset(corpus_run):
     out = corpus_run[0]
     assert {p.name for p in out.glob("*.*") if p.suffix != ".png" and p.suffix != ".json"} == {
-        f"bad_inputs.{x}" for x in ("feb", "inp", "vtu", "blend")}
+        f"bad_inputs.{x}" for x in ("feb", "inp", "vtu", "blend")} | {"blender.log"}
 
 
 def test_batch_attachments_of_the_control_muscle_reach_the_model(corpus_run):

@@ -272,7 +272,7 @@ def _start_slow_run(tmp_path, out):
     deadline = time.monotonic() + 120
     for line in proc.stdout:
         lines.append(line)
-        if line.startswith("[sinew] smooth: 0/") or time.monotonic() > deadline:
+        if (line.startswith("[sinew] smooth: ") and "object(s)" in line) or time.monotonic() > deadline:
             break
     time.sleep(1.0)  # the workers are smoothing
     return proc, lines

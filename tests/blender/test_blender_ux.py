@@ -132,7 +132,7 @@ def test_preferences_hold_the_machine_settings(scene, sinew, tmp_path):
         preferences.apply_temp_folder()
         import tempfile
         assert tempfile.gettempdir() == str(tmp_path)
-        worker = import_module(MODULE + ".core.tetmesh").Worker()
+        worker = import_module(MODULE + ".core.workers").Worker()
         try:
             worker._start()  # the worker's exchange folder lands in the chosen folder
             assert os.path.dirname(worker._job) == str(tmp_path)
