@@ -389,9 +389,10 @@ def write_dataset(manifest_path, out_dir, *, z_min=-np.inf, z_max=np.inf, specks
     name = f"{doc['name']}_scan"
     out = {"format": doc["format"], "name": name, "units": doc.get("units", "mm"),
            "superior": doc.get("superior", "+z"),
-           "scan_like": {"from": doc["name"], "spacing_mm": list(MRI_SPACING),
-                         "field_of_view_z_mm": [None if not np.isfinite(z) else float(z) for z in (z_min, z_max)],
-                         "specks": specks, "touching": touching}, "objects": objects}
+           # the manifest schema knows no extra keys: how it was made goes into the description
+           "description": f"scan-like {doc['name']}: {' x '.join(f'{x:g}' for x in MRI_SPACING)} mm voxels, "
+                          f"field of view z {z_min:g} to {z_max:g} mm, {specks} specks, {touching} touching",
+           "objects": objects}
     path = out_dir / f"{name}.json"
     path.write_text(json.dumps(out, indent=1))
     return path
