@@ -162,23 +162,11 @@ class SINEW_OT_import_segmentation(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-class SINEW_FH_segmentation(bpy.types.FileHandler):
-    """Drag and drop of a label map onto the 3D viewport"""
-    bl_idname = "SINEW_FH_segmentation"
-    bl_label = "Sinew Segmentation"
-    bl_import_operator = SINEW_OT_import_segmentation.bl_idname
-    bl_file_extensions = ".nii;.gz;.nrrd"
-
-    @classmethod
-    def poll_drop(cls, context):
-        return context.area is not None and context.area.type == "VIEW_3D"
-
-
 def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_dataset.bl_idname, text="Sinew Dataset (.json)")
     self.layout.operator(SINEW_OT_import_surfaces.bl_idname, text="Sinew Surfaces (.ply/.obj/.stl/.off)")
     self.layout.operator(SINEW_OT_import_segmentation.bl_idname, text="Segmentation (.nii.gz/.seg.nrrd)")
 
 
-CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces, SINEW_OT_import_segmentation,
-           SINEW_FH_segmentation)
+CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces,
+           SINEW_OT_import_segmentation)

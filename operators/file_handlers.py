@@ -2,7 +2,7 @@
 exporter (Blender 4.2+: Collection properties > Exporters), where this Blender has them."""
 import bpy
 
-from .dataset_import import SINEW_OT_import_dataset, SINEW_OT_import_surfaces
+from .dataset_import import SINEW_OT_import_dataset, SINEW_OT_import_segmentation, SINEW_OT_import_surfaces
 from .export import SINEW_OT_export_fe_model
 
 
@@ -33,9 +33,20 @@ class SINEW_FH_surfaces(bpy.types.FileHandler):
         return in_viewport(context)
 
 
+class SINEW_FH_segmentation(bpy.types.FileHandler):
+    bl_idname = "SINEW_FH_segmentation"
+    bl_label = "Sinew Segmentation"
+    bl_import_operator = SINEW_OT_import_segmentation.bl_idname
+    bl_file_extensions = ".nii;.gz;.nrrd"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return in_viewport(context)
+
+
 #: collection exporters came with Blender 4.2's FileHandler.bl_export_operator
 HAS_COLLECTION_EXPORTERS = "bl_export_operator" in bpy.types.FileHandler.bl_rna.properties
-CLASSES = (SINEW_FH_dataset, SINEW_FH_surfaces)
+CLASSES = (SINEW_FH_dataset, SINEW_FH_surfaces, SINEW_FH_segmentation)
 if HAS_COLLECTION_EXPORTERS:
     class SINEW_FH_fe_model(bpy.types.FileHandler):
         bl_idname = "SINEW_FH_fe_model"
