@@ -1,4 +1,23 @@
-"""Reading CalculiX results in tests (an independent reader, not the exporter's code)."""
+"""Solving exported models with CalculiX and reading its results in tests (an independent reader,
+not the exporter's code)."""
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+
+def solve(inp, work):
+    """Run ``ccx`` on a copy of ``inp`` in folder ``work``: (completed process, displacements (n, 3))."""
+    ccx = shutil.which("ccx")
+    assert ccx, "CalculiX (ccx) is not installed; ./sinew installs calculix-ccx"
+    work = Path(work)
+    work.mkdir(exist_ok=True)
+    shutil.copy(inp, work / "model.inp")
+    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
+                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
+    assert run.returncode == 0, run.stdout[-2000:]
+    return run, np.array(list(read_frd_displacements(work / "model.frd").values()))
 
 
 def read_frd_displacements(path):

@@ -1,8 +1,6 @@
 """Issue 14's acceptance: the lower leg as a label map (1 x 1 x 4 mm, rotated and mirrored grid,
 .nii.gz with a label table beside it) run by ``sinew run`` into an FE model that CalculiX solves."""
 import json
-import shutil
-import subprocess
 from importlib import import_module
 
 import numpy as np
@@ -11,7 +9,7 @@ from conftest import MODULE, SCENES
 
 from core.surface_io import read_surface
 from core.volume_io import write_nifti
-from tests.ccx import read_frd_displacements
+from tests import ccx
 from tests.labelmap_data import distances, scene_labelmap
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
@@ -79,15 +77,8 @@ def test_the_manifest_used_is_written_and_loads(labelmap_run):
 
 def test_calculix_solves_it(labelmap_run):
     _, out, _, _ = labelmap_run
-    ccx = shutil.which("ccx")
-    assert ccx, "CalculiX (ccx) is not installed; ./sinew installs calculix-ccx"
-    work = out / "ccx"
-    work.mkdir()
-    shutil.copy(out / "leg.inp", work / "model.inp")
-    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
-                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
-    assert run.returncode == 0 and "*ERROR" not in run.stdout, run.stdout[-2000:]
-    displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
+    run, displacements = ccx.solve(out / "leg.inp", out / "ccx")
+    assert "*ERROR" not in run.stdout, run.stdout[-2000:]
     assert len(displacements) > 1000 and np.isfinite(displacements).all() and np.abs(displacements).max() > 0
 
 

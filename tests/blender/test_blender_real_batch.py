@@ -1,8 +1,6 @@
 """The whole batch run on the real lower leg (vhf_lower_leg_l), and CalculiX solving what it wrote."""
 import json
 import re
-import shutil
-import subprocess
 from importlib import import_module
 
 import numpy as np
@@ -11,7 +9,7 @@ from conftest import MODULE, SCENES
 
 from core.mesh import topology
 from core.surface_io import read_surface
-from tests.ccx import read_frd_displacements
+from tests import ccx
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 
@@ -64,16 +62,8 @@ def test_generated_tendons_reach_the_foot_and_are_in_the_export(lower_leg_run):
 
 def test_calculix_solves_the_exported_model(lower_leg_run):
     out, report, _ = lower_leg_run
-    ccx = shutil.which("ccx")
-    assert ccx, "CalculiX (ccx) is not installed; ./sinew installs calculix-ccx"
-    work = out / "ccx"
-    work.mkdir(exist_ok=True)
-    shutil.copy(out / "vhf_lower_leg_l.inp", work / "model.inp")
-    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
-                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
-    assert run.returncode == 0, run.stdout[-2000:]
+    run, displacements = ccx.solve(out / "vhf_lower_leg_l.inp", out / "ccx")
     assert "*ERROR" not in run.stdout
-    displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
     assert len(displacements) > 1000 and np.isfinite(displacements).all()
     assert np.abs(displacements).max() > 0  # gravity moved the soft tissue
     # muscles with attachments are in the solve; the rest is reported, not exported broken

@@ -2,8 +2,6 @@
 a field of view through the tibia and fibula shafts, specks and touching sheets injected) runs
 through the batch with every structure ok, and CalculiX solves what it wrote."""
 import json
-import shutil
-import subprocess
 from importlib import import_module
 
 import numpy as np
@@ -11,7 +9,7 @@ import pytest
 from conftest import MODULE, SCENES
 
 from tests import scanlike
-from tests.ccx import read_frd_displacements
+from tests import ccx
 
 Z_CUT = 390.0  # mm: through the shafts of tibia and fibula
 COARSE = ("muscle_facet_size = 8.0\nmuscle_facet_distance = 1.0\nmuscle_cell_size = 6.0\n"
@@ -46,14 +44,6 @@ def test_every_scan_like_structure_is_ok_and_cut_regions_are_kept(scan_run):
 
 def test_calculix_solves_the_scan_like_model(scan_run):
     out, _, _ = scan_run
-    ccx = shutil.which("ccx")
-    assert ccx, "CalculiX (ccx) is not installed; ./sinew installs calculix-ccx"
-    work = out / "ccx"
-    work.mkdir(exist_ok=True)
-    shutil.copy(next(out.glob("*.inp")), work / "model.inp")
-    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
-                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
-    assert run.returncode == 0, run.stdout[-2000:]
+    run, displacements = ccx.solve(next(out.glob("*.inp")), out / "ccx")
     assert "*ERROR" not in run.stdout
-    displacements = np.array(list(read_frd_displacements(work / "model.frd").values()))
     assert len(displacements) > 100 and np.isfinite(displacements).all()
