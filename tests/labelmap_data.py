@@ -1,7 +1,7 @@
 """A label map made from the real surfaces of a scene manifest, with a known answer (issue 14).
 
-Each surface is voxelised (voxel centres inside by ray parity along the grid's k axis, the idea
-of tests/scanlike.py on the repair branch) at 1 x 1 x 4 mm on a grid that is rotated, mirrored
+Each surface is voxelised (voxel centres inside by ray parity along the grid's k axis:
+``tests.scanlike.inside_mask``) at 1 x 1 x 4 mm on a grid that is rotated, mirrored
 (axes swapped and flipped) and offset against the surfaces' frame, one label per voxel (bones
 last: they win where surfaces overlap). The file's affine maps voxel indices back to the
 surfaces' frame, so extracted surfaces must land on the originals.
@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.surface_io import read_surface
+from tests.scanlike import Grid, inside_mask
 
 SPACING = np.array([1.0, 1.0, 4.0])
 
@@ -24,40 +25,6 @@ def rotation(z_deg=20.0, x_deg=6.0):
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]])
     rx = np.array([[1.0, 0, 0], [0, cx, -sx], [0, sx, cx]])
     return rz @ rx
-
-
-def _column_crossings(v, f, origin, spacing, shape):
-    """(column id, k coordinate) of every crossing of a ray along k through a voxel column."""
-    tri = v[f]
-    lo = np.ceil((tri[:, :, :2].min(axis=1) - origin[:2]) / spacing[:2]).astype(np.int64)
-    hi = np.floor((tri[:, :, :2].max(axis=1) - origin[:2]) / spacing[:2]).astype(np.int64)
-    ni, nj = np.maximum(hi - lo + 1, 0).T
-    count = ni * nj
-    t = np.repeat(np.arange(len(f)), count)
-    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    i = lo[t, 0] + local % np.maximum(ni[t], 1)
-    j = lo[t, 1] + local // np.maximum(ni[t], 1)
-    px, py = origin[0] + i * spacing[0], origin[1] + j * spacing[1]
-    a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-    d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])) / d
-        w = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])) / d
-    hit = (d != 0) & (u >= 0) & (w >= 0) & (u + w <= 1)
-    z = a[:, 2] + u * (b[:, 2] - a[:, 2]) + w * (c[:, 2] - a[:, 2])
-    ok = hit & (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
-    return (i * shape[1] + j)[ok], z[ok]
-
-
-def inside_mask(v, f, origin, spacing, shape):
-    col, z = _column_crossings(v, f, origin, spacing, shape)
-    zc = origin[2] + spacing[2] * np.arange(shape[2])
-    span = float(zc[-1] - zc[0]) + 1e3
-    key = np.sort(col * span + (z - zc[0]))
-    cols = np.arange(shape[0] * shape[1])
-    below = (np.searchsorted(key, cols[:, None] * span + (zc - zc[0])[None, :])
-             - np.searchsorted(key, cols * span)[:, None])
-    return (below % 2 == 1).reshape(shape)
 
 
 @dataclass
@@ -81,11 +48,12 @@ def scene_labelmap(manifest_path, spacing=SPACING, margin=3):
     hi = np.max([v.max(axis=0) for v, _ in local.values()], axis=0)
     origin = lo - margin * spacing + spacing * 0.5 * (np.sqrt(2.0) - 1.0)  # no centre on a vertex
     shape = tuple(int(n) for n in np.ceil((hi - origin) / spacing).astype(int) + margin + 1)
+    grid = Grid(origin, np.asarray(spacing, dtype=np.float64), shape)
     labels = np.zeros(shape, dtype=np.int16)
     order = [o["name"] for o in doc["objects"]]
     for entry in entries:
         v, f = local[entry["name"]]
-        labels[inside_mask(v, f, origin, spacing, shape)] = order.index(entry["name"]) + 1
+        labels[inside_mask(v, f, grid)] = order.index(entry["name"]) + 1
     # file axes: (a, b, c) = grid (ny-1-j, nx-1-i, k): x and y swapped and both flipped (det -1)
     nx, ny, _ = shape
     data = np.ascontiguousarray(np.transpose(labels[::-1, ::-1, :], (1, 0, 2)))

@@ -156,23 +156,16 @@ def test_bad_manifest_exit_2_and_nothing_written(sinew, tmp_path, case):
     assert listing(tmp_path) == before
 
 
-@pytest.mark.parametrize("case", hostile.PARAMS_CASES, ids=lambda c: c.name)
-def test_bad_parameter_file_exit_2_and_nothing_written(sinew, tmp_path, case):
-    (tmp_path / "in").mkdir()
-    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
-    params = case.build(tmp_path)
-    before = listing(tmp_path)
-    code, _, stderr = cli("run", manifest, "--out", tmp_path / "out", "--params", params)
-    (line,) = stderr.splitlines()
-    assert code == 2 and re.search(case.message, line), line
-    assert listing(tmp_path) == before
+BAD_INVOCATIONS = ([(case, "params") for case in hostile.PARAMS_CASES]
+                   + [(case, "options") for case in hostile.CLI_CASES])
 
 
-@pytest.mark.parametrize("case", hostile.CLI_CASES, ids=lambda c: c.name)
-def test_bad_command_line_exit_2_and_nothing_written(sinew, tmp_path, case):
+@pytest.mark.parametrize("case, kind", BAD_INVOCATIONS, ids=lambda c: getattr(c, "name", None))
+def test_bad_parameter_file_or_command_line_exit_2_and_nothing_written(sinew, tmp_path, case, kind):
     (tmp_path / "in").mkdir()
     manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
-    options = case.build(tmp_path)
+    built = case.build(tmp_path)
+    options = ["--params", built] if kind == "params" else built
     before = listing(tmp_path)
     code, _, stderr = cli("run", manifest, "--out", tmp_path / "out", *options)
     (line,) = stderr.splitlines()
