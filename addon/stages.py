@@ -268,14 +268,15 @@ def smooth_job(obj, scene, params):
 
 
 def run_smooth_job(job, cancel=None, worker=None):
-    return core_workers.call_in_subprocess(core_smooth.taubin_smooth_plain, name=job["name"], stage="smooth",
+    return core_workers.call_in_subprocess(core_smooth.taubin_smooth, name=job["name"], stage="smooth",
                                            cancel=cancel, worker=worker, doing="smoothing", **job["limits"],
                                            vertices=job["vertices"],
                                            faces=job["faces"], **job["options"])
 
 
 def smooth_outcome(obj, scene, job, output):
-    new_vertices, record = output
+    new_vertices, result = output
+    record = result.as_dict()
     record["triangulated_polygons"] = job["triangulated"]
     warnings = [record["warning"]] if record["warning"] else []
     return Outcome(obj, record, lambda: write_coordinates(obj, scene, new_vertices), warnings)
@@ -318,7 +319,7 @@ def _repair_options(params):
 def run_tendon_job(job, cancel=None, worker=None):
     if job["above"]:
         return None
-    return core_workers.call_in_subprocess(core_tendons.generate_tendon_plain, name=job["name"], stage="tendon",
+    return core_workers.call_in_subprocess(core_tendons.repair_and_generate_tendon, name=job["name"], stage="tendon",
                                            cancel=cancel, worker=worker, doing="generating the tendon",
                                            **job["limits"], vertices=job["vertices"],
                                            faces=job["faces"], **job["options"])
@@ -330,10 +331,9 @@ def tendon_outcome(obj, scene, job, output):
         record = {"status": "target_above", "target": target, "gap_to_bone_mm": job["gap_to_bone_mm"]}
         return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
                                            f"(superior is {scene.sinew.superior}); no tendon generated"])
-    new_v, new_f, fields = output
-    repair = fields.pop("repair", None)
-    cuts = cut_hulls(fields.pop("cut_rims", {}), job["params"]["hull_grow"])
-    result = core_tendons.TendonResult(**fields)
+    new_v, new_f, result, repaired = output
+    repair = repaired.as_dict() if repaired is not None else None
+    cuts = cut_hulls(cut_rims(repaired), job["params"]["hull_grow"])
     record = result.as_dict()
     record["target"] = target
     warnings = []
@@ -391,11 +391,16 @@ def self_intersections_job(obj, scene, params):
 
 def run_self_intersections_job(job, cancel=None, worker=None):
     """In a worker process: a big mesh can take minutes, and a cancelled one changes nothing."""
-    return core_workers.call_in_subprocess(core_self_intersections.remove_self_intersections_plain,
+    return core_workers.call_in_subprocess(core_self_intersections.remove_self_intersections,
                                            name=job["name"], stage="self_intersections", cancel=cancel,
                                            worker=worker, doing="removing self-intersections", **job["limits"],
                                            vertices=job["vertices"], faces=job["faces"],
                                            **job["options"])
+
+
+def cut_rims(repaired):
+    """``{"cut:<n>": rim positions}`` of the cut caps a repair made (a RepairResult or None)."""
+    return {c.name: c.rim for c in repaired.cuts} if repaired is not None else {}
 
 
 def cut_hulls(cut_rims, grow):
@@ -422,9 +427,10 @@ def _with_cuts(obj, scene, hulls_by_key, cuts):
     return kept, write
 
 
-def self_intersections_outcome(obj, scene, job, result):
-    new_v, new_f, record = result
-    cuts = cut_hulls(record.pop("cut_rims", {}), job["params"]["hull_grow"])
+def self_intersections_outcome(obj, scene, job, output):
+    new_v, new_f, result = output
+    record = result.as_dict()
+    cuts = cut_hulls(cut_rims(result.repair), job["params"]["hull_grow"])
     # what the repair did (split sheets, closed holes, dropped pieces) is reported to the user
     warnings = list(record.get("repair", {}).get("report", []))
     vertices, faces = job["vertices"], job["faces"]

@@ -1229,15 +1229,6 @@ def _orient_shells_outward(v, f):
     return f, int(wrong.sum())
 
 
-def remove_self_intersections_plain(vertices, faces, **options):
-    """:func:`remove_self_intersections` with a plain-dict record, for worker processes."""
-    v, f, result = remove_self_intersections(vertices, faces, **options)
-    record = result.as_dict()
-    # the cut caps' rims, for the cut regions' hulls (popped before the record is reported)
-    record["cut_rims"] = {c.name: c.rim for c in result.repair.cuts}
-    return v, f, record
-
-
 def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,
                                close_holes=False, keep_cavities=True, name=None):
     """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged

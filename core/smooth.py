@@ -261,10 +261,3 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
                              warning=warning, keep_volume=bool(keep_volume),
                              taubin_volume_change_percent=float(taubin_change), restore_mean_mm=restore[0],
                              restore_max_mm=restore[1], restore_uniform_mm=restore[2])
-
-
-def taubin_smooth_plain(vertices, faces, **options):
-    """:func:`taubin_smooth` for worker processes: the result as a plain dict
-    (``SmoothResult(**record)`` rebuilds it on the caller's side)."""
-    out, result = taubin_smooth(vertices, faces, **options)
-    return out, result.as_dict()

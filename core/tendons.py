@@ -45,7 +45,7 @@ of the loop and the gap rows are appended. Output faces start with the input fac
 (a face the plane splits keeps one piece there; ``split_faces``), then the other pieces of the
 split faces, then the gap faces.
 """
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
@@ -363,22 +363,19 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
 
 
 
-def generate_tendon_plain(vertices, faces, repair_options=None, **options):
-    """:func:`generate_tendon` for worker processes: the result as a dict of its fields
-    (``TendonResult(**fields)`` rebuilds it on the caller's side).
-
-    ``repair_options``: a muscle that is open or non-manifold (a segmentation cut by the scan) is
-    first repaired with :func:`core.repair.repair_surface` and these options; its record and the
-    cut caps' rims come back under ``"repair"`` and ``"cut_rims"``."""
-    extra = {}
+def repair_and_generate_tendon(vertices, faces, repair_options=None, **options):
+    """:func:`generate_tendon` on a muscle that is first repaired where it is open or non-manifold
+    (a segmentation cut by the scan), with :func:`core.repair.repair_surface` and
+    ``repair_options`` (None: never). Returns ``(v, f, TendonResult, RepairResult or None)``; the
+    repair's cuts (``RepairResult.cuts``) carry the cut caps' rims."""
+    repaired = None
     if repair_options is not None:
         topo = topology(np.asarray(faces, dtype=np.int64))
         if not (topo.closed and topo.oriented):
             from .repair import repair_surface
             vertices, faces, repaired, _ = repair_surface(vertices, faces, **repair_options)
-            extra = {"repair": repaired.as_dict(), "cut_rims": {c.name: c.rim for c in repaired.cuts}}
     v, f, result = generate_tendon(vertices, faces, **options)
-    return v, f, {item.name: getattr(result, item.name) for item in fields(result)} | extra
+    return v, f, result, repaired
 
 def _transverse(d, s):
     """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""

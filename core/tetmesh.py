@@ -978,18 +978,10 @@ def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backe
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     check_mesh_input(vertices, faces, sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
     doing = f"tetrahedralizing {len(faces)} triangles (backend {backend})"
-    nodes, tets, record = call_in_subprocess(
-        _tetrahedralize_plain, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
+    nodes, tets, result = call_in_subprocess(
+        tetrahedralize, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
         name=name, worker=worker, doing=doing,
-        vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing.as_dict(),
+        vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing,
         backend=backend, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
-    result = TetResult(**record)
     check_tet_output(nodes, tets, vertices, faces, result.backend, name=name)
     return nodes, tets, result
-
-
-def _tetrahedralize_plain(*, sizing, **kwargs):
-    # plain types only cross the process boundary: inside Blender this package is imported as
-    # bl_ext.<repo>.sinew.core, in the worker as top-level ``core``, so their classes differ
-    nodes, tets, result = tetrahedralize(sizing=Sizing(**sizing), **kwargs)
-    return nodes, tets, result.as_dict()

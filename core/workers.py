@@ -34,11 +34,14 @@ MEMORY_LIMIT_PARAMETER = "worker_memory_limit"
 PARENT_POLL_S = 0.5
 FOLDER_PREFIX = "sinew_worker_"
 
-# The worker finds this package's parent directory first on sys.path and imports the targets
-# there; it runs one call per line "N" on stdin (in<N>.pkl -> out<N>.pkl) until stdin closes. A
-# thread watches the parent: once it is gone (its pid is no longer our parent), the folder goes too.
+# The worker gets the caller's sys.path (site-packages, Blender's extension wheels) and registers
+# this package under the caller's name for it (``core``, ``sinew.core``, ``bl_ext.<repo>.sinew.core``:
+# the packages above it as empty namespaces), so functions and the results they return (dataclasses
+# of core) are the same classes on both sides of the pipe. It runs one call per line "N" on stdin
+# (in<N>.pkl -> out<N>.pkl) until stdin closes. A thread watches the parent: once it is gone (its
+# pid is no longer our parent), the folder goes too.
 _BOOTSTRAP = """
-import importlib, os, pickle, shutil, sys, threading, time
+import importlib, importlib.util, os, pickle, shutil, sys, threading, time, types
 job, parent = sys.argv[1], int(sys.argv[2])
 try:
     import resource
@@ -56,7 +59,17 @@ def watch_parent():
 
 threading.Thread(target=watch_parent, daemon=True).start()
 with open(job + "/path.pkl", "rb") as fh:
-    sys.path[:0] = pickle.load(fh)
+    path, package, folder = pickle.load(fh)
+sys.path[:0] = path
+parents = package.split(".")[:-1]
+for i in range(len(parents)):
+    stub = types.ModuleType(".".join(parents[:i + 1]))
+    stub.__path__ = []
+    sys.modules.setdefault(stub.__name__, stub)
+spec = importlib.util.spec_from_file_location(package, os.path.join(folder, "__init__.py"),
+                                              submodule_search_locations=[folder])
+sys.modules[package] = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(sys.modules[package])
 for line in iter(sys.stdin.readline, ""):
     n = line.strip()
     with open(f"{job}/in{n}.pkl", "rb") as fh:
@@ -117,10 +130,7 @@ class Worker:
         """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
         if cancel is not None and cancel.is_set():
             raise SinewError("cancelled", obj=name, stage=stage)
-        package = __package__ or "core"
         module = function.__module__
-        if module == package or module.startswith(package + "."):
-            module = "core" + module[len(package):]
         doing = doing or f"running {module}.{function.__qualname__}"
         if self._proc is None:
             self._start()
@@ -180,9 +190,9 @@ class Worker:
     def _start(self):
         self._job = tempfile.mkdtemp(prefix=FOLDER_PREFIX)
         self._peak_kb = None
-        root = str(Path(__file__).resolve().parents[1])
         with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
-            pickle.dump([root] + [p for p in sys.path if isinstance(p, str)], fh)
+            pickle.dump(([p for p in sys.path if isinstance(p, str)], __package__,
+                         str(Path(__file__).resolve().parent)), fh)
         with open(os.path.join(self._job, "log.txt"), "wb") as log:
             self._proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, self._job, str(os.getpid())],
                                           stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT)
@@ -236,7 +246,8 @@ def call_in_subprocess(function, *, stage, name=None, timeout=None, memory_limit
 
     ``worker``: a :class:`Worker` to run it in (kept for the next call); None: a new interpreter
     for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
-    the caller's ``sys.path``; functions of this package are imported there as ``core.<module>``."""
+    the caller's ``sys.path`` and this package under the caller's name for it, so core's result
+    records come back as the caller's own classes."""
     options = {"stage": stage, "name": name, "timeout": timeout, "memory_limit_mb": memory_limit_mb,
                "cancel": cancel, "doing": doing}
     if worker is not None:

@@ -345,15 +345,15 @@ def test_thin_scanlike_structures_are_repaired():
 def test_tendon_stage_repairs_an_open_muscle_first():
     """A muscle cut at the top by the field of view and missing its tendon: the tendon stage
     repairs it first (as stage 4 would) and hands back the cut's rim."""
-    from core.tendons import generate_tendon_plain
+    from core.tendons import repair_and_generate_tendon
 
     v0, f0 = real_surface("gastrocnemius_lateral_head_l")
     s = scanlike.scan_like({"g": (v0, f0)}, z_max=480.0)
     v, f = s.surfaces["g"]
-    out_v, out_f, fields = generate_tendon_plain(
+    out_v, out_f, result, repaired = repair_and_generate_tendon(
         v, f, repair_options={"min_piece_volume": 10.0}, foot_top_height=150.0,
         superior=np.array([0.0, 0.0, 1.0]))
-    assert fields["status"] == "generated" and fields["repair"]["holes_closed"] == 1
-    assert list(fields["cut_rims"]) == ["cut:1"]
-    assert np.ptp(fields["cut_rims"]["cut:1"][:, 2]) < 1e-6
+    assert result.status == "generated" and repaired.holes_closed == 1
+    assert [c.name for c in repaired.cuts] == ["cut:1"]
+    assert np.ptp(repaired.cuts[0].rim[:, 2]) < 1e-6
     assert mesh.topology(out_f).closed and out_v[:, 2].min() < 151.0
