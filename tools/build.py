@@ -166,7 +166,8 @@ def stage(python, quiet):
     staging = DIST / f".stage-py{python.replace('.', '')}"
     if staging.exists():
         shutil.rmtree(staging)
-    skip = {".git", "wheels", "dist", "out", "tests", "bench", "tools", ".ci", ".pytest_cache", ".hypothesis"}
+    skip = {".git", "wheels", "dist", "out", "tests", "bench", "tools", ".ci", ".pytest_cache", ".hypothesis",
+            ".scratch", ".ruff_cache"}
     shutil.copytree(ROOT, staging, ignore=lambda d, names: [
         n for n in names if n == "__pycache__" or (Path(d) == ROOT and (n in skip or n.startswith(".venv")))])
     manifest_text = (ROOT / "blender_manifest.toml").read_text()
