@@ -32,7 +32,7 @@ from .meshdata import ATTACHMENT_PREFIX, read_mesh
 from .native_log import LOG_NAME, native_output_to
 from .scene_import import import_dataset
 
-#: stages in pipeline order (paper Fig. 1), then the export of the FE model
+#: the stages in pipeline order (paper Fig. 1, ``stages.STAGES``), then the export of the FE model
 PIPELINE = stages.ORDER + ("export",)
 
 
@@ -276,13 +276,14 @@ def run_stages(report, objects, scene, values, processes, log):
     """The chosen stages in order; an object that fails one is left out of the later ones.
     Returns the objects that passed them all."""
     live = list(objects)
-    for stage in [s for s in report["stages_run"] if s != "export"]:
-        todo = [o for o in live if stages.applies(stage, o, scene)]
-        expected = stages.expected_seconds(stage, todo, values)
+    for record in [s for s in stages.STAGES if s.name in report["stages_run"]]:
+        stage = record.name
+        todo = [o for o in live if record.applies_to(o, scene)]
+        expected = record.expected_seconds(todo, values)
         faces = sum(len(o.data.polygons) for o in todo)
         log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
             + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
-        run = stages.compute(stage, todo, scene, values, processes=processes,
+        run = stages.compute(record, todo, scene, values, processes=processes,
                              progress=progress_log(stage, log))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)

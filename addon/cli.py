@@ -38,6 +38,7 @@ def _positive(text):
 
 
 def _parser():
+    from .batch import PIPELINE
     parser = _Parser(prog="sinew", description="Sinew batch pipeline")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
@@ -53,7 +54,7 @@ def _parser():
     run.add_argument("--task-index", type=_positive, metavar="K",
                      help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
                      "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)")
-    run.add_argument("--stages", help="comma-separated stages to run (default: all)")
+    run.add_argument("--stages", help=f"comma-separated stages to run, of {','.join(PIPELINE)} (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     run.add_argument("--workers", type=_positive, default=None,

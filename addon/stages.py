@@ -1,5 +1,10 @@
 """Each pipeline stage on Blender objects: read arrays, call ``core``, write back.
 
+A stage is one :class:`Stage` record in :data:`STAGES` (at the end of this module): its name,
+label and icon, its core function, the adapters between the scene and that function, its expected
+time and its parameters. The operators, the sidebar panel, the batch run and ``--stages`` iterate
+over :data:`STAGES`; adding a stage is adding a core module, its adapters here and one record.
+
 Operators and the batch run both call these, so both take the same path. Every stage works
 in two phases: ``compute`` runs ``core`` on all objects without touching the scene and
 collects one :class:`Outcome` (or a one-line failure) per object; ``Outcome.apply`` then
@@ -11,6 +16,7 @@ changes an object's topology first makes sure the object's vertex groups have hu
 afterwards re-derives the groups from the hulls on the new surface.
 """
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +31,7 @@ from ..core import tendons as core_tendons
 from ..core import tetmesh as core_tetmesh
 from ..core import workers as core_workers
 from ..core.errors import SinewError
+from ..core.parameters import PARAMETERS
 from ..core.mesh import vertex_adjacency_matrix
 from . import appearance
 from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
@@ -32,10 +39,72 @@ from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifi
 from .preferences import mesher_for
 from .scene_import import superior_of
 
-#: stages in pipeline order (paper Fig. 1); hulls come right after smoothing, before the first
-#: topology change, from the smoothed vertex list (paper 3.8)
-ORDER = ("smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh")
 MIN_HULL_VERTICES = 4
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One pipeline stage, defined once. It runs in one of three ways:
+
+    - in worker processes (``job``, ``outcome``; the operator runs in the background): ``job``
+      reads the scene into plain data on the main thread, ``run`` calls ``core_function`` in a
+      worker (default :func:`run_in_worker`), ``outcome`` turns the result into an :class:`Outcome`;
+    - per object in Blender's process (``per_object``: ``(obj, scene, params) -> Outcome``);
+    - on all objects at once (``group``: ``(run, objects, scene, params, *, workers, processes)``
+      filling the :class:`StageRun`).
+    """
+    name: str                    # --stages, report.json, Parameter.stage, the error lines
+    label: str                   # the operator's label (and the button's)
+    panel_label: str             # the sidebar panel's title
+    icon: str                    # the panel button's icon
+    operator: str                # sinew.<operator>, class SINEW_OT_<operator>
+    description: str             # the operator's tooltip: what it does, with the paper's section
+    core_function: Callable      # the core function that does the stage's work
+    job: Callable = None         # (obj, scene, params) -> plain-data job, main thread
+    run: Callable = None         # (stage, job, cancel, worker) -> output; None: run_in_worker
+    outcome: Callable = None     # (obj, scene, job, output) -> Outcome, main thread
+    per_object: Callable = None  # (obj, scene, params) -> Outcome
+    group: Callable = None       # (run, objects, scene, params, *, workers, processes) -> None
+    doing: str = None            # what a worker is doing, for a crash's or a timeout's line
+    # seconds per input triangle on one core of this project's 2-core machine, from
+    # bench_pipeline.py on vhf_lower_leg_l (about linear in the triangle count, bench_scaling.py);
+    # ``seconds_times``: a parameter the time is also proportional to (smoothing's iterations)
+    seconds_per_face: float = None
+    seconds_times: str = None
+    applies: Callable = None     # (obj, scene) -> whether the batch runs the stage on obj; None: all
+    not_applicable: str = None   # why the operator is greyed out when it applies to no selected object
+    needs_role: bool = False     # its objects need a role (it picks the sizing or the order)
+    summary: Callable = None     # (record) -> one line of the panel's report
+
+    @property
+    def parameters(self):
+        """The rows of the parameter table (core.parameters) that belong to this stage."""
+        return tuple(p for p in PARAMETERS if p.stage == self.name)
+
+    @property
+    def in_workers(self):
+        return self.job is not None
+
+    def applies_to(self, obj, scene):
+        return self.applies is None or bool(self.applies(obj, scene))
+
+    def expected_seconds(self, objects, params):
+        """A rough duration on ``objects``, told to the user before big runs (None: unknown)."""
+        if self.seconds_per_face is None:
+            return None
+        faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
+        return self.seconds_per_face * faces * (params[self.seconds_times] if self.seconds_times else 1)
+
+    def run_job(self, job, cancel=None, worker=None):
+        return (self.run or run_in_worker)(self, job, cancel, worker)
+
+
+def run_in_worker(stage, job, cancel=None, worker=None):
+    """A worker stage's default run: ``stage.core_function(vertices, faces, **job["options"])`` in
+    a worker process (a native crash cannot take Blender down; a cancelled one changes nothing)."""
+    return core_workers.call_in_subprocess(stage.core_function, name=job["name"], stage=stage.name, cancel=cancel,
+                                           worker=worker, doing=stage.doing, **job["limits"],
+                                           vertices=job["vertices"], faces=job["faces"], **job["options"])
 
 
 @dataclass
@@ -74,49 +143,33 @@ class StageRun:
         return [f"{o.obj.name}: {w}" for o in self.outcomes for w in o.warnings]
 
 
-#: seconds per input triangle on one core of this project's 2-core machine, from bench_pipeline.py
-#: on vhf_lower_leg_l (the stages are about linear in the triangle count, bench_scaling.py);
-#: smoothing is per triangle and iteration, overlaps grow with the neighbours an object meets
-SECONDS_PER_FACE = {"smooth": 1.5e-8, "self_intersections": 5e-6, "overlaps": 1.5e-5, "tendon": 2.5e-6,
-                    "hulls": 1e-7}
-
-
-def expected_seconds(stage, objects, params):
-    """A rough duration of ``stage`` on ``objects``, told to the user before big runs (None: unknown)."""
-    if stage not in SECONDS_PER_FACE:
-        return None
-    faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
-    factor = params["smooth_iterations"] if stage == "smooth" else 1
-    return SECONDS_PER_FACE[stage] * faces * factor
-
-
-def applies(stage, obj, scene):
-    """Whether the batch run runs ``stage`` on ``obj`` (an operator runs on what is selected)."""
-    if stage == "tendon":
-        return bool(tendon_target(obj, scene))
-    return True
+def stage_of(stage):
+    """The :class:`Stage` record of a stage name (or the record itself)."""
+    return STAGE_BY_NAME[stage] if isinstance(stage, str) else stage
 
 
 def compute(stage, objects, scene, params, *, progress=None, workers=1, processes=None):
-    """Run one stage on the objects; never raises for one object's bad input.
+    """Run one stage (a name or a :class:`Stage`) on the objects; never raises for one object's
+    bad input.
 
-    ``workers``: worker processes for the stages that run in them (WORKER_STAGES); ``processes``:
-    see :class:`WorkerTask`."""
+    ``workers``: worker processes for the stages that run in them; ``processes``: see
+    :class:`WorkerTask`."""
+    stage = stage_of(stage)
     start = time.perf_counter()
-    if stage in WORKER_STAGES:
+    if stage.in_workers:
         run = run_in_workers(stage, objects, scene, params, workers=workers, processes=processes,
                              progress=progress)
         run.seconds = time.perf_counter() - start
         return run
-    run = StageRun(stage)
-    if stage in GROUP_STAGES:
-        GROUP_STAGES[stage](run, objects, scene, params, workers=workers, processes=processes)
+    run = StageRun(stage.name)
+    if stage.group is not None:
+        stage.group(run, objects, scene, params, workers=workers, processes=processes)
     else:
         for i, obj in enumerate(objects):
             try:
-                run.outcomes.append(PER_OBJECT_STAGES[stage](obj, scene, params))
+                run.outcomes.append(stage.per_object(obj, scene, params))
             except SinewError as err:
-                run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
+                run.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage.name))
             if progress:
                 progress(i + 1, len(objects))
     run.seconds = time.perf_counter() - start
@@ -267,13 +320,6 @@ def smooth_job(obj, scene, params):
             "limits": core_workers.limits_from_parameters(params)}
 
 
-def run_smooth_job(job, cancel=None, worker=None):
-    return core_workers.call_in_subprocess(core_smooth.taubin_smooth, name=job["name"], stage="smooth",
-                                           cancel=cancel, worker=worker, doing="smoothing", **job["limits"],
-                                           vertices=job["vertices"],
-                                           faces=job["faces"], **job["options"])
-
-
 def smooth_outcome(obj, scene, job, output):
     new_vertices, result = output
     record = result.as_dict()
@@ -316,13 +362,9 @@ def _repair_options(params):
             "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}
 
 
-def run_tendon_job(job, cancel=None, worker=None):
-    if job["above"]:
-        return None
-    return core_workers.call_in_subprocess(core_tendons.repair_and_generate_tendon, name=job["name"], stage="tendon",
-                                           cancel=cancel, worker=worker, doing="generating the tendon",
-                                           **job["limits"], vertices=job["vertices"],
-                                           faces=job["faces"], **job["options"])
+def run_tendon_job(stage, job, cancel=None, worker=None):
+    """Nothing to run where the target bone lies above the muscle (``job["above"]``)."""
+    return None if job["above"] else run_in_worker(stage, job, cancel, worker)
 
 
 def tendon_outcome(obj, scene, job, output):
@@ -387,15 +429,6 @@ def self_intersections_job(obj, scene, params):
             "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
                         **_repair_options(params)},
             "limits": core_workers.limits_from_parameters(params)}
-
-
-def run_self_intersections_job(job, cancel=None, worker=None):
-    """In a worker process: a big mesh can take minutes, and a cancelled one changes nothing."""
-    return core_workers.call_in_subprocess(core_self_intersections.remove_self_intersections,
-                                           name=job["name"], stage="self_intersections", cancel=cancel,
-                                           worker=worker, doing="removing self-intersections", **job["limits"],
-                                           vertices=job["vertices"], faces=job["faces"],
-                                           **job["options"])
 
 
 def cut_rims(repaired):
@@ -595,7 +628,7 @@ def tetmesh_job(obj, scene, params):
             "limits": core_workers.limits_from_parameters(params)}
 
 
-def run_tetmesh_job(job, cancel=None, worker=None):
+def run_tetmesh_job(stage, job, cancel=None, worker=None):
     """Mesh in a worker process (a native crash cannot take Blender down); no bpy access, so it can
     run in a thread. ``cancel``: a threading.Event that kills the worker when set."""
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
@@ -635,15 +668,6 @@ def tetmesh_outcome(obj, scene, job, output):
     return Outcome(obj, record, write, warnings, changes_surface=False)
 
 
-#: stages whose work runs in worker processes: (read the scene, run the job, make the Outcome)
-WORKER_STAGES = {
-    "smooth": (smooth_job, run_smooth_job, smooth_outcome),
-    "tendon": (tendon_job, run_tendon_job, tendon_outcome),
-    "self_intersections": (self_intersections_job, run_self_intersections_job, self_intersections_outcome),
-    "tetmesh": (tetmesh_job, run_tetmesh_job, tetmesh_outcome),
-}
-
-
 class WorkerTask:
     """One stage on several objects in worker processes, ``workers`` at a time, in the background.
 
@@ -659,8 +683,8 @@ class WorkerTask:
 
     def __init__(self, stage, objects, scene, params, *, workers=1, processes=None):
         import threading
-        self.stage = stage
-        self.make_job, self.run_job, self.make_outcome = WORKER_STAGES[stage]
+        self.record = stage_of(stage)
+        self.stage = self.record.name
         self.scene = scene
         self.objects = list(objects)
         self.failures, self.jobs, self.results = {}, {}, {}
@@ -668,7 +692,7 @@ class WorkerTask:
         self.read_as = {obj.name: (obj, _mesh_size(obj)) for obj in self.objects}
         for obj in self.objects:
             try:
-                self.jobs[obj.name] = self.make_job(obj, scene, params)
+                self.jobs[obj.name] = self.record.job(obj, scene, params)
             except SinewError as err:
                 self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
         self._own_processes = processes is None
@@ -680,7 +704,7 @@ class WorkerTask:
 
     def _work(self):
         from concurrent.futures import ThreadPoolExecutor, as_completed
-        run = _lent(self.processes, lambda job, process: self.run_job(job, self._cancel, process))
+        run = _lent(self.processes, lambda job, process: self.record.run_job(job, self._cancel, process))
         try:
             with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
                 order = sorted(self.jobs, key=lambda name: -_size(self.jobs[name]))
@@ -741,7 +765,7 @@ class WorkerTask:
                 run.failures[name] = value
             else:
                 try:
-                    run.outcomes.append(self.make_outcome(obj, self.scene, self.jobs[name], value))
+                    run.outcomes.append(self.record.outcome(obj, self.scene, self.jobs[name], value))
                 except SinewError as err:
                     run.failures[name] = str(err.with_context(obj=name, stage=self.stage))
         run.seconds = time.perf_counter() - self.started
@@ -779,5 +803,75 @@ def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, 
     return task.finish()
 
 
-PER_OBJECT_STAGES = {"hulls": hulls}
-GROUP_STAGES = {"overlaps": overlaps}
+# --- one line per object for the panel's report ------------------------------------------------
+
+def smooth_summary(r):
+    return (f"moved {r['moved_vertices']} vertices, max {r['max_displacement_mm']:.2f} mm, "
+            f"volume {r['volume_change_percent']:+.2f} %")
+
+
+def hulls_summary(r):
+    return ", ".join(f"{k}: {n} hull(s)" for k, n in r["hulls"].items()) or "no attachment or tendon groups"
+
+
+def tendon_summary(r):
+    if r["status"] == "target_above":
+        return f"{r['target']} lies above the muscle: no tendon"
+    if r["status"] != "generated":
+        return f"already reaches {r['target']} (gap {r['gap_to_bone_mm']:.1f} mm)"
+    return (f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "
+            f"{r['row_spacing_mm']:.2f} mm, gap {r['gap_to_bone_mm']:.1f} mm")
+
+
+def self_intersections_summary(r):
+    return (f"{r['pairs_before']} intersecting pairs -> {r['pairs_after']}, {r['faces_removed']} faces removed, "
+            f"{r['faces_split']} split")
+
+
+def overlaps_summary(r):
+    removed = sum(p["removed_mm3"] or 0 for p in r["pairs"])
+    return f"{r['status']}, {removed:.1f} mm³ removed in {len(r['pairs'])} subtraction(s)"
+
+
+def tetmesh_summary(r):
+    return (f"{r['elements']} tets ({r['backend']}), {r['inverted']} inverted, {r['loose_removed']} loose "
+            f"removed, min dihedral {r['min_dihedral_deg']:.1f}°, {r['seconds']:.1f} s")
+
+
+# --- the stages, in pipeline order (paper Fig. 1) ----------------------------------------------
+
+#: hulls come right after smoothing, before the first topology change, from the smoothed vertex
+#: list (paper 3.8); overlaps grow with the neighbours an object meets
+STAGES = (
+    Stage("smooth", "Smooth Surfaces", "Smoothing", "MOD_SMOOTH", "smooth_surfaces",
+          "Taubin-smooth the selected surfaces, keeping their vertex order (paper 3.3)",
+          core_smooth.taubin_smooth, job=smooth_job, outcome=smooth_outcome, doing="smoothing",
+          seconds_per_face=1.5e-8, seconds_times="smooth_iterations", summary=smooth_summary),
+    Stage("hulls", "Build Attachment Hulls", "Attachment Hulls", "MESH_ICOSPHERE", "build_hulls",
+          "Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hulls "
+          "(paper 3.8)", core_hulls.region_hull, per_object=hulls, seconds_per_face=1e-7, summary=hulls_summary),
+    Stage("tendon", "Generate Missing Tendons", "Missing Tendons", "CON_TRACKTO", "generate_tendons",
+          "Extrude each selected muscle's bottom to its foot bone, tagged as tendon with an attachment (paper 3.4)",
+          core_tendons.repair_and_generate_tendon, job=tendon_job, run=run_tendon_job, outcome=tendon_outcome,
+          doing="generating the tendon", seconds_per_face=2.5e-6,
+          applies=lambda obj, scene: tendon_target(obj, scene),
+          not_applicable="No selected muscle has a bone to grow a tendon to: set its Missing Tendon To, or the "
+                         "Foot Bone in this panel", summary=tendon_summary),
+    Stage("self_intersections", "Remove Self-Intersections", "Self-Intersections", "MOD_MESHDEFORM",
+          "remove_self_intersections",
+          "Repair the selected surfaces, remove their inverted folds and degenerate triangles (paper 3.5)",
+          core_self_intersections.remove_self_intersections, job=self_intersections_job,
+          outcome=self_intersections_outcome, doing="removing self-intersections", seconds_per_face=5e-6,
+          summary=self_intersections_summary),
+    Stage("overlaps", "Remove Overlaps", "Overlaps", "MOD_BOOLEAN", "remove_overlaps",
+          "Subtract a grown copy of each later selected object from each earlier one, bones last (paper 3.6)",
+          core_overlaps.remove_overlaps, group=overlaps, seconds_per_face=1.5e-5, needs_role=True,
+          summary=overlaps_summary),
+    Stage("tetmesh", "Tetrahedralize", "Tet Mesh", "MESH_DATA", "tetrahedralize",
+          "Tet-mesh each selected surface with its role's sizing into 'Tet Meshes' (paper 3.7, Table 1)",
+          core_tetmesh.tetrahedralize, job=tetmesh_job, run=run_tetmesh_job, outcome=tetmesh_outcome,
+          needs_role=True, summary=tetmesh_summary),
+)
+STAGE_BY_NAME = {s.name: s for s in STAGES}
+#: the stage names in pipeline order
+ORDER = tuple(STAGE_BY_NAME)

@@ -1,9 +1,9 @@
 """Operators: one per pipeline stage on the selected objects, plus import/export."""
 import bpy
 
-from . import dataset_import, export, file_handlers, scene_tools, smooth, stages, tet_view
+from . import dataset_import, export, file_handlers, scene_tools, stages, tet_view
 
-CLASSES = (dataset_import.CLASSES + smooth.CLASSES + stages.CLASSES + export.CLASSES
+CLASSES = (dataset_import.CLASSES + stages.CLASSES + export.CLASSES
            + scene_tools.CLASSES + tet_view.CLASSES + file_handlers.CLASSES)
 
 for cls in CLASSES:  # the tooltip: one line, from the first docstring line

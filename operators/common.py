@@ -14,10 +14,6 @@ NO_MESH_SELECTED = "The selection holds no mesh object: select the surface meshe
 NOT_OBJECT_MODE = "Switch to Object Mode first (the stages read and replace whole meshes)"
 NO_ROLE = ("None of the selected surfaces has a role: set bone, muscle, tendon, ligament or cartilage "
            "(Set Role of Selected)")
-NO_TENDON_TARGET = ("No selected muscle has a bone to grow a tendon to: set its Missing Tendon To, or the "
-                    "Foot Bone in this panel")
-#: stages that need a role on their objects (the role picks the sizing or the order)
-ROLE_STAGES = ("overlaps", "tetmesh")
 
 
 def selected_surfaces(context):
@@ -47,11 +43,14 @@ def poll_surfaces(cls, context, stage=None):
         cls.poll_message_set("The selected meshes are Sinew results (hulls, tet meshes, originals), not "
                              "surfaces: select the surface objects")
         return False
-    if stage in ROLE_STAGES and all(o.sinew.role == "none" for o in surfaces):
+    if stage is None:
+        return True
+    stage = stages.stage_of(stage)
+    if stage.needs_role and all(o.sinew.role == "none" for o in surfaces):
         cls.poll_message_set(NO_ROLE)
         return False
-    if stage == "tendon" and not (context.scene.sinew.tendon_target or any(o.sinew.tendon_towards for o in surfaces)):
-        cls.poll_message_set(NO_TENDON_TARGET)
+    if not any(stage.applies_to(o, context.scene) for o in surfaces):
+        cls.poll_message_set(stage.not_applicable)
         return False
     return True
 
@@ -64,7 +63,7 @@ def run_stage(operator, context, stage, objects=None):
         operator.report({"ERROR"}, NOTHING_SELECTED)
         return {"CANCELLED"}
     params = parameters_of(scene)
-    expected = stages.expected_seconds(stage, objects, params)
+    expected = stages.stage_of(stage).expected_seconds(objects, params)
     if expected is not None and expected > 30:  # shown in the status bar and the info log
         operator.report({"INFO"}, f"{stage}: about {expected:.0f} s expected for {len(objects)} object(s)")
     wm = context.window_manager

@@ -69,7 +69,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
             self._close()
             return result
         wm = context.window_manager
-        wm.progress_begin(0, len(stages.ORDER))
+        wm.progress_begin(0, len(stages.STAGES))
         self._timer = wm.event_timer_add(0.25, window=context.window)
         wm.modal_handler_add(self)
         self.report({"INFO"}, "Run All in the background; Esc stops it")
@@ -104,7 +104,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
         # one set of worker processes for all stages: each interpreter starts once
         apply_temp_folder(context)
         self._processes = [Worker() for _ in range(max(1, preferences(context).workers))]
-        self._todo = iter(stages.ORDER)
+        self._todo = iter(stages.STAGES)
         self._done, self._task = [], None
         return True
 
@@ -118,11 +118,12 @@ class SINEW_OT_run_all(bpy.types.Operator):
             if finish_run(self, context, task.finish()) != {"FINISHED"}:
                 return self._stopped(task.stage)
             self._done.append(task.stage)
-        for stage in self._todo:
-            todo = [o for o in self._objects if stages.applies(stage, o, scene)]
+        for record in self._todo:
+            stage = record.name
+            todo = [o for o in self._objects if record.applies_to(o, scene)]
             if not todo:
                 continue
-            if stage in stages.WORKER_STAGES:
+            if record.in_workers:
                 task = stages.WorkerTask(stage, todo, scene, parameters_of(scene), processes=self._processes)
                 if task.failures:
                     self.report({"ERROR"}, next(iter(task.failures.values())) + "; nothing was changed")

@@ -1,4 +1,4 @@
-"""One operator per pipeline stage, acting on the selected surfaces (paper Fig. 1 order)."""
+"""One operator per pipeline stage (``addon.stages.STAGES``), acting on the selected surfaces."""
 import bpy
 
 from ..addon import stages
@@ -69,40 +69,15 @@ class BackgroundStage(StageOperator):
         wm.progress_end()
 
 
-class SINEW_OT_build_hulls(StageOperator, bpy.types.Operator):
-    """Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hulls (paper 3.8)"""
-    bl_idname = "sinew.build_hulls"
-    bl_label = "Build Attachment Hulls"
-    stage = "hulls"
+def stage_operator(stage):
+    """The operator of one :class:`stages.Stage` record: ``sinew.<operator>``, in the background
+    (modal, Esc cancels) where the stage runs in worker processes."""
+    base = BackgroundStage if stage.in_workers else StageOperator
+    return type(f"SINEW_OT_{stage.operator}", (base, bpy.types.Operator), {
+        "__doc__": stage.description, "bl_idname": f"sinew.{stage.operator}", "bl_label": stage.label,
+        "stage": stage.name})
 
 
-class SINEW_OT_generate_tendons(BackgroundStage, bpy.types.Operator):
-    """Extrude each selected muscle's bottom to its foot bone, tagged as tendon with an attachment (paper 3.4)"""
-    bl_idname = "sinew.generate_tendons"
-    bl_label = "Generate Missing Tendons"
-    stage = "tendon"
-
-
-class SINEW_OT_remove_self_intersections(BackgroundStage, bpy.types.Operator):
-    """Repair the selected surfaces, remove their inverted folds and degenerate triangles (paper 3.5)"""
-    bl_idname = "sinew.remove_self_intersections"
-    bl_label = "Remove Self-Intersections"
-    stage = "self_intersections"
-
-
-class SINEW_OT_remove_overlaps(StageOperator, bpy.types.Operator):
-    """Subtract a grown copy of each later selected object from each earlier one, bones last (paper 3.6)"""
-    bl_idname = "sinew.remove_overlaps"
-    bl_label = "Remove Overlaps"
-    stage = "overlaps"
-
-
-class SINEW_OT_tetrahedralize(BackgroundStage, bpy.types.Operator):
-    """Tet-mesh each selected surface with its role's sizing into 'Tet Meshes' (paper 3.7, Table 1)"""
-    bl_idname = "sinew.tetrahedralize"
-    bl_label = "Tetrahedralize"
-    stage = "tetmesh"
-
-
-CLASSES = (SINEW_OT_build_hulls, SINEW_OT_generate_tendons, SINEW_OT_remove_self_intersections,
-           SINEW_OT_remove_overlaps, SINEW_OT_tetrahedralize)
+#: one operator per stage, in pipeline order (also this module's SINEW_OT_<operator> names)
+CLASSES = tuple(stage_operator(stage) for stage in stages.STAGES)
+globals().update({cls.__name__: cls for cls in CLASSES})

@@ -3,18 +3,9 @@ import json
 
 import bpy
 
+from ..addon.stages import STAGE_BY_NAME, STAGES
 from ..core import parameters as core_parameters
 from ..operators.common import stage_states
-
-# (panel label, operator, icon, parameter stage)
-STAGE_PANELS = (
-    ("1. Smoothing", "sinew.smooth_surfaces", "MOD_SMOOTH", "smooth"),
-    ("2. Attachment Hulls", "sinew.build_hulls", "MESH_ICOSPHERE", "hulls"),
-    ("3. Missing Tendons", "sinew.generate_tendons", "CON_TRACKTO", "tendon"),
-    ("4. Self-Intersections", "sinew.remove_self_intersections", "MOD_MESHDEFORM", "self_intersections"),
-    ("5. Overlaps", "sinew.remove_overlaps", "MOD_BOOLEAN", "overlaps"),
-    ("6. Tet Mesh", "sinew.tetrahedralize", "MESH_DATA", "tetmesh"),
-)
 
 
 STATE_ICONS = {"done": "CHECKMARK", "failed": "CANCEL"}
@@ -91,9 +82,10 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
         # the stage order at a glance: each stage's state
         states = stage_states(scene)
         grid = layout.column(align=True)
-        for label, _, _, stage in STAGE_PANELS:
-            state = states.get(stage, {}).get("state")
-            grid.label(text=f"{label}: {state or 'not run'}", icon=STATE_ICONS.get(state, "RADIOBUT_OFF"))
+        for number, stage in enumerate(STAGES, 1):
+            state = states.get(stage.name, {}).get("state")
+            grid.label(text=f"{number}. {stage.panel_label}: {state or 'not run'}",
+                       icon=STATE_ICONS.get(state, "RADIOBUT_OFF"))
         layout.operator("sinew.run_all", icon="PLAY")
         row = layout.row(align=True)
         row.operator("sinew.load_preset", text="Load", icon="FILEBROWSER")
@@ -101,9 +93,11 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
         row.operator("sinew.reset_parameters", text="Defaults", icon="LOOP_BACK")
 
 
-def _stage_panel(index, label, operator, icon, stage):
+def _stage_panel(index, record):
+    stage = record.name
+
     def draw(self, context):
-        self.layout.operator(operator, icon=icon)
+        self.layout.operator(f"sinew.{record.operator}", icon=record.icon)
         if stage == "tetmesh":
             self.layout.operator("sinew.tet_cut_view", icon="MOD_BEVEL")
         draw_stage_state(self.layout.box(), context.scene, stage)
@@ -113,8 +107,9 @@ def _stage_panel(index, label, operator, icon, stage):
         draw_parameters(self.layout, context.scene, stage)
     # the first stage's panel is open, the others closed: the sidebar shows the order, not 27 fields
     return type(f"SINEW_PT_stage_{stage}", (SinewPanel, bpy.types.Panel), {
-        "bl_label": label, "bl_idname": f"SINEW_PT_stage_{stage}", "bl_parent_id": "SINEW_PT_main",
-        "bl_order": index, "bl_options": set() if index == 0 else {"DEFAULT_CLOSED"}, "draw": draw})
+        "bl_label": f"{index + 1}. {record.panel_label}", "bl_idname": f"SINEW_PT_stage_{stage}",
+        "bl_parent_id": "SINEW_PT_main", "bl_order": index,
+        "bl_options": set() if index == 0 else {"DEFAULT_CLOSED"}, "draw": draw})
 
 
 def draw_generated_tendons(layout, scene):
@@ -150,29 +145,11 @@ class SINEW_PT_report(SinewPanel, bpy.types.Panel):
 
 
 def summarise(stage, r):
-    """One line per object for the report area."""
-    if stage == "smooth":
-        return (f"moved {r['moved_vertices']} vertices, max {r['max_displacement_mm']:.2f} mm, "
-                f"volume {r['volume_change_percent']:+.2f} %")
-    if stage == "hulls":
-        return ", ".join(f"{k}: {n} hull(s)" for k, n in r["hulls"].items()) or "no attachment or tendon groups"
-    if stage == "tendon":
-        if r["status"] == "target_above":
-            return f"{r['target']} lies above the muscle: no tendon"
-        if r["status"] != "generated":
-            return f"already reaches {r['target']} (gap {r['gap_to_bone_mm']:.1f} mm)"
-        return (f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "
-                f"{r['row_spacing_mm']:.2f} mm, gap {r['gap_to_bone_mm']:.1f} mm")
-    if stage == "self_intersections":
-        return (f"{r['pairs_before']} intersecting pairs -> {r['pairs_after']}, {r['faces_removed']} faces removed, "
-                f"{r['faces_split']} split")
-    if stage == "overlaps":
-        removed = sum(p["removed_mm3"] or 0 for p in r["pairs"])
-        return f"{r['status']}, {removed:.1f} mm³ removed in {len(r['pairs'])} subtraction(s)"
-    if stage == "tetmesh":
-        return (f"{r['elements']} tets ({r['backend']}), {r['inverted']} inverted, {r['loose_removed']} loose "
-                f"removed, min dihedral {r['min_dihedral_deg']:.1f}°, {r['seconds']:.1f} s")
+    """One line per object for the report area (the stage record's summary)."""
+    record = STAGE_BY_NAME.get(stage)
+    if record is not None and record.summary is not None:
+        return record.summary(r)
     return ", ".join(f"{k}={v}" for k, v in r.items() if isinstance(v, (int, float, str)))
 
 
-CLASSES = (SINEW_PT_main, *(_stage_panel(i, *spec) for i, spec in enumerate(STAGE_PANELS)), SINEW_PT_report)
+CLASSES = (SINEW_PT_main, *(_stage_panel(i, stage) for i, stage in enumerate(STAGES)), SINEW_PT_report)

@@ -245,7 +245,7 @@ def test_every_icon_the_interface_draws_exists(sinew):
     import re
     from pathlib import Path
     root = Path(sinew.__file__).parent
-    used = {spec[2] for spec in sinew.panels.STAGE_PANELS}
+    used = {stage.icon for stage in sinew.addon.stages.STAGES}
     for path in list((root / "panels").glob("*.py")) + list((root / "operators").glob("*.py")):
         used |= set(re.findall(r'icon="([A-Z0-9_]+)"', path.read_text()))
     icons = set(bpy.types.UILayout.bl_rna.functions["operator"].parameters["icon"].enum_items.keys())

@@ -97,7 +97,7 @@ def test_parameters_show_their_units_and_panels_start_closed(sinew):
     assert props["tendon_theta"].name == "Bottom angle θ (°)"
     assert props["smooth_volume_warning"].subtype == "PERCENTAGE"
     assert props["smooth_lambda"].name == "λ"
-    stage_panels = [getattr(bpy.types, f"SINEW_PT_stage_{spec[3]}") for spec in sinew.panels.STAGE_PANELS]
+    stage_panels = [getattr(bpy.types, f"SINEW_PT_stage_{stage.name}") for stage in sinew.addon.stages.STAGES]
     assert "DEFAULT_CLOSED" not in stage_panels[0].bl_options
     assert all("DEFAULT_CLOSED" in p.bl_options for p in stage_panels[1:])
 

@@ -147,7 +147,7 @@ def test_two_objects_smooth_in_parallel_workers(scene):
 def test_a_cancelled_smooth_changes_nothing(scene):
     lower_leg(scene)
     stages, properties = addon("addon.stages"), addon("addon.properties")
-    for operator in ("smooth.SINEW_OT_smooth_surfaces", "stages.SINEW_OT_generate_tendons"):
+    for operator in ("stages.SINEW_OT_smooth_surfaces", "stages.SINEW_OT_generate_tendons"):
         module, name = operator.split(".")
         assert issubclass(getattr(addon(f"operators.{module}"), name), addon("operators.stages").BackgroundStage)
     scene.sinew.parameters.smooth_iterations = 200000  # far longer than the test waits
