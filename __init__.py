@@ -1,5 +1,8 @@
 """Sinew: segmented anatomical surfaces to finite-element tetrahedral models (Blender extension).
 
+Registration of the whole extension happens here: each module of ``addon``, ``operators`` and
+``panels`` exposes a ``CLASSES`` tuple; :func:`classes` joins them, :func:`register` registers
+them in order and :func:`unregister` in reverse (as Molecular Nodes and the 3D-Print Toolbox do).
 The Blender parts are imported when the extension is registered, not when this package is
 imported, so ``core`` stays importable (and testable) without Blender.
 """
@@ -70,13 +73,43 @@ def install_problem():
     return missing_package_message()
 
 
+_cli_handle = None
+
+
+def classes():
+    """Every class Sinew registers, in registration order."""
+    from . import operators, panels
+    from .addon import preferences, properties
+    return preferences.CLASSES + properties.CLASSES + operators.CLASSES + panels.CLASSES
+
+
 def register():
+    """Properties, operators, panels, menus and the ``sinew`` command line."""
+    global _cli_handle
     if message := install_problem():
         raise ImportError(message) from None
-    from .addon import register as register_addon
-    register_addon()
+    import bpy
+
+    from . import operators
+    from .addon import properties
+    from .addon.pipeline import cli
+    for cls in classes():
+        bpy.utils.register_class(cls)
+    properties.register_properties()
+    operators.register_menus()
+    _cli_handle = bpy.utils.register_cli_command("sinew", cli.main)
 
 
 def unregister():
-    from .addon import unregister as unregister_addon
-    unregister_addon()
+    global _cli_handle
+    import bpy
+
+    from . import operators
+    from .addon import properties
+    if _cli_handle is not None:
+        bpy.utils.unregister_cli_command(_cli_handle)
+        _cli_handle = None
+    operators.unregister_menus()
+    properties.unregister_properties()
+    for cls in reversed(classes()):
+        bpy.utils.unregister_class(cls)

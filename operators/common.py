@@ -5,7 +5,7 @@ Also the ``poll`` checks shared by the operators: each says why an operator is g
 """
 import json
 
-from ..addon import stages
+from ..addon.pipeline import stages
 from ..addon.preferences import preferences
 from ..addon.properties import parameters_of
 

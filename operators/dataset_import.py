@@ -2,7 +2,7 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon.properties import ROLE_ITEMS
-from ..addon.scene_import import import_dataset
+from ..addon.adapters.scene_import import import_dataset
 from ..core.dataset import ROLES, Dataset, SurfaceObject, load_manifest, parse_axis
 from ..core.errors import SinewError
 from ..core.mesh import as_surface

@@ -1,7 +1,7 @@
 import bpy
 from bpy_extras.io_utils import ExportHelper
 
-from ..addon import fe_export
+from ..addon.adapters import fe_export
 from ..core.errors import SinewError
 
 

@@ -2,7 +2,7 @@
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..addon import stages
+from ..addon.pipeline import stages
 from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
@@ -172,8 +172,8 @@ class SINEW_OT_detect_superior(bpy.types.Operator):
 
     def execute(self, context):
         import numpy as np
-        from ..addon.meshdata import read_mesh
-        from ..addon.scene_import import axis_name
+        from ..addon.adapters.meshdata import read_mesh
+        from ..addon.adapters.scene_import import axis_name
         from ..core.tendons import superior_from_tibia
         obj = context.active_object
         try:

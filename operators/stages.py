@@ -1,7 +1,7 @@
-"""One operator per pipeline stage (``addon.stages.STAGES``), acting on the selected surfaces."""
+"""One operator per pipeline stage (``addon.pipeline.stages.STAGES``), acting on the selected surfaces."""
 import bpy
 
-from ..addon import stages
+from ..addon.pipeline import stages
 from ..addon.properties import parameters_of
 from ..addon.preferences import apply_temp_folder, preferences
 from .common import NOTHING_SELECTED, finish_run, poll_surfaces, run_stage, selected_surfaces

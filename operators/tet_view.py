@@ -2,8 +2,9 @@
 import bpy
 import numpy as np
 
-from ..addon import appearance, stages
-from ..addon.meshdata import collection, new_mesh_object
+from ..addon.adapters import appearance
+from ..addon.pipeline import stages
+from ..addon.adapters.meshdata import collection, new_mesh_object
 from ..core.tetmesh import tet_boundary_faces
 from .common import poll_object_mode
 

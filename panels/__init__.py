@@ -3,7 +3,7 @@ import json
 
 import bpy
 
-from ..addon.stages import STAGE_BY_NAME, STAGES
+from ..addon.pipeline.stages import STAGE_BY_NAME, STAGES
 from ..core import parameters as core_parameters
 from ..operators.common import stage_states
 

@@ -1,7 +1,7 @@
 """Run the extension's command line inside the ``bpy`` module (what ``blender -b --command sinew`` does).
 
 The repository is loaded as the package ``sinew`` and registered like an installed
-extension; then the same ``addon.cli.main`` that Blender's ``--command sinew`` calls runs.
+extension; then the same ``addon.pipeline.cli.main`` that Blender's ``--command sinew`` calls runs.
 """
 import importlib.util
 import sys
@@ -28,7 +28,7 @@ def run(argv):
     except KeyboardInterrupt:
         print("[sinew] interrupted", file=sys.stderr)
         return 130
-    from sinew.addon import cli
+    from sinew.addon.pipeline import cli
     return cli.main(argv)
 
 

@@ -42,11 +42,11 @@ EXPECTED = bad_inputs.expectations()
 
 
 def cli(*args):
-    return import_module(MODULE + ".addon.cli").main([str(a) for a in args])
+    return import_module(MODULE + ".addon.pipeline.cli").main([str(a) for a in args])
 
 
 def meshdata():
-    return import_module(MODULE + ".addon.meshdata")
+    return import_module(MODULE + ".addon.adapters.meshdata")
 
 
 def digest(folder):
@@ -322,7 +322,7 @@ def test_operator_triangulates_quads_and_ngons(scene):
 def test_unapplied_transforms_and_parents(scene):
     """Core works in world millimetres; the object keeps its transform, its data stay local."""
     case = bad_inputs.control_muscle()
-    import_module(MODULE + ".addon.scene_import").import_dataset(
+    import_module(MODULE + ".addon.adapters.scene_import").import_dataset(
         import_module(MODULE + ".core.dataset").Dataset("t", np.array([0, 0, 1.0]), [
             import_module(MODULE + ".core.dataset").SurfaceObject(case.name, "muscle", case.vertices, case.faces)]),
         scene)
@@ -440,7 +440,7 @@ def test_worker_killed_by_a_signal_fails_the_operator_cleanly(scene):
 
 
 def test_cancelled_meshing_changes_nothing(scene):
-    stages = import_module(MODULE + ".addon.stages")
+    stages = import_module(MODULE + ".addon.pipeline.stages")
     v, f = bad_inputs.icosphere(20.0, 3)
     obj = meshdata().new_mesh_object("slow", scene, v, f, scene.collection)
     obj.sinew.role, obj.sinew.kind = "muscle", "surface"

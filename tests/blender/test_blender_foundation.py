@@ -3,7 +3,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from conftest import DATA, MODULE, SCENES, call, group_members, mesh_coordinates, viewport
+from conftest import DATA, MODULE, REPO, SCENES, call, group_members, mesh_coordinates, viewport
 
 from core.mesh import signed_volume
 
@@ -35,6 +35,34 @@ def test_registers_and_unregisters_twice(sinew):
         assert hasattr(bpy.types.Scene, "sinew") and hasattr(bpy.types.Object, "sinew")
         assert "SINEW_PT_main" in dir(bpy.types)
         assert bpy.ops.sinew.smooth_surfaces.idname() == "SINEW_OT_smooth_surfaces"
+
+    # one operator per stage record, registered under the record's name
+    stages = sinew.addon.pipeline.stages
+    assert [getattr(bpy.ops.sinew, s.operator).idname() for s in stages.STAGES] == \
+        [f"SINEW_OT_{s.operator}" for s in stages.STAGES]
+
+
+_OPERATORS_FIRST = """
+import importlib.util, sys
+import bpy
+spec = importlib.util.spec_from_file_location("sinew", sys.argv[1] + "/__init__.py", submodule_search_locations=[sys.argv[1]])
+sinew = importlib.util.module_from_spec(spec)
+sys.modules["sinew"] = sinew
+spec.loader.exec_module(sinew)
+import sinew.operators, sinew.panels, sinew.addon
+print(len(sinew.classes()))
+"""
+
+
+def test_operators_import_before_addon():
+    """No import cycle between registration and what it registers: a fresh interpreter imports the
+    operators (which use the addon's runner) first."""
+    import subprocess
+    import sys
+    done = subprocess.run([sys.executable, "-c", _OPERATORS_FIRST, str(REPO)], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout.split()[-1]) > 20
 
 
 def test_import_real_manifest(scene):
@@ -91,7 +119,7 @@ def test_smooth_operator_volume_order_groups_and_undo(scene):
 def test_transforms_and_unit_scale_are_applied(scene, sinew):
     """A rotated, scaled, parented object in a millimetre scene reads the same world millimetres."""
     from importlib import import_module
-    meshdata = import_module(MODULE + ".addon.meshdata")
+    meshdata = import_module(MODULE + ".addon.adapters.meshdata")
     import_manifest(LOWER_LEG)
     obj = scene.objects["popliteus_l"]
     reference, faces, _ = meshdata.read_mesh(obj, scene)
@@ -135,7 +163,7 @@ def test_operator_without_selection_changes_nothing(scene):
 
 def test_batch_command_on_real_manifest(sinew, tmp_path):
     from importlib import import_module
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     out = tmp_path / "run"
     assert cli.main(["run", str(LOWER_LEG), "--out", str(out), "--stages", "smooth"]) == 0
     report = json.loads((out / "report.json").read_text())
@@ -161,7 +189,7 @@ def test_batch_command_on_real_manifest(sinew, tmp_path):
 
 def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
     from importlib import import_module
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n")
     manifest = {"format": "sinew-dataset/1", "name": "bad", "units": "mm", "superior": "+z", "objects": [
         {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")},
@@ -184,7 +212,7 @@ def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
 
 def test_cohort_of_manifests_runs_each_in_its_own_process(sinew, tmp_path):
     from importlib import import_module
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     sources = []
     for name in ("subject_a", "subject_b"):
         manifest = {"format": "sinew-dataset/1", "name": name, "units": "mm", "superior": "+z", "objects": [
@@ -245,7 +273,7 @@ def test_every_icon_the_interface_draws_exists(sinew):
     import re
     from pathlib import Path
     root = Path(sinew.__file__).parent
-    used = {stage.icon for stage in sinew.addon.stages.STAGES}
+    used = {stage.icon for stage in sinew.addon.pipeline.stages.STAGES}
     for path in list((root / "panels").glob("*.py")) + list((root / "operators").glob("*.py")):
         used |= set(re.findall(r'icon="([A-Z0-9_]+)"', path.read_text()))
     icons = set(bpy.types.UILayout.bl_rna.functions["operator"].parameters["icon"].enum_items.keys())

@@ -34,7 +34,7 @@ def cli(*args):
     """``sinew run ...`` in this process: (exit code, stdout, stderr) of Sinew's own lines."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = import_module(MODULE + ".addon.cli").main([str(a) for a in args])
+        code = import_module(MODULE + ".addon.pipeline.cli").main([str(a) for a in args])
     return code, out.getvalue(), err.getvalue()
 
 
@@ -225,7 +225,7 @@ def test_force_rerun_of_another_manifest_replaces_only_the_old_outputs(sinew, tm
 def test_internal_error_exit_3_traceback_in_out(sinew, tmp_path, fast_params, monkeypatch):
     """A bug (here: the surface writer raising what no input can make it raise) is exit code 3,
     one line, the traceback in OUT/sinew-error.log; the rerun is not refused for that log."""
-    batch = import_module(MODULE + ".addon.batch")
+    batch = import_module(MODULE + ".addon.pipeline.batch")
     manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
     out = tmp_path / "out"
 
@@ -312,7 +312,7 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
     """A .blend's objects keep their names in the scene's file only: what is written, and the
     attachment groups pointing at a renamed bone, take the output_names() names."""
     import bpy
-    meshdata = import_module(MODULE + ".addon.meshdata")
+    meshdata = import_module(MODULE + ".addon.adapters.meshdata")
     bone_v, bone_f = hostile.icosphere(12.0, 1)
     bone = meshdata.new_mesh_object("Tibia L", scene, bone_v, bone_f, scene.collection)
     bone.sinew.role, bone.sinew.kind = "bone", "surface"

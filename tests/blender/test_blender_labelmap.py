@@ -30,7 +30,7 @@ def labelmap_run(sinew, tmp_path_factory):
     (work / "leg.tsv").write_text("value\tname\n" + "".join(f"{i + 1}\t{n}\n" for i, n in enumerate(scene.names)))
     (work / "coarse.toml").write_text(COARSE)
     out = work / "out"
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     code = cli.main(["run", str(work / "leg.nii.gz"), "--out", str(out), "--params", str(work / "coarse.toml"),
                      "--workers", "2"])
     return scene, out, json.loads((out / "report.json").read_text()), code
@@ -115,7 +115,7 @@ def test_bad_label_map_is_one_line_and_exit_2(sinew, tmp_path, capsys, case):
         source.write_bytes(b"\x1f\x8b" + bytes(40))
     elif case == "empty_folder":
         source.mkdir()
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     out = tmp_path / "out"
     assert cli.main(["run", str(source), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -19,7 +19,7 @@ def inp_tetrahedra(path):
 
 
 def test_batch_on_the_phantom(sinew, tmp_path):
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     out = tmp_path / "phantom"
     assert cli.main(["run", "phantom", "--out", str(out), "--workers", "2"]) == 0
     report = json.loads((out / "report.json").read_text())

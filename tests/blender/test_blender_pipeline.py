@@ -22,7 +22,7 @@ def select(scene, objects):
 
 def world(obj, scene):
     from importlib import import_module
-    return import_module(MODULE + ".addon.meshdata").read_mesh(obj, scene)[:2]
+    return import_module(MODULE + ".addon.adapters.meshdata").read_mesh(obj, scene)[:2]
 
 
 def solid(v, f):
@@ -122,7 +122,7 @@ def test_tet_meshing_runs_in_the_background_and_cancels_cleanly(phantom_scene):
     """What the Tetrahedralize operator does between its timer events, and on Esc."""
     import time
     from importlib import import_module
-    stages = import_module(MODULE + ".addon.stages")
+    stages = import_module(MODULE + ".addon.pipeline.stages")
     properties = import_module(MODULE + ".addon.properties")
     scene = phantom_scene
     scene.sinew.parameters.tet_backend = "tetwild"  # slow enough to cancel mid-way

@@ -17,7 +17,7 @@ LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 @pytest.fixture(scope="module")
 def lower_leg_run(sinew, tmp_path_factory):
     out = tmp_path_factory.mktemp("lower_leg")
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     code = cli.main(["run", str(LOWER_LEG), "--out", str(out), "--force", "--workers", "2"])
     return out, json.loads((out / "report.json").read_text()), code
 
@@ -76,7 +76,7 @@ def test_calculix_solves_the_exported_model(lower_leg_run):
 def test_batch_on_the_written_blend(lower_leg_run, tmp_path):
     """The cleaned .blend is itself an input: its objects carry their roles."""
     out, _, _ = lower_leg_run
-    cli = import_module(MODULE + ".addon.cli")
+    cli = import_module(MODULE + ".addon.pipeline.cli")
     again = tmp_path / "again"
     assert cli.main(["run", str(out / "vhf_lower_leg_l.blend"), "--out", str(again), "--stages", "smooth"]) == 0
     report = json.loads((again / "report.json").read_text())

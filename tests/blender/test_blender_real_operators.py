@@ -11,7 +11,7 @@ from core.mesh import topology
 
 def read(obj, scene):
     from importlib import import_module
-    return import_module(MODULE + ".addon.meshdata").read_mesh(obj, scene)[:2]
+    return import_module(MODULE + ".addon.adapters.meshdata").read_mesh(obj, scene)[:2]
 
 
 def last_report(scene):

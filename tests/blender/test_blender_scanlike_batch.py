@@ -23,7 +23,7 @@ def scan_run(sinew, tmp_path_factory):
     params = folder / "coarse.toml"
     params.write_text("[tetmesh]\n" + COARSE)
     out = folder / "out"
-    code = import_module(MODULE + ".addon.cli").main(
+    code = import_module(MODULE + ".addon.pipeline.cli").main(
         ["run", str(manifest), "--out", str(out), "--params", str(params), "--workers", "2"])
     return out, json.loads((out / "report.json").read_text()), code
 

@@ -97,7 +97,7 @@ def test_parameters_show_their_units_and_panels_start_closed(sinew):
     assert props["tendon_theta"].name == "Bottom angle θ (°)"
     assert props["smooth_volume_warning"].subtype == "PERCENTAGE"
     assert props["smooth_lambda"].name == "λ"
-    stage_panels = [getattr(bpy.types, f"SINEW_PT_stage_{stage.name}") for stage in sinew.addon.stages.STAGES]
+    stage_panels = [getattr(bpy.types, f"SINEW_PT_stage_{stage.name}") for stage in sinew.addon.pipeline.stages.STAGES]
     assert "DEFAULT_CLOSED" not in stage_panels[0].bl_options
     assert all("DEFAULT_CLOSED" in p.bl_options for p in stage_panels[1:])
 
@@ -201,7 +201,7 @@ def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
     """A Subdivision modifier the user added is part of the input: smoothing works on the subdivided
     surface, which becomes the object's mesh, and the modifier goes (one undo step brings it back)."""
     from core.smooth import taubin_smooth
-    meshdata = addon("addon.meshdata")
+    meshdata = addon("addon.adapters.meshdata")
     box = cube(scene)
     box.location = (0.05, 0.0, 0.0)  # the world transform is applied too (50 mm along x)
     raw_vertices = len(box.data.vertices)

@@ -29,7 +29,7 @@ def lower_leg(scene):
 
 
 def read(obj, scene):
-    return addon("addon.meshdata").read_mesh(obj, scene)[:2]
+    return addon("addon.adapters.meshdata").read_mesh(obj, scene)[:2]
 
 
 def worker_processes():
@@ -71,7 +71,7 @@ def test_smoothing_and_tendons_in_workers_equal_core(scene):
     assert {o.sinew.tendon_towards for o in objs} == {"calcaneus_l"}
     assert call(bpy.ops.sinew.generate_tendons) == {"FINISHED"}
     report = json.loads(scene.sinew.last_report)["objects"]
-    superior = addon("addon.scene_import").superior_of(scene)
+    superior = addon("addon.adapters.scene_import").superior_of(scene)
     top = foot_top(read(scene.objects["calcaneus_l"], scene)[0], superior)
     p = scene.sinew.parameters
     for o in objs:
@@ -126,7 +126,7 @@ def test_tendon_target_above_or_already_reached_changes_nothing(scene):
 
 def test_two_objects_smooth_in_parallel_workers(scene):
     lower_leg(scene)
-    stages, properties = addon("addon.stages"), addon("addon.properties")
+    stages, properties = addon("addon.pipeline.stages"), addon("addon.properties")
     scene.sinew.parameters.smooth_iterations = 4000  # about 1-2 s each
     objs = [scene.objects["soleus_l"], scene.objects["peroneus_longus_l"], scene.objects["popliteus_l"]]
     task = stages.WorkerTask("smooth", objs, scene, properties.parameters_of(scene), workers=2).start()
@@ -146,7 +146,7 @@ def test_two_objects_smooth_in_parallel_workers(scene):
 
 def test_a_cancelled_smooth_changes_nothing(scene):
     lower_leg(scene)
-    stages, properties = addon("addon.stages"), addon("addon.properties")
+    stages, properties = addon("addon.pipeline.stages"), addon("addon.properties")
     for operator in ("stages.SINEW_OT_smooth_surfaces", "stages.SINEW_OT_generate_tendons"):
         module, name = operator.split(".")
         assert issubclass(getattr(addon(f"operators.{module}"), name), addon("operators.stages").BackgroundStage)
@@ -173,7 +173,7 @@ def test_a_cancelled_smooth_changes_nothing(scene):
 
 def test_objects_deleted_or_edited_during_a_background_stage_are_not_written(scene):
     lower_leg(scene)
-    stages, properties = addon("addon.stages"), addon("addon.properties")
+    stages, properties = addon("addon.pipeline.stages"), addon("addon.properties")
     scene.sinew.parameters.smooth_iterations = 3000
     names = ["popliteus_l", "peroneus_longus_l", "tibialis_posterior_l"]
     objs = [scene.objects[n] for n in names]

@@ -10,7 +10,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..core.errors import SinewError
+from ...core.errors import SinewError
 from .scene_import import superior_of
 
 SHOWN_KINDS = ("surface", "attachment_hull", "tendon_hull", "cut_hull")

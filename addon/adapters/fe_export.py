@@ -3,13 +3,13 @@
 Node sets are computed here from the hulls (paper eq. 8), so the exported sets always match
 the hull objects the user sees, even if a hull was edited after meshing.
 """
-from ..core import hulls as core_hulls
-from ..core.errors import SinewError
-from ..core.export_calculix import write_inp
-from ..core.export_febio import write_feb
-from ..core.export_vtu import write_vtu
-from ..core.fe_model import FEModel, Part
-from . import stages
+from ...core import hulls as core_hulls
+from ...core.errors import SinewError
+from ...core.export_calculix import write_inp
+from ...core.export_febio import write_feb
+from ...core.export_vtu import write_vtu
+from ...core.fe_model import FEModel, Part
+from ..pipeline import stages
 from .scene_import import superior_of
 
 WRITERS = {"feb": write_feb, "inp": write_inp, "vtu": write_vtu}

@@ -6,7 +6,7 @@ Each object gets its role on ``obj.sinew.role``, its attachments as vertex group
 """
 import numpy as np
 
-from ..core.dataset import parse_axis
+from ...core.dataset import parse_axis
 from . import appearance
 from .meshdata import ATTACHMENT_PREFIX, TENDON_GROUP, collection, new_mesh_object, set_vertex_group
 

@@ -8,16 +8,16 @@ import sys
 import traceback
 from pathlib import Path
 
-from ..core import parameters as core_parameters
-from ..core.dataset import output_names
-from ..core.errors import (
+from ...core import parameters as core_parameters
+from ...core.dataset import output_names
+from ...core.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     SinewError,
     one_line,
 )
-from ..core.output_folder import ERROR_LOG
+from ...core.output_folder import ERROR_LOG
 
 
 class _Parser(argparse.ArgumentParser):
@@ -70,7 +70,7 @@ import bpy
 module = sys.argv[1]
 if module not in bpy.context.preferences.addons:
     bpy.ops.preferences.addon_enable(module=module)
-sys.exit(importlib.import_module(module + ".addon.cli").main(sys.argv[2:]))
+sys.exit(importlib.import_module(module + ".addon.pipeline.cli").main(sys.argv[2:]))
 """
 
 
@@ -80,10 +80,10 @@ def _child_command(source, out, options):
     args = ["run", source, "--out", out, *options]
     if bpy.app.binary_path:  # a real Blender
         return [bpy.app.binary_path, "-b", "--command", "sinew", *args]
-    package = __package__.rsplit(".", 1)[0]
+    package = __package__.rsplit(".", 2)[0]
     if package.startswith("bl_ext."):  # installed extension in the bpy module
         return [sys.executable, "-c", _CHILD_BOOT, package, *args]
-    runner = Path(__file__).resolve().parents[1] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
+    runner = Path(__file__).resolve().parents[3] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
     return [sys.executable, str(runner), *args]
 
 

@@ -16,21 +16,22 @@ from pathlib import Path
 
 import bpy
 
-from ..core import parameters as core_parameters
-from ..core import workers as core_workers
-from ..core.dataset import load_manifest, output_names
-from ..core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
-from ..core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
-from ..core.mesh import summary
-from ..core.output_folder import REPORT, OutputFolder
-from ..core.phantom import make_phantom
-from ..core.self_intersections import find_self_intersections
-from ..core.surface_io import atomic_write, write_ply
-from ..core.volume_io import volume_kind
-from . import fe_export, preview, stages
-from .meshdata import ATTACHMENT_PREFIX, read_mesh
+from ...core import parameters as core_parameters
+from ...core import workers as core_workers
+from ...core.dataset import load_manifest, output_names
+from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
+from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
+from ...core.mesh import summary
+from ...core.output_folder import REPORT, OutputFolder
+from ...core.phantom import make_phantom
+from ...core.self_intersections import find_self_intersections
+from ...core.surface_io import atomic_write, write_ply
+from ...core.volume_io import volume_kind
+from ..adapters import fe_export, preview
+from ..adapters.meshdata import ATTACHMENT_PREFIX, read_mesh
+from ..adapters.scene_import import import_dataset
+from . import stages
 from .native_log import LOG_NAME, native_output_to
-from .scene_import import import_dataset
 
 #: the stages in pipeline order (paper Fig. 1, ``stages.STAGES``), then the export of the FE model
 PIPELINE = stages.ORDER + ("export",)

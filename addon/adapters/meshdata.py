@@ -17,7 +17,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from ..core.errors import SinewError
+from ...core.errors import SinewError
 
 ATTACHMENT_PREFIX = "attachment:"
 TENDON_GROUP = "tendon"

@@ -22,22 +22,22 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from ..core import hulls as core_hulls
-from ..core import overlaps as core_overlaps
-from ..core import repair as core_repair
-from ..core import self_intersections as core_self_intersections
-from ..core import smooth as core_smooth
-from ..core import tendons as core_tendons
-from ..core import tetmesh as core_tetmesh
-from ..core import workers as core_workers
-from ..core.errors import SinewError
-from ..core.parameters import PARAMETERS
-from ..core.mesh import vertex_adjacency_matrix
-from . import appearance
-from .meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
+from ...core import hulls as core_hulls
+from ...core import overlaps as core_overlaps
+from ...core import repair as core_repair
+from ...core import self_intersections as core_self_intersections
+from ...core import smooth as core_smooth
+from ...core import tendons as core_tendons
+from ...core import tetmesh as core_tetmesh
+from ...core import workers as core_workers
+from ...core.errors import SinewError
+from ...core.parameters import PARAMETERS
+from ...core.mesh import vertex_adjacency_matrix
+from ..adapters import appearance
+from ..adapters.meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
                        new_mesh_object, read_mesh, set_vertex_group, vertex_groups, write_coordinates, write_mesh)
-from .preferences import mesher_for
-from .scene_import import superior_of
+from ..adapters.scene_import import superior_of
+from ..preferences import mesher_for
 
 MIN_HULL_VERTICES = 4
 
