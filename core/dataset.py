@@ -19,7 +19,13 @@ from .mesh import as_surface
 from .surface_io import read_surface
 
 FORMAT = "sinew-dataset/1"
-ROLES = ("bone", "muscle", "tendon", "ligament", "cartilage")
+#: the roles that deform in the simulation (meshed with the muscle sizing, soft-tissue materials)
+SOFT_TISSUE_ROLES = ("muscle", "tendon", "ligament", "cartilage")
+ROLES = ("bone",) + SOFT_TISSUE_ROLES
+#: vertex groups / node sets: ``attachment:<bone>`` where a muscle attaches to a bone, ``tendon``
+#: the region of a muscle that is tendon (FORMAT.md's attachments and tendons)
+ATTACHMENT_PREFIX = "attachment:"
+TENDON_GROUP = "tendon"
 _UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _AXES = {"x": 0, "y": 1, "z": 2}
 #: the keys a manifest and its entries may have (a misspelt key would silently drop data)

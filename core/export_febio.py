@@ -31,10 +31,10 @@ from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_
                        prepare_solver_model, safe_name, solver_notes, summarize,
                        tet_volumes)
 from .surface_io import atomic_write
+from .repair import CUT_PREFIX as CUT
 from .tetmesh import tet_boundary_faces
 
 TIME_STEPS = 10
-CUT = "cut:"
 
 
 def _cut_faces(nodes, tets, node_ids):

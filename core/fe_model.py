@@ -18,15 +18,15 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .dataset import ATTACHMENT_PREFIX as ATTACHMENT
 from .dataset import ROLES
+from .dataset import SOFT_TISSUE_ROLES as SOFT_ROLES
+from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
 from .tetmesh import tet_element_quality, tet_volumes
 
 STAGE = "export"
 GRAVITY_MM_S2 = 9810.0
-SOFT_ROLES = ("muscle", "tendon", "ligament", "cartilage")
-ATTACHMENT = "attachment:"
-TENDON = "tendon"
 
 
 @dataclass(frozen=True)

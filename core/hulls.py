@@ -20,7 +20,11 @@ hull is always a closed solid; the grow offset then works as usual. An empty set
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+from .dataset import ATTACHMENT_PREFIX, TENDON_GROUP
 from .errors import SinewError
+from .parameters import BY_NAME
+
+GROW_MM = BY_NAME["hull_grow"].default
 
 FLAT_THICKNESS = 1e-3       # mm, half-thickness given to a flat / linear / point set
 _FLAT_RELATIVE = 1e-6       # a principal extent below this fraction of the largest counts as flat
@@ -28,7 +32,7 @@ _INSIDE_TOLERANCE = 1e-9    # mm; points on the hull surface count as inside
 _CHUNK = 1 << 20            # point-plane products evaluated per block (bounds memory)
 
 
-def region_hull(vertices, indices, *, grow=0.5, name=None):
+def region_hull(vertices, indices, *, grow=GROW_MM, name=None):
     """Grown convex hull of ``vertices[indices]``: ``(hv (h,3) float64, hf (k,3) int64)``, outward faces.
 
     ``grow`` is the raw offset in mm (paper: lambda); 0 gives the plain hull.
@@ -116,7 +120,7 @@ def node_sets(nodes, hulls, *, min_nodes=0):
 MIN_ATTACHMENT_NODES = 3
 
 
-def object_hulls(obj, *, vertices=None, grow=0.5):
+def object_hulls(obj, *, vertices=None, grow=GROW_MM):
     """Hulls of one :class:`core.dataset.SurfaceObject`: ``{"attachment:<bone>": [..], "tendon": [..]}``.
 
     ``vertices``: the smoothed positions in file order (default: ``obj.vertices``).
@@ -127,10 +131,10 @@ def object_hulls(obj, *, vertices=None, grow=0.5):
                          f"got {len(v)}", obj=obj.name, stage="hulls")
     out = {}
     for att in obj.attachments:
-        out.setdefault(f"attachment:{att.bone}", []).append(region_hull(v, att.vertices, grow=grow,
+        out.setdefault(f"{ATTACHMENT_PREFIX}{att.bone}", []).append(region_hull(v, att.vertices, grow=grow,
                                                                         name=obj.name))
     for tendon in obj.tendons:
-        out.setdefault("tendon", []).append(region_hull(v, tendon, grow=grow, name=obj.name))
+        out.setdefault(TENDON_GROUP, []).append(region_hull(v, tendon, grow=grow, name=obj.name))
     return out
 
 

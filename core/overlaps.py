@@ -20,9 +20,10 @@ import numpy as np
 
 from .errors import SinewError
 from .mesh import as_surface, signed_volume, vertex_normals
+from .parameters import BY_NAME
 
 STAGE = "overlaps"
-OFFSET_MM = 1.0
+OFFSET_MM = BY_NAME["overlap_offset"].default
 #: pieces of a cut object smaller than this are boolean slivers, not anatomy: dropped, counted
 MIN_PIECE_VOLUME_MM3 = 1.0
 #: an intersection volume at or below this counts as none (manifold3d works in doubles; its own

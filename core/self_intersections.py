@@ -665,7 +665,8 @@ def _flip_round(v, f, min_angle_deg, region):
     return f, int(sel.sum()), int(needle.sum()) - int(sel.sum())
 
 
-def clean_degenerate(vertices, faces, min_edge=0.5, min_angle_deg=0.01, *, region=None):
+def clean_degenerate(vertices, faces, min_edge=DEFAULT["degenerate_min_edge"],
+                     min_angle_deg=DEFAULT["degenerate_min_angle"], *, region=None):
     """Collapse edges shorter than ``min_edge`` (mm) to their midpoints, flip the longest edge of
     triangles with an angle below ``min_angle_deg``, and drop duplicated and opposite faces.
 
@@ -1144,7 +1145,8 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     return out_v, out_f
 
 
-def remove_self_intersections(vertices, faces, *, min_edge=0.5, min_angle_deg=0.01,
+def remove_self_intersections(vertices, faces, *, min_edge=DEFAULT["degenerate_min_edge"],
+                              min_angle_deg=DEFAULT["degenerate_min_angle"],
                               close_holes=DEFAULT["close_holes"],
                               min_piece_volume=DEFAULT["min_piece_volume"],
                               cut_flatness=DEFAULT["cut_flatness"], cut_min_area=DEFAULT["cut_min_area"],
@@ -1229,7 +1231,8 @@ def _orient_shells_outward(v, f):
     return f, int(wrong.sum())
 
 
-def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=0.5, min_angle_deg=0.01,
+def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=DEFAULT["degenerate_min_edge"],
+                               min_angle_deg=DEFAULT["degenerate_min_angle"],
                                close_holes=False, keep_cavities=True, name=None):
     """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged
     winding number is w_a - w_b, and resolve it as one self-intersecting surface with the seed on

@@ -53,20 +53,23 @@ from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
 from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
+from .parameters import BY_NAME
 from .self_intersections import find_self_intersections
 
 STAGE = "tendon"
-THETA_DEG = 60.0
-ROW_SPACING_MM = 2.0
-MIN_END_WIDTH_MM = 8.0  # the taper stops here: the muscle tet sizing (facets up to 5 mm) must resolve it
-#: Taubin iterations for the new part: the paper's 1000 (Appendix B); ~0.5 s on a 185 mm tendon
-SMOOTH_ITERATIONS = 1000
+# the defaults are the parameter table's (core.parameters)
+THETA_DEG = BY_NAME["tendon_theta"].default
+ROW_SPACING_MM = BY_NAME["tendon_row_spacing"].default
+#: the taper stops here: the muscle tet sizing (facets up to 5 mm) must resolve it
+MIN_END_WIDTH_MM = BY_NAME["tendon_min_end_width"].default
+#: Taubin iterations on the new part only (the rest of the muscle stays fixed)
+SMOOTH_ITERATIONS = BY_NAME["tendon_smooth_iterations"].default
 #: moved vertices this close (mm, along superior) to the foot's top form the foot attachment (the
 #: 2 mm the real manifests use for proximity attachments), plus the lowest vertex's neighbours
 #: so that a pointed bottom still gives a patch, not a single vertex
 ATTACHMENT_BAND_MM = 2.0
 #: transverse scale of the tendon's end relative to the muscle's cut; see the module docstring
-END_SCALE = 0.4
+END_SCALE = BY_NAME["tendon_end_scale"].default
 #: the cut plane goes through the widest gap between vertex heights this far below its target,
 #: so that no vertex lies on it and the split pieces are not needlessly thin
 _CUT_WINDOW_MM = 1.0

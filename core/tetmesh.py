@@ -95,7 +95,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .dataset import SOFT_TISSUE_ROLES
 from .errors import SinewError
+from .parameters import defaults
 from .mesh import (
     as_surface,
     face_components,
@@ -148,11 +150,6 @@ class Sizing:
 # (FEBio: rigid bodies; CalculiX: every bone node fixed), so their perturbation stops at 5 degrees:
 # run to the end on their coarse, flat-celled meshes it took 3-20 s per bone (tibia_l: 7 s of
 # 7.3 s) for 6-11 degrees; stopped at 5 it takes 0.03-0.2 s (without it: 2-6 degrees).
-MUSCLE_SIZING = Sizing(facet_size=5.0, facet_distance=0.5, cell_radius_edge=1.25, cell_size=3.0)
-BONE_SIZING = Sizing(facet_size=15.0, facet_distance=0.75, cell_radius_edge=4.0, cell_size=100.0,
-                     perturb_bound=5.0)
-
-
 def sizing_from_parameters(role, params):
     """The sizing of a role from a parameter table (core.parameters): ``bone_*`` for bones,
     ``muscle_*`` for the soft tissues."""
@@ -160,12 +157,17 @@ def sizing_from_parameters(role, params):
     return Sizing(**{f.name: params[f"{prefix}_{f.name}"] for f in fields(Sizing)})
 
 
+# The values are the parameter table's (core.parameters: muscle_*, bone_*).
+MUSCLE_SIZING = sizing_from_parameters("muscle", defaults())
+BONE_SIZING = sizing_from_parameters("bone", defaults())
+
+
 def sizing_for_role(role):
     """Table 1 sizing for a role. Tendons, ligaments and cartilage are soft tissue that deforms in
     the simulation, so they are meshed like muscle; only bones get the coarse bone sizing."""
     if role == "bone":
         return BONE_SIZING
-    if role in ("muscle", "tendon", "ligament", "cartilage"):
+    if role in SOFT_TISSUE_ROLES:
         return MUSCLE_SIZING
     raise SinewError(f"no tet sizing for role {role!r}", stage=STAGE)
 
@@ -897,7 +899,7 @@ def tet_quality(nodes, tets):
 # --- isolation in a worker process ---------------------------------------------------------------
 
 #: estimated tets above this refuse the object before meshing (parameter tet_max_count)
-MAX_TETS = 2_000_000
+MAX_TETS = defaults()["tet_max_count"]
 #: gmsh's tets at edge a per volume a^3 / (6 sqrt 2) of a regular tet of that edge (its tets are
 #: larger than regular ones: measured 0.51-0.55 on spheres of radius 12-20 mm at edges of 3-5 mm)
 TETS_PER_REGULAR_TET = 0.55

@@ -17,11 +17,9 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
+from ...core.dataset import ATTACHMENT_PREFIX, TENDON_GROUP  # noqa: F401  (the stages import them from here)
 from ...core.errors import SinewError
-
-ATTACHMENT_PREFIX = "attachment:"
-TENDON_GROUP = "tendon"
-CUT_PREFIX = "cut:"    # caps where the scan's field of view cut a structure (core.repair)
+from ...core.repair import CUT_PREFIX  # noqa: F401  (caps where the scan's field of view cut a structure)
 
 
 def mm_per_unit(scene):
