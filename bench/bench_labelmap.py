@@ -65,7 +65,7 @@ def main():
                           for (n, _, _), s in zip(masks, surfaces)])
         row = [f"{spacing[0]:g}x{spacing[1]:g}x{spacing[2]:g} mm", int(scene.data.size), t_ours,
                sum(len(s.faces) for s in surfaces), round(float(d_ours), 3)]
-        for name, run in others.items():
+        for run in others.values():
             t_peer, results = best_of(lambda run=run, masks=masks: [run(np.pad(m, 1)) for _, m, _ in masks])
             placed = [_placed(np.asarray(v, float), np.asarray(f), scene.affine, o)
                       for (_, _, o), (v, f) in zip(masks, results)]

@@ -9,9 +9,10 @@ The whole leg goes through every stage, tet meshing with CGAL (62 objects, ~20 s
 sliver perturbation at 5 degrees; ``--skip-leg-tetmesh`` stops before it).
 Each stage runs in a fresh process on the previous stage's output, so its peak RSS is its own
 (interpreter and libraries included: the baseline row); headless end to end is the sum of the
-stage times and the largest stage peak. Tet meshing here is sequential on one core; the end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker
-processes), timed with its whole process tree's memory. ``--quick``: three objects of the
-manifest, fewer smoothing steps, coarse tets, no whole leg, no batch run.
+stage times and the largest stage peak. Tet meshing here is sequential on one core; the
+end-to-end ``./sinew run ... --workers N`` row is the real batch (Blender, N worker processes),
+timed with its whole process tree's memory. ``--quick``: three objects of the manifest, fewer
+smoothing steps, coarse tets, no whole leg, no batch run.
 
 Issue 7's goal: vhf_lower_leg_l end to end under 2 minutes on 2 cores, peak memory under 4 GB.
 """
@@ -262,7 +263,7 @@ def bench_dataset(source, label, timeout, tet_backend=None, stages=STAGES):
         rows.append(["end to end (sum of stages, max RSS)", e2e[0], e2e[1], rows[-1][3], rows[-1][4], ""])
     print_table(["stage", "time s", "peak RSS MB", "objects", "triangles", "note"], rows,
                 title=f"{label}: each stage in a fresh process (headless core)")
-    for name, why in failed.items():
+    for why in failed.values():
         print(f"  failed/skipped: {why}")
     return e2e
 

@@ -18,7 +18,7 @@ Python tuned for small inputs (no per-call set-up beyond a few dicts), not a gen
 - A constraint crossing another one away from a given point raises :class:`ConstraintsCross`
   (CGAL would insert the crossing as a new vertex).
 """
-from typing import Sequence
+from collections.abc import Sequence
 
 _EPS = 2.0 ** -53
 _CCW_BOUND = (3.0 + 16.0 * _EPS) * _EPS       # Shewchuk's ccwerrboundA

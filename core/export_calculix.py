@@ -48,7 +48,8 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 
     ``flavour`` is ``"calculix"`` or ``"abaqus"`` (see the module docstring). ``solver`` is
-    CalculiX's *STATIC equation solver, ``"ITERATIVE CHOLESKY"`` when not given. The default preconditioned conjugate gradient
+    CalculiX's *STATIC equation solver, ``"ITERATIVE CHOLESKY"`` when not given. The default
+    preconditioned conjugate gradient
     needs a fraction of a direct solver's memory and time on these models (144k tets with
     tendon elements 10^4 times stiffer than muscle: 3.5 s / 130 MB against SPOOLES's 23 s /
     1 GB, same displacements to 2e-5 mm); ``"SPOOLES"`` is the direct fallback."""
@@ -145,4 +146,5 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
                         summarize(asm), left_out,
                         notes=["bones and attachment nodes fixed (*BOUNDARY 1-3)",
                                "soft tissue linear elastic (neo-Hookean small-strain E, v)",
-                               f"{flavour} flavour" + (f", equation solver {solver}" if solver else "")] + solver_notes(asm))
+                               f"{flavour} flavour" + (f", equation solver {solver}" if solver else "")]
+                     + solver_notes(asm))

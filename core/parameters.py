@@ -83,7 +83,8 @@ PARAMETERS = (
               "CGAL Mesh_3, only where the optional cgal package is installed)",
               choices=("auto", "gmsh", "cgal", "tetwild")),
     Parameter("muscle_facet_angle", 30.0, "tetmesh", "Facet angle", "Lower bound of surface facet angles "
-              "(degrees) for soft tissue (CGAL; gmsh's remeshed triangles are near-equilateral anyway)", 1.0, 30.0, unit="°"),
+              "(degrees) for soft tissue (CGAL; gmsh's remeshed triangles are near-equilateral anyway)", 1.0, 30.0,
+              unit="°"),
     Parameter("muscle_facet_size", 5.0, "tetmesh", "Facet size", "Upper bound of the surface triangles' "
               "circumradius (mm) for soft tissue", 0.1, 1000.0, unit="mm"),
     Parameter("muscle_facet_distance", 0.5, "tetmesh", "Facet distance", "Upper bound of the distance (mm) "

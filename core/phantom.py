@@ -81,7 +81,8 @@ def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None, cap_rin
     faces = np.concatenate([quads, cap0, cap1]).astype(np.int64)
     # orient outward: the sign of the enclosed volume decides
     p = vertices[faces]
-    vol = np.einsum("ij,ij->i", p[:, 0] - centre.mean(0), np.cross(p[:, 1] - centre.mean(0), p[:, 2] - centre.mean(0))).sum()
+    c = centre.mean(0)
+    vol = np.einsum("ij,ij->i", p[:, 0] - c, np.cross(p[:, 1] - c, p[:, 2] - c)).sum()
     if vol < 0:
         faces = faces[:, ::-1].copy()
     return vertices, faces
@@ -121,7 +122,8 @@ def make_phantom(seed=0):
 
     # soleus: behind tibia and fibula, bottom end 105 mm above the foot bone's top
     t = np.linspace(0, 1, 120)
-    sol_c = np.stack([14 + 0 * t, -35 + 0 * t, SOLEUS_BOTTOM_Z + 7 + t * (333 - SOLEUS_BOTTOM_Z)], 1)  # +7: the rounded end
+    # +7: the rounded end
+    sol_c = np.stack([14 + 0 * t, -35 + 0 * t, SOLEUS_BOTTOM_Z + 7 + t * (333 - SOLEUS_BOTTOM_Z)], 1)
     sol_r = np.stack([_belly(t, 16, 6), _belly(t, 26, 8)], 1)  # (along y, along x)
     sol_v, sol_f = swept_tube(sol_c, sol_r, noise=NOISE_MM, rng=rng)
 
@@ -144,7 +146,8 @@ def make_phantom(seed=0):
         d = _distance_to_tube(verts, *axis_data)
         return np.flatnonzero((d < ATTACH_DISTANCE_MM) & (verts[:, 2] > zmin) & (verts[:, 2] < zmax))
 
-    sol_att = [Attachment("tibia", near(sol_v, tib_axis, zmin=250)), Attachment("fibula", near(sol_v, fib_axis, zmin=250))]
+    sol_att = [Attachment("tibia", near(sol_v, tib_axis, zmin=250)),
+               Attachment("fibula", near(sol_v, fib_axis, zmin=250))]
     ta_att = [Attachment("tibia", near(ta_v, tib_axis, zmin=280))]
     gas_att = [Attachment("tibia", np.flatnonzero(gas_v[:, 2] > 420))]  # its femur is not in the phantom
     ta_tendon = [np.flatnonzero(ta_v[:, 2] < 135)]

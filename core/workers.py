@@ -95,7 +95,7 @@ for line in iter(sys.stdin.readline, ""):
     os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
 if orphaned():
     shutil.rmtree(job, ignore_errors=True)
-""" % {"poll": PARENT_POLL_S}
+""".replace("%(poll)r", repr(PARENT_POLL_S))
 
 
 class Worker:

@@ -148,7 +148,8 @@ def _stl_binary(value):
 
 def _off_sphere(folder, name):
     v, f = icosphere(6.0, 1, centre=(-40.0, 0.0, 0.0))
-    text = [f"OFF\n{len(v)} {len(f)} 0"] + [f"{x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"3 {a} {b} {c}" for a, b, c in f]
+    text = ([f"OFF\n{len(v)} {len(f)} 0"] + [f"{x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+            + [f"3 {a} {b} {c}" for a, b, c in f])
     (Path(folder) / f"{name}.off").write_text("\n".join(text) + "\n")
     return f"{name}.off"
 

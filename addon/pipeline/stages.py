@@ -34,8 +34,9 @@ from ...core.errors import SinewError
 from ...core.parameters import PARAMETERS
 from ...core.mesh import vertex_adjacency_matrix
 from ..adapters import appearance
-from ..adapters.meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection, keep_original,
-                       new_mesh_object, read_mesh, set_vertex_group, vertex_groups, write_coordinates, write_mesh)
+from ..adapters.meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection,
+                                 keep_original, new_mesh_object, read_mesh, set_vertex_group, vertex_groups,
+                                 write_coordinates, write_mesh)
 from ..adapters.scene_import import superior_of
 from ..preferences import mesher_for
 

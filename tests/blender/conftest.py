@@ -62,7 +62,8 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.every_blender)
     # a renamed test must not silently drop out of the second Blender's run
     files = {name for name, _ in collected}
-    missing = [f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests if (f, t) not in collected]
+    missing = [f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests
+               if (f, t) not in collected]
     narrowed = config.getoption("-k") or config.getoption("--deselect") or any("::" in a for a in config.args)
     if missing and not narrowed:
         raise pytest.UsageError(f"EVERY_BLENDER in tests/blender/conftest.py names missing tests: {missing}")

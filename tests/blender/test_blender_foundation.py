@@ -45,7 +45,8 @@ def test_registers_and_unregisters_twice(sinew):
 _OPERATORS_FIRST = """
 import importlib.util, sys
 import bpy
-spec = importlib.util.spec_from_file_location("sinew", sys.argv[1] + "/__init__.py", submodule_search_locations=[sys.argv[1]])
+spec = importlib.util.spec_from_file_location("sinew", sys.argv[1] + "/__init__.py",
+                                              submodule_search_locations=[sys.argv[1]])
 sinew = importlib.util.module_from_spec(spec)
 sys.modules["sinew"] = sinew
 spec.loader.exec_module(sinew)

@@ -248,7 +248,8 @@ def problems(draw):
     segments = []
     for _ in range(draw(st.integers(0, 10))):
         a = rng.randrange(len(points))
-        near = sorted(range(len(points)), key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2)
+        near = sorted(range(len(points)),
+                      key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2)
         segments.append((a, near[rng.randint(1, min(4, len(points) - 1))]))
     return points, segments
 

@@ -312,7 +312,7 @@ def test_inp_is_consistent(tmp_path):
     # tendon elements get the tendon material, which is stiffer than muscle
     assert len(elsets["SOLEUS_L_TENDON"]) == result.parts["soleus_l"]["tendon_elements"] > 0
     elastic = {}
-    for k, (kw, data) in enumerate(blocks):
+    for k, (kw, _) in enumerate(blocks):
         if kw.upper().startswith("*MATERIAL"):
             elastic[_opt(kw, "NAME")] = float(blocks[k + 1][1][0].split(",")[0])
     assert elastic["TENDON"] > elastic["MUSCLE"]

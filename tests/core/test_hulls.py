@@ -111,7 +111,8 @@ def test_node_sets_on_a_cylinder_tet_mesh_match_an_independent_check():
     g = np.mgrid[-10:10.1:1.25, -10:10.1:1.25, 0:60.1:1.5].reshape(3, -1).T
     nodes = g[np.hypot(g[:, 0], g[:, 1]) <= 10.0]
     ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
-    ring = lambda z, r=10.0: np.c_[r * np.cos(ang), r * np.sin(ang), np.full(len(ang), z)]
+    def ring(z, r=10.0):
+        return np.c_[r * np.cos(ang), r * np.sin(ang), np.full(len(ang), z)]
     surface = np.concatenate([ring(z) for z in np.arange(0, 60.1, 2.0)])
     top = np.flatnonzero(surface[:, 2] >= 52)          # attachment: the top 8 mm of the wall
     side = np.flatnonzero((surface[:, 2] <= 10) & (surface[:, 0] > 5))  # tendon: a patch low on +x

@@ -84,8 +84,8 @@ def positive_volume(v, f, h):
         l1 = ((X - x0) * (y2 - y0) - (x2 - x0) * (Y - y0)) / det
         l2 = ((x1 - x0) * (Y - y0) - (X - x0) * (y1 - y0)) / det
         ok = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
-        I, J = (g.ravel() for g in np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij"))
-        rays.append((I * len(ys) + J)[ok])
+        ii, jj = (g.ravel() for g in np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij"))
+        rays.append((ii * len(ys) + jj)[ok])
         zs.append((z0 + l1 * (z1 - z0) + l2 * (z2 - z0))[ok])
         steps.append(np.full(ok.sum(), -np.sign(n_z)))
     ray, z, step = np.concatenate(rays), np.concatenate(zs), np.concatenate(steps)
@@ -281,8 +281,8 @@ def test_subtraction_matches_manifold3d():
     out_v, out_f, res = subtract_by_region_growing(va, fa, vb, fb)
     assert_closed_manifold(out_v, out_f)
     assert res.pairs_before > 0
-    to_m = lambda v, f: manifold3d.Manifold(manifold3d.Mesh(vert_properties=v.astype(np.float32),
-                                                            tri_verts=f.astype(np.uint32)))
+    def to_m(v, f):
+        return manifold3d.Manifold(manifold3d.Mesh(vert_properties=v.astype(np.float32), tri_verts=f.astype(np.uint32)))
     expected = (to_m(va, fa) - to_m(vb, fb)).volume()
     assert mesh.signed_volume(out_v, out_f) == pytest.approx(expected, rel=0.005)
     # nothing of the result is inside S_b

@@ -168,7 +168,8 @@ def test_capsule_above_box_foot(theta, end_scale):
     foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
     top = foot_top(foot, Z)
     assert top == 5.0
-    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale, min_end_width=0.0)
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale,
+                              min_end_width=0.0)
     assert r.status == "generated" and r.end_scale == end_scale
     check_generated(v0, f0, v, f, r, top, Z)
     # the added volume (smoothing aside): the loop's cross-section swept over the drop, its area
@@ -205,8 +206,8 @@ def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     # includes the points where the cut crosses the dimple's walls, so compared with the straight
     # extrusion (same topology) rather than with the input
     moved = np.setdiff1d(np.unique(f[r.bottom_faces]), r.rows[-1])
-    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0, min_end_width=0.0,
-                                              smooth_iterations=0)
+    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0,
+                                              min_end_width=0.0, smooth_iterations=0)
     np.testing.assert_array_equal(f, f_straight)
     np.testing.assert_allclose(v[moved, 2], straight[moved, 2], atol=1e-9)
     np.testing.assert_allclose(v[moved, :2] - centre[:2], end_scale * (straight[moved, :2] - centre[:2]),

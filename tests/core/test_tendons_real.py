@@ -55,7 +55,7 @@ def pipeline():
 def test_tendons_are_tapered(pipeline):
     ds, top, generated, _, _ = pipeline
     s = ds.superior
-    for name, (v, f, r) in generated.items():
+    for v, f, r in generated.values():
         assert r.status == "generated" and END_SCALE <= r.end_scale <= 1.0
         loop, end = v[r.rows[0]], v[r.rows[-1]]
         across = end - np.outer(end @ s, s)

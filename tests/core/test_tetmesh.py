@@ -337,8 +337,9 @@ def test_gmsh_loads_from_the_layout_blender_extracts(tmp_path):
     import os
     import shutil
     prefix = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(gmsh_spec.origin))))
-    libraries = glob.glob(os.path.join(prefix, "lib", "*gmsh*.so*")) + glob.glob(os.path.join(prefix, "lib", "*gmsh*.dylib")) \
-        + glob.glob(os.path.join(prefix, "Lib", "gmsh-*.dll"))
+    libraries = (glob.glob(os.path.join(prefix, "lib", "*gmsh*.so*"))
+                 + glob.glob(os.path.join(prefix, "lib", "*gmsh*.dylib"))
+                 + glob.glob(os.path.join(prefix, "Lib", "gmsh-*.dll")))
     if not libraries:
         pytest.skip("gmsh's library is not in <prefix>/lib")
     site = tmp_path / "site-packages"
@@ -404,7 +405,8 @@ def test_cgal_real_surfaces(name, sizing, elements):
     assert elements[0] < len(tets) < elements[1]
     assert result.min_dihedral_deg > 3
     d = result.as_dict()
-    assert d["surface_volume_mm3"] == pytest.approx(signed_volume(v, f)) and d["sizing"]["cell_size"] == sizing.cell_size
+    assert d["surface_volume_mm3"] == pytest.approx(signed_volume(v, f))
+    assert d["sizing"]["cell_size"] == sizing.cell_size
 
 
 @needs_cgal
