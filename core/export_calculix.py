@@ -24,7 +24,7 @@ import numpy as np
 from .errors import SinewError
 from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
                        prepare_solver_model, safe_name, solver_notes, summarize)
-from .surface_io import atomic_write
+from .atomic import atomic_write
 
 MAX_NAME = 80
 SOLVERS = ("ITERATIVE CHOLESKY", "SPOOLES", "PARDISO", "ITERATIVE SCALING")

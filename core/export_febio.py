@@ -30,7 +30,7 @@ from .errors import SinewError
 from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
                        prepare_solver_model, safe_name, solver_notes, summarize,
                        tet_volumes)
-from .surface_io import atomic_write
+from .atomic import atomic_write
 from .repair import CUT_PREFIX as CUT
 from .tetmesh import tet_boundary_faces
 

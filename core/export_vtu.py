@@ -23,7 +23,7 @@ import numpy as np
 
 from .dataset import ROLES
 from .fe_model import ExportResult, assemble, summarize
-from .surface_io import atomic_write
+from .atomic import atomic_write
 
 VTK_TETRA = 10
 _VTK_TYPE = {np.dtype("float64"): "Float64", np.dtype("int64"): "Int64", np.dtype("int32"): "Int32",

@@ -30,7 +30,8 @@ from . import parameters as core_parameters
 from .dataset import FORMAT, ROLES, Attachment, Dataset, SurfaceObject
 from .errors import SinewError, one_line
 from .mesh import face_components, signed_volume, vertex_adjacency_matrix
-from .surface_io import atomic_write, write_ply
+from .atomic import atomic_write
+from .surface_io import write_ply
 from .volume_io import read_volume, volume_kind
 
 STAGE = "import"

@@ -19,8 +19,10 @@ import manifold3d as m3
 import numpy as np
 
 from .errors import SinewError
-from .mesh import as_surface, signed_volume, vertex_normals
+from .mesh import as_surface, signed_volume, vertex_normals, winding_numbers
 from .parameters import BY_NAME
+from .self_intersections import (clean_degenerate, find_self_intersections, remove_self_intersections,
+                                 subtract_by_region_growing)
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -171,10 +173,6 @@ def _intersection_volume(x, y):
 def _fallback(a, b_offset):
     """Region-growing subtraction (paper 3.6) when manifold3d rejected one of the inputs."""
     try:
-        from .self_intersections import subtract_by_region_growing
-    except ImportError:
-        return None, "the region-growing fallback (self-intersection stage) is not available"
-    try:
         # holes are the usual reason manifold3d refused; the fallback closes them (paper 3.6)
         v, f, _ = subtract_by_region_growing(a.v, a.f, b_offset.v, b_offset.f, close_holes=True)
     except SinewError as err:
@@ -320,7 +318,6 @@ def _clean_cut(a, original_vertices, record):
     more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle
     cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
     input), then self-intersection removal, so the tet mesher gets a clean surface."""
-    from .self_intersections import clean_degenerate, find_self_intersections, remove_self_intersections
     rows = np.dtype((np.void, 3 * 8))
     original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
     made_by_cut = ~np.isin(np.ascontiguousarray(a.v, dtype=np.float64).view(rows).ravel(), original)
@@ -406,7 +403,6 @@ def _enclosing_pieces(pieces, volumes):
     outers = [i for i in np.argsort(volumes) if volumes[i] >= 0]  # smallest first: the innermost
     if len(outers) == len(pieces):
         return owner
-    from .self_intersections import winding_numbers
     arrays = {i: _arrays(pieces[i]) for i in outers}
     for j in np.flatnonzero(volumes < 0):
         point = _arrays(pieces[j])[0][:1]

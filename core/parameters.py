@@ -205,7 +205,7 @@ def load_toml(path):
 
 def save_toml(path, values):
     """Write parameters grouped by stage (a preset file ``load_toml`` reads back)."""
-    from .surface_io import atomic_write
+    from .atomic import atomic_write
     lines = []
     for stage in dict.fromkeys(p.stage for p in PARAMETERS):
         lines.append(f"[{stage}]")

@@ -32,6 +32,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from . import mesh
+from .mesh import winding_numbers
 from .cdt import ConstraintsCross, OutsideTriangle, triangulate
 from .repair import RepairResult, repair_surface
 from .errors import SinewError
@@ -737,35 +738,7 @@ def _prepare(v, f, close_holes, name, min_piece_volume=0.0, cut_flatness=DEFAULT
 
 
 # ----------------------------------------------------------------------------------------------
-# winding numbers, seed
-
-
-def winding_numbers(vertices, faces, points, *, skip_face=None):
-    """Generalised winding number of a triangle surface at points (van Oosterom-Strackee).
-
-    ``skip_face`` (one face index per point, or -1) leaves that face out of the sum for that point.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    q = np.atleast_2d(np.asarray(points, dtype=np.float64))
-    tri = v[f]
-    out = np.empty(len(q))
-    chunk = max(1, 300_000 // max(len(f), 1))   # ~50 MB of temporaries per chunk
-    for s in range(0, len(q), chunk):
-        d = tri[None, :, :, :] - q[s:s + chunk, None, None, :]
-        length = np.linalg.norm(d, axis=3)
-        a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
-        la, lb, lc = length[:, :, 0], length[:, :, 1], length[:, :, 2]
-        num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
-               + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
-        omega = 2.0 * np.arctan2(num, den)
-        if skip_face is not None:
-            sk = np.asarray(skip_face)[s:s + chunk]
-            rows = np.flatnonzero(sk >= 0)
-            omega[rows, sk[rows]] = 0.0
-        out[s:s + chunk] = omega.sum(axis=1) / (4.0 * np.pi)
-    return out
+# the seed (winding numbers: core.mesh)
 
 
 def _inside_out(v, f):

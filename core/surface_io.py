@@ -5,34 +5,18 @@ merge, reorder or drop vertices (unlike most importers). Writers go through a te
 name and a rename, so a file is never half-written.
 """
 import errno
-import os
 import stat
 import struct
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write
 from .errors import SinewError
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
               "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-
-
-@contextmanager
-def atomic_write(path, mode="wb"):
-    """Open ``path.tmp`` for writing and rename it to ``path`` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, mode) as fh:
-            yield fh
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 #: refuse before reading: more vertices or faces than this (the whole left leg has 1 M triangles),

@@ -106,6 +106,7 @@ from .mesh import (
     signed_volume,
     topology,
     unique_edges,
+    winding_numbers,
 )
 
 STAGE = "tetmesh"
@@ -688,7 +689,6 @@ def shell_groups(vertices, faces):
 def shell_nesting(vertices, faces):
     """``(label (m,) component of each face, groups)``: one list of components per outer shell,
     the outer shell first, then the shells nested inside it (cavities, islands in them)."""
-    from .self_intersections import winding_numbers
     n, label = face_components(faces)
     if n == 1:
         return label, [[0]]

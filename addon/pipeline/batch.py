@@ -25,7 +25,8 @@ from ...core.mesh import summary
 from ...core.output_folder import REPORT, OutputFolder
 from ...core.phantom import make_phantom
 from ...core.self_intersections import find_self_intersections
-from ...core.surface_io import atomic_write, write_ply
+from ...core.atomic import atomic_write
+from ...core.surface_io import write_ply
 from ...core.volume_io import volume_kind
 from ..adapters import fe_export, preview
 from ..adapters.meshdata import ATTACHMENT_PREFIX, read_mesh
