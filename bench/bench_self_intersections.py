@@ -23,7 +23,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import best_of, cgal_triangulate, parse_args, print_table, ratio, read_real  # noqa: E402
 
-import core.self_intersections as si  # noqa: E402
+from core.self_intersections import arrangement as si  # noqa: E402  (the split step, patched below)
 from core import mesh  # noqa: E402
 from core.self_intersections import find_self_intersections, remove_self_intersections  # noqa: E402
 

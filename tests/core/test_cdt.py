@@ -344,9 +344,9 @@ def test_real_cases_match_cgal_face_by_face_and_whole(case, monkeypatch):
         compared.append(True)
         return ours
 
-    monkeypatch.setattr(si, "triangulate", both)
+    monkeypatch.setattr(si.arrangement, "triangulate", both)
     v_ours, f_ours, res_ours = si.remove_self_intersections(v, f)
-    monkeypatch.setattr(si, "triangulate", cgal_triangulate)
+    monkeypatch.setattr(si.arrangement, "triangulate", cgal_triangulate)
     v_cgal, f_cgal, res_cgal = si.remove_self_intersections(v, f)
     assert res_ours.faces_split > 0 and len(compared) >= res_ours.faces_split
     assert len(f_ours) == len(f_cgal) and _shape(v_ours, f_ours) == _shape(v_cgal, f_cgal)

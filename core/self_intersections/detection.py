@@ -1,0 +1,405 @@
+"""Detection: intersecting triangle pairs (k-d trees over bounding spheres, exact tests)."""
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import mesh
+from .records import STAGE
+
+# ----------------------------------------------------------------------------------------------
+# detection
+
+
+def _planes(normal, corner):
+    """Unit normals (zero for zero-area faces) and plane offsets from area normals and one corner
+    per face."""
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    unit = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    return unit, np.einsum("ij,ij->i", unit, corner)
+
+
+def _face_frames(v, f):
+    return _planes(mesh.face_normals(v, f, unit=False), v[f[:, 0]])
+
+
+def _scale(v):
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) or 1.0
+
+
+def _spheres(tri):
+    """Bounding sphere per triangle (k, 3, 3): the centroid and its largest vertex distance."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    centre = (a + b + c) / 3.0
+    r2 = np.maximum(np.maximum(((a - centre) ** 2).sum(axis=1), ((b - centre) ** 2).sum(axis=1)),
+                    ((c - centre) ** 2).sum(axis=1))
+    return centre, np.sqrt(r2)
+
+
+def _reach(*radii):
+    """The sphere radius most faces stay under: 2 x reach is the one fixed k-d tree query radius
+    (candidates grow with its square); larger faces are cut into pieces."""
+    both = np.concatenate(radii)
+    return min(float(np.quantile(both, 0.99)), 1.5 * float(np.median(both)))
+
+
+def _pieces(tri, owner, limit):
+    """Cut triangles at the midpoint of their longest edge until every piece's bounding sphere is
+    under ``limit``: (centres, radii, owner face) of the pieces.
+
+    A long sliver (a fold's wall can be 20 mm by 1 mm) is badly bounded by one sphere, which
+    then meets thousands of faces; its pieces meet only what is near the sliver itself."""
+    centres, radii, owners = [], [], []
+    while len(tri):
+        c, r = _spheres(tri)
+        done = r <= limit
+        centres.append(c[done])
+        radii.append(r[done])
+        owners.append(owner[done])
+        tri, owner = tri[~done], owner[~done]
+        if len(tri):
+            edge = tri[:, [1, 2, 0]] - tri                     # edge k runs from vertex k to k + 1
+            k = np.einsum("kij,kij->ki", edge, edge).argmax(axis=1)
+            rows = np.arange(len(tri))
+            a, b, o = tri[rows, k], tri[rows, (k + 1) % 3], tri[rows, (k + 2) % 3]
+            m = 0.5 * (a + b)
+            tri = np.concatenate([np.stack([a, m, o], axis=1), np.stack([m, b, o], axis=1)])
+            owner = np.concatenate([owner, owner])
+    return np.concatenate(centres), np.concatenate(radii), np.concatenate(owners)
+
+
+def _by_size(centre, radius, owner, reach, top=None):
+    """Spheres binned by radius into levels k (radii up to reach * 2^k, k >= 1, at most ``top``):
+    ``[(k-d tree, radii, owner faces, largest radius)]``; two levels are queried at the sum of
+    their largest radii, so a few large spheres do not widen the query of the many small ones."""
+    level = np.maximum(np.ceil(np.log2(radius / reach)), 1)
+    if top is not None:
+        level = np.minimum(level, top)
+    levels = []
+    for k in np.unique(level):
+        at = np.flatnonzero(level == k)
+        levels.append((cKDTree(centre[at], balanced_tree=False, compact_nodes=False), radius[at], owner[at],
+                       float(radius[at].max())))
+    return levels
+
+
+def _overlapping(level_a, level_b=None):
+    """Pairs of owner faces (repeated) whose spheres overlap, between two levels or within one."""
+    tree_a, radius_a, owner_a, reach_a = level_a
+    if level_b is None:
+        p = tree_a.query_pairs(2.0 * reach_a, output_type="ndarray")
+        d = tree_a.data[p[:, 0]] - tree_a.data[p[:, 1]]
+        s = radius_a[p[:, 0]] + radius_a[p[:, 1]]
+        return owner_a[p[np.einsum("ij,ij->i", d, d) <= s * s]]
+    tree_b, radius_b, owner_b, reach_b = level_b
+    q = tree_a.sparse_distance_matrix(tree_b, reach_a + reach_b, output_type="ndarray")
+    q = q[q["v"] <= radius_a[q["i"]] + radius_b[q["j"]]]
+    return np.stack([owner_a[q["i"]], owner_b[q["j"]]], axis=1)
+
+
+class _SphereSet:
+    """The faces of one surface as spheres in k-d trees. Faces up to ``reach`` are one level.
+    Larger ones meet those as pieces (:func:`_pieces`): a long sliver's one sphere would meet
+    thousands of faces, its pieces only what is near it. Among themselves the large faces are
+    few (about 1 %) and meet whole: pieces of a fold's wall against each other made 20x the pairs."""
+    PIECE_LEVELS = 3   # pieces up to 8 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
+
+    def __init__(self, tri, centre, radius, reach):
+        self.small = np.flatnonzero(radius <= reach)
+        self.tree = cKDTree(centre[self.small], balanced_tree=False, compact_nodes=False)
+        self.small_level = (self.tree, radius[self.small], self.small, reach)
+        big = np.flatnonzero(radius > reach)
+        self.pieces, self.big = [], []
+        if len(big):
+            c, r, owner = _pieces(tri[big], big, reach * 2.0 ** self.PIECE_LEVELS)
+            self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
+            self.big = _by_size(centre[big], radius[big], big, reach)
+
+    def near(self, other):
+        """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
+        the pairs among the small faces are left to the caller (they are most of them, and
+        cheaper to test for shared vertices first)."""
+        found = [] if other is self else [_overlapping(self.small_level, other.small_level)]
+        found += [_overlapping(piece, other.small_level) for piece in self.pieces]
+        if other is not self:
+            found += [_overlapping(self.small_level, piece) for piece in other.pieces]
+        for a, level_a in enumerate(self.big):
+            for b, level_b in enumerate(other.big):
+                if other is self and b < a:
+                    continue
+                found.append(_overlapping(level_a, None if other is self and a == b else level_b))
+        return found
+
+
+def _unique_pairs(parts, n, *, ordered):
+    """One copy of each pair (pieces of one face find the same partner many times); ``ordered``
+    (a surface with itself): (i, j) and (j, i) are one pair, given as i < j, and (i, i) is none."""
+    p = np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
+    if ordered:
+        p = np.sort(p, axis=1)
+        p = p[p[:, 0] != p[:, 1]]
+    key = np.unique(p[:, 0].astype(np.int64) * n + p[:, 1])
+    return np.stack([key // n, key % n], axis=1)
+
+
+def _shares_vertex(columns, pairs):
+    """Per pair of faces: do they have a vertex index in common? ``columns``: the three vertex
+    columns of the faces as separate contiguous arrays (gathering from them is twice as fast
+    as gathering rows, and this runs on a million pairs)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    b0, b1, b2 = (c[j] for c in columns)
+    share = np.zeros(len(pairs), dtype=bool)
+    for c in columns:
+        a = c[i]
+        share |= (a == b0) | (a == b1) | (a == b2)
+    return share
+
+
+def _reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol):
+    """Per pair: does each face's sphere reach the other face's plane? Both must, to intersect;
+    a cheap cut for pairs with long faces, whose spheres bound them badly (3x fewer on a fold)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    return ((np.abs(np.einsum("ij,ij->i", na[i], cb[j]) - oa[i]) <= rb[j] + tol)
+            & (np.abs(np.einsum("ij,ij->i", nb[j], ca[i]) - ob[j]) <= ra[i] + tol))
+
+
+def _interval(d, p):
+    """Interval, along the line of two planes, of the part of a triangle on the other plane.
+
+    d: (k, 3) signed distances of the vertices to the other plane, p: (k, 3) their projections on
+    the line.  Crossing edges give interpolated points, vertices on the plane give themselves.
+    """
+    dn, pn = np.roll(d, -1, axis=1), np.roll(p, -1, axis=1)
+    crossing = d * dn < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = p + (pn - p) * (d / np.where(crossing, d - dn, 1.0))
+    on = d == 0
+    lo = np.minimum(np.where(crossing, t, np.inf).min(axis=1), np.where(on, p, np.inf).min(axis=1))
+    hi = np.maximum(np.where(crossing, t, -np.inf).max(axis=1), np.where(on, p, -np.inf).max(axis=1))
+    return lo, hi
+
+
+def _coplanar_overlap(tri_a, tri_b, normal, tol):
+    """Do coplanar triangles overlap in more than a point or an edge? Separating axes in 2D."""
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(normal, u)
+    a2 = np.stack([np.einsum("kij,kj->ki", tri_a, u), np.einsum("kij,kj->ki", tri_a, w)], axis=2)
+    b2 = np.stack([np.einsum("kij,kj->ki", tri_b, u), np.einsum("kij,kj->ki", tri_b, w)], axis=2)
+    separated = np.zeros(len(tri_a), dtype=bool)
+    for tri in (a2, b2):
+        edge = np.roll(tri, -1, axis=1) - tri
+        axes = np.stack([-edge[:, :, 1], edge[:, :, 0]], axis=2)
+        axes /= np.maximum(np.linalg.norm(axes, axis=2, keepdims=True), 1e-300)
+        for k in range(3):
+            pa = np.einsum("kij,kj->ki", a2, axes[:, k])
+            pb = np.einsum("kij,kj->ki", b2, axes[:, k])
+            separated |= (pa.max(axis=1) <= pb.min(axis=1) + tol) | (pb.max(axis=1) <= pa.min(axis=1) + tol)
+    return ~separated
+
+
+def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh):
+    """Vectorised triangle-triangle test over candidate pairs (Moller's interval method).
+
+    Pairs meeting only in shared vertices or a shared edge do not count: vertices shared by index
+    (same mesh) are put exactly on both planes, so they give a zero-length overlap.
+    """
+    result = np.zeros(len(pairs), dtype=bool)
+    # cheap screen first: b must straddle (or lie in) the plane of a; distances within tol of a
+    # plane are zero, which also covers shared vertices up to rounding
+    d_b = np.einsum("kij,kj->ki", tri_b[pairs[:, 1]], na[pairs[:, 0]]) - oa[pairs[:, 0]][:, None]
+    d_b[np.abs(d_b) <= tol] = 0.0
+    keep = (d_b > 0).any(axis=1) & (d_b < 0).any(axis=1) | (d_b == 0).all(axis=1)
+    sub = np.flatnonzero(keep)
+    i, j = pairs[sub, 0], pairs[sub, 1]
+    ta, tb = tri_a[i], tri_b[j]
+    d_b = d_b[sub]
+    d_a = np.einsum("kij,kj->ki", ta, nb[j]) - ob[j][:, None]
+    d_a[np.abs(d_a) <= tol] = 0.0
+    if same_mesh:
+        shared = fa[i][:, :, None] == fb[j][:, None, :]
+        d_a[shared.any(axis=2)] = 0.0
+        d_b[shared.any(axis=1)] = 0.0
+    coplanar = (d_b == 0).all(axis=1) | (d_a == 0).all(axis=1)
+    straddle = (((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1))
+                & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1)))
+    k = np.flatnonzero(straddle & ~coplanar)
+    if len(k):
+        line = np.cross(na[i[k]], nb[j[k]])
+        length = np.linalg.norm(line, axis=1)
+        ok = length > 1e-12
+        line = line / np.where(ok, length, 1.0)[:, None]
+        lo_a, hi_a = _interval(d_a[k], np.einsum("kij,kj->ki", ta[k], line))
+        lo_b, hi_b = _interval(d_b[k], np.einsum("kij,kj->ki", tb[k], line))
+        result[sub[k]] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
+    # a zero-area face has no plane of its own (its normal is zero, so everything seems to lie
+    # in it): it bounds nothing and crosses nothing; degenerate cleanup removes it
+    k = np.flatnonzero(coplanar & na[i].any(axis=1) & nb[j].any(axis=1))
+    if len(k):
+        result[sub[k]] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
+    return result
+
+
+def _simple_stars(f, tri, normal, n_vertices):
+    """Per vertex: do its faces project one-to-one onto the plane across its normal?
+
+    Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
+    vertex need a test only around vertices where this fails (folds, sharp cones).
+    """
+    p = f.ravel()
+    area_n = np.repeat(normal, 3, axis=0)
+    vn = np.stack([np.bincount(p, weights=area_n[:, k], minlength=n_vertices) for k in range(3)], axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", vn, vn))
+    vn /= np.where(length > 0, length, 1.0)[:, None]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    u0, u1, u2 = b - a, c - b, a - c
+    na, nb, nc = vn[f[:, 0]], vn[f[:, 1]], vn[f[:, 2]]
+
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+    # each corner's angle projected across its vertex normal n, without projecting: the two edges
+    # e1, e2 from the corner give (e1 x e2).n, and e1 x e2 is the face normal at every corner,
+    # and e1.e2 - (e1.n)(e2.n); at corner a e1 = u0, e2 = -u2, at b u1, -u0, at c u2, -u1
+    x = np.stack([dot(u0, na) * dot(u2, na) - dot(u0, u2),
+                  dot(u1, nb) * dot(u0, nb) - dot(u1, u0),
+                  dot(u2, nc) * dot(u1, nc) - dot(u2, u1)], axis=1)
+    y = np.stack([dot(normal, na), dot(normal, nb), dot(normal, nc)], axis=1)
+    angle = np.arctan2(y, x).ravel()
+    turning = np.bincount(p, weights=angle, minlength=n_vertices)
+    positive = np.bincount(p, weights=angle <= 1e-9, minlength=n_vertices) == 0
+    return positive & (np.abs(turning - 2 * np.pi) < 1e-6)
+
+
+def _pairs_around(f, marked):
+    """Pairs (i < j, maybe repeated) of faces meeting at a marked vertex."""
+    corner_vertex = f.ravel()
+    corners = np.flatnonzero(marked[corner_vertex])
+    corners = corners[np.argsort(corner_vertex[corners], kind="stable")]
+    vertex, face = corner_vertex[corners], corners // 3
+    start = np.flatnonzero(np.r_[True, vertex[1:] != vertex[:-1]])
+    size = np.diff(np.r_[start, len(vertex)])
+    position = np.arange(len(vertex))
+    partners = np.repeat(start + size, size) - position - 1     # the later faces of the same vertex
+    a = np.repeat(position, partners)
+    b = a + 1 + np.arange(len(a)) - np.repeat(np.cumsum(partners) - partners, partners)
+    return np.sort(np.stack([face[a], face[b]], axis=1), axis=1)
+
+
+_SPLIT_FACES = 20000   # below this the ordinary faces are not split between two threads
+
+
+def _usable_cpus():
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+class _Now:
+    """A stand-in for a thread pool on one CPU, where threads only add switching: runs each
+    task at once."""
+
+    class _Done:
+        def __init__(self, value):
+            self.value = value
+
+        def result(self):
+            return self.value
+
+    def submit(self, function, *args):
+        return self._Done(function(*args))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _self_pairs(v, f):
+    """Intersecting face pairs of one surface (unsorted), on two threads when two CPUs are free
+    (the k-d tree queries and numpy's gathers release the GIL; Blender's BVHTree.overlap uses
+    every core too): the ordinary faces' candidates in two spatial halves, planes and stars,
+    and the large faces meanwhile. 1.6-1.8x on 2 cores."""
+    tri = v[f]
+    columns = [np.ascontiguousarray(f[:, k], dtype=np.int32) for k in range(3)]
+    tol = 1e-10 * _scale(v)
+
+    def spheres_and_trees():
+        centre, radius = _spheres(tri)
+        reach = _reach(radius)
+        return centre, radius, reach, _SphereSet(tri, centre, radius, reach)
+
+    def planes_and_stars():
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        unit_n, o = _planes(normal, tri[:, 0])
+        # neighbours sharing a vertex can cross only around a vertex whose star is not simple
+        around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
+        return unit_n, o, _unique_pairs([around], len(f), ordered=True)
+
+    def checked(pairs, centre, radius):
+        # most candidates are neighbours sharing a vertex, so that (integer) test goes first and
+        # the sphere test after it
+        pairs = pairs[~_shares_vertex(columns, pairs)]
+        d = centre[pairs[:, 0]] - centre[pairs[:, 1]]
+        reach_sum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
+        return pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]
+
+    def among(faces, centre, radius, reach):
+        tree = cKDTree(centre[faces], balanced_tree=False, compact_nodes=False)
+        return checked(faces[tree.query_pairs(2.0 * reach, output_type="ndarray")], centre, radius)
+
+    two = _usable_cpus() >= 2
+    with ThreadPoolExecutor(max_workers=2) if two else _Now() as pool:
+        planes = pool.submit(planes_and_stars)
+        centre, radius, reach, spheres = spheres_and_trees()
+        small = spheres.small
+        if not two or len(small) < _SPLIT_FACES:
+            halves, parts = [pool.submit(among, small, centre, radius, reach)], []
+        else:
+            # the ordinary faces in two halves across their longest extent, one thread each,
+            # and the pairs across the cut here
+            axis = int(np.argmax(np.ptp(centre[small], axis=0)))
+            x = centre[small, axis]
+            cut = float(np.median(x))
+            halves = [pool.submit(among, small[x <= cut], centre, radius, reach),
+                      pool.submit(among, small[x > cut], centre, radius, reach)]
+            left, right = small[(x <= cut) & (x > cut - 2 * reach)], small[(x > cut) & (x <= cut + 2 * reach)]
+            across = cKDTree(centre[left]).sparse_distance_matrix(cKDTree(centre[right]), 2.0 * reach,
+                                                                output_type="ndarray")
+            pairs = np.sort(np.stack([left[across["i"]], right[across["j"]]], axis=1), axis=1)
+            parts = [checked(pairs, centre, radius)]
+        with_big = spheres.near(spheres)
+        unit_n, o, around = planes.result()
+        parts.append(around)
+        if with_big:
+            pairs = _unique_pairs(with_big, len(f), ordered=True)
+            pairs = pairs[_reach_planes(centre, radius, unit_n, o, centre, radius, unit_n, o, pairs, tol)]
+            parts.append(pairs[~_shares_vertex(columns, pairs)])
+        parts += [half.result() for half in halves]
+    pairs = np.concatenate(parts)
+    return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
+
+
+def find_self_intersections(vertices, faces):
+    """Intersecting face pairs (k, 2), i < j, sorted; pairs that only share a vertex or an edge
+    are excluded, coplanar overlaps and crossing neighbours are included."""
+    v, f = mesh.as_surface(vertices, faces, stage=STAGE)
+    pairs = _self_pairs(v, f)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def find_intersections_between(va, fa, vb, fb):
+    """Intersecting pairs (k, 2) of (face of a, face of b) between two surfaces."""
+    va, fa = mesh.as_surface(va, fa, stage=STAGE)
+    vb, fb = mesh.as_surface(vb, fb, stage=STAGE)
+    tri_a, tri_b = va[fa], vb[fb]
+    (ca, ra), (cb, rb) = _spheres(tri_a), _spheres(tri_b)
+    reach = _reach(ra, rb)
+    near = _SphereSet(tri_a, ca, ra, reach).near(_SphereSet(tri_b, cb, rb, reach))
+    pairs = _unique_pairs(near, len(fb), ordered=False)
+    tol = 1e-10 * max(_scale(va), _scale(vb))
+    na, oa = _face_frames(va, fa)
+    nb, ob = _face_frames(vb, fb)
+    pairs = pairs[_reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol)]
+    pairs = pairs[_triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh=False)]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
