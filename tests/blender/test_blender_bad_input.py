@@ -20,8 +20,7 @@ import numpy as np
 import pytest
 from conftest import DATA, MODULE, REPO, call, select, viewport
 
-sys.path.insert(0, str(REPO / "tests"))
-import bad_inputs  # noqa: E402
+import bad_inputs
 
 from core.smooth import taubin_smooth  # noqa: E402
 from core.surface_io import read_surface  # noqa: E402

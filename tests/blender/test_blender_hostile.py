@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 from conftest import MODULE, REPO
 
-sys.path.insert(0, str(REPO / "tests"))
-import hostile_inputs as hostile  # noqa: E402
+import hostile_inputs as hostile
 
 from core.dataset import load_manifest, output_names  # noqa: E402
 

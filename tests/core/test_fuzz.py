@@ -6,7 +6,6 @@ worker process must contain (native crash, timeout) and a 2M-triangle smoothing 
 Small meshes and few, derandomized examples keep this under a minute.
 """
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +13,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/, for bad_inputs
-from bad_inputs import icosphere  # noqa: E402
+from bad_inputs import icosphere
 
 from core import hulls, overlaps, self_intersections, smooth, tendons, tetmesh, workers  # noqa: E402
 from core.errors import SinewError  # noqa: E402

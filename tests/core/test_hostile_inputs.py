@@ -4,15 +4,13 @@ the output folder is written all at once and only what a run owns is replaced.""
 import json
 import os
 import re
-import sys
 import time
 from pathlib import Path
 
 import pytest
 from conftest import SCENES
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import hostile_inputs as hostile  # noqa: E402
+import hostile_inputs as hostile
 
 from core import parameters  # noqa: E402
 from core.dataset import MAX_NAME_CHARS, load_manifest, output_names  # noqa: E402

@@ -2,8 +2,6 @@
 the field of view, small pieces. The scan-like fixtures (tests/scanlike.py) carry the known answer,
 the original surface; results are checked with PyMeshLab (self-intersections, topology) and
 manifold3d (a valid closed manifold), which this project did not write."""
-import sys
-from pathlib import Path
 
 import manifold3d
 import numpy as np
@@ -17,7 +15,6 @@ from core.errors import SinewError
 from core.repair import CUT_PREFIX, cap_holes, ear_clip, repair_surface, split_nonmanifold
 from core.self_intersections import remove_self_intersections
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import scanlike
 
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data not present")
