@@ -45,7 +45,7 @@ of the loop and the gap rows are appended. Output faces start with the input fac
 (a face the plane splits keeps one piece there; ``split_faces``), then the other pieces of the
 split faces, then the gap faces.
 """
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
@@ -53,20 +53,23 @@ from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
 from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
+from .parameters import BY_NAME
 from .self_intersections import find_self_intersections
 
 STAGE = "tendon"
-THETA_DEG = 60.0
-ROW_SPACING_MM = 2.0
-MIN_END_WIDTH_MM = 8.0  # the taper stops here: the muscle tet sizing (facets up to 5 mm) must resolve it
-#: Taubin iterations for the new part: the paper's 1000 (Appendix B); ~0.5 s on a 185 mm tendon
-SMOOTH_ITERATIONS = 1000
+# the defaults are the parameter table's (core.parameters)
+THETA_DEG = BY_NAME["tendon_theta"].default
+ROW_SPACING_MM = BY_NAME["tendon_row_spacing"].default
+#: the taper stops here: the muscle tet sizing (facets up to 5 mm) must resolve it
+MIN_END_WIDTH_MM = BY_NAME["tendon_min_end_width"].default
+#: Taubin iterations on the new part only (the rest of the muscle stays fixed)
+SMOOTH_ITERATIONS = BY_NAME["tendon_smooth_iterations"].default
 #: moved vertices this close (mm, along superior) to the foot's top form the foot attachment (the
 #: 2 mm the real manifests use for proximity attachments), plus the lowest vertex's neighbours
 #: so that a pointed bottom still gives a patch, not a single vertex
 ATTACHMENT_BAND_MM = 2.0
 #: transverse scale of the tendon's end relative to the muscle's cut; see the module docstring
-END_SCALE = 0.4
+END_SCALE = BY_NAME["tendon_end_scale"].default
 #: the cut plane goes through the widest gap between vertex heights this far below its target,
 #: so that no vertex lies on it and the split pieces are not needlessly thin
 _CUT_WINDOW_MM = 1.0
@@ -363,22 +366,19 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
 
 
 
-def generate_tendon_plain(vertices, faces, repair_options=None, **options):
-    """:func:`generate_tendon` for worker processes: the result as a dict of its fields
-    (``TendonResult(**fields)`` rebuilds it on the caller's side).
-
-    ``repair_options``: a muscle that is open or non-manifold (a segmentation cut by the scan) is
-    first repaired with :func:`core.repair.repair_surface` and these options; its record and the
-    cut caps' rims come back under ``"repair"`` and ``"cut_rims"``."""
-    extra = {}
+def repair_and_generate_tendon(vertices, faces, repair_options=None, **options):
+    """:func:`generate_tendon` on a muscle that is first repaired where it is open or non-manifold
+    (a segmentation cut by the scan), with :func:`core.repair.repair_surface` and
+    ``repair_options`` (None: never). Returns ``(v, f, TendonResult, RepairResult or None)``; the
+    repair's cuts (``RepairResult.cuts``) carry the cut caps' rims."""
+    repaired = None
     if repair_options is not None:
         topo = topology(np.asarray(faces, dtype=np.int64))
         if not (topo.closed and topo.oriented):
             from .repair import repair_surface
             vertices, faces, repaired, _ = repair_surface(vertices, faces, **repair_options)
-            extra = {"repair": repaired.as_dict(), "cut_rims": {c.name: c.rim for c in repaired.cuts}}
     v, f, result = generate_tendon(vertices, faces, **options)
-    return v, f, {item.name: getattr(result, item.name) for item in fields(result)} | extra
+    return v, f, result, repaired
 
 def _transverse(d, s):
     """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""

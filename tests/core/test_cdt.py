@@ -248,7 +248,8 @@ def problems(draw):
     segments = []
     for _ in range(draw(st.integers(0, 10))):
         a = rng.randrange(len(points))
-        near = sorted(range(len(points)), key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2)
+        near = sorted(range(len(points)),
+                      key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2)
         segments.append((a, near[rng.randint(1, min(4, len(points) - 1))]))
     return points, segments
 
@@ -343,9 +344,9 @@ def test_real_cases_match_cgal_face_by_face_and_whole(case, monkeypatch):
         compared.append(True)
         return ours
 
-    monkeypatch.setattr(si, "triangulate", both)
+    monkeypatch.setattr(si.arrangement, "triangulate", both)
     v_ours, f_ours, res_ours = si.remove_self_intersections(v, f)
-    monkeypatch.setattr(si, "triangulate", cgal_triangulate)
+    monkeypatch.setattr(si.arrangement, "triangulate", cgal_triangulate)
     v_cgal, f_cgal, res_cgal = si.remove_self_intersections(v, f)
     assert res_ours.faces_split > 0 and len(compared) >= res_ours.faces_split
     assert len(f_ours) == len(f_cgal) and _shape(v_ours, f_ours) == _shape(v_cgal, f_cgal)

@@ -2,8 +2,6 @@
 the field of view, small pieces. The scan-like fixtures (tests/scanlike.py) carry the known answer,
 the original surface; results are checked with PyMeshLab (self-intersections, topology) and
 manifold3d (a valid closed manifold), which this project did not write."""
-import sys
-from pathlib import Path
 
 import manifold3d
 import numpy as np
@@ -17,7 +15,6 @@ from core.errors import SinewError
 from core.repair import CUT_PREFIX, cap_holes, ear_clip, repair_surface, split_nonmanifold
 from core.self_intersections import remove_self_intersections
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import scanlike
 
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data not present")
@@ -345,15 +342,15 @@ def test_thin_scanlike_structures_are_repaired():
 def test_tendon_stage_repairs_an_open_muscle_first():
     """A muscle cut at the top by the field of view and missing its tendon: the tendon stage
     repairs it first (as stage 4 would) and hands back the cut's rim."""
-    from core.tendons import generate_tendon_plain
+    from core.tendons import repair_and_generate_tendon
 
     v0, f0 = real_surface("gastrocnemius_lateral_head_l")
     s = scanlike.scan_like({"g": (v0, f0)}, z_max=480.0)
     v, f = s.surfaces["g"]
-    out_v, out_f, fields = generate_tendon_plain(
+    out_v, out_f, result, repaired = repair_and_generate_tendon(
         v, f, repair_options={"min_piece_volume": 10.0}, foot_top_height=150.0,
         superior=np.array([0.0, 0.0, 1.0]))
-    assert fields["status"] == "generated" and fields["repair"]["holes_closed"] == 1
-    assert list(fields["cut_rims"]) == ["cut:1"]
-    assert np.ptp(fields["cut_rims"]["cut:1"][:, 2]) < 1e-6
+    assert result.status == "generated" and repaired.holes_closed == 1
+    assert [c.name for c in repaired.cuts] == ["cut:1"]
+    assert np.ptp(repaired.cuts[0].rim[:, 2]) < 1e-6
     assert mesh.topology(out_f).closed and out_v[:, 2].min() < 151.0

@@ -16,23 +16,25 @@ from pathlib import Path
 
 import bpy
 
-from ..core import parameters as core_parameters
-from ..core import workers as core_workers
-from ..core.dataset import load_manifest, output_names
-from ..core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
-from ..core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
-from ..core.mesh import summary
-from ..core.output_folder import REPORT, OutputFolder
-from ..core.phantom import make_phantom
-from ..core.self_intersections import find_self_intersections
-from ..core.surface_io import atomic_write, write_ply
-from ..core.volume_io import volume_kind
-from . import fe_export, preview, stages
-from .meshdata import ATTACHMENT_PREFIX, read_mesh
+from ...core import parameters as core_parameters
+from ...core import workers as core_workers
+from ...core.dataset import load_manifest, output_names
+from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
+from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
+from ...core.mesh import summary
+from ...core.output_folder import REPORT, OutputFolder
+from ...core.phantom import make_phantom
+from ...core.self_intersections import find_self_intersections
+from ...core.atomic import atomic_write
+from ...core.surface_io import write_ply
+from ...core.volume_io import volume_kind
+from ..adapters import fe_export, preview
+from ..adapters.meshdata import ATTACHMENT_PREFIX, read_mesh
+from ..adapters.scene_import import import_dataset
+from . import stages
 from .native_log import LOG_NAME, native_output_to
-from .scene_import import import_dataset
 
-#: stages in pipeline order (paper Fig. 1), then the export of the FE model
+#: the stages in pipeline order (paper Fig. 1, ``stages.STAGES``), then the export of the FE model
 PIPELINE = stages.ORDER + ("export",)
 
 
@@ -276,13 +278,14 @@ def run_stages(report, objects, scene, values, processes, log):
     """The chosen stages in order; an object that fails one is left out of the later ones.
     Returns the objects that passed them all."""
     live = list(objects)
-    for stage in [s for s in report["stages_run"] if s != "export"]:
-        todo = [o for o in live if stages.applies(stage, o, scene)]
-        expected = stages.expected_seconds(stage, todo, values)
+    for record in [s for s in stages.STAGES if s.name in report["stages_run"]]:
+        stage = record.name
+        todo = [o for o in live if record.applies_to(o, scene)]
+        expected = record.expected_seconds(todo, values)
         faces = sum(len(o.data.polygons) for o in todo)
         log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
             + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
-        run = stages.compute(stage, todo, scene, values, processes=processes,
+        run = stages.compute(record, todo, scene, values, processes=processes,
                              progress=progress_log(stage, log))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)

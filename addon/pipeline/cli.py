@@ -8,16 +8,16 @@ import sys
 import traceback
 from pathlib import Path
 
-from ..core import parameters as core_parameters
-from ..core.dataset import output_names
-from ..core.errors import (
+from ...core import parameters as core_parameters
+from ...core.dataset import output_names
+from ...core.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     SinewError,
     one_line,
 )
-from ..core.output_folder import ERROR_LOG
+from ...core.output_folder import ERROR_LOG
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,6 +38,7 @@ def _positive(text):
 
 
 def _parser():
+    from .batch import PIPELINE
     parser = _Parser(prog="sinew", description="Sinew batch pipeline")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
@@ -53,7 +54,7 @@ def _parser():
     run.add_argument("--task-index", type=_positive, metavar="K",
                      help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
                      "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)")
-    run.add_argument("--stages", help="comma-separated stages to run (default: all)")
+    run.add_argument("--stages", help=f"comma-separated stages to run, of {','.join(PIPELINE)} (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     run.add_argument("--workers", type=_positive, default=None,
@@ -69,7 +70,7 @@ import bpy
 module = sys.argv[1]
 if module not in bpy.context.preferences.addons:
     bpy.ops.preferences.addon_enable(module=module)
-sys.exit(importlib.import_module(module + ".addon.cli").main(sys.argv[2:]))
+sys.exit(importlib.import_module(module + ".addon.pipeline.cli").main(sys.argv[2:]))
 """
 
 
@@ -79,10 +80,10 @@ def _child_command(source, out, options):
     args = ["run", source, "--out", out, *options]
     if bpy.app.binary_path:  # a real Blender
         return [bpy.app.binary_path, "-b", "--command", "sinew", *args]
-    package = __package__.rsplit(".", 1)[0]
+    package = __package__.rsplit(".", 2)[0]
     if package.startswith("bl_ext."):  # installed extension in the bpy module
         return [sys.executable, "-c", _CHILD_BOOT, package, *args]
-    runner = Path(__file__).resolve().parents[1] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
+    runner = Path(__file__).resolve().parents[3] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
     return [sys.executable, str(runner), *args]
 
 
