@@ -86,7 +86,7 @@ import re
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from math import sqrt
 from pathlib import Path
 
@@ -98,6 +98,7 @@ from scipy.spatial import cKDTree
 from .dataset import SOFT_TISSUE_ROLES
 from .errors import SinewError
 from .parameters import defaults
+from .workers import crash_here_if_injected
 from .mesh import (
     as_surface,
     face_components,
@@ -596,6 +597,7 @@ def _remeshed_problem(v, f, input_vertices, input_faces, reach):
 def _gmsh_volume(gmsh, vertices, faces, max_edge, *, netgen=False):
     """gmsh HXT on the closed surface: one discrete surface per shell, one volume per outer shell
     with the shells nested in it as holes. ``(nodes, tets)`` (tets in any orientation)."""
+    crash_here_if_injected("gmsh")
     label, groups = shell_nesting(vertices, faces)
     gmsh.initialize(readConfigFiles=False, interruptible=False)
     try:
@@ -974,16 +976,28 @@ def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backe
     :mod:`core.workers`): a native crash, ``timeout`` (seconds), ``memory_limit_mb`` or ``cancel``
     (a ``threading.Event``, set from another thread) ends the worker and raises
     :class:`SinewError` instead of killing the caller (Blender). The input is checked first
-    (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names)."""
-    from .workers import call_in_subprocess
+    (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names).
+    With ``auto``, a native crash of gmsh (or CGAL) is followed by fTetWild in a new worker."""
+    from .workers import WorkerCrash, call_in_subprocess
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     check_mesh_input(vertices, faces, sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
-    doing = f"tetrahedralizing {len(faces)} triangles (backend {backend})"
-    nodes, tets, result = call_in_subprocess(
-        tetrahedralize, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
-        name=name, worker=worker, doing=doing,
-        vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing,
-        backend=backend, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
+
+    def mesh_with(chosen):
+        return call_in_subprocess(
+            tetrahedralize, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
+            name=name, worker=worker, doing=f"tetrahedralizing {len(faces)} triangles (backend {chosen})",
+            vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing,
+            backend=chosen, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
+
+    try:
+        nodes, tets, result = mesh_with(backend)
+    except WorkerCrash as crash:
+        # a native fault of gmsh (or CGAL) on this surface; fTetWild is another library: with
+        # 'auto' it gets the object in a new worker, and the reason says why
+        if backend != "auto" or _auto_choice(surface_problem(vertices, faces))[0] == "tetwild":
+            raise
+        nodes, tets, result = mesh_with("tetwild")
+        result = replace(result, reason=f"auto: the clean-surface mesher crashed ({crash.signal_name}): fTetWild")
     check_tet_output(nodes, tets, vertices, faces, result.backend, name=name)
     return nodes, tets, result

@@ -29,6 +29,28 @@ from pathlib import Path
 
 from .errors import SinewError
 
+#: signals by which native code ends its own process (a fault of the library, not a limit or a kill
+#: from outside): the caller may try another library on the same input
+NATIVE_CRASH_SIGNALS = ("SIGSEGV", "SIGBUS", "SIGABRT", "SIGFPE", "SIGILL")
+#: tests set this in the environment to make the named native call crash its worker for real
+#: (``gmsh``: :func:`core.tetmesh._gmsh_volume` gets SIGSEGV, as gmsh 4.15's HXT does on some
+#: thin multi-piece cartilage of scan-like data)
+FAULT_VARIABLE = "SINEW_FAULT"
+
+
+class WorkerCrash(SinewError):
+    """The worker died by ``signal_name`` (one of :data:`NATIVE_CRASH_SIGNALS`) in native code."""
+
+    def __init__(self, message, *, signal_name, obj=None, stage=None):
+        super().__init__(message, obj=obj, stage=stage)
+        self.signal_name = signal_name
+
+
+def crash_here_if_injected(where):
+    """Crash this process with SIGSEGV when the environment asks for a fault at ``where``."""
+    if os.environ.get(FAULT_VARIABLE) == where:
+        os.kill(os.getpid(), signal.SIGSEGV)
+
 TIME_LIMIT_PARAMETER = "worker_time_limit"
 MEMORY_LIMIT_PARAMETER = "worker_memory_limit"
 PARENT_POLL_S = 0.5
@@ -155,6 +177,9 @@ class Worker:
             message = f"worker process {describe_exit(code)} while {doing}{self._peak(memory_limit_mb)}" \
                       f"{_last_line(self._job)}"
             self.close()
+            crash = _signal_name(code)
+            if crash in NATIVE_CRASH_SIGNALS:
+                raise WorkerCrash(message, signal_name=crash, obj=name, stage=stage)
             raise SinewError(message, obj=name, stage=stage)
         with open(reply, "rb") as fh:
             out = pickle.load(fh)
@@ -270,16 +295,25 @@ _SIGNAL_MEANING = {"SIGSEGV": "segmentation fault: invalid memory access in nati
                    "SIGKILL": "killed from outside, e.g. by the kernel when memory ran out"}
 
 
+def _signal_name(code):
+    """``SIGSEGV`` for an exit code -11, None for a plain exit."""
+    if code >= 0:
+        return None
+    try:
+        return signal.Signals(-code).name
+    except ValueError:
+        return None
+
+
 def describe_exit(code):
     """``crashed (SIGSEGV: segmentation fault ...)`` or ``exited with code N``."""
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            return f"crashed (signal {-code})"
-        meaning = _SIGNAL_MEANING.get(name)
-        return f"crashed ({name}: {meaning})" if meaning else f"crashed ({name})"
-    return f"exited with code {code}"
+    if code >= 0:
+        return f"exited with code {code}"
+    name = _signal_name(code)
+    if name is None:
+        return f"crashed (signal {-code})"
+    meaning = _SIGNAL_MEANING.get(name)
+    return f"crashed ({name}: {meaning})" if meaning else f"crashed ({name})"
 
 
 def _last_line(job):

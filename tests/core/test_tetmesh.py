@@ -18,7 +18,7 @@ from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, cgal_available, ch
                           expected_tets, gmsh_unavailable, nonmanifold_vertices, sizing_for_role, surface_problem,
                           tet_boundary_faces, tet_element_quality, tet_quality, tetrahedralize,
                           tetrahedralize_in_subprocess)
-from core.workers import call_in_subprocess
+from core.workers import FAULT_VARIABLE, WorkerCrash, call_in_subprocess
 
 needs_cgal = pytest.mark.skipif(not cgal_available(), reason="the optional cgal package is not installed "
                                 "(no wheels for Python 3.13)")
@@ -451,6 +451,18 @@ def test_tetwild_on_self_intersecting_spheres_meshes_their_union():
     lens = np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
     union = 2 * signed_volume(va, fa) - lens * signed_volume(va, fa) / (4 / 3 * np.pi * r ** 3)
     assert_clean_mesh(nodes, tets, result, union, rel=0.05)
+
+
+def test_a_gmsh_crash_is_followed_by_tetwild_with_auto_and_named_otherwise(monkeypatch):
+    # a real SIGSEGV inside the worker's gmsh call (core.workers.FAULT_VARIABLE), as gmsh 4.15's
+    # HXT gives on some scan-like cartilage
+    monkeypatch.setenv(FAULT_VARIABLE, "gmsh")
+    v, f = sphere(12.0, n=300)
+    nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, timeout=300, name="cartilage")
+    assert result.backend == "tetwild" and "crashed (SIGSEGV)" in result.reason
+    assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.15)
+    with pytest.raises(WorkerCrash, match=r"cartilage.*crashed \(SIGSEGV: .*\(backend gmsh\)"):
+        tetrahedralize_in_subprocess(v, f, sizing=FINE, backend="gmsh", timeout=300, name="cartilage")
 
 
 @pytest.mark.slow
