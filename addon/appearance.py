@@ -1,22 +1,43 @@
-"""Colours that make the model readable at a glance (as the paper's Fig. 6).
+"""Colours that make the model readable at a glance (as the paper's Fig. 6), the same in the
+Blender scene and in ``preview.png``.
 
-Muscles red, bones ivory and semi-transparent, tendons purple, attachment hulls yellow.
-Materials use the viewport colour (Solid/Workbench) and a Principled BSDF (Cycles/EEVEE).
+Muscles red, bones ivory and semi-transparent, existing tendons (the manifest's tendon regions,
+tendon objects) purple, generated tendons lime green, attachment hulls yellow; tet meshes in their
+object's colour. The hues are far
+apart on purpose: a translucent yellow hull over a red muscle looks orange, so no structure is
+orange; the generated tendon's green stays green under a yellow hull. Materials use the viewport
+colour (Solid/Workbench) and a Principled BSDF (Cycles/EEVEE).
 """
 import bpy
+import numpy as np
 
 COLOURS = {  # RGBA, linear
     "muscle": (0.70, 0.12, 0.10, 1.0),
     "bone": (0.85, 0.80, 0.68, 0.35),
     "tendon": (0.50, 0.20, 0.75, 1.0),
+    "generated_tendon": (0.30, 0.80, 0.05, 1.0),
     "ligament": (0.35, 0.55, 0.80, 1.0),
     "cartilage": (0.45, 0.75, 0.75, 1.0),
     "attachment_hull": (1.00, 0.85, 0.05, 0.55),
     "tendon_hull": (0.55, 0.15, 0.85, 0.55),
-    "cut_hull": (0.10, 0.75, 0.95, 0.55),
-    "tet_mesh": (0.30, 0.60, 0.35, 1.0),
+    "generated_tendon_hull": (0.30, 0.80, 0.05, 0.45),
+    "cut_hull": (0.10, 0.20, 0.90, 0.55),
     "none": (0.6, 0.6, 0.6, 1.0),
 }
+
+#: (colour key, label) of preview.png's legend, in its order
+LEGEND = (("bone", "Bone"), ("muscle", "Muscle"), ("tendon", "Existing tendon"),
+          ("generated_tendon", "Generated tendon"), ("attachment_hull", "Attachment hull"))
+
+#: the face regions a surface is coloured by (``set_region_materials``)
+REGION_KEYS = ("tendon", "generated_tendon")
+
+
+def srgb(rgba):
+    """A linear colour as 8-bit display values (what a PNG of it holds), RGB."""
+    c = np.clip(np.asarray(rgba[:3], dtype=np.float64), 0.0, 1.0)
+    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
+    return np.round(s * 255).astype(np.uint8)
 
 
 def material(key):
@@ -49,15 +70,23 @@ def assign(obj, key):
     obj.color = COLOURS[key]
 
 
-def add_face_material(obj, key, face_indices):
-    """Put ``key``'s material on the given faces (e.g. generated tendon faces)."""
-    import numpy as np
+def set_region_materials(obj, regions):
+    """Colour faces by region: ``{key of REGION_KEYS: face indices}``; every other face gets the
+    object's own material (slot 0). Slots are added as needed."""
     mesh = obj.data
-    mat = material(key)
-    if mat.name not in mesh.materials:
-        mesh.materials.append(mat)
-    slot = list(mesh.materials).index(mat)
     idx = np.zeros(len(mesh.polygons), dtype=np.int32)
-    mesh.polygons.foreach_get("material_index", idx)
-    idx[np.asarray(face_indices, dtype=np.int64)] = slot
+    for key in REGION_KEYS:
+        faces = np.asarray(regions.get(key, ()), dtype=np.int64)
+        if not len(faces):
+            continue
+        mat = material(key)
+        if mat.name not in mesh.materials:
+            mesh.materials.append(mat)
+        idx[faces] = list(mesh.materials).index(mat)
     mesh.polygons.foreach_set("material_index", idx)
+    mesh.update()
+
+
+def faces_within(faces, inside):
+    """Indices of the faces whose three vertices are all ``inside`` (a vertex mask)."""
+    return np.flatnonzero(np.asarray(inside)[np.asarray(faces, dtype=np.int64)].all(axis=1))

@@ -251,7 +251,7 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
 
 def write_preview(report, scene, out, log):
     try:
-        preview.render(scene, out / "preview.png")
+        preview.render(scene, out / "preview.png", name=report["dataset"])
     except SinewError as err:
         report["warnings"].append(f"preview: {err}")
         log(f"[sinew] warning preview: {err}")

@@ -1,30 +1,107 @@
-"""``preview.png``: a headless render a reviewer can check a whole subject on.
+"""``preview.png``: one picture a researcher can check a whole subject on.
 
-Workbench (no GPU compute needed in the ``bpy`` module) with material colours: muscles red,
-bones ivory and semi-transparent, tendon faces purple, attachment hulls yellow, tendon hulls
-violet. Two orthographic views side by side, superior axis up: from behind and to the side
-(where the calf muscles and their tendons are) and from the opposite side (where most
-attachments to the tibia and fibula are).
+Three titled orthographic views side by side, superior axis up, at the same scale: from the
+front (anterior), from the side (lateral), and a cut through the tet meshes (the posterior half
+of every tet mesh seen from the front, each tet shaded a little differently so the elements
+show). The larger structures carry their names, a legend below gives the colours
+(``appearance.LEGEND``: the scene's own colours), and the title names the dataset.
+
+Rendered with Workbench (no GPU compute needed in the ``bpy`` module) at twice the size without
+Blender's anti-aliasing, then averaged over 2 x 2 pixels: the same smooth edges as Workbench's
+5-sample anti-aliasing in about half the time (the headless renderer redraws every triangle for
+each sample). Colours go through the ``Standard`` view transform, so the pixels are the palette's. Text is drawn with ``blf`` into an image buffer (``blf.bind_imbuf``: CPU
+only, works headless); the picture is composed with numpy.
+
+Directions: the manifests' frame is RAS-like (+z superior, +y anterior); the lateral side is
+where the fibula lies from the tibia when both are in the scene, else the view is titled with
+its axis (``Side (+x)``).
 """
+import tempfile
+from pathlib import Path
+
+import blf
 import bpy
+import imbuf
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..core import hulls as core_hulls
 from ..core.errors import SinewError
+from ..core.tetmesh import _TET_FACES, face_neighbour_pairs
+from . import appearance, stages
+from .meshdata import TENDON_GROUP, fill_mesh, read_mesh
 from .scene_import import superior_of
 
-SHOWN_KINDS = ("surface", "attachment_hull", "tendon_hull", "cut_hull")
-RESOLUTION = (900, 1400)  # of each view
+#: objects shown in the outside views; tendon hulls are not: the tendon faces carry its colour
+SHOWN_KINDS = ("surface", "attachment_hull", "cut_hull")
+VIEW_SIZE = (440, 660)  # width, height of each view in pixels
+TITLE_HEIGHT, HEADER_HEIGHT, LEGEND_HEIGHT = 34, 26, 40
+LEGEND_SWATCH = (12, 18)  # bottom row and size of the legend's colour squares, pixels
+MARGIN = 1.06  # the views' extent over the model's
+MAX_LABELS = 8  # per view
+MIN_LABEL_AREA = 0.04  # a structure is labelled when its outline covers this fraction of the view
+SUPERSAMPLE = 2  # rendered at this many times the view size, then averaged
+TEXT = (0.1, 0.1, 0.1, 1.0)
+BACKGROUND = 255
 
 
-def _view_direction(superior):
-    """A horizontal viewing direction (posterior-lateral for a +z-superior, +y-anterior frame)."""
-    ref = np.array([-0.5, -1.0, 0.0]) if abs(superior[2]) > 0.9 else np.array([0.0, -0.5, -1.0])
-    d = ref - ref.dot(superior) * superior
-    return d / np.linalg.norm(d)
+def _axis_label(vector):
+    i = int(np.argmax(np.abs(vector)))
+    return ("+" if vector[i] > 0 else "-") + "xyz"[i]
+
+
+def view_frame(scene, surfaces):
+    """``(superior, anterior, lateral, lateral title)``: unit vectors of the scene's frame."""
+    up = superior_of(scene)
+    axis = int(np.argmax(np.abs(up)))
+    anterior = np.zeros(3)
+    anterior[1 if axis == 2 else 2 if axis == 1 else 1] = 1.0  # RAS-like: +y anterior
+    side = np.cross(anterior, up)
+    title = f"Side ({_axis_label(side)})"
+    centres = {}
+    for o in surfaces:
+        for bone in ("tibia", "fibula"):
+            if bone in o.name.lower() and o.sinew.role == "bone":
+                centres[bone] = np.mean([o.matrix_world @ Vector(c) for c in o.bound_box], axis=0)
+    if len(centres) == 2:
+        towards = centres["fibula"] - centres["tibia"]
+        towards -= towards.dot(up) * up + towards.dot(anterior) * anterior
+        if np.linalg.norm(towards) > 0:
+            side, title = np.sign(towards @ side) * side, "Lateral"
+    return up, anterior, side, title
+
+
+class Camera:
+    """An orthographic camera of the preview: looks along ``forward``, ``up`` up; maps world
+    millimetres to pixels of its view."""
+
+    def __init__(self, forward, up, centre, scale_mm, size):
+        self.forward, self.up = np.asarray(forward, float), np.asarray(up, float)
+        self.right = np.cross(self.forward, self.up)
+        self.centre, self.scale_mm, self.size = np.asarray(centre, float), scale_mm, size
+
+    def pixels(self, points_mm):
+        """(n, 2) pixel coordinates, x from the left, y from the bottom."""
+        rel = np.asarray(points_mm, float) - self.centre
+        w, h = self.size
+        mm_per_px = self.scale_mm / max(w, h)
+        return np.column_stack([w / 2 + rel @ self.right / mm_per_px, h / 2 + rel @ self.up / mm_per_px])
+
+    def make(self, scene, units_per_mm, depth_mm):
+        data = bpy.data.cameras.new("Sinew preview")
+        data.type = "ORTHO"
+        data.ortho_scale = self.scale_mm * units_per_mm
+        data.clip_end = depth_mm * 4 * units_per_mm
+        camera = bpy.data.objects.new("Sinew preview", data)
+        scene.collection.objects.link(camera)
+        rotation = Matrix(np.stack([self.right, self.up, -self.forward], axis=1).tolist()).to_4x4()
+        eye = (self.centre - self.forward * depth_mm * 1.5) * units_per_mm
+        camera.matrix_world = Matrix.Translation(Vector(eye)) @ rotation
+        return camera
 
 
 def _load_pixels(path):
+    """(h, w, 4) float32, rows from the bottom, values as stored (display-encoded)."""
     image = bpy.data.images.load(str(path))
     try:
         w, h = image.size
@@ -35,80 +112,290 @@ def _load_pixels(path):
         bpy.data.images.remove(image)
 
 
-def render(scene, path, *, resolution=RESOLUTION):
-    """Both views side by side in one PNG at ``path`` (written through a temporary name)."""
-    tmp = [path.with_name(f"{path.stem}.view{i}.tmp.png") for i in (0, 1)]
+def _save_pixels(pixels, path):
+    image = bpy.data.images.new("Sinew preview", pixels.shape[1], pixels.shape[0], alpha=True)
     try:
-        for i, out in enumerate(tmp):
-            render_view(scene, out, flip=bool(i), resolution=resolution)
-        both = np.concatenate([_load_pixels(t) for t in tmp], axis=1)
-        image = bpy.data.images.new("Sinew preview", both.shape[1], both.shape[0], alpha=True)
-        try:
-            image.pixels.foreach_set(both.ravel())
-            image.filepath_raw = str(tmp[0])
-            image.file_format = "PNG"
-            image.save()
-        finally:
-            bpy.data.images.remove(image)
-        tmp[0].replace(path)
+        image.pixels.foreach_set(np.ascontiguousarray(pixels, dtype=np.float32).ravel())
+        image.filepath_raw = str(path)
+        image.file_format = "PNG"
+        image.save()
     finally:
-        for t in tmp:
-            t.unlink(missing_ok=True)
+        bpy.data.images.remove(image)
+
+
+def tendon_nodes(tet_obj, nodes, scene):
+    """``(tendon, generated)`` node masks of a tet mesh: inside its surface's tendon hulls, and
+    inside those of a generated tendon (the FE model's tendon node sets come from the same hulls)."""
+    tendon, generated = np.zeros(len(nodes), dtype=bool), np.zeros(len(nodes), dtype=bool)
+    surface = scene.objects.get(tet_obj.sinew.muscle)
+    for key, h in stages.hull_objects(surface, scene) if surface is not None else ():
+        if key == TENDON_GROUP:
+            hv, hf, _ = read_mesh(h, scene)
+            inside = core_hulls.points_inside(hv, hf, nodes)
+            tendon |= inside
+            if h.get("sinew_generated"):
+                generated |= inside
+    return tendon, generated
+
+
+def _tet_cut(scene, anterior, plane):
+    """Temporary mesh objects: each tet mesh's tets behind ``plane`` (along ``anterior``), their
+    boundary faces coloured per tet (a colour attribute: the role's colour, tendon elements in
+    their tendon colour, each tet a little lighter or darker). Returns the objects."""
+    units = 1.0 / (1000.0 * scene.unit_settings.scale_length)
+    made = []
+    rng = np.random.default_rng(0)
+    for t in [o for o in scene.objects if o.sinew.kind == "tet_mesh"]:
+        nodes, tets = stages.tet_arrays(t, scene)
+        keep = tets[nodes[tets].mean(axis=1) @ anterior <= plane]
+        if not len(keep):
+            continue
+        _, boundary = face_neighbour_pairs(keep)
+        faces = keep[:, _TET_FACES].reshape(-1, 3)[boundary]
+        owner = boundary // 4
+        key = t.sinew.role if t.sinew.role in appearance.COLOURS else "none"
+        colour = np.tile(np.array(appearance.COLOURS[key][:3]), (len(keep), 1))
+        tendon, generated = tendon_nodes(t, nodes, scene)
+        colour[tendon[keep].all(axis=1)] = appearance.COLOURS["tendon"][:3]
+        colour[generated[keep].all(axis=1)] = appearance.COLOURS["generated_tendon"][:3]
+        colour *= rng.uniform(0.8, 1.2, (len(keep), 1))
+        mesh = bpy.data.meshes.new(f"{t.name} preview cut")
+        fill_mesh(mesh, nodes * units, faces)
+        attribute = mesh.color_attributes.new("sinew_preview", "FLOAT_COLOR", "CORNER")
+        rgba = np.concatenate([np.clip(colour[owner], 0, 1), np.ones((len(owner), 1))], axis=1)
+        attribute.data.foreach_set("color", np.repeat(rgba, 3, axis=0).astype(np.float32).ravel())
+        mesh.color_attributes.active_color = attribute
+        obj = bpy.data.objects.new(mesh.name, mesh)
+        obj["sinew_preview_of"] = t.sinew.muscle
+        scene.collection.objects.link(obj)
+        made.append(obj)
+    return made
+
+
+def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
+    """Render ``shown`` through ``camera`` into ``path``; the scene is left as it was."""
+    saved_hide = {o.name: o.hide_render for o in scene.objects}
+    render, shading, view = scene.render, scene.display.shading, scene.view_settings
+    saved = (scene.camera, render.engine, render.resolution_x, render.resolution_y, render.resolution_percentage,
+             render.filepath, render.film_transparent, shading.light, shading.color_type, shading.show_cavity,
+             shading.show_object_outline, scene.display.render_aa, view.view_transform, view.look,
+             view.exposure, view.gamma, render.image_settings.file_format)
+    cam = camera.make(scene, units_per_mm, depth_mm)
+    try:
+        names = {o.name for o in shown}
+        for o in scene.objects:
+            o.hide_render = o.name not in names
+        scene.camera = cam
+        render.engine = "BLENDER_WORKBENCH"
+        render.resolution_x, render.resolution_y = (SUPERSAMPLE * n for n in camera.size)
+        render.resolution_percentage = 100
+        render.film_transparent = True
+        render.image_settings.file_format = "PNG"
+        shading.light = "STUDIO"
+        shading.color_type = colour_type
+        shading.show_cavity = True
+        shading.show_object_outline = True
+        scene.display.render_aa = "OFF"  # SUPERSAMPLE instead
+        view.view_transform, view.look, view.exposure, view.gamma = "Standard", "None", 0.0, 1.0
+        render.filepath = str(path)
+        bpy.ops.render.render(write_still=True)
+    finally:
+        (scene.camera, render.engine, render.resolution_x, render.resolution_y, render.resolution_percentage,
+         render.filepath, render.film_transparent, shading.light, shading.color_type, shading.show_cavity,
+         shading.show_object_outline, scene.display.render_aa, view.view_transform, view.look,
+         view.exposure, view.gamma, render.image_settings.file_format) = saved
+        data = cam.data
+        bpy.data.objects.remove(cam)
+        bpy.data.cameras.remove(data)
+        for o in scene.objects:
+            if o.name in saved_hide:
+                o.hide_render = saved_hide[o.name]
+    return _load_pixels(path)
+
+
+def _labels(objects, camera, scene):
+    """``[(name, [(x, y), ...], area)]`` of the objects whose outline covers enough of the view,
+    largest first; the spots lie on the object at its middle height, then higher and lower (an
+    elongated structure offers several places for its name)."""
+    w, h = camera.size
+    found = []
+    for o in objects:
+        vertices = read_mesh(o, scene, evaluated=False)[0]
+        if len(vertices) > 4000:
+            vertices = vertices[:: len(vertices) // 4000]
+        p = camera.pixels(vertices)
+        p = p[(p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)]
+        if len(p) < 3:
+            continue
+        area = float(np.prod(p.max(axis=0) - p.min(axis=0))) / (w * h)
+        if area < MIN_LABEL_AREA:
+            continue
+        spots = []
+        for q in (0.5, 0.35, 0.65, 0.2, 0.8):
+            height = np.quantile(p[:, 1], q)
+            band = p[np.abs(p[:, 1] - height) <= max(3.0, 0.03 * np.ptp(p[:, 1]))]
+            spots.append(tuple(band[np.argmin(np.abs(band[:, 0] - np.median(band[:, 0])))]))
+        found.append((o.get("sinew_preview_of", o.name), spots, area))
+    return sorted(found, key=lambda item: -item[2])
+
+
+class Canvas:
+    """The picture being composed: pixels (rows from the bottom, 0-255) and the text to draw."""
+
+    def __init__(self, width, height):
+        self.pixels = np.full((height, width, 4), BACKGROUND, dtype=np.float32)
+        self.texts = []  # (text, x, y, size)
+        self.boxes = []  # label boxes placed so far: (x0, y0, x1, y1)
+
+    def paste(self, image, x, y):
+        """A rendered view (straight alpha, 0-1, SUPERSAMPLE times the size) over the white
+        background, averaged down to its size."""
+        alpha = image[..., 3:]
+        over = image[..., :3] * 255.0 * alpha + BACKGROUND * (1 - alpha)
+        h, w = over.shape[0] // SUPERSAMPLE, over.shape[1] // SUPERSAMPLE
+        over = over[:h * SUPERSAMPLE, :w * SUPERSAMPLE].reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).mean(axis=(1, 3))
+        self.pixels[y:y + h, x:x + w, :3] = over
+
+    def fill(self, x0, y0, x1, y1, rgb, alpha=1.0):
+        region = self.pixels[y0:y1, x0:x1, :3]
+        region[:] = region * (1 - alpha) + np.asarray(rgb, dtype=np.float32) * alpha
+
+    def text(self, text, x, y, size):
+        self.texts.append((text, x, y, size))
+
+    def label(self, text, x, y, bounds, size=13):
+        """A name with a light box behind it, centred on (x, y), inside ``bounds`` and clear of the
+        other labels; returns whether it was placed."""
+        blf.size(0, size)
+        tw, th = blf.dimensions(0, text)
+        x0, y0 = int(x - tw / 2 - 3), int(y - th / 2 - 3)
+        x1, y1 = int(x0 + tw + 6), int(y0 + th + 7)
+        bx0, by0, bx1, by1 = bounds
+        if x0 < bx0 or y0 < by0 or x1 > bx1 or y1 > by1:
+            shift = min(max(bx0 - x0, 0), bx1 - x1) if x0 < bx0 or x1 > bx1 else 0
+            x0, x1 = x0 + shift, x1 + shift
+            if x0 < bx0 or x1 > bx1 or y0 < by0 or y1 > by1:
+                return False
+        if any(x0 < b[2] and b[0] < x1 and y0 < b[3] and b[1] < y1 for b in self.boxes):
+            return False
+        self.boxes.append((x0, y0, x1, y1))
+        self.fill(x0, y0, x1, y1, (255, 255, 255), 0.75)
+        self.text(text, x0 + 3, y0 + 5, size)
+        return True
+
+    def save(self, path):
+        """Write the pixels, then draw the text into them (blf into an image buffer, CPU only)."""
+        _save_pixels(np.clip(self.pixels / 255.0, 0.0, 1.0), path)
+        buffer = imbuf.load(str(path))
+        try:
+            with blf.bind_imbuf(0, buffer):
+                for text, x, y, size in self.texts:
+                    blf.size(0, size)
+                    blf.color(0, *TEXT)
+                    blf.position(0, x, y, 0)
+                    blf.draw_buffer(0, text)
+            imbuf.write(buffer, filepath=str(path))
+        finally:
+            buffer.free()
+
+
+def render_view(scene, camera, objects, path):
+    """One view of ``objects`` through ``camera`` as a PNG at ``path`` (no titles or legend)."""
+    units_per_mm = 1.0 / (1000.0 * scene.unit_settings.scale_length)
+    depth = 4 * camera.scale_mm
+    canvas = Canvas(*camera.size)
+    with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
+        canvas.paste(_render(scene, camera, objects, Path(tmp) / "view.png", "MATERIAL", units_per_mm, depth), 0, 0)
+    canvas.save(path)
     return path
 
 
-def render_view(scene, path, *, flip=False, resolution=RESOLUTION):
-    shown = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind in SHOWN_KINDS
-             and o.visible_get()]
+def title_of(scene, name):
+    """``name · 11 structures · 3 generated tendons · 254,311 tets``."""
+    surfaces = [o for o in scene.objects if o.sinew.kind == "surface"]
+    generated = sum(1 for o in surfaces if "sinew_tendon_length_mm" in o)
+    tets = sum(len(o.data["sinew_tets"]) // 4 for o in scene.objects
+               if o.sinew.kind == "tet_mesh" and "sinew_tets" in o.data)
+    parts = [name, f"{len(surfaces)} structures"]
+    if generated:
+        parts.append(f"{generated} generated tendon{'s' * (generated > 1)}")
+    if tets:
+        parts.append(f"{tets:,} tets")
+    return " · ".join(parts)
+
+
+def layout(scene, view_size=VIEW_SIZE):
+    """``(views, units_per_mm, depth_mm)``: the outside views as ``[(title, Camera, objects)]``
+    in the picture's order (the cut view, when there are tets, comes after them with the
+    anterior view's camera). View ``i`` spans pixels ``i * width .. (i + 1) * width`` from the
+    left and ``LEGEND_HEIGHT .. LEGEND_HEIGHT + height`` from the bottom."""
+    surfaces = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind == "surface" and o.visible_get()]
+    shown = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind in SHOWN_KINDS and o.visible_get()]
     if not shown:
         raise SinewError("nothing to render", stage="preview")
-    hidden = {o.name: o.hide_render for o in scene.objects}
-    for o in scene.objects:
-        o.hide_render = o not in shown
-    corners = np.array([o.matrix_world @ Vector(c) for o in shown for c in o.bound_box])
+    units_per_mm = 1.0 / (1000.0 * scene.unit_settings.scale_length)
+    up, anterior, side, side_title = view_frame(scene, surfaces)
+    corners = np.array([o.matrix_world @ Vector(c) for o in shown for c in o.bound_box]) / units_per_mm
     lo, hi = corners.min(axis=0), corners.max(axis=0)
-    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-    up = superior_of(scene)
-    view = _view_direction(up)
-    forward = view if flip else -view  # the direction the camera looks in
-    right = np.cross(forward, up)
-    rotation = Matrix(np.stack([right, up, -forward], axis=1).tolist()).to_4x4()
+    centre, depth = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    rel = corners - centre
+    w, h = view_size
+    extent_up = 2 * float(np.abs(rel @ up).max())
+    extent_across = 2 * float(max(np.abs(rel @ side).max(), np.abs(rel @ anterior).max()))
+    scale = MARGIN * max(extent_up * max(w, h) / h, extent_across * max(w, h) / w)
+    views = [("Anterior", Camera(-anterior, up, centre, scale, view_size), shown),
+             (side_title, Camera(-side, up, centre, scale, view_size), shown)]
+    return views, units_per_mm, depth
 
-    cam_data = bpy.data.cameras.new("Sinew preview")
-    cam_data.type = "ORTHO"
-    extent_up = float(np.abs((corners - centre) @ up).max()) * 2
-    extent_right = float(np.abs((corners - centre) @ right).max()) * 2
-    aspect = resolution[0] / resolution[1]
-    cam_data.ortho_scale = 1.08 * max(extent_up * aspect if aspect > 1 else extent_up, extent_right / aspect
-                                      if aspect <= 1 else extent_right)
-    cam_data.clip_end = size * 4
-    camera = bpy.data.objects.new("Sinew preview", cam_data)
-    scene.collection.objects.link(camera)
-    camera.matrix_world = Matrix.Translation(Vector(centre - forward * size * 1.5)) @ rotation
 
-    render_settings = scene.render
-    saved = (scene.camera, render_settings.engine, render_settings.resolution_x, render_settings.resolution_y,
-             render_settings.filepath)
+def render(scene, path, *, view_size=VIEW_SIZE, name=None):
+    """The preview at ``path`` (written through a temporary name), titled with ``name`` (default:
+    the scene's); returns ``path``."""
+    path = Path(path)
+    views, units_per_mm, depth = layout(scene, view_size)
+    views = [(title, camera, objects, "MATERIAL") for title, camera, objects in views]
+    anterior_camera = views[0][1]
+    cut = _tet_cut(scene, -anterior_camera.forward, float(anterior_camera.centre @ -anterior_camera.forward))
+    if cut:
+        views.append(("Cut through the tets", anterior_camera, cut, "VERTEX"))
+    w, h = view_size
+    width = w * len(views)
+    height = TITLE_HEIGHT + HEADER_HEIGHT + h + LEGEND_HEIGHT
+    canvas = Canvas(width, height)
     try:
-        scene.camera = camera
-        render_settings.engine = "BLENDER_WORKBENCH"
-        render_settings.resolution_x, render_settings.resolution_y = resolution
-        render_settings.resolution_percentage = 100
-        render_settings.image_settings.file_format = "PNG"
-        shading = scene.display.shading
-        shading.light = "STUDIO"
-        shading.color_type = "MATERIAL"
-        shading.show_cavity = True
-        shading.show_object_outline = True
-        scene.display.render_aa = "5"  # 8 took 1.6x as long for no visible difference at this size
-        render_settings.filepath = str(path)
-        bpy.ops.render.render(write_still=True)
+        with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
+            for i, (title, camera, objects, colour_type) in enumerate(views):
+                pixels = _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm,
+                                 depth)
+                x0 = i * w
+                canvas.paste(pixels, x0, LEGEND_HEIGHT)
+                canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
+                candidates = [o for o in objects if o.sinew.kind == "surface" or o.get("sinew_preview_of")]
+                placed = 0
+                bounds = (x0 + 2, LEGEND_HEIGHT + 2, x0 + w - 2, LEGEND_HEIGHT + h - 2)
+                for label, spots, _ in _labels(candidates, camera, scene):
+                    if placed < MAX_LABELS and any(canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds)
+                                                   for x, y in spots):
+                        placed += 1
+                if i:
+                    canvas.fill(x0, LEGEND_HEIGHT, x0 + 1, LEGEND_HEIGHT + h + HEADER_HEIGHT, (200, 200, 200))
     finally:
-        (scene.camera, render_settings.engine, render_settings.resolution_x, render_settings.resolution_y,
-         render_settings.filepath) = saved
-        bpy.data.objects.remove(camera)
-        bpy.data.cameras.remove(cam_data)
-        for o in scene.objects:
-            if o.name in hidden:
-                o.hide_render = hidden[o.name]
+        for obj in cut:
+            mesh = obj.data
+            bpy.data.objects.remove(obj)
+            bpy.data.meshes.remove(mesh)
+    canvas.text(title_of(scene, name or scene.name), 10, height - TITLE_HEIGHT + 9, 20)
+    x = 10
+    for key, text in appearance.LEGEND:
+        canvas.fill(x, LEGEND_SWATCH[0], x + LEGEND_SWATCH[1], LEGEND_SWATCH[0] + LEGEND_SWATCH[1],
+                    appearance.srgb(appearance.COLOURS[key]))
+        blf.size(0, 14)
+        canvas.text(text, x + 24, 15, 14)
+        x += 24 + int(blf.dimensions(0, text)[0]) + 22
+    tmp_path = path.with_name(f"{path.stem}.tmp.png")
+    try:
+        canvas.save(tmp_path)
+        tmp_path.replace(path)
+    finally:
+        tmp_path.unlink(missing_ok=True)
     return path

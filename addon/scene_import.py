@@ -37,8 +37,12 @@ def import_dataset(dataset, scene, *, collection_name=None):
         obj.sinew.tendon_towards = item.missing_tendon or ""
         for att in item.attachments:
             set_vertex_group(obj, ATTACHMENT_PREFIX + att.bone, att.vertices)
-        if item.tendons:
-            set_vertex_group(obj, TENDON_GROUP, np.unique(np.concatenate(item.tendons)))
         appearance.assign(obj, item.role)
+        if item.tendons:
+            tendon = np.unique(np.concatenate(item.tendons))
+            set_vertex_group(obj, TENDON_GROUP, tendon)
+            inside = np.zeros(len(item.vertices), dtype=bool)
+            inside[tendon] = True
+            appearance.set_region_materials(obj, {"tendon": appearance.faces_within(item.faces, inside)})
         objects.append(obj)
     return objects

@@ -170,8 +170,9 @@ def group_hulls(vertices, faces, groups, grow):
     return out, skipped
 
 
-def _hull_writer(obj, scene, hulls, *, replace):
-    """Callable creating hull objects (parented to ``obj``); ``replace``: drop its old hulls first."""
+def _hull_writer(obj, scene, hulls, *, replace, generated=False):
+    """Callable creating hull objects (parented to ``obj``); ``replace``: drop its old hulls first;
+    ``generated``: the tendon hulls are of a generated tendon (its own colour)."""
     def write():
         import bpy
         if replace:
@@ -191,7 +192,9 @@ def _hull_writer(obj, scene, hulls, *, replace):
                 h["sinew_kind"], h["sinew_muscle"], h["sinew_bone"] = kind, obj.name, h.sinew.bone
                 if kind == "cut_hull":
                     h["sinew_region"] = key
-                appearance.assign(h, kind)
+                if kind == "tendon_hull" and generated:
+                    h["sinew_generated"] = True
+                appearance.assign(h, "generated_tendon_hull" if h.get("sinew_generated") else kind)
                 h.display_type = "SOLID"
                 h.show_wire = True
                 world = h.matrix_world.copy()
@@ -230,6 +233,24 @@ def _rederive_groups(obj, vertices, hulls_by_key):
         set_vertex_group(obj, key, np.flatnonzero(inside))
 
 
+def colour_tendon_faces(obj, scene, vertices, faces, generated_faces=None):
+    """Colour the faces inside the object's tendon hulls as in preview.png: those of a generated
+    tendon's hull in its own colour, the others as existing tendon (the regions the FE model's
+    tendon node sets come from). ``generated_faces``: the generated tendon's faces as the tendon
+    stage made them, instead of its hull's."""
+    inside = {key: np.zeros(len(vertices), dtype=bool) for key in appearance.REGION_KEYS}
+    for key, h in hull_objects(obj, scene):
+        if key == TENDON_GROUP:
+            hv, hf, _ = read_mesh(h, scene)
+            inside["generated_tendon" if h.get("sinew_generated") else "tendon"] |= \
+                core_hulls.points_inside(hv, hf, vertices)
+    regions = {k: appearance.faces_within(faces, m) for k, m in inside.items()}
+    if generated_faces is not None:
+        regions["generated_tendon"] = np.asarray(generated_faces, dtype=np.int64)
+        regions["tendon"] = np.setdiff1d(regions["tendon"], regions["generated_tendon"])
+    appearance.set_region_materials(obj, regions)
+
+
 def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
     """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
     cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
@@ -246,6 +267,8 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
                 v, f, _ = core_self_intersections.remove_self_intersections(stored_v, stored_f, min_piece_volume=0.0)
                 write_mesh(obj, scene, v, f)
         _rederive_groups(obj, v, hulls_by_key)
+        if TENDON_GROUP in hulls_by_key:
+            colour_tendon_faces(obj, scene, *read_mesh(obj, scene)[:2])
         if after:
             after()
     return write
@@ -362,10 +385,10 @@ def tendon_outcome(obj, scene, job, output):
                                                                      grow=grow)]}
     for key, regions in generated.items():
         hulls_by_key.setdefault(key, []).extend(regions)
-    generated_writer = _hull_writer(obj, scene, generated, replace=False)
+    generated_writer = _hull_writer(obj, scene, generated, replace=False, generated=True)
 
     def mark_tendon_faces():
-        appearance.add_face_material(obj, "tendon", result.tendon_faces)
+        colour_tendon_faces(obj, scene, *read_mesh(obj, scene)[:2], generated_faces=result.tendon_faces)
         obj["sinew_tendon_length_mm"] = result.length_mm
         obj["sinew_tendon_gap_mm"] = result.gap_to_bone_mm
         obj["sinew_tendon_target"] = target
@@ -624,7 +647,7 @@ def tetmesh_outcome(obj, scene, job, output):
         t["sinew_backend"] = result.backend
         for key, idx in sets.items():
             set_vertex_group(t, key, idx)
-        appearance.assign(t, "tet_mesh")
+        appearance.assign(t, obj.sinew.role)
         t.show_wire = True
     return Outcome(obj, record, write, warnings, changes_surface=False)
 

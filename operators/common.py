@@ -20,8 +20,11 @@ NO_TENDON_TARGET = ("No selected muscle has a bone to grow a tendon to: set its 
 ROLE_STAGES = ("overlaps", "tetmesh")
 
 
-def selected_surfaces(context):
-    return [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+def selected_surfaces(context, stage=None):
+    """The selected Sinew surfaces; with ``stage``, those it runs on (Generate Missing Tendons: the
+    ones with a bone to grow a tendon to, as Run All and the batch do)."""
+    surfaces = [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
+    return surfaces if stage is None else [o for o in surfaces if stages.applies(stage, o, context.scene)]
 
 
 def poll_object_mode(cls, context):
@@ -59,7 +62,7 @@ def poll_surfaces(cls, context, stage=None):
 def run_stage(operator, context, stage, objects=None):
     """Run ``stage`` on the selected surfaces; nothing changes unless every object succeeds."""
     scene = context.scene
-    objects = selected_surfaces(context) if objects is None else objects
+    objects = selected_surfaces(context, stage) if objects is None else objects
     if not objects:
         operator.report({"ERROR"}, NOTHING_SELECTED)
         return {"CANCELLED"}

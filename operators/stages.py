@@ -30,7 +30,7 @@ class BackgroundStage(StageOperator):
     interface stays live, Esc kills the workers and changes nothing. Scripts (``execute``) block."""
 
     def invoke(self, context, event):
-        objects = selected_surfaces(context)
+        objects = selected_surfaces(context, self.stage)
         if not objects:
             self.report({"ERROR"}, NOTHING_SELECTED)
             return {"CANCELLED"}

@@ -52,7 +52,7 @@ class SINEW_OT_tet_cut_view(bpy.types.Operator):
             view.sinew.kind = "tet_cut"
             view.sinew.muscle = t.sinew.muscle
             view.data["sinew_tets"] = keep.astype(np.int32).ravel()
-            appearance.assign(view, "tet_mesh")
+            appearance.assign(view, t.sinew.role if t.sinew.role in appearance.COLOURS else "none")
             view.show_wire = True
             t.hide_set(True)
         self.report({"INFO"}, f"cut {len(tet_objects)} tet mesh(es) at {self.position:.0%} along {self.axis}")

@@ -68,7 +68,7 @@ def test_stages_in_order_on_the_phantom(phantom_scene, tmp_path):
     assert abs(v[:, 2].min() - foot_top) < 2.0
     assert topology(f).closed and topology(f).oriented
     assert len(group_members(soleus, "tendon")) > 0 and len(group_members(soleus, f"attachment:{bone}")) > 0
-    assert "Sinew tendon" in soleus.data.materials
+    assert "Sinew generated tendon" in soleus.data.materials
     report = json.loads(scene.sinew.last_report)["objects"][muscle]
     assert report["status"] == "generated" and abs(report["row_spacing_mm"] - 2.0) < 0.2
     assert soleus["sinew_tendon_length_mm"] > 90

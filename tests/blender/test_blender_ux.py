@@ -254,5 +254,5 @@ def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
     progress = [line for line in terminal if re.match(r"\[sinew\] smooth: \d+/6 objects done, [\d.]+ s", line)]
     assert progress and len(progress) == len({line.split(",")[0] for line in progress}) <= 6, progress
     log = (out / "blender.log").read_text()
-    assert "preview.view0.tmp.png" in log and "Saved copy as" in log
+    assert re.search(r"Saved: '.*view0\.png'", log) and "Saved copy as" in log  # the preview's render, the .blend
     assert "blender.log" in json.loads((out / "report.json").read_text())["outputs"]

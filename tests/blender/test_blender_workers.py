@@ -86,10 +86,10 @@ def test_smoothing_and_tendons_in_workers_equal_core(scene):
         assert record["status"] == "generated" and record["target"] == "calcaneus_l"
         assert record["tendon_vertices"] == len(result.tendon_vertices)
         assert record["length_mm"] == pytest.approx(result.length_mm)
-        # tagged: the tendon group holds the generated vertices, its faces carry the tendon material
+        # tagged: the tendon group holds the generated vertices, its faces carry the generated tendon's material
         assert set(result.tendon_vertices) <= set(group_members(o, "tendon"))
         assert set(result.foot_attachment_vertices) <= set(group_members(o, "attachment:calcaneus_l"))
-        slot = list(o.data.materials).index(bpy.data.materials["Sinew tendon"])
+        slot = list(o.data.materials).index(bpy.data.materials["Sinew generated tendon"])
         index = np.zeros(len(o.data.polygons), dtype=np.int32)
         o.data.polygons.foreach_get("material_index", index)
         assert np.array_equal(np.flatnonzero(index == slot), np.sort(result.tendon_faces))
