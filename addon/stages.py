@@ -286,6 +286,7 @@ def smooth_job(obj, scene, params):
                         "iterations": params["smooth_iterations"], "keep_volume": params["smooth_keep_volume"],
                         "volume_warning_percent": params["smooth_volume_warning"],
                         "max_volume_change_percent": params["smooth_max_volume_change"],
+                        "max_volume_growth_percent": params["smooth_max_volume_growth"],
                         **({"fixed": rims} if len(rims) else {})},
             "limits": core_workers.limits_from_parameters(params)}
 

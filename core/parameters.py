@@ -40,6 +40,11 @@ PARAMETERS = (
               "object whose λ|μ iterations change its volume by more than this percentage, before any is given "
               "back: the surface has collapsed or blown up (too many iterations for its size or resolution; "
               "at N=1000 the real surfaces change by at most 48 %)", 1.0, 1000.0, unit="%"),
+    Parameter("smooth_max_volume_growth", 10.0, "smooth", "Max volume growth", "Smoothing fails for an "
+              "object whose λ|μ iterations grow its volume by more than this percentage, before any is given "
+              "back: run very long, Taubin's filter amplifies the lowest frequencies and distorts the shape "
+              "(N=100000 grows a cuneiform by 63 %); at N=1000 no real surface grows by more than 0.1 %", 0.1,
+              1000.0, unit="%"),
     Parameter("tendon_theta", 60.0, "tendon", "Bottom angle θ", "Faces whose normal is within θ degrees of "
               "straight down join the muscle's bottom region, which is extruded to the foot", 1.0, 89.0, unit="°"),
     Parameter("tendon_row_spacing", 2.0, "tendon", "Row spacing", "Distance in mm between the rows of "

@@ -28,9 +28,14 @@ instead of 0.40.
 
 The stage checks its own output: iterations that change the volume by more than
 ``max_volume_change_percent`` (a small object collapsing to a point: 1000 iterations leave a
-42-vertex sphere 0.01 % of its volume; very many iterations also amplify the lowest frequencies:
-N=100000 grows a cuneiform by 63 %, under the default bound) raise a :class:`SinewError` instead of passing garbage on,
-and so does a volume that could not be kept.
+42-vertex sphere 0.01 % of its volume) or grow it by more than ``max_volume_growth_percent``
+raise a :class:`SinewError` instead of passing garbage on, and so does a volume that could not
+be kept. Growth is the sign of too many iterations: the filter's gain is slightly above 1 at the
+lowest frequencies, so N=100000 grows the intermediate cuneiform by 63 % (+2.5 % at N=10000,
+-1.9 % at N=1000), and keeping the volume then shrinks the inflated shape back uniformly. A bound
+on the distance to the input cannot tell that from a good result: the cuneiform at N=100000 ends
+at most 0.25 equivalent-sphere radii from its input, the gemellus inferior at the default N=1000
+0.23 (mean 0.074 and 0.080).
 """
 import time
 from dataclasses import asdict, dataclass
@@ -50,6 +55,7 @@ KEEP_VOLUME = BY_NAME["smooth_keep_volume"].default
 #: with plain Taubin fine meshes change by < 0.5 %, coarse small ones (popliteus, 1.5k vertices) by ~4 %
 VOLUME_WARNING_PERCENT = BY_NAME["smooth_volume_warning"].default
 MAX_VOLUME_CHANGE_PERCENT = BY_NAME["smooth_max_volume_change"].default
+MAX_VOLUME_GROWTH_PERCENT = BY_NAME["smooth_max_volume_growth"].default
 #: averaging steps on the normal displacement before it is given back. Measured on scan-like
 #: surfaces (1 x 1 x 2.5/4/6 mm) of eight real structures: 30 steps give the smallest distance to
 #: the original but bring back a little staircase on flat faces (area within 10° of the slice
@@ -188,7 +194,8 @@ def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
 
 def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, fixed=None, subset=None,
                   keep_volume=KEEP_VOLUME, volume_warning_percent=VOLUME_WARNING_PERCENT,
-                  max_volume_change_percent=MAX_VOLUME_CHANGE_PERCENT, name=None):
+                  max_volume_change_percent=MAX_VOLUME_CHANGE_PERCENT,
+                  max_volume_growth_percent=MAX_VOLUME_GROWTH_PERCENT, name=None):
     """Smooth a triangle surface; returns ``(new_vertices, SmoothResult)``.
 
     ``fixed``: vertices that stay in place (indices or a boolean mask).
@@ -235,6 +242,11 @@ def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, 
                          f"{vol1:.3g} mm³ ({taubin_change:+.1f} %, more than the {max_volume_change_percent:g} % "
                          "allowed); use fewer iterations (smooth_iterations) or a finer surface",
                          obj=name, stage="smooth")
+    if taubin_change > max_volume_growth_percent:
+        raise SinewError(f"smoothing distorted the shape: {iterations} λ|μ iterations grew the volume by "
+                         f"{taubin_change:+.1f} % (more than the {max_volume_growth_percent:g} % allowed, "
+                         "smooth_max_volume_growth; run that long, Taubin's filter amplifies the lowest "
+                         "frequencies); use fewer iterations (smooth_iterations)", obj=name, stage="smooth")
     restore = (0.0, 0.0, 0.0)
     if keep_volume and vol0 and len(rows) and iterations:
         # the same apex as signed_volume's for the input, so that the target is vol0

@@ -323,3 +323,17 @@ def test_volume_change_beyond_the_bound_is_a_named_failure():
         taubin_smooth(v, f, max_volume_change_percent=3.0)
     _, result = taubin_smooth(v, f, max_volume_change_percent=5.0)
     assert result.volume_change_percent == pytest.approx(0, abs=1e-6)
+
+
+def test_a_shape_grown_by_the_iterations_is_a_named_failure():
+    """Growth is what too many iterations do (N=100000: the intermediate cuneiform +63 %, the
+    volume then kept by shrinking the inflated shape); a stronger μ shows it in 300 iterations."""
+    v, f = real_surface("intermediate_cuneiform_l")
+    with pytest.raises(SinewError, match=r"object 'cuneiform', stage smooth: smoothing distorted the shape: 300 "
+                                         r"λ\|μ iterations grew the volume by \+24\.0 % \(more than the 10 % "
+                                         r"allowed, smooth_max_volume_growth"):
+        taubin_smooth(v, f, mu=-0.36, iterations=300, name="cuneiform")
+    _, result = taubin_smooth(v, f, mu=-0.36, iterations=300, max_volume_growth_percent=30.0)
+    assert result.taubin_volume_change_percent == pytest.approx(24.0, abs=0.1)
+    _, result = taubin_smooth(v, f)  # the defaults: the iterations shrink it a little
+    assert -5 < result.taubin_volume_change_percent < 0
