@@ -2,7 +2,7 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon.properties import ROLE_ITEMS
-from ..addon.scene_import import import_dataset
+from ..addon.scene_import import import_dataset, renamed
 from ..core.dataset import ROLES, Dataset, SurfaceObject, load_manifest, parse_axis
 from ..core.errors import SinewError
 from ..core.mesh import as_surface
@@ -60,6 +60,8 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
             objects = import_dataset(dataset, context.scene)
             for problem in dataset.problems.values():
                 self.report({"WARNING"}, problem)
+            if renamed(objects):
+                self.report({"WARNING"}, renamed(objects))
             imported += objects
             self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), "
                         f"{len(dataset.problems)} skipped")
@@ -126,6 +128,8 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         objects = import_dataset(Dataset("Surfaces", parse_axis(context.scene.sinew.superior), items),
                                  context.scene, collection_name="Surfaces")
+        if renamed(objects):
+            self.report({"WARNING"}, renamed(objects))
         select_only(context, objects)
         self.report({"INFO"}, f"imported {len(objects)} surface(s) as {self.role}")
         return {"FINISHED"}
