@@ -787,7 +787,7 @@ def simplify_surface(vertices, faces, tolerance):
 # --- cleanup and quality --------------------------------------------------------------------------
 
 # faces of tet (a, b, c, d) with outward normals when det[b-a, c-a, d-a] > 0
-_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def tet_volumes(nodes, tets):
@@ -800,7 +800,7 @@ def tet_volumes(nodes, tets):
 def face_neighbour_pairs(tets):
     """``(pairs (p,2) of tets sharing a face, boundary (f,) flat indices 4*tet+local of faces used once)``."""
     t = np.asarray(tets, dtype=np.int64)
-    tri = np.sort(t[:, _TET_FACES].reshape(-1, 3), axis=1)
+    tri = np.sort(t[:, TET_FACES].reshape(-1, 3), axis=1)
     order = np.lexsort((tri[:, 2], tri[:, 1], tri[:, 0]))
     s = tri[order]
     same = (s[1:] == s[:-1]).all(axis=1)
@@ -816,7 +816,7 @@ def tet_boundary_faces(tets):
     """Outward-oriented boundary triangles ``(f, 3)`` of a positively oriented tet mesh."""
     t = np.asarray(tets, dtype=np.int64)
     _, boundary = face_neighbour_pairs(t)
-    return t[:, _TET_FACES].reshape(-1, 3)[boundary]
+    return t[:, TET_FACES].reshape(-1, 3)[boundary]
 
 
 def clean_tets(nodes, tets, *, min_piece_fraction=MIN_PIECE_FRACTION):
