@@ -12,6 +12,7 @@ An object that no subtraction changed is returned as the very same arrays (verte
 attachment indices valid). A changed object comes back as manifold3d's output: closed and
 oriented, but with a new vertex order, so callers turn attachments into hulls first.
 """
+import copy
 import uuid
 from dataclasses import asdict, dataclass, field
 
@@ -140,22 +141,59 @@ def _box(v):
 
 
 class _Solid:
-    """One object as arrays plus (when manifold3d accepts them) its manifold3d solid."""
+    """One object as arrays plus (when manifold3d accepts them) its manifold3d solid. A boolean's
+    result stays a solid; its arrays are made only when asked for (the next subtraction needs
+    none). Set anew, never changed in place: ``copy.copy`` keeps a version."""
 
     def __init__(self, v, f):
         self.set_arrays(v, f)
+
+    @classmethod
+    def raw_offset_of(cls, b, distance):
+        """b's raw offset; from b's solid by moving its vertices (manifold3d's ``warp_batch``), which
+        is half the work of building a new solid, else from b's arrays."""
+        if b.solid is None:
+            return cls(raw_offset(b.v, b.f, distance), b.f)
+        v, f = b.v_solid_order
+        moved = v + float(distance) * vertex_normals(v, f)
+        out = cls.__new__(cls)
+        out.set_solid(b.solid.warp_batch(lambda _: moved))
+        if out.solid.status() != m3.Error.NoError:
+            out.set_arrays(raw_offset(b.v, b.f, distance), b.f)
+        return out
 
     @property
     def volume(self):
         return self.solid.volume() if self.solid is not None else signed_volume(self.v, self.f)
 
+    @property
+    def empty(self):
+        return self.solid.is_empty() if self.solid is not None else len(self.f) == 0
+
+    @property
+    def v(self):
+        if self._v is None:
+            self._v, self._f = _arrays(self.solid)
+        return self._v
+
+    @property
+    def f(self):
+        if self._f is None:
+            self._v, self._f = _arrays(self.solid)
+        return self._f
+
+    @property
+    def v_solid_order(self):
+        """``(vertices, faces)`` as the solid numbers them."""
+        return _arrays(self.solid) if self._from_arrays else (self.v, self.f)
+
     def set_solid(self, solid):
-        self.solid, self.rejected = solid, None
-        self.v, self.f = _arrays(solid)
-        self.box = _box(self.v)
+        self.solid, self.rejected, self._v, self._f, self._from_arrays = solid, None, None, None, False
+        self.box = (_box(np.zeros((0, 3))) if solid.is_empty()
+                    else np.array(solid.bounding_box(), dtype=np.float64).reshape(2, 3))
 
     def set_arrays(self, v, f):
-        self.v, self.f = v, f
+        self._v, self._f, self._from_arrays = v, f, True
         self.solid, self.rejected = _manifold(v, f)
         self.box = _box(v)
 
@@ -165,6 +203,13 @@ def _intersection_volume(x, y):
         return None
     vol = (x ^ y).volume()
     return 0.0 if vol <= VOLUME_TOLERANCE_MM3 else float(vol)
+
+
+def _within(b, b_offset):
+    """Whether solid b lies within its offset (nothing of b outside it)."""
+    if b.solid is None or b_offset.solid is None:
+        return False
+    return (b.solid - b_offset.solid).volume() <= VOLUME_TOLERANCE_MM3
 
 
 def _fallback(a, b_offset):
@@ -260,15 +305,20 @@ def subtract_later(job):
     order), ``offset``, ``min_piece_volume``. Returns ``(new (vertices, faces) or None if unchanged
     or removed, OverlapObject dict, [OverlapPair dict], pairs skipped by their boxes)``."""
     name_a, offset, run = job["name"], job["offset"], job["run"]
-    a = _Solid(job["vertices"], job["faces"])
-    original_a = a.solid
+    # this object's original is also a later object of the earlier ones: built once per process
+    original = _later_solid(run, (name_a, None), lambda: _Solid(job["vertices"], job["faces"]))
+    original_a = original.solid
+    a = copy.copy(original)
     volume_before = a.volume
     changed, pairs, skipped = False, [], 0
     for name_b, v_b, f_b in job["later"]:
-        if len(a.f) == 0:  # an earlier subtraction removed it completely: nothing left to cut
+        if a.empty:  # an earlier subtraction removed it completely: nothing left to cut
             break
         b = _later_solid(run, (name_b, None), lambda: _Solid(v_b, f_b))
-        b_offset = _later_solid(run, (name_b, offset), lambda: _Solid(raw_offset(v_b, f_b, offset), f_b))
+        b_offset = _later_solid(run, (name_b, offset), lambda: _Solid.raw_offset_of(b, offset))
+        # a cut by b's offset keeps nothing of b when b lies within its offset (as it does but where
+        # the raw offset folds): then no boolean per pair is needed for the volume after
+        within = _later_solid(run, (name_b, offset, "within"), lambda: _within(b, b_offset))
         if not _boxes_touch(a.box, b_offset.box):
             skipped += 1
             continue
@@ -279,8 +329,8 @@ def subtract_later(job):
             if cut.num_tri() != a.solid.num_tri() or removed > VOLUME_TOLERANCE_MM3:
                 a.set_solid(cut)
                 changed = True
-            pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
-                                     max(float(removed), 0.0), "manifold3d"))
+            after = 0.0 if within else _intersection_volume(a.solid, b.solid)
+            pairs.append(OverlapPair(name_a, name_b, before, after, max(float(removed), 0.0), "manifold3d"))
             continue
         rejected = (f"manifold3d rejects {name_a} ({a.rejected})" if a.solid is None
                     else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})")
@@ -297,11 +347,11 @@ def subtract_later(job):
                                  f"{rejected}; the result is not measurable with manifold3d"))
     record = _finish(name_a, job["role"], job["index"], a, volume_before, changed, job["min_piece_volume"],
                      any(p.method == "failed" for p in pairs))
+    surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
     if record.status in ("cut", "pieces"):
         boolean_volume = record.volume_after_mm3
-        _clean_cut(a, job["vertices"], record)
+        surface = _clean_cut(a, job["vertices"], record)
         _check_volume(record, boolean_volume)
-    surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
     return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
 
@@ -314,34 +364,58 @@ def failed_job(job, error):
     return None, record.as_dict(), [], 0
 
 
+def _made_by_cut(v, original_vertices):
+    rows = np.dtype((np.void, 3 * 8))
+    original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
+    return ~np.isin(np.ascontiguousarray(v, dtype=np.float64).view(rows).ravel(), original)
+
+
+def _crossings_near_cut(v, f, original_vertices):
+    """Whether the surface crosses itself, looked for among the faces that could: the input was
+    free of crossings, so a crossing pair has a face the cut made (a vertex not in the input), and
+    its other face lies within reach of one of those."""
+    from scipy.spatial import cKDTree
+
+    from .self_intersections import find_self_intersections
+    new = _made_by_cut(v, original_vertices)[f].any(axis=1)
+    if not new.any():
+        return False
+    tri = v[f]
+    centre = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)
+    reach = radius + radius[new].max()
+    distance, _ = cKDTree(centre[new]).query(centre, distance_upper_bound=float(reach.max()) * (1 + 1e-9))
+    near = distance <= reach * (1 + 1e-9)
+    return bool(len(find_self_intersections(v, f[near])))
+
+
 def _clean_cut(a, original_vertices, record):
     """Booleans leave needle slivers (edges of 1e-4 mm) along the cut, some crossing each other and
     more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle
     cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
-    input), then self-intersection removal, so the tet mesher gets a clean surface."""
-    from .self_intersections import clean_degenerate, find_self_intersections, remove_self_intersections
-    rows = np.dtype((np.void, 3 * 8))
-    original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
-    made_by_cut = ~np.isin(np.ascontiguousarray(a.v, dtype=np.float64).view(rows).ravel(), original)
+    input), then self-intersection removal, so the tet mesher gets a clean surface. Returns the
+    surface, its volume in ``record``."""
+    from .self_intersections import clean_degenerate, remove_self_intersections
+    v, f = a.v, a.f
     try:
-        v, f, _ = clean_degenerate(a.v, a.f, region=made_by_cut)
+        v, f, _ = clean_degenerate(v, f, region=_made_by_cut(v, original_vertices))
         # manifold3d's output is closed and oriented: only crossings need the full removal. The
         # scene stores float32: slivers that cross only once rounded are removed on the rounded
         # coordinates (a scan-like tibialis posterior had 3 such pairs after its cut)
         for _ in range(3):
-            if not len(find_self_intersections(v, f)):
+            if not _crossings_near_cut(v, f, original_vertices):
                 break
             v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0, keep_cavities=True)
             record.crossings_cleaned += int(cleanup.pairs_before)
             rounded = v.astype(np.float32).astype(np.float64)
-            if not len(find_self_intersections(rounded, f)):
+            if not _crossings_near_cut(rounded, f, original_vertices):
                 break
             v = rounded
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
-        return
-    a.set_arrays(v, f)
-    record.volume_after_mm3 = float(a.volume)  # the cleanup moves vertices: measure what is returned
+        return a.v, a.f
+    record.volume_after_mm3 = float(signed_volume(v, f))  # the cleanup moves vertices: measure what is returned
+    return v, f
 
 
 def _check_volume(record, boolean_volume):

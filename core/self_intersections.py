@@ -690,10 +690,15 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
     # it), and every face a link or fold-over test looks at has such a vertex: the rounds run on
     # those faces alone (a few hundred along a boolean cut instead of the whole muscle), the
     # others are put back unchanged after them
-    whole, untouched = f, np.zeros((0, 3), dtype=f.dtype)
+    whole, untouched, full_v, sub = f, np.zeros((0, 3), dtype=f.dtype), None, None
     if region is not None:
         active = region[f].any(axis=1)
         untouched, f = f[~active], f[active]
+        # and on those faces' vertices alone, numbered compactly: a round's cost follows the cut,
+        # not the muscle (collapses move vertices, never add any; they are put back after)
+        sub, f = np.unique(f, return_inverse=True)
+        f = f.reshape(-1, 3)
+        full_v, v, region = v, v[sub], region[sub]
     found = res.duplicate_faces_removed + res.opposite_faces_removed
     for _ in range(64):
         v, f, done, left = _collapse_round(v, f, min_edge, region)
@@ -710,6 +715,10 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
         res.needles_left = left
         if flips == 0:
             break
+    if sub is not None:
+        full_v = full_v.copy()
+        full_v[sub] = v
+        v, f = full_v, sub[f]
     changed = res.edges_collapsed + res.edges_flipped + res.duplicate_faces_removed + res.opposite_faces_removed
     # unchanged: the faces in their input order (callers keep face indices found before)
     f = whole if changed == found else np.concatenate([untouched, f])
