@@ -59,6 +59,9 @@ def _parser():
     run.add_argument("--workers", type=_positive, default=None,
                      help="worker processes for the per-object stages: smoothing, tendons, "
                      "self-intersections, overlaps, tet meshing (default and most: one per core and per object)")
+    report = sub.add_parser("cohort-report", help="gather a cohort's DIR/<subject>/report.json into "
+                            "DIR/cohort.csv and DIR/cohort.png (time, tets, failures per subject)")
+    report.add_argument("folder", metavar="DIR", help="the cohort's output folder (run --out)")
     return parser
 
 
@@ -128,7 +131,7 @@ def main(argv):
         print(f"[sinew] error: {err}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        where = f"; {args.out} was left as it was" if args is not None else ""
+        where = f"; {args.out} was left as it was" if getattr(args, "out", None) else ""
         print(f"[sinew] interrupted{one_line(where)}", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001  (a bug: one line here, the traceback in the output folder)
@@ -149,7 +152,19 @@ def _write_error_log(args):
         return " (the traceback could not be written: " + one_line(text.strip().splitlines()[-1], 200) + ")"
 
 
+def _cohort_report(folder):
+    from ..core.cohort import cohort_report
+    result = cohort_report(folder)
+    failed = result.failed_subjects
+    print(one_line(f"[sinew] cohort: {len(result.rows)} subjects, {len(failed)} with failures"
+                   f"{': ' + ', '.join(failed) if failed else ''}; wrote {result.csv_path} and "
+                   f"{result.plot_path}"), flush=True)
+    return 0
+
+
 def _run(args):
+    if args.command == "cohort-report":
+        return _cohort_report(args.folder)
     from . import batch
     if args.task_index is not None:
         if not 1 <= args.task_index <= len(args.sources):
