@@ -1,10 +1,11 @@
-"""Overlap stage vs bare manifold3d on the same subtractions (vhf_knee_l, 21 objects).
+"""Overlap stage vs bare manifold3d on the same subtractions (vhf_knee_l, 21 objects; --leg: the
+whole left leg, 63 objects).
 
 The bare run does only what any overlap removal must: build each solid, offset it, and subtract
 the offsets of later objects whose boxes touch. Sinew's stage adds the per-pair before/after
 intersection volumes, the unchanged-object detection and the piece split; the ratio is that cost.
 
-    python bench/bench_overlaps.py [--quick]
+    python bench/bench_overlaps.py [--quick] [--leg]
 
 ``--quick``: only the vastus intermedius / lateralis pair (the data's one real 6.6 mm^3 overlap).
 """
@@ -21,6 +22,7 @@ from core.dataset import load_manifest  # noqa: E402
 from core.overlaps import OFFSET_MM, raw_offset, remove_overlaps  # noqa: E402
 
 KNEE = SCENES / "vhf_knee_l.json"
+LEG = SCENES / "vhf_left_leg_l.json"
 QUICK = ("vastus_intermedius_l", "vastus_lateralis_l")
 
 
@@ -46,9 +48,18 @@ def bare(surfaces, order):
 
 
 def main():
-    args = parse_args(__doc__)
-    ds = load_manifest(KNEE)
+    args = parse_args(__doc__, lambda ap: ap.add_argument("--leg", action="store_true",
+                                                          help="the whole left leg instead of the knee"))
+    scene = LEG if args.leg else KNEE
+    ds = load_manifest(scene)
     objects = [o for o in ds.objects if o.name in QUICK] if args.quick else ds.objects
+    # the raw data's surfaces that manifold3d rejects would send Sinew to its region-growing
+    # fallback and the bare loop nowhere: the pipeline repairs them first (stage 4), here they are
+    # left out of both runs
+    rejected = [o.name for o in objects if solid(o.vertices, o.faces).status() != m3.Error.NoError]
+    objects = [o for o in objects if o.name not in rejected]
+    if rejected:
+        print(f"left out (manifold3d rejects them as they are in the data): {', '.join(rejected)}")
     surfaces = {o.name: (o.vertices, o.faces) for o in objects}
     roles = {o.name: o.role for o in objects}
     triangles = sum(len(f) for _, f in surfaces.values())
@@ -59,7 +70,7 @@ def main():
     print_table(["run", "time s", "subtractions", "skipped (bbox)"],
                 [["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
                  ["bare manifold3d a - off(b)", t_bare, done, ""]],
-                title=f"vhf_knee_l{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
+                title=f"{scene.stem}{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
                       f"{triangles} triangles, offset {OFFSET_MM} mm")
     print(f"bare/sinew: {ratio(t_bare, t_stage)} (< 1 is Sinew's overhead: per-pair before/after volumes, "
           "change detection, pieces, sliver cleanup; noisy machine)")
