@@ -14,7 +14,8 @@ DEFAULTS = defaults()
 KEYWORDS = {
     smooth.taubin_smooth: {"lam": "smooth_lambda", "mu": "smooth_mu", "iterations": "smooth_iterations",
                            "keep_volume": "smooth_keep_volume", "volume_warning_percent": "smooth_volume_warning",
-                           "max_volume_change_percent": "smooth_max_volume_change"},
+                           "max_volume_change_percent": "smooth_max_volume_change",
+                           "max_volume_growth_percent": "smooth_max_volume_growth"},
     tendons.generate_tendon: {"theta_deg": "tendon_theta", "row_spacing": "tendon_row_spacing",
                               "end_scale": "tendon_end_scale", "min_end_width": "tendon_min_end_width",
                               "smooth_iterations": "tendon_smooth_iterations"},
