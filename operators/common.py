@@ -20,7 +20,7 @@ def selected_surfaces(context, stage=None):
     """The selected Sinew surfaces; with ``stage``, those it runs on (Generate Missing Tendons: the
     ones with a bone to grow a tendon to, as Run All and the batch do)."""
     surfaces = [o for o in context.selected_objects if o.type == "MESH" and o.sinew.kind == "surface"]
-    return surfaces if stage is None else [o for o in surfaces if stages.applies(stage, o, context.scene)]
+    return surfaces if stage is None else [o for o in surfaces if stages.stage_of(stage).applies_to(o, context.scene)]
 
 
 def poll_object_mode(cls, context):
