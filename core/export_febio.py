@@ -12,7 +12,22 @@ Layout (FEBio 4.0 user manual, chapter 3):
 - MeshDomains: one SolidDomain per Elements section, bound to its material by name.
 - Boundary: each attachment node set bound to its bone's rigid body (``bc type="rigid"``).
 - Rigid: every bone fixed in all six rigid degrees of freedom (``rigid_fixed``).
+- Muscle: ``FEModel.muscle_material``: ``trans iso Mooney-Rivlin`` (uncoupled, c1 = mu / 2 and
+  k from the muscle's E and v, an exponential fibre law of initial slope ``FEModel.fibre_modulus``
+  with Blemker's exponent 6.6) with per-element fibres as ``MeshData`` / ``ElementData
+  type="mat_axis"`` (local axis a = the fibre; the material's fiber is (1,0,0) in that system);
+  or neo-Hookean.
+- Interfaces (core.interfaces): per interface two Surfaces ``if_<name>_primary`` /
+  ``_secondary``, a SurfacePair ``if_<name>`` and a ``sliding-elastic``
+  contact (penalty with auto-penalty, symmetric stiffness: the skyline solver is symmetric) or a
+  ``tied-facet-on-facet`` one (penalty 10 E / h of the softer side). FEBio's ``tied-elastic`` ended
+  in negative jacobians on a cartilage block tied across the 1 mm gap to a rigid bone, with every
+  penalty tried (0.1-10, with and without auto-penalty); facet-on-facet keeps the gap and solves.
 - Loads: a constant body load (gravity) on every soft-tissue domain, ramped by load curve 1.
+- Steps: with ``FEModel.bone_step`` a second step moves that bone (``rigid_displacement`` along
+  load curve 2, zero in step 1) with gravity still on; its rotations stay fixed.
+- Output: the plot file, and log files ``<stem>_rigid.txt`` (rigid body forces Fx;Fy;Fz and
+  positions x;y;z per time step) and ``<stem>_nodes.txt`` (ux;uy;uz of every node).
   FEBio's ``const`` body load enters the residual with the opposite sign of the physical
   body force per mass (FEElasticSolidDomain::ElementBodyForce subtracts it like the
   internal force), so gravity g is written as -g.
@@ -27,14 +42,52 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SinewError
-from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, format_rows, id_lines,
-                       prepare_solver_model, safe_name, solver_notes, summarize,
+from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, attachment_binding, format_rows, id_lines,
+                       prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize,
                        tet_volumes)
 from .surface_io import atomic_write
 from .tetmesh import tet_boundary_faces
 
 TIME_STEPS = 10
 CUT = "cut:"
+FIBRE_EXPONENT = 6.6     # Blemker's P2: how fast passive fibre stress stiffens with stretch
+FIBRE_STRAIGHT = 1.4     # fibre stretch beyond which the fibre law is linear (lam_max)
+
+
+def muscle_constants(material, fibre_modulus):
+    """Shear modulus, bulk modulus (MPa) from E, v; the exponential fibre law's scale c3 (so that
+    its initial slope c3 * c4 is ``fibre_modulus``) and the slope c5 beyond lam_max (continuous)."""
+    mu = material.E / (2.0 * (1.0 + material.v))
+    k = material.E / (3.0 * (1.0 - 2.0 * material.v))
+    c3 = fibre_modulus / FIBRE_EXPONENT
+    c5 = c3 * FIBRE_EXPONENT * np.exp(FIBRE_EXPONENT * (FIBRE_STRAIGHT - 1.0))
+    return mu, k, c3, c5
+
+
+def _muscle_material(parent, mat_id, name, kind, material, fibre_modulus):
+    mu, k, c3, c5 = muscle_constants(material, fibre_modulus)
+    el = _sub(parent, "material", id=mat_id, name=name, type=kind)
+    _sub(el, "density", f"{material.density:.12g}")
+    _sub(el, "fiber", "1,0,0", type="vector")  # in the element's mat_axis: along a, the fibre
+    for tag, value in (("c1", mu / 2.0), ("c2", 0.0), ("c3", c3), ("c4", FIBRE_EXPONENT), ("c5", c5),
+                       ("lam_max", FIBRE_STRAIGHT), ("k", k)):
+        _sub(el, tag, f"{value:.12g}")
+    return el
+
+
+def _perpendicular(a):
+    """Unit vectors perpendicular to the unit rows of ``a``."""
+    e = np.zeros_like(a)
+    e[np.arange(len(a)), np.argmin(np.abs(a), axis=1)] = 1.0
+    d = np.cross(a, e)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+SLIDING = (("laugon", 0), ("tolerance", 0.2), ("gaptol", 0), ("penalty", 1), ("auto_penalty", 1),
+           ("two_pass", 0), ("search_tol", 0.01), ("symmetric_stiffness", 1), ("tension", 0),
+           ("fric_coeff", 0))
+TIED = (("laugon", 0), ("tolerance", 0.1))  # search_tol 0.01 made the tie singular (negative jacobians)
+TIED_PENALTY = 10.0   # tied penalty: this many times the softer side's E over its median edge (N/mm^3)
 
 
 def _cut_faces(nodes, tets, node_ids):
@@ -71,17 +124,17 @@ def _vec(v):
     return ",".join(f"{x:.12g}" for x in v)
 
 
-def _control():
+def _control(step_size=1.0 / TIME_STEPS):
     c = ET.Element("Control")
     _sub(c, "analysis", "STATIC")
     _sub(c, "time_steps", TIME_STEPS)
-    _sub(c, "step_size", 1.0 / TIME_STEPS)
+    _sub(c, "step_size", step_size)
     _sub(c, "plot_zero_state", 1)
     ts = _sub(c, "time_stepper", type="default")
     _sub(ts, "max_retries", 5)
     _sub(ts, "opt_iter", 11)
     _sub(ts, "dtmin", 1e-4)
-    _sub(ts, "dtmax", 1.0 / TIME_STEPS)
+    _sub(ts, "dtmax", step_size)
     s = _sub(c, "solver", type="solid")
     _sub(s, "symmetric_stiffness", "symmetric")
     _sub(s, "max_refs", 25)
@@ -91,6 +144,7 @@ def _control():
 
 def write_feb(path, model):
     """Write ``model`` to ``path`` (.feb); return an ExportResult of what was written."""
+    path = Path(path)
     asm, left_out = prepare_solver_model(model)
     mats = model.materials
     names = {"material": set(), "mesh": set()}
@@ -101,12 +155,24 @@ def write_feb(path, model):
         names[space].add(name)
         return name
 
-    # materials: soft roles in use, then one rigid body per bone
+    anisotropic = model.muscle_material != "neo-Hookean"
+    # materials: soft roles in use (muscle with fibres anisotropic), then one rigid body per bone
     material = ET.Element("Material")
     mat_name = {}
-    soft_roles = sorted({r for i, p in enumerate(asm.parts) if p.soft
-                         for r in ([p.role] if asm.n_body[i] else []) + ([TENDON] if len(asm.tendon(i)) else [])})
-    for role in soft_roles:
+    uses = set()
+    for i, p in enumerate(asm.parts):
+        if not p.soft:
+            continue
+        if asm.n_body[i]:
+            uses.add("muscle_fibres" if p.role == "muscle" and anisotropic and p.fibres is not None else p.role)
+        if len(asm.tendon(i)):
+            uses.add(TENDON)
+    for role in sorted(uses):
+        if role == "muscle_fibres":
+            mat_name[role] = unique("muscle" if "muscle" not in uses else "muscle_fibres", "material")
+            _muscle_material(material, len(mat_name), mat_name[role], model.muscle_material, mats["muscle"],
+                             model.fibre_modulus)
+            continue
         m = mats[role]
         mat_name[role] = unique(safe_name(role), "material")
         el = _sub(material, "material", id=len(mat_name), name=mat_name[role], type="neo-Hookean")
@@ -127,12 +193,16 @@ def write_feb(path, model):
         _sub(el, "density", f"{mats['bone'].density:.12g}")
         _sub(el, "center_of_mass", _vec(com))
 
+    moved = model.bone_step if model.bone_step and model.bone_step[0] in rigid_name else None
     domains = ET.Element("MeshDomains")
     boundary = ET.Element("Boundary")
     rigid = ET.Element("Rigid")
     loads = ET.Element("Loads")
-    bound_twice = 0
+    contact = ET.Element("Contact")
+    mesh_data = ET.Element("MeshData")
     gravity_body_force = 0.0 - np.asarray(model.gravity, dtype=np.float64)
+    bone_of, bound_twice = attachment_binding(asm)
+    interfaces = solver_interfaces(model, asm)
 
     with atomic_write(path, "w") as fh:
         fh.write('<?xml version="1.0" encoding="ISO-8859-1"?>\n')
@@ -141,7 +211,8 @@ def write_feb(path, model):
         for name, why in left_out.items():
             fh.write(f"  <!-- left out, unconstrained: {safe_name(name)} ({why}) -->\n")
         fh.write('  <Module type="solid"/>\n')
-        fh.write(_xml(_control()))
+        if not moved:
+            fh.write(_xml(_control()))
         glob = ET.Element("Globals")
         const = _sub(glob, "Constants")
         for k in ("T", "R", "Fc"):
@@ -151,7 +222,6 @@ def write_feb(path, model):
 
         fh.write("  <Mesh>\n")
         node_sets, surfaces = [], []
-        bound = np.zeros(len(asm.nodes), dtype=bool)  # parts own disjoint node ranges
         for i, p in enumerate(asm.parts):
             base = safe_name(p.name)
             lo, hi = asm.node_start[i], asm.node_start[i + 1]
@@ -172,15 +242,15 @@ def write_feb(path, model):
                 if p.role == "bone":
                     _sub(domains, "SolidDomain", name=part_name, mat=rigid_name[p.name])
                     continue
-                _sub(domains, "SolidDomain", name=part_name, mat=mat_name[role])
+                fibred = role == "muscle" and anisotropic and p.fibres is not None
+                _sub(domains, "SolidDomain", name=part_name, mat=mat_name["muscle_fibres" if fibred else role])
+                if fibred:
+                    _fibre_data(mesh_data, part_name, p, asm, i, elems)
                 bl = _sub(loads, "body_load", name=f"gravity_{part_name}", type="const", elem_set=part_name)
                 for axis, value in zip("xyz", gravity_body_force):
                     _sub(bl, axis, f"{value:.12g}", lc=1)
             if p.role == "bone":
-                fc = _sub(rigid, "rigid_bc", name=f"fix_{base}", type="rigid_fixed")
-                _sub(fc, "rb", rigid_name[p.name])
-                for dof in ("Rx", "Ry", "Rz", "Ru", "Rv", "Rw"):
-                    _sub(fc, f"{dof}_dof", 1)
+                _rigid_bcs(rigid, base, rigid_name[p.name], moved[1] if moved and moved[0] == p.name else None)
             for key, ids in asm.node_sets[i].items():
                 if not len(ids):
                     continue
@@ -191,9 +261,7 @@ def write_feb(path, model):
                     if not p.soft:
                         continue
                     # a node can belong to one rigid body only: the first attachment keeps it
-                    fresh = ids[~bound[ids]]
-                    bound_twice += len(ids) - len(fresh)
-                    bound[fresh] = True
+                    fresh = ids[bone_of[ids] == [q.name for q in asm.parts].index(bone)]
                     if not len(fresh):
                         continue
                     if len(fresh) < len(ids):
@@ -210,6 +278,18 @@ def write_feb(path, model):
                                             ids)
                         if len(facets):
                             surfaces.append((unique(name + "_surface"), facets))
+        pairs = []
+        for face, primary, secondary in interfaces:
+            base = "if_" + safe_name(face.name)
+            surfaces.append((unique(base + "_primary"), primary[0]))
+            surfaces.append((unique(base + "_secondary"), secondary[0]))
+            pairs.append((unique(base), base + "_primary", base + "_secondary"))
+            el = _sub(contact, "contact", name=base, surface_pair=base,
+                      type="tied-facet-on-facet" if face.kind == "tied" else "sliding-elastic")
+            for tag, value in TIED if face.kind == "tied" else SLIDING:
+                _sub(el, tag, value)
+            if face.kind == "tied":
+                _sub(el, "penalty", f"{_tied_penalty(asm, face, primary, mats):.6g}")
         for name, ids in node_sets:
             fh.write(f'    <NodeSet name="{name}">\n')
             fh.write(",\n".join(id_lines(ids + 1, 16, ",", "      ")) + "\n    </NodeSet>\n")
@@ -219,11 +299,20 @@ def write_feb(path, model):
             for text in format_rows('      <tri3 id="%d">%d,%d,%d</tri3>\n', rows):
                 fh.write(text)
             fh.write("    </Surface>\n")
+        for name, primary, secondary in pairs:
+            fh.write(f'    <SurfacePair name="{name}">\n      <primary>{primary}</primary>\n'
+                     f'      <secondary>{secondary}</secondary>\n    </SurfacePair>\n')
         fh.write("  </Mesh>\n")
 
-        for section in (domains, boundary, rigid, loads):
+        for section in (domains, mesh_data, boundary, rigid, loads, contact):
             if len(section):
                 fh.write(_xml(section))
+        if moved:
+            steps = ET.Element("Step")
+            for k, label in ((1, "gravity"), (2, f"move_{safe_name(moved[0])}")):
+                step = _sub(steps, "step", id=k, name=label)
+                step.append(_control())
+            fh.write(_xml(steps))
         load_data = ET.Element("LoadData")
         lc = _sub(load_data, "load_controller", id=1, name="gravity_ramp", type="loadcurve")
         _sub(lc, "interpolate", "LINEAR")
@@ -231,11 +320,21 @@ def write_feb(path, model):
         pts = _sub(lc, "points")
         _sub(pts, "pt", "0,0")
         _sub(pts, "pt", "1,1")
+        if moved:
+            lc = _sub(load_data, "load_controller", id=2, name="bone_step", type="loadcurve")
+            _sub(lc, "interpolate", "LINEAR")
+            _sub(lc, "extend", "CONSTANT")
+            pts = _sub(lc, "points")
+            for pt in ("0,0", "1,0", "2,1"):
+                _sub(pts, "pt", pt)
         fh.write(_xml(load_data))
         output = ET.Element("Output")
         plot = _sub(output, "plotfile", type="febio")
         for var in ("displacement", "stress", "relative volume"):
             _sub(plot, "var", type=var)
+        logfile = _sub(output, "logfile")
+        _sub(logfile, "rigid_body_data", data="Fx;Fy;Fz;x;y;z", file=f"{path.stem}_rigid.txt")
+        _sub(logfile, "node_data", data="ux;uy;uz", file=f"{path.stem}_nodes.txt")
         fh.write(_xml(output))
         fh.write("</febio_spec>\n")
 
@@ -243,5 +342,52 @@ def write_feb(path, model):
              "gravity as a const body load, written as -g (FEBio's sign convention)"] + solver_notes(asm)
     if bound_twice:
         notes.append(f"{bound_twice} nodes in two attachment sets bound to the first bone only")
-    return ExportResult("febio", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
+    if interfaces:
+        kinds = [f.kind for f, _, _ in interfaces]
+        notes.append(f"{kinds.count('sliding')} sliding-elastic and {kinds.count('tied')} tied-facet-on-facet "
+                     "interfaces")
+    if anisotropic and any(p.role == "muscle" and p.fibres is not None for p in asm.parts):
+        notes.append(f"muscle: {model.muscle_material} along per-element fibres (mat_axis)")
+    if moved:
+        notes.append(f"step 2 moves {moved[0]} by {_vec(moved[1])} mm")
+    return ExportResult("febio", str(path), int(len(asm.nodes)), int(len(asm.elements)),
                         summarize(asm), left_out, notes)
+
+
+def _tied_penalty(asm, face, primary, mats):
+    """FEBio's facet-on-facet tie has no auto-penalty: scale it to the tissue and the mesh."""
+    role_of = {p.name: p.role for p in asm.parts}
+    soft = [mats[role_of[n]].E for n in (face.primary.part, face.secondary.part) if role_of[n] != "bone"]
+    corners = asm.nodes[primary[0]]
+    edge = float(np.median(np.linalg.norm(corners[:, 1] - corners[:, 0], axis=1)))
+    return TIED_PENALTY * min(soft) / max(edge, 1e-6)
+
+
+def _rigid_bcs(rigid, base, rb, displacement):
+    """A fixed bone; with ``displacement`` (3,) mm its translations follow load curve 2 instead."""
+    fc = _sub(rigid, "rigid_bc", name=f"fix_{base}", type="rigid_fixed")
+    _sub(fc, "rb", rb)
+    for dof in ("Rx", "Ry", "Rz", "Ru", "Rv", "Rw"):
+        _sub(fc, f"{dof}_dof", 0 if displacement is not None and dof in ("Rx", "Ry", "Rz") else 1)
+    if displacement is None:
+        return
+    for axis, value in zip("xyz", displacement):
+        bc = _sub(rigid, "rigid_bc", name=f"move_{base}_{axis}", type="rigid_displacement")
+        _sub(bc, "rb", rb)
+        _sub(bc, "dof", axis)
+        _sub(bc, "value", f"{value:.12g}", lc=2)
+        _sub(bc, "relative", 0)
+
+
+def _fibre_data(mesh_data, elem_set, part, asm, i, elems):
+    """``ElementData type="mat_axis"`` of one muscle domain: a = fibre, d perpendicular to it,
+    ``lid`` = position in the domain's element list."""
+    local = np.empty(len(part.tets), dtype=np.int64)
+    local[asm.elem_maps[i] - asm.elem_start[i]] = np.arange(len(part.tets))
+    a = part.fibres[local[elems - asm.elem_start[i]]]
+    d = _perpendicular(a)
+    data = _sub(mesh_data, "ElementData", type="mat_axis", elem_set=elem_set)
+    for k, (av, dv) in enumerate(zip(a, d), 1):
+        e = _sub(data, "elem", lid=k)
+        _sub(e, "a", _vec(av))
+        _sub(e, "d", _vec(dv))

@@ -8,7 +8,8 @@ base64 of a UInt64 byte count followed by the little-endian values (VTK's uncomp
 - Points: Float64 (mm), in the exporters' shared Assembly order.
 - Cells: tetra (VTK type 10), connectivity/offsets Int64.
 - CellData: ``object_id`` and ``role_id`` (ids named in FieldData), ``tendon`` (1 for
-  tendon-material elements), ``in_solve``.
+  tendon-material elements), ``in_solve``, and ``fibre`` (Float64 vectors: each muscle tet's
+  unit fibre direction, zero elsewhere) when any part has fibres.
 - PointData: ``nodeset_<key>`` (UInt8 0/1) for every node-set key of any part, e.g.
   ``nodeset_attachment:tibia_l``, ``nodeset_tendon``.
 - FieldData: one Int32 array per name, holding its id: ``object_id:soleus_l`` = [3],
@@ -63,8 +64,11 @@ def write_vtu(path, model):
     role_id = np.repeat(np.array([ROLES.index(p.role) for p in asm.parts], dtype=np.int32), counts)
     in_solve = np.repeat(np.array([p.name not in left_out for p in asm.parts], dtype=np.uint8), counts)
     tendon = np.zeros(len(asm.elements), dtype=np.uint8)
-    for i in range(n_parts):
+    fibre = np.zeros((len(asm.elements), 3)) if any(p.fibres is not None for p in asm.parts) else None
+    for i, p in enumerate(asm.parts):
         tendon[asm.tendon(i)] = 1
+        if fibre is not None and p.fibres is not None:
+            fibre[asm.elem_maps[i]] = p.fibres
 
     keys = sorted({k for sets in asm.node_sets for k in sets})
     marks = {k: np.zeros(len(asm.nodes), dtype=np.uint8) for k in keys}
@@ -89,6 +93,8 @@ def write_vtu(path, model):
         fh.write(_array("role_id", role_id))
         fh.write(_array("tendon", tendon))
         fh.write(_array("in_solve", in_solve))
+        if fibre is not None:
+            fh.write(_array("fibre", fibre, 3))
         fh.write(b"</CellData>\n<Points>\n")
         fh.write(_array("Points", asm.nodes, 3))
         fh.write(b"</Points>\n<Cells>\n")

@@ -73,6 +73,7 @@ class Part:
     tets: np.ndarray
     node_sets: dict = field(default_factory=dict)  # key -> local node indices
     tendon_elements: np.ndarray = None              # local tet indices; None: from node_sets["tendon"]
+    fibres: np.ndarray = None                       # (k, 3) unit fibre direction per tet (muscles), or None
 
     def __post_init__(self):
         self.nodes = np.ascontiguousarray(self.nodes, dtype=np.float64)
@@ -92,6 +93,11 @@ class Part:
                                     else elements_within(self.tets, tendon, len(self.nodes)))
         self.tendon_elements = np.unique(np.asarray(self.tendon_elements, dtype=np.int64).reshape(-1))
         self._check_range(self.tendon_elements, len(self.tets), "tendon_elements")
+        if self.fibres is not None:
+            self.fibres = np.ascontiguousarray(self.fibres, dtype=np.float64)
+            if self.fibres.shape != (len(self.tets), 3) or not np.isfinite(self.fibres).all():
+                raise SinewError(f"fibres must be a finite ({len(self.tets)}, 3) array, got shape "
+                                 f"{self.fibres.shape}", obj=self.name, stage=STAGE)
 
     def _check_range(self, idx, n, what):
         if len(idx) and (idx[0] < 0 or idx[-1] >= n):  # idx is sorted
@@ -137,6 +143,11 @@ class FEModel:
     parts: list
     gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_MM_S2]))  # mm/s^2
     materials: dict = field(default_factory=lambda: dict(MATERIALS))  # role -> Material
+    interfaces: list = field(default_factory=list)   # core.interfaces.Interface, between parts of the model
+    muscle_material: str = "neo-Hookean"             # see MUSCLE_MATERIALS; anisotropic ones need Part.fibres
+    fibre_modulus: float = 0.0                       # MPa, extra small-strain stiffness along the fibres
+    bone_step: tuple = None                          # (bone part name, displacement (3,) mm): a second step
+    fibre_results: dict = field(default_factory=dict)      # muscle -> core.fibres.FibreResult
 
     @classmethod
     def with_superior(cls, name, parts, superior, **kw):
@@ -198,7 +209,7 @@ class FEModel:
                     dropped.append((p.name, k[len(ATTACHMENT):]))
                 else:
                     keep[k] = v
-            parts.append(Part(p.name, p.role, p.nodes, p.tets, keep, p.tendon_elements))
+            parts.append(Part(p.name, p.role, p.nodes, p.tets, keep, p.tendon_elements, p.fibres))
         return FEModel(self.name, parts, self.gravity, self.materials), dropped
 
     def constraint_problems(self):
@@ -214,9 +225,12 @@ class FEModel:
             for bone, idx in p.attachments.items():
                 if bone in bones:
                     held[idx] = True
+            for face in self.interfaces:  # tied to a bone beyond the attachments
+                if face.kind == "tied" and face.primary.part == p.name and face.secondary.part in bones:
+                    held[face.primary.nodes] = True
             held_used = held & _used_nodes(p)
             if not held_used.any():
-                problems[p.name] = "no attachment to a bone of the model"
+                problems[p.name] = "no attachment to a bone of the model (nor tied to one)"
                 continue
             free = _unheld_pieces(p, held_used)
             if free:
@@ -278,6 +292,8 @@ class Assembly:
     n_body: np.ndarray      # (P,) non-tendon elements of part i; its tendon elements follow
     node_sets: list         # per part: key -> sorted global node indices
     unused_dropped: np.ndarray  # (P,) nodes used by no tet, left out
+    node_maps: list = None  # per part: local node -> global node (-1: unused, dropped)
+    elem_maps: list = None  # per part: local tet -> global element
 
     def body(self, i):
         return np.arange(self.elem_start[i], self.elem_start[i] + self.n_body[i])
@@ -288,7 +304,7 @@ class Assembly:
 
 def assemble(parts):
     nodes, elements, sets = [], [], []
-    n_body, dropped = [], []
+    n_body, dropped, node_maps, elem_maps = [], [], [], []
     node_start, elem_start = [0], [0]
     for p in parts:
         used = _used_nodes(p)
@@ -296,6 +312,10 @@ def assemble(parts):
         tendon = np.zeros(len(p.tets), dtype=bool)
         tendon[p.tendon_elements] = True
         order = np.concatenate([np.flatnonzero(~tendon), np.flatnonzero(tendon)])
+        node_maps.append(np.where(used, remap, -1))
+        elem_map = np.empty(len(p.tets), dtype=np.int64)
+        elem_map[order] = elem_start[-1] + np.arange(len(p.tets))
+        elem_maps.append(elem_map)
         nodes.append(p.nodes[used])
         elements.append(remap[p.tets[order]])
         sets.append({k: remap[v[used[v]]] for k, v in p.node_sets.items()})
@@ -307,7 +327,7 @@ def assemble(parts):
                     np.concatenate(nodes) if nodes else np.zeros((0, 3)),
                     np.concatenate(elements) if elements else np.zeros((0, 4), np.int64),
                     np.array(node_start), np.array(elem_start), np.array(n_body, dtype=np.int64),
-                    sets, np.array(dropped, dtype=np.int64))
+                    sets, np.array(dropped, dtype=np.int64), node_maps, elem_maps)
 
 
 def summarize(asm):
@@ -390,3 +410,97 @@ def format_rows(fmt, rows, chunk=65536):
     for s in range(0, len(rows), chunk):
         block = rows[s:s + chunk]
         yield (fmt * len(block)) % tuple(block.ravel().tolist())
+
+
+# FEBio's "muscle material" (Blemker) ended in negative jacobians under gravity alone on a test
+# column, with Blemker's and with Sinew's moduli: not offered
+MUSCLE_MATERIALS = ("trans iso Mooney-Rivlin", "neo-Hookean")
+
+
+def superior_of(model):
+    """The model's superior direction (unit), opposite to its gravity."""
+    g = np.asarray(model.gravity, dtype=np.float64)
+    return -g / max(np.linalg.norm(g), 1e-300)
+
+
+def configure(model, params):
+    """Set up ``model`` (in place) from the parameter table (core.parameters, stage ``export``):
+    tendon attachments grown over their end caps, fibres of every muscle, interfaces between
+    neighbours, the muscle material and the bone step. Returns ``(record, warnings)``: the
+    report's ``attachments`` (nodes per attachment), ``fibres`` and ``interfaces`` entries."""
+    from .fibres import muscle_fibres
+    from .interfaces import find_interfaces, grow_tendon_attachments
+
+    if params["muscle_material"] not in MUSCLE_MATERIALS:
+        raise SinewError(f"unknown muscle material {params['muscle_material']!r}", obj=model.name, stage=STAGE)
+    warnings = []
+    up = superior_of(model)
+    grown = grow_tendon_attachments(model.parts, up, max(params["interface_distance"], 1.0))
+    attachments = {}
+    for p in model.parts:
+        for bone, idx in p.attachments.items():
+            before = grown.get((p.name, bone), (len(idx), len(idx)))[0]
+            attachments.setdefault(p.name, {})[bone] = {"nodes": int(len(idx)), "nodes_in_hull": int(before)}
+            if len(idx) < params["attachment_min_nodes"]:
+                warnings.append(f"{p.name}: its attachment to {bone} binds only {len(idx)} tet nodes (fewer than "
+                                f"attachment_min_nodes = {params['attachment_min_nodes']}): a weak hold")
+    for p in model.parts:
+        if p.role != "muscle":
+            continue
+        try:
+            fibres, _, result = muscle_fibres(p.nodes, p.tets, p.node_sets, up,
+                                              smoothing=params["fibre_smoothing"], name=p.name)
+        except SinewError as err:
+            warnings.append(f"{p.name}: no fibres: {err.message}")
+            continue
+        p.fibres = fibres
+        model.fibre_results[p.name] = result
+    model.interfaces = find_interfaces(model.parts, params)
+    model.muscle_material = params["muscle_material"]
+    model.fibre_modulus = float(params["muscle_fibre_modulus"])
+    bones = [p for p in model.parts if p.role == "bone"]
+    if params["bone_step_displacement"] > 0 and bones:
+        lowest = min(bones, key=lambda b: float(b.nodes[np.unique(b.tets)].mean(axis=0) @ up))
+        model.bone_step = (lowest.name, -float(params["bone_step_displacement"]) * up)
+    record = {"attachments": attachments,
+              "fibres": {k: v.as_dict() for k, v in model.fibre_results.items()},
+              "interfaces": [f.as_dict() for f in model.interfaces],
+              "bone_step": ({"bone": model.bone_step[0], "displacement_mm": [round(x, 6) for x in model.bone_step[1]]}
+                            if model.bone_step else None)}
+    return record, warnings
+
+
+def attachment_binding(asm):
+    """Per global node: the index (into ``asm.parts``) of the bone its soft part binds it to, or -1;
+    a node in two attachment sets goes to the first (one rigid body per node in FEBio). Also the
+    number of such doubly attached nodes."""
+    index = {p.name: i for i, p in enumerate(asm.parts)}
+    bone_of = np.full(len(asm.nodes), -1, dtype=np.int64)
+    twice = 0
+    for i, p in enumerate(asm.parts):
+        if not p.soft:
+            continue
+        for key, ids in asm.node_sets[i].items():
+            if not key.startswith(ATTACHMENT) or not len(ids) or key[len(ATTACHMENT):] not in index:
+                continue
+            fresh = ids[bone_of[ids] < 0]
+            twice += len(ids) - len(fresh)
+            bone_of[fresh] = index[key[len(ATTACHMENT):]]
+    return bone_of, twice
+
+
+def solver_interfaces(model, asm):
+    """The model's interfaces between parts of ``asm``, each with its patches in the shared
+    numbering: ``[(interface, primary (faces, elements, sides), secondary (...))]``; faces (k, 3)
+    global nodes, elements global element indices, sides rows of core.tetmesh._TET_FACES."""
+    index = {p.name: i for i, p in enumerate(asm.parts)}
+    out = []
+    for face in model.interfaces:
+        if face.primary.part not in index or face.secondary.part not in index:
+            continue
+        sides = []
+        for patch in (face.primary, face.secondary):
+            i = index[patch.part]
+            sides.append((asm.node_maps[i][patch.faces], asm.elem_maps[i][patch.elements], patch.sides))
+        out.append((face, sides[0], sides[1]))
+    return out

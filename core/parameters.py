@@ -114,6 +114,36 @@ PARAMETERS = (
               "tets than this (estimated from its volume and the edge length before meshing) is refused with a "
               "message naming the sizing to raise, instead of growing a worker until memory runs out (the Table 1 "
               "muscle sizing gives soleus_l 50k tets)", 1000, 1_000_000_000),
+    Parameter("interface_distance", 2.0, "export", "Interface distance", "Parts whose tet-mesh boundaries come "
+              "within this distance (mm) and face each other get an interface there: the 1 mm overlap offset plus "
+              "up to 0.5 mm the meshing moves each surface (facet distance); 0: no interfaces", 0.0, 50.0, unit="mm"),
+    Parameter("interface_soft_soft", "sliding", "export", "Soft / soft", "Interface between two soft-tissue parts "
+              "(muscle, tendon, ligament, cartilage): sliding (frictionless contact), tied, or none",
+              choices=("sliding", "tied", "none")),
+    Parameter("interface_muscle_bone", "sliding", "export", "Muscle / bone", "Interface between a muscle and a bone "
+              "beyond its attachments", choices=("sliding", "tied", "none")),
+    Parameter("interface_tendon_bone", "tied", "export", "Tendon / bone", "Interface between tendon (a tendon part, "
+              "or a muscle's tendon faces) and a bone: tied beyond its attachment nodes",
+              choices=("sliding", "tied", "none")),
+    Parameter("interface_ligament_bone", "tied", "export", "Ligament / bone", "Interface between a ligament and a "
+              "bone", choices=("sliding", "tied", "none")),
+    Parameter("interface_cartilage_bone", "tied", "export", "Cartilage / bone", "Interface between a cartilage and "
+              "a bone (its bone: cartilage is bound to it)", choices=("sliding", "tied", "none")),
+    Parameter("attachment_min_nodes", 10, "export", "Min attachment nodes", "Warn when an attachment binds fewer "
+              "tet nodes than this to its bone (3 hold a part still, but bind it at points)", 0, 100000),
+    Parameter("muscle_material", "trans iso Mooney-Rivlin", "export", "Muscle material", "FEBio material of muscle: "
+              "transversely isotropic along the fibres (trans iso Mooney-Rivlin), or isotropic neo-Hookean. "
+              "CalculiX gets a transversely isotropic linear material along the same fibres, or isotropic",
+              choices=("trans iso Mooney-Rivlin", "neo-Hookean")),
+    Parameter("muscle_fibre_modulus", 0.2, "export", "Fibre modulus", "Muscle's extra stiffness along its fibres "
+              "(MPa) at small strain: CalculiX's E along the fibre is the muscle's E plus this; FEBio's fibre law "
+              "has this initial slope", 0.0, 1000.0),
+    Parameter("fibre_smoothing", 3, "export", "Fibre smoothing", "Passes of averaging the fibre field over "
+              "neighbouring tets (through their nodes) after the Laplace solve", 0, 100),
+    Parameter("fibre_lines", 200, "export", "Fibre lines", "Fibre lines per muscle shown in Blender", 0, 10000),
+    Parameter("bone_step_displacement", 2.0, "export", "Bone step", "A second load step moves the lowest bone "
+              "(the foot, or the lowest of the leg) this far down (mm) with gravity still on; 0: gravity only",
+              0.0, 100.0, unit="mm"),
     Parameter("worker_time_limit", 1800, "limits", "Time limit (s)", "A worker process that runs one stage on "
               "one object for longer than this (seconds) is stopped and that object fails (0: no limit; "
               "the slowest default run, fTetWild on soleus_l, takes ~6 min)", 0, 604800),

@@ -1,0 +1,193 @@
+"""Muscle fibre directions from a Laplace problem on the tet mesh (paper section 4: what FE users
+need next), and fibre lines to show them.
+
+1. **Ends** (:func:`muscle_ends`): the muscle's attachment node sets and its tendon nodes, placed
+   along its principal axis (the largest direction of spread of its nodes): sets on the lower half
+   of that axis form one end, the others the other end. An end without a set (the data have no
+   femur, so the gastrocnemius heads have only their tendon) is *inferred*: the nodes within
+   :data:`END_FRACTION` of the axis's extent from that extreme. The end lying more superior is the
+   origin, the other the insertion.
+2. **Laplace** (:func:`laplace_fibres`): P1 stiffness matrix of the tets (assembled at once with
+   scipy.sparse), ``u = 0`` on the origin nodes and ``1`` on the insertion nodes, solved for the
+   rest; the fibre of a tet is its normalised ``grad u``, which runs from origin to insertion by
+   construction. The field is then smoothed (tet -> volume-weighted node average -> tet mean,
+   ``fibre_smoothing`` times) and normalised again. Tets with no gradient (a piece the Laplace
+   problem does not reach) get the origin -> insertion axis.
+3. **Report**: the mean angle between the fibres and the origin -> insertion axis (volume
+   weighted, fibres taken without sign) and the share pointing towards the insertion.
+4. **Lines** (:func:`fibre_lines`): streamlines through the tet field from seeds spread over the
+   muscle, followed both ways in steps of half the median edge until they leave the mesh; a few
+   hundred polylines per muscle for Blender.
+"""
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
+
+from .errors import SinewError
+
+END_FRACTION = 0.05   # an inferred end: the nodes within 5 % of the muscle's length from its extreme
+ATTACHMENT = "attachment:"
+TENDON = "tendon"
+
+
+@dataclass
+class FibreResult:
+    origin: list              # node-set keys of the origin, or ["inferred"]
+    insertion: list
+    origin_nodes: int
+    insertion_nodes: int
+    mean_angle_deg: float     # between fibre and the origin -> insertion axis
+    towards_insertion: float  # share of the volume whose fibre points from origin to insertion
+    fallback_elements: int    # tets that got the axis (no gradient)
+    axis: list = field(default_factory=list)
+
+    def as_dict(self):
+        return {"origin": self.origin, "insertion": self.insertion, "origin_nodes": self.origin_nodes,
+                "insertion_nodes": self.insertion_nodes, "mean_angle_deg": round(self.mean_angle_deg, 2),
+                "towards_insertion": round(self.towards_insertion, 4),
+                "fallback_elements": self.fallback_elements, "axis": [round(x, 4) for x in self.axis]}
+
+
+def _principal_axis(points):
+    d = points - points.mean(axis=0)
+    return np.linalg.eigh(d.T @ d)[1][:, -1]
+
+
+def muscle_ends(nodes, tets, node_sets, superior, *, name=None):
+    """``(origin node indices, insertion node indices, origin keys, insertion keys)``."""
+    used = np.unique(np.asarray(tets, dtype=np.int64))
+    if len(used) < 4:
+        raise SinewError("too few nodes for fibre directions", obj=name, stage="export")
+    axis = _principal_axis(nodes[used])
+    t = nodes @ axis
+    lo, hi = t[used].min(), t[used].max()
+    s = (t - lo) / max(hi - lo, 1e-12)
+    ends = {0: ([], []), 1: ([], [])}
+    for key, idx in node_sets.items():
+        if not len(idx) or not (key.startswith(ATTACHMENT) or key == TENDON):
+            continue
+        side = int(s[idx].mean() >= 0.5)
+        ends[side][0].append(key)
+        ends[side][1].append(np.asarray(idx, dtype=np.int64))
+    chosen = {}
+    for side in (0, 1):
+        keys, sets = ends[side]
+        if sets:
+            chosen[side] = (keys, np.unique(np.concatenate(sets)))
+        else:
+            near = s[used] <= END_FRACTION if side == 0 else s[used] >= 1 - END_FRACTION
+            chosen[side] = (["inferred"], used[near])
+    up = np.asarray(superior, dtype=np.float64)
+    height = [nodes[chosen[k][1]].mean(axis=0) @ up for k in (0, 1)]
+    o, i = (0, 1) if height[0] >= height[1] else (1, 0)
+    origin, insertion = chosen[o][1], chosen[i][1]
+    both = np.intersect1d(origin, insertion)
+    return (np.setdiff1d(origin, both), np.setdiff1d(insertion, both), chosen[o][0], chosen[i][0])
+
+
+def _gradients(nodes, tets):
+    """Per tet: gradients of the four barycentric functions (k, 4, 3) and volumes (k,)."""
+    p = nodes[tets]
+    edges = p[:, 1:] - p[:, :1]                       # (k, 3, 3): rows are x_j - x_0
+    inv = np.linalg.inv(edges)                        # grad phi_j (j = 1..3) = column j-1
+    g = np.empty((len(tets), 4, 3))
+    g[:, 1:] = np.transpose(inv, (0, 2, 1))
+    g[:, 0] = -g[:, 1:].sum(axis=1)
+    return g, np.abs(np.linalg.det(edges)) / 6.0
+
+
+def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=3):
+    """Per-tet unit fibre directions (k, 3) and the nodal Laplace solution u (n,)."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    n = len(nodes)
+    g, vol = _gradients(nodes, tets)
+    ke = vol[:, None, None] * np.einsum("kia,kja->kij", g, g)
+    rows = np.repeat(tets, 4, axis=1).ravel()
+    cols = np.tile(tets, (1, 4)).ravel()
+    k = sp.csr_matrix((ke.ravel(), (rows, cols)), shape=(n, n))
+    u = np.zeros(n)
+    fixed = np.zeros(n, dtype=bool)
+    fixed[origin] = True
+    fixed[insertion] = True
+    u[insertion] = 1.0
+    # pieces of the mesh with no end node would make the system singular: hold them at 0
+    _, piece = connected_components(k, directed=False)
+    held = np.zeros(piece.max() + 1, dtype=bool)
+    held[piece[fixed]] = True
+    fixed |= ~held[piece]
+    free = np.flatnonzero(~fixed)
+    if len(free):
+        kff = k[free][:, free].tocsc()
+        rhs = -k[free][:, np.flatnonzero(fixed)] @ u[fixed]
+        u[free] = spsolve(kff, rhs)
+    grad = np.einsum("ki,kia->ka", u[tets], g)
+    for _ in range(smoothing):
+        acc = np.zeros((n, 3))
+        np.add.at(acc, tets.ravel(), np.repeat(grad * vol[:, None], 4, axis=0))
+        grad = acc[tets].mean(axis=1)
+    length = np.linalg.norm(grad, axis=1)
+    ok = length > 1e-9 * max(np.abs(grad).max(), 1e-300)
+    fibres = np.zeros_like(grad)
+    fibres[ok] = grad[ok] / length[ok, None]
+    return fibres, u, ~ok
+
+
+def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=3, name=None):
+    """``(fibres (k, 3), u (n,), FibreResult)`` for one muscle part."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    origin, insertion, o_keys, i_keys = muscle_ends(nodes, tets, node_sets, superior, name=name)
+    if not len(origin) or not len(insertion):
+        raise SinewError("no separate origin and insertion nodes for fibre directions", obj=name, stage="export")
+    fibres, u, fallback = laplace_fibres(nodes, tets, origin, insertion, smoothing=smoothing)
+    axis = nodes[insertion].mean(axis=0) - nodes[origin].mean(axis=0)
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    fibres[fallback] = axis
+    _, vol = _gradients(nodes, tets)
+    cos = fibres @ axis
+    angle = np.degrees(np.arccos(np.clip(np.abs(cos), 0.0, 1.0)))
+    result = FibreResult(o_keys, i_keys, int(len(origin)), int(len(insertion)),
+                         float((angle * vol).sum() / vol.sum()), float(vol[cos > 0].sum() / vol.sum()),
+                         int(fallback.sum()), axis.tolist())
+    return fibres, u, result
+
+
+def fibre_lines(nodes, tets, fibres, *, count=200, seed=0):
+    """Up to ``count`` polylines (each an (m, 3) array, m >= 2) following the fibre field from
+    seeds at random tets, both ways, until they leave the mesh."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    centroids = nodes[tets].mean(axis=1)
+    edges = np.linalg.norm(nodes[tets[:, 0]] - nodes[tets[:, 1]], axis=1)
+    step = 0.5 * float(np.median(edges))
+    tree = cKDTree(centroids)
+    rng = np.random.default_rng(seed)
+    seeds = centroids[rng.choice(len(tets), size=min(count, len(tets)), replace=False)]
+    extent = float(np.ptp(centroids, axis=0).max())
+    max_steps = int(np.ceil(2 * extent / step))
+    halves = []
+    for sign in (1.0, -1.0):
+        p = seeds.copy()
+        alive = np.ones(len(p), dtype=bool)
+        path = [p.copy()]
+        for _ in range(max_steps):
+            d, idx = tree.query(p)
+            alive &= d <= 2.0 * step  # left the mesh
+            if not alive.any():
+                break
+            p = np.where(alive[:, None], p + sign * step * fibres[idx], p)
+            path.append(p.copy())
+        halves.append(np.stack(path, axis=1))  # (seeds, steps, 3)
+    lines = []
+    for forward, backward in zip(*halves):
+        line = np.vstack([backward[::-1], forward[1:]])
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(line, axis=0), axis=1) > 1e-9])
+        line = line[keep]
+        if len(line) >= 2:
+            lines.append(line)
+    return lines
