@@ -238,7 +238,7 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
     if "export" in report["stages_run"]:
-        timed("fe_model", write_fe_model, report, live, scene, out, file_name, log)
+        timed("fe_model", write_fe_model, report, live, scene, out, file_name, log, values)
     with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
         timed("preview", write_preview, report, scene, out, log)
         # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
@@ -313,15 +313,20 @@ def write_surfaces(report, objects, scene, out):
         report["objects"][obj.name]["surface"] = record
 
 
-def write_fe_model(report, objects, scene, out, name, log):
+def write_fe_model(report, objects, scene, out, name, log, values):
     """.feb, .inp, .vtu from the tet meshes; per-object tets and node sets from what was written."""
     names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
     try:
-        model, dropped = fe_export.build_model(scene, name, names)
+        model, dropped = fe_export.build_model(scene, name, names, values)
     except SinewError as err:
         report["warnings"].append(f"export: {err}")
         log(f"[sinew] warning export: {err}")
         return
+    report["fe_model"] = model.setup
+    for warning in model.setup_warnings:
+        report["warnings"].append(f"export: {warning}")
+        log(f"[sinew] warning export: {warning}")
+    fe_export.show_fibres(scene, model, values["fibre_lines"])
     for part, bone in dropped:
         report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
         log(f"[sinew] warning export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")

@@ -3,13 +3,17 @@
 Node sets are computed here from the hulls (paper eq. 8), so the exported sets always match
 the hull objects the user sees, even if a hull was edited after meshing.
 """
+import numpy as np
+
 from ..core import hulls as core_hulls
 from ..core.errors import SinewError
 from ..core.export_calculix import write_inp
 from ..core.export_febio import write_feb
 from ..core.export_vtu import write_vtu
-from ..core.fe_model import FEModel, Part
+from ..core.fe_model import FEModel, Part, configure
+from ..core.fibres import fibre_lines
 from . import stages
+from .meshdata import collection, mm_per_unit
 from .scene_import import superior_of
 
 WRITERS = {"feb": write_feb, "inp": write_inp, "vtu": write_vtu}
@@ -20,8 +24,10 @@ def tet_objects(scene, names=None):
     return sorted(found, key=lambda t: t.sinew.muscle)
 
 
-def build_model(scene, name, names=None):
-    """``(FEModel, dropped)`` from the scene's tet meshes (of the surfaces ``names``, default all).
+def build_model(scene, name, names=None, params=None):
+    """``(FEModel, dropped)`` from the scene's tet meshes (of the surfaces ``names``, default all),
+    set up by ``core.fe_model.configure`` with ``params`` (default: the scene's parameters):
+    interfaces, fibres, the bone step (its record and warnings in ``model.setup``).
 
     Attachments to bones that have no tet mesh (failed earlier, or not in the data) are dropped
     and returned as ``[(part, bone)]`` so the caller can report them."""
@@ -34,7 +40,40 @@ def build_model(scene, name, names=None):
         parts.append(Part(t.sinew.muscle, t.sinew.role, nodes, tets, node_sets=sets))
     if not parts:
         raise SinewError("no tet meshes in the scene: run Tetrahedralize first", stage="export")
-    return FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
+    model, dropped = FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
+    if params is None:
+        from .properties import parameters_of
+        params = parameters_of(scene)
+    configure(model, params)
+    return model, dropped
+
+
+def show_fibres(scene, model, count):
+    """One edge-only object per muscle with fibres, ``<muscle> fibres``, in the collection
+    ``Fibres`` (replacing what an earlier export put there): ``count`` lines each."""
+    import bpy
+    coll = collection("Fibres", scene)
+    for obj in list(coll.objects):
+        bpy.data.objects.remove(obj)
+    scale = mm_per_unit(scene)
+    made = []
+    for part in model.parts:
+        if part.fibres is None or count <= 0:
+            continue
+        lines = fibre_lines(part.nodes, part.tets, part.fibres, count=count)
+        if not lines:
+            continue
+        verts = np.concatenate(lines) / scale
+        starts = np.cumsum([0] + [len(line) for line in lines[:-1]])
+        edges = np.concatenate([np.column_stack([s + np.arange(len(line) - 1), s + np.arange(1, len(line))])
+                                for s, line in zip(starts, lines)])
+        mesh = bpy.data.meshes.new(f"{part.name} fibres")
+        mesh.from_pydata(verts.tolist(), edges.tolist(), [])
+        obj = bpy.data.objects.new(f"{part.name} fibres", mesh)
+        obj["sinew_kind"], obj["sinew_muscle"] = "fibres", part.name
+        coll.objects.link(obj)
+        made.append(obj)
+    return made
 
 
 def export(model, path, fmt):

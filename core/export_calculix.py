@@ -80,7 +80,8 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 
     ``flavour`` is ``"calculix"`` or ``"abaqus"`` (see the module docstring). ``solver`` is
-    CalculiX's *STATIC equation solver, ``"ITERATIVE CHOLESKY"`` when not given. The default preconditioned conjugate gradient
+    CalculiX's *STATIC equation solver, when not given ``"ITERATIVE CHOLESKY"``, or ``"SPOOLES"`` for
+    a model with interfaces. The default preconditioned conjugate gradient
     needs a fraction of a direct solver's memory and time on these models (144k tets with
     tendon elements 10^4 times stiffer than muscle: 3.5 s / 130 MB against SPOOLES's 23 s /
     1 GB, same displacements to 2e-5 mm); ``"SPOOLES"`` is the direct fallback."""
@@ -90,7 +91,9 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
         raise SinewError(f"solver {solver!r} is a CalculiX choice; the abaqus flavour uses Abaqus's default",
                          stage=STAGE)
     if flavour == "calculix":
-        solver = solver or "ITERATIVE CHOLESKY"
+        # the iterative solver did not converge with contact on the real lower leg (15 increments
+        # of 'no convergence'); SPOOLES converged in the first
+        solver = solver or ("SPOOLES" if model.interfaces else "ITERATIVE CHOLESKY")
     if flavour == "calculix" and solver not in SOLVERS:
         raise SinewError(f"unknown CalculiX solver {solver!r} (one of {', '.join(SOLVERS)})", stage=STAGE)
     asm, left_out = prepare_solver_model(model)

@@ -148,6 +148,8 @@ class FEModel:
     fibre_modulus: float = 0.0                       # MPa, extra small-strain stiffness along the fibres
     bone_step: tuple = None                          # (bone part name, displacement (3,) mm): a second step
     fibre_results: dict = field(default_factory=dict)      # muscle -> core.fibres.FibreResult
+    setup: dict = None                               # configure()'s record, for report.json
+    setup_warnings: list = field(default_factory=list)
 
     @classmethod
     def with_superior(cls, name, parts, superior, **kw):
@@ -467,6 +469,7 @@ def configure(model, params):
               "interfaces": [f.as_dict() for f in model.interfaces],
               "bone_step": ({"bone": model.bone_step[0], "displacement_mm": [round(x, 6) for x in model.bone_step[1]]}
                             if model.bone_step else None)}
+    model.setup, model.setup_warnings = record, warnings
     return record, warnings
 
 
