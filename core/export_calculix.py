@@ -172,7 +172,7 @@ def write_inp(path, model, *, flavour="calculix", solver=None):
         for role in sorted({r for _, r in sections}):
             if role == "MUSCLE_FIBRES":
                 consts = transverse_constants(mats["muscle"], model.fibre_modulus)
-                fh.write(f"*MATERIAL, NAME=MUSCLE_FIBRES\n*ELASTIC, TYPE=ENGINEERING CONSTANTS\n"
+                fh.write("*MATERIAL, NAME=MUSCLE_FIBRES\n*ELASTIC, TYPE=ENGINEERING CONSTANTS\n"
                          + ", ".join(f"{c:.12g}" for c in consts[:8]) + f",\n{consts[8]:.12g}\n"
                          f"*DENSITY\n{mats['muscle'].density:.12g}\n")
                 continue

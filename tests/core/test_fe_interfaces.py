@@ -9,7 +9,6 @@ built to have each case, checked by the solvers (ccx, FEBio) against the analyti
 Step 2 moves the calcaneus 2 mm down: the first column (E along its fibres = muscle E + fibre
 modulus) pulls on it with E A d / L, L the muscle part above the stiff tendon."""
 import re
-import shutil
 import subprocess
 from pathlib import Path
 

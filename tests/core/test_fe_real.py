@@ -2,9 +2,6 @@
 coarse sizing, tests/fe_pipeline.py): every neighbouring pair within the interface distance has
 an interface, every muscle's fibres run from origin to insertion, meshio and VTK read the .vtu
 with the fibres, and both solvers end normally with the interfaces and fibres active."""
-import re
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +13,7 @@ from core.interfaces import boundary_of, point_triangle_distance
 from core.tetmesh import gmsh_unavailable
 from tests.ccx import read_frd_displacements
 from tests.core.test_export import run_ccx
-from tests.core.test_fe_interfaces import FEBIO, _ccx_forces, _febio_rigid
+from tests.core.test_fe_interfaces import _ccx_forces
 from tests.fe_pipeline import SCENES, build
 
 pytestmark = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
