@@ -47,7 +47,7 @@ MAX_NAME = 80
 SOLVERS = ("ITERATIVE CHOLESKY", "SPOOLES", "PARDISO", "ITERATIVE SCALING")
 FLAVOURS = ("calculix", "abaqus")
 IDS_PER_LINE = 10  # 10 ids of up to 10 digits plus ", " stay under ccx's 132-character lines
-CCX_FACE = np.array([3, 4, 2, 1])  # row of core.tetmesh._TET_FACES -> C3D4 face S1..S4
+CCX_FACE = np.array([3, 4, 2, 1])  # row of core.tetmesh.TET_FACES -> C3D4 face S1..S4
 CONTACT_PENALTY = 10.0             # pressure-overclosure slope: this many times E / edge length
 
 

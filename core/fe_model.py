@@ -495,7 +495,7 @@ def attachment_binding(asm):
 def solver_interfaces(model, asm):
     """The model's interfaces between parts of ``asm``, each with its patches in the shared
     numbering: ``[(interface, primary (faces, elements, sides), secondary (...))]``; faces (k, 3)
-    global nodes, elements global element indices, sides rows of core.tetmesh._TET_FACES."""
+    global nodes, elements global element indices, sides rows of core.tetmesh.TET_FACES."""
     index = {p.name: i for i, p in enumerate(asm.parts)}
     out = []
     for face in model.interfaces:

@@ -27,11 +27,14 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
+from .dataset import ATTACHMENT_PREFIX as ATTACHMENT
+from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
+from .parameters import BY_NAME
 
 END_FRACTION = 0.05   # an inferred end: the nodes within 5 % of the muscle's length from its extreme
-ATTACHMENT = "attachment:"
-TENDON = "tendon"
+SMOOTHING = BY_NAME["fibre_smoothing"].default
+LINES = BY_NAME["fibre_lines"].default
 
 
 @dataclass
@@ -100,7 +103,7 @@ def _gradients(nodes, tets):
     return g, np.abs(np.linalg.det(edges)) / 6.0
 
 
-def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=3):
+def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=SMOOTHING):
     """Per-tet unit fibre directions (k, 3) and the nodal Laplace solution u (n,)."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -137,7 +140,7 @@ def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=3):
     return fibres, u, ~ok
 
 
-def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=3, name=None):
+def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=SMOOTHING, name=None):
     """``(fibres (k, 3), u (n,), FibreResult)`` for one muscle part."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -157,7 +160,7 @@ def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=3, name=None):
     return fibres, u, result
 
 
-def fibre_lines(nodes, tets, fibres, *, count=200, seed=0):
+def fibre_lines(nodes, tets, fibres, *, count=LINES, seed=0):
     """Up to ``count`` polylines (each an (m, 3) array, m >= 2) following the fibre field from
     seeds at random tets, both ways, until they leave the mesh."""
     nodes = np.asarray(nodes, dtype=np.float64)

@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .tetmesh import _TET_FACES, face_neighbour_pairs
+from .tetmesh import TET_FACES, face_neighbour_pairs
 
 KINDS = ("sliding", "tied", "none")
 FACING_DEGREES = 60.0   # the normals of two facing faces are at least 180 - 60 degrees apart
@@ -65,7 +65,7 @@ class Patch:
     part: str
     faces: np.ndarray      # (k, 3) local node indices
     elements: np.ndarray   # (k,) local tet index of each face
-    sides: np.ndarray      # (k,) which face of that tet (row of core.tetmesh._TET_FACES)
+    sides: np.ndarray      # (k,) which face of that tet (row of core.tetmesh.TET_FACES)
     area_mm2: float
 
     @property
@@ -95,7 +95,7 @@ class Interface:
 class _Boundary:
     faces: np.ndarray       # (k, 3) local node indices, outward
     elements: np.ndarray    # (k,) local tet indices
-    sides: np.ndarray       # (k,) row of _TET_FACES
+    sides: np.ndarray       # (k,) row of TET_FACES
     corners: np.ndarray     # (k, 3, 3) the faces' corner coordinates
     centroids: np.ndarray
     normals: np.ndarray
@@ -114,7 +114,7 @@ def boundary_of(nodes, tets, role, tendon_nodes=None, bound_nodes=None):
     tets = np.asarray(tets, dtype=np.int64)
     _, flat = face_neighbour_pairs(tets)
     elements, sides = flat // 4, flat % 4
-    faces = tets[elements[:, None], _TET_FACES[sides]]
+    faces = tets[elements[:, None], TET_FACES[sides]]
     p = nodes[faces]
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     length = np.linalg.norm(n, axis=1)

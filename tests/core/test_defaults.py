@@ -4,7 +4,7 @@ import inspect
 
 import pytest
 
-from core import hulls, overlaps, repair, self_intersections, smooth, tendons, tetmesh
+from core import fe_model, fibres, hulls, interfaces, overlaps, repair, self_intersections, smooth, tendons, tetmesh
 from core.dataset import ROLES, SOFT_TISSUE_ROLES
 from core.parameters import PARAMETERS, defaults
 
@@ -32,7 +32,35 @@ KEYWORDS = {
     tetmesh.tetrahedralize: {"backend": "tet_backend"},
     tetmesh.tetrahedralize_in_subprocess: {"backend": "tet_backend", "max_tets": "tet_max_count"},
     tetmesh.check_mesh_input: {"max_tets": "tet_max_count"},
+    fibres.laplace_fibres: {"smoothing": "fibre_smoothing"},
+    fibres.muscle_fibres: {"smoothing": "fibre_smoothing"},
+    fibres.fibre_lines: {"count": "fibre_lines"},
 }
+
+
+class ReadKeys(dict):
+    """A parameter dict that remembers which names were read."""
+
+    def __init__(self, values):
+        super().__init__(values)
+        self.read = set()
+
+    def __getitem__(self, key):
+        self.read.add(key)
+        return super().__getitem__(key)
+
+
+def export_parameters_read_by_configure():
+    """The export stage's parameters that core.fe_model.configure (the FE model's set-up from the
+    table: attachments, fibres, interfaces, materials, the bone step) reads, on a model with every
+    kind of part and interface."""
+    from tests.core.test_fe_interfaces import columns
+    params = ReadKeys(DEFAULTS)
+    fe_model.configure(columns(), params)
+    for a in ROLES:  # and the kind of interface of every pair of roles
+        for b in ROLES:
+            interfaces.pair_kind(a, b, params)
+    return params.read
 
 
 @pytest.mark.parametrize("function", KEYWORDS, ids=lambda f: f"{f.__module__}.{f.__name__}")
@@ -54,7 +82,7 @@ def test_the_sizings_are_the_table_1_parameters():
 def test_every_stage_parameter_is_taken_by_a_core_function():
     """No parameter of a core stage is left without a core keyword that defaults to it (the
     others: worker limits, the label map's, and tetmesh's sizing fields, checked above)."""
-    covered = {p for keywords in KEYWORDS.values() for p in keywords.values()}
+    covered = {p for keywords in KEYWORDS.values() for p in keywords.values()} | export_parameters_read_by_configure()
     sizing = {p.name for p in PARAMETERS if p.name.startswith(("muscle_", "bone_"))}
     rest = {p.name for p in PARAMETERS if p.stage not in ("limits", "labelmap")} - covered - sizing
     assert not rest, rest
