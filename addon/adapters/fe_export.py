@@ -42,7 +42,7 @@ def build_model(scene, name, names=None, params=None):
         raise SinewError("no tet meshes in the scene: run Tetrahedralize first", stage="export")
     model, dropped = FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
     if params is None:
-        from .properties import parameters_of
+        from ..properties import parameters_of
         params = parameters_of(scene)
     configure(model, params)
     return model, dropped
