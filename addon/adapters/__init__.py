@@ -1,1 +1,2 @@
-"""Blender adapters: scene meshes <-> core arrays, dataset import, materials, the preview render, the FE model from the scene."""
+"""Blender adapters: scene meshes <-> core arrays, dataset import, materials, the preview
+render, the FE model from the scene."""
