@@ -51,7 +51,7 @@ def _orient_exact(ax, ay, bx, by, cx, cy):
     return (det > 0) - (det < 0)
 
 
-def orient(ax, ay, bx, by, cx, cy):
+def orient(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> int:
     """+1 if c lies left of the line a->b, -1 if right, 0 if the three points are collinear."""
     left = (ax - cx) * (by - cy)
     right = (ay - cy) * (bx - cx)
@@ -75,7 +75,7 @@ def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy):
     return (det > 0) - (det < 0)
 
 
-def incircle(ax, ay, bx, by, cx, cy, dx, dy):
+def incircle(ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float) -> int:
     """+1 if d lies inside the circle through the counter-clockwise a, b, c; -1 outside; 0 on it."""
     adx, ady, bdx, bdy, cdx, cdy = ax - dx, ay - dy, bx - dx, by - dy, cx - dx, cy - dy
     bc, cb = bdx * cdy, cdx * bdy
@@ -163,7 +163,7 @@ class _Triangulation:
 
     # --- points -----------------------------------------------------------------------------
 
-    def insert(self, p):
+    def insert(self, p: int) -> None:
         """Insert point ``p`` (a vertex id) into the current (Delaunay) triangulation."""
         n, apex, orient_ = self.n, self.apex, self._orient
         a, b = divmod(self.last, n)
@@ -243,7 +243,7 @@ class _Triangulation:
         xs, ys = self.xs, self.ys
         return (xs[x] - xs[p]) * (xs[q] - xs[p]) + (ys[x] - ys[p]) * (ys[q] - ys[p]) > 0
 
-    def constrain(self, p, q):
+    def constrain(self, p: int, q: int) -> None:
         """Make segment p-q a chain of constrained edges, split at the vertices lying on it."""
         if p == q:
             raise ValueError(f"constraint ({p}, {q}) has no length")
@@ -312,7 +312,7 @@ class _Triangulation:
         self._fill(a, c, chain[:k], new)
         self._fill(c, b, chain[k + 1:], new)
 
-    def triangles(self):
+    def triangles(self) -> list[tuple[int, int, int]]:
         n = self.n
         out = []
         for key, c in self.apex.items():

@@ -33,11 +33,11 @@ class CohortReport:
     plot_backend: str = None                     # "matplotlib" | "numpy"
 
     @property
-    def failed_subjects(self):
+    def failed_subjects(self) -> list[str]:
         return [r["subject"] for r in self.rows if r["status"] != "ok"]
 
 
-def subject_row(folder):
+def subject_row(folder: Path | str) -> dict:
     """The summary row of one subject's output folder."""
     folder = Path(folder)
     row = {"subject": folder.name, "dataset": "", "status": "no report", "total_s": None, "objects": 0,
@@ -58,7 +58,7 @@ def subject_row(folder):
     return row
 
 
-def cohort_report(folder):
+def cohort_report(folder: Path | str) -> CohortReport:
     """Write ``cohort.csv`` and ``cohort.png`` into ``folder`` from its subjects' reports."""
     folder = Path(folder)
     if not folder.is_dir():
@@ -78,7 +78,7 @@ def cohort_report(folder):
     return result
 
 
-def plot(rows, path):
+def plot(rows: list[dict], path: Path | str) -> str:
     """Three bar panels (total time, tets, failed objects) per subject; returns the backend used."""
     names = [r["subject"] for r in rows]
     panels = [("time s", [r["total_s"] or 0.0 for r in rows]), ("tets", [r["tets"] for r in rows]),
@@ -101,7 +101,7 @@ def plot(rows, path):
     return "matplotlib"
 
 
-def bar_chart(panels, height=160, bar=24, gap=8):
+def bar_chart(panels: list[list[float]], height: int = 160, bar: int = 24, gap: int = 8) -> np.ndarray:
     """An RGB image (h, w, 3) of side-by-side bar panels, each scaled to its own maximum."""
     n = max(len(values) for values in panels)
     width = gap + n * (bar + gap)
@@ -119,7 +119,7 @@ def bar_chart(panels, height=160, bar=24, gap=8):
     return image
 
 
-def write_png(path, image):
+def write_png(path: Path | str, image: np.ndarray) -> None:
     """An 8-bit RGB PNG (filter 0 rows, one zlib stream)."""
     h, w, _ = image.shape
     raw = np.concatenate([np.zeros((h, 1), np.uint8), image.reshape(h, w * 3)], axis=1).tobytes()

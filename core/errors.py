@@ -15,7 +15,7 @@ EXIT_INTERRUPTED = 130  # what shells report for Ctrl-C
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 
 
-def one_line(text, limit=500):
+def one_line(text: object, limit: int = 500) -> str:
     """``text`` with control characters (newlines, escapes) shown as ``\\n``, ``\\x1b``, ...,
     shortened to ``limit`` characters: what reaches a log line always stays one line."""
     text = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
@@ -31,7 +31,7 @@ class SinewError(Exception):
         self.stage = stage
         super().__init__(message)
 
-    def with_context(self, *, obj=None, stage=None):
+    def with_context(self, *, obj: str | None = None, stage: str | None = None) -> "SinewError":
         """Return the same error with the object / stage filled in where missing."""
         return SinewError(self.message, obj=self.obj or obj, stage=self.stage or stage)
 

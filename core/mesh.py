@@ -13,7 +13,8 @@ from scipy.sparse.csgraph import connected_components
 from .errors import SinewError
 
 
-def as_surface(vertices, faces, *, name=None, stage=None):
+def as_surface(vertices: np.ndarray, faces: np.ndarray, *, name: str | None = None,
+               stage: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Validate and convert to ``(float64 (n,3), int64 (m,3))``; raise SinewError on bad input."""
     v = np.asarray(vertices, dtype=np.float64)
     try:
@@ -37,13 +38,13 @@ def as_surface(vertices, faces, *, name=None, stage=None):
     return v, f
 
 
-def edges_of(faces):
+def edges_of(faces: np.ndarray) -> np.ndarray:
     """Directed half-edges (3m, 2): face k gives rows 3k, 3k+1, 3k+2 = (a,b), (b,c), (c,a)."""
     f = np.asarray(faces)
     return np.stack([f, np.roll(f, -1, axis=1)], axis=2).reshape(-1, 2)
 
 
-def unique_edges(faces):
+def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges (e, 2) with e[:,0] < e[:,1], plus for every half-edge its edge id.
 
     Edges are keyed as one int64 each (lo * n + hi): np.unique over rows is ~20x slower."""
@@ -65,15 +66,15 @@ class Topology:
     components: int          # face-connected components
 
     @property
-    def closed(self):
+    def closed(self) -> bool:
         return self.boundary_edges == 0 and self.nonmanifold_edges == 0
 
     @property
-    def oriented(self):
+    def oriented(self) -> bool:
         return self.misoriented_edges == 0
 
 
-def topology(faces):
+def topology(faces: np.ndarray) -> Topology:
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return Topology(0, 0, 0, 0)
@@ -91,7 +92,7 @@ def topology(faces):
                     components=int(face_components(f)[0]))
 
 
-def face_adjacency_matrix(faces):
+def face_adjacency_matrix(faces: np.ndarray) -> sp.csr_matrix:
     """Sparse (m, m) matrix with a 1 where two faces share an edge."""
     f = np.asarray(faces, dtype=np.int64)
     _, inv = unique_edges(f)
@@ -103,7 +104,7 @@ def face_adjacency_matrix(faces):
     return adj
 
 
-def face_components(faces):
+def face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
     """(count, labels) of edge-connected face components."""
     f = np.asarray(faces, dtype=np.int64)
     _, inv = unique_edges(f)
@@ -115,7 +116,7 @@ def face_components(faces):
     return connected_components(graph, directed=False)
 
 
-def vertex_adjacency_matrix(faces, n_vertices):
+def vertex_adjacency_matrix(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Symmetric sparse (n, n) 0/1 matrix of mesh edges."""
     edges, _ = unique_edges(faces)
     i = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -123,7 +124,7 @@ def vertex_adjacency_matrix(faces, n_vertices):
     return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
 
 
-def face_normals(vertices, faces, *, unit=True):
+def face_normals(vertices: np.ndarray, faces: np.ndarray, *, unit: bool = True) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
@@ -133,7 +134,7 @@ def face_normals(vertices, faces, *, unit=True):
     return n
 
 
-def vertex_normals(vertices, faces):
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unit vertex normals: the average of the unit normals of the faces around each vertex (eq. 6)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -145,7 +146,7 @@ def vertex_normals(vertices, faces):
     return np.divide(vn, length, out=np.zeros_like(vn), where=length > 0)
 
 
-def signed_volume(vertices, faces):
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Volume enclosed by a closed surface (positive for outward normals), mm^3."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -156,11 +157,11 @@ def signed_volume(vertices, faces):
     return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
 
 
-def surface_area(vertices, faces):
+def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(0.5 * np.linalg.norm(face_normals(vertices, faces, unit=False), axis=1).sum())
 
 
-def remove_unused_vertices(vertices, faces):
+def remove_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop vertices no face uses; returns (vertices, faces, old_index_of_new)."""
     used = np.unique(np.asarray(faces).ravel())
     remap = np.full(len(vertices), -1, dtype=np.int64)
@@ -168,7 +169,7 @@ def remove_unused_vertices(vertices, faces):
     return np.asarray(vertices)[used], remap[faces], used
 
 
-def summary(vertices, faces):
+def summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, object]:
     """The ``surface`` record of report.json for one closed surface."""
     topo = topology(faces)
     return {"vertices": int(len(vertices)), "faces": int(len(faces)),
@@ -176,7 +177,8 @@ def summary(vertices, faces):
             "oriented": bool(topo.oriented), "components": topo.components}
 
 
-def winding_numbers(vertices, faces, points, *, skip_face=None):
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *,
+                    skip_face: np.ndarray | None = None) -> np.ndarray:
     """Generalised winding number of a triangle surface at points (van Oosterom-Strackee).
 
     ``skip_face`` (one face index per point, or -1) leaves that face out of the sum for that point.

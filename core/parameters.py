@@ -160,11 +160,11 @@ PARAMETERS = (
 BY_NAME = {p.name: p for p in PARAMETERS}
 
 
-def defaults():
+def defaults() -> dict[str, object]:
     return {p.name: p.default for p in PARAMETERS}
 
 
-def validated(values):
+def validated(values: dict[str, object] | None) -> dict[str, object]:
     """Defaults overridden by ``values``; unknown names or out-of-range values raise SinewError."""
     out = defaults()
     for name, value in (values or {}).items():
@@ -190,7 +190,7 @@ def validated(values):
     return out
 
 
-def load_toml(path):
+def load_toml(path: Path | str) -> dict[str, object]:
     """Parameters from a TOML file: flat ``name = value`` or grouped in tables by stage
     (``[smooth]``, ``[tetmesh]``, ...: a name must sit under its own stage's table)."""
     label = f"parameter file {path}"
@@ -238,7 +238,7 @@ def load_toml(path):
         raise SinewError(f"{label}: {err.message}", stage="parameters")
 
 
-def save_toml(path, values):
+def save_toml(path: Path | str, values: dict[str, object]) -> None:
     """Write parameters grouped by stage (a preset file ``load_toml`` reads back)."""
     from .atomic import atomic_write
     lines = []
