@@ -9,6 +9,7 @@ import hashlib
 import json
 import re
 import stat
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -71,17 +72,17 @@ class Dataset:
     warnings: list = field(default_factory=list)  # one-line warnings about objects that loaded
     labelmap: object = None  # core.labelmap.LabelMapResult when the objects come from a label map
 
-    def get(self, name):
+    def get(self, name: str) -> SurfaceObject:
         for obj in self.objects:
             if obj.name == name:
                 return obj
         raise KeyError(name)
 
     @property
-    def names(self):
+    def names(self) -> list[str]:
         return [o.name for o in self.objects]
 
-    def renamed(self, mapping):
+    def renamed(self, mapping: dict[str, str]) -> "Dataset":
         """The same dataset with object names (and the names attachments and tendons point at)
         replaced by ``mapping[name]`` (names not in it by their :func:`output_names`)."""
         def new(name):
@@ -92,7 +93,7 @@ class Dataset:
         return replace(self, objects=objects)
 
 
-def output_names(names):
+def output_names(names: Sequence[str]) -> dict[str, str]:
     """``{name: file and solver name}``: the one mapping of object and dataset names to what
     is written (file names, Blender object names, FEBio/CalculiX part and set names).
 
@@ -118,7 +119,7 @@ def output_names(names):
     return out
 
 
-def parse_axis(text):
+def parse_axis(text: str) -> np.ndarray:
     """``'+z'``, ``'-y'``, ``'x'`` -> unit vector."""
     match = re.fullmatch(r"\s*([+-]?)([xyz])\s*", str(text).lower())
     if not isinstance(text, str) or not match:
@@ -134,7 +135,7 @@ def _kind(value):
             int: "an integer", float: "a number"}.get(type(value), type(value).__name__)
 
 
-def check_indices(indices, n_vertices, *, what, name):
+def check_indices(indices: list, n_vertices: int, *, what: str, name: str | None) -> np.ndarray:
     """Sorted unique int64 indices from a JSON list of integers (2.9, "12" and true are refused)."""
     if not isinstance(indices, list):
         raise SinewError(f"{what}: 'vertices' must be a list of vertex indices, not {_kind(indices)}",
@@ -199,7 +200,7 @@ def _read_document(path):
         raise SinewError(f"manifest {path.name}: nested too deeply", stage="import")
 
 
-def load_manifest(path, params=None):
+def load_manifest(path: Path | str, params: dict | None = None) -> Dataset:
     """The :class:`Dataset` of a manifest; ``params`` (core.parameters) matter only for a manifest
     whose ``labelmap`` names a label map instead of surfaces (core.labelmap)."""
     path = Path(path)

@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SinewError
-from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, attachment_binding, format_rows, id_lines,
-                       prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize)
+from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, FEModel, Material, attachment_binding, format_rows,
+                       id_lines, prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize)
 from .atomic import atomic_write
 
 MAX_NAME = 80
@@ -51,7 +51,7 @@ CCX_FACE = np.array([3, 4, 2, 1])  # row of core.tetmesh.TET_FACES -> C3D4 face 
 CONTACT_PENALTY = 10.0             # pressure-overclosure slope: this many times E / edge length
 
 
-def transverse_constants(material, fibre_modulus):
+def transverse_constants(material: Material, fibre_modulus: float) -> tuple[float, ...]:
     """Engineering constants (E1, E2, E3, v12, v13, v23, G12, G13, G23) of a material stiffer by
     ``fibre_modulus`` along local x; raises SinewError when they are not positive definite."""
     e, v = material.E, material.v
@@ -76,7 +76,8 @@ def _id_lines(ids):
     return "".join(line + "\n" for line in id_lines(np.asarray(ids) + 1, IDS_PER_LINE, ", "))
 
 
-def write_inp(path, model, *, flavour="calculix", solver=None):
+def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
+              solver: str | None = None) -> ExportResult:
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 
     ``flavour`` is ``"calculix"`` or ``"abaqus"`` (see the module docstring). ``solver`` is

@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SinewError
-from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, attachment_binding, format_rows, id_lines,
-                       prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize,
+from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, FEModel, Material, attachment_binding, format_rows,
+                       id_lines, prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize,
                        tet_volumes)
 from .atomic import atomic_write
 from .repair import CUT_PREFIX as CUT
@@ -54,7 +54,7 @@ FIBRE_EXPONENT = 6.6     # Blemker's P2: how fast passive fibre stress stiffens 
 FIBRE_STRAIGHT = 1.4     # fibre stretch beyond which the fibre law is linear (lam_max)
 
 
-def muscle_constants(material, fibre_modulus):
+def muscle_constants(material: Material, fibre_modulus: float) -> tuple[float, float, float, float]:
     """Shear modulus, bulk modulus (MPa) from E, v; the exponential fibre law's scale c3 (so that
     its initial slope c3 * c4 is ``fibre_modulus``) and the slope c5 beyond lam_max (continuous)."""
     mu = material.E / (2.0 * (1.0 + material.v))
@@ -142,7 +142,7 @@ def _control(step_size=1.0 / TIME_STEPS):
     return c
 
 
-def write_feb(path, model):
+def write_feb(path: Path | str, model: FEModel) -> ExportResult:
     """Write ``model`` to ``path`` (.feb); return an ExportResult of what was written."""
     path = Path(path)
     asm, left_out = prepare_solver_model(model)

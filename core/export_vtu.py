@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import ROLES
-from .fe_model import ExportResult, assemble, summarize
+from .fe_model import ExportResult, FEModel, assemble, summarize
 from .atomic import atomic_write
 
 VTK_TETRA = 10
@@ -53,7 +53,7 @@ def _name_table(prefix, names):
     return b"".join(_array(f"{prefix}:{name}", np.array([i], dtype=np.int32)) for i, name in enumerate(names))
 
 
-def write_vtu(path, model):
+def write_vtu(path: Path | str, model: FEModel) -> ExportResult:
     """Write every part of ``model`` to ``path`` (.vtu); return an ExportResult."""
     model.validate()
     left_out = model.constraint_problems()

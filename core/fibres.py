@@ -48,7 +48,7 @@ class FibreResult:
     fallback_elements: int    # tets that got the axis (no gradient)
     axis: list = field(default_factory=list)
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"origin": self.origin, "insertion": self.insertion, "origin_nodes": self.origin_nodes,
                 "insertion_nodes": self.insertion_nodes, "mean_angle_deg": round(self.mean_angle_deg, 2),
                 "towards_insertion": round(self.towards_insertion, 4),
@@ -60,7 +60,8 @@ def _principal_axis(points):
     return np.linalg.eigh(d.T @ d)[1][:, -1]
 
 
-def muscle_ends(nodes, tets, node_sets, superior, *, name=None):
+def muscle_ends(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.ndarray], superior: np.ndarray, *,
+                name: str | None = None) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
     """``(origin node indices, insertion node indices, origin keys, insertion keys)``."""
     used = np.unique(np.asarray(tets, dtype=np.int64))
     if len(used) < 4:
@@ -103,7 +104,8 @@ def _gradients(nodes, tets):
     return g, np.abs(np.linalg.det(edges)) / 6.0
 
 
-def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=SMOOTHING):
+def laplace_fibres(nodes: np.ndarray, tets: np.ndarray, origin: np.ndarray, insertion: np.ndarray, *,
+                   smoothing: float = SMOOTHING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-tet unit fibre directions (k, 3) and the nodal Laplace solution u (n,)."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -140,7 +142,9 @@ def laplace_fibres(nodes, tets, origin, insertion, *, smoothing=SMOOTHING):
     return fibres, u, ~ok
 
 
-def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=SMOOTHING, name=None):
+def muscle_fibres(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.ndarray], superior: np.ndarray, *,
+                  smoothing: float = SMOOTHING, name: str | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, FibreResult]:
     """``(fibres (k, 3), u (n,), FibreResult)`` for one muscle part."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -160,7 +164,8 @@ def muscle_fibres(nodes, tets, node_sets, superior, *, smoothing=SMOOTHING, name
     return fibres, u, result
 
 
-def fibre_lines(nodes, tets, fibres, *, count=LINES, seed=0):
+def fibre_lines(nodes: np.ndarray, tets: np.ndarray, fibres: np.ndarray, *, count: int = LINES,
+                seed: int = 0) -> list[np.ndarray]:
     """Up to ``count`` polylines (each an (m, 3) array, m >= 2) following the fibre field from
     seeds at random tets, both ways, until they leave the mesh."""
     nodes = np.asarray(nodes, dtype=np.float64)

@@ -20,7 +20,7 @@ hull is always a closed solid; the grow offset then works as usual. An empty set
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from .dataset import ATTACHMENT_PREFIX, TENDON_GROUP
+from .dataset import ATTACHMENT_PREFIX, TENDON_GROUP, SurfaceObject
 from .errors import SinewError
 from .parameters import BY_NAME
 
@@ -32,7 +32,8 @@ _INSIDE_TOLERANCE = 1e-9    # mm; points on the hull surface count as inside
 _CHUNK = 1 << 20            # point-plane products evaluated per block (bounds memory)
 
 
-def region_hull(vertices, indices, *, grow=GROW_MM, name=None):
+def region_hull(vertices: np.ndarray, indices: np.ndarray, *, grow: float = GROW_MM,
+                name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Grown convex hull of ``vertices[indices]``: ``(hv (h,3) float64, hf (k,3) int64)``, outward faces.
 
     ``grow`` is the raw offset in mm (paper: lambda); 0 gives the plain hull.
@@ -62,7 +63,7 @@ def _planes(hv, hf):
     return n, np.einsum("ij,ij->i", n, hv[hf[keep, 0]])
 
 
-def points_inside(hv, hf, points):
+def points_inside(hv: np.ndarray, hf: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Boolean mask: which ``points`` lie inside (or on) the convex hull ``(hv, hf)``.
 
     Exact for convex hulls such as :func:`region_hull` returns: a point is inside when it is on the
@@ -95,7 +96,7 @@ def _nearest_outside(hv, hf, points, count):
     return np.argsort(excess, kind="stable")[:count]
 
 
-def node_sets(nodes, hulls, *, min_nodes=0):
+def node_sets(nodes: np.ndarray, hulls: dict[str, list | tuple], *, min_nodes: int = 0) -> dict[str, np.ndarray]:
     """``{name: int64 indices of the nodes inside that region}`` (eq. 8).
 
     ``hulls`` maps a set name (``"attachment:tibia_l"``, ``"tendon"``) to one hull ``(hv, hf)`` or
@@ -120,7 +121,8 @@ def node_sets(nodes, hulls, *, min_nodes=0):
 MIN_ATTACHMENT_NODES = 3
 
 
-def object_hulls(obj, *, vertices=None, grow=GROW_MM):
+def object_hulls(obj: SurfaceObject, *, vertices: np.ndarray | None = None,
+                 grow: float = GROW_MM) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """Hulls of one :class:`core.dataset.SurfaceObject`: ``{"attachment:<bone>": [..], "tendon": [..]}``.
 
     ``vertices``: the smoothed positions in file order (default: ``obj.vertices``).

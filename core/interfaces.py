@@ -69,7 +69,7 @@ class Patch:
     area_mm2: float
 
     @property
-    def nodes(self):
+    def nodes(self) -> np.ndarray:
         return np.unique(self.faces)
 
 
@@ -82,7 +82,7 @@ class Interface:
     gap_mm: float          # median distance from the primary faces to the secondary patch
     max_gap_mm: float = 0.0
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"name": self.name, "kind": self.kind, "primary": self.primary.part,
                 "secondary": self.secondary.part, "primary_faces": int(len(self.primary.faces)),
                 "secondary_faces": int(len(self.secondary.faces)),
@@ -108,7 +108,8 @@ class _Boundary:
     tree: cKDTree
 
 
-def boundary_of(nodes, tets, role, tendon_nodes=None, bound_nodes=None):
+def boundary_of(nodes: np.ndarray, tets: np.ndarray, role: str, tendon_nodes: np.ndarray | None = None,
+                bound_nodes: np.ndarray | None = None) -> _Boundary:
     """Boundary faces of a tet mesh with their tets, tet faces, geometry, tissue and whether they
     are bound already (all nodes in ``bound_nodes``)."""
     tets = np.asarray(tets, dtype=np.int64)
@@ -135,7 +136,7 @@ def boundary_of(nodes, tets, role, tendon_nodes=None, bound_nodes=None):
                      cKDTree(centroids))
 
 
-def point_triangle_distance(points, triangles):
+def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Distance from each point (n, 3) to its triangle (n, 3, 3): the plane distance when the
     projection falls inside, else the distance to the nearest edge."""
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
@@ -182,7 +183,7 @@ def _attached(part):
     return np.unique(np.concatenate(sets)) if sets and part.role != "bone" else None
 
 
-def find_interfaces(parts, params: dict) -> list:
+def find_interfaces(parts: list, params: dict) -> list:
     """Interfaces between every pair of ``parts`` (core.fe_model.Part) within the parameter
     ``interface_distance``; kinds from the ``interface_*`` parameters (see :func:`pair_kind`)."""
     distance = float(params["interface_distance"])
@@ -274,7 +275,7 @@ def _face_components(faces, mask):
 CAP_DEGREES = 60.0   # a tendon's end cap: its faces within this angle of pointing down
 
 
-def grow_tendon_attachments(parts, superior, band: float) -> dict:
+def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float) -> dict:
     """A generated tendon binds its whole end cap: for every soft part's attachment whose nodes are
     mostly tendon nodes (a generated tendon's attachment to the foot bone), the set grows to the
     nodes of the tendon's end cap: its tendon boundary faces pointing down (within
