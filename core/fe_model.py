@@ -12,6 +12,7 @@ parts in model order, within a part the non-tendon elements first, then the tend
 elements; unused nodes dropped), and its report is computed from those written arrays.
 """
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,14 +52,14 @@ MATERIALS = {
 }
 
 
-def elements_within(tets, node_indices, n_nodes):
+def elements_within(tets: np.ndarray, node_indices: np.ndarray, n_nodes: int) -> np.ndarray:
     """Indices of the tets whose four nodes are all in ``node_indices``."""
     inside = np.zeros(n_nodes, dtype=bool)
     inside[np.asarray(node_indices, dtype=np.int64)] = True
     return np.flatnonzero(inside[tets].all(axis=1))
 
 
-def safe_name(text):
+def safe_name(text: object) -> str:
     """A solver-safe identifier: letters, digits, underscore; never starting with a digit."""
     s = re.sub(r"[^A-Za-z0-9_]", "_", str(text))
     return s if s and not s[0].isdigit() else "P_" + s
@@ -104,7 +105,7 @@ class Part:
             bad = int(idx[0] if idx[0] < 0 else idx[-1])
             raise SinewError(f"{what}: index {bad} out of range 0..{n - 1}", obj=self.name, stage=STAGE)
 
-    def check_structure(self):
+    def check_structure(self) -> None:
         """Shapes, finiteness and index ranges; raises SinewError."""
         if self.role not in ROLES:
             raise SinewError(f"unknown role {self.role!r} (one of {', '.join(ROLES)})",
@@ -123,16 +124,16 @@ class Part:
             self._check_range(idx, len(self.nodes), f"node set {key!r}")
 
     @property
-    def soft(self):
+    def soft(self) -> bool:
         return self.role in SOFT_ROLES
 
     @property
-    def attachments(self):
+    def attachments(self) -> dict[str, np.ndarray]:
         """bone name -> local node indices, for the non-empty ``attachment:<bone>`` sets."""
         return {k[len(ATTACHMENT):]: v for k, v in self.node_sets.items()
                 if k.startswith(ATTACHMENT) and len(v)}
 
-    def inverted(self):
+    def inverted(self) -> int:
         """Number of tets with volume <= 0 (inverted or flat)."""
         return int((tet_volumes(self.nodes, self.tets) <= 0).sum())
 
@@ -152,22 +153,22 @@ class FEModel:
     setup_warnings: list = field(default_factory=list)
 
     @classmethod
-    def with_superior(cls, name, parts, superior, **kw):
+    def with_superior(cls, name: str, parts: list, superior: np.ndarray, **kw: object) -> "FEModel":
         """Gravity pointing from head to feet, i.e. along ``-superior`` (Dataset.superior)."""
         s = np.asarray(superior, dtype=np.float64)
         return cls(name, parts, gravity=-GRAVITY_MM_S2 * s / np.linalg.norm(s), **kw)
 
-    def get(self, name):
+    def get(self, name: str) -> Part:
         for p in self.parts:
             if p.name == name:
                 return p
         raise KeyError(name)
 
     @property
-    def bones(self):
+    def bones(self) -> set[str]:
         return {p.name for p in self.parts if p.role == "bone"}
 
-    def validate(self):
+    def validate(self) -> None:
         """Raise SinewError on anything a solver would reject or misread."""
         if not self.parts:
             raise SinewError("the model has no parts", obj=self.name, stage=STAGE)
@@ -199,7 +200,7 @@ class FEModel:
         if TENDON not in self.materials and any(len(p.tendon_elements) for p in self.parts):
             raise SinewError("tendon elements but no tendon material", obj=self.name, stage=STAGE)
 
-    def without_missing_bones(self):
+    def without_missing_bones(self) -> tuple["FEModel", list[tuple[str, str]]]:
         """A copy whose attachment sets to bones absent from the model are dropped, plus the
         dropped ``(part, bone)`` pairs -- for a run where a bone failed an earlier stage."""
         bones = self.bones
@@ -214,7 +215,7 @@ class FEModel:
             parts.append(Part(p.name, p.role, p.nodes, p.tets, keep, p.tendon_elements, p.fibres))
         return FEModel(self.name, parts, self.gravity, self.materials), dropped
 
-    def constraint_problems(self):
+    def constraint_problems(self) -> dict[str, str]:
         """Soft-tissue part name -> why a static solve could not hold it (no attachment to a
         bone of the model, or a connected piece with fewer than three non-collinear attached
         nodes). Such parts are left out of the solver files and reported."""
@@ -240,10 +241,10 @@ class FEModel:
                                     f"three non-collinear attachment nodes")
         return problems
 
-    def unconstrained_parts(self):
+    def unconstrained_parts(self) -> list[str]:
         return list(self.constraint_problems())
 
-    def summary(self):
+    def summary(self) -> dict[str, dict]:
         """Report of the whole model (all parts), computed like the exporters' reports."""
         return summarize(assemble(self.parts))
 
@@ -297,14 +298,14 @@ class Assembly:
     node_maps: list = None  # per part: local node -> global node (-1: unused, dropped)
     elem_maps: list = None  # per part: local tet -> global element
 
-    def body(self, i):
+    def body(self, i: int) -> np.ndarray:
         return np.arange(self.elem_start[i], self.elem_start[i] + self.n_body[i])
 
-    def tendon(self, i):
+    def tendon(self, i: int) -> np.ndarray:
         return np.arange(self.elem_start[i] + self.n_body[i], self.elem_start[i + 1])
 
 
-def assemble(parts):
+def assemble(parts: Sequence[Part]) -> Assembly:
     nodes, elements, sets = [], [], []
     n_body, dropped, node_maps, elem_maps = [], [], [], []
     node_start, elem_start = [0], [0]
@@ -332,7 +333,7 @@ def assemble(parts):
                     sets, np.array(dropped, dtype=np.int64), node_maps, elem_maps)
 
 
-def summarize(asm):
+def summarize(asm: Assembly) -> dict[str, dict]:
     """Per part: what the files hold -- counts, orientation and quality of the written arrays."""
     out = {}
     for i, p in enumerate(asm.parts):
@@ -371,13 +372,13 @@ class ExportResult:
     left_out: dict         # name -> reason it is not in the file
     notes: list = field(default_factory=list)
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"format": self.format, "path": self.path, "nodes": self.nodes,
                 "elements": self.elements, "parts": self.parts, "left_out": self.left_out,
                 "notes": list(self.notes)}
 
 
-def prepare_solver_model(model):
+def prepare_solver_model(model: FEModel) -> tuple[Assembly, dict[str, str]]:
     """Validate; return (assembly of the parts a static solve can hold, left-out reasons)."""
     model.validate()
     left_out = model.constraint_problems()
@@ -388,14 +389,14 @@ def prepare_solver_model(model):
     return assemble(parts), left_out
 
 
-def solver_notes(asm):
+def solver_notes(asm: Assembly) -> list[str]:
     """Notes every solver file's report carries."""
     if any(p.soft for p in asm.parts):
         return []
     return ["no soft-tissue part is held by a bone: the file has nothing to deform"]
 
 
-def id_lines(ids, per_line, sep, indent=""):
+def id_lines(ids: np.ndarray, per_line: int, sep: str, indent: str = "") -> list[str]:
     """Ids as text lines of ``per_line`` entries joined by ``sep``, no separator after the last id
     of a line; callers that need a continued list join the lines themselves."""
     ids = np.asarray(ids, dtype=np.int64)
@@ -407,7 +408,7 @@ def id_lines(ids, per_line, sep, indent=""):
     return lines
 
 
-def format_rows(fmt, rows, chunk=65536):
+def format_rows(fmt: str, rows: np.ndarray, chunk: int = 65536) -> Iterator[str]:
     """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row."""
     for s in range(0, len(rows), chunk):
         block = rows[s:s + chunk]
@@ -419,13 +420,13 @@ def format_rows(fmt, rows, chunk=65536):
 MUSCLE_MATERIALS = ("trans iso Mooney-Rivlin", "neo-Hookean")
 
 
-def superior_of(model):
+def superior_of(model: FEModel) -> np.ndarray:
     """The model's superior direction (unit), opposite to its gravity."""
     g = np.asarray(model.gravity, dtype=np.float64)
     return -g / max(np.linalg.norm(g), 1e-300)
 
 
-def configure(model, params):
+def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     """Set up ``model`` (in place) from the parameter table (core.parameters, stage ``export``):
     tendon attachments grown over their end caps, fibres of every muscle, interfaces between
     neighbours, the muscle material and the bone step. Returns ``(record, warnings)``: the
@@ -473,7 +474,7 @@ def configure(model, params):
     return record, warnings
 
 
-def attachment_binding(asm):
+def attachment_binding(asm: Assembly) -> tuple[np.ndarray, int]:
     """Per global node: the index (into ``asm.parts``) of the bone its soft part binds it to, or -1;
     a node in two attachment sets goes to the first (one rigid body per node in FEBio). Also the
     number of such doubly attached nodes."""
@@ -492,7 +493,7 @@ def attachment_binding(asm):
     return bone_of, twice
 
 
-def solver_interfaces(model, asm):
+def solver_interfaces(model: FEModel, asm: Assembly) -> list[tuple]:
     """The model's interfaces between parts of ``asm``, each with its patches in the shared
     numbering: ``[(interface, primary (faces, elements, sides), secondary (...))]``; faces (k, 3)
     global nodes, elements global element indices, sides rows of core.tetmesh.TET_FACES."""

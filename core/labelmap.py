@@ -19,6 +19,7 @@ import csv
 import io
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,7 +55,7 @@ _KEYWORDS = (("cartilage", "cartilage"), ("meniscus", "cartilage"), ("ligament",
              ("lig", "ligament"), ("tendon", "tendon"), ("achilles", "tendon"), ("aponeurosis", "tendon"))
 
 
-def guess_role(name):
+def guess_role(name: str) -> str:
     """The role a structure's name implies: bones of the lower limb and pelvis by name,
     cartilage / ligament / tendon by keyword, else muscle."""
     words = [w for w in re.split(r"[^a-z]+", str(name).lower()) if w]
@@ -86,15 +87,15 @@ class LabelMap:
     source_files: list = field(default_factory=list)
 
     @property
-    def spacing(self):
+    def spacing(self) -> np.ndarray:
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
-    def mask(self, structure):
+    def mask(self, structure: Structure) -> np.ndarray:
         layer = self.layers[structure.layer]
         return layer != 0 if structure.value is None else layer == structure.value
 
 
-def table_path_beside(path):
+def table_path_beside(path: Path | str) -> Path | None:
     """``labels.json`` or ``labels.tsv`` next to ``labels.nii.gz`` (or None)."""
     path = Path(path)
     stem = re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", path.name, flags=re.IGNORECASE)
@@ -105,7 +106,7 @@ def table_path_beside(path):
     return None
 
 
-def read_label_table(path):
+def read_label_table(path: Path | str) -> dict[int, dict]:
     """``{value: {"name", "role"?, "missing_tendon"?}}`` from a JSON or TSV/CSV label table.
 
     JSON: ``{"1": "tibia_l", "2": {"name": "soleus_l", "role": "muscle"}}`` or a list of
@@ -183,7 +184,7 @@ def _strip_volume_suffix(name):
     return re.sub(r"(\.seg)?\.(nii(\.gz)?|nrrd)$", "", name, flags=re.IGNORECASE)
 
 
-def load_labelmap(path, *, table=None):
+def load_labelmap(path: Path | str, *, table: Path | str | None = None) -> LabelMap:
     """The :class:`LabelMap` of a multi-label NIfTI (with ``table`` or the one beside it), a folder
     of one-structure NIfTI files, or a 3D Slicer ``.seg.nrrd``. What is wrong with the source as a
     whole raises SinewError; a structure that cannot be used is a line in ``problems``."""
@@ -331,7 +332,8 @@ class LabelSurface:
     dropped_faces: int = 0     # faces of smaller separate pieces left out
 
 
-def label_surface(mask, affine, *, offset=(0, 0, 0), blur=BLUR_VOXELS):
+def label_surface(mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int] = (0, 0, 0),
+                  blur: float = BLUR_VOXELS) -> LabelSurface:
     """The closed, outward-oriented surface of a boolean voxel mask, in the affine's world frame.
 
     Marching tetrahedra on the mask padded by one voxel (so a structure touching the volume's
@@ -423,7 +425,7 @@ class LabelMapResult:
     notes: dict = field(default_factory=dict)  # name -> {"voxels", "dropped_faces", "inferior_gap_mm", ...}
 
 
-def labelmap_dataset(labelmap, params=None):
+def labelmap_dataset(labelmap: LabelMap, params: dict | None = None) -> LabelMapResult:
     """Surfaces, roles, attachments and tendon candidates of every structure of ``labelmap``."""
     values = core_parameters.validated(params)
     distance = values["labelmap_attachment_distance"]
@@ -521,7 +523,8 @@ def _bone_below(end, bottom, bones, superior):
     return best
 
 
-def load_labelmap_dataset(path, *, table=None, params=None):
+def load_labelmap_dataset(path: Path | str, *, table: Path | str | None = None,
+                          params: dict | None = None) -> LabelMapResult:
     """:func:`load_labelmap` then :func:`labelmap_dataset`: the Dataset of a label map source, with
     ``dataset.labelmap`` the :class:`LabelMapResult` (for :func:`write_manifest`)."""
     result = labelmap_dataset(load_labelmap(path, table=table), params)
@@ -529,7 +532,7 @@ def load_labelmap_dataset(path, *, table=None, params=None):
     return result
 
 
-def write_manifest(result, folder):
+def write_manifest(result: LabelMapResult, folder: Path | str) -> Path:
     """The manifest of ``result.dataset`` with its surfaces as PLY beside it, in ``folder``
     (``<name>.json``, ``surfaces/<object>.ply``): the input of the run, to edit and re-run.
     Returns the manifest's path."""

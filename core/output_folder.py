@@ -60,7 +60,7 @@ class OutputFolder:
 
     # --- before anything is written ------------------------------------------------------------
 
-    def check(self):
+    def check(self) -> None:
         """Refuse, with one line, an output folder this run must not write: nothing is created."""
         out = self.out
         if out.is_symlink() and not out.exists():
@@ -108,7 +108,7 @@ class OutputFolder:
 
     # --- writing ------------------------------------------------------------------------------
 
-    def start(self):
+    def start(self) -> Path:
         """Create and return the temporary folder to write into (next to ``--out``)."""
         for folder in self._stagings():  # check() found their runs dead
             pid = _staging_pid(folder)
@@ -132,7 +132,7 @@ class OutputFolder:
             raise SinewError(f"cannot write {self.out}: {err.strerror or err}", stage=_STAGE)
         return self.staging
 
-    def publish(self):
+    def publish(self) -> list[str]:
         """Move the written files into ``--out``; returns their paths relative to it."""
         staging, out = self.staging, self.out
         files = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*") if p.is_file())
@@ -163,7 +163,7 @@ class OutputFolder:
         self.discard()
         return files
 
-    def owned(self):
+    def owned(self) -> list[str]:
         """The files of ``--out`` an earlier run wrote (its report's ``outputs``, the files an
         interrupted move was writing), as safe relative paths."""
         out, listed = self.out, [ERROR_LOG]
@@ -185,7 +185,7 @@ class OutputFolder:
                 safe.append(rel)
         return safe
 
-    def discard(self):
+    def discard(self) -> None:
         if self.staging is not None:
             shutil.rmtree(self.staging, ignore_errors=True)
             self.staging = None
