@@ -14,6 +14,7 @@ oriented, but with a new vertex order, so callers turn attachments into hulls fi
 """
 import copy
 import uuid
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import manifold3d as m3
@@ -36,13 +37,13 @@ VOLUME_TOLERANCE_MM3 = 1e-6
 CHECK_TOLERANCE = 0.02
 
 
-def raw_offset(vertices, faces, distance):
+def raw_offset(vertices: np.ndarray, faces: np.ndarray, distance: float) -> np.ndarray:
     """Every vertex moved by ``distance`` along its vertex normal (the paper's raw offset)."""
     v, f = as_surface(vertices, faces, stage=STAGE)
     return v + float(distance) * vertex_normals(v, f)
 
 
-def processing_order(objects):
+def processing_order(objects: Sequence[tuple[str, str, float]]) -> list[str]:
     """Names in processing order from ``(name, role, volume)`` triples.
 
     Soft tissue (every role but bone) first, bones last, each by descending volume: the first
@@ -63,7 +64,7 @@ class OverlapPair:
     method: str                 # "manifold3d" | "region_growing" | "failed"
     error: str = None
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -82,7 +83,7 @@ class OverlapObject:
     crossings_cleaned: int = 0  # crossing sliver pairs the boolean left, removed afterwards
     error: str = None
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -96,19 +97,19 @@ class OverlapResult:
     pairs_skipped_bbox: int = 0
 
     @property
-    def subtractions(self):
+    def subtractions(self) -> int:
         return len(self.pairs)
 
     @property
-    def failures(self):
+    def failures(self) -> list[OverlapPair]:
         return [p for p in self.pairs if p.method == "failed"]
 
     @property
-    def max_volume_after_mm3(self):
+    def max_volume_after_mm3(self) -> float:
         after = [p.volume_after_mm3 for p in self.pairs if p.volume_after_mm3 is not None]
         return max(after, default=0.0)
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"offset_mm": self.offset_mm, "order": list(self.order),
                 "pairs_considered": self.pairs_considered, "pairs_skipped_bbox": self.pairs_skipped_bbox,
                 "subtractions": self.subtractions, "failures": len(self.failures),
@@ -152,7 +153,7 @@ class _Solid:
         self.set_arrays(v, f)
 
     @classmethod
-    def raw_offset_of(cls, b, distance):
+    def raw_offset_of(cls, b: "_Solid", distance: float) -> "_Solid":
         """b's raw offset; from b's solid by moving its vertices (manifold3d's ``warp_batch``), which
         is half the work of building a new solid, else from b's arrays."""
         if b.solid is None:
@@ -166,36 +167,36 @@ class _Solid:
         return out
 
     @property
-    def volume(self):
+    def volume(self) -> float:
         return self.solid.volume() if self.solid is not None else signed_volume(self.v, self.f)
 
     @property
-    def empty(self):
+    def empty(self) -> bool:
         return self.solid.is_empty() if self.solid is not None else len(self.f) == 0
 
     @property
-    def v(self):
+    def v(self) -> np.ndarray:
         if self._v is None:
             self._v, self._f = _arrays(self.solid)
         return self._v
 
     @property
-    def f(self):
+    def f(self) -> np.ndarray:
         if self._f is None:
             self._v, self._f = _arrays(self.solid)
         return self._f
 
     @property
-    def v_solid_order(self):
+    def v_solid_order(self) -> tuple[np.ndarray, np.ndarray]:
         """``(vertices, faces)`` as the solid numbers them."""
         return _arrays(self.solid) if self._from_arrays else (self.v, self.f)
 
-    def set_solid(self, solid):
+    def set_solid(self, solid: m3.Manifold) -> None:
         self.solid, self.rejected, self._v, self._f, self._from_arrays = solid, None, None, None, False
         self.box = (_box(np.zeros((0, 3))) if solid.is_empty()
                     else np.array(solid.bounding_box(), dtype=np.float64).reshape(2, 3))
 
-    def set_arrays(self, v, f):
+    def set_arrays(self, v: np.ndarray, f: np.ndarray) -> None:
         self._v, self._f, self._from_arrays = v, f, True
         self.solid, self.rejected = _manifold(v, f)
         self.box = _box(v)
@@ -225,7 +226,10 @@ def _fallback(a, b_offset):
     return (v, f), None
 
 
-def remove_overlaps(surfaces, roles, *, offset=OFFSET_MM, min_piece_volume=MIN_PIECE_VOLUME_MM3, run_each=None):
+def remove_overlaps(surfaces: dict[str, tuple[np.ndarray, np.ndarray]], roles: dict[str, str], *,
+                    offset: float = OFFSET_MM, min_piece_volume: float = MIN_PIECE_VOLUME_MM3,
+                    run_each: Callable[[Callable, list[dict]], list] | None = None
+                    ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], OverlapResult]:
     """Subtract later objects' offsets from earlier ones; returns ``(new_surfaces, OverlapResult)``.
 
     ``surfaces``: name -> (vertices, faces); ``roles``: name -> role. ``new_surfaces`` has every
@@ -292,12 +296,12 @@ def _later_solid(run, key, make):
     return solids[key]
 
 
-def release_cache():
+def release_cache() -> None:
     """Drop the solids kept for a run (worker processes outlive a stage)."""
     _SOLIDS.update(run=None, solids={})
 
 
-def subtract_later(job):
+def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict, list[dict], int]:
     """One object's part of :func:`remove_overlaps`, on plain data so that it can run in a worker
     process. ``job``: ``run`` (an id), ``name``, ``role``, ``index`` (in the processing order),
     ``vertices``, ``faces``, ``later`` (``[(name, vertices, faces)]``, originals, in processing
@@ -354,7 +358,7 @@ def subtract_later(job):
     return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
 
-def failed_job(job, error):
+def failed_job(job: dict, error: str) -> tuple[None, dict, list[dict], int]:
     """What :func:`subtract_later` returns for a job that could not run (its worker crashed or
     hit a limit): the object fails with ``error``, unchanged, and the others go on."""
     volume = float(signed_volume(job["vertices"], job["faces"]))

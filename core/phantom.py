@@ -39,7 +39,8 @@ def _frame(tangent):
     return u, np.cross(tangent, u)
 
 
-def swept_tube(centre, radii, *, segments=SEGMENTS, noise=0.0, rng=None, cap_rings=8):
+def swept_tube(centre: np.ndarray, radii: np.ndarray, *, segments: int = SEGMENTS, noise: float = 0.0,
+               rng: np.random.Generator | None = None, cap_rings: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Closed tube through the centreline points ``centre`` (k, 3) with elliptic radii (k, 2).
 
     Each end is closed by ``cap_rings`` rings on a half-ellipsoid and a pole vertex, so the
@@ -113,7 +114,7 @@ def _distance_to_tube(points, centre, radii):
     return np.abs(radial - radii[ring].mean(axis=1))
 
 
-def make_phantom(seed=0):
+def make_phantom(seed: int = 0) -> Dataset:
     """The phantom as a :class:`~core.dataset.Dataset` (same result for the same seed)."""
     rng = np.random.default_rng(seed)
     (tib_v, tib_f), tib_axis = _straight(TIBIA, rng)

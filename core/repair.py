@@ -49,7 +49,7 @@ class Cut:
     rim: np.ndarray           # (k, 3) positions of the rim, mm (the cap has no other vertices)
     normal: list              # outward unit normal of the cap's plane
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"name": self.name, "area_mm2": float(self.area), "rim_vertices": int(len(self.rim)),
                 "normal": [float(x) for x in self.normal]}
 
@@ -66,13 +66,13 @@ class RepairResult:
     volume_dropped: float = 0.0     # mm^3 enclosed by the dropped pieces
     pieces_kept: int = 0
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         d = asdict(self)
         d["cuts"] = [c.as_dict() for c in self.cuts]
         d["report"] = self.report_lines()
         return d
 
-    def report_lines(self):
+    def report_lines(self) -> list[str]:
         lines = []
         if self.nonmanifold_edges or self.vertices_split:
             lines.append(f"split {self.nonmanifold_edges} non-manifold edges and {self.vertices_split} "

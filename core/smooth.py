@@ -88,7 +88,7 @@ class SmoothResult:
     restore_max_mm: float = 0.0
     restore_uniform_mm: float = 0.0
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -192,10 +192,12 @@ def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
     return out, np.linalg.norm(out - v_out, axis=1), uniform
 
 
-def taubin_smooth(vertices, faces, *, lam=LAMBDA, mu=MU, iterations=ITERATIONS, fixed=None, subset=None,
-                  keep_volume=KEEP_VOLUME, volume_warning_percent=VOLUME_WARNING_PERCENT,
-                  max_volume_change_percent=MAX_VOLUME_CHANGE_PERCENT,
-                  max_volume_growth_percent=MAX_VOLUME_GROWTH_PERCENT, name=None):
+def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, *, lam: float = LAMBDA, mu: float = MU,
+                  iterations: int = ITERATIONS, fixed: np.ndarray | None = None, subset: np.ndarray | None = None,
+                  keep_volume: bool = KEEP_VOLUME, volume_warning_percent: float = VOLUME_WARNING_PERCENT,
+                  max_volume_change_percent: float = MAX_VOLUME_CHANGE_PERCENT,
+                  max_volume_growth_percent: float = MAX_VOLUME_GROWTH_PERCENT,
+                  name: str | None = None) -> tuple[np.ndarray, SmoothResult]:
     """Smooth a triangle surface; returns ``(new_vertices, SmoothResult)``.
 
     ``fixed``: vertices that stay in place (indices or a boolean mask).

@@ -46,7 +46,7 @@ def _checked_file(path):
     return info.st_size
 
 
-def read_surface(path, *, name=None):
+def read_surface(path: Path | str, *, name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(vertices float64 (n,3), faces int64 (m,3))`` from a PLY, OBJ, OFF or STL file."""
     path = Path(path)
     suffix = path.suffix.lower()
@@ -261,7 +261,7 @@ def _read_stl(path):
     return flat[first[order]], rank[inverse.reshape(-1)].reshape(-1, 3)
 
 
-def write_ply(path, vertices, faces):
+def write_ply(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Binary little-endian PLY with float32 coordinates (like the input data)."""
     v = np.asarray(vertices, dtype="<f4")
     f = np.asarray(faces, dtype="<i4")
