@@ -54,6 +54,7 @@ from scipy.spatial import ConvexHull, QhullError
 from .errors import SinewError
 from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
 from .parameters import BY_NAME
+from .repair import RepairResult
 from .self_intersections import find_self_intersections
 
 STAGE = "tendon"
@@ -100,10 +101,10 @@ class TendonResult:
     smooth: dict = field(default_factory=dict)
 
     @property
-    def tendon_faces(self):
+    def tendon_faces(self) -> np.ndarray:
         return np.concatenate([self.bottom_faces, self.gap_faces])
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return {"status": self.status, "tendon_vertices": int(len(self.tendon_vertices)),
                 "foot_attachment_vertices": int(len(self.foot_attachment_vertices)),
                 "bottom_faces": int(len(self.bottom_faces)), "gap_faces": int(len(self.gap_faces)),
@@ -125,12 +126,12 @@ def _unit(superior):
     return s / norm
 
 
-def foot_top(vertices, superior):
+def foot_top(vertices: np.ndarray, superior: np.ndarray) -> float:
     """Height of the foot bone's top: the largest projection of its vertices on ``superior``."""
     return float((np.asarray(vertices, dtype=np.float64) @ _unit(superior)).max())
 
 
-def superior_from_tibia(vertices):
+def superior_from_tibia(vertices: np.ndarray) -> np.ndarray:
     """Unit superior axis from a tibia surface: its principal axis, pointing to the wider end.
 
     The tibia's proximal end (the plateau) is much wider than its distal end (the plafond with
@@ -149,7 +150,8 @@ def superior_from_tibia(vertices):
     return axis
 
 
-def bottom_region(vertices, faces, superior, theta_deg=THETA_DEG):
+def bottom_region(vertices: np.ndarray, faces: np.ndarray, superior: np.ndarray,
+                  theta_deg: float = THETA_DEG) -> np.ndarray:
     """The paper's F_bottom as a boolean face mask: faces around the lowest vertex, grown through
     adjacent faces whose normal is within ``theta_deg`` of ``-superior``."""
     v, f = vertices, faces
@@ -238,10 +240,11 @@ def _moving_part(f, below, lowest, adj):
     return part, len(islands), border
 
 
-def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THETA_DEG,
-                    row_spacing=ROW_SPACING_MM, end_scale=END_SCALE, min_end_width=MIN_END_WIDTH_MM,
-                    smooth_iterations=SMOOTH_ITERATIONS,
-                    attachment_band=ATTACHMENT_BAND_MM, check_intersections=True, name=None):
+def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height: float, superior: np.ndarray,
+                    theta_deg: float = THETA_DEG, row_spacing: float = ROW_SPACING_MM, end_scale: float = END_SCALE,
+                    min_end_width: float = MIN_END_WIDTH_MM, smooth_iterations: int = SMOOTH_ITERATIONS,
+                    attachment_band: float = ATTACHMENT_BAND_MM, check_intersections: bool = True,
+                    name: str | None = None) -> tuple[np.ndarray, np.ndarray, TendonResult]:
     """Extrude the muscle's bottom down to ``foot_top_height``; returns ``(v, f, TendonResult)``.
 
     A muscle whose lowest point is already at or below the foot's top is returned unchanged
@@ -366,7 +369,9 @@ def generate_tendon(vertices, faces, *, foot_top_height, superior, theta_deg=THE
 
 
 
-def repair_and_generate_tendon(vertices, faces, repair_options=None, **options):
+def repair_and_generate_tendon(vertices: np.ndarray, faces: np.ndarray, repair_options: dict | None = None,
+                               **options: object
+                               ) -> tuple[np.ndarray, np.ndarray, TendonResult, RepairResult | None]:
     """:func:`generate_tendon` on a muscle that is first repaired where it is open or non-manifold
     (a segmentation cut by the scan), with :func:`core.repair.repair_surface` and
     ``repair_options`` (None: never). Returns ``(v, f, TendonResult, RepairResult or None)``; the

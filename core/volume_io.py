@@ -48,7 +48,7 @@ class Volume:
     path: Path = None
 
 
-def volume_kind(path):
+def volume_kind(path: Path | str) -> str | None:
     """``'nifti'``, ``'nrrd'`` or None from a file name (``.nii``, ``.nii.gz``, ``.nrrd``, ``.seg.nrrd``)."""
     name = Path(path).name.lower()
     if name.endswith((".nii", ".nii.gz")):
@@ -58,7 +58,7 @@ def volume_kind(path):
     return None
 
 
-def read_volume(path):
+def read_volume(path: Path | str) -> Volume:
     """The :class:`Volume` of a NIfTI or NRRD file (one SinewError line when it cannot be read)."""
     path = Path(path)
     kind = volume_kind(path)
@@ -182,7 +182,7 @@ def _read_nifti(raw, name):
     return Volume(data=data, affine=_checked_affine(affine, name))
 
 
-def write_nifti(path, data, affine, *, gz=None):
+def write_nifti(path: Path | str, data: np.ndarray, affine: np.ndarray, *, gz: bool | None = None) -> None:
     """A NIfTI-1 file with ``data`` (3-D) and ``affine`` as both sform and qform (code 1 each, when
     the affine's linear part is a rotation times a diagonal scaling; else sform only)."""
     data = np.asarray(data)
@@ -350,7 +350,8 @@ def _read_nrrd(raw, name):
     return Volume(data=data, affine=_checked_affine(affine, name), header=header)
 
 
-def write_nrrd(path, data, affine, *, header=None, space="left-posterior-superior"):
+def write_nrrd(path: Path | str, data: np.ndarray, affine: np.ndarray, *, header: dict | None = None,
+               space: str = "left-posterior-superior") -> None:
     """A gzip NRRD with ``data`` (3-D, or 4-D with layers first), ``affine`` (RAS) written in
     ``space`` (LPS, as 3D Slicer writes), and ``header`` as ``key:=value`` lines."""
     data = np.asarray(data)

@@ -24,7 +24,9 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from .errors import SinewError
@@ -46,7 +48,7 @@ class WorkerCrash(SinewError):
         self.signal_name = signal_name
 
 
-def crash_here_if_injected(where):
+def crash_here_if_injected(where: str) -> None:
     """Crash this process with SIGSEGV when the environment asks for a fault at ``where``."""
     if os.environ.get(FAULT_VARIABLE) == where:
         os.kill(os.getpid(), signal.SIGSEGV)
@@ -140,15 +142,16 @@ class Worker:
         self.close()
 
     @property
-    def pid(self):
+    def pid(self) -> int | None:
         return None if self._proc is None else self._proc.pid
 
     @property
-    def folder(self):
+    def folder(self) -> str | None:
         return self._job
 
-    def call(self, function, *, stage, name=None, timeout=None, memory_limit_mb=None, cancel=None, doing=None,
-             **kwargs):
+    def call(self, function: Callable, *, stage: str, name: str | None = None, timeout: float | None = None,
+             memory_limit_mb: float | None = None, cancel: threading.Event | None = None, doing: str | None = None,
+             **kwargs: object) -> object:
         """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
         if cancel is not None and cancel.is_set():
             raise SinewError("cancelled", obj=name, stage=stage)
@@ -198,7 +201,7 @@ class Worker:
             raise SinewError(text, obj=name, stage=err_stage or stage)
         return out[1]
 
-    def close(self, *, kill=False):
+    def close(self, *, kill: bool = False) -> None:
         """End the worker (at once with ``kill``, else after its current call) and remove its files."""
         if self._proc is not None:
             if kill and self._proc.returncode is None:
@@ -261,8 +264,9 @@ class Worker:
         return None
 
 
-def call_in_subprocess(function, *, stage, name=None, timeout=None, memory_limit_mb=None, cancel=None, doing=None,
-                       worker=None, **kwargs):
+def call_in_subprocess(function: Callable, *, stage: str, name: str | None = None, timeout: float | None = None,
+                       memory_limit_mb: float | None = None, cancel: threading.Event | None = None,
+                       doing: str | None = None, worker: Worker | None = None, **kwargs: object) -> object:
     """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
     data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds), running out of
     ``memory_limit_mb`` or ``cancel`` (a ``threading.Event``, set from another thread) raise
@@ -281,7 +285,7 @@ def call_in_subprocess(function, *, stage, name=None, timeout=None, memory_limit
         return one.call(function, **options, **kwargs)
 
 
-def limits_from_parameters(params):
+def limits_from_parameters(params: dict) -> dict[str, float | None]:
     """``{timeout, memory_limit_mb}`` for :func:`call_in_subprocess` from the parameter table's
     values (0: no limit)."""
     timeout = params[TIME_LIMIT_PARAMETER]
@@ -305,7 +309,7 @@ def _signal_name(code):
         return None
 
 
-def describe_exit(code):
+def describe_exit(code: int) -> str:
     """``crashed (SIGSEGV: segmentation fault ...)`` or ``exited with code N``."""
     if code >= 0:
         return f"exited with code {code}"
