@@ -85,7 +85,9 @@ import os
 import re
 import sys
 import tempfile
+import threading
 import time
+import types
 from dataclasses import asdict, dataclass, field, fields, replace
 from math import sqrt
 from pathlib import Path
@@ -98,7 +100,7 @@ from scipy.spatial import cKDTree
 from .dataset import SOFT_TISSUE_ROLES
 from .errors import SinewError
 from .parameters import defaults
-from .workers import crash_here_if_injected
+from .workers import Worker, crash_here_if_injected
 from .mesh import (
     as_surface,
     face_components,
@@ -143,7 +145,7 @@ class Sizing:
     cell_size: float
     perturb_bound: float = 0.0
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -152,7 +154,7 @@ class Sizing:
 # (FEBio: rigid bodies; CalculiX: every bone node fixed), so their perturbation stops at 5 degrees:
 # run to the end on their coarse, flat-celled meshes it took 3-20 s per bone (tibia_l: 7 s of
 # 7.3 s) for 6-11 degrees; stopped at 5 it takes 0.03-0.2 s (without it: 2-6 degrees).
-def sizing_from_parameters(role, params):
+def sizing_from_parameters(role: str, params: dict) -> Sizing:
     """The sizing of a role from a parameter table (core.parameters): ``bone_*`` for bones,
     ``muscle_*`` for the soft tissues."""
     prefix = "bone" if role == "bone" else "muscle"
@@ -164,7 +166,7 @@ MUSCLE_SIZING = sizing_from_parameters("muscle", defaults())
 BONE_SIZING = sizing_from_parameters("bone", defaults())
 
 
-def sizing_for_role(role):
+def sizing_for_role(role: str) -> Sizing:
     """Table 1 sizing for a role. Tendons, ligaments and cartilage are soft tissue that deforms in
     the simulation, so they are meshed like muscle; only bones get the coarse bone sizing."""
     if role == "bone":
@@ -194,12 +196,13 @@ class TetResult:
     surface_edge_mm: float = 0.0  # gmsh: edge length of the remeshed surface (0: not remeshed)
     refinement: str = ""          # gmsh: what was done for a thin structure ("": nothing needed)
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
-def tetrahedralize(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto", tetwild_options=None,
-                   min_piece_fraction=MIN_PIECE_FRACTION, name=None):
+def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing = MUSCLE_SIZING, backend: str = "auto",
+                   tetwild_options: dict | None = None, min_piece_fraction: float = MIN_PIECE_FRACTION,
+                   name: str | None = None) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """Tet-mesh the solid bounded by ``(vertices, faces)``: ``(nodes (n,3) float64, tets (k,4) int64,
     TetResult)``. ``tetwild_options`` override :func:`tetwild_parameters` (keys of
     ``pytetwild.tetrahedralize`` plus ``presimplify``)."""
@@ -260,7 +263,7 @@ def _auto_choice(problem):
     return "tetwild", f"auto: clean closed surface, but gmsh unavailable ({missing}): fTetWild, slower"
 
 
-def surface_problem(vertices, faces):
+def surface_problem(vertices: np.ndarray, faces: np.ndarray) -> str | None:
     """``None`` if gmsh or CGAL can mesh the surface (closed, oriented, manifold, free of
     self-intersections), else what is wrong with it (for messages)."""
     from .self_intersections import find_self_intersections
@@ -280,7 +283,7 @@ def surface_problem(vertices, faces):
     return None
 
 
-def nonmanifold_vertices(faces):
+def nonmanifold_vertices(faces: np.ndarray) -> int:
     """Vertices whose faces form more than one fan (umbrella), on an edge-manifold surface: the
     corners of a vertex are joined across the edges they share, one component per fan."""
     f = np.asarray(faces, dtype=np.int64)
@@ -299,7 +302,7 @@ def nonmanifold_vertices(faces):
     return int(fans - len(np.unique(f)))
 
 
-def cgal_available():
+def cgal_available() -> bool:
     try:
         import CGAL.CGAL_Mesh_3  # noqa: F401
     except ImportError:
@@ -309,7 +312,7 @@ def cgal_available():
 
 # --- gmsh -----------------------------------------------------------------------------------------
 
-def surface_edge_length(vertices, faces, sizing):
+def surface_edge_length(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing) -> tuple[float, str]:
     """``(edge length in mm, what bounds it)`` of the remeshed surface for gmsh, from the sizing:
 
     - ``facet_size`` is CGAL's bound on the radius of a surface facet's Delaunay ball; an
@@ -329,11 +332,11 @@ def surface_edge_length(vertices, faces, sizing):
     return max(MIN_EDGE_MM, bounds[why]), why
 
 
-def surface_area(vertices, faces):
+def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     return 0.5 * float(np.linalg.norm(face_normals(vertices, faces, unit=False), axis=1).sum())
 
 
-def curvature_radii(vertices, faces):
+def curvature_radii(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per vertex, the smallest radius of curvature over its edges: edge length / angle between
     the two vertex normals (area-weighted)."""
     normals = vertex_normals(vertices, faces)
@@ -347,7 +350,7 @@ def curvature_radii(vertices, faces):
     return 1.0 / np.maximum(curvature[np.unique(faces)], 1e-9)
 
 
-def vertex_normals(vertices, faces):
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n = face_normals(vertices, faces, unit=False)
     out = np.zeros_like(np.asarray(vertices, dtype=np.float64))
     for k in range(3):
@@ -356,7 +359,8 @@ def vertex_normals(vertices, faces):
     return out / np.where(length > 0, length, 1.0)
 
 
-def remesh_surface(vertices, faces, edge, facet_distance, *, keep=None):
+def remesh_surface(vertices: np.ndarray, faces: np.ndarray, edge: float, facet_distance: float, *,
+                   keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox's C++ implementation: split, collapse,
     flip, tangential relaxation, projection onto the input) to triangles of edge ``edge``, then a
     uniform offset along the vertex normals that gives back the input's volume (the projected
@@ -398,7 +402,7 @@ def _remesh_botsch(vertices, faces, edge, fixed):
     return np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
 
 
-def min_triangle_angle(vertices, faces):
+def min_triangle_angle(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The smallest interior angle of the triangles, in degrees."""
     p = np.asarray(vertices, dtype=np.float64)[faces]
     e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
@@ -406,7 +410,7 @@ def min_triangle_angle(vertices, faces):
     return float(np.degrees(np.arctan2(cross, np.einsum("kij,kij->ki", e_next, e_prev))).min())
 
 
-def gmsh_unavailable():
+def gmsh_unavailable() -> str | None:
     """``None`` if gmsh and the remesher load, else why not (one line)."""
     try:
         import_gmsh()
@@ -421,7 +425,7 @@ def gmsh_unavailable():
 _GMSH = None
 
 
-def import_gmsh():
+def import_gmsh() -> types.ModuleType:
     """The ``gmsh`` module, with its shared library found where Blender put it.
 
     The gmsh wheel holds ``gmsh.py`` and, in ``gmsh-<version>.data/data/lib/``, the library
@@ -682,13 +686,13 @@ def _mesh_cgal_shells(vertices, faces, sizing, tmp, name):
     return np.vstack(all_nodes), np.vstack(all_tets)
 
 
-def shell_groups(vertices, faces):
+def shell_groups(vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
     """Face indices of each outer shell together with the shells that lie inside it."""
     label, groups = shell_nesting(vertices, faces)
     return [np.flatnonzero(np.isin(label, group)) for group in groups]
 
 
-def shell_nesting(vertices, faces):
+def shell_nesting(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, list[list[int]]]:
     """``(label (m,) component of each face, groups)``: one list of components per outer shell,
     the outer shell first, then the shells nested inside it (cavities, islands in them)."""
     n, label = face_components(faces)
@@ -707,7 +711,7 @@ def shell_nesting(vertices, faces):
     return label, [[int(k)] + np.flatnonzero(container == k).tolist() for k in outer]
 
 
-def read_medit(path):
+def read_medit(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
     """Nodes and (0-based) tets of a Medit ``.mesh`` file (the sections CGAL writes)."""
     text = Path(path).read_text()
 
@@ -735,7 +739,7 @@ _TETWILD_KEYS = {"edge_length_fac", "edge_length_abs", "optimize", "simplify", "
                  "coarsen", "num_threads", "num_opt_iter", "loglevel", "disable_filtering", "presimplify"}
 
 
-def tetwild_parameters(vertices, sizing):
+def tetwild_parameters(vertices: np.ndarray, sizing: Sizing) -> dict[str, object]:
     """Default pytetwild settings for a sizing (see the module docstring for the measurements).
 
     ``presimplify`` (mm, 0 = off) is ours, not pytetwild's: the surface is first simplified with
@@ -770,7 +774,7 @@ def _mesh_tetwild(vertices, faces, sizing, options, name):
     return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64), len(f)
 
 
-def simplify_surface(vertices, faces, tolerance):
+def simplify_surface(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """manifold3d edge-collapse simplification within ``tolerance`` mm; the input unchanged when
     manifold3d rejects the surface (holes, non-manifold edges)."""
     import manifold3d
@@ -790,14 +794,14 @@ def simplify_surface(vertices, faces, tolerance):
 TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
-def tet_volumes(nodes, tets):
+def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed volume of each tet (k,); positive when d lies on the side (b-a)x(c-a) points to."""
     p = np.asarray(nodes, dtype=np.float64)[np.asarray(tets, dtype=np.int64)]
     a = p[:, 0]
     return np.einsum("ij,ij->i", p[:, 1] - a, np.cross(p[:, 2] - a, p[:, 3] - a)) / 6.0
 
 
-def face_neighbour_pairs(tets):
+def face_neighbour_pairs(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(pairs (p,2) of tets sharing a face, boundary (f,) flat indices 4*tet+local of faces used once)``."""
     t = np.asarray(tets, dtype=np.int64)
     tri = np.sort(t[:, TET_FACES].reshape(-1, 3), axis=1)
@@ -812,14 +816,15 @@ def face_neighbour_pairs(tets):
     return pairs, np.flatnonzero(~shared)
 
 
-def tet_boundary_faces(tets):
+def tet_boundary_faces(tets: np.ndarray) -> np.ndarray:
     """Outward-oriented boundary triangles ``(f, 3)`` of a positively oriented tet mesh."""
     t = np.asarray(tets, dtype=np.int64)
     _, boundary = face_neighbour_pairs(t)
     return t[:, TET_FACES].reshape(-1, 3)[boundary]
 
 
-def clean_tets(nodes, tets, *, min_piece_fraction=MIN_PIECE_FRACTION):
+def clean_tets(nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float = MIN_PIECE_FRACTION
+               ) -> tuple[np.ndarray, np.ndarray, int, int, int]:
     """Orient, drop loose tets and small pieces, drop unused nodes.
 
     Returns ``(nodes, tets, reoriented, loose_removed, pieces_removed)``.
@@ -857,7 +862,7 @@ def clean_tets(nodes, tets, *, min_piece_fraction=MIN_PIECE_FRACTION):
     return nodes[used], remap[tets], int(negative.sum()), loose_removed, pieces_removed
 
 
-def tet_element_quality(nodes, tets):
+def tet_element_quality(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per tet: (min dihedral angle in degrees, circumradius / shortest edge), any orientation.
 
     radius-edge is CGAL's criterion (0.61 for a regular tet); a flat tet has ratio inf."""
@@ -886,7 +891,7 @@ def tet_element_quality(nodes, tets):
     return dihedral, ratio
 
 
-def tet_quality(nodes, tets):
+def tet_quality(nodes: np.ndarray, tets: np.ndarray) -> dict[str, float | int]:
     """``{min_dihedral_deg, max_radius_edge, inverted, volume_mm3}`` of a tet mesh;
     inverted = tets with signed volume <= 0."""
     if len(tets) == 0:
@@ -912,7 +917,7 @@ TET_VOLUME_BOUNDS = {"gmsh": (0.75, 1.25), "cgal": (0.75, 1.25), "tetwild": (0.5
 _SIZING_FIELD = {"facet size": "facet_size", "cell size": "cell_size", "facet distance": "facet_distance"}
 
 
-def expected_tets(vertices, faces, sizing):
+def expected_tets(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing) -> tuple[float, float, str]:
     """``(tets, edge mm, what bounds the edge)``: about how many tets the sizing gives this closed
     surface: its volume over the volume of a tet of the gmsh edge (:func:`surface_edge_length`)."""
     edge, why = surface_edge_length(vertices, faces, sizing)
@@ -920,7 +925,8 @@ def expected_tets(vertices, faces, sizing):
     return TETS_PER_REGULAR_TET * volume / (edge ** 3 / (6.0 * sqrt(2.0))), edge, why
 
 
-def check_mesh_input(vertices, faces, *, sizing, max_tets=MAX_TETS, sizing_prefix=None, name=None):
+def check_mesh_input(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing, max_tets: int = MAX_TETS,
+                     sizing_prefix: str | None = None, name: str | None = None) -> None:
     """Refuse, with one line, what would crash or swamp a native mesher: coordinates that are not
     finite or beyond 1e6 mm (1e30 kept tetmesh running forever, 1e39 crashed CGAL), fewer than four
     distinct vertices or no enclosed volume (all-duplicate vertices crashed CGAL), and sizings that
@@ -953,7 +959,8 @@ def check_mesh_input(vertices, faces, *, sizing, max_tets=MAX_TETS, sizing_prefi
                              "or raise tet_max_count", obj=name, stage=STAGE)
 
 
-def check_tet_output(nodes, tets, vertices, faces, backend, *, name=None):
+def check_tet_output(nodes: np.ndarray, tets: np.ndarray, vertices: np.ndarray, faces: np.ndarray, backend: str, *,
+                     name: str | None = None) -> None:
     """The stage's own output check: no inverted tet, and the tets hold the surface's volume
     within :data:`TET_VOLUME_BOUNDS`; otherwise the object fails by name instead of being ``ok``."""
     volumes = tet_volumes(nodes, tets)
@@ -968,10 +975,13 @@ def check_tet_output(nodes, tets, vertices, faces, backend, *, name=None):
                          f"{backend} made a wrong mesh; try another tet_backend", obj=name, stage=STAGE)
 
 
-def tetrahedralize_in_subprocess(vertices, faces, *, sizing=MUSCLE_SIZING, backend="auto",
-                                 tetwild_options=None, min_piece_fraction=MIN_PIECE_FRACTION,
-                                 name=None, timeout=None, memory_limit_mb=None, cancel=None, worker=None,
-                                 max_tets=MAX_TETS, sizing_prefix=None):
+def tetrahedralize_in_subprocess(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing = MUSCLE_SIZING,
+                                 backend: str = "auto", tetwild_options: dict | None = None,
+                                 min_piece_fraction: float = MIN_PIECE_FRACTION, name: str | None = None,
+                                 timeout: float | None = None, memory_limit_mb: float | None = None,
+                                 cancel: threading.Event | None = None, worker: Worker | None = None,
+                                 max_tets: int = MAX_TETS, sizing_prefix: str | None = None
+                                 ) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one,
     :mod:`core.workers`): a native crash, ``timeout`` (seconds), ``memory_limit_mb`` or ``cancel``
     (a ``threading.Event``, set from another thread) ends the worker and raises
