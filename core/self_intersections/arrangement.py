@@ -133,7 +133,7 @@ class _Arrangement:
         inside = (dist > self.gtol).all(axis=1)
         return tri[inside], p[inside]
 
-    def split(self):
+    def split(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Split mesh: (vertices, faces, parent face of each face, input faces that were split)."""
         v, f, m = self.v, self.f, self.m
         triples, triple_p = self._triple_points()

@@ -174,8 +174,9 @@ def _flip_round(v, f, min_angle_deg, region):
     return f, int(sel.sum()), int(needle.sum()) - int(sel.sum())
 
 
-def clean_degenerate(vertices, faces, min_edge=DEFAULT["degenerate_min_edge"],
-                     min_angle_deg=DEFAULT["degenerate_min_angle"], *, region=None):
+def clean_degenerate(vertices: np.ndarray, faces: np.ndarray, min_edge: float = DEFAULT["degenerate_min_edge"],
+                     min_angle_deg: float = DEFAULT["degenerate_min_angle"], *, region: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, DegenerateResult]:
     """Collapse edges shorter than ``min_edge`` (mm) to their midpoints, flip the longest edge of
     triangles with an angle below ``min_angle_deg``, and drop duplicated and opposite faces.
 

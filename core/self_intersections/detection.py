@@ -1,5 +1,6 @@
 """Detection: intersecting triangle pairs (k-d trees over bounding spheres, exact tests)."""
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -116,7 +117,7 @@ class _SphereSet:
             self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
             self.big = _by_size(centre[big], radius[big], big, reach)
 
-    def near(self, other):
+    def near(self, other: "_SphereSet") -> list[np.ndarray]:
         """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
         the pairs among the small faces are left to the caller (they are most of them, and
         cheaper to test for shared vertices first)."""
@@ -302,10 +303,10 @@ class _Now:
         def __init__(self, value):
             self.value = value
 
-        def result(self):
+        def result(self) -> object:
             return self.value
 
-    def submit(self, function, *args):
+    def submit(self, function: Callable, *args: object) -> "_Now._Done":
         return self._Done(function(*args))
 
     def __enter__(self):
@@ -380,7 +381,7 @@ def _self_pairs(v, f):
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
 
 
-def find_self_intersections(vertices, faces):
+def find_self_intersections(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Intersecting face pairs (k, 2), i < j, sorted; pairs that only share a vertex or an edge
     are excluded, coplanar overlaps and crossing neighbours are included."""
     v, f = mesh.as_surface(vertices, faces, stage=STAGE)
@@ -388,7 +389,7 @@ def find_self_intersections(vertices, faces):
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
-def find_intersections_between(va, fa, vb, fb):
+def find_intersections_between(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray) -> np.ndarray:
     """Intersecting pairs (k, 2) of (face of a, face of b) between two surfaces."""
     va, fa = mesh.as_surface(va, fa, stage=STAGE)
     vb, fb = mesh.as_surface(vb, fb, stage=STAGE)

@@ -35,7 +35,7 @@ def _inside_out(v, f):
     return float(np.dot(mesh.face_normals(v, f[face:face + 1])[0], u)) < 0
 
 
-def seed_face(vertices, faces, candidates=None):
+def seed_face(vertices: np.ndarray, faces: np.ndarray, candidates: np.ndarray | None = None) -> int:
     """Seed triangle (paper eq. 5-7): among convex-hull vertices, the one whose vertex normal
     points most outward from the centre of mass; returns a face around it.
 

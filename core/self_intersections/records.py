@@ -29,7 +29,7 @@ class DegenerateResult:
     faces_before: int = 0
     faces_after: int = 0
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -53,7 +53,7 @@ class SelfIntersectionResult:
     degenerate: DegenerateResult = field(default_factory=DegenerateResult)
     repair: RepairResult = field(default_factory=RepairResult)  # split, holes, pieces
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, object]:
         d = asdict(self)
         d["degenerate"] = self.degenerate.as_dict()
         d["repair"] = self.repair.as_dict()

@@ -10,7 +10,7 @@ from .arrangement import _Arrangement
 from .degenerate import _clean_degenerate, _edge_lengths, _remove_duplicate_faces, _topology
 from .detection import _self_pairs, find_intersections_between
 from .prepare import _inside_out, _prepare, seed_face
-from .records import DEFAULT, STAGE, _GENERIC, _MAX_ROUNDS, _NotGeneric, _PERTURB
+from .records import DEFAULT, STAGE, _GENERIC, _MAX_ROUNDS, _NotGeneric, _PERTURB, SelfIntersectionResult
 
 # ----------------------------------------------------------------------------------------------
 # removal
@@ -142,12 +142,15 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     return out_v, out_f
 
 
-def remove_self_intersections(vertices, faces, *, min_edge=DEFAULT["degenerate_min_edge"],
-                              min_angle_deg=DEFAULT["degenerate_min_angle"],
-                              close_holes=DEFAULT["close_holes"],
-                              min_piece_volume=DEFAULT["min_piece_volume"],
-                              cut_flatness=DEFAULT["cut_flatness"], cut_min_area=DEFAULT["cut_min_area"],
-                              keep_cavities=False, name=None):
+def remove_self_intersections(vertices: np.ndarray, faces: np.ndarray, *,
+                              min_edge: float = DEFAULT["degenerate_min_edge"],
+                              min_angle_deg: float = DEFAULT["degenerate_min_angle"],
+                              close_holes: bool = DEFAULT["close_holes"],
+                              min_piece_volume: float = DEFAULT["min_piece_volume"],
+                              cut_flatness: float = DEFAULT["cut_flatness"],
+                              cut_min_area: float = DEFAULT["cut_min_area"],
+                              keep_cavities: bool = False, name: str | None = None
+                              ) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
     faces away from the intersections keep their vertex positions.  Returns (v, f, result).
@@ -228,9 +231,11 @@ def _orient_shells_outward(v, f):
     return f, int(wrong.sum())
 
 
-def subtract_by_region_growing(va, fa, vb, fb, *, min_edge=DEFAULT["degenerate_min_edge"],
-                               min_angle_deg=DEFAULT["degenerate_min_angle"],
-                               close_holes=False, keep_cavities=True, name=None):
+def subtract_by_region_growing(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, *,
+                               min_edge: float = DEFAULT["degenerate_min_edge"],
+                               min_angle_deg: float = DEFAULT["degenerate_min_angle"],
+                               close_holes: bool = False, keep_cavities: bool = True, name: str | None = None
+                               ) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
     """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged
     winding number is w_a - w_b, and resolve it as one self-intersecting surface with the seed on
     S_a.  Returns (v, f, result); ``pairs_before`` counts crossing pairs between a and b."""
