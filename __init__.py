@@ -6,6 +6,7 @@ them in order and :func:`unregister` in reverse (as Molecular Nodes and the 3D-P
 The Blender parts are imported when the extension is registered, not when this package is
 imported, so ``core`` stays importable (and testable) without Blender.
 """
+
 from pathlib import Path
 
 # Read only by Blender 4.1 and older, which install the zip as a legacy add-on (its one folder,
@@ -30,6 +31,7 @@ def bundled_packages():
     ``[build.generated]`` table, tools/build.py the Python's into ``wheels``.
     """
     import tomllib
+
     manifest = tomllib.loads((Path(__file__).parent / "blender_manifest.toml").read_text())
     wheels = manifest.get("build", {}).get("generated", {}).get("wheels", manifest.get("wheels", []))
     names = (Path(w).name.split("-")[0] for w in wheels)
@@ -47,29 +49,37 @@ def missing_package_message():
     import sys
 
     import bpy
+
     for name in bundled_packages():
         try:
             importlib.import_module(name)
         except ImportError as ex:
             python = f"{sys.version_info[0]}.{sys.version_info[1]}"
-            return (f"Sinew cannot start: its bundled package '{name}' does not load in Blender "
-                    f"{bpy.app.version_string} (Python {python}, {platform.system()} {platform.machine()}): {ex}. "
-                    f"Install the Sinew zip made for this Blender: sinew-*-py{python.replace('.', '')}-<platform>.zip "
-                    f"(Blender 4.2 to 5.0: py311; 5.1 and later: py313).")
+            return (
+                f"Sinew cannot start: its bundled package '{name}' does not load in Blender "
+                f"{bpy.app.version_string} (Python {python}, {platform.system()} {platform.machine()}): {ex}. "
+                f"Install the Sinew zip made for this Blender: sinew-*-py{python.replace('.', '')}-<platform>.zip "
+                f"(Blender 4.2 to 5.0: py311; 5.1 and later: py313)."
+            )
     return None
 
 
 def install_problem():
     """One line saying why Sinew cannot run in this Blender, or None."""
     import bpy
+
     if bpy.app.version < (4, 2, 0):
-        return (f"Sinew needs Blender 4.2 or newer (this is Blender {bpy.app.version_string}); "
-                f"in Blender 4.2+ install the zip with {EXTENSION_INSTALL}.")
+        return (
+            f"Sinew needs Blender 4.2 or newer (this is Blender {bpy.app.version_string}); "
+            f"in Blender 4.2+ install the zip with {EXTENSION_INSTALL}."
+        )
     if not __name__.startswith("bl_ext."):
         if Path(__file__).parent.parent.name != "addons":
             return None  # a source checkout loaded by tools/run_in_bpy.py: the venv has the packages
-        return (f"Sinew is an extension, installed here as a legacy add-on (without its bundled "
-                f"packages): remove it and install the zip with {EXTENSION_INSTALL}.")
+        return (
+            f"Sinew is an extension, installed here as a legacy add-on (without its bundled "
+            f"packages): remove it and install the zip with {EXTENSION_INSTALL}."
+        )
     return missing_package_message()
 
 
@@ -80,6 +90,7 @@ def classes():
     """Every class Sinew registers, in registration order."""
     from . import operators, panels
     from .addon import preferences, properties
+
     return preferences.CLASSES + properties.CLASSES + operators.CLASSES + panels.CLASSES
 
 
@@ -93,6 +104,7 @@ def register():
     from . import operators
     from .addon import properties
     from .addon.pipeline import cli
+
     for cls in classes():
         bpy.utils.register_class(cls)
     properties.register_properties()
@@ -106,6 +118,7 @@ def unregister():
 
     from . import operators
     from .addon import properties
+
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None

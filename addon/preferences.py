@@ -1,6 +1,7 @@
 """Machine settings in Edit > Preferences > Add-ons > Sinew (stored with Blender's preferences,
 not in the .blend): how many worker processes, where they keep temporary files, which tet mesher
 ``auto`` means here. The model's parameters stay in the scene (``properties.py``)."""
+
 import os
 import tempfile
 from dataclasses import dataclass
@@ -10,25 +11,36 @@ import bpy
 #: the extension's package (``bl_ext.<repo>.sinew``, or ``sinew`` from a source checkout)
 PACKAGE = __package__.rpartition(".")[0]
 DEFAULT_WORKERS = max(1, (os.cpu_count() or 2) - 1)  # one core stays free for Blender's interface
-MESHERS = (("auto", "Automatic", "gmsh for clean closed surfaces, fTetWild where defects remain"),
-           ("gmsh", "gmsh", "Always gmsh (HXT) on the surface remeshed to the sizing"),
-           ("tetwild", "fTetWild", "Always fTetWild (pytetwild): slower, tolerant of defects"))
+MESHERS = (
+    ("auto", "Automatic", "gmsh for clean closed surfaces, fTetWild where defects remain"),
+    ("gmsh", "gmsh", "Always gmsh (HXT) on the surface remeshed to the sizing"),
+    ("tetwild", "fTetWild", "Always fTetWild (pytetwild): slower, tolerant of defects"),
+)
 
 
 class SinewPreferences(bpy.types.AddonPreferences):
     bl_idname = PACKAGE
 
     workers: bpy.props.IntProperty(
-        name="Workers", default=DEFAULT_WORKERS, min=1, max=64,
+        name="Workers",
+        default=DEFAULT_WORKERS,
+        min=1,
+        max=64,
         description="Objects smoothed, given tendons, cleaned or meshed at the same time, each in its own "
-                    f"worker process (default: the cores less one, here {DEFAULT_WORKERS})")
+        f"worker process (default: the cores less one, here {DEFAULT_WORKERS})",
+    )
     temp_folder: bpy.props.StringProperty(
-        name="Temporary Folder", subtype="DIR_PATH", default="",
-        description="Where the worker processes keep their files while they run (empty: the system's "
-                    "temporary folder)")
+        name="Temporary Folder",
+        subtype="DIR_PATH",
+        default="",
+        description="Where the worker processes keep their files while they run (empty: the system's temporary folder)",
+    )
     mesher: bpy.props.EnumProperty(
-        name="Mesher", items=MESHERS, default="auto",
-        description="The tet mesher used where the scene's Mesher parameter is 'auto'")
+        name="Mesher",
+        items=MESHERS,
+        default="auto",
+        description="The tet mesher used where the scene's Mesher parameter is 'auto'",
+    )
 
     def draw(self, context):
         layout = self.layout
@@ -43,6 +55,7 @@ class SinewPreferences(bpy.types.AddonPreferences):
 class Defaults:
     """The preferences' defaults, where the extension is loaded without Blender's add-on list
     (a source checkout run by tools/run_in_bpy.py)."""
+
     workers: int = DEFAULT_WORKERS
     temp_folder: str = ""
     mesher: str = "auto"

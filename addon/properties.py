@@ -3,6 +3,7 @@
 The scene's parameter properties are generated from ``core.parameters.PARAMETERS`` so the panel,
 the batch run and the report share one table of names, defaults and tooltips.
 """
+
 import bpy
 
 from ..core import parameters as core_parameters
@@ -19,8 +20,11 @@ KIND_ITEMS = (
     ("surface", "Surface", "A segmented surface of the model"),
     ("attachment_hull", "Attachment hull", "Region where a muscle attaches to a bone"),
     ("tendon_hull", "Tendon hull", "Region of a muscle that is tendon"),
-    ("cut_hull", "Cut hull", "Cap where the scan's field of view cut the structure: a region (node set) "
-     "for boundary conditions"),
+    (
+        "cut_hull",
+        "Cut hull",
+        "Cap where the scan's field of view cut the structure: a region (node set) for boundary conditions",
+    ),
     ("tet_mesh", "Tet mesh", "Tetrahedral mesh made from a surface"),
     ("tet_cut", "Tet cut view", "The tets of a tet mesh on one side of a plane, for looking inside"),
     ("original", "Original", "Input kept unchanged for comparison"),
@@ -40,14 +44,19 @@ def _parameter_property(p):
         return bpy.props.EnumProperty(items=[(c, c, "") for c in p.choices], **common)
     if isinstance(p.default, int):
         return bpy.props.IntProperty(min=int(p.minimum), max=int(p.maximum), **common)
-    return bpy.props.FloatProperty(min=p.minimum, max=p.maximum, precision=3,
-                                   subtype="PERCENTAGE" if p.unit == "%" else "NONE", **common)
+    return bpy.props.FloatProperty(
+        min=p.minimum, max=p.maximum, precision=3, subtype="PERCENTAGE" if p.unit == "%" else "NONE", **common
+    )
 
 
-SinewParameters = type("SinewParameters", (bpy.types.PropertyGroup,), {
-    "__annotations__": {p.name: _parameter_property(p) for p in core_parameters.PARAMETERS},
-    "__doc__": "Pipeline parameters (paper Appendix B, Table 1)",
-})
+SinewParameters = type(
+    "SinewParameters",
+    (bpy.types.PropertyGroup,),
+    {
+        "__annotations__": {p.name: _parameter_property(p) for p in core_parameters.PARAMETERS},
+        "__doc__": "Pipeline parameters (paper Appendix B, Table 1)",
+    },
+)
 
 
 def parameters_of(scene):
@@ -65,30 +74,43 @@ def set_parameters(scene, values):
 class SinewSceneSettings(bpy.types.PropertyGroup):
     parameters: bpy.props.PointerProperty(type=SinewParameters)
     keep_originals: bpy.props.BoolProperty(
-        name="Keep Originals", default=True,
-        description="Before a stage changes an object, keep a hidden copy in the 'Originals' collection")
+        name="Keep Originals",
+        default=True,
+        description="Before a stage changes an object, keep a hidden copy in the 'Originals' collection",
+    )
     superior: bpy.props.EnumProperty(
-        name="Superior", default="+z", description="Direction from the feet to the head in this scene",
-        items=[(a, a, "") for a in ("+x", "-x", "+y", "-y", "+z", "-z")])
+        name="Superior",
+        default="+z",
+        description="Direction from the feet to the head in this scene",
+        items=[(a, a, "") for a in ("+x", "-x", "+y", "-y", "+z", "-z")],
+    )
     tendon_target: bpy.props.StringProperty(
-        name="Foot Bone", description="Bone the generated tendons reach; empty: each muscle's own target "
-        "(set at import from the manifest's missing_tendon)")
+        name="Foot Bone",
+        description="Bone the generated tendons reach; empty: each muscle's own target "
+        "(set at import from the manifest's missing_tendon)",
+    )
     last_report: bpy.props.StringProperty(
-        name="Last Report", description="JSON record of the last stage run, shown in the panel")
+        name="Last Report", description="JSON record of the last stage run, shown in the panel"
+    )
     stage_states: bpy.props.StringProperty(
-        name="Stage States", description="JSON: each stage run in this scene, done or failed, with its "
-        "one-line report (shown in the stage's panel)")
+        name="Stage States",
+        description="JSON: each stage run in this scene, done or failed, with its "
+        "one-line report (shown in the stage's panel)",
+    )
 
 
 class SinewObjectSettings(bpy.types.PropertyGroup):
-    role: bpy.props.EnumProperty(name="Role", items=ROLE_ITEMS, default="none",
-                                 description="Anatomical role of this object in the FE model")
-    kind: bpy.props.EnumProperty(name="Kind", items=KIND_ITEMS, default="surface",
-                                 description="What Sinew made this object for")
+    role: bpy.props.EnumProperty(
+        name="Role", items=ROLE_ITEMS, default="none", description="Anatomical role of this object in the FE model"
+    )
+    kind: bpy.props.EnumProperty(
+        name="Kind", items=KIND_ITEMS, default="surface", description="What Sinew made this object for"
+    )
     muscle: bpy.props.StringProperty(name="Muscle", description="For hulls and tet meshes: the muscle/object")
     bone: bpy.props.StringProperty(name="Bone", description="For attachment hulls: the bone attached to")
     tendon_towards: bpy.props.StringProperty(
-        name="Missing Tendon To", description="Bone to which a missing tendon is generated (empty: none)")
+        name="Missing Tendon To", description="Bone to which a missing tendon is generated (empty: none)"
+    )
 
 
 CLASSES = (SinewParameters, SinewSceneSettings, SinewObjectSettings)

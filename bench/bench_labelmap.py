@@ -10,6 +10,7 @@ affine. Printed: seconds for all structures, ratios (> 1: Sinew faster), faces, 
 distance of each result to the original surfaces. Peers that are not installed are left out.
 ``--quick``: 1 x 1 x 4 mm only.
 """
+
 import sys
 from pathlib import Path
 
@@ -31,11 +32,13 @@ def peers():
     out = {}
     try:
         from skimage.measure import marching_cubes
+
         out["scikit-image"] = lambda m: marching_cubes(m.astype(np.float32), 0.5)[:2]
     except ImportError:
         pass
     try:
         import mcubes
+
         out["PyMCubes"] = lambda m: mcubes.marching_cubes(m.astype(np.float32), 0.5)
     except ImportError:
         pass
@@ -45,6 +48,7 @@ def peers():
 def main():
     args = parse_args(__doc__)
     from scipy import ndimage
+
     spacings = [(1.0, 1.0, 4.0)] if args.quick else [(1.0, 1.0, 4.0), (0.5, 0.5, 0.5)]
     others = peers()
     rows = []
@@ -61,14 +65,22 @@ def main():
             return [label_surface(m, affine, offset=o) for _, m, o in masks]
 
         t_ours, surfaces = best_of(ours)
-        d_ours = np.mean([distances(s.vertices, s.faces, scene.surfaces[n])[0]
-                          for (n, _, _), s in zip(masks, surfaces)])
-        row = [f"{spacing[0]:g}x{spacing[1]:g}x{spacing[2]:g} mm", int(scene.data.size), t_ours,
-               sum(len(s.faces) for s in surfaces), round(float(d_ours), 3)]
+        d_ours = np.mean(
+            [distances(s.vertices, s.faces, scene.surfaces[n])[0] for (n, _, _), s in zip(masks, surfaces)]
+        )
+        row = [
+            f"{spacing[0]:g}x{spacing[1]:g}x{spacing[2]:g} mm",
+            int(scene.data.size),
+            t_ours,
+            sum(len(s.faces) for s in surfaces),
+            round(float(d_ours), 3),
+        ]
         for run in others.values():
             t_peer, results = best_of(lambda run=run, masks=masks: [run(np.pad(m, 1)) for _, m, _ in masks])
-            placed = [_placed(np.asarray(v, float), np.asarray(f), scene.affine, o)
-                      for (_, _, o), (v, f) in zip(masks, results)]
+            placed = [
+                _placed(np.asarray(v, float), np.asarray(f), scene.affine, o)
+                for (_, _, o), (v, f) in zip(masks, results)
+            ]
             d_peer = np.mean([distances(v, f, scene.surfaces[n])[0] for (n, _, _), (v, f) in zip(masks, placed)])
             row += [t_peer, ratio(t_peer, t_ours), sum(len(f) for _, f in placed), round(float(d_peer), 3)]
         rows.append(row)

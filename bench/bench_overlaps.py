@@ -9,6 +9,7 @@ intersection volumes, the unchanged-object detection and the piece split; the ra
 
 ``--quick``: only the vastus intermedius / lateralis pair (the data's one real 6.6 mm^3 overlap).
 """
+
 import sys
 from pathlib import Path
 
@@ -27,8 +28,9 @@ QUICK = ("vastus_intermedius_l", "vastus_lateralis_l")
 
 
 def solid(v, f):
-    return m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64),
-                                 tri_verts=np.ascontiguousarray(f, np.uint32)))
+    return m3.Manifold(
+        m3.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64), tri_verts=np.ascontiguousarray(f, np.uint32))
+    )
 
 
 def bare(surfaces, order):
@@ -38,7 +40,7 @@ def bare(surfaces, order):
     done = 0
     for i, a in enumerate(order):
         cut = solids[a]
-        for b in order[i + 1:]:
+        for b in order[i + 1 :]:
             box_a = np.array(cut.bounding_box()).reshape(2, 3)
             if np.all(box_a[0] <= boxes[b][1]) and np.all(boxes[b][0] <= box_a[1]):
                 cut = cut - offsets[b]
@@ -48,8 +50,9 @@ def bare(surfaces, order):
 
 
 def main():
-    args = parse_args(__doc__, lambda ap: ap.add_argument("--leg", action="store_true",
-                                                          help="the whole left leg instead of the knee"))
+    args = parse_args(
+        __doc__, lambda ap: ap.add_argument("--leg", action="store_true", help="the whole left leg instead of the knee")
+    )
     scene = LEG if args.leg else KNEE
     ds = load_manifest(scene)
     objects = [o for o in ds.objects if o.name in QUICK] if args.quick else ds.objects
@@ -67,17 +70,25 @@ def main():
     t_stage, (_, res) = best_of(lambda: remove_overlaps(surfaces, roles))
     t_bare, done = best_of(lambda: bare(surfaces, res.order))
 
-    print_table(["run", "time s", "subtractions", "skipped (bbox)"],
-                [["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
-                 ["bare manifold3d a - off(b)", t_bare, done, ""]],
-                title=f"{scene.stem}{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
-                      f"{triangles} triangles, offset {OFFSET_MM} mm")
-    print(f"bare/sinew: {ratio(t_bare, t_stage)} (< 1 is Sinew's overhead: per-pair before/after volumes, "
-          "change detection, pieces, sliver cleanup; noisy machine)")
+    print_table(
+        ["run", "time s", "subtractions", "skipped (bbox)"],
+        [
+            ["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
+            ["bare manifold3d a - off(b)", t_bare, done, ""],
+        ],
+        title=f"{scene.stem}{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
+        f"{triangles} triangles, offset {OFFSET_MM} mm",
+    )
+    print(
+        f"bare/sinew: {ratio(t_bare, t_stage)} (< 1 is Sinew's overhead: per-pair before/after volumes, "
+        "change detection, pieces, sliver cleanup; noisy machine)"
+    )
     top = sorted(res.pairs, key=lambda p: -p.removed_mm3)[:5]
-    print_table(["a", "b", "before mm3", "after mm3", "removed mm3"],
-                [[p.a, p.b, p.volume_before_mm3, p.volume_after_mm3, p.removed_mm3] for p in top],
-                title="largest subtractions")
+    print_table(
+        ["a", "b", "before mm3", "after mm3", "removed mm3"],
+        [[p.a, p.b, p.volume_before_mm3, p.volume_after_mm3, p.removed_mm3] for p in top],
+        title="largest subtractions",
+    )
 
 
 if __name__ == "__main__":

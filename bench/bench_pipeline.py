@@ -16,6 +16,7 @@ smoothing steps, coarse tets, no whole leg, no batch run.
 
 Issue 7's goal: vhf_lower_leg_l end to end under 2 minutes on 2 cores, peak memory under 4 GB.
 """
+
 import math
 import os
 import pickle
@@ -27,8 +28,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import (DATA, ROOT, SCENES, baseline_rss_mb, measure, parse_args, print_table,  # noqa: E402
-                    run_command)
+from common import (
+    DATA,
+    ROOT,
+    SCENES,
+    baseline_rss_mb,
+    measure,
+    parse_args,
+    print_table,  # noqa: E402
+    run_command,
+)
 
 from core import hulls as core_hulls  # noqa: E402
 from core import parameters  # noqa: E402
@@ -38,13 +47,28 @@ MANIFEST = SCENES / "vhf_lower_leg_l.json"
 GOAL_SECONDS = 120.0
 GOAL_MB = 4096.0
 STAGES = ("smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh", "export")
-BONES = ("tibia", "fibula", "talus", "calcaneus", "patella", "cuboid", "navicular", "cuneiform",
-         "phalanges_metatarsals", "sacrum", "coccyx")
+BONES = (
+    "tibia",
+    "fibula",
+    "talus",
+    "calcaneus",
+    "patella",
+    "cuboid",
+    "navicular",
+    "cuneiform",
+    "phalanges_metatarsals",
+    "sacrum",
+    "coccyx",
+)
 # --quick: one muscle with an attachment, one with a missing tendon, its bone; fewer smoothing
 # steps and coarse muscle tets
 QUICK_OBJECTS = ("popliteus_l", "gastrocnemius_lateral_head_l", "calcaneus_l")
-QUICK_PARAMS = {"smooth_iterations": 100, "muscle_facet_size": 10.0, "muscle_facet_distance": 1.5,
-                "muscle_cell_size": 10.0}
+QUICK_PARAMS = {
+    "smooth_iterations": 100,
+    "muscle_facet_size": 10.0,
+    "muscle_facet_distance": 1.5,
+    "muscle_cell_size": 10.0,
+}
 BROKEN = {"cartilage_talus_l": "40k triangles enclosing 18 mm^3 (data README)"}
 
 
@@ -58,20 +82,34 @@ def role_from_name(stem):
 
 # --- the pipeline state: plain dicts, pickled between stage processes ---------------------------
 
+
 def state_from_dataset(ds):
     objects = {}
     for o in ds.objects:
-        objects[o.name] = {"role": o.role, "v": o.vertices, "f": o.faces,
-                           "attachments": [(a.bone, a.vertices) for a in o.attachments],
-                           "tendons": list(o.tendons), "missing_tendon": o.missing_tendon}
-    return {"name": ds.name, "superior": np.asarray(ds.superior, float), "objects": objects,
-            "hulls": {}, "tets": {}, "failed": dict(ds.problems), "params": parameters.defaults()}
+        objects[o.name] = {
+            "role": o.role,
+            "v": o.vertices,
+            "f": o.faces,
+            "attachments": [(a.bone, a.vertices) for a in o.attachments],
+            "tendons": list(o.tendons),
+            "missing_tendon": o.missing_tendon,
+        }
+    return {
+        "name": ds.name,
+        "superior": np.asarray(ds.superior, float),
+        "objects": objects,
+        "hulls": {},
+        "tets": {},
+        "failed": dict(ds.problems),
+        "params": parameters.defaults(),
+    }
 
 
 def load_state(source):
     """``source``: 'quick', 'lower_leg' or 'leg'."""
     if source in ("quick", "lower_leg"):
         from core.dataset import load_manifest
+
         ds = load_manifest(MANIFEST)
         if source == "lower_leg":
             return state_from_dataset(ds)
@@ -81,14 +119,19 @@ def load_state(source):
         return state
     from core.dataset import Dataset, SurfaceObject
     from core.surface_io import read_surface
+
     objs = []
     for path in sorted(DATA.glob("*.ply")):
         if path.stem in BROKEN:
             continue
         v, f = read_surface(path)
         objs.append(SurfaceObject(path.stem, role_from_name(path.stem), v, f))
-    ds = Dataset("du_visible_human_female_left_leg", np.array([0.0, 0.0, 1.0]), objs,
-                 {n: f"object {n!r}: skipped, {why}" for n, why in BROKEN.items()})
+    ds = Dataset(
+        "du_visible_human_female_left_leg",
+        np.array([0.0, 0.0, 1.0]),
+        objs,
+        {n: f"object {n!r}: skipped, {why}" for n, why in BROKEN.items()},
+    )
     return state_from_dataset(ds)
 
 
@@ -106,8 +149,10 @@ def stage_smooth(state):
     from core.smooth import taubin_smooth
 
     def one(name, o):
-        o["v"], _ = taubin_smooth(o["v"], o["f"], lam=p["smooth_lambda"], mu=p["smooth_mu"],
-                                  iterations=p["smooth_iterations"])
+        o["v"], _ = taubin_smooth(
+            o["v"], o["f"], lam=p["smooth_lambda"], mu=p["smooth_mu"], iterations=p["smooth_iterations"]
+        )
+
     _per_object(state, "smooth", one)
 
 
@@ -122,11 +167,13 @@ def stage_hulls(state):
             hulls.setdefault("tendon", []).append(core_hulls.region_hull(o["v"], idx, grow=grow))
         if hulls:
             state["hulls"][name] = hulls
+
     _per_object(state, "hulls", one)
 
 
 def stage_tendon(state):
     from core import tendons
+
     p, grow = state["params"], state["params"]["hull_grow"]
 
     def one(name, o):
@@ -134,15 +181,23 @@ def stage_tendon(state):
         if bone is None:
             raise SinewError(f"tendon target {o['missing_tendon']!r} is not in the run")
         v, f, r = tendons.generate_tendon(
-            o["v"], o["f"], foot_top_height=tendons.foot_top(bone["v"], state["superior"]),
-            superior=state["superior"], theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
-            smooth_iterations=p["tendon_smooth_iterations"], name=name)
+            o["v"],
+            o["f"],
+            foot_top_height=tendons.foot_top(bone["v"], state["superior"]),
+            superior=state["superior"],
+            theta_deg=p["tendon_theta"],
+            row_spacing=p["tendon_row_spacing"],
+            smooth_iterations=p["tendon_smooth_iterations"],
+            name=name,
+        )
         if r.status == "generated":
             o["v"], o["f"] = v, f
             hulls = state["hulls"].setdefault(name, {})
             hulls.setdefault("tendon", []).append(core_hulls.region_hull(v, r.tendon_vertices, grow=grow))
             hulls.setdefault(f"attachment:{o['missing_tendon']}", []).append(
-                core_hulls.region_hull(v, r.foot_attachment_vertices, grow=grow))
+                core_hulls.region_hull(v, r.foot_attachment_vertices, grow=grow)
+            )
+
     _per_object(state, "tendon", one, [n for n, o in state["objects"].items() if o["missing_tendon"]])
 
 
@@ -151,16 +206,22 @@ def stage_self_intersections(state):
     from core.self_intersections import remove_self_intersections
 
     def one(name, o):
-        o["v"], o["f"], _ = remove_self_intersections(o["v"], o["f"], min_edge=p["degenerate_min_edge"],
-                                                      min_angle_deg=p["degenerate_min_angle"], name=name)
+        o["v"], o["f"], _ = remove_self_intersections(
+            o["v"], o["f"], min_edge=p["degenerate_min_edge"], min_angle_deg=p["degenerate_min_angle"], name=name
+        )
+
     _per_object(state, "self_intersections", one)
 
 
 def stage_overlaps(state):
     from core.overlaps import remove_overlaps
+
     objs = state["objects"]
-    new, result = remove_overlaps({n: (o["v"], o["f"]) for n, o in objs.items()},
-                                  {n: o["role"] for n, o in objs.items()}, offset=state["params"]["overlap_offset"])
+    new, result = remove_overlaps(
+        {n: (o["v"], o["f"]) for n, o in objs.items()},
+        {n: o["role"] for n, o in objs.items()},
+        offset=state["params"]["overlap_offset"],
+    )
     for name, record in result.objects.items():
         if record.status in ("removed", "failed"):
             state["failed"][name] = f"object {name!r}, stage overlaps: {record.status} {record.error or ''}"
@@ -171,12 +232,14 @@ def stage_overlaps(state):
 
 def stage_tetmesh(state):
     from core import tetmesh
+
     p = state["params"]
 
     def one(name, o):
         sizing = tetmesh.sizing_from_parameters(o["role"], p)
         nodes, tets, r = tetmesh.tetrahedralize(o["v"], o["f"], sizing=sizing, backend=p["tet_backend"], name=name)
         state["tets"][name] = (nodes, tets, r.backend, r.seconds)
+
     _per_object(state, "tetmesh", one)
 
 
@@ -185,6 +248,7 @@ def stage_export(state):
     from core.export_febio import write_feb
     from core.export_vtu import write_vtu
     from core.fe_model import FEModel, Part
+
     parts = []
     for name, (nodes, tets, _, _) in state["tets"].items():
         hulls = state["hulls"].get(name)
@@ -202,14 +266,18 @@ STAGE_FUNCTIONS = {s: globals()[f"stage_{s}"] for s in STAGES}
 def summary(state):
     objs = state["objects"]
     tets = state["tets"]
-    return {"objects": len(objs), "triangles": int(sum(len(o["f"]) for o in objs.values())),
-            "tets": int(sum(len(t[1]) for t in tets.values())),
-            "tetwild": sorted(n for n, t in tets.items() if t[2] == "tetwild"),
-            "slowest": sorted(((t[3], n, t[2]) for n, t in tets.items()), reverse=True)[:3],
-            "failed": dict(state["failed"])}
+    return {
+        "objects": len(objs),
+        "triangles": int(sum(len(o["f"]) for o in objs.values())),
+        "tets": int(sum(len(t[1]) for t in tets.values())),
+        "tetwild": sorted(n for n, t in tets.items() if t[2] == "tetwild"),
+        "slowest": sorted(((t[3], n, t[2]) for n, t in tets.items()), reverse=True)[:3],
+        "failed": dict(state["failed"]),
+    }
 
 
 # --- run in fresh processes ---------------------------------------------------------------------
+
 
 def prepare(source, dst, tet_backend=None):
     state = load_state(source)
@@ -261,8 +329,11 @@ def bench_dataset(source, label, timeout, tet_backend=None, stages=STAGES):
     e2e = (sum(r[1] for r in stage_rows), max(r[2] for r in stage_rows)) if len(stage_rows) == len(stages) else None
     if e2e:
         rows.append(["end to end (sum of stages, max RSS)", e2e[0], e2e[1], rows[-1][3], rows[-1][4], ""])
-    print_table(["stage", "time s", "peak RSS MB", "objects", "triangles", "note"], rows,
-                title=f"{label}: each stage in a fresh process (headless core)")
+    print_table(
+        ["stage", "time s", "peak RSS MB", "objects", "triangles", "note"],
+        rows,
+        title=f"{label}: each stage in a fresh process (headless core)",
+    )
     for why in failed.values():
         print(f"  failed/skipped: {why}")
     return e2e
@@ -270,8 +341,11 @@ def bench_dataset(source, label, timeout, tet_backend=None, stages=STAGES):
 
 def bench_batch(workers, timeout):
     with tempfile.TemporaryDirectory(prefix="sinew_bench_batch_") as out:
-        run = run_command([ROOT / "sinew", "run", MANIFEST, "--out", out, "--force", "--workers", str(workers)],
-                          cwd=ROOT, timeout=timeout)
+        run = run_command(
+            [ROOT / "sinew", "run", MANIFEST, "--out", out, "--force", "--workers", str(workers)],
+            cwd=ROOT,
+            timeout=timeout,
+        )
     stage_times = [line for line in run.output.splitlines() if " done, " in line]
     print(f"\n./sinew run vhf_lower_leg_l.json --workers {workers}: exit {run.returncode}")
     for line in stage_times:
@@ -282,38 +356,56 @@ def bench_batch(workers, timeout):
 
 
 def main():
-    args = parse_args(__doc__, lambda ap: (
-        ap.add_argument("--skip-leg", action="store_true", help="not the whole left leg"),
-        ap.add_argument("--skip-batch", action="store_true", help="not the real ./sinew run"),
-        ap.add_argument("--workers", type=int, default=2),
-        ap.add_argument("--skip-leg-tetmesh", action="store_true",
-                        help="stop the whole leg before tet meshing (and export)"),
-        ap.add_argument("--leg-tet-backend", default="gmsh", choices=("auto", "gmsh", "cgal", "tetwild"),
-                        help="whole leg: 'gmsh' keeps the run bounded (objects it refuses fail with the "
-                             "reason); 'auto' sends them to fTetWild, minutes each"),
-        ap.add_argument("--timeout", type=float, default=900.0)))
+    args = parse_args(
+        __doc__,
+        lambda ap: (
+            ap.add_argument("--skip-leg", action="store_true", help="not the whole left leg"),
+            ap.add_argument("--skip-batch", action="store_true", help="not the real ./sinew run"),
+            ap.add_argument("--workers", type=int, default=2),
+            ap.add_argument(
+                "--skip-leg-tetmesh", action="store_true", help="stop the whole leg before tet meshing (and export)"
+            ),
+            ap.add_argument(
+                "--leg-tet-backend",
+                default="gmsh",
+                choices=("auto", "gmsh", "cgal", "tetwild"),
+                help="whole leg: 'gmsh' keeps the run bounded (objects it refuses fail with the "
+                "reason); 'auto' sends them to fTetWild, minutes each",
+            ),
+            ap.add_argument("--timeout", type=float, default=900.0),
+        ),
+    )
     print(f"baseline (interpreter + numpy/scipy/manifold3d/core imported): {baseline_rss_mb():.0f} MB RSS")
     if args.quick:
-        bench_dataset("quick", f"--quick: {', '.join(QUICK_OBJECTS)}, {QUICK_PARAMS}",
-                      args.timeout)
+        bench_dataset("quick", f"--quick: {', '.join(QUICK_OBJECTS)}, {QUICK_PARAMS}", args.timeout)
         return
     e2e = bench_dataset("lower_leg", "vhf_lower_leg_l", args.timeout)
     if not args.skip_leg:
-        leg_stages = STAGES[:STAGES.index("tetmesh")] if args.skip_leg_tetmesh else STAGES
-        bench_dataset("leg", f"whole left leg (62 objects{', without tet meshing' if args.skip_leg_tetmesh else ''})",
-                      args.timeout, tet_backend=args.leg_tet_backend, stages=leg_stages)
+        leg_stages = STAGES[: STAGES.index("tetmesh")] if args.skip_leg_tetmesh else STAGES
+        bench_dataset(
+            "leg",
+            f"whole left leg (62 objects{', without tet meshing' if args.skip_leg_tetmesh else ''})",
+            args.timeout,
+            tet_backend=args.leg_tet_backend,
+            stages=leg_stages,
+        )
     rows = []
     if e2e:
         rows.append(["headless core, 1 core (sum of stages)", e2e[0], e2e[1], "-"])
     if not args.skip_batch:
         run = bench_batch(args.workers, args.timeout)
         rows.append([f"./sinew run --workers {args.workers}", run.seconds, run.tree_peak_mb, run.process_peak_mb])
-    print_table(["vhf_lower_leg_l end to end", "time s", "peak RSS MB (tree)", "largest process MB"], rows,
-                title=f"goal: < {GOAL_SECONDS:.0f} s on 2 cores, < {GOAL_MB:.0f} MB")
+    print_table(
+        ["vhf_lower_leg_l end to end", "time s", "peak RSS MB (tree)", "largest process MB"],
+        rows,
+        title=f"goal: < {GOAL_SECONDS:.0f} s on 2 cores, < {GOAL_MB:.0f} MB",
+    )
     for name, seconds, mb, _ in rows:
         ok_t, ok_m = seconds < GOAL_SECONDS, mb < GOAL_MB
-        print(f"  {name}: time {'PASS' if ok_t else 'FAIL'} ({seconds:.0f} s), "
-              f"memory {'PASS' if ok_m else 'FAIL'} ({mb:.0f} MB)")
+        print(
+            f"  {name}: time {'PASS' if ok_t else 'FAIL'} ({seconds:.0f} s), "
+            f"memory {'PASS' if ok_m else 'FAIL'} ({mb:.0f} MB)"
+        )
     print(f"  (machine: {os.cpu_count()} cores, shared with other work: times are noisy)")
 
 

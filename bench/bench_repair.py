@@ -9,6 +9,7 @@ have) and 10 holes (the 2-rings of 10 vertices removed). Sinew: :func:`core.repa
 ``meshing_repair_non_manifold_edges`` then ``meshing_close_holes``. Both are checked for what is
 left (boundary and non-manifold edges). ``--quick``: popliteus_l, 10 edges, 2 holes.
 """
+
 import sys
 from pathlib import Path
 
@@ -73,6 +74,7 @@ def sinew_repair(v, f):
 
 def pymeshlab_repair(v, f):
     import pymeshlab  # imported by main() before timing
+
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(v, f))
     ms.meshing_repair_non_manifold_edges()
@@ -89,6 +91,7 @@ def left(f):
 def main():
     args = parse_args(__doc__)
     import pymeshlab  # noqa: F401  (its import is not part of the time)
+
     if args.quick:
         name, (v, f), n_touching, n_holes, repeat = "popliteus_l", read_real("popliteus_l"), 10, 2, 1
     else:
@@ -99,13 +102,26 @@ def main():
     topo = mesh.topology(df)
     t_sinew, (sv, sf, res) = best_of(lambda: sinew_repair(dv, df), repeat)
     t_pml, (pv, pf) = best_of(lambda: pymeshlab_repair(dv, df), repeat)
-    print_table(["input", "triangles", "non-manifold edges", "boundary edges"],
-                [[name, len(df), topo.nonmanifold_edges, topo.boundary_edges]], title="Defective input")
-    print_table(["tool", "seconds", "left", "holes closed", "volume mm3", "pymeshlab/sinew"],
-                [["sinew repair_surface", t_sinew, left(sf), res.holes_closed, mesh.signed_volume(sv, sf),
-                  ratio(t_pml, t_sinew)],
-                 ["pymeshlab nm-edges + close_holes", t_pml, left(pf), "-", mesh.signed_volume(pv, pf), "1.00"]],
-                title="Repair (ratio > 1: Sinew faster; shared machine, noisy)")
+    print_table(
+        ["input", "triangles", "non-manifold edges", "boundary edges"],
+        [[name, len(df), topo.nonmanifold_edges, topo.boundary_edges]],
+        title="Defective input",
+    )
+    print_table(
+        ["tool", "seconds", "left", "holes closed", "volume mm3", "pymeshlab/sinew"],
+        [
+            [
+                "sinew repair_surface",
+                t_sinew,
+                left(sf),
+                res.holes_closed,
+                mesh.signed_volume(sv, sf),
+                ratio(t_pml, t_sinew),
+            ],
+            ["pymeshlab nm-edges + close_holes", t_pml, left(pf), "-", mesh.signed_volume(pv, pf), "1.00"],
+        ],
+        title="Repair (ratio > 1: Sinew faster; shared machine, noisy)",
+    )
     print("\n" + "\n".join(res.report_lines()))
 
 

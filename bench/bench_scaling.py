@@ -19,6 +19,7 @@ of time ~ triangles^k is fitted on the log-log points (k ~ 1: linear).
 
 ``--quick``: plantaris_l (1.9k triangles) at levels 0 and 1.
 """
+
 import math
 import sys
 import time
@@ -27,8 +28,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import (baseline_rss_mb, describe_slope, import_libraries, log_log_slope, measure,  # noqa: E402
-                    parse_args, print_table, read_real, subdivided)
+from common import (
+    baseline_rss_mb,
+    describe_slope,
+    import_libraries,
+    log_log_slope,
+    measure,  # noqa: E402
+    parse_args,
+    print_table,
+    read_real,
+    subdivided,
+)
 
 SMOOTH_ITERATIONS = 200
 STAGES = ("smooth", "self_intersections", "tendon", "overlaps", "hulls", "tetmesh")
@@ -46,38 +56,49 @@ def run_case(stage, name, level):
     t = time.perf_counter()
     if stage == "smooth":
         from core.smooth import taubin_smooth
+
         taubin_smooth(v, f, iterations=SMOOTH_ITERATIONS)
         note = ""
     elif stage == "self_intersections":
         from core.self_intersections import find_self_intersections
+
         note = f"{len(find_self_intersections(v, f))} pairs"
     elif stage == "overlaps":
         from core.overlaps import remove_overlaps
+
         extent = np.ptp(v, axis=0)
         shift = np.where(extent == extent.max(), extent / 3, 0.0)  # along the length: always overlaps
         _, r = remove_overlaps({"a": (v, f), "b": (v + shift, f)}, {"a": "muscle", "b": "muscle"})
         note = f"removed {sum(p.removed_mm3 for p in r.pairs):.0f} mm3"
     elif stage == "tendon":
         from core.tendons import generate_tendon
-        _, new_f, r = generate_tendon(v, f, foot_top_height=float(v[:, 2].min()) - 60.0,
-                                      superior=np.array([0.0, 0.0, 1.0]))
+
+        _, new_f, r = generate_tendon(
+            v, f, foot_top_height=float(v[:, 2].min()) - 60.0, superior=np.array([0.0, 0.0, 1.0])
+        )
         note = f"{r.status}, {len(new_f) - len(f)} faces added"
     elif stage == "hulls":
         from core.hulls import node_sets, region_hull
+
         low = np.argsort(v[:, 2])[: max(4, len(v) // 10)]
         hull = region_hull(v, low)
         note = f"{len(node_sets(v, {'a': hull})['a'])} in set"
     else:
         from core.tetmesh import MUSCLE_SIZING, tetrahedralize
+
         _, tets, r = tetrahedralize(v, f, sizing=MUSCLE_SIZING, backend="cgal")
         note = f"{len(tets)} tets"
     return len(f), time.perf_counter() - t, note
 
 
 def main():
-    args = parse_args(__doc__, lambda ap: (
-        ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3]),
-        ap.add_argument("--timeout", type=float, default=300.0)))
+    args = parse_args(
+        __doc__,
+        lambda ap: (
+            ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3]),
+            ap.add_argument("--timeout", type=float, default=300.0),
+        ),
+    )
     name, levels = ("plantaris_l", [0, 1]) if args.quick else ("peroneus_longus_l", args.levels)
     base = baseline_rss_mb()
     print(f"{name}, midpoint-subdivided; baseline RSS {base:.0f} MB (subtracted); noisy shared machine")
@@ -98,9 +119,12 @@ def main():
         k_last = log_log_slope(sizes[-2:], times[-2:])
         summary.append([stage, k_t, k_last, describe_slope(k_last), k_m, describe_slope(k_m)])
     print_table(["stage", "triangles", "time s", "RSS MB", "note"], rows)
-    print_table(["stage", "time k", "k last step", "time (last step)", "memory k", "memory"], summary,
-                title="fitted exponents (value ~ triangles^k; the last step, between the two largest sizes, "
-                      "is the asymptotic one)")
+    print_table(
+        ["stage", "time k", "k last step", "time (last step)", "memory k", "memory"],
+        summary,
+        title="fitted exponents (value ~ triangles^k; the last step, between the two largest sizes, "
+        "is the asymptotic one)",
+    )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ The split of the folded copy's intersecting faces is timed with core.cdt's trian
 where the ``cgal`` package imports (not on Python 3.13), with CGAL's, which it replaced.
 ``--quick``: popliteus_l (3k faces) without subdivision, one repeat.
 """
+
 import json
 import os
 import subprocess
@@ -30,6 +31,7 @@ from core.self_intersections import find_self_intersections, remove_self_interse
 
 def pymeshlab_detect(v, f):
     import pymeshlab
+
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(v, f.astype(np.int32)))
     ms.compute_selection_by_self_intersections_per_face()
@@ -38,6 +40,7 @@ def pymeshlab_detect(v, f):
 
 def bvh_detect(v, f):
     from mathutils.bvhtree import BVHTree
+
     tree = BVHTree.FromPolygons(v.tolist(), f.tolist(), all_triangles=True)
     return len({tuple(sorted(p)) for p in tree.overlap(tree)})
 
@@ -86,6 +89,7 @@ def split_times(v, f, repeat):
         si._Arrangement.__init__ = init
     try:
         import CGAL  # noqa: F401
+
         candidates = {"core.cdt": si.triangulate, "CGAL": cgal_triangulate}
     except ImportError:
         candidates = {"core.cdt": si.triangulate}
@@ -110,8 +114,10 @@ def one_core_times(args):
 
 
 def main():
-    args = parse_args(__doc__, lambda ap: ap.add_argument("--one-core", action="store_true",
-                                                          help="(internal) bind to one CPU, print JSON"))
+    args = parse_args(
+        __doc__,
+        lambda ap: ap.add_argument("--one-core", action="store_true", help="(internal) bind to one CPU, print JSON"),
+    )
     if args.one_core:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     repeat = 1 if args.quick else 3
@@ -123,6 +129,7 @@ def main():
     vf = folded(v, f)
     try:
         import bpy  # noqa: F401  (mathutils comes with bpy)
+
         have_bpy = True
     except ImportError:
         have_bpy = False
@@ -133,15 +140,24 @@ def main():
     single = one_core_times(args) if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) > 1 else {}
     rows = [(k, t, single.get(k, "-"), result) for k, (t, result) in detect.items()]
     t_rm, (ov, of, res) = best_of(lambda: remove_self_intersections(vf, f))
-    rows.append(("remove folded: sinew", t_rm, "-",
-                 f"{res.pairs_before} -> {res.pairs_after} pairs, {res.faces_removed} faces removed, "
-                 f"{res.faces_split} split, volume {res.volume_before:.0f} -> {res.volume_after:.0f} mm3"))
+    rows.append(
+        (
+            "remove folded: sinew",
+            t_rm,
+            "-",
+            f"{res.pairs_before} -> {res.pairs_after} pairs, {res.faces_removed} faces removed, "
+            f"{res.faces_split} split, volume {res.volume_before:.0f} -> {res.volume_after:.0f} mm3",
+        )
+    )
 
     splits, n_split = split_times(vf, f, repeat)
     rows += [(f"split folded: {label}", t, "-", f"{n_split} faces re-triangulated") for label, t in splits.items()]
 
-    print_table(["case", "all cores s", "one core s", "result"], rows,
-                title=f"{name}{'' if args.quick else ', Loop-subdivided'}: {len(f)} faces, {len(v)} vertices")
+    print_table(
+        ["case", "all cores s", "one core s", "result"],
+        rows,
+        title=f"{name}{'' if args.quick else ', Loop-subdivided'}: {len(f)} faces, {len(v)} vertices",
+    )
     ratios = []
     for cores, times in (("all cores", {k: t for k, (t, _) in detect.items()}), ("one core", single)):
         for label in ("clean", "folded"):
@@ -149,8 +165,13 @@ def main():
             if ours is None:
                 continue
             bvh = times.get(f"detect {label}: blender BVHTree")
-            ratios.append([f"detect {label}, {cores}", ratio(times[f"detect {label}: pymeshlab"], ours),
-                           ratio(bvh, ours) if bvh else "-"])
+            ratios.append(
+                [
+                    f"detect {label}, {cores}",
+                    ratio(times[f"detect {label}: pymeshlab"], ours),
+                    ratio(bvh, ours) if bvh else "-",
+                ]
+            )
     print_table(["", "pymeshlab/sinew", "blender/sinew"], ratios, title="ratios (> 1: Sinew faster; noisy machine)")
     if "CGAL" in splits:
         print(f"split folded, CGAL / core.cdt: {ratio(splits['CGAL'], splits['core.cdt'])}")

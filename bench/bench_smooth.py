@@ -7,6 +7,7 @@ trimesh's ``filter_taubin`` counts single steps (λ, μ alternating) as iteratio
 peers do) and the default, which then gives the lost volume back. Prints seconds and each peer's
 time relative to Sinew's default (>1: Sinew faster). ``--quick``: popliteus_l only, N=50.
 """
+
 import sys
 from pathlib import Path
 
@@ -20,12 +21,18 @@ def main():
     args = parse_args(__doc__)
     import pymeshlab
     import trimesh
+
     if args.quick:
         n, cases = 50, [("popliteus_l", *read_real("popliteus_l"))]
     else:
         v2, f2 = subdivided(*read_real("soleus_l"), times=2)
-        n, cases = 1000, [("vastus_lateralis_l", *read_real("vastus_lateralis_l")),
-                          (f"soleus_l x16 ({len(v2) // 1000}k vertices)", v2, f2)]
+        n, cases = (
+            1000,
+            [
+                ("vastus_lateralis_l", *read_real("vastus_lateralis_l")),
+                (f"soleus_l x16 ({len(v2) // 1000}k vertices)", v2, f2),
+            ],
+        )
     rows = []
     for name, v, f in cases:
         t_plain, _ = best_of(lambda: taubin_smooth(v, f, iterations=n, keep_volume=False))
@@ -35,11 +42,34 @@ def main():
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(v, f))
         t_pml, _ = best_of(lambda: ms.apply_coord_taubin_smoothing(lambda_=0.33, mu=-0.331, stepsmoothnum=n))
-        rows.append([name, len(v), t_plain, t_sinew, t_trimesh, t_pml, ratio(t_sinew, t_plain),
-                     ratio(t_trimesh, t_sinew), ratio(t_pml, t_sinew)])
-    print_table(["mesh", "vertices", "sinew plain s", "sinew s", "trimesh s", "pymeshlab s", "sinew/plain",
-                 "trimesh/sinew", "pymeshlab/sinew"],
-                rows, title=f"Taubin N={n} (ratios > 1: Sinew faster; shared machine, noisy)")
+        rows.append(
+            [
+                name,
+                len(v),
+                t_plain,
+                t_sinew,
+                t_trimesh,
+                t_pml,
+                ratio(t_sinew, t_plain),
+                ratio(t_trimesh, t_sinew),
+                ratio(t_pml, t_sinew),
+            ]
+        )
+    print_table(
+        [
+            "mesh",
+            "vertices",
+            "sinew plain s",
+            "sinew s",
+            "trimesh s",
+            "pymeshlab s",
+            "sinew/plain",
+            "trimesh/sinew",
+            "pymeshlab/sinew",
+        ],
+        rows,
+        title=f"Taubin N={n} (ratios > 1: Sinew faster; shared machine, noisy)",
+    )
 
 
 if __name__ == "__main__":

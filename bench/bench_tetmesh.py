@@ -18,6 +18,7 @@ input surface. Ratios are candidate time / gmsh time (> 1: gmsh faster).
 ``--quick``: plantaris_l only (not in the manifest: read from the data folder), Sinew's gmsh and
 cgal paths only, so the smoke test stays fast.
 """
+
 import sys
 import time
 from pathlib import Path
@@ -30,8 +31,17 @@ from common import SCENES, parse_args, print_table, ratio, read_real  # noqa: E4
 from core.dataset import SurfaceObject, load_manifest  # noqa: E402
 from core.errors import SinewError  # noqa: E402
 from core.mesh import signed_volume  # noqa: E402
-from core.tetmesh import (cgal_available, clean_tets, import_gmsh, remesh_surface, sizing_for_role,  # noqa: E402
-                          surface_edge_length, tet_element_quality, tet_quality, tetrahedralize_in_subprocess)
+from core.tetmesh import (
+    cgal_available,
+    clean_tets,
+    import_gmsh,
+    remesh_surface,
+    sizing_for_role,  # noqa: E402
+    surface_edge_length,
+    tet_element_quality,
+    tet_quality,
+    tetrahedralize_in_subprocess,
+)
 
 MANIFEST = SCENES / "vhf_lower_leg_l.json"
 DEFAULT = ["soleus_l", "tibia_l", "fibula_l", "tibialis_anterior_l", "gastrocnemius_medial_head_l"]
@@ -40,14 +50,17 @@ PEERS = ("gmsh-as-given", "tetgen", "tetgen-remeshed")
 
 def gmsh_as_given(vertices, faces, sizing):
     from core.tetmesh import _gmsh_volume
+
     return _gmsh_volume(import_gmsh(), vertices, faces, sizing.cell_size)
 
 
 def tetgen_run(vertices, faces, sizing):
     import tetgen
+
     edge = min(sizing.cell_size, 2.0 * sizing.facet_size)
     nodes, tets, _, _ = tetgen.TetGen(vertices, faces.astype(np.int32)).tetrahedralize(
-        quality=True, minratio=1.5, mindihedral=10.0, maxvolume=edge ** 3 / (6 * np.sqrt(2)), quiet=True)
+        quality=True, minratio=1.5, mindihedral=10.0, maxvolume=edge**3 / (6 * np.sqrt(2)), quiet=True
+    )
     return nodes, tets
 
 
@@ -67,16 +80,30 @@ def peer_row(name, role, vertices, faces, sizing, peer):
     seconds = time.perf_counter() - start
     q = tet_quality(nodes, tets)
     p1 = float(np.percentile(tet_element_quality(nodes, tets)[0], 1))
-    return seconds, [name, role, len(faces), peer, "-", seconds, len(tets), q["min_dihedral_deg"], p1,
-                     q["volume_mm3"] / signed_volume(vertices, faces)]
+    return seconds, [
+        name,
+        role,
+        len(faces),
+        peer,
+        "-",
+        seconds,
+        len(tets),
+        q["min_dihedral_deg"],
+        p1,
+        q["volume_mm3"] / signed_volume(vertices, faces),
+    ]
 
 
 def main():
-    args = parse_args(__doc__, lambda ap: (
-        ap.add_argument("--objects", nargs="+", default=DEFAULT),
-        ap.add_argument("--backends", nargs="+", default=["gmsh", "cgal", "tetwild"]),
-        ap.add_argument("--peers", nargs="*", default=list(PEERS)),
-        ap.add_argument("--timeout", type=float, default=600.0)))
+    args = parse_args(
+        __doc__,
+        lambda ap: (
+            ap.add_argument("--objects", nargs="+", default=DEFAULT),
+            ap.add_argument("--backends", nargs="+", default=["gmsh", "cgal", "tetwild"]),
+            ap.add_argument("--peers", nargs="*", default=list(PEERS)),
+            ap.add_argument("--timeout", type=float, default=600.0),
+        ),
+    )
     if args.quick:
         objects = [SurfaceObject("plantaris_l", "muscle", *read_real("plantaris_l"))]
         args.backends, args.peers = ["gmsh", "cgal"], []
@@ -91,16 +118,41 @@ def main():
         for backend in backends:
             start = time.perf_counter()
             try:
-                nodes, tets, r = tetrahedralize_in_subprocess(obj.vertices, obj.faces, sizing=sizing,
-                                                              backend=backend, name=name, timeout=args.timeout)
+                nodes, tets, r = tetrahedralize_in_subprocess(
+                    obj.vertices, obj.faces, sizing=sizing, backend=backend, name=name, timeout=args.timeout
+                )
             except SinewError as err:
-                rows.append([name, obj.role, len(obj.faces), backend, "-", time.perf_counter() - start,
-                             "failed", err.message[:50], "", ""])
+                rows.append(
+                    [
+                        name,
+                        obj.role,
+                        len(obj.faces),
+                        backend,
+                        "-",
+                        time.perf_counter() - start,
+                        "failed",
+                        err.message[:50],
+                        "",
+                        "",
+                    ]
+                )
                 continue
             p1 = float(np.percentile(tet_element_quality(nodes, tets)[0], 1))
             seconds[name, backend], minimum[name, backend] = r.seconds, r.min_dihedral_deg
-            rows.append([name, obj.role, len(obj.faces), r.backend, r.input_faces, r.seconds, r.elements,
-                         r.min_dihedral_deg, p1, r.volume_mm3 / r.surface_volume_mm3])
+            rows.append(
+                [
+                    name,
+                    obj.role,
+                    len(obj.faces),
+                    r.backend,
+                    r.input_faces,
+                    r.seconds,
+                    r.elements,
+                    r.min_dihedral_deg,
+                    p1,
+                    r.volume_mm3 / r.surface_volume_mm3,
+                ]
+            )
         for peer in args.peers:
             try:
                 t, row = peer_row(name, obj.role, obj.vertices, obj.faces, sizing, peer)
@@ -109,13 +161,22 @@ def main():
                 continue
             seconds[name, peer], minimum[name, peer] = t, row[7]
             rows.append(row)
-    print_table(["object", "role", "tris", "mesher", "meshed tris", "time s", "tets", "min dih", "1% dih",
-                 "vol/surf"], rows, title="tet meshing, paper Table 1 sizing per role")
+    print_table(
+        ["object", "role", "tris", "mesher", "meshed tris", "time s", "tets", "min dih", "1% dih", "vol/surf"],
+        rows,
+        title="tet meshing, paper Table 1 sizing per role",
+    )
     others = [r for r in runs if r != "gmsh"]
-    print_table(["object"] + [f"{r}/gmsh time" for r in others] + [f"min dih {r}" for r in runs],
-                [[n] + [ratio(seconds.get((n, r)), seconds.get((n, "gmsh"))) for r in others]
-                 + [minimum.get((n, r), "-") for r in runs] for n in [o.name for o in objects]],
-                title="ratios (> 1: gmsh faster; noisy machine)")
+    print_table(
+        ["object"] + [f"{r}/gmsh time" for r in others] + [f"min dih {r}" for r in runs],
+        [
+            [n]
+            + [ratio(seconds.get((n, r)), seconds.get((n, "gmsh"))) for r in others]
+            + [minimum.get((n, r), "-") for r in runs]
+            for n in [o.name for o in objects]
+        ],
+        title="ratios (> 1: gmsh faster; noisy machine)",
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ The numbers include the interpreter, numpy, scipy and the geometry libraries (se
 
 The machine these run on is usually shared: times are noisy, ratios within ~20 % are a tie.
 """
+
 import argparse
 import math
 import os
@@ -105,18 +106,21 @@ def _numeric(text):
 
 def print_table(headers, rows, title=None):
     """Numbers right-aligned, text left-aligned; floats get about 3 significant digits."""
+
     def cell(x):
         if isinstance(x, float):
             if math.isnan(x):
                 return "-"
             return f"{x:.3f}" if abs(x) < 10 else f"{x:.1f}" if abs(x) < 1000 else f"{x:.0f}"
         return str(x)
+
     text = [[cell(x) for x in row] for row in rows]
     widths = [max([len(h)] + [len(r[i]) for r in text]) for i, h in enumerate(headers)]
     left = [all(isinstance(r[i], str) and not _numeric(r[i]) for r in rows) for i in range(len(headers))]
 
     def line(items):
         return "  ".join(s.ljust(w) if lft else s.rjust(w) for s, w, lft in zip(items, widths, left))
+
     if title:
         print(f"\n{title}")
     print(line(headers))
@@ -128,12 +132,13 @@ def print_table(headers, rows, title=None):
 
 # --- one call in a fresh process: seconds and peak RSS ------------------------------------------
 
+
 @dataclass
 class Measured:
     result: object
-    seconds: float       # the call itself, inside the child (no interpreter start, no imports)
-    peak_rss_mb: float   # the child's high-water RSS, including the interpreter and libraries
-    error: str = None    # one line if the call raised or the child died
+    seconds: float  # the call itself, inside the child (no interpreter start, no imports)
+    peak_rss_mb: float  # the child's high-water RSS, including the interpreter and libraries
+    error: str = None  # one line if the call raised or the child died
 
 
 _CHILD = """
@@ -174,8 +179,13 @@ def measure(function, *, timeout=None, **kwargs):
             pickle.dump(([str(ROOT), str(Path(file).parent)], file, function.__name__), fh)
             pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            proc = subprocess.run([sys.executable, "-c", _CHILD, job], timeout=timeout,
-                                  stdin=subprocess.DEVNULL, capture_output=True, text=True)
+            proc = subprocess.run(
+                [sys.executable, "-c", _CHILD, job],
+                timeout=timeout,
+                stdin=subprocess.DEVNULL,
+                capture_output=True,
+                text=True,
+            )
         except subprocess.TimeoutExpired:
             return Measured(None, math.nan, math.nan, f"timed out after {timeout:.0f} s")
         out_file = os.path.join(job, "out.pkl")
@@ -226,13 +236,13 @@ def _tree_rss_mb(root_pid):
             total += int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * page
         except (OSError, IndexError, ValueError):
             pass
-    return total / 2 ** 20
+    return total / 2**20
 
 
 @dataclass
 class CommandRun:
     seconds: float
-    tree_peak_mb: float     # the largest summed RSS of the process tree, sampled every 0.2 s
+    tree_peak_mb: float  # the largest summed RSS of the process tree, sampled every 0.2 s
     process_peak_mb: float  # the largest single process's peak RSS (/usr/bin/time -v, else getrusage)
     returncode: int
     output: str
@@ -244,8 +254,7 @@ def run_command(cmd, *, cwd=None, timeout=None):
     Worker processes run side by side, so the memory that has to fit in the machine is the sum
     over the process tree; ``/usr/bin/time -v`` alone reports the largest single process."""
     gnu_time = Path("/usr/bin/time")
-    with tempfile.NamedTemporaryFile("r", suffix=".time") as tf, \
-            tempfile.TemporaryFile("w+") as log:
+    with tempfile.NamedTemporaryFile("r", suffix=".time") as tf, tempfile.TemporaryFile("w+") as log:
         full = ([str(gnu_time), "-v", "-o", tf.name] if gnu_time.exists() else []) + [str(c) for c in cmd]
         t = time.perf_counter()
         proc = subprocess.Popen(full, cwd=cwd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
@@ -272,6 +281,7 @@ def run_command(cmd, *, cwd=None, timeout=None):
 def read_real(name):
     """A real surface of the left leg: ``(vertices, faces)``."""
     from core.surface_io import read_surface
+
     return read_surface(DATA / f"{name}.ply")
 
 
@@ -283,6 +293,7 @@ def cgal_triangulate(points, segments):
     from CGAL.CGAL_Triangulation_2 import Constrained_Delaunay_triangulation_2
 
     from core.cdt import ConstraintsCross
+
     cdt = Constrained_Delaunay_triangulation_2()
     handle = [cdt.insert(Point_2(*xy)) for xy in points]
     for p, q in segments:

@@ -1,4 +1,5 @@
 """Files that appear whole or not at all: surfaces, FE models, presets, reports."""
+
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager

@@ -18,12 +18,13 @@ Python tuned for small inputs (no per-call set-up beyond a few dicts), not a gen
 - A constraint crossing another one away from a given point raises :class:`ConstraintsCross`
   (CGAL would insert the crossing as a new vertex).
 """
+
 from collections.abc import Sequence
 
-_EPS = 2.0 ** -53
-_CCW_BOUND = (3.0 + 16.0 * _EPS) * _EPS       # Shewchuk's ccwerrboundA
-_ICC_BOUND = (10.0 + 96.0 * _EPS) * _EPS      # Shewchuk's iccerrboundA
-_TINY = 1e-280                                # below this, products may have underflowed: exact
+_EPS = 2.0**-53
+_CCW_BOUND = (3.0 + 16.0 * _EPS) * _EPS  # Shewchuk's ccwerrboundA
+_ICC_BOUND = (10.0 + 96.0 * _EPS) * _EPS  # Shewchuk's iccerrboundA
+_TINY = 1e-280  # below this, products may have underflowed: exact
 
 
 class ConstraintsCross(ValueError):
@@ -61,7 +62,7 @@ def orient(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> 
         return 1
     if -det > bound and -det > _TINY:
         return -1
-    if (ax == cx or by == cy) and (ay == cy or bx == cx):    # both products exactly zero
+    if (ax == cx or by == cy) and (ay == cy or bx == cx):  # both products exactly zero
         return 0
     return _orient_exact(ax, ay, bx, by, cx, cy)
 
@@ -69,9 +70,11 @@ def orient(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> 
 def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy):
     ax, ay, bx, by, cx, cy, dx, dy = _integers(ax, ay, bx, by, cx, cy, dx, dy)
     adx, ady, bdx, bdy, cdx, cdy = ax - dx, ay - dy, bx - dx, by - dy, cx - dx, cy - dy
-    det = ((adx * adx + ady * ady) * (bdx * cdy - cdx * bdy)
-           + (bdx * bdx + bdy * bdy) * (cdx * ady - adx * cdy)
-           + (cdx * cdx + cdy * cdy) * (adx * bdy - bdx * ady))
+    det = (
+        (adx * adx + ady * ady) * (bdx * cdy - cdx * bdy)
+        + (bdx * bdx + bdy * bdy) * (cdx * ady - adx * cdy)
+        + (cdx * cdx + cdy * cdy) * (adx * bdy - bdx * ady)
+    )
     return (det > 0) - (det < 0)
 
 
@@ -104,10 +107,10 @@ class _Triangulation:
         self.ys = [float(p[1]) for p in points]
         if orient(self.xs[0], self.ys[0], self.xs[1], self.ys[1], self.xs[2], self.ys[2]) <= 0:
             raise ValueError("the first three points must make a counter-clockwise triangle")
-        self.apex = {1: 2, n + 2: 0, 2 * n: 1}       # edges 0->1, 1->2, 2->0 of triangle (0, 1, 2)
+        self.apex = {1: 2, n + 2: 0, 2 * n: 1}  # edges 0->1, 1->2, 2->0 of triangle (0, 1, 2)
         self.constrained = set()
-        self.out = {0: 1, 1: 2, 2: 0}                 # an edge leaving each vertex
-        self.last = 1                                 # an edge of a recent triangle: walks start there
+        self.out = {0: 1, 1: 2, 2: 0}  # an edge leaving each vertex
+        self.last = 1  # an edge of a recent triangle: walks start there
 
     # --- predicates on vertex ids -------------------------------------------------------------
 
@@ -168,8 +171,8 @@ class _Triangulation:
         n, apex, orient_ = self.n, self.apex, self._orient
         a, b = divmod(self.last, n)
         c = apex[self.last]
-        known = False                         # o3 known positive: (c, a) is the edge just crossed
-        while True:                           # visibility walk: ends in a Delaunay triangulation
+        known = False  # o3 known positive: (c, a) is the edge just crossed
+        while True:  # visibility walk: ends in a Delaunay triangulation
             o1 = orient_(a, b, p)
             if o1 < 0:
                 a, b, c = b, a, apex.get(b * n + a)
@@ -184,7 +187,7 @@ class _Triangulation:
                     a, b, c = a, c, apex.get(a * n + c)
             if c is None:
                 raise OutsideTriangle(f"point {p} lies outside the triangle of the first three points")
-            a, b, c = b, c, a                 # the crossed edge last
+            a, b, c = b, c, a  # the crossed edge last
             known = True
         if (o1 == 0) + (o2 == 0) + (o3 == 0) > 1:
             raise ValueError(f"point {p} coincides with another point")
@@ -193,12 +196,12 @@ class _Triangulation:
         elif o3 == 0:
             a, b, c = c, a, b
         self._remove(a, b, c)
-        if o1 and o2 and o3:                  # strictly inside: three triangles
+        if o1 and o2 and o3:  # strictly inside: three triangles
             self._add(a, b, p)
             self._add(b, c, p)
             self._add(c, a, p)
             stack = [(a, b), (b, c), (c, a)]
-        else:                                 # on edge (a, b): split its one or two triangles
+        else:  # on edge (a, b): split its one or two triangles
             self._add(a, p, c)
             self._add(p, b, c)
             stack = [(b, c), (c, a)]
@@ -221,8 +224,8 @@ class _Triangulation:
     def _around(self, p):
         """The triangles (p, x, y) around vertex p."""
         n, apex = self.n, self.apex
-        x0 = x = self.out[p]                  # valid: every change re-adds its triangles' corners
-        while True:                           # counter-clockwise until back or at the hull
+        x0 = x = self.out[p]  # valid: every change re-adds its triangles' corners
+        while True:  # counter-clockwise until back or at the hull
             y = apex[p * n + x]
             yield x, y
             if y == x0 or p * n + y not in apex:
@@ -231,7 +234,7 @@ class _Triangulation:
         if y == x0:
             return
         x = x0
-        while True:                           # then clockwise from where we began
+        while True:  # then clockwise from where we began
             w = apex.get(x * n + p)
             if w is None:
                 return
@@ -266,11 +269,11 @@ class _Triangulation:
                     break
             else:
                 raise AssertionError(f"constraint ({p}, {q}): no triangle at {p} faces {q}")
-            if dead is None:                  # a vertex on the segment: constrain up to it
+            if dead is None:  # a vertex on the segment: constrain up to it
                 self._mark(p, end)
                 p = end
                 continue
-            right, left = [x], [y]            # walk across the edges the segment crosses
+            right, left = [x], [y]  # walk across the edges the segment crosses
             constrained = self.constrained
             while True:
                 if x * n + y in constrained:
@@ -280,7 +283,7 @@ class _Triangulation:
                 if z == q:
                     break
                 o = orient_(p, q, z)
-                if o == 0:                        # through vertex z: stop there
+                if o == 0:  # through vertex z: stop there
                     break
                 if o > 0:
                     left.append(z)
@@ -310,7 +313,7 @@ class _Triangulation:
         self._add(a, b, c)
         new.append((a, b, c))
         self._fill(a, c, chain[:k], new)
-        self._fill(c, b, chain[k + 1:], new)
+        self._fill(c, b, chain[k + 1 :], new)
 
     def triangles(self) -> list[tuple[int, int, int]]:
         n = self.n
@@ -322,8 +325,9 @@ class _Triangulation:
         return out
 
 
-def triangulate(points: Sequence[tuple[float, float]],
-                segments: Sequence[tuple[int, int]] = ()) -> list[tuple[int, int, int]]:
+def triangulate(
+    points: Sequence[tuple[float, float]], segments: Sequence[tuple[int, int]] = ()
+) -> list[tuple[int, int, int]]:
     """Constrained Delaunay triangulation of ``points`` with every segment ``(i, j)`` (point ids)
     a chain of edges.  The first three points must make a counter-clockwise triangle holding all
     the others (on its edges or inside); points must be distinct.  Returns counter-clockwise

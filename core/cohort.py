@@ -7,6 +7,7 @@ subject: total time, tets, failed objects). The plot is matplotlib's where it im
 venvs), else a plain bar chart written with numpy and zlib (Blender ships no matplotlib).
 A subject folder without a readable report (a task that died) is a row with status ``no report``.
 """
+
 import csv
 import json
 import struct
@@ -27,10 +28,10 @@ COLUMNS = ("subject", "dataset", "status", "total_s", "objects", "ok", "failed",
 
 @dataclass
 class CohortReport:
-    rows: list = field(default_factory=list)     # one dict per subject, keys COLUMNS + "<stage>_s"
+    rows: list = field(default_factory=list)  # one dict per subject, keys COLUMNS + "<stage>_s"
     csv_path: Path = None
     plot_path: Path = None
-    plot_backend: str = None                     # "matplotlib" | "numpy"
+    plot_backend: str = None  # "matplotlib" | "numpy"
 
     @property
     def failed_subjects(self) -> list[str]:
@@ -40,8 +41,17 @@ class CohortReport:
 def subject_row(folder: Path | str) -> dict:
     """The summary row of one subject's output folder."""
     folder = Path(folder)
-    row = {"subject": folder.name, "dataset": "", "status": "no report", "total_s": None, "objects": 0,
-           "ok": 0, "failed": 0, "tets": 0, "nodes": 0}
+    row = {
+        "subject": folder.name,
+        "dataset": "",
+        "status": "no report",
+        "total_s": None,
+        "objects": 0,
+        "ok": 0,
+        "failed": 0,
+        "tets": 0,
+        "nodes": 0,
+    }
     try:
         report = json.loads((folder / REPORT).read_text(encoding="utf-8"))
         objects = report["objects"]
@@ -50,10 +60,16 @@ def subject_row(folder: Path | str) -> dict:
         return row
     failed = [name for name, o in objects.items() if o.get("status") != "ok"]
     tets = [o.get("tets") or {} for o in objects.values()]
-    row.update(dataset=str(report.get("dataset", "")), status="failed" if failed else "ok",
-               total_s=timings.get("total"), objects=len(objects), ok=len(objects) - len(failed),
-               failed=len(failed), tets=int(sum(t.get("elements", 0) for t in tets)),
-               nodes=int(sum(t.get("nodes", 0) for t in tets)))
+    row.update(
+        dataset=str(report.get("dataset", "")),
+        status="failed" if failed else "ok",
+        total_s=timings.get("total"),
+        objects=len(objects),
+        ok=len(objects) - len(failed),
+        failed=len(failed),
+        tets=int(sum(t.get("elements", 0) for t in tets)),
+        nodes=int(sum(t.get("nodes", 0) for t in tets)),
+    )
     row.update({f"{stage}_s": seconds for stage, seconds in timings.items() if stage != "total"})
     return row
 
@@ -66,8 +82,9 @@ def cohort_report(folder: Path | str) -> CohortReport:
     subjects = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
     rows = [subject_row(p) for p in subjects]
     if not rows:
-        raise SinewError(f"{one_line(str(folder), 200)} has no subject folders (DIR/<subject>/{REPORT})",
-                         stage="cohort")
+        raise SinewError(
+            f"{one_line(str(folder), 200)} has no subject folders (DIR/<subject>/{REPORT})", stage="cohort"
+        )
     stages = sorted({k for r in rows for k in r if k not in COLUMNS})
     result = CohortReport(rows=rows, csv_path=folder / CSV_NAME, plot_path=folder / PLOT_NAME)
     with open(result.csv_path, "w", newline="", encoding="utf-8") as fh:
@@ -81,10 +98,14 @@ def cohort_report(folder: Path | str) -> CohortReport:
 def plot(rows: list[dict], path: Path | str) -> str:
     """Three bar panels (total time, tets, failed objects) per subject; returns the backend used."""
     names = [r["subject"] for r in rows]
-    panels = [("time s", [r["total_s"] or 0.0 for r in rows]), ("tets", [r["tets"] for r in rows]),
-              ("failed objects", [r["failed"] + (r["status"] == "no report") for r in rows])]
+    panels = [
+        ("time s", [r["total_s"] or 0.0 for r in rows]),
+        ("tets", [r["tets"] for r in rows]),
+        ("failed objects", [r["failed"] + (r["status"] == "no report") for r in rows]),
+    ]
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         from matplotlib import pyplot
     except ImportError:
@@ -110,12 +131,12 @@ def bar_chart(panels: list[list[float]], height: int = 160, bar: int = 24, gap: 
         values = np.asarray(values, dtype=float)
         top = values.max() if len(values) and values.max() > 0 else 1.0
         x0 = p * (width + gap)
-        image[:, x0 + width:x0 + width + gap] = 200  # panel separator
-        image[height - 2:, x0:x0 + width] = 0        # base line
+        image[:, x0 + width : x0 + width + gap] = 200  # panel separator
+        image[height - 2 :, x0 : x0 + width] = 0  # base line
         for i, value in enumerate(values):
             h = int(round((height - 10) * value / top))
             left = x0 + gap + i * (bar + gap)
-            image[height - 2 - h:height - 2, left:left + bar] = (46, 134, 193)
+            image[height - 2 - h : height - 2, left : left + bar] = (46, 134, 193)
     return image
 
 
@@ -126,6 +147,11 @@ def write_png(path: Path | str, image: np.ndarray) -> None:
 
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(raw, 6))
+        + chunk(b"IEND", b"")
+    )
     Path(path).write_bytes(png)

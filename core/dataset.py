@@ -5,6 +5,7 @@ integer indices, what attachments point at) and never stops at the first bad obj
 object either loads or gets a one-line problem in ``Dataset.problems`` naming it, so a batch
 run can go on with the rest. What is wrong with the manifest as a whole raises SinewError.
 """
+
 import hashlib
 import json
 import re
@@ -30,8 +31,17 @@ TENDON_GROUP = "tendon"
 _UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _AXES = {"x": 0, "y": 1, "z": 2}
 #: the keys a manifest and its entries may have (a misspelt key would silently drop data)
-MANIFEST_KEYS = {"format", "name", "units", "superior", "objects", "attachments_derived", "description",
-                 "labelmap", "label_table"}
+MANIFEST_KEYS = {
+    "format",
+    "name",
+    "units",
+    "superior",
+    "objects",
+    "attachments_derived",
+    "description",
+    "labelmap",
+    "label_table",
+}
 OBJECT_KEYS = {"name", "role", "surface", "attachments", "tendons", "missing_tendon"}
 #: coordinates beyond this (mm from the origin) are wrong units or a corrupt file, not anatomy
 MAX_COORDINATE_MM = 1e6
@@ -57,10 +67,10 @@ class SurfaceObject:
     name: str
     role: str
     vertices: np.ndarray  # float64 (n, 3), millimetres
-    faces: np.ndarray     # int64 (m, 3)
+    faces: np.ndarray  # int64 (m, 3)
     attachments: list = field(default_factory=list)  # [Attachment]
-    tendons: list = field(default_factory=list)      # [np.ndarray of vertex indices]
-    missing_tendon: str = None                       # bone to grow a tendon towards
+    tendons: list = field(default_factory=list)  # [np.ndarray of vertex indices]
+    missing_tendon: str = None  # bone to grow a tendon towards
 
 
 @dataclass
@@ -85,11 +95,19 @@ class Dataset:
     def renamed(self, mapping: dict[str, str]) -> "Dataset":
         """The same dataset with object names (and the names attachments and tendons point at)
         replaced by ``mapping[name]`` (names not in it by their :func:`output_names`)."""
+
         def new(name):
             return mapping[name] if name in mapping else output_names([name])[name]
-        objects = [replace(o, name=new(o.name), attachments=[Attachment(new(a.bone), a.vertices)
-                                                            for a in o.attachments],
-                           missing_tendon=o.missing_tendon and new(o.missing_tendon)) for o in self.objects]
+
+        objects = [
+            replace(
+                o,
+                name=new(o.name),
+                attachments=[Attachment(new(a.bone), a.vertices) for a in o.attachments],
+                missing_tendon=o.missing_tendon and new(o.missing_tendon),
+            )
+            for o in self.objects
+        ]
         return replace(self, objects=objects)
 
 
@@ -109,10 +127,10 @@ def output_names(names: Sequence[str]) -> dict[str, str]:
         if base[0].isdigit() or base.upper() in _RESERVED:
             base = "P_" + base
         if len(base) > MAX_NAME_CHARS:
-            base = base[:MAX_NAME_CHARS - 9] + "_" + digest
+            base = base[: MAX_NAME_CHARS - 9] + "_" + digest
         candidate, k = base, 1
         while candidate.lower() in used:
-            candidate = f"{base[:MAX_NAME_CHARS - 9 - len(str(k)) * (k > 1)]}_{digest}{k if k > 1 else ''}"
+            candidate = f"{base[: MAX_NAME_CHARS - 9 - len(str(k)) * (k > 1)]}_{digest}{k if k > 1 else ''}"
             k += 1
         used.add(candidate.lower())
         out[name] = candidate
@@ -123,33 +141,48 @@ def parse_axis(text: str) -> np.ndarray:
     """``'+z'``, ``'-y'``, ``'x'`` -> unit vector."""
     match = re.fullmatch(r"\s*([+-]?)([xyz])\s*", str(text).lower())
     if not isinstance(text, str) or not match:
-        raise SinewError(f"superior must be one of +x, -x, +y, -y, +z, -z; got {one_line(repr(text), 80)}",
-                         stage="import")
+        raise SinewError(
+            f"superior must be one of +x, -x, +y, -y, +z, -z; got {one_line(repr(text), 80)}", stage="import"
+        )
     vec = np.zeros(3)
     vec[_AXES[match[2]]] = -1.0 if match[1] == "-" else 1.0
     return vec
 
 
 def _kind(value):
-    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null",
-            int: "an integer", float: "a number"}.get(type(value), type(value).__name__)
+    return {
+        dict: "an object",
+        list: "a list",
+        str: "a string",
+        bool: "a boolean",
+        type(None): "null",
+        int: "an integer",
+        float: "a number",
+    }.get(type(value), type(value).__name__)
 
 
 def check_indices(indices: list, n_vertices: int, *, what: str, name: str | None) -> np.ndarray:
     """Sorted unique int64 indices from a JSON list of integers (2.9, "12" and true are refused)."""
     if not isinstance(indices, list):
-        raise SinewError(f"{what}: 'vertices' must be a list of vertex indices, not {_kind(indices)}",
-                         obj=name, stage="import")
+        raise SinewError(
+            f"{what}: 'vertices' must be a list of vertex indices, not {_kind(indices)}", obj=name, stage="import"
+        )
     if len(indices) == 0:
         raise SinewError(f"{what} has no vertices", obj=name, stage="import")
     wrong = [x for x in indices if type(x) is not int]
     if wrong:
-        raise SinewError(f"{what}: vertex indices must be integers; got {one_line(repr(wrong[0]), 40)} "
-                         f"({_kind(wrong[0])})", obj=name, stage="import")
+        raise SinewError(
+            f"{what}: vertex indices must be integers; got {one_line(repr(wrong[0]), 40)} ({_kind(wrong[0])})",
+            obj=name,
+            stage="import",
+        )
     bad = [x for x in indices if not 0 <= x < n_vertices]
     if bad:
-        raise SinewError(f"{what}: {len(bad)} vertex indices out of range 0..{n_vertices - 1} "
-                         f"(e.g. {one_line(bad[0], 40)})", obj=name, stage="import")
+        raise SinewError(
+            f"{what}: {len(bad)} vertex indices out of range 0..{n_vertices - 1} (e.g. {one_line(bad[0], 40)})",
+            obj=name,
+            stage="import",
+        )
     return np.unique(np.asarray(indices, dtype=np.int64))
 
 
@@ -177,8 +210,7 @@ def _read_document(path):
     if stat.S_ISDIR(info.st_mode):
         raise SinewError(f"{label} is a folder, not a file", stage="import")
     if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_MANIFEST_BYTES:
-        raise SinewError(f"{label} is not a regular file of at most {MAX_MANIFEST_BYTES >> 20} MiB",
-                         stage="import")
+        raise SinewError(f"{label} is not a regular file of at most {MAX_MANIFEST_BYTES >> 20} MiB", stage="import")
     try:
         data = path.read_bytes()
     except OSError as err:
@@ -188,8 +220,11 @@ def _read_document(path):
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
-        raise SinewError(f"{label} is not UTF-8 (byte 0x{data[err.start]:02x} at offset {err.start}; "
-                         "Latin-1 or Windows-1252?); save it as UTF-8", stage="import")
+        raise SinewError(
+            f"{label} is not UTF-8 (byte 0x{data[err.start]:02x} at offset {err.start}; "
+            "Latin-1 or Windows-1252?); save it as UTF-8",
+            stage="import",
+        )
     try:
         return json.loads(text, object_pairs_hook=_no_duplicate_keys, parse_constant=_refuse_constant)
     except json.JSONDecodeError as err:
@@ -230,8 +265,7 @@ def load_manifest(path: Path | str, params: dict | None = None) -> Dataset:
         return _labelmap_manifest(doc, path, name, fail, params)
     entries = doc.get("objects")
     if not isinstance(entries, list):
-        fail(f"'objects' must be a list of objects, not {_kind(entries)}" if "objects" in doc
-             else "no 'objects' list")
+        fail(f"'objects' must be a list of objects, not {_kind(entries)}" if "objects" in doc else "no 'objects' list")
     if not entries:
         fail("'objects' is empty: nothing to run")
 
@@ -243,8 +277,11 @@ def load_manifest(path: Path | str, params: dict | None = None) -> Dataset:
     for i, (key, entry) in enumerate(zip(keys, entries)):
         try:
             if key in first_use:
-                raise SinewError(f"the name is already used by entry {first_use[key] + 1}; names must be unique",
-                                 obj=key, stage="import")
+                raise SinewError(
+                    f"the name is already used by entry {first_use[key] + 1}; names must be unique",
+                    obj=key,
+                    stage="import",
+                )
             first_use[key] = i
             ds.objects.append(_load_object(entry, key, path.parent, scale, roles))
         except SinewError as err:
@@ -257,6 +294,7 @@ def load_manifest(path: Path | str, params: dict | None = None) -> Dataset:
 def _labelmap_manifest(doc, path, name, fail, params):
     """A manifest naming a label map (and optionally its label table) instead of surfaces."""
     from .labelmap import load_labelmap_dataset
+
     files = {}
     for key in ("labelmap", "label_table"):
         value = doc.get(key)
@@ -298,8 +336,11 @@ def _load_object(entry, name, root, scale, roles):
         raise SinewError(f"unknown role {one_line(repr(role), 80)} (one of {', '.join(ROLES)})")
     surface = entry.get("surface")
     if not isinstance(surface, str) or not surface.strip():
-        raise SinewError("no surface file given" if surface is None or surface == "" else
-                         f"'surface' must be a file name, not {_kind(surface)}")
+        raise SinewError(
+            "no surface file given"
+            if surface is None or surface == ""
+            else f"'surface' must be a file name, not {_kind(surface)}"
+        )
     if one_line(surface) != surface:
         raise SinewError("the surface file name contains control characters")
     attachments = _list_of_objects(entry, "attachments", {"bone", "vertices"})
@@ -323,23 +364,30 @@ def _load_object(entry, name, root, scale, roles):
     if towards == name:
         raise SinewError("missing_tendon: a tendon cannot grow towards the object itself")
     if towards in roles and roles[towards] != "bone":
-        raise SinewError(f"missing_tendon towards {towards!r}: that object is a {one_line(roles[towards], 40)}, "
-                         "not a bone")
+        raise SinewError(
+            f"missing_tendon towards {towards!r}: that object is a {one_line(roles[towards], 40)}, not a bone"
+        )
 
     v, f = read_surface(root / surface, name=name)
     v, f = as_surface(v * scale, f, name=name, stage="import")
     reach = float(np.abs(v).max())
     if reach >= MAX_COORDINATE_MM:
-        raise SinewError(f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
-                         "span: wrong units or a corrupt file")
+        raise SinewError(
+            f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
+            "span: wrong units or a corrupt file"
+        )
     if float(np.ptp(v, axis=0).max()) < MIN_EXTENT_MM:
-        raise SinewError(f"all {len(v)} vertices lie within {MIN_EXTENT_MM:g} mm of each other: the surface has "
-                         "no extent")
-    atts = [Attachment(a["bone"], check_indices(a.get("vertices"), len(v), what=f"attachment to {a['bone']!r}",
-                                                name=name)) for a in attachments]
+        raise SinewError(
+            f"all {len(v)} vertices lie within {MIN_EXTENT_MM:g} mm of each other: the surface has no extent"
+        )
+    atts = [
+        Attachment(a["bone"], check_indices(a.get("vertices"), len(v), what=f"attachment to {a['bone']!r}", name=name))
+        for a in attachments
+    ]
     tendon_sets = [check_indices(t.get("vertices"), len(v), what="tendon", name=name) for t in tendons]
-    return SurfaceObject(name=name, role=role, vertices=v, faces=f, attachments=atts, tendons=tendon_sets,
-                         missing_tendon=towards)
+    return SurfaceObject(
+        name=name, role=role, vertices=v, faces=f, attachments=atts, tendons=tendon_sets, missing_tendon=towards
+    )
 
 
 def _list_of_objects(entry, key, known):
@@ -348,8 +396,10 @@ def _list_of_objects(entry, key, known):
         raise SinewError(f"{key!r} must be a list of objects with the keys {', '.join(sorted(known))}")
     for item in items:
         if set(item) - known:
-            raise SinewError(f"unknown key {one_line(repr(min(set(item) - known)), 80)} in {key!r} "
-                             f"(known: {', '.join(sorted(known))})")
+            raise SinewError(
+                f"unknown key {one_line(repr(min(set(item) - known)), 80)} in {key!r} "
+                f"(known: {', '.join(sorted(known))})"
+            )
     return items
 
 
@@ -362,5 +412,9 @@ def _far_objects(objects):
     gap = np.linalg.norm(np.maximum(0.0, np.maximum(lo[:, None] - hi[None], lo[None] - hi[:, None])), axis=2)
     np.fill_diagonal(gap, np.inf)
     nearest = gap.min(axis=1)
-    return [f"{o.name}: lies {d:.0f} mm from the nearest other object (more than {FAR_FROM_OTHERS_MM:.0f} mm): "
-            "wrong units or a misplaced file?" for o, d in zip(objects, nearest) if d > FAR_FROM_OTHERS_MM]
+    return [
+        f"{o.name}: lies {d:.0f} mm from the nearest other object (more than {FAR_FROM_OTHERS_MM:.0f} mm): "
+        "wrong units or a misplaced file?"
+        for o, d in zip(objects, nearest)
+        if d > FAR_FROM_OTHERS_MM
+    ]

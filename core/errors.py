@@ -3,6 +3,7 @@
 Callers (operators, the batch run) catch :class:`SinewError` and show ``str(err)``:
 one line naming the object, the stage and the cause.
 """
+
 import re
 
 #: exit codes of the command line: a caller can tell a partial success from a crash
@@ -19,7 +20,7 @@ def one_line(text: object, limit: int = 500) -> str:
     """``text`` with control characters (newlines, escapes) shown as ``\\n``, ``\\x1b``, ...,
     shortened to ``limit`` characters: what reaches a log line always stays one line."""
     text = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class SinewError(Exception):
@@ -36,6 +37,9 @@ class SinewError(Exception):
         return SinewError(self.message, obj=self.obj or obj, stage=self.stage or stage)
 
     def __str__(self):
-        where = ", ".join(p for p in (self.obj and f"object {one_line(repr(self.obj), 120)}",
-                                      self.stage and f"stage {self.stage}") if p)
+        where = ", ".join(
+            p
+            for p in (self.obj and f"object {one_line(repr(self.obj), 120)}", self.stage and f"stage {self.stage}")
+            if p
+        )
         return one_line(f"{where}: {self.message}" if where else self.message, 2000)

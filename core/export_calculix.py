@@ -34,13 +34,28 @@ Names: CalculiX upper-cases names and allows 80 characters; part ``soleus_l`` gi
 sets ``SOLEUS_L`` (all), ``SOLEUS_L_BODY``, ``SOLEUS_L_TENDON`` and node sets ``SOLEUS_L_N``,
 ``SOLEUS_L_ATTACH_TIBIA_L``, ``SOLEUS_L_TENDON_N``. Data lines stay under 132 characters.
 """
+
 from pathlib import Path
 
 import numpy as np
 
 from .errors import SinewError
-from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, FEModel, Material, attachment_binding, format_rows,
-                       id_lines, prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize)
+from .fe_model import (
+    ATTACHMENT,
+    STAGE,
+    TENDON,
+    ExportResult,
+    FEModel,
+    Material,
+    attachment_binding,
+    format_rows,
+    id_lines,
+    prepare_solver_model,
+    safe_name,
+    solver_interfaces,
+    solver_notes,
+    summarize,
+)
 from .atomic import atomic_write
 
 MAX_NAME = 80
@@ -48,7 +63,7 @@ SOLVERS = ("ITERATIVE CHOLESKY", "SPOOLES", "PARDISO", "ITERATIVE SCALING")
 FLAVOURS = ("calculix", "abaqus")
 IDS_PER_LINE = 10  # 10 ids of up to 10 digits plus ", " stay under ccx's 132-character lines
 CCX_FACE = np.array([3, 4, 2, 1])  # row of core.tetmesh.TET_FACES -> C3D4 face S1..S4
-CONTACT_PENALTY = 10.0             # pressure-overclosure slope: this many times E / edge length
+CONTACT_PENALTY = 10.0  # pressure-overclosure slope: this many times E / edge length
 
 
 def transverse_constants(material: Material, fibre_modulus: float) -> tuple[float, ...]:
@@ -59,8 +74,11 @@ def transverse_constants(material: Material, fibre_modulus: float) -> tuple[floa
     g = e / (2.0 * (1.0 + v))
     compliance = np.array([[1 / e1, -v / e1, -v / e1], [-v / e1, 1 / e, -v / e], [-v / e1, -v / e, 1 / e]])
     if np.linalg.eigvalsh(compliance).min() <= 0:
-        raise SinewError(f"muscle E {e} MPa, v {v} with fibre modulus {fibre_modulus} MPa give no stable "
-                         "transversely isotropic material; lower muscle_fibre_modulus or v", stage=STAGE)
+        raise SinewError(
+            f"muscle E {e} MPa, v {v} with fibre modulus {fibre_modulus} MPa give no stable "
+            "transversely isotropic material; lower muscle_fibre_modulus or v",
+            stage=STAGE,
+        )
     return (e1, e, e, v, v, v, g, g, g)
 
 
@@ -76,8 +94,9 @@ def _id_lines(ids):
     return "".join(line + "\n" for line in id_lines(np.asarray(ids) + 1, IDS_PER_LINE, ", "))
 
 
-def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
-              solver: str | None = None) -> ExportResult:
+def write_inp(
+    path: Path | str, model: FEModel, *, flavour: str = "calculix", solver: str | None = None
+) -> ExportResult:
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 
     ``flavour`` is ``"calculix"`` or ``"abaqus"`` (see the module docstring). ``solver`` is
@@ -89,8 +108,9 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
     if flavour not in FLAVOURS:
         raise SinewError(f"unknown .inp flavour {flavour!r} (one of {', '.join(FLAVOURS)})", stage=STAGE)
     if flavour == "abaqus" and solver is not None:
-        raise SinewError(f"solver {solver!r} is a CalculiX choice; the abaqus flavour uses Abaqus's default",
-                         stage=STAGE)
+        raise SinewError(
+            f"solver {solver!r} is a CalculiX choice; the abaqus flavour uses Abaqus's default", stage=STAGE
+        )
     if flavour == "calculix":
         # the iterative solver did not converge with contact on the real lower leg (15 increments
         # of 'no convergence'); SPOOLES converged in the first
@@ -123,8 +143,9 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
             fh.write(f"** left out of the solve, unconstrained: {safe_name(name)} ({why})\n")
         fh.write(f"*HEADING\nSinew model {safe_name(model.name)}\n")
         fh.write("*NODE\n")
-        for text in format_rows("%d, %.12g, %.12g, %.12g\n",
-                                np.column_stack([np.arange(1, len(asm.nodes) + 1), asm.nodes])):
+        for text in format_rows(
+            "%d, %.12g, %.12g, %.12g\n", np.column_stack([np.arange(1, len(asm.nodes) + 1), asm.nodes])
+        ):
             fh.write(text)
         # NALL as its own *NSET: meshio ignores the NSET parameter of *NODE
         fh.write(f"*NSET, NSET={unique('NALL')}, GENERATE\n1, {len(asm.nodes)}, 1\n")
@@ -161,7 +182,7 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
                 if not len(ids):
                     continue
                 if key.startswith(ATTACHMENT):
-                    set_name = unique(_name(p.name, "ATTACH", key[len(ATTACHMENT):]))
+                    set_name = unique(_name(p.name, "ATTACH", key[len(ATTACHMENT) :]))
                     if p.soft:
                         fixed_nodes.append(np.asarray(ids))
                 elif key == TENDON:
@@ -173,18 +194,22 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
         for role in sorted({r for _, r in sections}):
             if role == "MUSCLE_FIBRES":
                 consts = transverse_constants(mats["muscle"], model.fibre_modulus)
-                fh.write("*MATERIAL, NAME=MUSCLE_FIBRES\n*ELASTIC, TYPE=ENGINEERING CONSTANTS\n"
-                         + ", ".join(f"{c:.12g}" for c in consts[:8]) + f",\n{consts[8]:.12g}\n"
-                         f"*DENSITY\n{mats['muscle'].density:.12g}\n")
+                fh.write(
+                    "*MATERIAL, NAME=MUSCLE_FIBRES\n*ELASTIC, TYPE=ENGINEERING CONSTANTS\n"
+                    + ", ".join(f"{c:.12g}" for c in consts[:8])
+                    + f",\n{consts[8]:.12g}\n"
+                    f"*DENSITY\n{mats['muscle'].density:.12g}\n"
+                )
                 continue
             m = mats[role]
-            fh.write(f"*MATERIAL, NAME={_name(role)}\n*ELASTIC\n{m.E:.12g}, {m.v:.12g}\n"
-                     f"*DENSITY\n{m.density:.12g}\n")
+            fh.write(f"*MATERIAL, NAME={_name(role)}\n*ELASTIC\n{m.E:.12g}, {m.v:.12g}\n*DENSITY\n{m.density:.12g}\n")
         if fibred:
             _write_fibres(fh, fibred, flavour, unique)
         for elset, role in sections:
-            fh.write(f"*SOLID SECTION, ELSET={elset}, MATERIAL={_name(role)}"
-                     + (", ORIENTATION=FIBRES\n" if role == "MUSCLE_FIBRES" else "\n"))
+            fh.write(
+                f"*SOLID SECTION, ELSET={elset}, MATERIAL={_name(role)}"
+                + (", ORIENTATION=FIBRES\n" if role == "MUSCLE_FIBRES" else "\n")
+            )
 
         if soft_elements:
             fh.write(f"*ELSET, ELSET={unique('SOFT_TISSUE')}\n" + _id_lines(np.concatenate(soft_elements)))
@@ -205,13 +230,21 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
         printed = "*NODE PRINT, NSET=MOVED, TOTALS=ONLY\nRF\n" if moved_nodes is not None else ""
         fh.write("*NODE FILE\nU\n*EL FILE\nS\n" + printed + "*END STEP\n")
         if moved_nodes is not None:
-            fh.write("*STEP\n" + static + "*BOUNDARY\n"
-                     + "".join(f"MOVED, {k + 1}, {k + 1}, {moved[1][k]:.12g}\n" for k in range(3))
-                     + "*NODE FILE\nU\n*EL FILE\nS\n" + printed + "*END STEP\n")
+            fh.write(
+                "*STEP\n"
+                + static
+                + "*BOUNDARY\n"
+                + "".join(f"MOVED, {k + 1}, {k + 1}, {moved[1][k]:.12g}\n" for k in range(3))
+                + "*NODE FILE\nU\n*EL FILE\nS\n"
+                + printed
+                + "*END STEP\n"
+            )
 
-    notes = ["bones and attachment nodes fixed (*BOUNDARY 1-3)",
-             "soft tissue linear elastic (neo-Hookean small-strain E, v)",
-             f"{flavour} flavour" + (f", equation solver {solver}" if solver else "")] + solver_notes(asm)
+    notes = [
+        "bones and attachment nodes fixed (*BOUNDARY 1-3)",
+        "soft tissue linear elastic (neo-Hookean small-strain E, v)",
+        f"{flavour} flavour" + (f", equation solver {solver}" if solver else ""),
+    ] + solver_notes(asm)
     if interfaces:
         kinds = [f.kind for f, _, _ in interfaces]
         notes.append(f"{kinds.count('sliding')} contact pairs and {kinds.count('tied')} ties")
@@ -219,8 +252,9 @@ def write_inp(path: Path | str, model: FEModel, *, flavour: str = "calculix",
         notes.append("muscle transversely isotropic along per-element fibres (*DISTRIBUTION)")
     if moved_nodes is not None:
         notes.append(f"step 2 moves {moved[0]} (node set MOVED, {len(moved_nodes)} nodes)")
-    return ExportResult("calculix", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
-                        summarize(asm), left_out, notes=notes)
+    return ExportResult(
+        "calculix", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)), summarize(asm), left_out, notes=notes
+    )
 
 
 def _write_fibres(fh, fibred, flavour, unique):
@@ -232,15 +266,20 @@ def _write_fibres(fh, fibred, flavour, unique):
     b = np.cross(a, e)
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     if flavour == "abaqus":
-        fh.write(f"*DISTRIBUTION TABLE, NAME={unique('FIBRE_TABLE')}\nCOORD3D, COORD3D\n"
-                 f"*DISTRIBUTION, NAME={unique('FIBRES_D')}, LOCATION=ELEMENT, TABLE=FIBRE_TABLE\n")
+        fh.write(
+            f"*DISTRIBUTION TABLE, NAME={unique('FIBRE_TABLE')}\nCOORD3D, COORD3D\n"
+            f"*DISTRIBUTION, NAME={unique('FIBRES_D')}, LOCATION=ELEMENT, TABLE=FIBRE_TABLE\n"
+        )
     else:
         fh.write(f"*DISTRIBUTION, NAME={unique('FIBRES_D')}\n")
     fh.write(", 1, 0, 0, 0, 1, 0\n")  # the default line, for elements not listed
     for text in format_rows("%d, %.9g, %.9g, %.9g, %.9g, %.9g, %.9g\n", np.column_stack([elems + 1, a, b])):
         fh.write(text)
-    fh.write(f"*ORIENTATION, NAME={unique('FIBRES')}" + (", DEFINITION=COORDINATES" if flavour == "abaqus" else "")
-             + "\nFIBRES_D\n")
+    fh.write(
+        f"*ORIENTATION, NAME={unique('FIBRES')}"
+        + (", DEFINITION=COORDINATES" if flavour == "abaqus" else "")
+        + "\nFIBRES_D\n"
+    )
 
 
 def _write_interfaces(fh, interfaces, asm, fixed, mats, model, unique):
@@ -265,8 +304,9 @@ def _write_interfaces(fh, interfaces, asm, fixed, mats, model, unique):
             fh.write(f"*NSET, NSET={unique(base + '_PN')}\n" + _id_lines(slaves))
             fh.write(f"*SURFACE, NAME={slave}, TYPE=NODE\n{base}_PN\n")
             reach = 1.1 * face.max_gap_mm + 0.1
-            fh.write(f"*TIE, NAME={unique(base + '_TIE')}, POSITION TOLERANCE={reach:.6g}, ADJUST=NO\n"
-                     f"{slave}, {master}\n")
+            fh.write(
+                f"*TIE, NAME={unique(base + '_TIE')}, POSITION TOLERANCE={reach:.6g}, ADJUST=NO\n{slave}, {master}\n"
+            )
             continue
         slave = unique(base + "_P")
         fh.write(f"*SURFACE, NAME={slave}, TYPE=ELEMENT\n")
@@ -277,8 +317,10 @@ def _write_interfaces(fh, interfaces, asm, fixed, mats, model, unique):
         edge = float(np.median(np.linalg.norm(p0[:, 1] - p0[:, 0], axis=1)))
         slope = CONTACT_PENALTY * min(soft) / max(edge, 1e-6)
         interaction = unique(base + "_INT")
-        fh.write(f"*SURFACE INTERACTION, NAME={interaction}\n*SURFACE BEHAVIOR, PRESSURE-OVERCLOSURE=LINEAR\n"
-                 f"{slope:.6g}, {0.25 * slope:.6g}\n")
+        fh.write(
+            f"*SURFACE INTERACTION, NAME={interaction}\n*SURFACE BEHAVIOR, PRESSURE-OVERCLOSURE=LINEAR\n"
+            f"{slope:.6g}, {0.25 * slope:.6g}\n"
+        )
         fh.write(f"*CONTACT PAIR, INTERACTION={interaction}, TYPE=SURFACE TO SURFACE\n{slave}, {master}\n")
         contacts += 1
     return contacts

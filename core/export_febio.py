@@ -36,22 +36,37 @@ Nodes and elements are numbered from 1, contiguously, in the Assembly order shar
 other exporters. Parts a static solve cannot hold are not written (XML comment + report).
 Names are made XML/solver-safe with :func:`core.fe_model.safe_name`.
 """
+
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 from .errors import SinewError
-from .fe_model import (ATTACHMENT, STAGE, TENDON, ExportResult, FEModel, Material, attachment_binding, format_rows,
-                       id_lines, prepare_solver_model, safe_name, solver_interfaces, solver_notes, summarize,
-                       tet_volumes)
+from .fe_model import (
+    ATTACHMENT,
+    STAGE,
+    TENDON,
+    ExportResult,
+    FEModel,
+    Material,
+    attachment_binding,
+    format_rows,
+    id_lines,
+    prepare_solver_model,
+    safe_name,
+    solver_interfaces,
+    solver_notes,
+    summarize,
+    tet_volumes,
+)
 from .atomic import atomic_write
 from .repair import CUT_PREFIX as CUT
 from .tetmesh import tet_boundary_faces
 
 TIME_STEPS = 10
-FIBRE_EXPONENT = 6.6     # Blemker's P2: how fast passive fibre stress stiffens with stretch
-FIBRE_STRAIGHT = 1.4     # fibre stretch beyond which the fibre law is linear (lam_max)
+FIBRE_EXPONENT = 6.6  # Blemker's P2: how fast passive fibre stress stiffens with stretch
+FIBRE_STRAIGHT = 1.4  # fibre stretch beyond which the fibre law is linear (lam_max)
 
 
 def muscle_constants(material: Material, fibre_modulus: float) -> tuple[float, float, float, float]:
@@ -69,8 +84,15 @@ def _muscle_material(parent, mat_id, name, kind, material, fibre_modulus):
     el = _sub(parent, "material", id=mat_id, name=name, type=kind)
     _sub(el, "density", f"{material.density:.12g}")
     _sub(el, "fiber", "1,0,0", type="vector")  # in the element's mat_axis: along a, the fibre
-    for tag, value in (("c1", mu / 2.0), ("c2", 0.0), ("c3", c3), ("c4", FIBRE_EXPONENT), ("c5", c5),
-                       ("lam_max", FIBRE_STRAIGHT), ("k", k)):
+    for tag, value in (
+        ("c1", mu / 2.0),
+        ("c2", 0.0),
+        ("c3", c3),
+        ("c4", FIBRE_EXPONENT),
+        ("c5", c5),
+        ("lam_max", FIBRE_STRAIGHT),
+        ("k", k),
+    ):
         _sub(el, tag, f"{value:.12g}")
     return el
 
@@ -83,11 +105,20 @@ def _perpendicular(a):
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-SLIDING = (("laugon", 0), ("tolerance", 0.2), ("gaptol", 0), ("penalty", 1), ("auto_penalty", 1),
-           ("two_pass", 0), ("search_tol", 0.01), ("symmetric_stiffness", 1), ("tension", 0),
-           ("fric_coeff", 0))
+SLIDING = (
+    ("laugon", 0),
+    ("tolerance", 0.2),
+    ("gaptol", 0),
+    ("penalty", 1),
+    ("auto_penalty", 1),
+    ("two_pass", 0),
+    ("search_tol", 0.01),
+    ("symmetric_stiffness", 1),
+    ("tension", 0),
+    ("fric_coeff", 0),
+)
 TIED = (("laugon", 0), ("tolerance", 0.1))  # search_tol 0.01 made the tie singular (negative jacobians)
-TIED_PENALTY = 10.0   # tied penalty: this many times the softer side's E over its median edge (N/mm^3)
+TIED_PENALTY = 10.0  # tied penalty: this many times the softer side's E over its median edge (N/mm^3)
 
 
 def _cut_faces(nodes, tets, node_ids):
@@ -170,8 +201,9 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
     for role in sorted(uses):
         if role == "muscle_fibres":
             mat_name[role] = unique("muscle" if "muscle" not in uses else "muscle_fibres", "material")
-            _muscle_material(material, len(mat_name), mat_name[role], model.muscle_material, mats["muscle"],
-                             model.fibre_modulus)
+            _muscle_material(
+                material, len(mat_name), mat_name[role], model.muscle_material, mats["muscle"], model.fibre_modulus
+            )
             continue
         m = mats[role]
         mat_name[role] = unique(safe_name(role), "material")
@@ -255,7 +287,7 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
                 if not len(ids):
                     continue
                 if key.startswith(ATTACHMENT):
-                    bone = key[len(ATTACHMENT):]
+                    bone = key[len(ATTACHMENT) :]
                     set_name = unique(f"{base}_attach_{safe_name(bone)}")
                     node_sets.append((set_name, ids))
                     if not p.soft:
@@ -267,15 +299,13 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
                     if len(fresh) < len(ids):
                         node_sets.append((unique(set_name + "_bound"), fresh))
                         set_name += "_bound"
-                    bc = _sub(boundary, "bc", name=f"bind_{base}_{safe_name(bone)}", node_set=set_name,
-                              type="rigid")
+                    bc = _sub(boundary, "bc", name=f"bind_{base}_{safe_name(bone)}", node_set=set_name, type="rigid")
                     _sub(bc, "rb", rigid_name[bone])
                 else:
                     name = f"{base}_tendon_nodes" if key == TENDON else f"{base}_{safe_name(key)}"
                     node_sets.append((unique(name), ids))
                     if key.startswith(CUT):
-                        facets = _cut_faces(asm.nodes, asm.elements[np.concatenate([asm.body(i), asm.tendon(i)])],
-                                            ids)
+                        facets = _cut_faces(asm.nodes, asm.elements[np.concatenate([asm.body(i), asm.tendon(i)])], ids)
                         if len(facets):
                             surfaces.append((unique(name + "_surface"), facets))
         pairs = []
@@ -284,8 +314,13 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
             surfaces.append((unique(base + "_primary"), primary[0]))
             surfaces.append((unique(base + "_secondary"), secondary[0]))
             pairs.append((unique(base), base + "_primary", base + "_secondary"))
-            el = _sub(contact, "contact", name=base, surface_pair=base,
-                      type="tied-facet-on-facet" if face.kind == "tied" else "sliding-elastic")
+            el = _sub(
+                contact,
+                "contact",
+                name=base,
+                surface_pair=base,
+                type="tied-facet-on-facet" if face.kind == "tied" else "sliding-elastic",
+            )
             for tag, value in TIED if face.kind == "tied" else SLIDING:
                 _sub(el, tag, value)
             if face.kind == "tied":
@@ -300,8 +335,10 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
                 fh.write(text)
             fh.write("    </Surface>\n")
         for name, primary, secondary in pairs:
-            fh.write(f'    <SurfacePair name="{name}">\n      <primary>{primary}</primary>\n'
-                     f'      <secondary>{secondary}</secondary>\n    </SurfacePair>\n')
+            fh.write(
+                f'    <SurfacePair name="{name}">\n      <primary>{primary}</primary>\n'
+                f"      <secondary>{secondary}</secondary>\n    </SurfacePair>\n"
+            )
         fh.write("  </Mesh>\n")
 
         for section in (domains, mesh_data, boundary, rigid, loads, contact):
@@ -338,20 +375,24 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
         fh.write(_xml(output))
         fh.write("</febio_spec>\n")
 
-    notes = ["attachment nodes bound to their bone's rigid body; bones rigid_fixed",
-             "gravity as a const body load, written as -g (FEBio's sign convention)"] + solver_notes(asm)
+    notes = [
+        "attachment nodes bound to their bone's rigid body; bones rigid_fixed",
+        "gravity as a const body load, written as -g (FEBio's sign convention)",
+    ] + solver_notes(asm)
     if bound_twice:
         notes.append(f"{bound_twice} nodes in two attachment sets bound to the first bone only")
     if interfaces:
         kinds = [f.kind for f, _, _ in interfaces]
-        notes.append(f"{kinds.count('sliding')} sliding-elastic and {kinds.count('tied')} tied-facet-on-facet "
-                     "interfaces")
+        notes.append(
+            f"{kinds.count('sliding')} sliding-elastic and {kinds.count('tied')} tied-facet-on-facet interfaces"
+        )
     if anisotropic and any(p.role == "muscle" and p.fibres is not None for p in asm.parts):
         notes.append(f"muscle: {model.muscle_material} along per-element fibres (mat_axis)")
     if moved:
         notes.append(f"step 2 moves {moved[0]} by {_vec(moved[1])} mm")
-    return ExportResult("febio", str(path), int(len(asm.nodes)), int(len(asm.elements)),
-                        summarize(asm), left_out, notes)
+    return ExportResult(
+        "febio", str(path), int(len(asm.nodes)), int(len(asm.elements)), summarize(asm), left_out, notes
+    )
 
 
 def _tied_penalty(asm, face, primary, mats):

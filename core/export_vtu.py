@@ -17,6 +17,7 @@ base64 of a UInt64 byte count followed by the little-endian values (VTK's uncomp
   ``String`` arrays ("Illegal data type"); VTK, ParaView and meshio all read integer
   field data, and ParaView lists these arrays with their values.
 """
+
 import base64
 from pathlib import Path
 
@@ -27,13 +28,16 @@ from .fe_model import ExportResult, FEModel, assemble, summarize
 from .atomic import atomic_write
 
 VTK_TETRA = 10
-_VTK_TYPE = {np.dtype("float64"): "Float64", np.dtype("int64"): "Int64", np.dtype("int32"): "Int32",
-             np.dtype("uint8"): "UInt8"}
+_VTK_TYPE = {
+    np.dtype("float64"): "Float64",
+    np.dtype("int64"): "Int64",
+    np.dtype("int32"): "Int32",
+    np.dtype("uint8"): "UInt8",
+}
 
 
 def _attr(text):
-    return (str(text).replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;")
-            .replace(">", "&gt;"))
+    return str(text).replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 def _array(name, values, components=1):
@@ -43,9 +47,11 @@ def _array(name, values, components=1):
     # NumberOfComponents only for vectors: VTK's default is 1, and meshio makes an explicit 1
     # an (n, 1) array
     ncomp = f'NumberOfComponents="{components}" ' if components > 1 else ""
-    return (f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" {ncomp}'
-            f'NumberOfTuples="{values.size // components}" '
-            f'format="binary">{payload}</DataArray>\n').encode()
+    return (
+        f'<DataArray type="{_VTK_TYPE[values.dtype]}" Name="{_attr(name)}" {ncomp}'
+        f'NumberOfTuples="{values.size // components}" '
+        f'format="binary">{payload}</DataArray>\n'
+    ).encode()
 
 
 def _name_table(prefix, names):
@@ -77,14 +83,15 @@ def write_vtu(path: Path | str, model: FEModel) -> ExportResult:
             marks[k][ids] = 1
 
     with atomic_write(path, "wb") as fh:
-        fh.write(b'<?xml version="1.0" encoding="UTF-8"?>\n'
-                 b'<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" '
-                 b'header_type="UInt64">\n<UnstructuredGrid>\n<FieldData>\n')
+        fh.write(
+            b'<?xml version="1.0" encoding="UTF-8"?>\n'
+            b'<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" '
+            b'header_type="UInt64">\n<UnstructuredGrid>\n<FieldData>\n'
+        )
         fh.write(_name_table("object_id", [p.name for p in asm.parts]))
         fh.write(_name_table("role_id", ROLES))
         fh.write(b"</FieldData>\n")
-        fh.write(f'<Piece NumberOfPoints="{len(asm.nodes)}" NumberOfCells="{len(asm.elements)}">\n'
-                 .encode("ascii"))
+        fh.write(f'<Piece NumberOfPoints="{len(asm.nodes)}" NumberOfCells="{len(asm.elements)}">\n'.encode("ascii"))
         fh.write(b"<PointData>\n")
         for k in keys:
             fh.write(_array(f"nodeset_{k}", marks[k]))
@@ -103,6 +110,12 @@ def write_vtu(path: Path | str, model: FEModel) -> ExportResult:
         fh.write(_array("types", np.full(len(asm.elements), VTK_TETRA, dtype=np.uint8)))
         fh.write(b"</Cells>\n</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
 
-    return ExportResult("vtu", str(Path(path)), int(len(asm.nodes)), int(len(asm.elements)),
-                        summarize(asm), {},
-                        notes=[f"{len(left_out)} unconstrained parts written with in_solve=0"] if left_out else [])
+    return ExportResult(
+        "vtu",
+        str(Path(path)),
+        int(len(asm.nodes)),
+        int(len(asm.elements)),
+        summarize(asm),
+        {},
+        notes=[f"{len(left_out)} unconstrained parts written with in_solve=0"] if left_out else [],
+    )

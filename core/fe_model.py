@@ -11,6 +11,7 @@ Every exporter writes the same :class:`Assembly` (global node and element number
 parts in model order, within a part the non-tendon elements first, then the tendon
 elements; unused nodes dropped), and its report is computed from those written arrays.
 """
+
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -34,9 +35,10 @@ GRAVITY_MM_S2 = 9810.0
 class Material:
     """Small-strain constants of one tissue: neo-Hookean in FEBio, linear elastic in CalculiX.
     Bones are always a rigid body in FEBio (density used) and fixed in CalculiX."""
-    E: float         # Young's modulus, MPa
-    v: float         # Poisson's ratio
-    density: float   # tonne/mm^3
+
+    E: float  # Young's modulus, MPa
+    v: float  # Poisson's ratio
+    density: float  # tonne/mm^3
 
 
 # Defaults, overridable per model (FEModel.materials). Passive soft tissue in a static
@@ -68,37 +70,46 @@ def safe_name(text: object) -> str:
 @dataclass
 class Part:
     """One object's tet mesh: local nodes (n,3) mm, tets (k,4) positively oriented, node sets."""
+
     name: str
     role: str
     nodes: np.ndarray
     tets: np.ndarray
     node_sets: dict = field(default_factory=dict)  # key -> local node indices
-    tendon_elements: np.ndarray = None              # local tet indices; None: from node_sets["tendon"]
-    fibres: np.ndarray = None                       # (k, 3) unit fibre direction per tet (muscles), or None
+    tendon_elements: np.ndarray = None  # local tet indices; None: from node_sets["tendon"]
+    fibres: np.ndarray = None  # (k, 3) unit fibre direction per tet (muscles), or None
 
     def __post_init__(self):
         self.nodes = np.ascontiguousarray(self.nodes, dtype=np.float64)
         tets = np.asarray(self.tets)
         if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
-            raise SinewError(f"tets must be a non-empty (k, 4) array, got shape {tets.shape}",
-                             obj=self.name, stage=STAGE)
+            raise SinewError(
+                f"tets must be a non-empty (k, 4) array, got shape {tets.shape}", obj=self.name, stage=STAGE
+            )
         if not np.issubdtype(tets.dtype, np.integer):
             raise SinewError("tet node indices are not integers", obj=self.name, stage=STAGE)
         self.tets = np.ascontiguousarray(tets, dtype=np.int64)
-        self.node_sets = {str(k): np.unique(np.asarray(v, dtype=np.int64).reshape(-1))
-                          for k, v in self.node_sets.items()}
+        self.node_sets = {
+            str(k): np.unique(np.asarray(v, dtype=np.int64).reshape(-1)) for k, v in self.node_sets.items()
+        }
         self.check_structure()
         if self.tendon_elements is None:
             tendon = self.node_sets.get(TENDON)
-            self.tendon_elements = (np.zeros(0, np.int64) if tendon is None or self.role == "bone"
-                                    else elements_within(self.tets, tendon, len(self.nodes)))
+            self.tendon_elements = (
+                np.zeros(0, np.int64)
+                if tendon is None or self.role == "bone"
+                else elements_within(self.tets, tendon, len(self.nodes))
+            )
         self.tendon_elements = np.unique(np.asarray(self.tendon_elements, dtype=np.int64).reshape(-1))
         self._check_range(self.tendon_elements, len(self.tets), "tendon_elements")
         if self.fibres is not None:
             self.fibres = np.ascontiguousarray(self.fibres, dtype=np.float64)
             if self.fibres.shape != (len(self.tets), 3) or not np.isfinite(self.fibres).all():
-                raise SinewError(f"fibres must be a finite ({len(self.tets)}, 3) array, got shape "
-                                 f"{self.fibres.shape}", obj=self.name, stage=STAGE)
+                raise SinewError(
+                    f"fibres must be a finite ({len(self.tets)}, 3) array, got shape {self.fibres.shape}",
+                    obj=self.name,
+                    stage=STAGE,
+                )
 
     def _check_range(self, idx, n, what):
         if len(idx) and (idx[0] < 0 or idx[-1] >= n):  # idx is sorted
@@ -108,18 +119,15 @@ class Part:
     def check_structure(self) -> None:
         """Shapes, finiteness and index ranges; raises SinewError."""
         if self.role not in ROLES:
-            raise SinewError(f"unknown role {self.role!r} (one of {', '.join(ROLES)})",
-                             obj=self.name, stage=STAGE)
+            raise SinewError(f"unknown role {self.role!r} (one of {', '.join(ROLES)})", obj=self.name, stage=STAGE)
         if self.nodes.ndim != 2 or self.nodes.shape[1] != 3:
-            raise SinewError(f"nodes must be an (n, 3) array, got shape {self.nodes.shape}",
-                             obj=self.name, stage=STAGE)
+            raise SinewError(f"nodes must be an (n, 3) array, got shape {self.nodes.shape}", obj=self.name, stage=STAGE)
         if not np.isfinite(self.nodes).all():
             raise SinewError("nodes have NaN or infinite coordinates", obj=self.name, stage=STAGE)
         if self.tets.min() < 0 or self.tets.max() >= len(self.nodes):
-            raise SinewError(f"tet node indices out of range 0..{len(self.nodes) - 1}",
-                             obj=self.name, stage=STAGE)
+            raise SinewError(f"tet node indices out of range 0..{len(self.nodes) - 1}", obj=self.name, stage=STAGE)
         for key, idx in self.node_sets.items():
-            if key.startswith(ATTACHMENT) and not key[len(ATTACHMENT):]:
+            if key.startswith(ATTACHMENT) and not key[len(ATTACHMENT) :]:
                 raise SinewError(f"node set {key!r} names no bone", obj=self.name, stage=STAGE)
             self._check_range(idx, len(self.nodes), f"node set {key!r}")
 
@@ -130,8 +138,7 @@ class Part:
     @property
     def attachments(self) -> dict[str, np.ndarray]:
         """bone name -> local node indices, for the non-empty ``attachment:<bone>`` sets."""
-        return {k[len(ATTACHMENT):]: v for k, v in self.node_sets.items()
-                if k.startswith(ATTACHMENT) and len(v)}
+        return {k[len(ATTACHMENT) :]: v for k, v in self.node_sets.items() if k.startswith(ATTACHMENT) and len(v)}
 
     def inverted(self) -> int:
         """Number of tets with volume <= 0 (inverted or flat)."""
@@ -144,12 +151,12 @@ class FEModel:
     parts: list
     gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_MM_S2]))  # mm/s^2
     materials: dict = field(default_factory=lambda: dict(MATERIALS))  # role -> Material
-    interfaces: list = field(default_factory=list)   # core.interfaces.Interface, between parts of the model
-    muscle_material: str = "neo-Hookean"             # see MUSCLE_MATERIALS; anisotropic ones need Part.fibres
-    fibre_modulus: float = 0.0                       # MPa, extra small-strain stiffness along the fibres
-    bone_step: tuple = None                          # (bone part name, displacement (3,) mm): a second step
-    fibre_results: dict = field(default_factory=dict)      # muscle -> core.fibres.FibreResult
-    setup: dict = None                               # configure()'s record, for report.json
+    interfaces: list = field(default_factory=list)  # core.interfaces.Interface, between parts of the model
+    muscle_material: str = "neo-Hookean"  # see MUSCLE_MATERIALS; anisotropic ones need Part.fibres
+    fibre_modulus: float = 0.0  # MPa, extra small-strain stiffness along the fibres
+    bone_step: tuple = None  # (bone part name, displacement (3,) mm): a second step
+    fibre_results: dict = field(default_factory=dict)  # muscle -> core.fibres.FibreResult
+    setup: dict = None  # configure()'s record, for report.json
     setup_warnings: list = field(default_factory=list)
 
     @classmethod
@@ -179,8 +186,9 @@ class FEModel:
         safe = [safe_name(n).upper() for n in names]
         clash = sorted({n for n, s in zip(names, safe) if safe.count(s) > 1})
         if clash:
-            raise SinewError(f"part names collide once made solver-safe: {', '.join(clash)}",
-                             obj=self.name, stage=STAGE)
+            raise SinewError(
+                f"part names collide once made solver-safe: {', '.join(clash)}", obj=self.name, stage=STAGE
+            )
         g = np.asarray(self.gravity, dtype=np.float64)
         if g.shape != (3,) or not np.isfinite(g).all():
             raise SinewError("gravity must be a finite 3-vector", obj=self.name, stage=STAGE)
@@ -191,12 +199,14 @@ class FEModel:
                 raise SinewError(f"no material for role {p.role!r}", obj=p.name, stage=STAGE)
             bad = p.inverted()
             if bad:
-                raise SinewError(f"{bad} of {len(p.tets)} tets are inverted or flat (volume <= 0)",
-                                 obj=p.name, stage=STAGE)
-            for bone in (k[len(ATTACHMENT):] for k in p.node_sets if k.startswith(ATTACHMENT)):
+                raise SinewError(
+                    f"{bad} of {len(p.tets)} tets are inverted or flat (volume <= 0)", obj=p.name, stage=STAGE
+                )
+            for bone in (k[len(ATTACHMENT) :] for k in p.node_sets if k.startswith(ATTACHMENT)):
                 if bone not in bones:
-                    raise SinewError(f"attached to {bone!r}, which is not a bone part of the model",
-                                     obj=p.name, stage=STAGE)
+                    raise SinewError(
+                        f"attached to {bone!r}, which is not a bone part of the model", obj=p.name, stage=STAGE
+                    )
         if TENDON not in self.materials and any(len(p.tendon_elements) for p in self.parts):
             raise SinewError("tendon elements but no tendon material", obj=self.name, stage=STAGE)
 
@@ -208,8 +218,8 @@ class FEModel:
         for p in self.parts:
             keep = {}
             for k, v in p.node_sets.items():
-                if k.startswith(ATTACHMENT) and k[len(ATTACHMENT):] not in bones:
-                    dropped.append((p.name, k[len(ATTACHMENT):]))
+                if k.startswith(ATTACHMENT) and k[len(ATTACHMENT) :] not in bones:
+                    dropped.append((p.name, k[len(ATTACHMENT) :]))
                 else:
                     keep[k] = v
             parts.append(Part(p.name, p.role, p.nodes, p.tets, keep, p.tendon_elements, p.fibres))
@@ -237,8 +247,9 @@ class FEModel:
                 continue
             free = _unheld_pieces(p, held_used)
             if free:
-                problems[p.name] = (f"{free[0]} of {free[1]} connected pieces are not held by "
-                                    f"three non-collinear attachment nodes")
+                problems[p.name] = (
+                    f"{free[0]} of {free[1]} connected pieces are not held by three non-collinear attachment nodes"
+                )
         return problems
 
     def unconstrained_parts(self) -> list[str]:
@@ -287,13 +298,14 @@ def _unheld_pieces(part, held):
 @dataclass
 class Assembly:
     """Global numbering shared by every exporter (0-based here; files add 1)."""
+
     parts: list
-    nodes: np.ndarray       # (N, 3) float64
-    elements: np.ndarray    # (E, 4) int64 global node indices
+    nodes: np.ndarray  # (N, 3) float64
+    elements: np.ndarray  # (E, 4) int64 global node indices
     node_start: np.ndarray  # (P+1,) part i owns nodes node_start[i]:node_start[i+1]
     elem_start: np.ndarray  # (P+1,)
-    n_body: np.ndarray      # (P,) non-tendon elements of part i; its tendon elements follow
-    node_sets: list         # per part: key -> sorted global node indices
+    n_body: np.ndarray  # (P,) non-tendon elements of part i; its tendon elements follow
+    node_sets: list  # per part: key -> sorted global node indices
     unused_dropped: np.ndarray  # (P,) nodes used by no tet, left out
     node_maps: list = None  # per part: local node -> global node (-1: unused, dropped)
     elem_maps: list = None  # per part: local tet -> global element
@@ -326,18 +338,25 @@ def assemble(parts: Sequence[Part]) -> Assembly:
         dropped.append(int((~used).sum()))
         node_start.append(node_start[-1] + int(used.sum()))
         elem_start.append(elem_start[-1] + len(p.tets))
-    return Assembly(list(parts),
-                    np.concatenate(nodes) if nodes else np.zeros((0, 3)),
-                    np.concatenate(elements) if elements else np.zeros((0, 4), np.int64),
-                    np.array(node_start), np.array(elem_start), np.array(n_body, dtype=np.int64),
-                    sets, np.array(dropped, dtype=np.int64), node_maps, elem_maps)
+    return Assembly(
+        list(parts),
+        np.concatenate(nodes) if nodes else np.zeros((0, 3)),
+        np.concatenate(elements) if elements else np.zeros((0, 4), np.int64),
+        np.array(node_start),
+        np.array(elem_start),
+        np.array(n_body, dtype=np.int64),
+        sets,
+        np.array(dropped, dtype=np.int64),
+        node_maps,
+        elem_maps,
+    )
 
 
 def summarize(asm: Assembly) -> dict[str, dict]:
     """Per part: what the files hold -- counts, orientation and quality of the written arrays."""
     out = {}
     for i, p in enumerate(asm.parts):
-        el = asm.elements[asm.elem_start[i]:asm.elem_start[i + 1]]
+        el = asm.elements[asm.elem_start[i] : asm.elem_start[i + 1]]
         vol = tet_volumes(asm.nodes, el)
         dihedral, ratio = tet_element_quality(asm.nodes, el)
         out[p.name] = {
@@ -364,18 +383,25 @@ def _finite(x):
 @dataclass
 class ExportResult:
     """What one exporter wrote; ``as_dict()`` goes into report.json."""
+
     format: str
     path: str
     nodes: int
     elements: int
-    parts: dict            # name -> summarize() entry, for the parts in the file
-    left_out: dict         # name -> reason it is not in the file
+    parts: dict  # name -> summarize() entry, for the parts in the file
+    left_out: dict  # name -> reason it is not in the file
     notes: list = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
-        return {"format": self.format, "path": self.path, "nodes": self.nodes,
-                "elements": self.elements, "parts": self.parts, "left_out": self.left_out,
-                "notes": list(self.notes)}
+        return {
+            "format": self.format,
+            "path": self.path,
+            "nodes": self.nodes,
+            "elements": self.elements,
+            "parts": self.parts,
+            "left_out": self.left_out,
+            "notes": list(self.notes),
+        }
 
 
 def prepare_solver_model(model: FEModel) -> tuple[Assembly, dict[str, str]]:
@@ -384,8 +410,9 @@ def prepare_solver_model(model: FEModel) -> tuple[Assembly, dict[str, str]]:
     left_out = model.constraint_problems()
     parts = [p for p in model.parts if p.name not in left_out]
     if not parts:
-        raise SinewError("no part can be held still by a solver: every part is unconstrained",
-                         obj=model.name, stage=STAGE)
+        raise SinewError(
+            "no part can be held still by a solver: every part is unconstrained", obj=model.name, stage=STAGE
+        )
     return assemble(parts), left_out
 
 
@@ -411,7 +438,7 @@ def id_lines(ids: np.ndarray, per_line: int, sep: str, indent: str = "") -> list
 def format_rows(fmt: str, rows: np.ndarray, chunk: int = 65536) -> Iterator[str]:
     """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row."""
     for s in range(0, len(rows), chunk):
-        block = rows[s:s + chunk]
+        block = rows[s : s + chunk]
         yield (fmt * len(block)) % tuple(block.ravel().tolist())
 
 
@@ -445,14 +472,17 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
             before = grown.get((p.name, bone), (len(idx), len(idx)))[0]
             attachments.setdefault(p.name, {})[bone] = {"nodes": int(len(idx)), "nodes_in_hull": int(before)}
             if len(idx) < params["attachment_min_nodes"]:
-                warnings.append(f"{p.name}: its attachment to {bone} binds only {len(idx)} tet nodes (fewer than "
-                                f"attachment_min_nodes = {params['attachment_min_nodes']}): a weak hold")
+                warnings.append(
+                    f"{p.name}: its attachment to {bone} binds only {len(idx)} tet nodes (fewer than "
+                    f"attachment_min_nodes = {params['attachment_min_nodes']}): a weak hold"
+                )
     for p in model.parts:
         if p.role != "muscle":
             continue
         try:
-            fibres, _, result = muscle_fibres(p.nodes, p.tets, p.node_sets, up,
-                                              smoothing=params["fibre_smoothing"], name=p.name)
+            fibres, _, result = muscle_fibres(
+                p.nodes, p.tets, p.node_sets, up, smoothing=params["fibre_smoothing"], name=p.name
+            )
         except SinewError as err:
             warnings.append(f"{p.name}: no fibres: {err.message}")
             continue
@@ -465,11 +495,16 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     if params["bone_step_displacement"] > 0 and bones:
         lowest = min(bones, key=lambda b: float(b.nodes[np.unique(b.tets)].mean(axis=0) @ up))
         model.bone_step = (lowest.name, -float(params["bone_step_displacement"]) * up)
-    record = {"attachments": attachments,
-              "fibres": {k: v.as_dict() for k, v in model.fibre_results.items()},
-              "interfaces": [f.as_dict() for f in model.interfaces],
-              "bone_step": ({"bone": model.bone_step[0], "displacement_mm": [round(x, 6) for x in model.bone_step[1]]}
-                            if model.bone_step else None)}
+    record = {
+        "attachments": attachments,
+        "fibres": {k: v.as_dict() for k, v in model.fibre_results.items()},
+        "interfaces": [f.as_dict() for f in model.interfaces],
+        "bone_step": (
+            {"bone": model.bone_step[0], "displacement_mm": [round(x, 6) for x in model.bone_step[1]]}
+            if model.bone_step
+            else None
+        ),
+    }
     model.setup, model.setup_warnings = record, warnings
     return record, warnings
 
@@ -485,11 +520,11 @@ def attachment_binding(asm: Assembly) -> tuple[np.ndarray, int]:
         if not p.soft:
             continue
         for key, ids in asm.node_sets[i].items():
-            if not key.startswith(ATTACHMENT) or not len(ids) or key[len(ATTACHMENT):] not in index:
+            if not key.startswith(ATTACHMENT) or not len(ids) or key[len(ATTACHMENT) :] not in index:
                 continue
             fresh = ids[bone_of[ids] < 0]
             twice += len(ids) - len(fresh)
-            bone_of[fresh] = index[key[len(ATTACHMENT):]]
+            bone_of[fresh] = index[key[len(ATTACHMENT) :]]
     return bone_of, twice
 
 

@@ -19,6 +19,7 @@ need next), and fibre lines to show them.
    muscle, followed both ways in steps of half the median edge until they leave the mesh; a few
    hundred polylines per muscle for Blender.
 """
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,27 +33,33 @@ from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
 from .parameters import BY_NAME
 
-END_FRACTION = 0.05   # an inferred end: the nodes within 5 % of the muscle's length from its extreme
+END_FRACTION = 0.05  # an inferred end: the nodes within 5 % of the muscle's length from its extreme
 SMOOTHING = BY_NAME["fibre_smoothing"].default
 LINES = BY_NAME["fibre_lines"].default
 
 
 @dataclass
 class FibreResult:
-    origin: list              # node-set keys of the origin, or ["inferred"]
+    origin: list  # node-set keys of the origin, or ["inferred"]
     insertion: list
     origin_nodes: int
     insertion_nodes: int
-    mean_angle_deg: float     # between fibre and the origin -> insertion axis
+    mean_angle_deg: float  # between fibre and the origin -> insertion axis
     towards_insertion: float  # share of the volume whose fibre points from origin to insertion
-    fallback_elements: int    # tets that got the axis (no gradient)
+    fallback_elements: int  # tets that got the axis (no gradient)
     axis: list = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
-        return {"origin": self.origin, "insertion": self.insertion, "origin_nodes": self.origin_nodes,
-                "insertion_nodes": self.insertion_nodes, "mean_angle_deg": round(self.mean_angle_deg, 2),
-                "towards_insertion": round(self.towards_insertion, 4),
-                "fallback_elements": self.fallback_elements, "axis": [round(x, 4) for x in self.axis]}
+        return {
+            "origin": self.origin,
+            "insertion": self.insertion,
+            "origin_nodes": self.origin_nodes,
+            "insertion_nodes": self.insertion_nodes,
+            "mean_angle_deg": round(self.mean_angle_deg, 2),
+            "towards_insertion": round(self.towards_insertion, 4),
+            "fallback_elements": self.fallback_elements,
+            "axis": [round(x, 4) for x in self.axis],
+        }
 
 
 def _principal_axis(points):
@@ -60,8 +67,14 @@ def _principal_axis(points):
     return np.linalg.eigh(d.T @ d)[1][:, -1]
 
 
-def muscle_ends(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.ndarray], superior: np.ndarray, *,
-                name: str | None = None) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+def muscle_ends(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    node_sets: dict[str, np.ndarray],
+    superior: np.ndarray,
+    *,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
     """``(origin node indices, insertion node indices, origin keys, insertion keys)``."""
     used = np.unique(np.asarray(tets, dtype=np.int64))
     if len(used) < 4:
@@ -96,16 +109,17 @@ def muscle_ends(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.nda
 def _gradients(nodes, tets):
     """Per tet: gradients of the four barycentric functions (k, 4, 3) and volumes (k,)."""
     p = nodes[tets]
-    edges = p[:, 1:] - p[:, :1]                       # (k, 3, 3): rows are x_j - x_0
-    inv = np.linalg.inv(edges)                        # grad phi_j (j = 1..3) = column j-1
+    edges = p[:, 1:] - p[:, :1]  # (k, 3, 3): rows are x_j - x_0
+    inv = np.linalg.inv(edges)  # grad phi_j (j = 1..3) = column j-1
     g = np.empty((len(tets), 4, 3))
     g[:, 1:] = np.transpose(inv, (0, 2, 1))
     g[:, 0] = -g[:, 1:].sum(axis=1)
     return g, np.abs(np.linalg.det(edges)) / 6.0
 
 
-def laplace_fibres(nodes: np.ndarray, tets: np.ndarray, origin: np.ndarray, insertion: np.ndarray, *,
-                   smoothing: float = SMOOTHING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def laplace_fibres(
+    nodes: np.ndarray, tets: np.ndarray, origin: np.ndarray, insertion: np.ndarray, *, smoothing: float = SMOOTHING
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-tet unit fibre directions (k, 3) and the nodal Laplace solution u (n,)."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -142,9 +156,15 @@ def laplace_fibres(nodes: np.ndarray, tets: np.ndarray, origin: np.ndarray, inse
     return fibres, u, ~ok
 
 
-def muscle_fibres(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.ndarray], superior: np.ndarray, *,
-                  smoothing: float = SMOOTHING, name: str | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, FibreResult]:
+def muscle_fibres(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    node_sets: dict[str, np.ndarray],
+    superior: np.ndarray,
+    *,
+    smoothing: float = SMOOTHING,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, FibreResult]:
     """``(fibres (k, 3), u (n,), FibreResult)`` for one muscle part."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -158,14 +178,22 @@ def muscle_fibres(nodes: np.ndarray, tets: np.ndarray, node_sets: dict[str, np.n
     _, vol = _gradients(nodes, tets)
     cos = fibres @ axis
     angle = np.degrees(np.arccos(np.clip(np.abs(cos), 0.0, 1.0)))
-    result = FibreResult(o_keys, i_keys, int(len(origin)), int(len(insertion)),
-                         float((angle * vol).sum() / vol.sum()), float(vol[cos > 0].sum() / vol.sum()),
-                         int(fallback.sum()), axis.tolist())
+    result = FibreResult(
+        o_keys,
+        i_keys,
+        int(len(origin)),
+        int(len(insertion)),
+        float((angle * vol).sum() / vol.sum()),
+        float(vol[cos > 0].sum() / vol.sum()),
+        int(fallback.sum()),
+        axis.tolist(),
+    )
     return fibres, u, result
 
 
-def fibre_lines(nodes: np.ndarray, tets: np.ndarray, fibres: np.ndarray, *, count: int = LINES,
-                seed: int = 0) -> list[np.ndarray]:
+def fibre_lines(
+    nodes: np.ndarray, tets: np.ndarray, fibres: np.ndarray, *, count: int = LINES, seed: int = 0
+) -> list[np.ndarray]:
     """Up to ``count`` polylines (each an (m, 3) array, m >= 2) following the fibre field from
     seeds at random tets, both ways, until they leave the mesh."""
     nodes = np.asarray(nodes, dtype=np.float64)

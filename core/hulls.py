@@ -17,6 +17,7 @@ or have fewer than 4 vertices. Such a set is thickened first: along every princi
 which the points have (almost) no extent, copies at ``+-`` :data:`FLAT_THICKNESS` are added, so the
 hull is always a closed solid; the grow offset then works as usual. An empty set is an error.
 """
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
@@ -26,14 +27,15 @@ from .parameters import BY_NAME
 
 GROW_MM = BY_NAME["hull_grow"].default
 
-FLAT_THICKNESS = 1e-3       # mm, half-thickness given to a flat / linear / point set
-_FLAT_RELATIVE = 1e-6       # a principal extent below this fraction of the largest counts as flat
-_INSIDE_TOLERANCE = 1e-9    # mm; points on the hull surface count as inside
-_CHUNK = 1 << 20            # point-plane products evaluated per block (bounds memory)
+FLAT_THICKNESS = 1e-3  # mm, half-thickness given to a flat / linear / point set
+_FLAT_RELATIVE = 1e-6  # a principal extent below this fraction of the largest counts as flat
+_INSIDE_TOLERANCE = 1e-9  # mm; points on the hull surface count as inside
+_CHUNK = 1 << 20  # point-plane products evaluated per block (bounds memory)
 
 
-def region_hull(vertices: np.ndarray, indices: np.ndarray, *, grow: float = GROW_MM,
-                name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def region_hull(
+    vertices: np.ndarray, indices: np.ndarray, *, grow: float = GROW_MM, name: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Grown convex hull of ``vertices[indices]``: ``(hv (h,3) float64, hf (k,3) int64)``, outward faces.
 
     ``grow`` is the raw offset in mm (paper: lambda); 0 gives the plain hull.
@@ -80,7 +82,7 @@ def points_inside(hv: np.ndarray, hf: np.ndarray, points: np.ndarray) -> np.ndar
     candidates = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
     step = max(1, _CHUNK // max(len(n), 1))
     for start in range(0, len(candidates), step):
-        c = candidates[start:start + step]
+        c = candidates[start : start + step]
         mask[c] = (p[c] @ n.T - offset <= _INSIDE_TOLERANCE).all(axis=1)
     return mask
 
@@ -92,7 +94,7 @@ def _nearest_outside(hv, hf, points, count):
     excess = np.empty(len(p))
     step = max(1, _CHUNK // max(len(n), 1))
     for start in range(0, len(p), step):
-        excess[start:start + step] = (p[start:start + step] @ n.T - offset).max(axis=1)
+        excess[start : start + step] = (p[start : start + step] @ n.T - offset).max(axis=1)
     return np.argsort(excess, kind="stable")[:count]
 
 
@@ -121,20 +123,25 @@ def node_sets(nodes: np.ndarray, hulls: dict[str, list | tuple], *, min_nodes: i
 MIN_ATTACHMENT_NODES = 3
 
 
-def object_hulls(obj: SurfaceObject, *, vertices: np.ndarray | None = None,
-                 grow: float = GROW_MM) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+def object_hulls(
+    obj: SurfaceObject, *, vertices: np.ndarray | None = None, grow: float = GROW_MM
+) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """Hulls of one :class:`core.dataset.SurfaceObject`: ``{"attachment:<bone>": [..], "tendon": [..]}``.
 
     ``vertices``: the smoothed positions in file order (default: ``obj.vertices``).
     """
     v = obj.vertices if vertices is None else vertices
     if len(v) != len(obj.vertices):
-        raise SinewError(f"hulls need the vertex list in file order ({len(obj.vertices)} vertices), "
-                         f"got {len(v)}", obj=obj.name, stage="hulls")
+        raise SinewError(
+            f"hulls need the vertex list in file order ({len(obj.vertices)} vertices), got {len(v)}",
+            obj=obj.name,
+            stage="hulls",
+        )
     out = {}
     for att in obj.attachments:
-        out.setdefault(f"{ATTACHMENT_PREFIX}{att.bone}", []).append(region_hull(v, att.vertices, grow=grow,
-                                                                        name=obj.name))
+        out.setdefault(f"{ATTACHMENT_PREFIX}{att.bone}", []).append(
+            region_hull(v, att.vertices, grow=grow, name=obj.name)
+        )
     for tendon in obj.tendons:
         out.setdefault(TENDON_GROUP, []).append(region_hull(v, tendon, grow=grow, name=obj.name))
     return out
@@ -188,7 +195,6 @@ def _angle_weighted_normals(v, f):
     for k in range(3):
         a = v[f[:, (k + 1) % 3]] - v[f[:, k]]
         b = v[f[:, (k + 2) % 3]] - v[f[:, k]]
-        cos = np.einsum("ij,ij->i", a, b) / np.maximum(
-            np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
         np.add.at(vn, f[:, k], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * fn)
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)

@@ -26,6 +26,7 @@ The primary side (FEBio primary, CalculiX slave) is the soft one against a bone,
 with the smaller faces. Faces are local to their parts (node indices into ``Part.nodes``); the
 exporters map them to the shared numbering.
 """
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,8 +37,8 @@ from scipy.spatial import cKDTree
 from .tetmesh import TET_FACES, face_neighbour_pairs
 
 KINDS = ("sliding", "tied", "none")
-FACING_DEGREES = 60.0   # the normals of two facing faces are at least 180 - 60 degrees apart
-NEAREST = 8             # candidate faces of the other part per face (nearest centroids)
+FACING_DEGREES = 60.0  # the normals of two facing faces are at least 180 - 60 degrees apart
+NEAREST = 8  # candidate faces of the other part per face (nearest centroids)
 #: tissue pairs (sorted) -> the parameter naming their interface kind
 PAIR_PARAMETERS = {
     ("bone", "muscle"): "interface_muscle_bone",
@@ -62,10 +63,11 @@ def pair_kind(tissue_a: str, tissue_b: str, params: dict) -> str:
 @dataclass
 class Patch:
     """One side of an interface: boundary faces of one part (local node indices, outward)."""
+
     part: str
-    faces: np.ndarray      # (k, 3) local node indices
-    elements: np.ndarray   # (k,) local tet index of each face
-    sides: np.ndarray      # (k,) which face of that tet (row of core.tetmesh.TET_FACES)
+    faces: np.ndarray  # (k, 3) local node indices
+    elements: np.ndarray  # (k,) local tet index of each face
+    sides: np.ndarray  # (k,) which face of that tet (row of core.tetmesh.TET_FACES)
     area_mm2: float
 
     @property
@@ -76,40 +78,51 @@ class Patch:
 @dataclass
 class Interface:
     name: str
-    kind: str              # "sliding" or "tied"
-    primary: Patch         # FEBio primary, CalculiX slave: the soft side against a bone
+    kind: str  # "sliding" or "tied"
+    primary: Patch  # FEBio primary, CalculiX slave: the soft side against a bone
     secondary: Patch
-    gap_mm: float          # median distance from the primary faces to the secondary patch
+    gap_mm: float  # median distance from the primary faces to the secondary patch
     max_gap_mm: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
-        return {"name": self.name, "kind": self.kind, "primary": self.primary.part,
-                "secondary": self.secondary.part, "primary_faces": int(len(self.primary.faces)),
-                "secondary_faces": int(len(self.secondary.faces)),
-                "primary_area_mm2": round(self.primary.area_mm2, 2),
-                "secondary_area_mm2": round(self.secondary.area_mm2, 2), "gap_mm": round(self.gap_mm, 3),
-                "max_gap_mm": round(self.max_gap_mm, 3)}
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "primary": self.primary.part,
+            "secondary": self.secondary.part,
+            "primary_faces": int(len(self.primary.faces)),
+            "secondary_faces": int(len(self.secondary.faces)),
+            "primary_area_mm2": round(self.primary.area_mm2, 2),
+            "secondary_area_mm2": round(self.secondary.area_mm2, 2),
+            "gap_mm": round(self.gap_mm, 3),
+            "max_gap_mm": round(self.max_gap_mm, 3),
+        }
 
 
 @dataclass
 class _Boundary:
-    faces: np.ndarray       # (k, 3) local node indices, outward
-    elements: np.ndarray    # (k,) local tet indices
-    sides: np.ndarray       # (k,) row of TET_FACES
-    corners: np.ndarray     # (k, 3, 3) the faces' corner coordinates
+    faces: np.ndarray  # (k, 3) local node indices, outward
+    elements: np.ndarray  # (k,) local tet indices
+    sides: np.ndarray  # (k,) row of TET_FACES
+    corners: np.ndarray  # (k, 3, 3) the faces' corner coordinates
     centroids: np.ndarray
     normals: np.ndarray
     areas: np.ndarray
-    tissue: np.ndarray      # (k,) object array of tissue names
-    bound: np.ndarray       # (k,) all three nodes in attachment sets (bound to a bone already)
-    lo: np.ndarray          # bounding box
+    tissue: np.ndarray  # (k,) object array of tissue names
+    bound: np.ndarray  # (k,) all three nodes in attachment sets (bound to a bone already)
+    lo: np.ndarray  # bounding box
     hi: np.ndarray
-    reach: float            # largest distance from a face's centroid to its corners
+    reach: float  # largest distance from a face's centroid to its corners
     tree: cKDTree
 
 
-def boundary_of(nodes: np.ndarray, tets: np.ndarray, role: str, tendon_nodes: np.ndarray | None = None,
-                bound_nodes: np.ndarray | None = None) -> _Boundary:
+def boundary_of(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    role: str,
+    tendon_nodes: np.ndarray | None = None,
+    bound_nodes: np.ndarray | None = None,
+) -> _Boundary:
     """Boundary faces of a tet mesh with their tets, tet faces, geometry, tissue and whether they
     are bound already (all nodes in ``bound_nodes``)."""
     tets = np.asarray(tets, dtype=np.int64)
@@ -131,9 +144,21 @@ def boundary_of(nodes: np.ndarray, tets: np.ndarray, role: str, tendon_nodes: np
         bound = mark[faces].all(axis=1)
     centroids = p.mean(axis=1)
     reach = float(np.sqrt(((p - centroids[:, None]) ** 2).sum(axis=2).max())) if len(p) else 0.0
-    return _Boundary(faces, elements, sides, p, centroids, n / np.maximum(length, 1e-300)[:, None],
-                     0.5 * length, tissue, bound, p.reshape(-1, 3).min(axis=0), p.reshape(-1, 3).max(axis=0), reach,
-                     cKDTree(centroids))
+    return _Boundary(
+        faces,
+        elements,
+        sides,
+        p,
+        centroids,
+        n / np.maximum(length, 1e-300)[:, None],
+        0.5 * length,
+        tissue,
+        bound,
+        p.reshape(-1, 3).min(axis=0),
+        p.reshape(-1, 3).max(axis=0),
+        reach,
+        cKDTree(centroids),
+    )
 
 
 def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -232,8 +257,16 @@ def _pair_interfaces(side_a, side_b, params):
         if not second.any():
             continue
         name = f"{side_a[0].name}__{side_b[0].name}" + ("_tied" if kind == "tied" else "")
-        out.append(Interface(name, kind, _patch(side_a, first), _patch(side_b, second),
-                             float(np.median(side_a[2][1][first])), float(side_a[2][1][first].max())))
+        out.append(
+            Interface(
+                name,
+                kind,
+                _patch(side_a, first),
+                _patch(side_b, second),
+                float(np.median(side_a[2][1][first])),
+                float(side_a[2][1][first].max()),
+            )
+        )
     return out
 
 
@@ -272,7 +305,7 @@ def _face_components(faces, mask):
     return connected_components(graph, directed=False)[1]
 
 
-CAP_DEGREES = 60.0   # a tendon's end cap: its faces within this angle of pointing down
+CAP_DEGREES = 60.0  # a tendon's end cap: its faces within this angle of pointing down
 
 
 def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float) -> dict:
@@ -298,8 +331,11 @@ def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float) -> d
             if own is None:
                 own = boundary_of(p.nodes, p.tets, p.role, tendon)
                 lowest = float((p.nodes[np.unique(p.tets)] @ up).min())
-                cap = ((own.tissue == "tendon") & (own.normals @ -up > np.cos(np.radians(CAP_DEGREES)))
-                       & ((own.corners @ up).min(axis=1) <= lowest + band))
+                cap = (
+                    (own.tissue == "tendon")
+                    & (own.normals @ -up > np.cos(np.radians(CAP_DEGREES)))
+                    & ((own.corners @ up).min(axis=1) <= lowest + band)
+                )
             if not cap.any():
                 continue
             labels = _face_components(own.faces, cap)
@@ -309,6 +345,6 @@ def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float) -> d
             faces = own.faces[cap][np.isin(labels, touching)] if len(touching) else own.faces[cap]
             new = np.union1d(idx, faces.ravel())
             if len(new) > len(idx):
-                grown[(p.name, key[len("attachment:"):])] = (int(len(idx)), int(len(new)))
+                grown[(p.name, key[len("attachment:") :])] = (int(len(idx)), int(len(new)))
                 p.node_sets[key] = new
     return grown

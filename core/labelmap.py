@@ -15,6 +15,7 @@ whose inferior end is farther than ``labelmap_tendon_gap`` mm from every bone is
 for tendon generation towards the bone straight below it (``missing_tendon``). ``superior`` is
 the RAS +S axis (the affine puts every source into RAS+).
 """
+
 import csv
 import io
 import json
@@ -47,12 +48,48 @@ MAX_TABLE_BYTES = 16 << 20
 #: Gaussian (voxels) whose blurred mask places the vertices between voxel centres (see label_surface)
 BLUR_VOXELS = 0.8
 
-_BONES = ("tibia", "fibula", "talus", "calcaneus", "calcaneum", "femur", "patella", "pelvis", "hip", "ilium",
-          "ischium", "pubis", "sacrum", "coccyx", "navicular", "cuboid", "cuneiform", "metatarsal",
-          "metatarsals", "phalanx", "phalanges", "phalange", "hallux", "bone", "bones", "os", "coxae",
-          "vertebra", "vertebrae", "spine", "sesamoid")
-_KEYWORDS = (("cartilage", "cartilage"), ("meniscus", "cartilage"), ("ligament", "ligament"),
-             ("lig", "ligament"), ("tendon", "tendon"), ("achilles", "tendon"), ("aponeurosis", "tendon"))
+_BONES = (
+    "tibia",
+    "fibula",
+    "talus",
+    "calcaneus",
+    "calcaneum",
+    "femur",
+    "patella",
+    "pelvis",
+    "hip",
+    "ilium",
+    "ischium",
+    "pubis",
+    "sacrum",
+    "coccyx",
+    "navicular",
+    "cuboid",
+    "cuneiform",
+    "metatarsal",
+    "metatarsals",
+    "phalanx",
+    "phalanges",
+    "phalange",
+    "hallux",
+    "bone",
+    "bones",
+    "os",
+    "coxae",
+    "vertebra",
+    "vertebrae",
+    "spine",
+    "sesamoid",
+)
+_KEYWORDS = (
+    ("cartilage", "cartilage"),
+    ("meniscus", "cartilage"),
+    ("ligament", "ligament"),
+    ("lig", "ligament"),
+    ("tendon", "tendon"),
+    ("achilles", "tendon"),
+    ("aponeurosis", "tendon"),
+)
 
 
 def guess_role(name: str) -> str:
@@ -72,18 +109,18 @@ def guess_role(name: str) -> str:
 class Structure:
     name: str
     role: str
-    layer: int            # index into LabelMap.layers
-    value: int            # label value in that layer (a folder's files: any non-zero voxel)
-    towards: str = None   # a table's missing_tendon override
+    layer: int  # index into LabelMap.layers
+    value: int  # label value in that layer (a folder's files: any non-zero voxel)
+    towards: str = None  # a table's missing_tendon override
 
 
 @dataclass
 class LabelMap:
     name: str
-    layers: list          # 3-D integer arrays of one shape
-    affine: np.ndarray    # 4x4 voxel -> RAS mm
+    layers: list  # 3-D integer arrays of one shape
+    affine: np.ndarray  # 4x4 voxel -> RAS mm
     structures: list = field(default_factory=list)
-    problems: dict = field(default_factory=dict)   # name -> one line: left out
+    problems: dict = field(default_factory=dict)  # name -> one line: left out
     source_files: list = field(default_factory=list)
 
     @property
@@ -115,10 +152,12 @@ def read_label_table(path: Path | str) -> dict[int, dict]:
     path = Path(path)
     label = f"label table {path.name}"
     try:
-        data = path.read_bytes()[:MAX_TABLE_BYTES + 1]
+        data = path.read_bytes()[: MAX_TABLE_BYTES + 1]
     except OSError as err:
-        raise SinewError(f"{label}: cannot read it ({err.strerror})" if path.exists()
-                         else f"label table not found: {path}", stage=STAGE)
+        raise SinewError(
+            f"{label}: cannot read it ({err.strerror})" if path.exists() else f"label table not found: {path}",
+            stage=STAGE,
+        )
     if len(data) > MAX_TABLE_BYTES:
         raise SinewError(f"{label} is more than {MAX_TABLE_BYTES >> 20} MiB", stage=STAGE)
     try:
@@ -138,8 +177,9 @@ def read_label_table(path: Path | str) -> dict[int, dict]:
         elif isinstance(doc, list) and all(isinstance(r, dict) for r in doc):
             rows = doc
         else:
-            raise SinewError(f"{label}: expected an object value -> name, or a list of "
-                             '{"value", "name", "role"}', stage=STAGE)
+            raise SinewError(
+                f'{label}: expected an object value -> name, or a list of {{"value", "name", "role"}}', stage=STAGE
+            )
     else:
         delimiter = "\t" if "\t" in text else ","
         for line_no, cells in enumerate(csv.reader(io.StringIO(text), delimiter=delimiter), 1):
@@ -149,12 +189,14 @@ def read_label_table(path: Path | str) -> dict[int, dict]:
             if not re.fullmatch(r"[+-]?\d+", cells[0]):
                 if line_no == 1 or not rows:
                     continue  # a header line
-                raise SinewError(f"{label} line {line_no}: {one_line(repr(cells[0]), 30)} is not a label value",
-                                 stage=STAGE)
+                raise SinewError(
+                    f"{label} line {line_no}: {one_line(repr(cells[0]), 30)} is not a label value", stage=STAGE
+                )
             if len(cells) < 2 or not cells[1]:
                 raise SinewError(f"{label} line {line_no}: no name for label {cells[0]}", stage=STAGE)
-            rows.append({"value": cells[0], "name": cells[1], **({"role": cells[2]} if len(cells) > 2 and cells[2]
-                                                                 else {})})
+            rows.append(
+                {"value": cells[0], "name": cells[1], **({"role": cells[2]} if len(cells) > 2 and cells[2] else {})}
+            )
     table = {}
     for row in rows:
         value, name, role = row.get("value"), row.get("name"), row.get("role")
@@ -163,13 +205,17 @@ def read_label_table(path: Path | str) -> dict[int, dict]:
         except (TypeError, ValueError):
             value = None
         if value is None or value <= 0:
-            raise SinewError(f"{label}: label value {one_line(repr(row.get('value')), 30)} is not a positive "
-                             "integer", stage=STAGE)
+            raise SinewError(
+                f"{label}: label value {one_line(repr(row.get('value')), 30)} is not a positive integer", stage=STAGE
+            )
         if not isinstance(name, str) or not name.strip():
             raise SinewError(f"{label}: label {value} has no name", stage=STAGE)
         if role is not None and role not in ROLES:
-            raise SinewError(f"{label}: label {value} ({one_line(name, 40)}): unknown role "
-                             f"{one_line(repr(role), 30)} (one of {', '.join(ROLES)})", stage=STAGE)
+            raise SinewError(
+                f"{label}: label {value} ({one_line(name, 40)}): unknown role "
+                f"{one_line(repr(role), 30)} (one of {', '.join(ROLES)})",
+                stage=STAGE,
+            )
         if value in table:
             raise SinewError(f"{label}: label {value} is given twice", stage=STAGE)
         towards = row.get("missing_tendon")
@@ -199,14 +245,21 @@ def load_labelmap(path: Path | str, *, table: Path | str | None = None) -> Label
     problems, structures = {}, []
     layers = [data] if data.ndim == 3 else list(data)
     if data.ndim == 4 and not segments:
-        raise SinewError(f"{path.name}: a 4-D volume {data.shape} without 3D Slicer segment names; a label map "
-                         "is 3-D", stage=STAGE)
+        raise SinewError(
+            f"{path.name}: a 4-D volume {data.shape} without 3D Slicer segment names; a label map is 3-D", stage=STAGE
+        )
     if segments and table_file is None:
         entries = segments
     else:
-        rows = read_label_table(table_file) if table_file is not None else \
-            {int(v): {"name": f"label_{int(v)}", "role": None, "missing_tendon": None}
-             for v in np.unique(layers[0]) if v != 0}
+        rows = (
+            read_label_table(table_file)
+            if table_file is not None
+            else {
+                int(v): {"name": f"label_{int(v)}", "role": None, "missing_tendon": None}
+                for v in np.unique(layers[0])
+                if v != 0
+            }
+        )
         entries = [(row["name"], 0, value, row["role"], row["missing_tendon"]) for value, row in rows.items()]
     present = [set(np.unique(layer).tolist()) - {0} for layer in layers]
     named = [set() for _ in layers]
@@ -216,17 +269,26 @@ def load_labelmap(path: Path | str, *, table: Path | str | None = None) -> Label
             continue
         named[layer].add(value)
         if value not in present[layer]:
-            problems[entry_name] = (f"object {one_line(repr(entry_name), 120)}, stage {STAGE}: label {value} has no "
-                                    f"voxels in {path.name}")
+            problems[entry_name] = (
+                f"object {one_line(repr(entry_name), 120)}, stage {STAGE}: label {value} has no voxels in {path.name}"
+            )
             continue
         structures.append(Structure(entry_name, role or guess_role(entry_name), layer, value, towards))
     for layer, values in enumerate(present):
         for value in sorted(values - named[layer]):
             key = f"label {value}" + (f" (layer {layer})" if len(layers) > 1 else "")
-            problems[key] = (f"{key}, stage {STAGE}: label value {value} is not in the label table"
-                             f"{' ' + table_file.name if table_file else ''}: left out")
-    return LabelMap(name=name, layers=layers, affine=volume.affine, structures=structures, problems=problems,
-                    source_files=[path] + ([table_file] if table_file else []))
+            problems[key] = (
+                f"{key}, stage {STAGE}: label value {value} is not in the label table"
+                f"{' ' + table_file.name if table_file else ''}: left out"
+            )
+    return LabelMap(
+        name=name,
+        layers=layers,
+        affine=volume.affine,
+        structures=structures,
+        problems=problems,
+        source_files=[path] + ([table_file] if table_file else []),
+    )
 
 
 def _slicer_segments(header, filename):
@@ -239,8 +301,9 @@ def _slicer_segments(header, filename):
             layer = int(header.get(f"Segment{i}_Layer", i if f"Segment{i}_LabelValue" not in header else 0))
             value = int(header.get(f"Segment{i}_LabelValue", 1))
         except ValueError:
-            raise SinewError(f"{filename}: segment {i} ({one_line(name, 40)}) has an unreadable layer or label "
-                             "value", stage=STAGE)
+            raise SinewError(
+                f"{filename}: segment {i} ({one_line(name, 40)}) has an unreadable layer or label value", stage=STAGE
+            )
         out.append((name, layer, value, None, None))
     return out
 
@@ -261,8 +324,11 @@ def _load_folder(folder):
             if affine is None:
                 affine, shape = volume.affine, volume.data.shape
             elif volume.data.shape != shape or not np.allclose(volume.affine, affine, atol=1e-3):
-                raise SinewError(f"{file.name}: its grid (size {volume.data.shape}, affine) differs from "
-                                 f"{files[0].name}'s; all files must share one grid", stage=STAGE)
+                raise SinewError(
+                    f"{file.name}: its grid (size {volume.data.shape}, affine) differs from "
+                    f"{files[0].name}'s; all files must share one grid",
+                    stage=STAGE,
+                )
             if not volume.data.any():
                 raise SinewError(f"{file.name}: no voxels", stage=STAGE)
         except SinewError as err:
@@ -270,13 +336,17 @@ def _load_folder(folder):
             continue
         layers.append(volume.data)
         row = overrides.get(name, {})
-        structures.append(Structure(name, row.get("role") or guess_role(name), len(layers) - 1, None,
-                                    row.get("missing_tendon")))
+        structures.append(
+            Structure(name, row.get("role") or guess_role(name), len(layers) - 1, None, row.get("missing_tendon"))
+        )
     if not layers:
-        raise SinewError(f"{folder}: none of the {len(files)} NIfTI files could be read: "
-                         f"{next(iter(problems.values()))}", stage=STAGE)
-    return LabelMap(name=folder.name, layers=layers, affine=affine, structures=structures, problems=problems,
-                    source_files=files)
+        raise SinewError(
+            f"{folder}: none of the {len(files)} NIfTI files could be read: {next(iter(problems.values()))}",
+            stage=STAGE,
+        )
+    return LabelMap(
+        name=folder.name, layers=layers, affine=affine, structures=structures, problems=problems, source_files=files
+    )
 
 
 # ------------------------------------------------------------------------------ marching tetrahedra
@@ -316,8 +386,10 @@ def _case_tables():
         for t, tri in enumerate(tris):
             corner_in[case, t] = [i for i, _ in tri]
             corner_out[case, t] = [o for _, o in tri]
-    cube = np.array([[sum(((code >> int(_TETS[t, i])) & 1) << i for i in range(4)) for t in range(6)]
-                     for code in range(256)], dtype=np.int64)
+    cube = np.array(
+        [[sum(((code >> int(_TETS[t, i])) & 1) << i for i in range(4)) for t in range(6)] for code in range(256)],
+        dtype=np.int64,
+    )
     return corner_in, corner_out, count, cube
 
 
@@ -326,14 +398,15 @@ _CORNER_IN, _CORNER_OUT, _TRIANGLES, _CUBE_TETS = _case_tables()
 
 @dataclass
 class LabelSurface:
-    vertices: np.ndarray       # (n, 3) RAS mm
-    faces: np.ndarray          # (m, 3), outward
+    vertices: np.ndarray  # (n, 3) RAS mm
+    faces: np.ndarray  # (m, 3), outward
     outside_voxel: np.ndarray  # (n, 3) int: the voxel just outside the structure at each vertex
-    dropped_faces: int = 0     # faces of smaller separate pieces left out
+    dropped_faces: int = 0  # faces of smaller separate pieces left out
 
 
-def label_surface(mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int] = (0, 0, 0),
-                  blur: float = BLUR_VOXELS) -> LabelSurface:
+def label_surface(
+    mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int] = (0, 0, 0), blur: float = BLUR_VOXELS
+) -> LabelSurface:
     """The closed, outward-oriented surface of a boolean voxel mask, in the affine's world frame.
 
     Marching tetrahedra on the mask padded by one voxel (so a structure touching the volume's
@@ -351,12 +424,12 @@ def label_surface(mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int]
     # each cube's case: bit c set when its corner c is inside
     code = np.zeros(tuple(shape - 1), dtype=np.uint8)
     for c, (i, j, k) in enumerate(_CORNERS):
-        code |= padded[i:shape[0] - 1 + i, j:shape[1] - 1 + j, k:shape[2] - 1 + k].astype(np.uint8) << c
+        code |= padded[i : shape[0] - 1 + i, j : shape[1] - 1 + j, k : shape[2] - 1 + k].astype(np.uint8) << c
     cubes = np.flatnonzero((code != 0) & (code != 255))
     if len(cubes) == 0:
         raise SinewError("the structure has no voxels", stage=STAGE)
     cube_ijk = np.stack(np.unravel_index(cubes, code.shape), axis=1)
-    cases = _CUBE_TETS[code.reshape(-1)[cubes]].reshape(-1)   # (cubes * 6) tet cases
+    cases = _CUBE_TETS[code.reshape(-1)[cubes]].reshape(-1)  # (cubes * 6) tet cases
     rows = np.flatnonzero(_TRIANGLES[cases] > 0)
     base = (cube_ijk @ strides)[rows // 6]
     tet, case = rows % 6, cases[rows]
@@ -367,7 +440,7 @@ def label_surface(mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int]
         tet_t, case_t = tet[chosen][:, None], case[chosen]
         pieces_in.append(base[chosen][:, None] + corner_offsets[_TETS[tet_t, _CORNER_IN[case_t, t]]])
         pieces_out.append(base[chosen][:, None] + corner_offsets[_TETS[tet_t, _CORNER_OUT[case_t, t]]])
-    a = np.concatenate(pieces_in)   # (faces, 3) inside lattice point of each corner's edge
+    a = np.concatenate(pieces_in)  # (faces, 3) inside lattice point of each corner's edge
     b = np.concatenate(pieces_out)  # (faces, 3) outside lattice point
     keys = np.minimum(a, b) * inside.size + np.maximum(a, b)
     unique, inverse = np.unique(keys.reshape(-1), return_inverse=True)
@@ -396,8 +469,9 @@ def label_surface(mask: np.ndarray, affine: np.ndarray, *, offset: Sequence[int]
     if np.linalg.det(affine[:3, :3]) < 0:  # a mirroring affine turns outward into inward
         faces = faces[:, ::-1]
     faces, kept, dropped = _largest_piece(world, faces)
-    return LabelSurface(vertices=world[kept], faces=faces, outside_voxel=(out_ijk + shift.astype(int))[kept],
-                        dropped_faces=dropped)
+    return LabelSurface(
+        vertices=world[kept], faces=faces, outside_voxel=(out_ijk + shift.astype(int))[kept], dropped_faces=dropped
+    )
 
 
 def _largest_piece(vertices, faces):
@@ -417,6 +491,7 @@ def _largest_piece(vertices, faces):
 
 
 # ------------------------------------------------------------------------------ dataset
+
 
 @dataclass
 class LabelMapResult:
@@ -445,14 +520,21 @@ def labelmap_dataset(labelmap: LabelMap, params: dict | None = None) -> LabelMap
             ds.problems[structure.name] = str(err.with_context(obj=structure.name, stage=STAGE))
             continue
         extracted[structure.name] = (structure, surface)
-        notes[structure.name] = {"voxels": int(mask.sum()), "label": structure.value, "layer": structure.layer,
-                                 "dropped_faces": surface.dropped_faces}
+        notes[structure.name] = {
+            "voxels": int(mask.sum()),
+            "label": structure.value,
+            "layer": structure.layer,
+            "dropped_faces": surface.dropped_faces,
+        }
         if surface.dropped_faces:
-            ds.warnings.append(f"{structure.name}: {surface.dropped_faces} faces of separate small pieces "
-                               "(stray voxels) left out; the largest piece is kept")
+            ds.warnings.append(
+                f"{structure.name}: {surface.dropped_faces} faces of separate small pieces "
+                "(stray voxels) left out; the largest piece is kept"
+            )
     bones = {n: s for n, (st, s) in extracted.items() if st.role == "bone"}
     bone_distance = {name: _distance_near(labelmap, extracted[name][0], distance) for name in bones}
     from scipy.spatial import cKDTree
+
     bone_trees = {name: cKDTree(s.vertices) for name, s in bones.items()}
     for name, (structure, surface) in extracted.items():
         obj = SurfaceObject(name=name, role=structure.role, vertices=surface.vertices, faces=surface.faces)
@@ -501,7 +583,7 @@ def _distance_near(labelmap, structure, distance):
     grow = np.ceil(distance / labelmap.spacing).astype(int) + 1
     lo = np.maximum([b.start - g for b, g in zip(box, grow)], 0)
     hi = np.minimum([b.stop + g for b, g in zip(box, grow)], mask.shape)
-    sub = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    sub = mask[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     return lo, ndimage.distance_transform_edt(~sub, sampling=labelmap.spacing)
 
 
@@ -523,8 +605,9 @@ def _bone_below(end, bottom, bones, superior):
     return best
 
 
-def load_labelmap_dataset(path: Path | str, *, table: Path | str | None = None,
-                          params: dict | None = None) -> LabelMapResult:
+def load_labelmap_dataset(
+    path: Path | str, *, table: Path | str | None = None, params: dict | None = None
+) -> LabelMapResult:
     """:func:`load_labelmap` then :func:`labelmap_dataset`: the Dataset of a label map source, with
     ``dataset.labelmap`` the :class:`LabelMapResult` (for :func:`write_manifest`)."""
     result = labelmap_dataset(load_labelmap(path, table=table), params)
@@ -540,6 +623,7 @@ def write_manifest(result: LabelMapResult, folder: Path | str) -> Path:
     (folder / "surfaces").mkdir(parents=True, exist_ok=True)
     ds = result.dataset
     from .dataset import output_names
+
     files = output_names(ds.names)
     objects = []
     for obj in ds.objects:
@@ -551,11 +635,17 @@ def write_manifest(result: LabelMapResult, folder: Path | str) -> Path:
             entry["missing_tendon"] = {"towards": obj.missing_tendon}
         objects.append(entry)
     sources = ", ".join(p.name for p in result.labelmap.source_files[:3])
-    doc = {"format": FORMAT, "name": ds.name, "units": "mm", "superior": "+z",
-           "description": f"extracted from the label map {sources} (RAS+ mm): surfaces by marching "
-                          "tetrahedra, attachments where muscle voxels touch bone voxels",
-           "attachments_derived": "muscle surface vertices whose outside voxel lies within "
-                                  "labelmap_attachment_distance of a bone label", "objects": objects}
+    doc = {
+        "format": FORMAT,
+        "name": ds.name,
+        "units": "mm",
+        "superior": "+z",
+        "description": f"extracted from the label map {sources} (RAS+ mm): surfaces by marching "
+        "tetrahedra, attachments where muscle voxels touch bone voxels",
+        "attachments_derived": "muscle surface vertices whose outside voxel lies within "
+        "labelmap_attachment_distance of a bone label",
+        "objects": objects,
+    }
     path = folder / f"{output_names([ds.name])[ds.name]}.json"
     with atomic_write(path, "w") as fh:
         json.dump(doc, fh, indent=1)

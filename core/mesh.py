@@ -4,6 +4,7 @@ A surface is a pair ``(vertices, faces)``: ``vertices`` float64 (n, 3) in millim
 ``faces`` int64 (m, 3), counter-clockwise seen from outside (outward normals).
 Everything here is vectorised; nothing loops over vertices in Python.
 """
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,8 +14,9 @@ from scipy.sparse.csgraph import connected_components
 from .errors import SinewError
 
 
-def as_surface(vertices: np.ndarray, faces: np.ndarray, *, name: str | None = None,
-               stage: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def as_surface(
+    vertices: np.ndarray, faces: np.ndarray, *, name: str | None = None, stage: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate and convert to ``(float64 (n,3), int64 (m,3))``; raise SinewError on bad input."""
     v = np.asarray(vertices, dtype=np.float64)
     try:
@@ -60,10 +62,11 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @dataclass
 class Topology:
     """Edge-manifold diagnostics of a triangle surface."""
-    boundary_edges: int      # edges used by one face (holes)
-    nonmanifold_edges: int   # edges used by more than two faces
-    misoriented_edges: int   # interior edges whose two faces run the same way
-    components: int          # face-connected components
+
+    boundary_edges: int  # edges used by one face (holes)
+    nonmanifold_edges: int  # edges used by more than two faces
+    misoriented_edges: int  # interior edges whose two faces run the same way
+    components: int  # face-connected components
 
     @property
     def closed(self) -> bool:
@@ -86,10 +89,12 @@ def topology(faces: np.ndarray) -> Topology:
     n_forward = np.bincount(inv, weights=forward, minlength=len(edges)).astype(np.int64)
     interior = count == 2
     misoriented = int((interior & (n_forward != 1)).sum())
-    return Topology(boundary_edges=int((count == 1).sum()),
-                    nonmanifold_edges=int((count > 2).sum()),
-                    misoriented_edges=misoriented,
-                    components=int(face_components(f)[0]))
+    return Topology(
+        boundary_edges=int((count == 1).sum()),
+        nonmanifold_edges=int((count > 2).sum()),
+        misoriented_edges=misoriented,
+        components=int(face_components(f)[0]),
+    )
 
 
 def face_adjacency_matrix(faces: np.ndarray) -> sp.csr_matrix:
@@ -172,13 +177,19 @@ def remove_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.
 def summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, object]:
     """The ``surface`` record of report.json for one closed surface."""
     topo = topology(faces)
-    return {"vertices": int(len(vertices)), "faces": int(len(faces)),
-            "volume_mm3": signed_volume(vertices, faces), "closed": bool(topo.closed),
-            "oriented": bool(topo.oriented), "components": topo.components}
+    return {
+        "vertices": int(len(vertices)),
+        "faces": int(len(faces)),
+        "volume_mm3": signed_volume(vertices, faces),
+        "closed": bool(topo.closed),
+        "oriented": bool(topo.oriented),
+        "components": topo.components,
+    }
 
 
-def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *,
-                    skip_face: np.ndarray | None = None) -> np.ndarray:
+def winding_numbers(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, skip_face: np.ndarray | None = None
+) -> np.ndarray:
     """Generalised winding number of a triangle surface at points (van Oosterom-Strackee).
 
     ``skip_face`` (one face index per point, or -1) leaves that face out of the sum for that point.
@@ -188,19 +199,23 @@ def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     q = np.atleast_2d(np.asarray(points, dtype=np.float64))
     tri = v[f]
     out = np.empty(len(q))
-    chunk = max(1, 300_000 // max(len(f), 1))   # ~50 MB of temporaries per chunk
+    chunk = max(1, 300_000 // max(len(f), 1))  # ~50 MB of temporaries per chunk
     for s in range(0, len(q), chunk):
-        d = tri[None, :, :, :] - q[s:s + chunk, None, None, :]
+        d = tri[None, :, :, :] - q[s : s + chunk, None, None, :]
         length = np.linalg.norm(d, axis=3)
         a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
         la, lb, lc = length[:, :, 0], length[:, :, 1], length[:, :, 2]
         num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
-               + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
+        den = (
+            la * lb * lc
+            + np.einsum("pfi,pfi->pf", a, b) * lc
+            + np.einsum("pfi,pfi->pf", b, c) * la
+            + np.einsum("pfi,pfi->pf", c, a) * lb
+        )
         omega = 2.0 * np.arctan2(num, den)
         if skip_face is not None:
-            sk = np.asarray(skip_face)[s:s + chunk]
+            sk = np.asarray(skip_face)[s : s + chunk]
             rows = np.flatnonzero(sk >= 0)
             omega[rows, sk[rows]] = 0.0
-        out[s:s + chunk] = omega.sum(axis=1) / (4.0 * np.pi)
+        out[s : s + chunk] = omega.sum(axis=1) / (4.0 * np.pi)
     return out

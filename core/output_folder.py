@@ -8,6 +8,7 @@ files moved in (``report.json`` last) and the marker removed. A run killed on th
 either its temporary folder (removed and named by the next run) or the marker (named, and
 cleared by ``--force``). Nothing is ever written outside ``--out`` and that temporary folder.
 """
+
 import json
 import os
 import shutil
@@ -69,20 +70,26 @@ class OutputFolder:
             raise SinewError(f"--out {out} is an existing file, not a folder", stage=_STAGE)
         inside = [p for p in self.inputs if _is_within(p, out)]
         if inside:  # even with --force: a run never overwrites what it reads
-            raise SinewError(f"output folder {out} holds input files of this run ({inside[0].name}); "
-                             "choose another folder", stage=_STAGE)
+            raise SinewError(
+                f"output folder {out} holds input files of this run ({inside[0].name}); choose another folder",
+                stage=_STAGE,
+            )
         for folder in self._stagings():
             pid = _staging_pid(folder)
             if pid is not None and pid != os.getpid() and _alive(pid):
-                raise SinewError(f"another Sinew run (pid {pid}) is writing {out}; wait for it or choose "
-                                 "another folder", stage=_STAGE)
+                raise SinewError(
+                    f"another Sinew run (pid {pid}) is writing {out}; wait for it or choose another folder",
+                    stage=_STAGE,
+                )
         marker = out / MARKER
         if marker.exists() and not self.force:
-            raise SinewError(f"output folder {out} holds an interrupted run ({self._marker_text()}): its "
-                             "outputs are partial; use --force to replace them", stage=_STAGE)
+            raise SinewError(
+                f"output folder {out} holds an interrupted run ({self._marker_text()}): its "
+                "outputs are partial; use --force to replace them",
+                stage=_STAGE,
+            )
         if out.is_dir() and not self.force and self._foreign_or_old(out):
-            raise SinewError(f"output folder {out} exists and is not empty (use --force to overwrite)",
-                             stage=_STAGE)
+            raise SinewError(f"output folder {out} exists and is not empty (use --force to overwrite)", stage=_STAGE)
         for parent in out.parents:  # the first one that exists must be a folder
             if parent.exists():
                 if not parent.is_dir():
@@ -114,12 +121,15 @@ class OutputFolder:
             pid = _staging_pid(folder)
             if pid is None or pid == os.getpid() or not _alive(pid):
                 shutil.rmtree(folder, ignore_errors=True)
-                self.notes.append(f"an earlier run into {self.out} was interrupted (pid {pid}); removed its "
-                                  f"temporary folder {folder.name}")
+                self.notes.append(
+                    f"an earlier run into {self.out} was interrupted (pid {pid}); removed its "
+                    f"temporary folder {folder.name}"
+                )
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
-            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out.name}{_STAGING}{os.getpid()}-",
-                                                 dir=self.out.parent))
+            self.staging = Path(
+                tempfile.mkdtemp(prefix=f".{self.out.name}{_STAGING}{os.getpid()}-", dir=self.out.parent)
+            )
             umask = os.umask(0)
             os.umask(umask)
             self.staging.chmod(0o777 & ~umask)  # it becomes --out: a folder like mkdir makes

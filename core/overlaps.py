@@ -12,6 +12,7 @@ An object that no subtraction changed is returned as the very same arrays (verte
 attachment indices valid). A changed object comes back as manifold3d's output: closed and
 oriented, but with a new vertex order, so callers turn attachments into hulls first.
 """
+
 import copy
 import uuid
 from collections.abc import Callable, Sequence
@@ -23,8 +24,12 @@ import numpy as np
 from .errors import SinewError
 from .mesh import as_surface, signed_volume, vertex_normals, winding_numbers
 from .parameters import BY_NAME
-from .self_intersections import (clean_degenerate, find_self_intersections, remove_self_intersections,
-                                 subtract_by_region_growing)
+from .self_intersections import (
+    clean_degenerate,
+    find_self_intersections,
+    remove_self_intersections,
+    subtract_by_region_growing,
+)
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -56,12 +61,12 @@ def processing_order(objects: Sequence[tuple[str, str, float]]) -> list[str]:
 
 @dataclass
 class OverlapPair:
-    a: str                      # the object cut
-    b: str                      # the later object whose offset was subtracted
-    volume_before_mm3: float    # volume of (original a) ∩ b; None when manifold3d rejects a or b
-    volume_after_mm3: float     # volume of (a after this subtraction) ∩ b; None if not measurable
-    removed_mm3: float          # volume a lost in this subtraction
-    method: str                 # "manifold3d" | "region_growing" | "failed"
+    a: str  # the object cut
+    b: str  # the later object whose offset was subtracted
+    volume_before_mm3: float  # volume of (original a) ∩ b; None when manifold3d rejects a or b
+    volume_after_mm3: float  # volume of (a after this subtraction) ∩ b; None if not measurable
+    removed_mm3: float  # volume a lost in this subtraction
+    method: str  # "manifold3d" | "region_growing" | "failed"
     error: str = None
 
     def as_dict(self) -> dict[str, object]:
@@ -73,12 +78,12 @@ class OverlapObject:
     name: str
     role: str
     order: int
-    status: str                 # "unchanged" | "cut" | "pieces" | "removed" | "failed"
+    status: str  # "unchanged" | "cut" | "pieces" | "removed" | "failed"
     volume_before_mm3: float
     volume_after_mm3: float
-    pieces: int = 1             # pieces kept (all in one surface)
-    cavities: int = 0           # shells inside a kept piece (a later object enclosed by this one)
-    dropped_pieces: int = 0     # slivers below MIN_PIECE_VOLUME_MM3
+    pieces: int = 1  # pieces kept (all in one surface)
+    cavities: int = 0  # shells inside a kept piece (a later object enclosed by this one)
+    dropped_pieces: int = 0  # slivers below MIN_PIECE_VOLUME_MM3
     dropped_volume_mm3: float = 0.0
     crossings_cleaned: int = 0  # crossing sliver pairs the boolean left, removed afterwards
     error: str = None
@@ -91,8 +96,8 @@ class OverlapObject:
 class OverlapResult:
     offset_mm: float
     order: list
-    pairs: list = field(default_factory=list)     # [OverlapPair], one per subtraction run
-    objects: dict = field(default_factory=dict)   # name -> OverlapObject
+    pairs: list = field(default_factory=list)  # [OverlapPair], one per subtraction run
+    objects: dict = field(default_factory=dict)  # name -> OverlapObject
     pairs_considered: int = 0
     pairs_skipped_bbox: int = 0
 
@@ -110,18 +115,27 @@ class OverlapResult:
         return max(after, default=0.0)
 
     def as_dict(self) -> dict[str, object]:
-        return {"offset_mm": self.offset_mm, "order": list(self.order),
-                "pairs_considered": self.pairs_considered, "pairs_skipped_bbox": self.pairs_skipped_bbox,
-                "subtractions": self.subtractions, "failures": len(self.failures),
-                "max_volume_after_mm3": self.max_volume_after_mm3,
-                "pairs": [p.as_dict() for p in self.pairs],
-                "objects": {k: o.as_dict() for k, o in self.objects.items()}}
+        return {
+            "offset_mm": self.offset_mm,
+            "order": list(self.order),
+            "pairs_considered": self.pairs_considered,
+            "pairs_skipped_bbox": self.pairs_skipped_bbox,
+            "subtractions": self.subtractions,
+            "failures": len(self.failures),
+            "max_volume_after_mm3": self.max_volume_after_mm3,
+            "pairs": [p.as_dict() for p in self.pairs],
+            "objects": {k: o.as_dict() for k, o in self.objects.items()},
+        }
 
 
 def _manifold(v, f):
     """manifold3d solid in double precision, or ``(None, status name)`` if it rejects the mesh."""
-    solid = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
-                                  tri_verts=np.ascontiguousarray(f, dtype=np.uint32)))
+    solid = m3.Manifold(
+        m3.Mesh64(
+            vert_properties=np.ascontiguousarray(v, dtype=np.float64),
+            tri_verts=np.ascontiguousarray(f, dtype=np.uint32),
+        )
+    )
     status = solid.status()
     if status != m3.Error.NoError:
         return None, status.name
@@ -130,8 +144,10 @@ def _manifold(v, f):
 
 def _arrays(solid):
     mesh = solid.to_mesh64()
-    return (np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3].copy(),
-            np.asarray(mesh.tri_verts, dtype=np.int64).copy())
+    return (
+        np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3].copy(),
+        np.asarray(mesh.tri_verts, dtype=np.int64).copy(),
+    )
 
 
 def _boxes_touch(box_a, box_b):
@@ -193,8 +209,11 @@ class _Solid:
 
     def set_solid(self, solid: m3.Manifold) -> None:
         self.solid, self.rejected, self._v, self._f, self._from_arrays = solid, None, None, None, False
-        self.box = (_box(np.zeros((0, 3))) if solid.is_empty()
-                    else np.array(solid.bounding_box(), dtype=np.float64).reshape(2, 3))
+        self.box = (
+            _box(np.zeros((0, 3)))
+            if solid.is_empty()
+            else np.array(solid.bounding_box(), dtype=np.float64).reshape(2, 3)
+        )
 
     def set_arrays(self, v: np.ndarray, f: np.ndarray) -> None:
         self._v, self._f, self._from_arrays = v, f, True
@@ -226,10 +245,14 @@ def _fallback(a, b_offset):
     return (v, f), None
 
 
-def remove_overlaps(surfaces: dict[str, tuple[np.ndarray, np.ndarray]], roles: dict[str, str], *,
-                    offset: float = OFFSET_MM, min_piece_volume: float = MIN_PIECE_VOLUME_MM3,
-                    run_each: Callable[[Callable, list[dict]], list] | None = None
-                    ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], OverlapResult]:
+def remove_overlaps(
+    surfaces: dict[str, tuple[np.ndarray, np.ndarray]],
+    roles: dict[str, str],
+    *,
+    offset: float = OFFSET_MM,
+    min_piece_volume: float = MIN_PIECE_VOLUME_MM3,
+    run_each: Callable[[Callable, list[dict]], list] | None = None,
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], OverlapResult]:
     """Subtract later objects' offsets from earlier ones; returns ``(new_surfaces, OverlapResult)``.
 
     ``surfaces``: name -> (vertices, faces); ``roles``: name -> role. ``new_surfaces`` has every
@@ -252,16 +275,25 @@ def remove_overlaps(surfaces: dict[str, tuple[np.ndarray, np.ndarray]], roles: d
     run_id = uuid.uuid4().hex
     jobs = []
     for i, name_a in enumerate(order):
-        later = order[i + 1:]
+        later = order[i + 1 :]
         # the offset moves no vertex further than ``offset``: a later object whose grown box misses
         # this one cannot touch it, and is not even sent along
         near = [b for b in later if _boxes_touch(boxes[name_a], boxes[b] + [[-offset], [offset]])]
         result.pairs_considered += len(later)
         result.pairs_skipped_bbox += len(later) - len(near)
-        jobs.append({"run": run_id, "name": name_a, "role": roles[name_a], "index": i,
-                     "vertices": arrays[name_a][0], "faces": arrays[name_a][1],
-                     "later": [(b, *arrays[b]) for b in near], "offset": float(offset),
-                     "min_piece_volume": float(min_piece_volume)})
+        jobs.append(
+            {
+                "run": run_id,
+                "name": name_a,
+                "role": roles[name_a],
+                "index": i,
+                "vertices": arrays[name_a][0],
+                "faces": arrays[name_a][1],
+                "later": [(b, *arrays[b]) for b in near],
+                "offset": float(offset),
+                "min_piece_volume": float(min_piece_volume),
+            }
+        )
     if run_each is None:
         try:
             outputs = [subtract_later(job) for job in jobs]
@@ -335,8 +367,11 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
             after = 0.0 if within else _intersection_volume(a.solid, b.solid)
             pairs.append(OverlapPair(name_a, name_b, before, after, max(float(removed), 0.0), "manifold3d"))
             continue
-        rejected = (f"manifold3d rejects {name_a} ({a.rejected})" if a.solid is None
-                    else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})")
+        rejected = (
+            f"manifold3d rejects {name_a} ({a.rejected})"
+            if a.solid is None
+            else f"manifold3d rejects the offset of {name_b} ({b_offset.rejected})"
+        )
         volume_a = a.volume
         out, problem = _fallback(a, b_offset)
         if out is None:
@@ -344,12 +379,27 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
             continue
         a.set_arrays(*out)
         changed = True
-        pairs.append(OverlapPair(name_a, name_b, before, _intersection_volume(a.solid, b.solid),
-                                 max(float(volume_a - a.volume), 0.0), "region_growing",
-                                 None if a.solid is not None else
-                                 f"{rejected}; the result is not measurable with manifold3d"))
-    record = _finish(name_a, job["role"], job["index"], a, volume_before, changed, job["min_piece_volume"],
-                     any(p.method == "failed" for p in pairs))
+        pairs.append(
+            OverlapPair(
+                name_a,
+                name_b,
+                before,
+                _intersection_volume(a.solid, b.solid),
+                max(float(volume_a - a.volume), 0.0),
+                "region_growing",
+                None if a.solid is not None else f"{rejected}; the result is not measurable with manifold3d",
+            )
+        )
+    record = _finish(
+        name_a,
+        job["role"],
+        job["index"],
+        a,
+        volume_before,
+        changed,
+        job["min_piece_volume"],
+        any(p.method == "failed" for p in pairs),
+    )
     surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
     if record.status in ("cut", "pieces"):
         boolean_volume = record.volume_after_mm3
@@ -362,8 +412,15 @@ def failed_job(job: dict, error: str) -> tuple[None, dict, list[dict], int]:
     """What :func:`subtract_later` returns for a job that could not run (its worker crashed or
     hit a limit): the object fails with ``error``, unchanged, and the others go on."""
     volume = float(signed_volume(job["vertices"], job["faces"]))
-    record = OverlapObject(name=job["name"], role=job["role"], order=job["index"], status="failed",
-                           volume_before_mm3=volume, volume_after_mm3=volume, error=error)
+    record = OverlapObject(
+        name=job["name"],
+        role=job["role"],
+        order=job["index"],
+        status="failed",
+        volume_before_mm3=volume,
+        volume_after_mm3=volume,
+        error=error,
+    )
     return None, record.as_dict(), [], 0
 
 
@@ -440,8 +497,14 @@ def _finish(name, role, order, a, volume_before, changed, min_piece_volume, fail
     manifold3d's ``decompose`` gives every shell as its own solid, a cavity (a bone's offset
     subtracted from inside a muscle) as one of negative volume: a cavity goes with the piece that
     encloses it (kept or dropped with it), never on its own, else the muscle would come back solid."""
-    record = OverlapObject(name=name, role=role, order=order, status="unchanged",
-                           volume_before_mm3=float(volume_before), volume_after_mm3=float(volume_before))
+    record = OverlapObject(
+        name=name,
+        role=role,
+        order=order,
+        status="unchanged",
+        volume_before_mm3=float(volume_before),
+        volume_after_mm3=float(volume_before),
+    )
     if failed:
         record.status = "failed"
         record.error = "a subtraction could not run; see the pairs"

@@ -13,6 +13,7 @@ geometry is known analytically. Built-in segmentation-like defects:
 - attachments: muscle vertices within ``ATTACH_DISTANCE_MM`` of a bone's analytic surface, the
   way the real manifests were derived.
 """
+
 import numpy as np
 
 from .dataset import Attachment, Dataset, SurfaceObject
@@ -26,7 +27,7 @@ SOLEUS_BOTTOM_Z = 150.0
 SOLEUS_GAP_MM = SOLEUS_BOTTOM_Z - FOOT_TOP_Z
 TA_TIBIA_OVERLAP_MM = 4.0
 
-TIBIA = dict(start=(0, 0, 80), end=(0, 0, 420), radius=lambda t: (16 + 4 * t ** 3, 16 + 4 * t ** 3))
+TIBIA = dict(start=(0, 0, 80), end=(0, 0, 420), radius=lambda t: (16 + 4 * t**3, 16 + 4 * t**3))
 FIBULA = dict(start=(41, -20, 70), end=(41, -20, 400), radius=lambda t: (7.0, 7.0))
 CALCANEUS = dict(start=(14, -75, 22.5), end=(14, 25, 22.5), radius=lambda t: (22.5, 22.5))
 
@@ -39,8 +40,15 @@ def _frame(tangent):
     return u, np.cross(tangent, u)
 
 
-def swept_tube(centre: np.ndarray, radii: np.ndarray, *, segments: int = SEGMENTS, noise: float = 0.0,
-               rng: np.random.Generator | None = None, cap_rings: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def swept_tube(
+    centre: np.ndarray,
+    radii: np.ndarray,
+    *,
+    segments: int = SEGMENTS,
+    noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+    cap_rings: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed tube through the centreline points ``centre`` (k, 3) with elliptic radii (k, 2).
 
     Each end is closed by ``cap_rings`` rings on a half-ellipsoid and a pole vertex, so the
@@ -61,15 +69,19 @@ def swept_tube(centre: np.ndarray, radii: np.ndarray, *, segments: int = SEGMENT
     tangent = np.concatenate([np.repeat(tangent[:1], cap_rings, 0), tangent, np.repeat(tangent[-1:], cap_rings, 0)])
     u, w = _frame(tangent)
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
-    ring = (centre[:, None, :] + radii[:, None, 0:1] * np.cos(phi)[None, :, None] * u[:, None, :]
-            + radii[:, None, 1:2] * np.sin(phi)[None, :, None] * w[:, None, :])
+    ring = (
+        centre[:, None, :]
+        + radii[:, None, 0:1] * np.cos(phi)[None, :, None] * u[:, None, :]
+        + radii[:, None, 1:2] * np.sin(phi)[None, :, None] * w[:, None, :]
+    )
     if noise:  # radial noise, fading out towards the poles so the small cap rings cannot fold over
         fade = np.concatenate([np.cos(a[::-1]), np.ones(len(centre) - 2 * cap_rings), np.cos(a)])
         radial = ring - centre[:, None, :]
         amount = rng.normal(0, noise, ring.shape[:2]) * fade[:, None]
         ring += radial / np.linalg.norm(radial, axis=2, keepdims=True) * amount[..., None]
-    ends = np.array([head[0] - tangent[0] * depth0 * (1 - np.sin(a[-1])),
-                     tail[-1] + tangent[-1] * depth1 * (1 - np.sin(a[-1]))])
+    ends = np.array(
+        [head[0] - tangent[0] * depth0 * (1 - np.sin(a[-1])), tail[-1] + tangent[-1] * depth1 * (1 - np.sin(a[-1]))]
+    )
     k, s = len(centre), segments
     vertices = np.concatenate([ring.reshape(-1, 3), ends])
     idx = np.arange(k * s).reshape(k, s)
@@ -106,6 +118,7 @@ def _belly(t, r_max, r_min):
 def _distance_to_tube(points, centre, radii):
     """Distance of points to a straight circular tube surface (radius from the nearest ring)."""
     from scipy.spatial import cKDTree
+
     _, ring = cKDTree(centre).query(points)
     axis = centre[-1] - centre[0]
     axis /= np.linalg.norm(axis)
@@ -147,8 +160,10 @@ def make_phantom(seed: int = 0) -> Dataset:
         d = _distance_to_tube(verts, *axis_data)
         return np.flatnonzero((d < ATTACH_DISTANCE_MM) & (verts[:, 2] > zmin) & (verts[:, 2] < zmax))
 
-    sol_att = [Attachment("tibia", near(sol_v, tib_axis, zmin=250)),
-               Attachment("fibula", near(sol_v, fib_axis, zmin=250))]
+    sol_att = [
+        Attachment("tibia", near(sol_v, tib_axis, zmin=250)),
+        Attachment("fibula", near(sol_v, fib_axis, zmin=250)),
+    ]
     ta_att = [Attachment("tibia", near(ta_v, tib_axis, zmin=280))]
     gas_att = [Attachment("tibia", np.flatnonzero(gas_v[:, 2] > 420))]  # its femur is not in the phantom
     ta_tendon = [np.flatnonzero(ta_v[:, 2] < 135)]

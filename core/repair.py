@@ -26,6 +26,7 @@ What segmentations give, whatever their source: edges and vertices where two she
 Everything is vectorised except the per-loop ear clipping (vectorised within a loop) and the
 pairing of faces around edges whose sheets cross (rare; a short loop each).
 """
+
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -37,33 +38,37 @@ from .errors import SinewError
 from .parameters import defaults
 
 STAGE = "self_intersections"
-SEPARATION = 1e-2        # split vertex copies move this fraction of the median edge into their solid
+SEPARATION = 1e-2  # split vertex copies move this fraction of the median edge into their solid
 CUT_PREFIX = "cut:"
 DEFAULT = defaults()
 
 
 @dataclass
 class Cut:
-    name: str                 # "cut:1", "cut:2", ... from the top (largest z) down
-    area: float               # mm^2 of the cap
-    rim: np.ndarray           # (k, 3) positions of the rim, mm (the cap has no other vertices)
-    normal: list              # outward unit normal of the cap's plane
+    name: str  # "cut:1", "cut:2", ... from the top (largest z) down
+    area: float  # mm^2 of the cap
+    rim: np.ndarray  # (k, 3) positions of the rim, mm (the cap has no other vertices)
+    normal: list  # outward unit normal of the cap's plane
 
     def as_dict(self) -> dict[str, object]:
-        return {"name": self.name, "area_mm2": float(self.area), "rim_vertices": int(len(self.rim)),
-                "normal": [float(x) for x in self.normal]}
+        return {
+            "name": self.name,
+            "area_mm2": float(self.area),
+            "rim_vertices": int(len(self.rim)),
+            "normal": [float(x) for x in self.normal],
+        }
 
 
 @dataclass
 class RepairResult:
-    nonmanifold_edges: int = 0      # edges shared by more than two faces, split into sheets
-    vertices_split: int = 0         # vertices duplicated (ends of those edges, pinch points)
-    pinch_faces_removed: int = 0    # faces removed where a fan touches itself (holes then capped)
+    nonmanifold_edges: int = 0  # edges shared by more than two faces, split into sheets
+    vertices_split: int = 0  # vertices duplicated (ends of those edges, pinch points)
+    pinch_faces_removed: int = 0  # faces removed where a fan touches itself (holes then capped)
     holes_closed: int = 0
-    hole_area: float = 0.0          # mm^2 of all caps
-    cuts: list = field(default_factory=list)   # Cut per hole that is a cut of the field of view
+    hole_area: float = 0.0  # mm^2 of all caps
+    cuts: list = field(default_factory=list)  # Cut per hole that is a cut of the field of view
     pieces_dropped: int = 0
-    volume_dropped: float = 0.0     # mm^3 enclosed by the dropped pieces
+    volume_dropped: float = 0.0  # mm^3 enclosed by the dropped pieces
     pieces_kept: int = 0
 
     def as_dict(self) -> dict[str, object]:
@@ -75,17 +80,28 @@ class RepairResult:
     def report_lines(self) -> list[str]:
         lines = []
         if self.nonmanifold_edges or self.vertices_split:
-            lines.append(f"split {self.nonmanifold_edges} non-manifold edges and {self.vertices_split} "
-                         "vertices into manifold sheets"
-                         + (f" ({self.pinch_faces_removed} faces removed where a fan touched itself)"
-                            if self.pinch_faces_removed else ""))
+            lines.append(
+                f"split {self.nonmanifold_edges} non-manifold edges and {self.vertices_split} "
+                "vertices into manifold sheets"
+                + (
+                    f" ({self.pinch_faces_removed} faces removed where a fan touched itself)"
+                    if self.pinch_faces_removed
+                    else ""
+                )
+            )
         if self.holes_closed:
-            lines.append(f"closed {self.holes_closed} holes ({self.hole_area:.1f} mm^2)"
-                         + (f", {len(self.cuts)} of them cuts of the scan kept as "
-                            + ", ".join(c.name for c in self.cuts) if self.cuts else ""))
+            lines.append(
+                f"closed {self.holes_closed} holes ({self.hole_area:.1f} mm^2)"
+                + (
+                    f", {len(self.cuts)} of them cuts of the scan kept as " + ", ".join(c.name for c in self.cuts)
+                    if self.cuts
+                    else ""
+                )
+            )
         if self.pieces_dropped:
-            lines.append(f"dropped {self.pieces_dropped} small pieces ({self.volume_dropped:.1f} mm^3), "
-                         f"kept {self.pieces_kept}")
+            lines.append(
+                f"dropped {self.pieces_dropped} small pieces ({self.volume_dropped:.1f} mm^3), kept {self.pieces_kept}"
+            )
         return lines
 
 
@@ -122,8 +138,7 @@ def _pair_half_edges(v, f, he, inv, count):
     ref = d[first][group]
     ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-300)
     # angle about the edge from the group's first face, in [0, 2 pi): the cyclic order from it
-    angle = np.mod(np.arctan2(np.einsum("ij,ij->i", d, np.cross(axis, ref)), np.einsum("ij,ij->i", d, ref)),
-                   2 * np.pi)
+    angle = np.mod(np.arctan2(np.einsum("ij,ij->i", d, np.cross(axis, ref)), np.einsum("ij,ij->i", d, ref)), 2 * np.pi)
     angle[first] = -1.0
     srt = np.lexsort((angle, group))
     hs, group = hs[srt], group[srt]
@@ -147,7 +162,7 @@ def _pair_half_edges(v, f, he, inv, count):
     if len(irregular):
         sheet_size = _sheet_sizes(mate, len(f))
         for g in irregular:
-            _match_around_edge(mate, hs[first[g]:first[g] + k[g]], opens[first[g]:first[g] + k[g]], sheet_size)
+            _match_around_edge(mate, hs[first[g] : first[g] + k[g]], opens[first[g] : first[g] + k[g]], sheet_size)
     return mate, int(len(many))
 
 
@@ -270,8 +285,9 @@ def _split_once(v, f):
     near = np.flatnonzero(np.isin(out_f, moved).any(axis=1))
     fn = mesh.face_normals(out_v, out_f[near], unit=False)
     corner = out_f[near].ravel()
-    vn = np.stack([np.bincount(corner, weights=np.repeat(fn[:, k], 3), minlength=len(out_v)) for k in range(3)],
-                  axis=1)[moved]
+    vn = np.stack(
+        [np.bincount(corner, weights=np.repeat(fn[:, k], 3), minlength=len(out_v)) for k in range(3)], axis=1
+    )[moved]
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
     step = SEPARATION * float(np.median(np.linalg.norm(v[he[:, 1]] - v[he[:, 0]], axis=1)))
     out_v[moved] -= step * vn
@@ -310,8 +326,10 @@ def boundary_loops(faces: np.ndarray, edge_of_half_edge: np.ndarray | None = Non
     except KeyError:
         raise SinewError("cannot close holes: boundary is not a set of simple loops", stage=STAGE)
     n_loops, which = connected_components(
-        sp.coo_matrix((np.ones(len(succ)), (np.arange(len(succ)), succ)), shape=(len(succ),) * 2), directed=True,
-        connection="weak")
+        sp.coo_matrix((np.ones(len(succ)), (np.arange(len(succ)), succ)), shape=(len(succ),) * 2),
+        directed=True,
+        connection="weak",
+    )
     loops = []
     for k in range(n_loops):
         start = int(np.flatnonzero(which == k)[0])
@@ -331,15 +349,16 @@ def _plane_frame(points):
     centre = points.mean(axis=0)
     d = points - centre
     vec = np.linalg.eigh(d.T @ d)[1]
-    return centre, vec[:, 2], vec[:, 1], vec[:, 0]   # centre, in-plane u, v, normal
+    return centre, vec[:, 2], vec[:, 1], vec[:, 0]  # centre, in-plane u, v, normal
 
 
 def _cross2(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def ear_clip(points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.ndarray | None = None,
-             width: int = 0) -> np.ndarray:
+def ear_clip(
+    points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.ndarray | None = None, width: int = 0
+) -> np.ndarray:
     """Triangles (n-2, 3) of indices into a counter-clockwise polygon, best ear first.
 
     ``ids`` (vertex id per polygon corner) and ``edge_keys`` (sorted ``lo * width + hi`` keys of
@@ -363,12 +382,14 @@ def ear_clip(points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.
         if len(reflex):
             r = q[reflex][None, :, :]
             a, b, c = prv[:, None, :], q[:, None, :], nxt[:, None, :]
-            inside = ((_cross2(b - a, r - a) >= 0) & (_cross2(c - b, r - b) >= 0)
-                      & (_cross2(a - c, r - c) >= 0))
+            inside = (_cross2(b - a, r - a) >= 0) & (_cross2(c - b, r - b) >= 0) & (_cross2(a - c, r - c) >= 0)
             # the triangle's own corners are not "inside"
             n = len(idx)
-            own = (reflex[None, :] == (np.arange(n)[:, None] - 1) % n) | \
-                  (reflex[None, :] == (np.arange(n)[:, None] + 1) % n) | (reflex[None, :] == np.arange(n)[:, None])
+            own = (
+                (reflex[None, :] == (np.arange(n)[:, None] - 1) % n)
+                | (reflex[None, :] == (np.arange(n)[:, None] + 1) % n)
+                | (reflex[None, :] == np.arange(n)[:, None])
+            )
             ear &= ~(inside & ~own).any(axis=1)
         e1, e2, e3 = nxt - q, prv - nxt, q - prv
         l1, l2, l3 = (np.linalg.norm(e, axis=1) for e in (e1, e2, e3))
@@ -391,9 +412,15 @@ def ear_clip(points2d: np.ndarray, ids: np.ndarray | None = None, edge_keys: np.
     return np.asarray(tris, dtype=np.int64)
 
 
-def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = DEFAULT["cut_flatness"],
-              cut_min_area: float = DEFAULT["cut_min_area"], edges: np.ndarray | None = None,
-              edge_of_half_edge: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, RepairResult]:
+def cap_holes(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    cut_flatness: float = DEFAULT["cut_flatness"],
+    cut_min_area: float = DEFAULT["cut_min_area"],
+    edges: np.ndarray | None = None,
+    edge_of_half_edge: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, RepairResult]:
     """Cap every boundary loop of a vertex-manifold surface (see the module notes).
 
     A loop is a cut of the field of view when its rim is planar (within ``cut_flatness`` of its
@@ -413,7 +440,7 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
     width = int(max(f.max(), 0)) + 1
     edge_keys = np.sort(edges[:, 0] * width + edges[:, 1])
     for loop in boundary_loops(f, edge_of_half_edge):
-        ring = loop[::-1]                       # the cap runs against the surface's boundary
+        ring = loop[::-1]  # the cap runs against the surface's boundary
         pts = v[ring]
         centre, u, w, normal = _plane_frame(pts)
         xy = np.stack([(pts - centre) @ u, (pts - centre) @ w], axis=1)
@@ -436,7 +463,7 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, *, cut_flatness: float = 
         caps.append(tri)
         area = mesh.surface_area(np.vstack([v] + [np.asarray(extra).reshape(-1, 3)]), tri)
         res.hole_area += area
-        tolerance = cut_flatness * float(np.sqrt((xy ** 2).sum(axis=1).mean()))
+        tolerance = cut_flatness * float(np.sqrt((xy**2).sum(axis=1).mean()))
         flat = float(np.abs((pts - centre) @ normal).max())
         if area >= cut_min_area and flat <= tolerance and float(((v[used] - centre) @ normal).max()) <= tolerance:
             cuts.append(Cut("", area, pts.copy(), normal.tolist()))
@@ -474,7 +501,7 @@ def orient_consistently(faces: np.ndarray, pairs: np.ndarray | None = None) -> t
     he = mesh.edges_of(f)
     fa, fb = pair_he[:, 0] // 3, pair_he[:, 1] // 3
     same_way = he[pair_he[:, 0], 0] == he[pair_he[:, 1], 0]  # both faces run the edge a->b
-    if not same_way.any():                  # already consistent
+    if not same_way.any():  # already consistent
         return f, 0
     # node x: face x kept, node m + x: face x flipped.  Faces running an edge opposite ways agree
     # as (kept, kept) or (flipped, flipped); the same way, as (kept, flipped) or (flipped, kept)
@@ -498,8 +525,9 @@ def orient_consistently(faces: np.ndarray, pairs: np.ndarray | None = None) -> t
     return f, int(flip.sum())
 
 
-def piece_volumes(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def piece_volumes(
+    vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(label per face, |enclosed volume| per face component)`` of a closed oriented surface;
     ``pairs``: :func:`_edge_pairs` of the faces."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -513,8 +541,9 @@ def piece_volumes(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray | N
     return label, np.abs(vol)
 
 
-def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float, pairs: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, int, float, int, float]:
+def drop_small_pieces(
+    vertices: np.ndarray, faces: np.ndarray, min_volume: float, pairs: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, int, float, int, float]:
     """Drop closed components enclosing less than ``min_volume`` mm^3 (never the largest), and
     those enclosing nothing (below 1e-6 of the largest).
 
@@ -534,11 +563,16 @@ def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_volume: float
 # ----------------------------------------------------------------------------------------------
 
 
-def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool = DEFAULT["close_holes"],
-                   min_piece_volume: float = DEFAULT["min_piece_volume"],
-                   cut_flatness: float = DEFAULT["cut_flatness"], cut_min_area: float = DEFAULT["cut_min_area"],
-                   name: str | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, RepairResult, int]:
+def repair_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    close_holes: bool = DEFAULT["close_holes"],
+    min_piece_volume: float = DEFAULT["min_piece_volume"],
+    cut_flatness: float = DEFAULT["cut_flatness"],
+    cut_min_area: float = DEFAULT["cut_min_area"],
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, RepairResult, int]:
     """Split non-manifold edges/vertices, close holes, orient, drop small pieces.
 
     Returns ``(v, f, result, faces_reoriented)``: a closed, edge-manifold, consistently oriented
@@ -550,14 +584,19 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
     res = RepairResult(nonmanifold_edges=edges_split, vertices_split=vertices_split, pinch_faces_removed=pinch_faces)
     count = np.bincount(inv)
     if (count == 1).any() and not close_holes:
-        raise SinewError(f"surface is open ({int((count == 1).sum())} boundary edges); close "
-                         "the holes first or pass close_holes=True", obj=name, stage=STAGE)
+        raise SinewError(
+            f"surface is open ({int((count == 1).sum())} boundary edges); close "
+            "the holes first or pass close_holes=True",
+            obj=name,
+            stage=STAGE,
+        )
     for _ in range(6):
         if not (count == 1).any():
             break
         try:
-            v, f, holes = cap_holes(v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edges=edges,
-                                    edge_of_half_edge=inv)
+            v, f, holes = cap_holes(
+                v, f, cut_flatness=cut_flatness, cut_min_area=cut_min_area, edges=edges, edge_of_half_edge=inv
+            )
         except SinewError as err:
             raise err.with_context(obj=name)
         res.holes_closed += holes.holes_closed
@@ -574,17 +613,25 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray, *, close_holes: bool
             res.pinch_faces_removed += p
             count = np.bincount(inv)
     if (count != 2).any():
-        raise SinewError(f"could not repair the surface into a closed manifold ({int((count == 1).sum())} open, "
-                         f"{int((count > 2).sum())} non-manifold edges left)", obj=name, stage=STAGE)
-    pairs = _edge_pairs(f, inv)     # orientation keeps the edges: one pairing for both steps
+        raise SinewError(
+            f"could not repair the surface into a closed manifold ({int((count == 1).sum())} open, "
+            f"{int((count > 2).sum())} non-manifold edges left)",
+            obj=name,
+            stage=STAGE,
+        )
+    pairs = _edge_pairs(f, inv)  # orientation keeps the edges: one pairing for both steps
     try:
         f, flipped = orient_consistently(f, pairs)
     except SinewError as err:
         raise err.with_context(obj=name)
     v, f, res.pieces_dropped, res.volume_dropped, res.pieces_kept, largest = drop_small_pieces(
-        v, f, min_piece_volume, pairs)
+        v, f, min_piece_volume, pairs
+    )
     size = float(np.ptp(v[f].reshape(-1, 3), axis=0).max())
-    if largest <= 1e-9 * size ** 3:
-        raise SinewError("the surface encloses no volume (a sheet, not a solid); segment the structure "
-                         "as a closed surface", obj=name, stage=STAGE)
+    if largest <= 1e-9 * size**3:
+        raise SinewError(
+            "the surface encloses no volume (a sheet, not a solid); segment the structure as a closed surface",
+            obj=name,
+            stage=STAGE,
+        )
     return v, f, res, flipped

@@ -37,6 +37,7 @@ on the distance to the input cannot tell that from a good result: the cuneiform 
 at most 0.25 equivalent-sphere radii from its input, the gemellus inferior at the default N=1000
 0.23 (mean 0.074 and 0.080).
 """
+
 import time
 from dataclasses import asdict, dataclass
 
@@ -137,7 +138,7 @@ def _volume_polynomial(v, f, direction, apex):
     over the faces (the enclosed volume when the surface is closed)."""
     coefficients = np.zeros(4)
     for first in range(0, len(f), FACE_BLOCK):
-        block = f[first:first + FACE_BLOCK]
+        block = f[first : first + FACE_BLOCK]
         a, b, c = (v[block[:, k]] - apex for k in range(3))
         wa, wb, wc = (direction[block[:, k]] for k in range(3))
         bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
@@ -145,15 +146,21 @@ def _volume_polynomial(v, f, direction, apex):
         coefficients[2] += np.einsum("ij,ij->", wa, bc) + np.einsum("ij,ij->", wb, ca) + np.einsum("ij,ij->", wc, ab)
         del bc, ca, ab
         wbc, wca = _cross(wb, wc), _cross(wc, wa)
-        coefficients[1] += (np.einsum("ij,ij->", a, wbc) + np.einsum("ij,ij->", b, wca)
-                            + np.einsum("ij,ij->", c, _cross(wa, wb)))
+        coefficients[1] += (
+            np.einsum("ij,ij->", a, wbc) + np.einsum("ij,ij->", b, wca) + np.einsum("ij,ij->", c, _cross(wa, wb))
+        )
         coefficients[0] += np.einsum("ij,ij->", wa, wbc)
     return coefficients / 6.0
 
 
 def _cone_volume(v, f, apex):
-    return float(sum(np.einsum("ij,ij->", v[block[:, 0]] - apex, _cross(v[block[:, 1]] - apex, v[block[:, 2]] - apex))
-                     for block in (f[i:i + FACE_BLOCK] for i in range(0, len(f), FACE_BLOCK))) / 6.0)
+    return float(
+        sum(
+            np.einsum("ij,ij->", v[block[:, 0]] - apex, _cross(v[block[:, 1]] - apex, v[block[:, 2]] - apex))
+            for block in (f[i : i + FACE_BLOCK] for i in range(0, len(f), FACE_BLOCK))
+        )
+        / 6.0
+    )
 
 
 def _offset_for_volume(v, f, direction, apex, target):
@@ -192,12 +199,21 @@ def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
     return out, np.linalg.norm(out - v_out, axis=1), uniform
 
 
-def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, *, lam: float = LAMBDA, mu: float = MU,
-                  iterations: int = ITERATIONS, fixed: np.ndarray | None = None, subset: np.ndarray | None = None,
-                  keep_volume: bool = KEEP_VOLUME, volume_warning_percent: float = VOLUME_WARNING_PERCENT,
-                  max_volume_change_percent: float = MAX_VOLUME_CHANGE_PERCENT,
-                  max_volume_growth_percent: float = MAX_VOLUME_GROWTH_PERCENT,
-                  name: str | None = None) -> tuple[np.ndarray, SmoothResult]:
+def taubin_smooth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    lam: float = LAMBDA,
+    mu: float = MU,
+    iterations: int = ITERATIONS,
+    fixed: np.ndarray | None = None,
+    subset: np.ndarray | None = None,
+    keep_volume: bool = KEEP_VOLUME,
+    volume_warning_percent: float = VOLUME_WARNING_PERCENT,
+    max_volume_change_percent: float = MAX_VOLUME_CHANGE_PERCENT,
+    max_volume_growth_percent: float = MAX_VOLUME_GROWTH_PERCENT,
+    name: str | None = None,
+) -> tuple[np.ndarray, SmoothResult]:
     """Smooth a triangle surface; returns ``(new_vertices, SmoothResult)``.
 
     ``fixed``: vertices that stay in place (indices or a boolean mask).
@@ -240,15 +256,22 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, *, lam: float = LAMBD
     taubin_change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
     if not np.isfinite(out).all() or abs(taubin_change) > max_volume_change_percent:
         what = "collapsed" if taubin_change < 0 else "blew up"
-        raise SinewError(f"smoothing {what}: {iterations} λ|μ iterations took the volume from {vol0:.3g} to "
-                         f"{vol1:.3g} mm³ ({taubin_change:+.1f} %, more than the {max_volume_change_percent:g} % "
-                         "allowed); use fewer iterations (smooth_iterations) or a finer surface",
-                         obj=name, stage="smooth")
+        raise SinewError(
+            f"smoothing {what}: {iterations} λ|μ iterations took the volume from {vol0:.3g} to "
+            f"{vol1:.3g} mm³ ({taubin_change:+.1f} %, more than the {max_volume_change_percent:g} % "
+            "allowed); use fewer iterations (smooth_iterations) or a finer surface",
+            obj=name,
+            stage="smooth",
+        )
     if taubin_change > max_volume_growth_percent:
-        raise SinewError(f"smoothing distorted the shape: {iterations} λ|μ iterations grew the volume by "
-                         f"{taubin_change:+.1f} % (more than the {max_volume_growth_percent:g} % allowed, "
-                         "smooth_max_volume_growth; run that long, Taubin's filter amplifies the lowest "
-                         "frequencies); use fewer iterations (smooth_iterations)", obj=name, stage="smooth")
+        raise SinewError(
+            f"smoothing distorted the shape: {iterations} λ|μ iterations grew the volume by "
+            f"{taubin_change:+.1f} % (more than the {max_volume_growth_percent:g} % allowed, "
+            "smooth_max_volume_growth; run that long, Taubin's filter amplifies the lowest "
+            "frequencies); use fewer iterations (smooth_iterations)",
+            obj=name,
+            stage="smooth",
+        )
     restore = (0.0, 0.0, 0.0)
     if keep_volume and vol0 and len(rows) and iterations:
         # the same apex as signed_volume's for the input, so that the target is vol0
@@ -256,22 +279,40 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, *, lam: float = LAMBD
         average = mean_op if len(rows) == n else sp.diags(1.0 / np.maximum(degree, 1)) @ adjacency
         kept = _give_back_volume(v, out, f, movable, average, apex, vol0)
         if kept is None:
-            raise SinewError(f"smoothing could not keep the volume ({taubin_change:+.1f} % after the λ|μ "
-                             "iterations and no offset along the normals restores it); use fewer iterations "
-                             "(smooth_iterations) or turn smooth_keep_volume off", obj=name, stage="smooth")
+            raise SinewError(
+                f"smoothing could not keep the volume ({taubin_change:+.1f} % after the λ|μ "
+                "iterations and no offset along the normals restores it); use fewer iterations "
+                "(smooth_iterations) or turn smooth_keep_volume off",
+                obj=name,
+                stage="smooth",
+            )
         out, offset, uniform = kept
         restore = (float(offset[rows].mean()), float(offset.max()), float(uniform))
         vol1 = _cone_volume(out, f, apex)
     change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
     warning = None
     if abs(change) > volume_warning_percent:
-        warning = (f"volume changed by {change:+.2f} % (> {volume_warning_percent:g} %): "
-                   f"the mesh is coarse for {iterations} iterations")
+        warning = (
+            f"volume changed by {change:+.2f} % (> {volume_warning_percent:g} %): "
+            f"the mesh is coarse for {iterations} iterations"
+        )
     disp = np.linalg.norm(out - v, axis=1)
-    return out, SmoothResult(iterations=int(iterations), lam=float(lam), mu=float(mu),
-                             moved_vertices=int((disp > 0).sum()), max_displacement_mm=float(disp.max(initial=0)),
-                             volume_before_mm3=vol0, volume_after_mm3=vol1, volume_change_percent=float(change),
-                             vertices=int(n), faces=len(f), seconds=time.perf_counter() - start,
-                             warning=warning, keep_volume=bool(keep_volume),
-                             taubin_volume_change_percent=float(taubin_change), restore_mean_mm=restore[0],
-                             restore_max_mm=restore[1], restore_uniform_mm=restore[2])
+    return out, SmoothResult(
+        iterations=int(iterations),
+        lam=float(lam),
+        mu=float(mu),
+        moved_vertices=int((disp > 0).sum()),
+        max_displacement_mm=float(disp.max(initial=0)),
+        volume_before_mm3=vol0,
+        volume_after_mm3=vol1,
+        volume_change_percent=float(change),
+        vertices=int(n),
+        faces=len(f),
+        seconds=time.perf_counter() - start,
+        warning=warning,
+        keep_volume=bool(keep_volume),
+        taubin_volume_change_percent=float(taubin_change),
+        restore_mean_mm=restore[0],
+        restore_max_mm=restore[1],
+        restore_uniform_mm=restore[2],
+    )

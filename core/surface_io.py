@@ -4,6 +4,7 @@ Attachment indices in a manifest point into the file's vertex list, so the reade
 merge, reorder or drop vertices (unlike most importers). Writers go through a temporary
 name and a rename, so a file is never half-written.
 """
+
 import errno
 import stat
 import struct
@@ -14,9 +15,24 @@ import numpy as np
 from .atomic import atomic_write
 from .errors import SinewError
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 
 
 #: refuse before reading: more vertices or faces than this (the whole left leg has 1 M triangles),
@@ -41,8 +57,10 @@ def _checked_file(path):
     if not stat.S_ISREG(info.st_mode):
         raise SinewError(f"surface {path} is not a regular file")
     if info.st_size > MAX_FILE_BYTES:
-        raise SinewError(f"surface file {path.name} is {info.st_size / 2**30:.1f} GiB, more than the "
-                         f"{MAX_FILE_BYTES / 2**30:.0f} GiB a surface may have")
+        raise SinewError(
+            f"surface file {path.name} is {info.st_size / 2**30:.1f} GiB, more than the "
+            f"{MAX_FILE_BYTES / 2**30:.0f} GiB a surface may have"
+        )
     return info.st_size
 
 
@@ -92,8 +110,9 @@ def _read_ply(path):
         head = fh.read(_HEADER_BYTES)
         end = head.find(b"end_header")
         if not head.startswith(b"ply") or end < 0:
-            raise SinewError(f"{path.name} is not a PLY file (no 'ply' ... 'end_header' in its first "
-                             f"{_HEADER_BYTES // 1024} KiB)")
+            raise SinewError(
+                f"{path.name} is not a PLY file (no 'ply' ... 'end_header' in its first {_HEADER_BYTES // 1024} KiB)"
+            )
         body_start = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
         try:
             header = head[:end].decode("ascii").splitlines()
@@ -102,8 +121,9 @@ def _read_ply(path):
         fmt_words = header[1].split() if len(header) > 1 else []
         fmt = fmt_words[1] if len(fmt_words) > 1 and fmt_words[0] == "format" else None
         if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-            raise SinewError(f"{path.name}: the second header line must be 'format ascii|binary_little_endian|"
-                             "binary_big_endian 1.0'")
+            raise SinewError(
+                f"{path.name}: the second header line must be 'format ascii|binary_little_endian|binary_big_endian 1.0'"
+            )
         elements = []  # [name, count, [(prop_name, dtype) or (prop_name, count_t, item_t)]]
         for line in header[2:]:
             words = line.split()
@@ -126,8 +146,7 @@ def _read_ply(path):
 def _read_exactly(fh, size, what, filename):
     data = fh.read(size)
     if len(data) < size:
-        raise SinewError(f"{filename}: the header promises {size} bytes of {what} but the file ends after "
-                         f"{len(data)}")
+        raise SinewError(f"{filename}: the header promises {size} bytes of {what} but the file ends after {len(data)}")
     return data
 
 
@@ -143,8 +162,9 @@ def _read_ply_binary(fh, elements, order, filename):
     for name, count, props in elements:
         if all(len(p) == 2 for p in props):
             dt = np.dtype([(p[0], order + p[1]) for p in props])
-            arr = np.frombuffer(_read_exactly(fh, dt.itemsize * count, f"element {name!r}", filename),
-                                dtype=dt, count=count)
+            arr = np.frombuffer(
+                _read_exactly(fh, dt.itemsize * count, f"element {name!r}", filename), dtype=dt, count=count
+            )
             if name == "vertex":
                 _vertex_columns(props, filename)
                 vertices = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
@@ -154,7 +174,7 @@ def _read_ply_binary(fh, elements, order, filename):
             dt = np.dtype([("n", order + count_t), ("idx", order + item_t, (3,))])
             data = fh.read(dt.itemsize * count)
             if len(data) < dt.itemsize * count:
-                first = np.frombuffer(data[:dt["n"].itemsize], dtype=order + count_t)
+                first = np.frombuffer(data[: dt["n"].itemsize], dtype=order + count_t)
                 if len(first) and first[0] != 3:
                     raise _not_triangles(first)
                 raise SinewError(f"{filename}: the header promises {count} faces but the file ends before them")
@@ -179,7 +199,7 @@ def _read_ply_ascii(body, elements, filename):
         raise SinewError(f"{filename}: the header promises {needed} data lines but the file has {len(lines)}")
     vertices, faces, at = None, None, 0
     for name, count, props in elements:
-        rows = [line.split() for line in lines[at:at + count]]
+        rows = [line.split() for line in lines[at : at + count]]
         at += count
         if name == "vertex":
             ix = _vertex_columns(props, filename)
@@ -221,7 +241,7 @@ def _read_off(path):
     at = 4
     if len(words) < at + 3 * n_v:
         raise SinewError(f"{path.name}: the header promises {n_v} vertices but the file ends before them")
-    v = np.array(words[at:at + 3 * n_v], dtype=np.float64).reshape(-1, 3)
+    v = np.array(words[at : at + 3 * n_v], dtype=np.float64).reshape(-1, 3)
     at += 3 * n_v
     faces, sizes = [], []
     for _ in range(n_f):
@@ -229,7 +249,7 @@ def _read_off(path):
             raise SinewError(f"{path.name}: the header promises {n_f} faces but the file ends before them")
         k = int(words[at])
         sizes.append(k)
-        faces.append([int(x) for x in words[at + 1:at + 1 + min(k, 3)]])
+        faces.append([int(x) for x in words[at + 1 : at + 1 + min(k, 3)]])
         at += 1 + k
     if sizes and set(sizes) != {3}:
         raise _not_triangles(np.array(sizes))
@@ -246,8 +266,10 @@ def _read_stl(path):
         try:
             text = data.decode("ascii")
         except UnicodeDecodeError:
-            raise SinewError(f"{path.name} is neither a binary STL (its header says {n} triangles, "
-                             f"{84 + 50 * n} bytes; the file has {len(data)}) nor an ASCII STL")
+            raise SinewError(
+                f"{path.name} is neither a binary STL (its header says {n} triangles, "
+                f"{84 + 50 * n} bytes; the file has {len(data)}) nor an ASCII STL"
+            )
         nums = [line.split()[1:4] for line in text.splitlines() if line.strip().startswith("vertex")]
         if len(nums) % 3:
             raise SinewError(f"{path.name}: {len(nums)} vertex lines, not a multiple of 3")
@@ -265,9 +287,11 @@ def write_ply(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> None
     """Binary little-endian PLY with float32 coordinates (like the input data)."""
     v = np.asarray(vertices, dtype="<f4")
     f = np.asarray(faces, dtype="<i4")
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment written by Sinew\n"
-              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        f"ply\nformat binary_little_endian 1.0\ncomment written by Sinew\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     rec = np.empty(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     rec["n"] = 3
     rec["idx"] = f

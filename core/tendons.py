@@ -45,6 +45,7 @@ of the loop and the gap rows are appended. Output faces start with the input fac
 (a face the plane splits keeps one piece there; ``split_faces``), then the other pieces of the
 split faces, then the gap faces.
 """
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,26 +79,26 @@ _CUT_WINDOW_MM = 1.0
 
 @dataclass
 class TendonResult:
-    status: str                     # "generated" | "already_reaches"
-    tendon_vertices: np.ndarray     # moved vertices + moved loop + gap rows (output indices)
+    status: str  # "generated" | "already_reaches"
+    tendon_vertices: np.ndarray  # moved vertices + moved loop + gap rows (output indices)
     foot_attachment_vertices: np.ndarray  # moved vertices within ATTACHMENT_BAND_MM of the foot top
-    bottom_faces: np.ndarray        # the moved part's faces (output indices)
-    gap_faces: np.ndarray           # the wall's faces (appended last)
-    split_faces: np.ndarray         # input faces the cut plane split (their first piece stays there)
-    rows: np.ndarray                # (n_rows, loop) vertex indices, row 0 = the loop on the muscle
-    row_spacing_mm: float           # measured mean distance between consecutive rows along superior
+    bottom_faces: np.ndarray  # the moved part's faces (output indices)
+    gap_faces: np.ndarray  # the wall's faces (appended last)
+    split_faces: np.ndarray  # input faces the cut plane split (their first piece stays there)
+    rows: np.ndarray  # (n_rows, loop) vertex indices, row 0 = the loop on the muscle
+    row_spacing_mm: float  # measured mean distance between consecutive rows along superior
     row_spacing_min_mm: float
     row_spacing_max_mm: float
-    row_step_max_mm: float          # largest 3-D distance between corresponding vertices of two rows
-    length_mm: float                # mean length of the wall from the muscle's border to the cap
-    moved_mm: float                 # how far the bottom moved along -superior
-    gap_to_bone_mm: float           # lowest point minus foot top, along superior (0 = touching)
-    cut_height_mm: float            # height of the cut plane along superior
-    region_faces_grown: int         # the paper's bottom region (θ growth), all below the cut
-    islands_absorbed: int           # faces above the cut enclosed by the moved part (a dimple)
+    row_step_max_mm: float  # largest 3-D distance between corresponding vertices of two rows
+    length_mm: float  # mean length of the wall from the muscle's border to the cap
+    moved_mm: float  # how far the bottom moved along -superior
+    gap_to_bone_mm: float  # lowest point minus foot top, along superior (0 = touching)
+    cut_height_mm: float  # height of the cut plane along superior
+    region_faces_grown: int  # the paper's bottom region (θ growth), all below the cut
+    islands_absorbed: int  # faces above the cut enclosed by the moved part (a dimple)
     theta_deg: float
-    end_scale: float                # transverse scale of the last row and the cap (1 = the paper's prism)
-    end_width_mm: float             # largest extent of the last row across (transverse plane)
+    end_scale: float  # transverse scale of the last row and the cap (1 = the paper's prism)
+    end_width_mm: float  # largest extent of the last row across (transverse plane)
     smooth: dict = field(default_factory=dict)
 
     @property
@@ -105,17 +106,30 @@ class TendonResult:
         return np.concatenate([self.bottom_faces, self.gap_faces])
 
     def as_dict(self) -> dict[str, object]:
-        return {"status": self.status, "tendon_vertices": int(len(self.tendon_vertices)),
-                "foot_attachment_vertices": int(len(self.foot_attachment_vertices)),
-                "bottom_faces": int(len(self.bottom_faces)), "gap_faces": int(len(self.gap_faces)),
-                "split_faces": int(len(self.split_faces)), "rows": int(len(self.rows)),
-                "loop_vertices": int(self.rows.shape[1]) if self.rows.size else 0,
-                "row_spacing_mm": self.row_spacing_mm, "row_spacing_min_mm": self.row_spacing_min_mm,
-                "row_spacing_max_mm": self.row_spacing_max_mm, "row_step_max_mm": self.row_step_max_mm,
-                "length_mm": self.length_mm, "moved_mm": self.moved_mm, "gap_to_bone_mm": self.gap_to_bone_mm,
-                "cut_height_mm": self.cut_height_mm, "region_faces_grown": self.region_faces_grown,
-                "islands_absorbed": self.islands_absorbed, "theta_deg": self.theta_deg,
-                "end_scale": self.end_scale, "end_width_mm": self.end_width_mm, "smooth": self.smooth}
+        return {
+            "status": self.status,
+            "tendon_vertices": int(len(self.tendon_vertices)),
+            "foot_attachment_vertices": int(len(self.foot_attachment_vertices)),
+            "bottom_faces": int(len(self.bottom_faces)),
+            "gap_faces": int(len(self.gap_faces)),
+            "split_faces": int(len(self.split_faces)),
+            "rows": int(len(self.rows)),
+            "loop_vertices": int(self.rows.shape[1]) if self.rows.size else 0,
+            "row_spacing_mm": self.row_spacing_mm,
+            "row_spacing_min_mm": self.row_spacing_min_mm,
+            "row_spacing_max_mm": self.row_spacing_max_mm,
+            "row_step_max_mm": self.row_step_max_mm,
+            "length_mm": self.length_mm,
+            "moved_mm": self.moved_mm,
+            "gap_to_bone_mm": self.gap_to_bone_mm,
+            "cut_height_mm": self.cut_height_mm,
+            "region_faces_grown": self.region_faces_grown,
+            "islands_absorbed": self.islands_absorbed,
+            "theta_deg": self.theta_deg,
+            "end_scale": self.end_scale,
+            "end_width_mm": self.end_width_mm,
+            "smooth": self.smooth,
+        }
 
 
 def _unit(superior):
@@ -150,8 +164,9 @@ def superior_from_tibia(vertices: np.ndarray) -> np.ndarray:
     return axis
 
 
-def bottom_region(vertices: np.ndarray, faces: np.ndarray, superior: np.ndarray,
-                  theta_deg: float = THETA_DEG) -> np.ndarray:
+def bottom_region(
+    vertices: np.ndarray, faces: np.ndarray, superior: np.ndarray, theta_deg: float = THETA_DEG
+) -> np.ndarray:
     """The paper's F_bottom as a boolean face mask: faces around the lowest vertex, grown through
     adjacent faces whose normal is within ``theta_deg`` of ``-superior``."""
     v, f = vertices, faces
@@ -193,8 +208,8 @@ def _split(v, f, height, cut):
     inv = inv.reshape(-1)
     t = (cut - height[edges[:, 0]]) / (height[edges[:, 1]] - height[edges[:, 0]])
     points = v[edges[:, 0]] + t[:, None] * (v[edges[:, 1]] - v[edges[:, 0]])
-    p = len(v) + inv[:len(split)]   # on edge a-b
-    q = len(v) + inv[len(split):]   # on edge c-a
+    p = len(v) + inv[: len(split)]  # on edge a-b
+    q = len(v) + inv[len(split) :]  # on edge c-a
     out_f = f.copy()
     out_f[split] = np.stack([a, p, q], 1)
     out_f = np.vstack([out_f, np.stack([p, b, c], 1), np.stack([p, c, q], 1)])
@@ -240,11 +255,21 @@ def _moving_part(f, below, lowest, adj):
     return part, len(islands), border
 
 
-def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height: float, superior: np.ndarray,
-                    theta_deg: float = THETA_DEG, row_spacing: float = ROW_SPACING_MM, end_scale: float = END_SCALE,
-                    min_end_width: float = MIN_END_WIDTH_MM, smooth_iterations: int = SMOOTH_ITERATIONS,
-                    attachment_band: float = ATTACHMENT_BAND_MM, check_intersections: bool = True,
-                    name: str | None = None) -> tuple[np.ndarray, np.ndarray, TendonResult]:
+def generate_tendon(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    foot_top_height: float,
+    superior: np.ndarray,
+    theta_deg: float = THETA_DEG,
+    row_spacing: float = ROW_SPACING_MM,
+    end_scale: float = END_SCALE,
+    min_end_width: float = MIN_END_WIDTH_MM,
+    smooth_iterations: int = SMOOTH_ITERATIONS,
+    attachment_band: float = ATTACHMENT_BAND_MM,
+    check_intersections: bool = True,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, TendonResult]:
     """Extrude the muscle's bottom down to ``foot_top_height``; returns ``(v, f, TendonResult)``.
 
     A muscle whose lowest point is already at or below the foot's top is returned unchanged
@@ -267,21 +292,44 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
         raise SinewError(f"the tendon's end scale must be in (0, 1], got {end_scale}", obj=name, stage=STAGE)
     topo = topology(f)
     if not (topo.closed and topo.oriented):
-        raise SinewError("the muscle surface must be closed and oriented to grow a tendon "
-                         f"({topo.boundary_edges} open, {topo.nonmanifold_edges} non-manifold, "
-                         f"{topo.misoriented_edges} misoriented edges)", obj=name, stage=STAGE)
+        raise SinewError(
+            "the muscle surface must be closed and oriented to grow a tendon "
+            f"({topo.boundary_edges} open, {topo.nonmanifold_edges} non-manifold, "
+            f"{topo.misoriented_edges} misoriented edges)",
+            obj=name,
+            stage=STAGE,
+        )
     height = v @ s
     lowest = int(np.argmin(height))
     drop = float(height[lowest] - foot_top_height)
     empty = np.zeros(0, dtype=np.int64)
     if drop <= 0:
-        return v.copy(), f.copy(), TendonResult(
-            status="already_reaches", tendon_vertices=empty, foot_attachment_vertices=empty,
-            bottom_faces=empty, gap_faces=empty, split_faces=empty, rows=np.zeros((0, 0), dtype=np.int64),
-            row_spacing_mm=0.0, row_spacing_min_mm=0.0, row_spacing_max_mm=0.0, row_step_max_mm=0.0,
-            length_mm=0.0, moved_mm=0.0, gap_to_bone_mm=drop, cut_height_mm=float(height[lowest]),
-            region_faces_grown=0, islands_absorbed=0, theta_deg=float(theta_deg), end_scale=float(end_scale),
-            end_width_mm=0.0)
+        return (
+            v.copy(),
+            f.copy(),
+            TendonResult(
+                status="already_reaches",
+                tendon_vertices=empty,
+                foot_attachment_vertices=empty,
+                bottom_faces=empty,
+                gap_faces=empty,
+                split_faces=empty,
+                rows=np.zeros((0, 0), dtype=np.int64),
+                row_spacing_mm=0.0,
+                row_spacing_min_mm=0.0,
+                row_spacing_max_mm=0.0,
+                row_step_max_mm=0.0,
+                length_mm=0.0,
+                moved_mm=0.0,
+                gap_to_bone_mm=drop,
+                cut_height_mm=float(height[lowest]),
+                region_faces_grown=0,
+                islands_absorbed=0,
+                theta_deg=float(theta_deg),
+                end_scale=float(end_scale),
+                end_width_mm=0.0,
+            ),
+        )
 
     region = bottom_region(v, f, s, theta_deg)
     rim = height[np.unique(f[region])]
@@ -294,8 +342,12 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
         if found is not None and (loop := _loop(found[2])) is not None:
             break
     else:
-        raise SinewError("the muscle's bottom is not a disk below any cut through its bottom region "
-                         "(a fork or a handle there); cannot extrude one tendon", obj=name, stage=STAGE)
+        raise SinewError(
+            "the muscle's bottom is not a disk below any cut through its bottom region "
+            "(a fork or a handle there); cannot extrude one tendon",
+            obj=name,
+            stage=STAGE,
+        )
     part, islands, _ = found
 
     n_loop, n_seg = len(loop), max(1, int(round(drop / row_spacing)))
@@ -308,8 +360,9 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
     # and its attachment to the foot would be empty in the FE model
     end_scale = float(min(1.0, max(end_scale, min_end_width / max(_width(across), 1e-9))))
     shrink = (1 - end_scale) * t  # the taper: row k is scaled by 1 - shrink[k] about the centre
-    out_v = np.vstack([cv, (cv[loop][None] - (drop * t)[:, None, None] * s
-                            - shrink[:, None, None] * across[None]).reshape(-1, 3)])
+    out_v = np.vstack(
+        [cv, (cv[loop][None] - (drop * t)[:, None, None] * s - shrink[:, None, None] * across[None]).reshape(-1, 3)]
+    )
     moved = np.setdiff1d(np.unique(cf[part]), loop)
     # the moved part gets the last row's transform, an affine bijection: it stays free of
     # self-intersections and below the last row's plane
@@ -322,8 +375,9 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
     # and b->a on each lower row to pair with both
     up_a, up_b = rows[:-1], np.roll(rows[:-1], -1, axis=1)
     lo_a, lo_b = rows[1:], np.roll(rows[1:], -1, axis=1)
-    gap = np.concatenate([np.stack([up_a, up_b, lo_b], -1).reshape(-1, 3),
-                          np.stack([up_a, lo_b, lo_a], -1).reshape(-1, 3)])
+    gap = np.concatenate(
+        [np.stack([up_a, up_b, lo_b], -1).reshape(-1, 3), np.stack([up_a, lo_b, lo_a], -1).reshape(-1, 3)]
+    )
     gap_faces = len(out_f) + np.arange(len(gap))
     out_f = np.vstack([out_f, gap])
 
@@ -334,9 +388,9 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
     smooth_record = {}
     if smooth_iterations > 0:
         from .smooth import taubin_smooth
+
         fixed_height = out_v[tendon] @ s
-        out_v, smoothed = taubin_smooth(out_v, out_f, iterations=smooth_iterations, subset=tendon,
-                                        fixed=attach)
+        out_v, smoothed = taubin_smooth(out_v, out_f, iterations=smooth_iterations, subset=tendon, fixed=attach)
         smooth_record = smoothed.as_dict()
         # smoothing rounds the wall across and the cap, but nothing crosses the planes: rows keep
         # their heights (planar, ``drop / n_seg`` apart) and what was below the cut stays below
@@ -344,34 +398,55 @@ def generate_tendon(vertices: np.ndarray, faces: np.ndarray, *, foot_top_height:
         new_height = out_v[tendon] @ s
         was_below = (cv[moved] @ s) < cut  # not the islands: they were above the cut
         target = fixed_height.copy()
-        target[:len(moved)] = np.where(was_below, np.minimum(new_height[:len(moved)], cut - drop),
-                                       new_height[:len(moved)])
+        target[: len(moved)] = np.where(
+            was_below, np.minimum(new_height[: len(moved)], cut - drop), new_height[: len(moved)]
+        )
         out_v[tendon] += (target - new_height)[:, None] * s
 
     if check_intersections:
         crossing = _crossings(out_v, out_f, np.concatenate([np.flatnonzero(part), gap_faces]))
         if crossing:
-            raise SinewError(f"the generated tendon crosses the muscle surface ({crossing} intersecting "
-                             "triangle pairs): part of the muscle hangs below the cut; check its bottom",
-                             obj=name, stage=STAGE)
+            raise SinewError(
+                f"the generated tendon crosses the muscle surface ({crossing} intersecting "
+                "triangle pairs): part of the muscle hangs below the cut; check its bottom",
+                obj=name,
+                stage=STAGE,
+            )
     spacing = -np.diff(out_v[rows] @ s, axis=0).mean(axis=1)
     step = np.linalg.norm(np.diff(out_v[rows], axis=0), axis=2)
     end_width = _width(_transverse(out_v[rows[-1]] - centre, s))
-    return out_v, out_f, TendonResult(
-        status="generated", tendon_vertices=np.sort(tendon), foot_attachment_vertices=attach,
-        bottom_faces=np.flatnonzero(part), gap_faces=gap_faces, split_faces=split, rows=rows,
-        row_spacing_mm=float(spacing.mean()), row_spacing_min_mm=float(spacing.min()),
-        row_spacing_max_mm=float(spacing.max()), row_step_max_mm=float(step.max()),
-        length_mm=float(step.sum(axis=0).mean()), moved_mm=drop,
-        gap_to_bone_mm=float((out_v @ s).min() - foot_top_height), cut_height_mm=cut,
-        region_faces_grown=int(region.sum()), islands_absorbed=islands, theta_deg=float(theta_deg),
-        end_scale=float(end_scale), end_width_mm=end_width, smooth=smooth_record)
+    return (
+        out_v,
+        out_f,
+        TendonResult(
+            status="generated",
+            tendon_vertices=np.sort(tendon),
+            foot_attachment_vertices=attach,
+            bottom_faces=np.flatnonzero(part),
+            gap_faces=gap_faces,
+            split_faces=split,
+            rows=rows,
+            row_spacing_mm=float(spacing.mean()),
+            row_spacing_min_mm=float(spacing.min()),
+            row_spacing_max_mm=float(spacing.max()),
+            row_step_max_mm=float(step.max()),
+            length_mm=float(step.sum(axis=0).mean()),
+            moved_mm=drop,
+            gap_to_bone_mm=float((out_v @ s).min() - foot_top_height),
+            cut_height_mm=cut,
+            region_faces_grown=int(region.sum()),
+            islands_absorbed=islands,
+            theta_deg=float(theta_deg),
+            end_scale=float(end_scale),
+            end_width_mm=end_width,
+            smooth=smooth_record,
+        ),
+    )
 
 
-
-def repair_and_generate_tendon(vertices: np.ndarray, faces: np.ndarray, repair_options: dict | None = None,
-                               **options: object
-                               ) -> tuple[np.ndarray, np.ndarray, TendonResult, RepairResult | None]:
+def repair_and_generate_tendon(
+    vertices: np.ndarray, faces: np.ndarray, repair_options: dict | None = None, **options: object
+) -> tuple[np.ndarray, np.ndarray, TendonResult, RepairResult | None]:
     """:func:`generate_tendon` on a muscle that is first repaired where it is open or non-manifold
     (a segmentation cut by the scan), with :func:`core.repair.repair_surface` and
     ``repair_options`` (None: never). Returns ``(v, f, TendonResult, RepairResult or None)``; the
@@ -381,9 +456,11 @@ def repair_and_generate_tendon(vertices: np.ndarray, faces: np.ndarray, repair_o
         topo = topology(np.asarray(faces, dtype=np.int64))
         if not (topo.closed and topo.oriented):
             from .repair import repair_surface
+
             vertices, faces, repaired, _ = repair_surface(vertices, faces, **repair_options)
     v, f, result = generate_tendon(vertices, faces, **options)
     return v, f, result, repaired
+
 
 def _transverse(d, s):
     """The components of the vectors ``d`` across ``s`` (in the transverse plane)."""

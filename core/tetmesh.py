@@ -80,6 +80,7 @@ Native crashes: every backend is C++; a segfault would take Blender with it.
 same call in another Python process (:mod:`core.workers`), which turns a crash, a timeout or
 running out of memory into a :class:`SinewError`.
 """
+
 import importlib.util
 import os
 import re
@@ -119,18 +120,18 @@ EXUDE_TIME_LIMIT_S = 10.0  # CGAL sliver exudation: at most this long per mesh..
 EXUDE_SLIVER_BOUND_DEG = 10.0  # ...and done once every dihedral angle is above this
 PERTURB_TIME_LIMIT_S = 10.0  # CGAL sliver perturbation: at most this long per mesh
 # gmsh path (see surface_edge_length and remesh_surface)
-CURVATURE_PERCENTILE = 10     # the facet distance bound uses this percentile of the vertices' radii
-MIN_CURVATURE_EDGE_MM = 1.0   # creases (boolean cuts) have radius ~0: they do not set the edge alone
+CURVATURE_PERCENTILE = 10  # the facet distance bound uses this percentile of the vertices' radii
+MIN_CURVATURE_EDGE_MM = 1.0  # creases (boolean cuts) have radius ~0: they do not set the edge alone
 MIN_EDGE_MM = 0.2
-REMESH_ITERATIONS = 5         # 10 gives the same tet quality (soleus_l) at 1.5x the time
-PRESIMPLIFY_FACTOR = 4        # simplify first when the input has this many times the target triangles
-PRESIMPLIFY_DISTANCE = 0.4    # ...within this fraction of the facet distance
-REMESH_MIN_ANGLE_DEG = 20.0   # a remesh with a smaller triangle angle failed (a good one: 33-41)
-THIN_REFINEMENTS = 2          # halvings of the edge for surfaces that yield no or too few tets
-THIN_VOLUME_TOLERANCE = 0.1   # the tets must keep the surface's volume to within this fraction
-THIN_MIN_DIHEDRAL_DEG = 5.0   # ...with no dihedral angle below this, else a finer remesh is tried
-SLIVER_HALVINGS = 1           # halvings tried for slivers (each: 8x the tets)
-FAR_FRACTION = 0.01           # this fraction of input vertices off the remesh is a rounded corner
+REMESH_ITERATIONS = 5  # 10 gives the same tet quality (soleus_l) at 1.5x the time
+PRESIMPLIFY_FACTOR = 4  # simplify first when the input has this many times the target triangles
+PRESIMPLIFY_DISTANCE = 0.4  # ...within this fraction of the facet distance
+REMESH_MIN_ANGLE_DEG = 20.0  # a remesh with a smaller triangle angle failed (a good one: 33-41)
+THIN_REFINEMENTS = 2  # halvings of the edge for surfaces that yield no or too few tets
+THIN_VOLUME_TOLERANCE = 0.1  # the tets must keep the surface's volume to within this fraction
+THIN_MIN_DIHEDRAL_DEG = 5.0  # ...with no dihedral angle below this, else a finer remesh is tried
+SLIVER_HALVINGS = 1  # halvings tried for slivers (each: 8x the tets)
+FAR_FRACTION = 0.01  # this fraction of input vertices off the remesh is a rounded corner
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,6 +139,7 @@ class Sizing:
     """CGAL Mesh_3 criteria (angles in degrees, lengths in mm) and where CGAL's sliver
     perturbation (it raises the worst dihedral angles, at a cost) may stop: once every dihedral
     angle is above ``perturb_bound`` degrees (0: CGAL's own criterion, as far as it gets)."""
+
     facet_angle: float = 30.0
     facet_size: float
     facet_distance: float
@@ -179,14 +181,14 @@ def sizing_for_role(role: str) -> Sizing:
 @dataclass
 class TetResult:
     backend: str
-    reason: str                 # why this backend ran (auto choice or user request)
-    input_faces: int            # surface triangles the mesher got (after any pre-simplification)
+    reason: str  # why this backend ran (auto choice or user request)
+    input_faces: int  # surface triangles the mesher got (after any pre-simplification)
     nodes: int
     elements: int
-    inverted: int               # tets with non-positive volume after the orientation fix; must be 0
-    reoriented: int             # tets the backend delivered with negative volume (fixed by a swap)
-    loose_removed: int          # tets with < 2 face neighbours, removed until none were left
-    pieces_removed: int         # small disconnected pieces removed
+    inverted: int  # tets with non-positive volume after the orientation fix; must be 0
+    reoriented: int  # tets the backend delivered with negative volume (fixed by a swap)
+    loose_removed: int  # tets with < 2 face neighbours, removed until none were left
+    pieces_removed: int  # small disconnected pieces removed
     min_dihedral_deg: float
     max_radius_edge: float
     volume_mm3: float
@@ -194,29 +196,36 @@ class TetResult:
     seconds: float
     sizing: dict = field(default_factory=dict)
     surface_edge_mm: float = 0.0  # gmsh: edge length of the remeshed surface (0: not remeshed)
-    refinement: str = ""          # gmsh: what was done for a thin structure ("": nothing needed)
+    refinement: str = ""  # gmsh: what was done for a thin structure ("": nothing needed)
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
-def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing = MUSCLE_SIZING, backend: str = "auto",
-                   tetwild_options: dict | None = None, min_piece_fraction: float = MIN_PIECE_FRACTION,
-                   name: str | None = None) -> tuple[np.ndarray, np.ndarray, TetResult]:
+def tetrahedralize(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    sizing: Sizing = MUSCLE_SIZING,
+    backend: str = "auto",
+    tetwild_options: dict | None = None,
+    min_piece_fraction: float = MIN_PIECE_FRACTION,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """Tet-mesh the solid bounded by ``(vertices, faces)``: ``(nodes (n,3) float64, tets (k,4) int64,
     TetResult)``. ``tetwild_options`` override :func:`tetwild_parameters` (keys of
     ``pytetwild.tetrahedralize`` plus ``presimplify``)."""
     start = time.perf_counter()
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
     if backend not in BACKENDS:
-        raise SinewError(f"unknown tet backend {backend!r} (one of {', '.join(BACKENDS)})",
-                         obj=name, stage=STAGE)
+        raise SinewError(f"unknown tet backend {backend!r} (one of {', '.join(BACKENDS)})", obj=name, stage=STAGE)
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     problem = surface_problem(v, f) if backend != "tetwild" else None
     if backend in ("gmsh", "cgal") and problem:
-        raise SinewError(f"{backend} needs a clean closed surface, but it {problem}; "
-                         "use the tetwild backend", obj=name, stage=STAGE)
+        raise SinewError(
+            f"{backend} needs a clean closed surface, but it {problem}; use the tetwild backend", obj=name, stage=STAGE
+        )
     used, reason = backend, "requested"
     if backend == "auto":
         used, reason = _auto_choice(problem)
@@ -241,12 +250,25 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing = 
     if len(tets) == 0:
         raise SinewError(f"no tetrahedra left after removing loose ones ({used})", obj=name, stage=STAGE)
     q = tet_quality(nodes, tets)
-    result = TetResult(backend=used, reason=reason, input_faces=int(input_faces), nodes=int(len(nodes)),
-                       elements=int(len(tets)), inverted=q["inverted"], reoriented=reoriented,
-                       loose_removed=loose, pieces_removed=pieces, min_dihedral_deg=q["min_dihedral_deg"],
-                       max_radius_edge=q["max_radius_edge"], volume_mm3=q["volume_mm3"],
-                       surface_volume_mm3=signed_volume(v, f), seconds=time.perf_counter() - start,
-                       sizing=sizing.as_dict(), surface_edge_mm=float(surface_edge), refinement=refinement)
+    result = TetResult(
+        backend=used,
+        reason=reason,
+        input_faces=int(input_faces),
+        nodes=int(len(nodes)),
+        elements=int(len(tets)),
+        inverted=q["inverted"],
+        reoriented=reoriented,
+        loose_removed=loose,
+        pieces_removed=pieces,
+        min_dihedral_deg=q["min_dihedral_deg"],
+        max_radius_edge=q["max_radius_edge"],
+        volume_mm3=q["volume_mm3"],
+        surface_volume_mm3=signed_volume(v, f),
+        seconds=time.perf_counter() - start,
+        sizing=sizing.as_dict(),
+        surface_edge_mm=float(surface_edge),
+        refinement=refinement,
+    )
     return nodes, tets, result
 
 
@@ -267,6 +289,7 @@ def surface_problem(vertices: np.ndarray, faces: np.ndarray) -> str | None:
     """``None`` if gmsh or CGAL can mesh the surface (closed, oriented, manifold, free of
     self-intersections), else what is wrong with it (for messages)."""
     from .self_intersections import find_self_intersections
+
     v, f = as_surface(vertices, faces, stage=STAGE)
     topo = topology(f)
     if topo.boundary_edges:
@@ -293,7 +316,7 @@ def nonmanifold_vertices(faces: np.ndarray) -> int:
     start_corner, end_corner = corner.ravel(), np.roll(corner, -1, axis=1).ravel()
     order = np.argsort(inv, kind="stable")
     same = inv[order[1:]] == inv[order[:-1]]
-    a, b = order[:-1][same], order[1:][same]   # the two half-edges of each interior edge
+    a, b = order[:-1][same], order[1:][same]  # the two half-edges of each interior edge
     # opposite half-edges: a's start vertex is b's end vertex
     rows = np.concatenate([start_corner[a], end_corner[a]])
     cols = np.concatenate([end_corner[b], start_corner[b]])
@@ -311,6 +334,7 @@ def cgal_available() -> bool:
 
 
 # --- gmsh -----------------------------------------------------------------------------------------
+
 
 def surface_edge_length(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing) -> tuple[float, str]:
     """``(edge length in mm, what bounds it)`` of the remeshed surface for gmsh, from the sizing:
@@ -359,8 +383,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.where(length > 0, length, 1.0)
 
 
-def remesh_surface(vertices: np.ndarray, faces: np.ndarray, edge: float, facet_distance: float, *,
-                   keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def remesh_surface(
+    vertices: np.ndarray, faces: np.ndarray, edge: float, facet_distance: float, *, keep: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox's C++ implementation: split, collapse,
     flip, tangential relaxation, projection onto the input) to triangles of edge ``edge``, then a
     uniform offset along the vertex normals that gives back the input's volume (the projected
@@ -396,9 +421,16 @@ def remesh_surface(vertices: np.ndarray, faces: np.ndarray, edge: float, facet_d
 
 def _remesh_botsch(vertices, faces, edge, fixed):
     from gpytoolbox_bindings import _remesh_botsch_cpp_impl
-    u, g = _remesh_botsch_cpp_impl(np.ascontiguousarray(vertices, dtype=np.float64),
-                                   np.ascontiguousarray(faces, dtype=np.int32), REMESH_ITERATIONS, float(edge),
-                                   fixed, np.zeros((0, 2), dtype=np.int32), True)
+
+    u, g = _remesh_botsch_cpp_impl(
+        np.ascontiguousarray(vertices, dtype=np.float64),
+        np.ascontiguousarray(faces, dtype=np.int32),
+        REMESH_ITERATIONS,
+        float(edge),
+        fixed,
+        np.zeros((0, 2), dtype=np.int32),
+        True,
+    )
     return np.asarray(u, dtype=np.float64), np.asarray(g, dtype=np.int64)
 
 
@@ -438,6 +470,7 @@ def import_gmsh() -> types.ModuleType:
     if _GMSH is not None:
         return _GMSH
     import ctypes.util
+
     try:
         spec = importlib.util.find_spec("gmsh")
     except ValueError:  # sys.modules["gmsh"] is None: imports of it are blocked
@@ -547,8 +580,7 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     try:
         nodes, tets = _gmsh_volume(gmsh, vertices, faces, first_interior)
     except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
-        raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})",
-                         obj=name, stage=STAGE)
+        raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})", obj=name, stage=STAGE)
     return nodes, tets, len(faces), 0.0, "; ".join(notes)
 
 
@@ -593,6 +625,7 @@ def _remeshed_problem(v, f, input_vertices, input_faces, reach):
     if topo.components != face_components(input_faces)[0]:
         return "remeshing cut a thin part through or collapsed a shell", far
     from .self_intersections import find_self_intersections
+
     if len(find_self_intersections(v, f)):  # a part thinner than the edge folded onto itself
         return "remeshed surface intersects itself", far
     return None, far
@@ -637,8 +670,10 @@ def _gmsh_volume(gmsh, vertices, faces, max_edge, *, netgen=False):
 
 # --- CGAL Mesh_3 (optional) -----------------------------------------------------------------------
 
+
 def _cgal_polyhedron(vertices, faces, tmp):
     from CGAL.CGAL_Polyhedron_3 import Polyhedron_3
+
     path = os.path.join(tmp, "surface.off")
     with open(path, "w") as fh:
         fh.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
@@ -650,6 +685,7 @@ def _cgal_polyhedron(vertices, faces, tmp):
 
 def _mesh_cgal(poly, sizing, tmp):
     from CGAL import CGAL_Mesh_3 as mesh3
+
     domain = mesh3.Polyhedral_mesh_domain_3(poly)
     criteria = mesh3.Default_mesh_criteria()
     criteria.facet_angle(sizing.facet_angle).facet_size(sizing.facet_size)
@@ -674,8 +710,11 @@ def _mesh_cgal_shells(vertices, faces, sizing, tmp, name):
     surface of several disjoint shells it silently leaves shells without tets (two 8 mm spheres:
     one meshed, one empty), so each outer shell gets its own domain."""
     if not cgal_available():
-        raise SinewError("the cgal backend needs the optional package 'cgal' (no wheels for "
-                         "Python 3.13); use the gmsh backend", obj=name, stage=STAGE)
+        raise SinewError(
+            "the cgal backend needs the optional package 'cgal' (no wheels for Python 3.13); use the gmsh backend",
+            obj=name,
+            stage=STAGE,
+        )
     all_nodes, all_tets, offset = [], [], 0
     for group in shell_groups(vertices, faces):
         v, f, _ = remove_unused_vertices(vertices, faces[group])
@@ -721,9 +760,9 @@ def read_medit(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
             return np.zeros((0, width))
         count = int(m.group(1))
         end = re.compile(r"^\s*[A-Za-z]", flags=re.M).search(text, m.end())
-        body = text[m.end():end.start() if end else len(text)]
+        body = text[m.end() : end.start() if end else len(text)]
         values = np.array(body.split(), dtype=np.float64)
-        return values[:count * width].reshape(count, width)
+        return values[: count * width].reshape(count, width)
 
     nodes = section("Vertices", 4)[:, :3]
     tets = section("Tetrahedra", 5)[:, :4].astype(np.int64) - 1
@@ -735,8 +774,20 @@ def read_medit(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
 TETWILD_EDGE_PER_CELL_SIZE = 1.2  # CGAL's cell size bounds circumradii; 1.2x as edge gives similar counts
 TETWILD_STOP_ENERGY = 10.0
 TETWILD_OPT_ITER = 80
-_TETWILD_KEYS = {"edge_length_fac", "edge_length_abs", "optimize", "simplify", "epsilon", "stop_energy",
-                 "coarsen", "num_threads", "num_opt_iter", "loglevel", "disable_filtering", "presimplify"}
+_TETWILD_KEYS = {
+    "edge_length_fac",
+    "edge_length_abs",
+    "optimize",
+    "simplify",
+    "epsilon",
+    "stop_energy",
+    "coarsen",
+    "num_threads",
+    "num_opt_iter",
+    "loglevel",
+    "disable_filtering",
+    "presimplify",
+}
 
 
 def tetwild_parameters(vertices: np.ndarray, sizing: Sizing) -> dict[str, object]:
@@ -758,6 +809,7 @@ def tetwild_parameters(vertices: np.ndarray, sizing: Sizing) -> dict[str, object
 
 def _mesh_tetwild(vertices, faces, sizing, options, name):
     import pytetwild
+
     unknown = set(options) - _TETWILD_KEYS
     if unknown:
         raise SinewError(f"unknown tetwild option(s): {', '.join(sorted(unknown))}", obj=name, stage=STAGE)
@@ -778,14 +830,15 @@ def simplify_surface(vertices: np.ndarray, faces: np.ndarray, tolerance: float) 
     """manifold3d edge-collapse simplification within ``tolerance`` mm; the input unchanged when
     manifold3d rejects the surface (holes, non-manifold edges)."""
     import manifold3d
-    mesh = manifold3d.Mesh(vert_properties=np.asarray(vertices, dtype=np.float32),
-                           tri_verts=np.asarray(faces, dtype=np.uint32))
+
+    mesh = manifold3d.Mesh(
+        vert_properties=np.asarray(vertices, dtype=np.float32), tri_verts=np.asarray(faces, dtype=np.uint32)
+    )
     solid = manifold3d.Manifold(mesh)
     if solid.status() != manifold3d.Error.NoError:
         return vertices, faces
     out = solid.simplify(tolerance).to_mesh()
-    return (np.asarray(out.vert_properties)[:, :3].astype(np.float64),
-            np.asarray(out.tri_verts).astype(np.int64))
+    return (np.asarray(out.vert_properties)[:, :3].astype(np.float64), np.asarray(out.tri_verts).astype(np.int64))
 
 
 # --- cleanup and quality --------------------------------------------------------------------------
@@ -823,8 +876,9 @@ def tet_boundary_faces(tets: np.ndarray) -> np.ndarray:
     return t[:, TET_FACES].reshape(-1, 3)[boundary]
 
 
-def clean_tets(nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float = MIN_PIECE_FRACTION
-               ) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+def clean_tets(
+    nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float = MIN_PIECE_FRACTION
+) -> tuple[np.ndarray, np.ndarray, int, int, int]:
     """Orient, drop loose tets and small pieces, drop unused nodes.
 
     Returns ``(nodes, tets, reoriented, loose_removed, pieces_removed)``.
@@ -847,8 +901,9 @@ def clean_tets(nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float
     loose_removed = int(len(tets) - alive.sum())
     pieces_removed = 0
     if alive.any():
-        graph = sp.coo_matrix((np.ones(len(live_pairs)), (live_pairs[:, 0], live_pairs[:, 1])),
-                              shape=(len(tets), len(tets)))
+        graph = sp.coo_matrix(
+            (np.ones(len(live_pairs)), (live_pairs[:, 0], live_pairs[:, 1])), shape=(len(tets), len(tets))
+        )
         n_comp, label = connected_components(graph, directed=False)
         comp_volume = np.bincount(label[alive], weights=vol[alive], minlength=n_comp)
         present = np.bincount(label[alive], minlength=n_comp) > 0
@@ -898,9 +953,12 @@ def tet_quality(nodes: np.ndarray, tets: np.ndarray) -> dict[str, float | int]:
         return {"min_dihedral_deg": 0.0, "max_radius_edge": 0.0, "inverted": 0, "volume_mm3": 0.0}
     volume = tet_volumes(nodes, tets)
     dihedral, ratio = tet_element_quality(nodes, tets)
-    return {"min_dihedral_deg": float(np.nan_to_num(dihedral, nan=0.0).min()),
-            "max_radius_edge": float(np.nan_to_num(ratio, nan=np.inf).max()),
-            "inverted": int((volume <= 0).sum()), "volume_mm3": float(volume.sum())}
+    return {
+        "min_dihedral_deg": float(np.nan_to_num(dihedral, nan=0.0).min()),
+        "max_radius_edge": float(np.nan_to_num(ratio, nan=np.inf).max()),
+        "inverted": int((volume <= 0).sum()),
+        "volume_mm3": float(volume.sum()),
+    }
 
 
 # --- isolation in a worker process ---------------------------------------------------------------
@@ -922,45 +980,73 @@ def expected_tets(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing) -> tu
     surface: its volume over the volume of a tet of the gmsh edge (:func:`surface_edge_length`)."""
     edge, why = surface_edge_length(vertices, faces, sizing)
     volume = abs(signed_volume(vertices, faces))
-    return TETS_PER_REGULAR_TET * volume / (edge ** 3 / (6.0 * sqrt(2.0))), edge, why
+    return TETS_PER_REGULAR_TET * volume / (edge**3 / (6.0 * sqrt(2.0))), edge, why
 
 
-def check_mesh_input(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing, max_tets: int = MAX_TETS,
-                     sizing_prefix: str | None = None, name: str | None = None) -> None:
+def check_mesh_input(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    sizing: Sizing,
+    max_tets: int = MAX_TETS,
+    sizing_prefix: str | None = None,
+    name: str | None = None,
+) -> None:
     """Refuse, with one line, what would crash or swamp a native mesher: coordinates that are not
     finite or beyond 1e6 mm (1e30 kept tetmesh running forever, 1e39 crashed CGAL), fewer than four
     distinct vertices or no enclosed volume (all-duplicate vertices crashed CGAL), and sizings that
     would make more than ``max_tets`` tets (the smallest sizes grew a worker to 14 GB)."""
     from .dataset import MAX_COORDINATE_MM
+
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
     reach = float(np.abs(v).max())
     if reach >= MAX_COORDINATE_MM:
-        raise SinewError(f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
-                         "span: check the surface's units", obj=name, stage=STAGE)
+        raise SinewError(
+            f"coordinates reach {reach:.3g} mm, beyond the {MAX_COORDINATE_MM:.0e} mm a body can "
+            "span: check the surface's units",
+            obj=name,
+            stage=STAGE,
+        )
     used = v[np.unique(f)]
     distinct = len(np.unique(used, axis=0))
     if distinct < 4:
-        raise SinewError(f"the surface has {distinct} distinct vertex position(s): it encloses no volume",
-                         obj=name, stage=STAGE)
+        raise SinewError(
+            f"the surface has {distinct} distinct vertex position(s): it encloses no volume", obj=name, stage=STAGE
+        )
     extent = float(np.ptp(used, axis=0).max())
     volume = abs(signed_volume(v, f))
-    if volume <= 1e-9 * extent ** 3:
-        raise SinewError(f"the surface encloses no volume ({volume:.3g} mm^3 in a box of {extent:.3g} mm)",
-                         obj=name, stage=STAGE)
+    if volume <= 1e-9 * extent**3:
+        raise SinewError(
+            f"the surface encloses no volume ({volume:.3g} mm^3 in a box of {extent:.3g} mm)", obj=name, stage=STAGE
+        )
     if max_tets:
         tets, edge, why = expected_tets(v, f, sizing)
         if tets > max_tets:
             field_name = _SIZING_FIELD.get(why)
             prefix = f"{sizing_prefix}_" if sizing_prefix else ""
-            change = (f"raise {prefix}{field_name}" if field_name else
-                      "the object is thinner than the sizing (its mean thickness sets the edge)")
-            raise SinewError(f"the sizing would make about {tets:.3g} tets ({volume:.4g} mm^3 at a {edge:.3g} mm "
-                             f"edge, set by the {why}), more than tet_max_count = {int(max_tets)}: {change}, "
-                             "or raise tet_max_count", obj=name, stage=STAGE)
+            change = (
+                f"raise {prefix}{field_name}"
+                if field_name
+                else "the object is thinner than the sizing (its mean thickness sets the edge)"
+            )
+            raise SinewError(
+                f"the sizing would make about {tets:.3g} tets ({volume:.4g} mm^3 at a {edge:.3g} mm "
+                f"edge, set by the {why}), more than tet_max_count = {int(max_tets)}: {change}, "
+                "or raise tet_max_count",
+                obj=name,
+                stage=STAGE,
+            )
 
 
-def check_tet_output(nodes: np.ndarray, tets: np.ndarray, vertices: np.ndarray, faces: np.ndarray, backend: str, *,
-                     name: str | None = None) -> None:
+def check_tet_output(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    backend: str,
+    *,
+    name: str | None = None,
+) -> None:
     """The stage's own output check: no inverted tet, and the tets hold the surface's volume
     within :data:`TET_VOLUME_BOUNDS`; otherwise the object fails by name instead of being ``ok``."""
     volumes = tet_volumes(nodes, tets)
@@ -970,18 +1056,31 @@ def check_tet_output(nodes: np.ndarray, tets: np.ndarray, vertices: np.ndarray, 
     tet_volume, surface_volume = float(volumes.sum()), abs(signed_volume(vertices, faces))
     low, high = TET_VOLUME_BOUNDS.get(backend, TET_VOLUME_BOUNDS["tetwild"])
     if not low * surface_volume <= tet_volume <= high * surface_volume:
-        raise SinewError(f"the tets hold {tet_volume:.4g} mm^3, the surface {surface_volume:.4g} mm^3 "
-                         f"({100 * tet_volume / surface_volume:.0f} %, outside {100 * low:.0f}-{100 * high:.0f} %): "
-                         f"{backend} made a wrong mesh; try another tet_backend", obj=name, stage=STAGE)
+        raise SinewError(
+            f"the tets hold {tet_volume:.4g} mm^3, the surface {surface_volume:.4g} mm^3 "
+            f"({100 * tet_volume / surface_volume:.0f} %, outside {100 * low:.0f}-{100 * high:.0f} %): "
+            f"{backend} made a wrong mesh; try another tet_backend",
+            obj=name,
+            stage=STAGE,
+        )
 
 
-def tetrahedralize_in_subprocess(vertices: np.ndarray, faces: np.ndarray, *, sizing: Sizing = MUSCLE_SIZING,
-                                 backend: str = "auto", tetwild_options: dict | None = None,
-                                 min_piece_fraction: float = MIN_PIECE_FRACTION, name: str | None = None,
-                                 timeout: float | None = None, memory_limit_mb: float | None = None,
-                                 cancel: threading.Event | None = None, worker: Worker | None = None,
-                                 max_tets: int = MAX_TETS, sizing_prefix: str | None = None
-                                 ) -> tuple[np.ndarray, np.ndarray, TetResult]:
+def tetrahedralize_in_subprocess(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    sizing: Sizing = MUSCLE_SIZING,
+    backend: str = "auto",
+    tetwild_options: dict | None = None,
+    min_piece_fraction: float = MIN_PIECE_FRACTION,
+    name: str | None = None,
+    timeout: float | None = None,
+    memory_limit_mb: float | None = None,
+    cancel: threading.Event | None = None,
+    worker: Worker | None = None,
+    max_tets: int = MAX_TETS,
+    sizing_prefix: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one,
     :mod:`core.workers`): a native crash, ``timeout`` (seconds), ``memory_limit_mb`` or ``cancel``
     (a ``threading.Event``, set from another thread) ends the worker and raises
@@ -989,16 +1088,28 @@ def tetrahedralize_in_subprocess(vertices: np.ndarray, faces: np.ndarray, *, siz
     (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names).
     With ``auto``, a native crash of gmsh (or CGAL) is followed by fTetWild in a new worker."""
     from .workers import WorkerCrash, call_in_subprocess
+
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
     check_mesh_input(vertices, faces, sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
 
     def mesh_with(chosen):
         return call_in_subprocess(
-            tetrahedralize, stage=STAGE, timeout=timeout, memory_limit_mb=memory_limit_mb, cancel=cancel,
-            name=name, worker=worker, doing=f"tetrahedralizing {len(faces)} triangles (backend {chosen})",
-            vertices=np.asarray(vertices), faces=np.asarray(faces), sizing=sizing,
-            backend=chosen, tetwild_options=tetwild_options, min_piece_fraction=min_piece_fraction)
+            tetrahedralize,
+            stage=STAGE,
+            timeout=timeout,
+            memory_limit_mb=memory_limit_mb,
+            cancel=cancel,
+            name=name,
+            worker=worker,
+            doing=f"tetrahedralizing {len(faces)} triangles (backend {chosen})",
+            vertices=np.asarray(vertices),
+            faces=np.asarray(faces),
+            sizing=sizing,
+            backend=chosen,
+            tetwild_options=tetwild_options,
+            min_piece_fraction=min_piece_fraction,
+        )
 
     try:
         nodes, tets, result = mesh_with(backend)

@@ -10,6 +10,7 @@ Affines: NIfTI sform when sform_code > 0, else qform (quaternion) when qform_cod
 the pixdim scaling (the "Analyze" method). NRRD: ``space directions`` and ``space origin`` in
 the file's ``space``; LPS (3D Slicer's) is turned into RAS by negating x and y.
 """
+
 import gzip
 import re
 import struct
@@ -23,27 +24,65 @@ from .errors import SinewError, one_line
 STAGE = "import"
 #: a volume larger than this (voxels) is refused: a label map of a body at 0.5 mm is ~1e9
 MAX_VOXELS = 2_000_000_000
-_NIFTI_TYPES = {2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2", 768: "u4", 1024: "i8",
-                1280: "u8"}
+_NIFTI_TYPES = {2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2", 768: "u4", 1024: "i8", 1280: "u8"}
 _NIFTI_CODES = {np.dtype(v).str[1:]: k for k, v in _NIFTI_TYPES.items()}
-_NRRD_TYPES = {"signed char": "i1", "int8": "i1", "int8_t": "i1", "uchar": "u1", "unsigned char": "u1",
-               "uint8": "u1", "uint8_t": "u1", "short": "i2", "short int": "i2", "signed short": "i2",
-               "signed short int": "i2", "int16": "i2", "int16_t": "i2", "ushort": "u2",
-               "unsigned short": "u2", "unsigned short int": "u2", "uint16": "u2", "uint16_t": "u2",
-               "int": "i4", "signed int": "i4", "int32": "i4", "int32_t": "i4", "uint": "u4",
-               "unsigned int": "u4", "uint32": "u4", "uint32_t": "u4", "longlong": "i8", "long long": "i8",
-               "long long int": "i8", "signed long long": "i8", "signed long long int": "i8", "int64": "i8",
-               "int64_t": "i8", "ulonglong": "u8", "unsigned long long": "u8", "unsigned long long int": "u8",
-               "uint64": "u8", "uint64_t": "u8", "float": "f4", "double": "f8"}
+_NRRD_TYPES = {
+    "signed char": "i1",
+    "int8": "i1",
+    "int8_t": "i1",
+    "uchar": "u1",
+    "unsigned char": "u1",
+    "uint8": "u1",
+    "uint8_t": "u1",
+    "short": "i2",
+    "short int": "i2",
+    "signed short": "i2",
+    "signed short int": "i2",
+    "int16": "i2",
+    "int16_t": "i2",
+    "ushort": "u2",
+    "unsigned short": "u2",
+    "unsigned short int": "u2",
+    "uint16": "u2",
+    "uint16_t": "u2",
+    "int": "i4",
+    "signed int": "i4",
+    "int32": "i4",
+    "int32_t": "i4",
+    "uint": "u4",
+    "unsigned int": "u4",
+    "uint32": "u4",
+    "uint32_t": "u4",
+    "longlong": "i8",
+    "long long": "i8",
+    "long long int": "i8",
+    "signed long long": "i8",
+    "signed long long int": "i8",
+    "int64": "i8",
+    "int64_t": "i8",
+    "ulonglong": "u8",
+    "unsigned long long": "u8",
+    "unsigned long long int": "u8",
+    "uint64": "u8",
+    "uint64_t": "u8",
+    "float": "f4",
+    "double": "f8",
+}
 _LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
-_SPACES = {"left-posterior-superior": _LPS_TO_RAS, "lps": _LPS_TO_RAS, "right-anterior-superior": np.eye(4),
-           "ras": np.eye(4), "scanner-xyz": np.eye(4), "3d-right-handed": np.eye(4)}
+_SPACES = {
+    "left-posterior-superior": _LPS_TO_RAS,
+    "lps": _LPS_TO_RAS,
+    "right-anterior-superior": np.eye(4),
+    "ras": np.eye(4),
+    "scanner-xyz": np.eye(4),
+    "3d-right-handed": np.eye(4),
+}
 
 
 @dataclass
 class Volume:
-    data: np.ndarray       # integer labels, (i, j, k) or (layer, i, j, k)
-    affine: np.ndarray     # 4x4: voxel index (i, j, k, 1) -> RAS+ mm
+    data: np.ndarray  # integer labels, (i, j, k) or (layer, i, j, k)
+    affine: np.ndarray  # 4x4: voxel index (i, j, k, 1) -> RAS+ mm
     header: dict = field(default_factory=dict)  # NRRD key/value pairs (3D Slicer segment names)
     path: Path = None
 
@@ -65,8 +104,9 @@ def read_volume(path: Path | str) -> Volume:
     if kind is None:
         raise SinewError(f"{path.name}: not a NIfTI (.nii, .nii.gz) or NRRD (.nrrd, .seg.nrrd) file", stage=STAGE)
     if not path.is_file():
-        raise SinewError(f"label map not found: {path}" if not path.exists() else
-                         f"{path}: not a regular file", stage=STAGE)
+        raise SinewError(
+            f"label map not found: {path}" if not path.exists() else f"{path}: not a regular file", stage=STAGE
+        )
     try:
         raw = path.read_bytes()
     except OSError as err:
@@ -89,8 +129,10 @@ def _integer_labels(data, name):
     """``data`` as an integer array: a float volume is accepted when every value is a whole number."""
     if data.dtype.kind == "f":
         if not np.isfinite(data).all() or not np.array_equal(data, np.round(data)):
-            raise SinewError(f"{name}: the volume holds non-integer values (an image or probability map, "
-                             "not a label map)", stage=STAGE)
+            raise SinewError(
+                f"{name}: the volume holds non-integer values (an image or probability map, not a label map)",
+                stage=STAGE,
+            )
         data = data.astype(np.int64)
     return data
 
@@ -101,18 +143,19 @@ def _checked_affine(affine, name):
     linear = affine[:3, :3]
     scale = max(float(np.abs(linear).max()), 1e-300)
     if abs(np.linalg.det(linear / scale)) < 1e-9:
-        raise SinewError(f"{name}: the voxel-to-world affine is singular (zero or collinear voxel axes)",
-                         stage=STAGE)
+        raise SinewError(f"{name}: the voxel-to-world affine is singular (zero or collinear voxel axes)", stage=STAGE)
     return affine
 
 
 # ---------------------------------------------------------------------------------------- NIfTI-1
 
+
 def _read_nifti(raw, name):
     raw = _gunzip(raw, name)
     if len(raw) < 348:
-        raise SinewError(f"{name}: {len(raw)} bytes, shorter than a NIfTI-1 header (348): not a NIfTI file or "
-                         "cut short", stage=STAGE)
+        raise SinewError(
+            f"{name}: {len(raw)} bytes, shorter than a NIfTI-1 header (348): not a NIfTI file or cut short", stage=STAGE
+        )
     for endian in "<>":
         if struct.unpack(endian + "i", raw[:4])[0] == 348:
             break
@@ -123,14 +166,13 @@ def _read_nifti(raw, name):
     if raw[344:347] not in (b"n+1", b"ni1"):
         raise SinewError(f"{name}: missing NIfTI-1 magic (n+1): not a NIfTI-1 file", stage=STAGE)
     if raw[344:347] == b"ni1":
-        raise SinewError(f"{name}: a NIfTI header/image pair (.hdr/.img) is not supported; save one .nii",
-                         stage=STAGE)
+        raise SinewError(f"{name}: a NIfTI header/image pair (.hdr/.img) is not supported; save one .nii", stage=STAGE)
 
     def values(fmt, offset):
         return struct.unpack_from(endian + fmt, raw, offset)
 
     dim = values("8h", 40)
-    datatype, = values("h", 70)
+    (datatype,) = values("h", 70)
     pixdim = np.array(values("8f", 76), dtype=np.float64)
     vox_offset, slope, inter = values("3f", 108)
     xyzt_units = raw[123]
@@ -138,7 +180,7 @@ def _read_nifti(raw, name):
     ndim = dim[0]
     if not 1 <= ndim <= 7:
         raise SinewError(f"{name}: unreadable header (dim[0] = {ndim})", stage=STAGE)
-    shape = tuple(int(d) for d in dim[1:ndim + 1])
+    shape = tuple(int(d) for d in dim[1 : ndim + 1])
     while len(shape) > 3 and shape[-1] == 1:
         shape = shape[:-1]
     if len(shape) > 3:
@@ -147,16 +189,17 @@ def _read_nifti(raw, name):
     if min(shape) < 1:
         raise SinewError(f"{name}: unreadable header (size {shape})", stage=STAGE)
     if datatype not in _NIFTI_TYPES:
-        raise SinewError(f"{name}: NIfTI data type {datatype} is not a label type (integers or floats)",
-                         stage=STAGE)
+        raise SinewError(f"{name}: NIfTI data type {datatype} is not a label type (integers or floats)", stage=STAGE)
     count = int(np.prod(shape, dtype=np.int64))
     if count > MAX_VOXELS:
         raise SinewError(f"{name}: {count} voxels is more than {MAX_VOXELS}", stage=STAGE)
     dtype = np.dtype(endian + _NIFTI_TYPES[datatype])
     start = int(vox_offset) if vox_offset >= 348 else 352
     if len(raw) < start + count * dtype.itemsize:
-        raise SinewError(f"{name}: the data is cut short ({len(raw) - start} bytes for {count} voxels of "
-                         f"{dtype.itemsize} bytes)", stage=STAGE)
+        raise SinewError(
+            f"{name}: the data is cut short ({len(raw) - start} bytes for {count} voxels of {dtype.itemsize} bytes)",
+            stage=STAGE,
+        )
     data = np.frombuffer(raw, dtype=dtype, count=count, offset=start).reshape(shape, order="F")
     if slope not in (0.0, 1.0) or (slope != 0.0 and inter != 0.0):
         data = data * np.float64(slope) + np.float64(inter)
@@ -169,9 +212,13 @@ def _read_nifti(raw, name):
     elif qform_code > 0:
         b, c, d = values("3f", 256)
         a = np.sqrt(max(0.0, 1.0 - (b * b + c * c + d * d)))
-        rotation = np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
-                             [2 * (b * c + a * d), a * a + c * c - b * b - d * d, 2 * (c * d - a * b)],
-                             [2 * (b * d - a * c), 2 * (c * d + a * b), a * a + d * d - c * c - b * b]])
+        rotation = np.array(
+            [
+                [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+                [2 * (b * c + a * d), a * a + c * c - b * b - d * d, 2 * (c * d - a * b)],
+                [2 * (b * d - a * c), 2 * (c * d + a * b), a * a + d * d - c * c - b * b],
+            ]
+        )
         qfac = -1.0 if pixdim[0] < 0 else 1.0
         affine = np.eye(4)
         affine[:3, :3] = rotation * np.array([pixdim[1], pixdim[2], qfac * pixdim[3]])
@@ -237,6 +284,7 @@ def _quaternion(rotation):
 
 # ---------------------------------------------------------------------------------------- NRRD
 
+
 def _read_nrrd(raw, name):
     if not raw.startswith(b"NRRD000"):
         raise SinewError(f"{name}: missing NRRD header (the file does not start with NRRD000x)", stage=STAGE)
@@ -262,8 +310,9 @@ def _read_nrrd(raw, name):
         else:
             raise SinewError(f"{name}: unreadable NRRD header line {one_line(repr(line), 60)}", stage=STAGE)
     if "data file" in fields or "datafile" in fields:
-        raise SinewError(f"{name}: a detached NRRD (.nhdr with a data file) is not supported; save one .nrrd",
-                         stage=STAGE)
+        raise SinewError(
+            f"{name}: a detached NRRD (.nhdr with a data file) is not supported; save one .nrrd", stage=STAGE
+        )
     for key in ("type", "dimension", "sizes", "encoding"):
         if key not in fields:
             raise SinewError(f"{name}: the NRRD header has no {key!r} field", stage=STAGE)
@@ -278,17 +327,21 @@ def _read_nrrd(raw, name):
     if len(sizes) != ndim or min(sizes, default=0) < 1:
         raise SinewError(f"{name}: NRRD sizes {sizes} do not match dimension {ndim}", stage=STAGE)
     kinds = fields.get("kinds", "").split()
-    spatial = [i for i, k in enumerate(kinds) if k.lower() in ("domain", "space")] if kinds else \
-        list(range(ndim - 3, ndim))
+    spatial = (
+        [i for i, k in enumerate(kinds) if k.lower() in ("domain", "space")] if kinds else list(range(ndim - 3, ndim))
+    )
     if len(spatial) != 3 or ndim - len(spatial) > 1 or (ndim == 4 and spatial != [1, 2, 3]):
-        raise SinewError(f"{name}: a {ndim}-D NRRD (sizes {sizes}); a label map is 3-D, or 4-D with the "
-                         "layers first (a 3D Slicer segmentation)", stage=STAGE)
+        raise SinewError(
+            f"{name}: a {ndim}-D NRRD (sizes {sizes}); a label map is 3-D, or 4-D with the "
+            "layers first (a 3D Slicer segmentation)",
+            stage=STAGE,
+        )
     count = int(np.prod(sizes, dtype=np.int64))
     if count > MAX_VOXELS:
         raise SinewError(f"{name}: {count} voxels is more than {MAX_VOXELS}", stage=STAGE)
     endian = "<" if fields.get("endian", "little").lower() == "little" else ">"
     dtype = np.dtype(endian + kind)
-    body = raw[end + skip:]
+    body = raw[end + skip :]
     encoding = fields["encoding"].lower()
     if encoding in ("gzip", "gz"):
         try:
@@ -302,12 +355,15 @@ def _read_nrrd(raw, name):
             raise SinewError(f"{name}: unreadable ascii NRRD data", stage=STAGE)
         body = None
     elif encoding != "raw":
-        raise SinewError(f"{name}: NRRD encoding {one_line(repr(encoding), 30)} is not supported (raw, gzip, "
-                         "ascii)", stage=STAGE)
+        raise SinewError(
+            f"{name}: NRRD encoding {one_line(repr(encoding), 30)} is not supported (raw, gzip, ascii)", stage=STAGE
+        )
     if body is not None:
         if len(body) < count * dtype.itemsize:
-            raise SinewError(f"{name}: the data is cut short ({len(body)} bytes for {count} voxels of "
-                             f"{dtype.itemsize} bytes)", stage=STAGE)
+            raise SinewError(
+                f"{name}: the data is cut short ({len(body)} bytes for {count} voxels of {dtype.itemsize} bytes)",
+                stage=STAGE,
+            )
         data = np.frombuffer(body, dtype=dtype, count=count)
     elif len(data) < count:
         raise SinewError(f"{name}: the data is cut short ({len(data)} values for {count} voxels)", stage=STAGE)
@@ -350,21 +406,43 @@ def _read_nrrd(raw, name):
     return Volume(data=data, affine=_checked_affine(affine, name), header=header)
 
 
-def write_nrrd(path: Path | str, data: np.ndarray, affine: np.ndarray, *, header: dict | None = None,
-               space: str = "left-posterior-superior") -> None:
+def write_nrrd(
+    path: Path | str,
+    data: np.ndarray,
+    affine: np.ndarray,
+    *,
+    header: dict | None = None,
+    space: str = "left-posterior-superior",
+) -> None:
     """A gzip NRRD with ``data`` (3-D, or 4-D with layers first), ``affine`` (RAS) written in
     ``space`` (LPS, as 3D Slicer writes), and ``header`` as ``key:=value`` lines."""
     data = np.asarray(data)
-    matrix = (_SPACES[space] @ np.asarray(affine, dtype=np.float64))
-    types = {"u1": "uint8", "i1": "int8", "u2": "uint16", "i2": "int16", "u4": "uint32", "i4": "int32",
-             "u8": "uint64", "i8": "int64", "f4": "float", "f8": "double"}
+    matrix = _SPACES[space] @ np.asarray(affine, dtype=np.float64)
+    types = {
+        "u1": "uint8",
+        "i1": "int8",
+        "u2": "uint16",
+        "i2": "int16",
+        "u4": "uint32",
+        "i4": "int32",
+        "u8": "uint64",
+        "i8": "int64",
+        "f4": "float",
+        "f8": "double",
+    }
     directions = " ".join("(" + ",".join(f"{x:.17g}" for x in matrix[:3, i]) + ")" for i in range(3))
-    lines = ["NRRD0004", f"type: {types[data.dtype.str[1:]]}", f"dimension: {data.ndim}", f"space: {space}",
-             "sizes: " + " ".join(str(s) for s in data.shape),
-             "space directions: " + ("none " if data.ndim == 4 else "") + directions,
-             "kinds: " + ("list " if data.ndim == 4 else "") + "domain domain domain",
-             "endian: little", "encoding: gzip",
-             "space origin: (" + ",".join(f"{x:.17g}" for x in matrix[:3, 3]) + ")"]
+    lines = [
+        "NRRD0004",
+        f"type: {types[data.dtype.str[1:]]}",
+        f"dimension: {data.ndim}",
+        f"space: {space}",
+        "sizes: " + " ".join(str(s) for s in data.shape),
+        "space directions: " + ("none " if data.ndim == 4 else "") + directions,
+        "kinds: " + ("list " if data.ndim == 4 else "") + "domain domain domain",
+        "endian: little",
+        "encoding: gzip",
+        "space origin: (" + ",".join(f"{x:.17g}" for x in matrix[:3, 3]) + ")",
+    ]
     lines += [f"{k}:={v}" for k, v in (header or {}).items()]
     body = gzip.compress(np.asarray(data, dtype=data.dtype.newbyteorder("<")).tobytes(order="F"), 6)
     Path(path).write_bytes(("\n".join(lines) + "\n\n").encode("utf-8") + body)

@@ -17,6 +17,7 @@ several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per c
 A worker whose parent died (``kill -9``) notices within :data:`PARENT_POLL_S` seconds, removes
 its ``sinew_worker_*`` folder and exits.
 """
+
 import os
 import pickle
 import shutil
@@ -52,6 +53,7 @@ def crash_here_if_injected(where: str) -> None:
     """Crash this process with SIGSEGV when the environment asks for a fault at ``where``."""
     if os.environ.get(FAULT_VARIABLE) == where:
         os.kill(os.getpid(), signal.SIGSEGV)
+
 
 TIME_LIMIT_PARAMETER = "worker_time_limit"
 MEMORY_LIMIT_PARAMETER = "worker_memory_limit"
@@ -149,9 +151,18 @@ class Worker:
     def folder(self) -> str | None:
         return self._job
 
-    def call(self, function: Callable, *, stage: str, name: str | None = None, timeout: float | None = None,
-             memory_limit_mb: float | None = None, cancel: threading.Event | None = None, doing: str | None = None,
-             **kwargs: object) -> object:
+    def call(
+        self,
+        function: Callable,
+        *,
+        stage: str,
+        name: str | None = None,
+        timeout: float | None = None,
+        memory_limit_mb: float | None = None,
+        cancel: threading.Event | None = None,
+        doing: str | None = None,
+        **kwargs: object,
+    ) -> object:
         """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
         if cancel is not None and cancel.is_set():
             raise SinewError("cancelled", obj=name, stage=stage)
@@ -162,7 +173,7 @@ class Worker:
         self._calls += 1
         request = os.path.join(self._job, f"in{self._calls}.pkl")
         reply = os.path.join(self._job, f"out{self._calls}.pkl")
-        memory = None if memory_limit_mb is None else int(memory_limit_mb * 2 ** 20)
+        memory = None if memory_limit_mb is None else int(memory_limit_mb * 2**20)
         with open(request, "wb") as fh:
             pickle.dump((module, function.__qualname__, memory), fh)
             pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
@@ -177,8 +188,10 @@ class Worker:
             self.close(kill=True)
             raise
         if code is not None:
-            message = f"worker process {describe_exit(code)} while {doing}{self._peak(memory_limit_mb)}" \
-                      f"{_last_line(self._job)}"
+            message = (
+                f"worker process {describe_exit(code)} while {doing}{self._peak(memory_limit_mb)}"
+                f"{_last_line(self._job)}"
+            )
             self.close()
             crash = _signal_name(code)
             if crash in NATIVE_CRASH_SIGNALS:
@@ -191,10 +204,14 @@ class Worker:
         if out[0] == "error" and "bad_alloc" in str(out[2]):  # C++ (gmsh, CGAL) out of memory, as an exception
             out = ("memory",)
         if out[0] == "memory":
-            raise SinewError(f"ran out of memory while {doing}: more than the worker's limit of "
-                             f"{memory_limit_mb:g} MB (parameter {MEMORY_LIMIT_PARAMETER})"
-                             if memory_limit_mb is not None else f"ran out of memory while {doing}",
-                             obj=name, stage=stage)
+            raise SinewError(
+                f"ran out of memory while {doing}: more than the worker's limit of "
+                f"{memory_limit_mb:g} MB (parameter {MEMORY_LIMIT_PARAMETER})"
+                if memory_limit_mb is not None
+                else f"ran out of memory while {doing}",
+                obj=name,
+                stage=stage,
+            )
         if out[0] == "error":
             _, kind, message, err_stage = out
             text = message if kind == "SinewError" else f"{kind}: {message}"
@@ -219,11 +236,16 @@ class Worker:
         self._job = tempfile.mkdtemp(prefix=FOLDER_PREFIX)
         self._peak_kb = None
         with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
-            pickle.dump(([p for p in sys.path if isinstance(p, str)], __package__,
-                         str(Path(__file__).resolve().parent)), fh)
+            pickle.dump(
+                ([p for p in sys.path if isinstance(p, str)], __package__, str(Path(__file__).resolve().parent)), fh
+            )
         with open(os.path.join(self._job, "log.txt"), "wb") as log:
-            self._proc = subprocess.Popen([sys.executable, "-c", _BOOTSTRAP, self._job, str(os.getpid())],
-                                          stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT)
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOTSTRAP, self._job, str(os.getpid())],
+                stdin=subprocess.PIPE,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
 
     def _poll(self):
         """The worker's exit code, or None while it runs. On POSIX reaped with ``wait4``, which
@@ -257,16 +279,29 @@ class Worker:
             if cancel is not None and cancel.is_set():
                 raise SinewError("cancelled", obj=name, stage=stage)
             if deadline is not None and time.monotonic() > deadline:
-                raise SinewError(f"stopped after {timeout:g} s while {doing}: the time limit per object "
-                                 f"(parameter {TIME_LIMIT_PARAMETER})", obj=name, stage=stage)
+                raise SinewError(
+                    f"stopped after {timeout:g} s while {doing}: the time limit per object "
+                    f"(parameter {TIME_LIMIT_PARAMETER})",
+                    obj=name,
+                    stage=stage,
+                )
             time.sleep(delay)
             delay = min(2 * delay, 0.005)
         return None
 
 
-def call_in_subprocess(function: Callable, *, stage: str, name: str | None = None, timeout: float | None = None,
-                       memory_limit_mb: float | None = None, cancel: threading.Event | None = None,
-                       doing: str | None = None, worker: Worker | None = None, **kwargs: object) -> object:
+def call_in_subprocess(
+    function: Callable,
+    *,
+    stage: str,
+    name: str | None = None,
+    timeout: float | None = None,
+    memory_limit_mb: float | None = None,
+    cancel: threading.Event | None = None,
+    doing: str | None = None,
+    worker: Worker | None = None,
+    **kwargs: object,
+) -> object:
     """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
     data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds), running out of
     ``memory_limit_mb`` or ``cancel`` (a ``threading.Event``, set from another thread) raise
@@ -277,8 +312,14 @@ def call_in_subprocess(function: Callable, *, stage: str, name: str | None = Non
     for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
     the caller's ``sys.path`` and this package under the caller's name for it, so core's result
     records come back as the caller's own classes."""
-    options = {"stage": stage, "name": name, "timeout": timeout, "memory_limit_mb": memory_limit_mb,
-               "cancel": cancel, "doing": doing}
+    options = {
+        "stage": stage,
+        "name": name,
+        "timeout": timeout,
+        "memory_limit_mb": memory_limit_mb,
+        "cancel": cancel,
+        "doing": doing,
+    }
     if worker is not None:
         return worker.call(function, **options, **kwargs)
     with Worker() as one:
@@ -293,10 +334,14 @@ def limits_from_parameters(params: dict) -> dict[str, float | None]:
     return {"timeout": float(timeout) if timeout else None, "memory_limit_mb": float(memory) if memory else None}
 
 
-_SIGNAL_MEANING = {"SIGSEGV": "segmentation fault: invalid memory access in native code",
-                   "SIGBUS": "bus error in native code", "SIGABRT": "aborted by native code",
-                   "SIGFPE": "arithmetic fault in native code", "SIGILL": "illegal instruction",
-                   "SIGKILL": "killed from outside, e.g. by the kernel when memory ran out"}
+_SIGNAL_MEANING = {
+    "SIGSEGV": "segmentation fault: invalid memory access in native code",
+    "SIGBUS": "bus error in native code",
+    "SIGABRT": "aborted by native code",
+    "SIGFPE": "arithmetic fault in native code",
+    "SIGILL": "illegal instruction",
+    "SIGKILL": "killed from outside, e.g. by the kernel when memory ran out",
+}
 
 
 def _signal_name(code):

@@ -8,6 +8,7 @@ and renders the scene after the steps the README shows (docs/images/walkthrough-
 the extension installed (tests/blender/test_docs_walkthrough.py) the same :func:`run` is called;
 run as a script, the extension is loaded from this checkout.
 """
+
 import sys
 import tempfile
 from contextlib import contextmanager
@@ -20,8 +21,7 @@ IMAGE_SIZE = (360, 480)  # width, height: small pictures (< 150 kB)
 
 #: (README's words for the click, operator of bpy.ops.sinew, its arguments, image after it)
 STEPS = (
-    ("File > Import > Sinew Dataset (.json)", "import_dataset", {"filepath": str(EXAMPLE)},
-     "walkthrough-1-import.png"),
+    ("File > Import > Sinew Dataset (.json)", "import_dataset", {"filepath": str(EXAMPLE)}, "walkthrough-1-import.png"),
     ("Smooth Surfaces", "smooth_surfaces", {}, None),
     ("Build Attachment Hulls", "build_hulls", {}, "walkthrough-2-hulls.png"),
     ("Generate Missing Tendons", "generate_tendons", {}, "walkthrough-3-tendon.png"),
@@ -37,6 +37,7 @@ STEPS = (
 def viewport():
     """The context of the background window's 3D viewport, where the Sinew tab's buttons run."""
     import bpy
+
     win = bpy.context.window_manager.windows[0]
     area = next(a for a in win.screen.areas if a.type == "VIEW_3D")
     region = next(r for r in area.regions if r.type == "WINDOW")
@@ -48,6 +49,7 @@ def camera_for(scene, preview, size=IMAGE_SIZE):
     """The pictures' camera: from the front and a little from the side, framing the imported
     surfaces (the same for every picture)."""
     import numpy as np
+
     views, _, _ = preview.layout(scene, size)
     front, side = views[0][1], views[1][1]
     forward = front.forward + 0.6 * side.forward
@@ -67,6 +69,7 @@ def run(package="sinew", images=None, work=None, log=print):
     from importlib import import_module
 
     import bpy
+
     preview = import_module(f"{package}.addon.adapters.preview")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
@@ -97,6 +100,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(ROOT / "tools"))
     import bpy  # noqa: F401  (before the extension)
     from run_in_bpy import load_extension
+
     load_extension()
     folder = Path(sys.argv[1]) if len(sys.argv) > 1 else IMAGES
     folder.mkdir(parents=True, exist_ok=True)

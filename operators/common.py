@@ -3,6 +3,7 @@
 Also the ``poll`` checks shared by the operators: each says why an operator is greyed out
 (``poll_message_set``, shown in the button's tooltip and raised by ``bpy.ops`` calls).
 """
+
 import json
 
 from ..addon.pipeline import stages
@@ -12,8 +13,9 @@ from ..addon.properties import parameters_of
 NOTHING_SELECTED = "Select one or more Sinew surface objects (mesh objects with a role)"
 NO_MESH_SELECTED = "The selection holds no mesh object: select the surface meshes to process"
 NOT_OBJECT_MODE = "Switch to Object Mode first (the stages read and replace whole meshes)"
-NO_ROLE = ("None of the selected surfaces has a role: set bone, muscle, tendon, ligament or cartilage "
-           "(Set Role of Selected)")
+NO_ROLE = (
+    "None of the selected surfaces has a role: set bone, muscle, tendon, ligament or cartilage (Set Role of Selected)"
+)
 
 
 def selected_surfaces(context, stage=None):
@@ -43,8 +45,10 @@ def poll_surfaces(cls, context, stage=None):
         return False
     surfaces = selected_surfaces(context)
     if not surfaces:
-        cls.poll_message_set("The selected meshes are Sinew results (hulls, tet meshes, originals), not "
-                             "surfaces: select the surface objects")
+        cls.poll_message_set(
+            "The selected meshes are Sinew results (hulls, tet meshes, originals), not "
+            "surfaces: select the surface objects"
+        )
         return False
     if stage is None:
         return True
@@ -72,8 +76,14 @@ def run_stage(operator, context, stage, objects=None):
     wm = context.window_manager
     wm.progress_begin(0, len(objects))
     try:
-        run = stages.compute(stage, objects, scene, params, workers=preferences(context).workers,
-                             progress=lambda i, n: wm.progress_update(i))
+        run = stages.compute(
+            stage,
+            objects,
+            scene,
+            params,
+            workers=preferences(context).workers,
+            progress=lambda i, n: wm.progress_update(i),
+        )
     finally:
         wm.progress_end()
     return finish_run(operator, context, run)
@@ -103,8 +113,9 @@ def finish_run(operator, context, run):
         return {"CANCELLED"}
     for outcome in run.outcomes:
         outcome.apply(scene, stage)
-    scene.sinew.last_report = json.dumps({"stage": stage, "objects": run.records(), "warnings": run.warnings()},
-                                         default=float)
+    scene.sinew.last_report = json.dumps(
+        {"stage": stage, "objects": run.records(), "warnings": run.warnings()}, default=float
+    )
     for warning in run.warnings():
         operator.report({"WARNING"}, warning)
     done = f"{len(run.outcomes)} object(s) done in {run.seconds:.1f} s"

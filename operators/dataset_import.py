@@ -22,11 +22,13 @@ def select_only(context, objects):
 def dropped_paths(operator):
     """The files of a drop or a multiple selection (``directory`` + ``files``), else ``filepath``."""
     from pathlib import Path
+
     return [Path(operator.directory) / f.name for f in operator.files if f.name] or [Path(operator.filepath)]
 
 
 class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
     """Import sinew-dataset/1 manifests (.json): surfaces with roles, attachments and tendons"""
+
     bl_idname = "sinew.import_dataset"
     bl_label = "Import Sinew Dataset"
     bl_options = {"REGISTER", "UNDO"}
@@ -54,8 +56,9 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
                 self.report({"ERROR"}, str(err))
                 continue
             if not dataset.objects:
-                self.report({"ERROR"}, f"{dataset.name}: no object could be loaded; "
-                            + "; ".join(dataset.problems.values()))
+                self.report(
+                    {"ERROR"}, f"{dataset.name}: no object could be loaded; " + "; ".join(dataset.problems.values())
+                )
                 continue
             objects = import_dataset(dataset, context.scene)
             for problem in dataset.problems.values():
@@ -63,8 +66,7 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
             if renamed(objects):
                 self.report({"WARNING"}, renamed(objects))
             imported += objects
-            self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), "
-                        f"{len(dataset.problems)} skipped")
+            self.report({"INFO"}, f"{dataset.name}: imported {len(objects)} object(s), {len(dataset.problems)} skipped")
         if not imported:
             return {"CANCELLED"}
         select_only(context, imported)
@@ -73,6 +75,7 @@ class SINEW_OT_import_dataset(bpy.types.Operator, ImportHelper):
 
 class SINEW_OT_add_phantom(bpy.types.Operator):
     """Add the demo's lower-leg phantom: 3 bones, 3 noisy muscles, an overlap, a fold and a missing tendon"""
+
     bl_idname = "sinew.add_phantom"
     bl_label = "Add Phantom"
     bl_options = {"REGISTER", "UNDO"}
@@ -83,6 +86,7 @@ class SINEW_OT_add_phantom(bpy.types.Operator):
 
     def execute(self, context):
         from ..core.phantom import make_phantom
+
         objects = import_dataset(make_phantom(), context.scene)
         select_only(context, objects)
         self.report({"INFO"}, f"added the phantom: {len(objects)} objects")
@@ -91,6 +95,7 @@ class SINEW_OT_add_phantom(bpy.types.Operator):
 
 class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     """Import PLY/OBJ/STL/OFF triangle surfaces as Sinew objects with a role, keeping the files' vertex order"""
+
     bl_idname = "sinew.import_surfaces"
     bl_label = "Import Surfaces"
     bl_options = {"REGISTER", "UNDO"}
@@ -99,8 +104,11 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
     directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
     role: bpy.props.EnumProperty(name="Role", items=[r for r in ROLE_ITEMS if r[0] in ROLES], default="muscle")
-    units: bpy.props.EnumProperty(name="File Units", default="mm", items=[
-        ("mm", "Millimetres", ""), ("cm", "Centimetres", ""), ("m", "Metres", "")])
+    units: bpy.props.EnumProperty(
+        name="File Units",
+        default="mm",
+        items=[("mm", "Millimetres", ""), ("cm", "Centimetres", ""), ("m", "Metres", "")],
+    )
 
     @classmethod
     def poll(cls, context):
@@ -114,6 +122,7 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         import os
         from pathlib import Path
+
         scale = {"mm": 1.0, "cm": 10.0, "m": 1000.0}[self.units]
         paths = dropped_paths(self)
         items = []
@@ -126,8 +135,11 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
         except SinewError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        objects = import_dataset(Dataset("Surfaces", parse_axis(context.scene.sinew.superior), items),
-                                 context.scene, collection_name="Surfaces")
+        objects = import_dataset(
+            Dataset("Surfaces", parse_axis(context.scene.sinew.superior), items),
+            context.scene,
+            collection_name="Surfaces",
+        )
         if renamed(objects):
             self.report({"WARNING"}, renamed(objects))
         select_only(context, objects)
@@ -137,6 +149,7 @@ class SINEW_OT_import_surfaces(bpy.types.Operator, ImportHelper):
 
 class SINEW_OT_import_segmentation(bpy.types.Operator, ImportHelper):
     """Import a label map (NIfTI, 3D Slicer .seg.nrrd): one object per label, with role and attachments"""
+
     bl_idname = "sinew.import_segmentation"
     bl_label = "Import Segmentation"
     bl_options = {"REGISTER", "UNDO"}
@@ -148,21 +161,22 @@ class SINEW_OT_import_segmentation(bpy.types.Operator, ImportHelper):
         from ..addon.properties import parameters_of
         from ..core.dataset import output_names
         from ..core.labelmap import load_labelmap_dataset
+
         try:
             dataset = load_labelmap_dataset(self.filepath, params=parameters_of(context.scene)).dataset
         except SinewError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
         if not dataset.objects:
-            self.report({"ERROR"}, f"{dataset.name}: no structure could be extracted; "
-                        + "; ".join(dataset.problems.values()))
+            self.report(
+                {"ERROR"}, f"{dataset.name}: no structure could be extracted; " + "; ".join(dataset.problems.values())
+            )
             return {"CANCELLED"}
         objects = import_dataset(dataset.renamed(output_names(dataset.names)), context.scene)
         for problem in dataset.problems.values():
             self.report({"WARNING"}, problem)
         select_only(context, objects)
-        self.report({"INFO"}, f"{dataset.name}: {len(objects)} structure(s) imported, "
-                    f"{len(dataset.problems)} skipped")
+        self.report({"INFO"}, f"{dataset.name}: {len(objects)} structure(s) imported, {len(dataset.problems)} skipped")
         return {"FINISHED"}
 
 
@@ -172,5 +186,4 @@ def menu_import(self, context):
     self.layout.operator(SINEW_OT_import_segmentation.bl_idname, text="Segmentation (.nii.gz/.seg.nrrd)")
 
 
-CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces,
-           SINEW_OT_import_segmentation)
+CLASSES = (SINEW_OT_import_dataset, SINEW_OT_add_phantom, SINEW_OT_import_surfaces, SINEW_OT_import_segmentation)

@@ -7,16 +7,21 @@ from ..core.errors import SinewError
 
 class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
     """Export the tet meshes of the scene as one FE model: FEBio .feb, Abaqus/CalculiX .inp or VTK .vtu"""
+
     bl_idname = "sinew.export_fe_model"
     bl_label = "Export FE Model"
 
     filename_ext = ".feb"
     filter_glob: bpy.props.StringProperty(default="*.feb;*.inp;*.vtu", options={"HIDDEN"})
     file_format: bpy.props.EnumProperty(
-        name="Format", default="feb",
-        items=[("feb", "FEBio (.feb)", "FEBio 4.0: rigid bones, neo-Hookean soft tissue, attachments bound"),
-               ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
-               ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data")])
+        name="Format",
+        default="feb",
+        items=[
+            ("feb", "FEBio (.feb)", "FEBio 4.0: rigid bones, neo-Hookean soft tissue, attachments bound"),
+            ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
+            ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data"),
+        ],
+    )
     # set by a collection exporter (Collection properties > Exporters): only that collection's model
     collection: bpy.props.StringProperty(name="Collection", options={"HIDDEN"})
 
@@ -37,8 +42,9 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
         if self.collection:
             coll = bpy.data.collections.get(self.collection)
             members = list(coll.all_objects) if coll is not None else []
-            names = ({o.sinew.muscle for o in members if o.sinew.kind == "tet_mesh"}
-                     | {o.name for o in members if o.sinew.kind == "surface"})
+            names = {o.sinew.muscle for o in members if o.sinew.kind == "tet_mesh"} | {
+                o.name for o in members if o.sinew.kind == "surface"
+            }
             if not names:
                 self.report({"ERROR"}, f"collection {self.collection!r} holds no Sinew surface or tet mesh")
                 return {"CANCELLED"}

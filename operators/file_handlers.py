@@ -1,5 +1,6 @@
 """Drag and drop onto the 3D viewport (Blender 4.1+ FileHandlers), and the FE model as a collection
 exporter (Blender 4.2+: Collection properties > Exporters), where this Blender has them."""
+
 import bpy
 
 from .dataset_import import SINEW_OT_import_dataset, SINEW_OT_import_segmentation, SINEW_OT_import_surfaces
@@ -48,6 +49,7 @@ class SINEW_FH_segmentation(bpy.types.FileHandler):
 HAS_COLLECTION_EXPORTERS = "bl_export_operator" in bpy.types.FileHandler.bl_rna.properties
 CLASSES = (SINEW_FH_dataset, SINEW_FH_surfaces, SINEW_FH_segmentation)
 if HAS_COLLECTION_EXPORTERS:
+
     class SINEW_FH_fe_model(bpy.types.FileHandler):
         bl_idname = "SINEW_FH_fe_model"
         bl_label = "Sinew FE Model"

@@ -1,4 +1,5 @@
 """Roles, Run All and parameter presets."""
+
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
@@ -7,12 +8,20 @@ from ..addon.properties import ROLE_ITEMS, parameters_of, set_parameters
 from ..core import parameters as core_parameters
 from ..core.errors import SinewError
 from ..addon.preferences import apply_temp_folder, preferences
-from .common import (NO_MESH_SELECTED, NOTHING_SELECTED, finish_run, poll_object_mode, poll_surfaces, run_stage,
-                     selected_surfaces)
+from .common import (
+    NO_MESH_SELECTED,
+    NOTHING_SELECTED,
+    finish_run,
+    poll_object_mode,
+    poll_surfaces,
+    run_stage,
+    selected_surfaces,
+)
 
 
 class SINEW_OT_set_role(bpy.types.Operator):
     """Set the anatomical role of all selected mesh objects"""
+
     bl_idname = "sinew.set_role"
     bl_label = "Set Role"
     bl_options = {"REGISTER", "UNDO"}
@@ -41,11 +50,14 @@ class SINEW_OT_set_role(bpy.types.Operator):
 
 class SINEW_OT_run_all(bpy.types.Operator):
     """Run every stage in order on the selected surfaces, in the background (Esc stops); stops at a failed stage"""
+
     bl_idname = "sinew.run_all"
     bl_label = "Run All"
     bl_options = {"REGISTER", "UNDO"}
-    bl_description = (__doc__ + "; the stages before it stay applied (one undo step). Tendons only where a "
-                      "target is set. Reads each object with its modifiers and transform")
+    bl_description = (
+        __doc__ + "; the stages before it stay applied (one undo step). Tendons only where a "
+        "target is set. Reads each object with its modifiers and transform"
+    )
 
     @classmethod
     def poll(cls, context):
@@ -83,8 +95,10 @@ class SINEW_OT_run_all(bpy.types.Operator):
             if not self._done:
                 self.report({"WARNING"}, f"Run All cancelled during {stage}; nothing was changed")
                 return {"CANCELLED"}
-            self.report({"WARNING"}, f"Run All cancelled during {stage}; {', '.join(self._done)} stayed "
-                                     "applied (undo reverts them)")
+            self.report(
+                {"WARNING"},
+                f"Run All cancelled during {stage}; {', '.join(self._done)} stayed applied (undo reverts them)",
+            )
             return {"FINISHED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
@@ -97,6 +111,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
 
     def _begin(self, context):
         from ..core.workers import Worker
+
         self._objects = selected_surfaces(context)
         if not self._objects:
             self.report({"ERROR"}, NOTHING_SELECTED)
@@ -139,8 +154,9 @@ class SINEW_OT_run_all(bpy.types.Operator):
     def _stopped(self, stage):
         if not self._done:
             return {"CANCELLED"}  # nothing changed yet
-        self.report({"ERROR"}, f"Run All stopped at {stage}; {', '.join(self._done)} stayed applied "
-                               "(undo reverts them)")
+        self.report(
+            {"ERROR"}, f"Run All stopped at {stage}; {', '.join(self._done)} stayed applied (undo reverts them)"
+        )
         return {"FINISHED"}
 
     def _end_modal(self, context):
@@ -156,6 +172,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
 
 class SINEW_OT_detect_superior(bpy.types.Operator):
     """Set the scene's superior axis from the active tibia: its long axis, towards its wider end (the plateau)"""
+
     bl_idname = "sinew.detect_superior"
     bl_label = "Superior from Tibia"
     bl_options = {"REGISTER", "UNDO"}
@@ -175,6 +192,7 @@ class SINEW_OT_detect_superior(bpy.types.Operator):
         from ..addon.adapters.meshdata import read_mesh
         from ..addon.adapters.scene_import import axis_name
         from ..core.tendons import superior_from_tibia
+
         obj = context.active_object
         try:
             vertices, _, _ = read_mesh(obj, context.scene)
@@ -185,13 +203,13 @@ class SINEW_OT_detect_superior(bpy.types.Operator):
         name = axis_name(axis)
         angle = float(np.degrees(np.arccos(min(1.0, abs(axis).max()))))
         context.scene.sinew.superior = name
-        self.report({"INFO"}, f"superior set to {name} from {obj.name} "
-                              f"(its axis is {angle:.1f}° from {name})")
+        self.report({"INFO"}, f"superior set to {name} from {obj.name} (its axis is {angle:.1f}° from {name})")
         return {"FINISHED"}
 
 
 class SINEW_OT_save_preset(bpy.types.Operator, ExportHelper):
     """Save the pipeline parameters to a TOML preset (also accepted by `sinew run --params`)"""
+
     bl_idname = "sinew.save_preset"
     bl_label = "Save Parameters"
     filename_ext = ".toml"
@@ -205,6 +223,7 @@ class SINEW_OT_save_preset(bpy.types.Operator, ExportHelper):
 
 class SINEW_OT_load_preset(bpy.types.Operator, ImportHelper):
     """Load pipeline parameters from a TOML preset"""
+
     bl_idname = "sinew.load_preset"
     bl_label = "Load Parameters"
     bl_options = {"REGISTER", "UNDO"}
@@ -224,6 +243,7 @@ class SINEW_OT_load_preset(bpy.types.Operator, ImportHelper):
 
 class SINEW_OT_reset_parameters(bpy.types.Operator):
     """Reset every pipeline parameter to the paper's defaults (Appendix B, Table 1)"""
+
     bl_idname = "sinew.reset_parameters"
     bl_label = "Reset to Defaults"
     bl_options = {"REGISTER", "UNDO"}
@@ -233,5 +253,11 @@ class SINEW_OT_reset_parameters(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (SINEW_OT_set_role, SINEW_OT_run_all, SINEW_OT_detect_superior, SINEW_OT_save_preset, SINEW_OT_load_preset,
-           SINEW_OT_reset_parameters)
+CLASSES = (
+    SINEW_OT_set_role,
+    SINEW_OT_run_all,
+    SINEW_OT_detect_superior,
+    SINEW_OT_save_preset,
+    SINEW_OT_load_preset,
+    SINEW_OT_reset_parameters,
+)

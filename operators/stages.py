@@ -1,4 +1,5 @@
 """One operator per pipeline stage (``addon.pipeline.stages.STAGES``), acting on the selected surfaces."""
+
 import bpy
 
 from ..addon.pipeline import stages
@@ -7,12 +8,15 @@ from ..addon.preferences import apply_temp_folder, preferences
 from .common import NOTHING_SELECTED, finish_run, poll_surfaces, run_stage, selected_surfaces
 
 #: said in every stage's tooltip: what a stage reads and what becomes of the modifiers
-READS = (". Reads each object as the viewport shows it (modifiers and transform applied); where the stage "
-         "replaces the mesh, those modifiers are removed")
+READS = (
+    ". Reads each object as the viewport shows it (modifiers and transform applied); where the stage "
+    "replaces the mesh, those modifiers are removed"
+)
 
 
 class StageOperator:
     """An operator running one pipeline stage (``stage``) on the selected surfaces."""
+
     stage = None
     bl_options = {"REGISTER", "UNDO"}
 
@@ -36,8 +40,9 @@ class BackgroundStage(StageOperator):
             return {"CANCELLED"}
         scene = context.scene
         apply_temp_folder(context)
-        self._task = stages.WorkerTask(self.stage, objects, scene, parameters_of(scene),
-                                       workers=preferences(context).workers)
+        self._task = stages.WorkerTask(
+            self.stage, objects, scene, parameters_of(scene), workers=preferences(context).workers
+        )
         if self._task.failures:
             self.report({"ERROR"}, next(iter(self._task.failures.values())) + "; nothing was changed")
             return {"CANCELLED"}
@@ -73,9 +78,16 @@ def stage_operator(stage):
     """The operator of one :class:`stages.Stage` record: ``sinew.<operator>``, in the background
     (modal, Esc cancels) where the stage runs in worker processes."""
     base = BackgroundStage if stage.in_workers else StageOperator
-    return type(f"SINEW_OT_{stage.operator}", (base, bpy.types.Operator), {
-        "__doc__": stage.description, "bl_idname": f"sinew.{stage.operator}", "bl_label": stage.label,
-        "stage": stage.name})
+    return type(
+        f"SINEW_OT_{stage.operator}",
+        (base, bpy.types.Operator),
+        {
+            "__doc__": stage.description,
+            "bl_idname": f"sinew.{stage.operator}",
+            "bl_label": stage.label,
+            "stage": stage.name,
+        },
+    )
 
 
 #: one operator per stage, in pipeline order (also this module's SINEW_OT_<operator> names)

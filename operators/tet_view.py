@@ -1,4 +1,5 @@
 """A cut view of tet meshes: the tets on one side of a plane, so the inside of a volume mesh shows."""
+
 import bpy
 import numpy as np
 
@@ -13,14 +14,20 @@ _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 class SINEW_OT_tet_cut_view(bpy.types.Operator):
     """Show the tets of the selected tet meshes on one side of a plane, in 'Tet Cut Views' (the mesh is hidden)"""
+
     bl_idname = "sinew.tet_cut_view"
     bl_label = "Cut View of Tets"
     bl_options = {"REGISTER", "UNDO"}
 
-    axis: bpy.props.EnumProperty(name="Axis", default="Y", items=[(a, a, f"Cut across the {a} axis")
-                                                                 for a in _AXES])
-    position: bpy.props.FloatProperty(name="Position", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
-                                      description="Where the plane lies between the mesh's extremes")
+    axis: bpy.props.EnumProperty(name="Axis", default="Y", items=[(a, a, f"Cut across the {a} axis") for a in _AXES])
+    position: bpy.props.FloatProperty(
+        name="Position",
+        default=0.5,
+        min=0.0,
+        max=1.0,
+        subtype="FACTOR",
+        description="Where the plane lies between the mesh's extremes",
+    )
 
     @classmethod
     def poll(cls, context):

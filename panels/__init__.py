@@ -1,4 +1,5 @@
 """The ``Sinew`` tab in the 3D viewport sidebar: the stages in pipeline order and the last report."""
+
 import json
 
 import bpy
@@ -67,8 +68,10 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
                 box.prop(obj.sinew, "role")
                 box.prop(obj.sinew, "tendon_towards")
             else:
-                box.label(text=f"{obj.sinew.bl_rna.properties['kind'].enum_items[obj.sinew.kind].name} "
-                               f"of {obj.sinew.muscle}" + (f" on {obj.sinew.bone}" if obj.sinew.bone else ""))
+                box.label(
+                    text=f"{obj.sinew.bl_rna.properties['kind'].enum_items[obj.sinew.kind].name} "
+                    f"of {obj.sinew.muscle}" + (f" on {obj.sinew.bone}" if obj.sinew.bone else "")
+                )
             row = box.row(align=True)
             row.operator_menu_enum("sinew.set_role", "role", text="Set Role of Selected")
         col = layout.column()
@@ -84,8 +87,9 @@ class SINEW_PT_main(SinewPanel, bpy.types.Panel):
         grid = layout.column(align=True)
         for number, stage in enumerate(STAGES, 1):
             state = states.get(stage.name, {}).get("state")
-            grid.label(text=f"{number}. {stage.panel_label}: {state or 'not run'}",
-                       icon=STATE_ICONS.get(state, "RADIOBUT_OFF"))
+            grid.label(
+                text=f"{number}. {stage.panel_label}: {state or 'not run'}", icon=STATE_ICONS.get(state, "RADIOBUT_OFF")
+            )
         layout.operator("sinew.run_all", icon="PLAY")
         row = layout.row(align=True)
         row.operator("sinew.load_preset", text="Load", icon="FILEBROWSER")
@@ -105,11 +109,20 @@ def _stage_panel(index, record):
             self.layout.prop_search(context.scene.sinew, "tendon_target", context.scene, "objects")
             draw_generated_tendons(self.layout, context.scene)
         draw_parameters(self.layout, context.scene, stage)
+
     # the first stage's panel is open, the others closed: the sidebar shows the order, not 27 fields
-    return type(f"SINEW_PT_stage_{stage}", (SinewPanel, bpy.types.Panel), {
-        "bl_label": f"{index + 1}. {record.panel_label}", "bl_idname": f"SINEW_PT_stage_{stage}",
-        "bl_parent_id": "SINEW_PT_main", "bl_order": index,
-        "bl_options": set() if index == 0 else {"DEFAULT_CLOSED"}, "draw": draw})
+    return type(
+        f"SINEW_PT_stage_{stage}",
+        (SinewPanel, bpy.types.Panel),
+        {
+            "bl_label": f"{index + 1}. {record.panel_label}",
+            "bl_idname": f"SINEW_PT_stage_{stage}",
+            "bl_parent_id": "SINEW_PT_main",
+            "bl_order": index,
+            "bl_options": set() if index == 0 else {"DEFAULT_CLOSED"},
+            "draw": draw,
+        },
+    )
 
 
 def draw_generated_tendons(layout, scene):
@@ -119,8 +132,11 @@ def draw_generated_tendons(layout, scene):
         return
     col = layout.box().column(align=True)
     for o in rows:
-        col.label(text=f"{o.name} → {o['sinew_tendon_target']}: {o['sinew_tendon_length_mm']:.1f} mm, "
-                       f"gap {o['sinew_tendon_gap_mm']:.1f} mm", icon="CON_TRACKTO")
+        col.label(
+            text=f"{o.name} → {o['sinew_tendon_target']}: {o['sinew_tendon_length_mm']:.1f} mm, "
+            f"gap {o['sinew_tendon_gap_mm']:.1f} mm",
+            icon="CON_TRACKTO",
+        )
 
 
 class SINEW_PT_report(SinewPanel, bpy.types.Panel):

@@ -14,6 +14,7 @@ slot along x by :func:`corpus`, so cases never overlap each other. Expectations 
   matching the regex ``Case.cause``;
 - ``"warns"``: a valid result with a warning of ``Case.stage`` matching ``Case.cause``.
 """
+
 import argparse
 import json
 import sys
@@ -30,16 +31,16 @@ class Case:
     name: str
     role: str
     vertices: np.ndarray
-    faces: object                      # (m, 3) int array, or a list of polygons (OBJ n-gons)
-    outcome: str                       # "ok" | "repaired" | "fails" | "warns"
-    stage: str = None                  # the stage that repairs, warns or fails
-    cause: str = None                  # regex the failure / warning line must match
-    repaired: tuple = ()               # keys of ``stage``'s record (or its "degenerate") counting repairs
+    faces: object  # (m, 3) int array, or a list of polygons (OBJ n-gons)
+    outcome: str  # "ok" | "repaired" | "fails" | "warns"
+    stage: str = None  # the stage that repairs, warns or fails
+    cause: str = None  # regex the failure / warning line must match
+    repaired: tuple = ()  # keys of ``stage``'s record (or its "degenerate") counting repairs
     fmt: str = "ply"
     attachments: list = field(default_factory=list)  # [{"bone": name, "vertices": [...]}]
-    tendons: list = field(default_factory=list)      # [[vertex, ...]]
+    tendons: list = field(default_factory=list)  # [[vertex, ...]]
     missing_tendon: str = None
-    companions: list = field(default_factory=list)   # helper objects of the case (expected "ok")
+    companions: list = field(default_factory=list)  # helper objects of the case (expected "ok")
 
     def objects(self):
         return [self] + [c for comp in self.companions for c in comp.objects()]
@@ -57,20 +58,57 @@ class Case:
 
     def moved(self, offset):
         v = np.asarray(self.vertices, dtype=np.float64) + np.asarray(offset, dtype=np.float64)
-        return Case(**{**self.__dict__, "vertices": v,
-                       "companions": [c.moved(offset) for c in self.companions]})
+        return Case(**{**self.__dict__, "vertices": v, "companions": [c.moved(offset) for c in self.companions]})
 
 
 # --- primitives -------------------------------------------------------------------------------
 
+
 def icosphere(radius=10.0, subdivisions=2, centre=(0.0, 0.0, 0.0)):
     """Closed outward-oriented icosphere: 20 * 4**subdivisions triangles."""
-    t = (1.0 + 5 ** 0.5) / 2.0
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
-                  [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
+    t = (1.0 + 5**0.5) / 2.0
+    v = np.array(
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        dtype=np.float64,
+    )
+    f = np.array(
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ],
+        dtype=np.int64,
+    )
     for _ in range(subdivisions):
         edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
         uniq, inv = np.unique(edges, axis=0, return_inverse=True)
@@ -122,6 +160,7 @@ def _translate(vf, offset):
 
 # --- the cases ----------------------------------------------------------------------------------
 
+
 def control_bone():
     v, f = icosphere(18.0, 2)
     return Case("control_bone", "bone", v, f, "ok")
@@ -131,27 +170,49 @@ def control_muscle():
     """A healthy muscle touching the control bone, attached to it: it and its bone must finish."""
     v, f = icosphere(12.0, 2, centre=(0.0, 0.0, 32.0))
     near = np.flatnonzero(v[:, 2] < 24.0)
-    return Case("control_muscle", "muscle", v, f, "ok",
-                attachments=[{"bone": "control_bone", "vertices": near.tolist()}], companions=[control_bone()])
+    return Case(
+        "control_muscle",
+        "muscle",
+        v,
+        f,
+        "ok",
+        attachments=[{"bone": "control_bone", "vertices": near.tolist()}],
+        companions=[control_bone()],
+    )
 
 
 def empty_mesh():
-    return Case("empty_mesh", "muscle", np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), "fails",
-                stage="import", cause=r"no faces")
+    return Case(
+        "empty_mesh",
+        "muscle",
+        np.zeros((0, 3)),
+        np.zeros((0, 3), dtype=np.int64),
+        "fails",
+        stage="import",
+        cause=r"no faces",
+    )
 
 
 def one_triangle():
     v = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0]])
-    return Case("one_triangle", "muscle", v, np.array([[0, 1, 2]]), "fails", stage="self_intersections",
-                cause=r"encloses no volume")
+    return Case(
+        "one_triangle",
+        "muscle",
+        v,
+        np.array([[0, 1, 2]]),
+        "fails",
+        stage="self_intersections",
+        cause=r"encloses no volume",
+    )
 
 
 def open_with_holes():
     v, f = icosphere(12.0, 2)
     centroids = v[f].mean(axis=1)
     keep = ~((centroids[:, 2] > 10.5) | (centroids[:, 0] > 10.5))  # two holes: top cap, one side
-    return Case("open_with_holes", "muscle", v, f[keep], "repaired", stage="self_intersections",
-                repaired=("holes_closed",))
+    return Case(
+        "open_with_holes", "muscle", v, f[keep], "repaired", stage="self_intersections", repaired=("holes_closed",)
+    )
 
 
 def nonmanifold_edge():
@@ -160,8 +221,15 @@ def nonmanifold_edge():
     a, b = f[0, 0], f[0, 1]
     tip = len(v)
     v = np.vstack([v, (v[a] + v[b]) / 2 * 1.5])
-    return Case("nonmanifold_edge", "muscle", v, np.vstack([f, [[a, b, tip]]]), "repaired",
-                stage="self_intersections", repaired=("nonmanifold_edges",))
+    return Case(
+        "nonmanifold_edge",
+        "muscle",
+        v,
+        np.vstack([f, [[a, b, tip]]]),
+        "repaired",
+        stage="self_intersections",
+        repaired=("nonmanifold_edges",),
+    )
 
 
 def inconsistent_winding():
@@ -169,14 +237,22 @@ def inconsistent_winding():
     f = f.copy()
     flip = np.flatnonzero(v[f].mean(axis=1)[:, 2] > 6.0)  # a cap of faces wound the wrong way
     f[flip] = f[flip][:, ::-1]
-    return Case("inconsistent_winding", "muscle", v, f, "repaired", stage="self_intersections",
-                repaired=("faces_reoriented",))
+    return Case(
+        "inconsistent_winding", "muscle", v, f, "repaired", stage="self_intersections", repaired=("faces_reoriented",)
+    )
 
 
 def inverted_normals():
     v, f = icosphere(12.0, 2)
-    return Case("inverted_normals", "muscle", v, f[:, ::-1].copy(), "repaired", stage="self_intersections",
-                repaired=("faces_reoriented",))
+    return Case(
+        "inverted_normals",
+        "muscle",
+        v,
+        f[:, ::-1].copy(),
+        "repaired",
+        stage="self_intersections",
+        repaired=("faces_reoriented",),
+    )
 
 
 def duplicated_faces_and_slivers():
@@ -188,8 +264,15 @@ def duplicated_faces_and_slivers():
         base = len(v) + 3 * k
         extra_v.append(np.array([[20.0 + k, 0, 0], [21.0 + k, 0.5, 0], [22.0 + k, 1.0, 0]]))  # collinear
         extra_f.append(np.array([[base, base + 1, base + 2], [base, base + 2, base + 1]]))
-    return Case("duplicated_faces_and_slivers", "bone", np.vstack([v] + extra_v), np.vstack([f] + extra_f),
-                "repaired", stage="self_intersections", repaired=("opposite_faces_removed", "sliver_faces_removed"))
+    return Case(
+        "duplicated_faces_and_slivers",
+        "bone",
+        np.vstack([v] + extra_v),
+        np.vstack([f] + extra_f),
+        "repaired",
+        stage="self_intersections",
+        repaired=("opposite_faces_removed", "sliver_faces_removed"),
+    )
 
 
 def nan_coordinates():
@@ -206,8 +289,16 @@ def quads_and_ngons():
     a, b = polys[0][0], polys[0][1]
     v = np.vstack([v, (v[a] + v[b]) / 2])
     polys[0] = [a, len(v) - 1] + polys[0][1:]
-    return Case("quads_and_ngons", "muscle", v, polys, "fails", stage="import",
-                cause=r"not a triangle mesh \(faces with \[4, 5\] vertices\)", fmt="obj")
+    return Case(
+        "quads_and_ngons",
+        "muscle",
+        v,
+        polys,
+        "fails",
+        stage="import",
+        cause=r"not a triangle mesh \(faces with \[4, 5\] vertices\)",
+        fmt="obj",
+    )
 
 
 def loose_vertices():
@@ -225,8 +316,16 @@ def disjoint_shells():
 def muscle_inside_bone():
     bone_v, bone_f = icosphere(20.0, 2)
     v, f = icosphere(6.0, 2, centre=(2.0, 0.0, 0.0))
-    return Case("muscle_inside_bone", "muscle", v, f, "fails", stage="overlaps", cause=r"removed completely",
-                companions=[Case("bone_around_muscle", "bone", bone_v, bone_f, "ok")])
+    return Case(
+        "muscle_inside_bone",
+        "muscle",
+        v,
+        f,
+        "fails",
+        stage="overlaps",
+        cause=r"removed completely",
+        companions=[Case("bone_around_muscle", "bone", bone_v, bone_f, "ok")],
+    )
 
 
 def muscle_removed_by_offset():
@@ -234,43 +333,97 @@ def muscle_removed_by_offset():
     bone_v, bone_f = icosphere(12.0, 2)
     v, f = icosphere(12.5, 2)
     v = v + 0.01 * np.sin(v)  # not the same vertex positions as the bone
-    return Case("muscle_removed_by_offset", "muscle", v, f, "fails", stage="overlaps",
-                cause=r"removed completely",
-                companions=[Case("bone_just_inside", "bone", bone_v, bone_f, "ok")])
+    return Case(
+        "muscle_removed_by_offset",
+        "muscle",
+        v,
+        f,
+        "fails",
+        stage="overlaps",
+        cause=r"removed completely",
+        companions=[Case("bone_just_inside", "bone", bone_v, bone_f, "ok")],
+    )
 
 
 def attachment_out_of_range():
     v, f = icosphere(10.0, 2)
-    return Case("attachment_out_of_range", "muscle", v, f, "fails", stage="import",
-                cause=r"attachment to 'control_bone': 2 vertex indices out of range 0\.\.161",
-                attachments=[{"bone": "control_bone", "vertices": [0, 1, 162, 5000]}])
+    return Case(
+        "attachment_out_of_range",
+        "muscle",
+        v,
+        f,
+        "fails",
+        stage="import",
+        cause=r"attachment to 'control_bone': 2 vertex indices out of range 0\.\.161",
+        attachments=[{"bone": "control_bone", "vertices": [0, 1, 162, 5000]}],
+    )
 
 
 def attachment_empty():
     v, f = icosphere(10.0, 2)
-    return Case("attachment_empty", "muscle", v, f, "fails", stage="import",
-                cause=r"attachment to 'control_bone' has no vertices",
-                attachments=[{"bone": "control_bone", "vertices": []}])
+    return Case(
+        "attachment_empty",
+        "muscle",
+        v,
+        f,
+        "fails",
+        stage="import",
+        cause=r"attachment to 'control_bone' has no vertices",
+        attachments=[{"bone": "control_bone", "vertices": []}],
+    )
 
 
 def tendon_target_missing():
     v, f = icosphere(10.0, 2)
-    return Case("tendon_target_missing", "muscle", v, f, "fails", stage="tendon",
-                cause=r"'no_such_bone' is not in the scene", missing_tendon="no_such_bone")
+    return Case(
+        "tendon_target_missing",
+        "muscle",
+        v,
+        f,
+        "fails",
+        stage="tendon",
+        cause=r"'no_such_bone' is not in the scene",
+        missing_tendon="no_such_bone",
+    )
 
 
 def tendon_target_above():
     """The 'foot' bone lies above the muscle: no tendon can grow down to it."""
     bone_v, bone_f = icosphere(8.0, 2, centre=(0.0, 0.0, 60.0))
     v, f = icosphere(10.0, 2)
-    return Case("tendon_target_above", "muscle", v, f, "warns", stage="tendon", cause=r"lies above the muscle",
-                missing_tendon="bone_above", companions=[Case("bone_above", "bone", bone_v, bone_f, "ok")])
+    return Case(
+        "tendon_target_above",
+        "muscle",
+        v,
+        f,
+        "warns",
+        stage="tendon",
+        cause=r"lies above the muscle",
+        missing_tendon="bone_above",
+        companions=[Case("bone_above", "bone", bone_v, bone_f, "ok")],
+    )
 
 
-CASES = (control_muscle, empty_mesh, one_triangle, open_with_holes, nonmanifold_edge, inconsistent_winding,
-         inverted_normals, duplicated_faces_and_slivers, nan_coordinates, quads_and_ngons, loose_vertices,
-         disjoint_shells, muscle_inside_bone, muscle_removed_by_offset, attachment_out_of_range,
-         attachment_empty, tendon_target_missing, tendon_target_above)
+CASES = (
+    control_muscle,
+    empty_mesh,
+    one_triangle,
+    open_with_holes,
+    nonmanifold_edge,
+    inconsistent_winding,
+    inverted_normals,
+    duplicated_faces_and_slivers,
+    nan_coordinates,
+    quads_and_ngons,
+    loose_vertices,
+    disjoint_shells,
+    muscle_inside_bone,
+    muscle_removed_by_offset,
+    attachment_out_of_range,
+    attachment_empty,
+    tendon_target_missing,
+    tendon_target_above,
+)
 
 #: real surfaces with known defects (README of the data): zero-area slivers, duplicated faces
 REAL_CASES = {"phalanges_metatarsals_l": "bone", "cartilage_talus_l": "cartilage"}
@@ -283,6 +436,7 @@ def corpus(cases=CASES):
 
 # --- writing ----------------------------------------------------------------------------------
 
+
 def write_surface(path, vertices, faces):
     """PLY (through core's writer, any vertex count incl. NaN) or OBJ (polygons of any size)."""
     path = Path(path)
@@ -292,6 +446,7 @@ def write_surface(path, vertices, faces):
         path.write_text("\n".join(lines) + "\n")
         return
     from core.surface_io import write_ply
+
     write_ply(path, vertices, np.asarray(faces, dtype=np.int64).reshape(-1, 3))
 
 
@@ -309,12 +464,16 @@ def write_corpus(out_dir, cases=None, *, name="bad_inputs", real_data=None):
         entries.append(obj.entry())
     if real_data is not None:
         import os
+
         for real, role in REAL_CASES.items():
             rel = os.path.relpath(Path(real_data).resolve() / f"{real}.ply", out.resolve())
             entries.append({"name": real, "role": role, "surface": rel})
     manifest = out / f"{name}.json"
-    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": name, "units": "mm",
-                                    "superior": "+z", "objects": entries}, indent=1))
+    manifest.write_text(
+        json.dumps(
+            {"format": "sinew-dataset/1", "name": name, "units": "mm", "superior": "+z", "objects": entries}, indent=1
+        )
+    )
     return manifest
 
 

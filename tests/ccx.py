@@ -1,5 +1,6 @@
 """Solving exported models with CalculiX and reading its results in tests (an independent reader,
 not the exporter's code)."""
+
 import shutil
 import subprocess
 from pathlib import Path
@@ -14,8 +15,14 @@ def solve(inp, work):
     work = Path(work)
     work.mkdir(exist_ok=True)
     shutil.copy(inp, work / "model.inp")
-    run = subprocess.run([ccx, "-i", "model"], cwd=work, capture_output=True, text=True, timeout=1800,
-                         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"})
+    run = subprocess.run(
+        [ccx, "-i", "model"],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"},
+    )
     assert run.returncode == 0, run.stdout[-2000:]
     return run, np.array(list(read_frd_displacements(work / "model.frd").values()))
 
@@ -29,7 +36,7 @@ def read_frd_displacements(path):
             while not lines[i].startswith(" -3"):
                 line = lines[i]
                 if line.startswith(" -1"):
-                    out[int(line[3:13])] = tuple(float(line[13 + 12 * k:25 + 12 * k]) for k in range(3))
+                    out[int(line[3:13])] = tuple(float(line[13 + 12 * k : 25 + 12 * k]) for k in range(3))
                 i += 1
         i += 1
     return out

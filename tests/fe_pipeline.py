@@ -5,6 +5,7 @@ tet meshing at a given sizing, node sets from the hulls (eq. 8), then ``core.fe_
 
 ``python tests/fe_pipeline.py MANIFEST OUT [params.toml]`` writes the three files and prints the
 report's FE-model entries (for measuring by hand)."""
+
 import sys
 from pathlib import Path
 
@@ -28,8 +29,13 @@ from core.tetmesh import sizing_from_parameters, tetrahedralize  # noqa: E402
 
 SCENES = REPO.parent / "shared" / "data" / "scenes"
 #: coarse sizing for solver tests (the FEBio build has only the skyline solver)
-COARSE = {"muscle_facet_size": 10.0, "muscle_facet_distance": 1.5, "muscle_cell_size": 8.0,
-          "bone_facet_size": 20.0, "bone_facet_distance": 2.0}
+COARSE = {
+    "muscle_facet_size": 10.0,
+    "muscle_facet_distance": 1.5,
+    "muscle_cell_size": 8.0,
+    "bone_facet_size": 20.0,
+    "bone_facet_distance": 2.0,
+}
 
 
 def patch_hulls(vertices, faces, indices, grow):
@@ -47,8 +53,9 @@ def build(manifest, params=None):
     ds = load_manifest(Path(manifest))
     surfaces, hulls = {}, {}
     for o in ds.objects:
-        v, _ = taubin_smooth(o.vertices, o.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"],
-                             iterations=p["smooth_iterations"])
+        v, _ = taubin_smooth(
+            o.vertices, o.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"], iterations=p["smooth_iterations"]
+        )
         surfaces[o.name] = (v, o.faces)
         h = {}
         for att in o.attachments:
@@ -59,19 +66,29 @@ def build(manifest, params=None):
     for o in ds.objects:
         if o.missing_tendon:
             top = foot_top(surfaces[o.missing_tendon][0], ds.superior)
-            v, f, r = generate_tendon(*surfaces[o.name], foot_top_height=top, superior=ds.superior,
-                                      theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
-                                      end_scale=p["tendon_end_scale"], min_end_width=p["tendon_min_end_width"],
-                                      smooth_iterations=p["tendon_smooth_iterations"], name=o.name)
+            v, f, r = generate_tendon(
+                *surfaces[o.name],
+                foot_top_height=top,
+                superior=ds.superior,
+                theta_deg=p["tendon_theta"],
+                row_spacing=p["tendon_row_spacing"],
+                end_scale=p["tendon_end_scale"],
+                min_end_width=p["tendon_min_end_width"],
+                smooth_iterations=p["tendon_smooth_iterations"],
+                name=o.name,
+            )
             if r.status == "generated":
                 surfaces[o.name] = (v, f)
                 hulls[o.name].setdefault("tendon", []).append(
-                    core_hulls.region_hull(v, r.tendon_vertices, grow=p["hull_grow"]))
+                    core_hulls.region_hull(v, r.tendon_vertices, grow=p["hull_grow"])
+                )
                 hulls[o.name].setdefault(f"attachment:{o.missing_tendon}", []).append(
-                    core_hulls.region_hull(v, r.foot_attachment_vertices, grow=p["hull_grow"]))
+                    core_hulls.region_hull(v, r.foot_attachment_vertices, grow=p["hull_grow"])
+                )
     for name, (v, f) in surfaces.items():
-        v, f, _ = remove_self_intersections(v, f, min_edge=p["degenerate_min_edge"],
-                                            min_angle_deg=p["degenerate_min_angle"], name=name)
+        v, f, _ = remove_self_intersections(
+            v, f, min_edge=p["degenerate_min_edge"], min_angle_deg=p["degenerate_min_angle"], name=name
+        )
         surfaces[name] = (v, f)
     roles = {o.name: o.role for o in ds.objects}
     after, _ = remove_overlaps(surfaces, roles, offset=p["overlap_offset"])
@@ -81,8 +98,11 @@ def build(manifest, params=None):
             continue
         v, f = after[o.name]
         nodes, tets, _ = tetrahedralize(v, f, sizing=sizing_from_parameters(o.role, p), name=o.name)
-        sets = (core_hulls.node_sets(nodes, hulls[o.name], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
-                if hulls[o.name] else {})
+        sets = (
+            core_hulls.node_sets(nodes, hulls[o.name], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
+            if hulls[o.name]
+            else {}
+        )
         parts.append(Part(o.name, o.role, nodes, tets, sets))
     model, _ = FEModel.with_superior(ds.name, parts, ds.superior).without_missing_bones()
     record, warnings = configure(model, p)

@@ -6,6 +6,7 @@ Each surface is voxelised (voxel centres inside by ray parity along the grid's k
 last: they win where surfaces overlap). The file's affine maps voxel indices back to the
 surfaces' frame, so extracted surfaces must land on the originals.
 """
+
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,12 +30,12 @@ def rotation(z_deg=20.0, x_deg=6.0):
 
 @dataclass
 class SceneLabelMap:
-    data: np.ndarray     # int16 labels in file index order
-    affine: np.ndarray   # file index -> surfaces' frame (RAS mm)
-    names: list          # label k + 1 -> names[k]
+    data: np.ndarray  # int16 labels in file index order
+    affine: np.ndarray  # file index -> surfaces' frame (RAS mm)
+    names: list  # label k + 1 -> names[k]
     roles: list
-    surfaces: dict       # name -> (vertices, faces) originals
-    manifest: dict       # the scene manifest
+    surfaces: dict  # name -> (vertices, faces) originals
+    manifest: dict  # the scene manifest
 
 
 def scene_labelmap(manifest_path, spacing=SPACING, margin=3):
@@ -62,8 +63,14 @@ def scene_labelmap(manifest_path, spacing=SPACING, margin=3):
     affine = np.eye(4)
     affine[:3, :3] = rot @ np.diag(spacing) @ permute
     affine[:3, 3] = rot @ (origin + spacing * shift)
-    return SceneLabelMap(data=data, affine=affine, names=order, roles=[o["role"] for o in doc["objects"]],
-                         surfaces=surfaces, manifest=doc)
+    return SceneLabelMap(
+        data=data,
+        affine=affine,
+        names=order,
+        roles=[o["role"] for o in doc["objects"]],
+        surfaces=surfaces,
+        manifest=doc,
+    )
 
 
 def distances(vertices, faces, reference, steps=6):
@@ -72,7 +79,7 @@ def distances(vertices, faces, reference, steps=6):
     ~0.2 mm apart, so the sampling adds ~0.05 mm)."""
     rv, rf = reference
     ij = np.array([(i, j) for i in range(steps + 1) for j in range(steps + 1 - i)], dtype=np.float64) / steps
-    weights = np.column_stack([1.0 - ij.sum(axis=1), ij])           # (samples, 3)
+    weights = np.column_stack([1.0 - ij.sum(axis=1), ij])  # (samples, 3)
     points = np.einsum("sk,tkd->tsd", weights, rv[rf]).reshape(-1, 3)
     d = cKDTree(points).query(vertices)[0]
     return float(d.mean()), float(np.percentile(d, 95))

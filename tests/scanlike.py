@@ -21,19 +21,20 @@ Measures against the known answer: :func:`distances` (mean and 95th percentile o
 distance to the original) and :func:`volume_in_slab` (the original's volume inside the field of
 view, without closing it: flux of (x, 0, 0), which is zero through the horizontal cut planes).
 """
+
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-MRI_SPACING = (1.0, 1.0, 4.0)   # mm
+MRI_SPACING = (1.0, 1.0, 4.0)  # mm
 
 
 @dataclass
 class Grid:
-    origin: np.ndarray     # centre of voxel (0, 0, 0), mm
-    spacing: np.ndarray    # mm
+    origin: np.ndarray  # centre of voxel (0, 0, 0), mm
+    spacing: np.ndarray  # mm
     shape: tuple
 
     def centres(self, axis):
@@ -66,8 +67,8 @@ def _column_crossings(v, f, grid):
     px, py = x0 + i * sx, y0 + j * sy
     a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
     d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    w1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1]))
-    w2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1]))
+    w1 = (px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])
+    w2 = (b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         u, w = w1 / d, w2 / d
     hit = (d != 0) & (u >= 0) & (w >= 0) & (u + w <= 1)
@@ -84,8 +85,9 @@ def inside_mask(v, f, grid):
     span = float(zc[-1] - zc[0]) + 1e3
     key = np.sort(col * span + (z - zc[0]))
     cols = np.arange(nx * ny)
-    below = (np.searchsorted(key, cols[:, None] * span + (zc - zc[0])[None, :])
-             - np.searchsorted(key, cols * span)[:, None])
+    below = (
+        np.searchsorted(key, cols[:, None] * span + (zc - zc[0])[None, :]) - np.searchsorted(key, cols * span)[:, None]
+    )
     return (below % 2 == 1).reshape(nx, ny, nz)
 
 
@@ -109,13 +111,13 @@ def surface_nets(mask, grid):
     for axis in range(3):
         e = np.zeros(3, dtype=int)
         e[axis] = 1
-        a = m[:shape[0] - e[0], :shape[1] - e[1], :shape[2] - e[2]]
-        b = m[e[0]:, e[1]:, e[2]:]
+        a = m[: shape[0] - e[0], : shape[1] - e[1], : shape[2] - e[2]]
+        b = m[e[0] :, e[1] :, e[2] :]
         change = a != b
-        p = np.argwhere(change)                     # edge from sample p to p + e
-        out_along = a[change]                       # inside at p: the surface faces +axis
+        p = np.argwhere(change)  # edge from sample p to p + e
+        out_along = a[change]  # inside at p: the surface faces +axis
         mid = origin + (p + 0.5 * e) * grid.spacing
-        u, w = (axis + 1) % 3, (axis + 2) % 3       # (u, w, axis) right-handed
+        u, w = (axis + 1) % 3, (axis + 2) % 3  # (u, w, axis) right-handed
         corners = []
         for du, dw in ((-1, -1), (0, -1), (0, 0), (-1, 0)):
             c = p.copy()
@@ -167,9 +169,9 @@ def _clip_half(v, f, nz, d):
     new_v = v[ka] + t[:, None] * (v[kb] - v[ka])
     new_v[:, 2] = d / nz
     p_ab, p_ca = np.split(len(v) + inv.reshape(-1), 2)
-    one_in = n_out[cross] == 2       # the lone vertex is inside: one triangle stays
+    one_in = n_out[cross] == 2  # the lone vertex is inside: one triangle stays
     keep.append(np.stack([a, p_ab, p_ca], 1)[one_in])
-    two = ~one_in                    # the lone vertex is outside: a quad p_ab, b, c, p_ca stays
+    two = ~one_in  # the lone vertex is outside: a quad p_ab, b, c, p_ca stays
     keep.append(np.stack([p_ab, b, c], 1)[two])
     keep.append(np.stack([p_ab, c, p_ca], 1)[two])
     v = np.vstack([v, new_v])
@@ -189,8 +191,11 @@ def inject_specks(labels, label, count, rng, *, size=(2, 2, 1), clearance=2, all
     free = near & far_enough & (labels == 0) & (True if allowed is None else allowed)
     # a speck's whole box must be free
     box = np.ones(size, dtype=bool)
-    fits = ndimage.binary_erosion(free, structure=box, origin=tuple(-(n // 2) for n in size)) \
-        if any(n > 1 for n in size) else free
+    fits = (
+        ndimage.binary_erosion(free, structure=box, origin=tuple(-(n // 2) for n in size))
+        if any(n > 1 for n in size)
+        else free
+    )
     candidates = np.argwhere(fits)
     out = labels.copy()
     placed = []
@@ -198,7 +203,7 @@ def inject_specks(labels, label, count, rng, *, size=(2, 2, 1), clearance=2, all
         if len(placed) == count:
             break
         if all(np.abs(p - q).max() > max(size) + 2 for q in placed):
-            out[p[0]:p[0] + size[0], p[1]:p[1] + size[1], p[2]:p[2] + size[2]] = label
+            out[p[0] : p[0] + size[0], p[1] : p[1] + size[1], p[2] : p[2] + size[2]] = label
             placed.append(p)
     return out, len(placed)
 
@@ -211,8 +216,7 @@ def inject_touching(labels, label, count, rng, *, allowed=None):
     edges18 = ndimage.generate_binary_structure(3, 2).astype(np.int16) - faces6
     face_nb = ndimage.convolve(region, faces6, mode="constant")
     edge_nb = ndimage.convolve(region, edges18, mode="constant")
-    candidates = np.argwhere((labels == 0) & (face_nb == 0) & (edge_nb == 1)
-                             & (True if allowed is None else allowed))
+    candidates = np.argwhere((labels == 0) & (face_nb == 0) & (edge_nb == 1) & (True if allowed is None else allowed))
     out = labels.copy()
     placed = []
     for p in candidates[rng.permutation(len(candidates))]:
@@ -227,17 +231,16 @@ def inject_touching(labels, label, count, rng, *, allowed=None):
 @dataclass
 class ScanLike:
     names: list
-    originals: dict        # name -> (v, f) of the curated surface
-    surfaces: dict         # name -> (v, f) as a segmentation of the scan gives it
+    originals: dict  # name -> (v, f) of the curated surface
+    surfaces: dict  # name -> (v, f) as a segmentation of the scan gives it
     grid: Grid
     labels: np.ndarray
-    specks: dict           # name -> islands injected
-    touching: dict         # name -> voxels injected that touch the region along an edge only
-    z_range: tuple         # field of view
+    specks: dict  # name -> islands injected
+    touching: dict  # name -> voxels injected that touch the region along an edge only
+    z_range: tuple  # field of view
 
 
-def scan_like(named_surfaces, *, spacing=MRI_SPACING, z_min=-np.inf, z_max=np.inf, specks=0, touching=0,
-              seed=13):
+def scan_like(named_surfaces, *, spacing=MRI_SPACING, z_min=-np.inf, z_max=np.inf, specks=0, touching=0, seed=13):
     """The scene ``{name: (v, f)}`` as a 1 x 1 x 4 mm segmentation gives it (see module notes):
     ``specks`` islands and ``touching`` edge-touching voxels injected per object."""
     names = list(named_surfaces)
@@ -248,13 +251,14 @@ def scan_like(named_surfaces, *, spacing=MRI_SPACING, z_min=-np.inf, z_max=np.in
     injected, touched = {}, {}
     # defects go inside the field of view (two slices clear of its ends), where they survive
     zc = grid.centres(2)
-    allowed = np.broadcast_to(((zc > z_min + 2 * grid.spacing[2]) & (zc < z_max - 2 * grid.spacing[2]))[None, None, :],
-                              grid.shape)
+    allowed = np.broadcast_to(
+        ((zc > z_min + 2 * grid.spacing[2]) & (zc < z_max - 2 * grid.spacing[2]))[None, None, :], grid.shape
+    )
     for k, name in enumerate(names):
-        labels, injected[name] = (inject_specks(labels, k + 1, specks, rng, allowed=allowed) if specks
-                                  else (labels, 0))
-        labels, touched[name] = (inject_touching(labels, k + 1, touching, rng, allowed=allowed) if touching
-                                 else (labels, 0))
+        labels, injected[name] = inject_specks(labels, k + 1, specks, rng, allowed=allowed) if specks else (labels, 0)
+        labels, touched[name] = (
+            inject_touching(labels, k + 1, touching, rng, allowed=allowed) if touching else (labels, 0)
+        )
     out = {}
     for k, name in enumerate(names):
         v, f = surface_nets(labels == k + 1, grid)
@@ -331,7 +335,7 @@ def volume_in_slab(v, f, z_min=-np.inf, z_max=np.inf):
     flux of (x, 0, 0) through the clipped surface; the cut planes add none (their normal is z)."""
     cv, cf = clip(np.asarray(v, np.float64), np.asarray(f, np.int64), z_min, z_max)
     tri = cv[cf]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # twice the area, outward
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # twice the area, outward
     return float((0.5 * n[:, 0] * tri[:, :, 0].mean(axis=1)).sum())
 
 
@@ -360,8 +364,13 @@ def write_dataset(manifest_path, out_dir, *, z_min=-np.inf, z_max=np.inf, specks
     data = load_manifest(manifest_path)
     doc = json.loads(manifest_path.read_text())
     entries = {e["name"]: e for e in doc["objects"]}
-    s = scan_like({o.name: (o.vertices, o.faces) for o in data.objects}, z_min=z_min, z_max=z_max,
-                  specks=specks, touching=touching)
+    s = scan_like(
+        {o.name: (o.vertices, o.faces) for o in data.objects},
+        z_min=z_min,
+        z_max=z_max,
+        specks=specks,
+        touching=touching,
+    )
     present = {n for n in s.names if len(s.surfaces[n][1])}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -373,8 +382,11 @@ def write_dataset(manifest_path, out_dir, *, z_min=-np.inf, z_max=np.inf, specks
         write_ply(out_dir / f"{obj.name}.ply", v, f)
         tree = cKDTree(v)
         entry = {"name": obj.name, "role": obj.role, "surface": f"{obj.name}.ply"}
-        attachments = [{"bone": a.bone, "vertices": _mapped(a.vertices, obj.vertices, v, tree, reach)}
-                       for a in obj.attachments if a.bone in present]
+        attachments = [
+            {"bone": a.bone, "vertices": _mapped(a.vertices, obj.vertices, v, tree, reach)}
+            for a in obj.attachments
+            if a.bone in present
+        ]
         attachments = [a for a in attachments if len(a["vertices"]) >= 4]
         if attachments:
             entry["attachments"] = attachments
@@ -387,12 +399,16 @@ def write_dataset(manifest_path, out_dir, *, z_min=-np.inf, z_max=np.inf, specks
             entry["missing_tendon"] = {"towards": towards}
         objects.append(entry)
     name = f"{doc['name']}_scan"
-    out = {"format": doc["format"], "name": name, "units": doc.get("units", "mm"),
-           "superior": doc.get("superior", "+z"),
-           # the manifest schema knows no extra keys: how it was made goes into the description
-           "description": f"scan-like {doc['name']}: {' x '.join(f'{x:g}' for x in MRI_SPACING)} mm voxels, "
-                          f"field of view z {z_min:g} to {z_max:g} mm, {specks} specks, {touching} touching",
-           "objects": objects}
+    out = {
+        "format": doc["format"],
+        "name": name,
+        "units": doc.get("units", "mm"),
+        "superior": doc.get("superior", "+z"),
+        # the manifest schema knows no extra keys: how it was made goes into the description
+        "description": f"scan-like {doc['name']}: {' x '.join(f'{x:g}' for x in MRI_SPACING)} mm voxels, "
+        f"field of view z {z_min:g} to {z_max:g} mm, {specks} specks, {touching} touching",
+        "objects": objects,
+    }
     path = out_dir / f"{name}.json"
     path.write_text(json.dumps(out, indent=1))
     return path
@@ -412,8 +428,11 @@ def main(argv=None):
     ap.add_argument("--specks", type=int, default=2)
     ap.add_argument("--touching", type=int, default=2)
     args = ap.parse_args(argv)
-    print(write_dataset(args.manifest, args.out_dir, z_min=args.z_min, z_max=args.z_max, specks=args.specks,
-                        touching=args.touching))
+    print(
+        write_dataset(
+            args.manifest, args.out_dir, z_min=args.z_min, z_max=args.z_max, specks=args.specks, touching=args.touching
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ gmsh's wheel keeps its shared library in ``gmsh-X.data/data/lib/``, where pip in
 ``gmsh.py`` cannot find it. The bundled gmsh wheel is therefore repacked with the library next to
 ``gmsh.py`` (build tag ``1sinew`` in its name marks the repacked file).
 """
+
 import argparse
 import base64
 import hashlib
@@ -46,8 +47,13 @@ PYTHONS = {"3.11": ("4.2.0", "5.1.0"), "3.13": ("5.1.0", None)}
 # Extension platform -> pip platform tags accepted for it (bpy and Blender 4.2+ need glibc 2.28
 # on Linux and macOS 11 on Apple silicon; pytetwild's macOS wheels are built for macOS 15).
 PLATFORMS = {
-    "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",
-                  "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
+    "linux-x64": [
+        "manylinux_2_28_x86_64",
+        "manylinux_2_27_x86_64",
+        "manylinux_2_24_x86_64",
+        "manylinux_2_17_x86_64",
+        "manylinux2014_x86_64",
+    ],
     "windows-x64": ["win_amd64"],
     "macos-arm64": [f"macosx_{major}_0_arm64" for major in range(15, 10, -1)],
 }
@@ -64,13 +70,16 @@ def bundled_requirements(python):
                 read(path.parent / line[3:].strip())
             elif m := re.match(r"([\w.-]+)==(\S+)\s+# bundled", line):
                 pins.append((m[1], m[2]))
+
     read(ROOT / f"requirements-py{python.replace('.', '')}.txt")
     read(ROOT / "requirements-nodeps.txt")
     return pins
 
 
-WHEEL_NAME = re.compile(r"(?P<name>[^-]+)-(?P<version>[^-]+)(-(?P<build>\d[^-]*))?"
-                        r"-(?P<py>[^-]+)-(?P<abi>[^-]+)-(?P<plat>[^-]+)\.whl$")
+WHEEL_NAME = re.compile(
+    r"(?P<name>[^-]+)-(?P<version>[^-]+)(-(?P<build>\d[^-]*))?"
+    r"-(?P<py>[^-]+)-(?P<abi>[^-]+)-(?P<plat>[^-]+)\.whl$"
+)
 
 
 def wheel_fits(filename, name, version, python, platform):
@@ -100,17 +109,38 @@ def find_wheel(name, version, python, platform):
 
 def download_wheel(name, version, python, platform, quiet):
     cp = "cp" + python.replace(".", "")
-    cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:",
-           "--python-version", python, "--implementation", "cp", "--abi", cp, "--abi", "abi3", "--abi", "none",
-           "-d", str(WHEELS), f"{name}=={version}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        "-q",
+        "--no-deps",
+        "--only-binary=:all:",
+        "--python-version",
+        python,
+        "--implementation",
+        "cp",
+        "--abi",
+        cp,
+        "--abi",
+        "abi3",
+        "--abi",
+        "none",
+        "-d",
+        str(WHEELS),
+        f"{name}=={version}",
+    ]
     for tag in PLATFORMS[platform]:
         cmd += ["--platform", tag]
     if not quiet:
         print(f"downloading {name}=={version} for Python {python} on {platform}")
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
-        raise SystemExit(f"no wheel of {name}=={version} for Python {python} on {platform} "
-                         f"(pip download: {out.stderr.strip().splitlines()[-1]})")
+        raise SystemExit(
+            f"no wheel of {name}=={version} for Python {python} on {platform} "
+            f"(pip download: {out.stderr.strip().splitlines()[-1]})"
+        )
 
 
 def repack_gmsh(wheel):
@@ -166,10 +196,27 @@ def stage(python, quiet):
     staging = DIST / f".stage-py{python.replace('.', '')}"
     if staging.exists():
         shutil.rmtree(staging)
-    skip = {".git", "wheels", "dist", "out", "tests", "bench", "tools", ".ci", ".pytest_cache", ".hypothesis",
-            ".scratch", ".ruff_cache"}
-    shutil.copytree(ROOT, staging, ignore=lambda d, names: [
-        n for n in names if n == "__pycache__" or (Path(d) == ROOT and (n in skip or n.startswith(".venv")))])
+    skip = {
+        ".git",
+        "wheels",
+        "dist",
+        "out",
+        "tests",
+        "bench",
+        "tools",
+        ".ci",
+        ".pytest_cache",
+        ".hypothesis",
+        ".scratch",
+        ".ruff_cache",
+    }
+    shutil.copytree(
+        ROOT,
+        staging,
+        ignore=lambda d, names: [
+            n for n in names if n == "__pycache__" or (Path(d) == ROOT and (n in skip or n.startswith(".venv")))
+        ],
+    )
     manifest_text = (ROOT / "blender_manifest.toml").read_text()
     manifest = tomllib.loads(manifest_text)
     (staging / "wheels").mkdir()
@@ -182,9 +229,10 @@ def stage(python, quiet):
     lines = [f'blender_version_min = "{version_min}"']
     if version_max:
         lines.append(f'blender_version_max = "{version_max}"')
-    manifest_text = re.sub(r'(?m)^blender_version_min = .*$', "\n".join(lines), manifest_text)
-    manifest_text = re.sub(r'(?m)^(platforms = .*)$', lambda m: m[1] + "\nwheels = [\n" + "\n".join(rel) + "\n]",
-                           manifest_text)
+    manifest_text = re.sub(r"(?m)^blender_version_min = .*$", "\n".join(lines), manifest_text)
+    manifest_text = re.sub(
+        r"(?m)^(platforms = .*)$", lambda m: m[1] + "\nwheels = [\n" + "\n".join(rel) + "\n]", manifest_text
+    )
     (staging / "blender_manifest.toml").write_text(manifest_text)
     return staging
 
@@ -210,8 +258,20 @@ def build(quiet):
     zips = []
     for python in PYTHONS:
         staging = stage(python, quiet)
-        out = subprocess.run([sys.executable, str(EXT_TOOL), "build", "--source-dir", str(staging),
-                              "--output-dir", str(staging), "--split-platforms"], capture_output=True, text=True)
+        out = subprocess.run(
+            [
+                sys.executable,
+                str(EXT_TOOL),
+                "build",
+                "--source-dir",
+                str(staging),
+                "--output-dir",
+                str(staging),
+                "--split-platforms",
+            ],
+            capture_output=True,
+            text=True,
+        )
         if out.returncode != 0:
             raise SystemExit(f"extension build failed:\n{out.stdout}\n{out.stderr}")
         for z in sorted(staging.glob("sinew-*.zip")):
@@ -219,8 +279,9 @@ def build(quiet):
             name, version, platform = z.name.split("-", 2)
             target = DIST / f"{name}-{version}-py{python.replace('.', '')}-{platform}"
             wrap_in_folder(z, target, name)
-            check = subprocess.run([sys.executable, str(EXT_TOOL), "validate", str(target)], capture_output=True,
-                                   text=True)
+            check = subprocess.run(
+                [sys.executable, str(EXT_TOOL), "validate", str(target)], capture_output=True, text=True
+            )
             if check.returncode != 0:
                 raise SystemExit(f"validation of {target.name} failed:\n{check.stdout}\n{check.stderr}")
             zips.append(target)
@@ -237,11 +298,26 @@ def linux_zip(python=f"{sys.version_info[0]}.{sys.version_info[1]}"):
 
 def install_into(blender):
     """Install the built zip into a real Blender's user extensions (for SINEW_BLENDER runs)."""
-    python = subprocess.run([blender, "-b", "--python-expr", "import sys; print('PY', *sys.version_info[:2])"],
-                            capture_output=True, text=True).stdout
+    python = subprocess.run(
+        [blender, "-b", "--python-expr", "import sys; print('PY', *sys.version_info[:2])"],
+        capture_output=True,
+        text=True,
+    ).stdout
     major, minor = re.search(r"^PY (\d+) (\d+)$", python, re.M).groups()
-    subprocess.run([blender, "-b", "--command", "extension", "install-file", "-r", "user_default", "-e",
-                    str(linux_zip(f"{major}.{minor}"))], check=True)
+    subprocess.run(
+        [
+            blender,
+            "-b",
+            "--command",
+            "extension",
+            "install-file",
+            "-r",
+            "user_default",
+            "-e",
+            str(linux_zip(f"{major}.{minor}")),
+        ],
+        check=True,
+    )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ apart on purpose: a translucent yellow hull over a red muscle looks orange, so n
 orange; the generated tendon's green stays green under a yellow hull. Materials use the viewport
 colour (Solid/Workbench) and a Principled BSDF (Cycles/EEVEE).
 """
+
 import bpy
 import numpy as np
 
@@ -26,8 +27,13 @@ COLOURS = {  # RGBA, linear
 }
 
 #: (colour key, label) of preview.png's legend, in its order
-LEGEND = (("bone", "Bone"), ("muscle", "Muscle"), ("tendon", "Existing tendon"),
-          ("generated_tendon", "Generated tendon"), ("attachment_hull", "Attachment hull"))
+LEGEND = (
+    ("bone", "Bone"),
+    ("muscle", "Muscle"),
+    ("tendon", "Existing tendon"),
+    ("generated_tendon", "Generated tendon"),
+    ("attachment_hull", "Attachment hull"),
+)
 
 #: the face regions a surface is coloured by (``set_region_materials``)
 REGION_KEYS = ("tendon", "generated_tendon")

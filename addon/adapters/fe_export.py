@@ -3,6 +3,7 @@
 Node sets are computed here from the hulls (paper eq. 8), so the exported sets always match
 the hull objects the user sees, even if a hull was edited after meshing.
 """
+
 import numpy as np
 
 from ...core import hulls as core_hulls
@@ -43,6 +44,7 @@ def build_model(scene, name, names=None, params=None):
     model, dropped = FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
     if params is None:
         from ..properties import parameters_of
+
         params = parameters_of(scene)
     configure(model, params)
     return model, dropped
@@ -52,6 +54,7 @@ def show_fibres(scene, model, count):
     """One edge-only object per muscle with fibres, ``<muscle> fibres``, in the collection
     ``Fibres`` (replacing what an earlier export put there): ``count`` lines each."""
     import bpy
+
     coll = collection("Fibres", scene)
     for obj in list(coll.objects):
         bpy.data.objects.remove(obj)
@@ -65,8 +68,12 @@ def show_fibres(scene, model, count):
             continue
         verts = np.concatenate(lines) / scale
         starts = np.cumsum([0] + [len(line) for line in lines[:-1]])
-        edges = np.concatenate([np.column_stack([s + np.arange(len(line) - 1), s + np.arange(1, len(line))])
-                                for s, line in zip(starts, lines)])
+        edges = np.concatenate(
+            [
+                np.column_stack([s + np.arange(len(line) - 1), s + np.arange(1, len(line))])
+                for s, line in zip(starts, lines)
+            ]
+        )
         mesh = bpy.data.meshes.new(f"{part.name} fibres")
         mesh.from_pydata(verts.tolist(), edges.tolist(), [])
         obj = bpy.data.objects.new(f"{part.name} fibres", mesh)

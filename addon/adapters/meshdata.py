@@ -12,6 +12,7 @@ user added is part of the input). A stage that replaces the surface first makes 
 the object's data and removes the modifiers it applied (``apply_modifiers``), in the stage's undo
 step, and says so; otherwise they would apply a second time on top of the result.
 """
+
 from contextlib import contextmanager
 
 import bpy
@@ -55,8 +56,9 @@ def apply_modifiers(obj):
     if not applied:
         return []
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    baked = bpy.data.meshes.new_from_object(obj.evaluated_get(depsgraph), preserve_all_data_layers=True,
-                                            depsgraph=depsgraph)
+    baked = bpy.data.meshes.new_from_object(
+        obj.evaluated_get(depsgraph), preserve_all_data_layers=True, depsgraph=depsgraph
+    )
     old = obj.data
     obj.data = baked
     baked.name = old.name
@@ -149,8 +151,11 @@ def new_mesh_object(name, scene, vertices_mm, faces, collection):
 
 def vertex_groups(obj):
     """``{group name: int64 vertex indices}`` for Sinew's groups (attachments, tendon, cuts)."""
-    wanted = {g.index: g.name for g in obj.vertex_groups
-              if g.name.startswith((ATTACHMENT_PREFIX, CUT_PREFIX)) or g.name == TENDON_GROUP}
+    wanted = {
+        g.index: g.name
+        for g in obj.vertex_groups
+        if g.name.startswith((ATTACHMENT_PREFIX, CUT_PREFIX)) or g.name == TENDON_GROUP
+    }
     members = {name: [] for name in wanted.values()}
     if not wanted:
         return {}

@@ -17,6 +17,7 @@ Directions: the manifests' frame is RAS-like (+z superior, +y anterior); the lat
 where the fibula lies from the tibia when both are in the scene, else the view is titled with
 its axis (``Side (+x)``).
 """
+
 import tempfile
 from pathlib import Path
 
@@ -179,10 +180,25 @@ def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
     """Render ``shown`` through ``camera`` into ``path``; the scene is left as it was."""
     saved_hide = {o.name: o.hide_render for o in scene.objects}
     render, shading, view = scene.render, scene.display.shading, scene.view_settings
-    saved = (scene.camera, render.engine, render.resolution_x, render.resolution_y, render.resolution_percentage,
-             render.filepath, render.film_transparent, shading.light, shading.color_type, shading.show_cavity,
-             shading.show_object_outline, scene.display.render_aa, view.view_transform, view.look,
-             view.exposure, view.gamma, render.image_settings.file_format)
+    saved = (
+        scene.camera,
+        render.engine,
+        render.resolution_x,
+        render.resolution_y,
+        render.resolution_percentage,
+        render.filepath,
+        render.film_transparent,
+        shading.light,
+        shading.color_type,
+        shading.show_cavity,
+        shading.show_object_outline,
+        scene.display.render_aa,
+        view.view_transform,
+        view.look,
+        view.exposure,
+        view.gamma,
+        render.image_settings.file_format,
+    )
     cam = camera.make(scene, units_per_mm, depth_mm)
     try:
         names = {o.name for o in shown}
@@ -203,10 +219,25 @@ def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
         render.filepath = str(path)
         bpy.ops.render.render(write_still=True)
     finally:
-        (scene.camera, render.engine, render.resolution_x, render.resolution_y, render.resolution_percentage,
-         render.filepath, render.film_transparent, shading.light, shading.color_type, shading.show_cavity,
-         shading.show_object_outline, scene.display.render_aa, view.view_transform, view.look,
-         view.exposure, view.gamma, render.image_settings.file_format) = saved
+        (
+            scene.camera,
+            render.engine,
+            render.resolution_x,
+            render.resolution_y,
+            render.resolution_percentage,
+            render.filepath,
+            render.film_transparent,
+            shading.light,
+            shading.color_type,
+            shading.show_cavity,
+            shading.show_object_outline,
+            scene.display.render_aa,
+            view.view_transform,
+            view.look,
+            view.exposure,
+            view.gamma,
+            render.image_settings.file_format,
+        ) = saved
         data = cam.data
         bpy.data.objects.remove(cam)
         bpy.data.cameras.remove(data)
@@ -256,8 +287,8 @@ class Canvas:
         alpha = image[..., 3:]
         over = image[..., :3] * 255.0 * alpha + BACKGROUND * (1 - alpha)
         h, w = over.shape[0] // SUPERSAMPLE, over.shape[1] // SUPERSAMPLE
-        over = over[:h * SUPERSAMPLE, :w * SUPERSAMPLE].reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).mean(axis=(1, 3))
-        self.pixels[y:y + h, x:x + w, :3] = over
+        over = over[: h * SUPERSAMPLE, : w * SUPERSAMPLE].reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).mean(axis=(1, 3))
+        self.pixels[y : y + h, x : x + w, :3] = over
 
     def fill(self, x0, y0, x1, y1, rgb, alpha=1.0):
         region = self.pixels[y0:y1, x0:x1, :3]
@@ -317,8 +348,9 @@ def title_of(scene, name):
     """``name · 11 structures · 3 generated tendons · 254,311 tets``."""
     surfaces = [o for o in scene.objects if o.sinew.kind == "surface"]
     generated = sum(1 for o in surfaces if "sinew_tendon_length_mm" in o)
-    tets = sum(len(o.data["sinew_tets"]) // 4 for o in scene.objects
-               if o.sinew.kind == "tet_mesh" and "sinew_tets" in o.data)
+    tets = sum(
+        len(o.data["sinew_tets"]) // 4 for o in scene.objects if o.sinew.kind == "tet_mesh" and "sinew_tets" in o.data
+    )
     parts = [name, f"{len(surfaces)} structures"]
     if generated:
         parts.append(f"{generated} generated tendon{'s' * (generated > 1)}")
@@ -346,8 +378,10 @@ def layout(scene, view_size=VIEW_SIZE):
     extent_up = 2 * float(np.abs(rel @ up).max())
     extent_across = 2 * float(max(np.abs(rel @ side).max(), np.abs(rel @ anterior).max()))
     scale = MARGIN * max(extent_up * max(w, h) / h, extent_across * max(w, h) / w)
-    views = [("Anterior", Camera(-anterior, up, centre, scale, view_size), shown),
-             (side_title, Camera(-side, up, centre, scale, view_size), shown)]
+    views = [
+        ("Anterior", Camera(-anterior, up, centre, scale, view_size), shown),
+        (side_title, Camera(-side, up, centre, scale, view_size), shown),
+    ]
     return views, units_per_mm, depth
 
 
@@ -368,8 +402,7 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
     try:
         with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
             for i, (title, camera, objects, colour_type) in enumerate(views):
-                pixels = _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm,
-                                 depth)
+                pixels = _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm, depth)
                 x0 = i * w
                 canvas.paste(pixels, x0, LEGEND_HEIGHT)
                 canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
@@ -377,8 +410,9 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
                 placed = 0
                 bounds = (x0 + 2, LEGEND_HEIGHT + 2, x0 + w - 2, LEGEND_HEIGHT + h - 2)
                 for label, spots, _ in _labels(candidates, camera, scene):
-                    if placed < MAX_LABELS and any(canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds)
-                                                   for x, y in spots):
+                    if placed < MAX_LABELS and any(
+                        canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds) for x, y in spots
+                    ):
                         placed += 1
                 if i:
                     canvas.fill(x0, LEGEND_HEIGHT, x0 + 1, LEGEND_HEIGHT + h + HEADER_HEIGHT, (200, 200, 200))
@@ -390,8 +424,13 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
     canvas.text(title_of(scene, name or scene.name), 10, height - TITLE_HEIGHT + 9, 20)
     x = 10
     for key, text in appearance.LEGEND:
-        canvas.fill(x, LEGEND_SWATCH[0], x + LEGEND_SWATCH[1], LEGEND_SWATCH[0] + LEGEND_SWATCH[1],
-                    appearance.srgb(appearance.COLOURS[key]))
+        canvas.fill(
+            x,
+            LEGEND_SWATCH[0],
+            x + LEGEND_SWATCH[1],
+            LEGEND_SWATCH[0] + LEGEND_SWATCH[1],
+            appearance.srgb(appearance.COLOURS[key]),
+        )
         blf.size(0, 14)
         canvas.text(text, x + 24, 15, 14)
         x += 24 + int(blf.dimensions(0, text)[0]) + 22

@@ -4,6 +4,7 @@ Each object gets its role on ``obj.sinew.role``, its attachments as vertex group
 ``attachment:<bone>``, its tendon vertices as group ``tendon``, and ``missing_tendon`` as
 ``obj.sinew.tendon_towards``. Vertex order is the file's, so the indices stay valid.
 """
+
 import hashlib
 
 import numpy as np
@@ -41,7 +42,7 @@ def blender_names(names):
             out[name] = name
             continue
         digest = hashlib.sha1(data).hexdigest()[:8]
-        head = data[:MAX_NAME_BYTES - 9].decode("utf-8", "ignore")  # "ignore": a cut multi-byte character
+        head = data[: MAX_NAME_BYTES - 9].decode("utf-8", "ignore")  # "ignore": a cut multi-byte character
         out[name] = f"{head}_{digest}"
     return out
 
@@ -88,6 +89,8 @@ def renamed(objects):
     if not changed:
         return None
     first = changed[0]
-    return (f"{len(changed)} object name(s) changed for Blender (at most {MAX_NAME_BYTES} bytes, unique), e.g. "
-            f"{first[SOURCE_NAME][:40]!r}... -> {first.name!r}; each keeps its source name in the custom property "
-            f"{SOURCE_NAME}")
+    return (
+        f"{len(changed)} object name(s) changed for Blender (at most {MAX_NAME_BYTES} bytes, unique), e.g. "
+        f"{first[SOURCE_NAME][:40]!r}... -> {first.name!r}; each keeps its source name in the custom property "
+        f"{SOURCE_NAME}"
+    )

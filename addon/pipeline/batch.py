@@ -8,6 +8,7 @@ folder) is refused before anything is written; the outputs are written beside ``
 moved into it at the end (``core.output_folder``), under the names ``core.dataset.output_names``
 gives the objects and the dataset.
 """
+
 import json
 import os
 import time
@@ -40,8 +41,11 @@ PIPELINE = stages.ORDER + ("export",)
 
 def is_labelmap(source):
     """A label map source: a NIfTI or NRRD file, or a folder (of one-structure NIfTI files)."""
-    return source is not None and str(source) != "phantom" and (volume_kind(source) is not None
-                                                                or Path(str(source)).is_dir())
+    return (
+        source is not None
+        and str(source) != "phantom"
+        and (volume_kind(source) is not None or Path(str(source)).is_dir())
+    )
 
 
 def load_source(source, params=None):
@@ -61,11 +65,13 @@ def load_source(source, params=None):
                 raise SinewError(f"blend file not found: {source}", stage="import")
             bpy.ops.wm.open_mainfile(filepath=str(source))
         scene = bpy.context.scene
-        objects = [o for o in scene.objects if o.type == "MESH" and o.sinew.kind == "surface"
-                   and o.sinew.role != "none"]
+        objects = [
+            o for o in scene.objects if o.type == "MESH" and o.sinew.kind == "surface" and o.sinew.role != "none"
+        ]
         if not objects:
-            raise SinewError(f"{bpy.data.filepath or 'the open file'} has no surface objects with a Sinew "
-                             "role", stage="import")
+            raise SinewError(
+                f"{bpy.data.filepath or 'the open file'} has no surface objects with a Sinew role", stage="import"
+            )
         name = Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name
         names = output_names([o.name for o in objects])
         rename_objects(scene, names)
@@ -77,9 +83,11 @@ def load_source(source, params=None):
     elif is_labelmap(source):
         dataset = load_labelmap_dataset(Path(source), params=params).dataset
     else:
-        raise SinewError(f"cannot run on {one_line(repr(str(source)), 200)}: give a .json manifest, a label "
-                         "map (.nii, .nii.gz, .seg.nrrd, a folder of .nii.gz), a .blend or 'phantom'",
-                         stage="import")
+        raise SinewError(
+            f"cannot run on {one_line(repr(str(source)), 200)}: give a .json manifest, a label "
+            "map (.nii, .nii.gz, .seg.nrrd, a folder of .nii.gz), a .blend or 'phantom'",
+            stage="import",
+        )
     names = output_names(dataset.names)
     scene = fresh_scene()
     objects = import_dataset(dataset.renamed(names), scene)
@@ -103,7 +111,7 @@ def rename_objects(scene, names):
         if obj.sinew.tendon_towards in changed:
             obj.sinew.tendon_towards = changed[obj.sinew.tendon_towards]
         for group in obj.vertex_groups:
-            bone = group.name[len(ATTACHMENT_PREFIX):]
+            bone = group.name[len(ATTACHMENT_PREFIX) :]
             if group.name.startswith(ATTACHMENT_PREFIX) and bone in changed:
                 group.name = ATTACHMENT_PREFIX + changed[bone]
 
@@ -120,8 +128,11 @@ def input_files(source):
         return [path]
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-        surfaces = [path.parent / o["surface"] for o in doc.get("objects", []) if isinstance(o, dict)
-                    and isinstance(o.get("surface"), str)]
+        surfaces = [
+            path.parent / o["surface"]
+            for o in doc.get("objects", [])
+            if isinstance(o, dict) and isinstance(o.get("surface"), str)
+        ]
     except (ValueError, AttributeError, TypeError, OSError, RecursionError):
         surfaces = []  # load_manifest reports what is wrong with it
     return [path, *surfaces]
@@ -138,8 +149,11 @@ def check_stages(stage_names):
     chosen = list(stage_names or PIPELINE)
     unknown = [s for s in chosen if s not in PIPELINE]
     if unknown or not chosen:
-        raise SinewError(f"unknown stage(s) {', '.join(one_line(repr(s), 40) for s in unknown) or 'none given'}; "
-                         f"stages are {', '.join(PIPELINE)}", stage="parameters")
+        raise SinewError(
+            f"unknown stage(s) {', '.join(one_line(repr(s), 40) for s in unknown) or 'none given'}; "
+            f"stages are {', '.join(PIPELINE)}",
+            stage="parameters",
+        )
     return [s for s in PIPELINE if s in chosen]
 
 
@@ -149,8 +163,10 @@ def worker_count(requested, n_objects, log):
     cores = os.cpu_count() or 1
     count = max(1, min(requested or cores, cores, n_objects))
     if requested is not None and count < requested:
-        log(f"[sinew] workers: {count}, not {requested}: at most one per object and per core "
-            f"({n_objects} objects, {cores} cores)")
+        log(
+            f"[sinew] workers: {count}, not {requested}: at most one per object and per core "
+            f"({n_objects} objects, {cores} cores)"
+        )
     return count
 
 
@@ -167,50 +183,68 @@ def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, wo
     folder.check()
     scene, name, objects, problems, load_warnings, names, dataset = load_source(source, values)
     file_name = output_names([name])[name]
-    report = {"dataset": name, "source": str(source), "parameters": values, "stages_run": stages_run,
-              "objects": {}, "overlaps": [], "warnings": [], "timings_s": {},
-              "names": {"dataset": {name: file_name}, "objects": names}}
+    report = {
+        "dataset": name,
+        "source": str(source),
+        "parameters": values,
+        "stages_run": stages_run,
+        "objects": {},
+        "overlaps": [],
+        "warnings": [],
+        "timings_s": {},
+        "names": {"dataset": {name: file_name}, "objects": names},
+    }
     staging = folder.start()
     try:
         for note in folder.notes:
             log(f"[sinew] note: {note}")
         if dataset is not None and dataset.labelmap is not None:
             manifest = write_manifest(dataset.labelmap, staging / "labelmap")
-            report["labelmap"] = {"manifest": manifest.relative_to(staging).as_posix(),
-                                  "files": [str(p) for p in dataset.labelmap.labelmap.source_files],
-                                  "structures": dataset.labelmap.notes}
-            log(f"[sinew] label map: {len(dataset.objects)} surfaces extracted; the manifest used is "
-                f"{manifest.relative_to(staging).as_posix()} (edit and re-run it)")
+            report["labelmap"] = {
+                "manifest": manifest.relative_to(staging).as_posix(),
+                "files": [str(p) for p in dataset.labelmap.labelmap.source_files],
+                "structures": dataset.labelmap.notes,
+            }
+            log(
+                f"[sinew] label map: {len(dataset.objects)} surfaces extracted; the manifest used is "
+                f"{manifest.relative_to(staging).as_posix()} (edit and re-run it)"
+            )
         changed = {k: v for k, v in names.items() if k != v}
         if changed or file_name != name:
-            log("[sinew] names: " + ", ".join(f"{k!r} -> {v}" for k, v in
-                                              ({name: file_name} | changed).items() if k != v))
+            log(
+                "[sinew] names: "
+                + ", ".join(f"{k!r} -> {v}" for k, v in ({name: file_name} | changed).items() if k != v)
+            )
         for obj in objects:
-            report["objects"][obj.name] = {"role": obj.sinew.role, "status": "ok", "error": None,
-                                           "stages": {}}
+            report["objects"][obj.name] = {"role": obj.sinew.role, "status": "ok", "error": None, "stages": {}}
         for problem in problems.values():
             log(f"[sinew] FAILED {problem}")
         for warning in load_warnings:
             report["warnings"].append(f"import: {warning}")
             log(f"[sinew] warning import: {warning}")
         log(f"[sinew] {name}: {len(objects)} objects, {len(problems)} failed to load")
-        code = run_into(staging, report, scene, objects, values, file_name,
-                        worker_count(workers, len(objects), log), log)
+        code = run_into(
+            staging, report, scene, objects, values, file_name, worker_count(workers, len(objects), log), log
+        )
         report["timings_s"]["total"] = round(time.perf_counter() - started, 3)
         # keyed by the source's names; what each was written as is its "file_name"
         inverse = {v: k for k, v in names.items()}
         report["objects"] = {inverse.get(k, k): dict(v, file_name=k) for k, v in report["objects"].items()}
-        report["objects"].update({k: {"role": None, "status": "failed", "error": problem, "stages": {}}
-                                  for k, problem in problems.items()})
-        report["outputs"] = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*")
-                                   if p.is_file()) + [REPORT]
+        report["objects"].update(
+            {k: {"role": None, "status": "failed", "error": problem, "stages": {}} for k, problem in problems.items()}
+        )
+        report["outputs"] = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*") if p.is_file()) + [
+            REPORT
+        ]
         write_report(report, staging)
         folder.publish()
     finally:
         folder.discard()
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
-    log(f"[sinew] wrote {folder.out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''}"
-        f"{'; export failed' if report.get('export_failed') else ''})")
+    log(
+        f"[sinew] wrote {folder.out} ({len(failed)} failed object(s){': ' + ', '.join(failed) if failed else ''}"
+        f"{'; export failed' if report.get('export_failed') else ''})"
+    )
     return report, max(code, EXIT_OBJECTS_FAILED if problems else EXIT_OK)
 
 
@@ -271,6 +305,7 @@ def progress_log(stage, log):
         elapsed = time.perf_counter() - started
         left = f", about {elapsed / i * (n - i):.0f} s left" if 1 < i < n else ""
         log(f"[sinew] {stage}: {i}/{n} objects done, {elapsed:.1f} s{left}")
+
     return progress
 
 
@@ -283,10 +318,11 @@ def run_stages(report, objects, scene, values, processes, log):
         todo = [o for o in live if record.applies_to(o, scene)]
         expected = record.expected_seconds(todo, values)
         faces = sum(len(o.data.polygons) for o in todo)
-        log(f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
-            + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else ""))
-        run = stages.compute(record, todo, scene, values, processes=processes,
-                             progress=progress_log(stage, log))
+        log(
+            f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"
+            + (f", expected about {expected:.0f} s" if expected is not None and expected >= 1 else "")
+        )
+        run = stages.compute(record, todo, scene, values, processes=processes, progress=progress_log(stage, log))
         for outcome in run.outcomes:
             outcome.apply(scene, stage)
             report["objects"][outcome.obj.name]["stages"][stage] = outcome.record
@@ -297,9 +333,10 @@ def run_stages(report, objects, scene, values, processes, log):
             report["warnings"].append(f"{stage}: {warning}")
             log(f"[sinew] warning {stage}: {warning}")
         if stage == "overlaps":
-            report["overlaps"] = [{k: p[k] for k in ("a", "b", "volume_before_mm3", "volume_after_mm3",
-                                                     "removed_mm3", "method", "error")}
-                                  for p in run.extra.get("pairs", [])]
+            report["overlaps"] = [
+                {k: p[k] for k in ("a", "b", "volume_before_mm3", "volume_after_mm3", "removed_mm3", "method", "error")}
+                for p in run.extra.get("pairs", [])
+            ]
         live = [o for o in live if o.name not in run.failures]
         report["timings_s"][stage] = round(run.seconds, 3)
         log(f"[sinew] {stage}: {len(run.outcomes)} done, {len(run.failures)} failed, {run.seconds:.1f} s")
@@ -350,8 +387,11 @@ def write_fe_model(report, objects, scene, out, name, log, values):
         if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
             for part, entry in result.parts.items():
                 obj = report["objects"][part]
-                obj["tets"] = {k: entry[k] for k in ("nodes", "elements", "inverted", "min_dihedral_deg",
-                                                     "max_radius_edge") if k in entry}
+                obj["tets"] = {
+                    k: entry[k]
+                    for k in ("nodes", "elements", "inverted", "min_dihedral_deg", "max_radius_edge")
+                    if k in entry
+                }
                 obj["tets"]["loose_removed"] = obj["stages"].get("tetmesh", {}).get("loose_removed", 0)
                 obj["node_sets"] = entry.get("node_sets", {})
 

@@ -3,6 +3,7 @@
 Registered with ``bpy.utils.register_cli_command``; the launcher calls :func:`main` directly
 when it runs inside the ``bpy`` module, so both take the same path.
 """
+
 import argparse
 import sys
 import traceback
@@ -39,29 +40,46 @@ def _positive(text):
 
 def _parser():
     from .batch import PIPELINE
+
     parser = _Parser(prog="sinew", description="Sinew batch pipeline")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the pipeline on a dataset manifest (or 'phantom')")
-    run.add_argument("sources", nargs="*", metavar="SOURCE",
-                     help="sinew-dataset/1 manifests (.json), label maps (.nii, .nii.gz with a label table "
-                     "beside it, .seg.nrrd, or a folder of one-structure .nii.gz), .blend files whose objects "
-                     "carry roles, or "
-                     "'phantom'; none: the .blend Blender has open. Several sources (a cohort) run as "
-                     "separate processes, each into OUT/<source name>/")
+    run.add_argument(
+        "sources",
+        nargs="*",
+        metavar="SOURCE",
+        help="sinew-dataset/1 manifests (.json), label maps (.nii, .nii.gz with a label table "
+        "beside it, .seg.nrrd, or a folder of one-structure .nii.gz), .blend files whose objects "
+        "carry roles, or "
+        "'phantom'; none: the .blend Blender has open. Several sources (a cohort) run as "
+        "separate processes, each into OUT/<source name>/",
+    )
     run.add_argument("--out", required=True, help="output folder")
-    run.add_argument("--jobs", type=_positive, default=1,
-                     help="with several sources: how many run at the same time (default 1)")
-    run.add_argument("--task-index", type=_positive, metavar="K",
-                     help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
-                     "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)")
+    run.add_argument(
+        "--jobs", type=_positive, default=1, help="with several sources: how many run at the same time (default 1)"
+    )
+    run.add_argument(
+        "--task-index",
+        type=_positive,
+        metavar="K",
+        help="with several sources: run only the K-th (1-based) into OUT/<name>/, as one "
+        "task of a cluster job array (e.g. --task-index $SLURM_ARRAY_TASK_ID)",
+    )
     run.add_argument("--stages", help=f"comma-separated stages to run, of {','.join(PIPELINE)} (default: all)")
     run.add_argument("--params", help="TOML file of parameters (see core/parameters.py)")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
-    run.add_argument("--workers", type=_positive, default=None,
-                     help="worker processes for the per-object stages: smoothing, tendons, "
-                     "self-intersections, overlaps, tet meshing (default and most: one per core and per object)")
-    report = sub.add_parser("cohort-report", help="gather a cohort's DIR/<subject>/report.json into "
-                            "DIR/cohort.csv and DIR/cohort.png (time, tets, failures per subject)")
+    run.add_argument(
+        "--workers",
+        type=_positive,
+        default=None,
+        help="worker processes for the per-object stages: smoothing, tendons, "
+        "self-intersections, overlaps, tet meshing (default and most: one per core and per object)",
+    )
+    report = sub.add_parser(
+        "cohort-report",
+        help="gather a cohort's DIR/<subject>/report.json into "
+        "DIR/cohort.csv and DIR/cohort.png (time, tets, failures per subject)",
+    )
     report.add_argument("folder", metavar="DIR", help="the cohort's output folder (run --out)")
     return parser
 
@@ -80,6 +98,7 @@ sys.exit(importlib.import_module(module + ".addon.pipeline.cli").main(sys.argv[2
 def _child_command(source, out, options):
     """The command that runs one source of a cohort in its own process."""
     import bpy
+
     args = ["run", source, "--out", out, *options]
     if bpy.app.binary_path:  # a real Blender
         return [bpy.app.binary_path, "-b", "--command", "sinew", *args]
@@ -106,6 +125,7 @@ def run_cohort(args, options):
     of manifests); each run is independent and writes only its own folder."""
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
+
     names = cohort_folders(args.sources)
 
     def one(source, name):
@@ -136,8 +156,11 @@ def main(argv):
         print(f"[sinew] interrupted{one_line(where)}", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001  (a bug: one line here, the traceback in the output folder)
-        print(f"[sinew] internal error: {one_line(f'{type(err).__name__}: {err}', 300)}"
-              f"{_write_error_log(args)}", file=sys.stderr, flush=True)
+        print(
+            f"[sinew] internal error: {one_line(f'{type(err).__name__}: {err}', 300)}{_write_error_log(args)}",
+            file=sys.stderr,
+            flush=True,
+        )
         return EXIT_INTERNAL
 
 
@@ -155,11 +178,17 @@ def _write_error_log(args):
 
 def _cohort_report(folder):
     from ...core.cohort import cohort_report
+
     result = cohort_report(folder)
     failed = result.failed_subjects
-    print(one_line(f"[sinew] cohort: {len(result.rows)} subjects, {len(failed)} with failures"
-                   f"{': ' + ', '.join(failed) if failed else ''}; wrote {result.csv_path} and "
-                   f"{result.plot_path}"), flush=True)
+    print(
+        one_line(
+            f"[sinew] cohort: {len(result.rows)} subjects, {len(failed)} with failures"
+            f"{': ' + ', '.join(failed) if failed else ''}; wrote {result.csv_path} and "
+            f"{result.plot_path}"
+        ),
+        flush=True,
+    )
     return 0
 
 
@@ -167,10 +196,13 @@ def _run(args):
     if args.command == "cohort-report":
         return _cohort_report(args.folder)
     from . import batch
+
     if args.task_index is not None:
         if not 1 <= args.task_index <= len(args.sources):
-            raise SinewError(f"--task-index {args.task_index} is outside 1..{len(args.sources)} "
-                             "(the number of sources)", stage="cohort")
+            raise SinewError(
+                f"--task-index {args.task_index} is outside 1..{len(args.sources)} (the number of sources)",
+                stage="cohort",
+            )
         source = args.sources[args.task_index - 1]
         args.out = str(Path(args.out) / cohort_folders(args.sources)[args.task_index - 1])
         args.sources = [source]
@@ -179,10 +211,15 @@ def _run(args):
     params = core_parameters.load_toml(args.params) if args.params else None
     if len(args.sources) > 1:
         options = [o for o in ("--force",) if args.force]
-        options += [x for k in ("stages", "params", "workers") if getattr(args, k) is not None
-                    for x in (f"--{k}", str(getattr(args, k)))]
+        options += [
+            x
+            for k in ("stages", "params", "workers")
+            if getattr(args, k) is not None
+            for x in (f"--{k}", str(getattr(args, k)))
+        ]
         return run_cohort(args, options)
     source = args.sources[0] if args.sources else None
-    _, code = batch.run_batch(source, args.out, stage_names=stages, params=params, force=args.force,
-                              workers=args.workers)
+    _, code = batch.run_batch(
+        source, args.out, stage_names=stages, params=params, force=args.force, workers=args.workers
+    )
     return code

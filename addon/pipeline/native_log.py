@@ -5,6 +5,7 @@
 They write to the process's file descriptors 1 and 2, not to Python's ``sys.stdout``, so the
 descriptors themselves are pointed at the log for the duration and restored after; Python's own
 lines (Sinew's ``[sinew] ...``) still reach the terminal."""
+
 import os
 import sys
 from contextlib import contextmanager

@@ -15,6 +15,7 @@ Attachments and tendons survive topology changes as hull objects (paper 3.8): a 
 changes an object's topology first makes sure the object's vertex groups have hulls, and
 afterwards re-derives the groups from the hulls on the new surface.
 """
+
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,9 +35,20 @@ from ...core.errors import SinewError
 from ...core.parameters import PARAMETERS
 from ...core.mesh import vertex_adjacency_matrix
 from ..adapters import appearance
-from ..adapters.meshdata import (ATTACHMENT_PREFIX, CUT_PREFIX, TENDON_GROUP, apply_modifiers, collection,
-                                 keep_original, new_mesh_object, read_mesh, set_vertex_group, vertex_groups,
-                                 write_coordinates, write_mesh)
+from ..adapters.meshdata import (
+    ATTACHMENT_PREFIX,
+    CUT_PREFIX,
+    TENDON_GROUP,
+    apply_modifiers,
+    collection,
+    keep_original,
+    new_mesh_object,
+    read_mesh,
+    set_vertex_group,
+    vertex_groups,
+    write_coordinates,
+    write_mesh,
+)
 from ..adapters.scene_import import superior_of
 from ..preferences import mesher_for
 
@@ -54,28 +66,29 @@ class Stage:
     - on all objects at once (``group``: ``(run, objects, scene, params, *, workers, processes)``
       filling the :class:`StageRun`).
     """
-    name: str                    # --stages, report.json, Parameter.stage, the error lines
-    label: str                   # the operator's label (and the button's)
-    panel_label: str             # the sidebar panel's title
-    icon: str                    # the panel button's icon
-    operator: str                # sinew.<operator>, class SINEW_OT_<operator>
-    description: str             # the operator's tooltip: what it does, with the paper's section
-    core_function: Callable      # the core function that does the stage's work
-    job: Callable = None         # (obj, scene, params) -> plain-data job, main thread
-    run: Callable = None         # (stage, job, cancel, worker) -> output; None: run_in_worker
-    outcome: Callable = None     # (obj, scene, job, output) -> Outcome, main thread
+
+    name: str  # --stages, report.json, Parameter.stage, the error lines
+    label: str  # the operator's label (and the button's)
+    panel_label: str  # the sidebar panel's title
+    icon: str  # the panel button's icon
+    operator: str  # sinew.<operator>, class SINEW_OT_<operator>
+    description: str  # the operator's tooltip: what it does, with the paper's section
+    core_function: Callable  # the core function that does the stage's work
+    job: Callable = None  # (obj, scene, params) -> plain-data job, main thread
+    run: Callable = None  # (stage, job, cancel, worker) -> output; None: run_in_worker
+    outcome: Callable = None  # (obj, scene, job, output) -> Outcome, main thread
     per_object: Callable = None  # (obj, scene, params) -> Outcome
-    group: Callable = None       # (run, objects, scene, params, *, workers, processes) -> None
-    doing: str = None            # what a worker is doing, for a crash's or a timeout's line
+    group: Callable = None  # (run, objects, scene, params, *, workers, processes) -> None
+    doing: str = None  # what a worker is doing, for a crash's or a timeout's line
     # seconds per input triangle on one core of this project's 2-core machine, from
     # bench_pipeline.py on vhf_lower_leg_l (about linear in the triangle count, bench_scaling.py);
     # ``seconds_times``: a parameter the time is also proportional to (smoothing's iterations)
     seconds_per_face: float = None
     seconds_times: str = None
-    applies: Callable = None     # (obj, scene) -> whether the batch runs the stage on obj; None: all
-    not_applicable: str = None   # why the operator is greyed out when it applies to no selected object
-    needs_role: bool = False     # its objects need a role (it picks the sizing or the order)
-    summary: Callable = None     # (record) -> one line of the panel's report
+    applies: Callable = None  # (obj, scene) -> whether the batch runs the stage on obj; None: all
+    not_applicable: str = None  # why the operator is greyed out when it applies to no selected object
+    needs_role: bool = False  # its objects need a role (it picks the sizing or the order)
+    summary: Callable = None  # (record) -> one line of the panel's report
 
     @property
     def parameters(self):
@@ -103,9 +116,18 @@ class Stage:
 def run_in_worker(stage, job, cancel=None, worker=None):
     """A worker stage's default run: ``stage.core_function(vertices, faces, **job["options"])`` in
     a worker process (a native crash cannot take Blender down; a cancelled one changes nothing)."""
-    return core_workers.call_in_subprocess(stage.core_function, name=job["name"], stage=stage.name, cancel=cancel,
-                                           worker=worker, doing=stage.doing, **job["limits"],
-                                           vertices=job["vertices"], faces=job["faces"], **job["options"])
+    return core_workers.call_in_subprocess(
+        stage.core_function,
+        name=job["name"],
+        stage=stage.name,
+        cancel=cancel,
+        worker=worker,
+        doing=stage.doing,
+        **job["limits"],
+        vertices=job["vertices"],
+        faces=job["faces"],
+        **job["options"],
+    )
 
 
 @dataclass
@@ -134,7 +156,7 @@ class StageRun:
     stage: str
     outcomes: list = field(default_factory=list)
     failures: dict = field(default_factory=dict)  # object name -> one-line message
-    extra: dict = field(default_factory=dict)     # stage-wide results (e.g. overlap pairs)
+    extra: dict = field(default_factory=dict)  # stage-wide results (e.g. overlap pairs)
     seconds: float = 0.0
 
     def records(self):
@@ -158,8 +180,7 @@ def compute(stage, objects, scene, params, *, progress=None, workers=1, processe
     stage = stage_of(stage)
     start = time.perf_counter()
     if stage.in_workers:
-        run = run_in_workers(stage, objects, scene, params, workers=workers, processes=processes,
-                             progress=progress)
+        run = run_in_workers(stage, objects, scene, params, workers=workers, processes=processes, progress=progress)
         run.seconds = time.perf_counter() - start
         return run
     run = StageRun(stage.name)
@@ -227,8 +248,10 @@ def group_hulls(vertices, faces, groups, grow):
 def _hull_writer(obj, scene, hulls, *, replace, generated=False):
     """Callable creating hull objects (parented to ``obj``); ``replace``: drop its old hulls first;
     ``generated``: the tendon hulls are of a generated tendon (its own colour)."""
+
     def write():
         import bpy
+
         if replace:
             for _, h in hull_objects(obj, scene):
                 bpy.data.objects.remove(h)
@@ -236,13 +259,14 @@ def _hull_writer(obj, scene, hulls, *, replace, generated=False):
         for key, regions in hulls.items():
             for hv, hf in regions:
                 is_attachment = key.startswith(ATTACHMENT_PREFIX)
-                kind = ("attachment_hull" if is_attachment else "cut_hull" if key.startswith(CUT_PREFIX)
-                        else "tendon_hull")
+                kind = (
+                    "attachment_hull" if is_attachment else "cut_hull" if key.startswith(CUT_PREFIX) else "tendon_hull"
+                )
                 h = new_mesh_object(f"{obj.name} {key}", scene, hv, hf, coll)
                 h.sinew.kind = kind
                 h.sinew.role = "none"
                 h.sinew.muscle = obj.name
-                h.sinew.bone = key[len(ATTACHMENT_PREFIX):] if is_attachment else ""
+                h.sinew.bone = key[len(ATTACHMENT_PREFIX) :] if is_attachment else ""
                 h["sinew_kind"], h["sinew_muscle"], h["sinew_bone"] = kind, obj.name, h.sinew.bone
                 if kind == "cut_hull":
                     h["sinew_region"] = key
@@ -254,6 +278,7 @@ def _hull_writer(obj, scene, hulls, *, replace, generated=False):
                 world = h.matrix_world.copy()
                 h.parent = obj
                 h.matrix_world = world  # keep it in place under the muscle's transform
+
     return write
 
 
@@ -261,11 +286,15 @@ def hulls(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
     groups = vertex_groups(obj)
     made, skipped = group_hulls(vertices, faces, groups, params["hull_grow"])
-    record = {"groups": {k: int(len(v)) for k, v in groups.items()},
-              "hulls": {k: len(v) for k, v in made.items()}, "patches_too_small": skipped}
+    record = {
+        "groups": {k: int(len(v)) for k, v in groups.items()},
+        "hulls": {k: len(v) for k, v in made.items()},
+        "patches_too_small": skipped,
+    }
     warnings = [f"{skipped} patch(es) of fewer than {MIN_HULL_VERTICES} vertices got no hull"] if skipped else []
-    return Outcome(obj, record, _hull_writer(obj, scene, made, replace=True) if groups else None, warnings,
-                   changes_surface=False)
+    return Outcome(
+        obj, record, _hull_writer(obj, scene, made, replace=True) if groups else None, warnings, changes_surface=False
+    )
 
 
 def _existing_or_new_hulls(obj, scene, vertices, faces, params):
@@ -296,8 +325,9 @@ def colour_tendon_faces(obj, scene, vertices, faces, generated_faces=None):
     for key, h in hull_objects(obj, scene):
         if key == TENDON_GROUP:
             hv, hf, _ = read_mesh(h, scene)
-            inside["generated_tendon" if h.get("sinew_generated") else "tendon"] |= \
-                core_hulls.points_inside(hv, hf, vertices)
+            inside["generated_tendon" if h.get("sinew_generated") else "tendon"] |= core_hulls.points_inside(
+                hv, hf, vertices
+            )
     regions = {k: appearance.faces_within(faces, m) for k, m in inside.items()}
     if generated_faces is not None:
         regions["generated_tendon"] = np.asarray(generated_faces, dtype=np.int64)
@@ -308,6 +338,7 @@ def colour_tendon_faces(obj, scene, vertices, faces, generated_faces=None):
 def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
     """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
     cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
+
     def write():
         if new_hulls_writer:
             new_hulls_writer()
@@ -325,24 +356,35 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
             colour_tendon_faces(obj, scene, *read_mesh(obj, scene)[:2])
         if after:
             after()
+
     return write
 
 
 # --- the stages ---------------------------------------------------------------------------
+
 
 def smooth_job(obj, scene, params):
     vertices, faces, triangulated = read_mesh(obj, scene)
     # the rims of an open surface (a cut of the scan's field of view) stay where the scan ended:
     # with neighbours on one side only, smoothing would pull them into the solid and bend the cut
     rims = core_repair.boundary_vertices(faces)
-    return {"name": obj.name, "vertices": vertices, "faces": faces, "triangulated": triangulated,
-            "options": {"lam": params["smooth_lambda"], "mu": params["smooth_mu"],
-                        "iterations": params["smooth_iterations"], "keep_volume": params["smooth_keep_volume"],
-                        "volume_warning_percent": params["smooth_volume_warning"],
-                        "max_volume_change_percent": params["smooth_max_volume_change"],
-                        "max_volume_growth_percent": params["smooth_max_volume_growth"],
-                        **({"fixed": rims} if len(rims) else {})},
-            "limits": core_workers.limits_from_parameters(params)}
+    return {
+        "name": obj.name,
+        "vertices": vertices,
+        "faces": faces,
+        "triangulated": triangulated,
+        "options": {
+            "lam": params["smooth_lambda"],
+            "mu": params["smooth_mu"],
+            "iterations": params["smooth_iterations"],
+            "keep_volume": params["smooth_keep_volume"],
+            "volume_warning_percent": params["smooth_volume_warning"],
+            "max_volume_change_percent": params["smooth_max_volume_change"],
+            "max_volume_growth_percent": params["smooth_max_volume_growth"],
+            **({"fixed": rims} if len(rims) else {}),
+        },
+        "limits": core_workers.limits_from_parameters(params),
+    }
 
 
 def smooth_outcome(obj, scene, job, output):
@@ -362,8 +404,7 @@ def tendon_job(obj, scene, params):
     muscle, so there is nothing to grow down to and no worker is started."""
     target = tendon_target(obj, scene)
     if not target:
-        raise SinewError("no bone to grow a tendon to: set 'Missing Tendon To' on the object or the "
-                         "panel's Foot Bone")
+        raise SinewError("no bone to grow a tendon to: set 'Missing Tendon To' on the object or the panel's Foot Bone")
     bone = scene.objects.get(target)
     if bone is None or bone.type != "MESH":
         raise SinewError(f"tendon target bone {target!r} is not in the scene")
@@ -371,20 +412,36 @@ def tendon_job(obj, scene, params):
     bone_vertices, _, _ = read_mesh(bone, scene)
     vertices, faces, _ = read_mesh(obj, scene)
     bone_low, muscle_low = float((bone_vertices @ superior).min()), float((vertices @ superior).min())
-    return {"name": obj.name, "target": target, "vertices": vertices, "faces": faces, "params": params,
-            "above": bone_low > muscle_low, "gap_to_bone_mm": muscle_low - bone_low,
-            "options": {"foot_top_height": core_tendons.foot_top(bone_vertices, superior), "superior": superior,
-                        "theta_deg": params["tendon_theta"], "row_spacing": params["tendon_row_spacing"],
-                        "end_scale": params["tendon_end_scale"], "min_end_width": params["tendon_min_end_width"],
-                        "smooth_iterations": params["tendon_smooth_iterations"],
-                        "repair_options": _repair_options(params)},
-            "limits": core_workers.limits_from_parameters(params)}
+    return {
+        "name": obj.name,
+        "target": target,
+        "vertices": vertices,
+        "faces": faces,
+        "params": params,
+        "above": bone_low > muscle_low,
+        "gap_to_bone_mm": muscle_low - bone_low,
+        "options": {
+            "foot_top_height": core_tendons.foot_top(bone_vertices, superior),
+            "superior": superior,
+            "theta_deg": params["tendon_theta"],
+            "row_spacing": params["tendon_row_spacing"],
+            "end_scale": params["tendon_end_scale"],
+            "min_end_width": params["tendon_min_end_width"],
+            "smooth_iterations": params["tendon_smooth_iterations"],
+            "repair_options": _repair_options(params),
+        },
+        "limits": core_workers.limits_from_parameters(params),
+    }
 
 
 def _repair_options(params):
     """Options of core.repair.repair_surface from the parameters (stage 4's, used by stage 3 too)."""
-    return {"close_holes": params["close_holes"], "cut_flatness": params["cut_flatness"],
-            "cut_min_area": params["cut_min_area"], "min_piece_volume": params["min_piece_volume"]}
+    return {
+        "close_holes": params["close_holes"],
+        "cut_flatness": params["cut_flatness"],
+        "cut_min_area": params["cut_min_area"],
+        "min_piece_volume": params["min_piece_volume"],
+    }
 
 
 def run_tendon_job(stage, job, cancel=None, worker=None):
@@ -396,20 +453,28 @@ def tendon_outcome(obj, scene, job, output):
     target = job["target"]
     if output is None:  # the muscle goes on without a tendon
         record = {"status": "target_above", "target": target, "gap_to_bone_mm": job["gap_to_bone_mm"]}
-        return Outcome(obj, record, None, [f"tendon target bone {target!r} lies above the muscle "
-                                           f"(superior is {scene.sinew.superior}); no tendon generated"])
+        return Outcome(
+            obj,
+            record,
+            None,
+            [
+                f"tendon target bone {target!r} lies above the muscle "
+                f"(superior is {scene.sinew.superior}); no tendon generated"
+            ],
+        )
     new_v, new_f, result, repaired = output
     repair = repaired.as_dict() if repaired is not None else None
     cuts = cut_hulls(cut_rims(repaired), job["params"]["hull_grow"])
     record = result.as_dict()
     record["target"] = target
     warnings = []
-    if repair:   # the open or non-manifold muscle was repaired first (as stage 4 would)
+    if repair:  # the open or non-manifold muscle was repaired first (as stage 4 would)
         record["repair"] = repair
         warnings = list(repair["report"])
     elif result.status != "generated":
-        return Outcome(obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); "
-                                           "no tendon generated"])
+        return Outcome(
+            obj, record, None, [f"already reaches {target} (gap {result.gap_to_bone_mm:.1f} mm); no tendon generated"]
+        )
     vertices, faces, params = job["vertices"], job["faces"], job["params"]
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, params)
     hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
@@ -421,12 +486,15 @@ def tendon_outcome(obj, scene, job, output):
                 new_hulls()
             if cut_writer:
                 cut_writer()
-        return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_repaired_hulls),
-                       warnings)
+
+        return Outcome(
+            obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_repaired_hulls), warnings
+        )
     grow = params["hull_grow"]
-    generated = {TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
-                 ATTACHMENT_PREFIX + target: [core_hulls.region_hull(new_v, result.foot_attachment_vertices,
-                                                                     grow=grow)]}
+    generated = {
+        TENDON_GROUP: [core_hulls.region_hull(new_v, result.tendon_vertices, grow=grow)],
+        ATTACHMENT_PREFIX + target: [core_hulls.region_hull(new_v, result.foot_attachment_vertices, grow=grow)],
+    }
     for key, regions in generated.items():
         hulls_by_key.setdefault(key, []).extend(regions)
     generated_writer = _hull_writer(obj, scene, generated, replace=False, generated=True)
@@ -444,16 +512,28 @@ def tendon_outcome(obj, scene, job, output):
             cut_writer()
         generated_writer()
 
-    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_new_hulls,
-                                                 after=mark_tendon_faces), warnings)
+    return Outcome(
+        obj,
+        record,
+        _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_new_hulls, after=mark_tendon_faces),
+        warnings,
+    )
 
 
 def self_intersections_job(obj, scene, params):
     vertices, faces, _ = read_mesh(obj, scene)
-    return {"name": obj.name, "vertices": vertices, "faces": faces, "params": params,
-            "options": {"min_edge": params["degenerate_min_edge"], "min_angle_deg": params["degenerate_min_angle"],
-                        **_repair_options(params)},
-            "limits": core_workers.limits_from_parameters(params)}
+    return {
+        "name": obj.name,
+        "vertices": vertices,
+        "faces": faces,
+        "params": params,
+        "options": {
+            "min_edge": params["degenerate_min_edge"],
+            "min_angle_deg": params["degenerate_min_angle"],
+            **_repair_options(params),
+        },
+        "limits": core_workers.limits_from_parameters(params),
+    }
 
 
 def cut_rims(repaired):
@@ -478,10 +558,12 @@ def _with_cuts(obj, scene, hulls_by_key, cuts):
 
     def write():
         import bpy
+
         for key, h in hull_objects(obj, scene):
             if key.startswith(CUT_PREFIX):
                 bpy.data.objects.remove(h)
         add()
+
     return kept, write
 
 
@@ -492,8 +574,12 @@ def self_intersections_outcome(obj, scene, job, output):
     # what the repair did (split sheets, closed holes, dropped pieces) is reported to the user
     warnings = list(record.get("repair", {}).get("report", []))
     vertices, faces = job["vertices"], job["faces"]
-    if len(new_f) == len(faces) and len(new_v) == len(vertices) and np.array_equal(new_f, faces) \
-            and np.array_equal(new_v, vertices):
+    if (
+        len(new_f) == len(faces)
+        and len(new_v) == len(vertices)
+        and np.array_equal(new_f, faces)
+        and np.array_equal(new_v, vertices)
+    ):
         return Outcome(obj, record, None, warnings)
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
     hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
@@ -503,6 +589,7 @@ def self_intersections_outcome(obj, scene, job, output):
             new_hulls()
         if cut_writer:
             cut_writer()
+
     return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_hulls), warnings)
 
 
@@ -510,6 +597,7 @@ def _lent(processes, call):
     """``call(job, process)`` as a function of ``job`` that borrows an idle worker process for it:
     for a thread pool of ``len(processes)`` threads, so each process runs one job at a time."""
     import queue
+
     idle = queue.SimpleQueue()
     for process in processes:
         idle.put(process)
@@ -520,6 +608,7 @@ def _lent(processes, call):
             return call(job, process)
         finally:
             idle.put(process)
+
     return run
 
 
@@ -539,15 +628,24 @@ def each_in_workers(processes, stage, limits=None):
 
     def run_each(function, jobs):
         interrupted = threading.Event()
+
         def call(job, process):
             try:
                 return core_workers.call_in_subprocess(
-                    function, name=job["name"], stage=stage, worker=process, job=job, cancel=interrupted,
-                    doing=f"subtracting {len(job.get('later', ()))} later objects", **(limits or {}))
+                    function,
+                    name=job["name"],
+                    stage=stage,
+                    worker=process,
+                    job=job,
+                    cancel=interrupted,
+                    doing=f"subtracting {len(job.get('later', ()))} later objects",
+                    **(limits or {}),
+                )
             except SinewError as err:
                 if interrupted.is_set():
                     raise
                 return core_overlaps.failed_job(job, err.message)  # this object fails, the others go on
+
         one = _lent(processes, call)
         order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
         try:
@@ -565,6 +663,7 @@ def each_in_workers(processes, stage, limits=None):
                 except SinewError:
                     process.close(kill=True)
         return [results[k] for k in range(len(jobs))]
+
     return run_each
 
 
@@ -587,8 +686,11 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         processes = [core_workers.Worker() for _ in range(max(1, workers))]
     try:
         new_surfaces, result = core_overlaps.remove_overlaps(
-            surfaces, roles, offset=params["overlap_offset"],
-            run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params)))
+            surfaces,
+            roles,
+            offset=params["overlap_offset"],
+            run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params)),
+        )
     except SinewError as err:
         message = str(err.with_context(stage="overlaps"))
         for name in surfaces:
@@ -598,8 +700,12 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         if own:
             for process in processes:
                 process.close()
-    run.extra = {"pairs": [p.as_dict() for p in result.pairs], "order": list(result.order),
-                 "pairs_considered": result.pairs_considered, "pairs_skipped_bbox": result.pairs_skipped_bbox}
+    run.extra = {
+        "pairs": [p.as_dict() for p in result.pairs],
+        "order": list(result.order),
+        "pairs_considered": result.pairs_considered,
+        "pairs_skipped_bbox": result.pairs_skipped_bbox,
+    }
     pair_failures = {}
     for pair in result.failures:
         pair_failures.setdefault(pair.a, []).append(f"could not subtract {pair.b}: {pair.error}")
@@ -609,8 +715,9 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         record["pairs"] = [p.as_dict() for p in result.pairs if p.a == name]
         warnings = list(pair_failures.get(name, []))
         if state.status == "removed":
-            run.failures[name] = (f"object {name!r}, stage overlaps: removed completely (it lies inside the "
-                                  f"objects subtracted from it)")
+            run.failures[name] = (
+                f"object {name!r}, stage overlaps: removed completely (it lies inside the objects subtracted from it)"
+            )
             continue
         if state.status == "failed":
             run.failures[name] = f"object {name!r}, stage overlaps: {state.error}"
@@ -623,8 +730,14 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
         v, f = surfaces[name]
         new_v, new_f = new_surfaces[name]
         hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, v, f, params)
-        run.outcomes.append(Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key,
-                                                                  new_hulls, stored_clean=True), warnings))
+        run.outcomes.append(
+            Outcome(
+                obj,
+                record,
+                _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls, stored_clean=True),
+                warnings,
+            )
+        )
 
 
 def tet_object_of(obj, scene):
@@ -646,21 +759,35 @@ def tetmesh_job(obj, scene, params):
     if obj.sinew.role == "none":
         raise SinewError("has no role; set bone, muscle, tendon, ligament or cartilage first")
     vertices, faces, _ = read_mesh(obj, scene)
-    return {"name": obj.name, "vertices": vertices, "faces": faces,
-            "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
-            "backend": mesher_for(params["tet_backend"]), "hulls": hull_arrays(obj, scene),
-            "sizing_prefix": "bone" if obj.sinew.role == "bone" else "muscle", "max_tets": params["tet_max_count"],
-            "limits": core_workers.limits_from_parameters(params)}
+    return {
+        "name": obj.name,
+        "vertices": vertices,
+        "faces": faces,
+        "sizing": core_tetmesh.sizing_from_parameters(obj.sinew.role, params),
+        "backend": mesher_for(params["tet_backend"]),
+        "hulls": hull_arrays(obj, scene),
+        "sizing_prefix": "bone" if obj.sinew.role == "bone" else "muscle",
+        "max_tets": params["tet_max_count"],
+        "limits": core_workers.limits_from_parameters(params),
+    }
 
 
 def run_tetmesh_job(stage, job, cancel=None, worker=None):
     """Mesh in a worker process (a native crash cannot take Blender down); no bpy access, so it can
     run in a thread. ``cancel``: a threading.Event that kills the worker when set."""
     nodes, tets, result = core_tetmesh.tetrahedralize_in_subprocess(
-        job["vertices"], job["faces"], sizing=job["sizing"], backend=job["backend"], name=job["name"],
-        cancel=cancel, worker=worker, max_tets=job["max_tets"], sizing_prefix=job["sizing_prefix"], **job["limits"])
-    sets = (core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES)
-            if job["hulls"] else {})
+        job["vertices"],
+        job["faces"],
+        sizing=job["sizing"],
+        backend=job["backend"],
+        name=job["name"],
+        cancel=cancel,
+        worker=worker,
+        max_tets=job["max_tets"],
+        sizing_prefix=job["sizing_prefix"],
+        **job["limits"],
+    )
+    sets = core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES) if job["hulls"] else {}
     return nodes, tets, result, sets
 
 
@@ -669,13 +796,17 @@ def tetmesh_outcome(obj, scene, job, output):
     record = result.as_dict()
     record["node_sets"] = {k: int(len(v)) for k, v in sets.items()}
     warnings = []
-    if obj.sinew.role != "bone" and not any(n for k, n in record["node_sets"].items()
-                                            if k.startswith(ATTACHMENT_PREFIX)):
-        warnings.append("unconstrained: no tet node lies in an attachment hull, so the FE model cannot "
-                        "hold it (it is left out of the solve)")
+    if obj.sinew.role != "bone" and not any(
+        n for k, n in record["node_sets"].items() if k.startswith(ATTACHMENT_PREFIX)
+    ):
+        warnings.append(
+            "unconstrained: no tet node lies in an attachment hull, so the FE model cannot "
+            "hold it (it is left out of the solve)"
+        )
 
     def write():
         import bpy
+
         old = tet_object_of(obj, scene)
         if old is not None:
             bpy.data.objects.remove(old)
@@ -690,6 +821,7 @@ def tetmesh_outcome(obj, scene, job, output):
             set_vertex_group(t, key, idx)
         appearance.assign(t, obj.sinew.role)
         t.show_wire = True
+
     return Outcome(obj, record, write, warnings, changes_surface=False)
 
 
@@ -708,6 +840,7 @@ class WorkerTask:
 
     def __init__(self, stage, objects, scene, params, *, workers=1, processes=None):
         import threading
+
         self.record = stage_of(stage)
         self.stage = self.record.name
         self.scene = scene
@@ -721,14 +854,16 @@ class WorkerTask:
             except SinewError as err:
                 self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
         self._own_processes = processes is None
-        self.processes = [core_workers.Worker() for _ in range(max(1, workers))] if processes is None \
-            else list(processes)
+        self.processes = (
+            [core_workers.Worker() for _ in range(max(1, workers))] if processes is None else list(processes)
+        )
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._work, daemon=True)
         self.started = time.perf_counter()
 
     def _work(self):
         from concurrent.futures import ThreadPoolExecutor, as_completed
+
         run = _lent(self.processes, lambda job, process: self.record.run_job(job, self._cancel, process))
         try:
             with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
@@ -830,9 +965,12 @@ def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, 
 
 # --- one line per object for the panel's report ------------------------------------------------
 
+
 def smooth_summary(r):
-    return (f"moved {r['moved_vertices']} vertices, max {r['max_displacement_mm']:.2f} mm, "
-            f"volume {r['volume_change_percent']:+.2f} %")
+    return (
+        f"moved {r['moved_vertices']} vertices, max {r['max_displacement_mm']:.2f} mm, "
+        f"volume {r['volume_change_percent']:+.2f} %"
+    )
 
 
 def hulls_summary(r):
@@ -844,13 +982,17 @@ def tendon_summary(r):
         return f"{r['target']} lies above the muscle: no tendon"
     if r["status"] != "generated":
         return f"already reaches {r['target']} (gap {r['gap_to_bone_mm']:.1f} mm)"
-    return (f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "
-            f"{r['row_spacing_mm']:.2f} mm, gap {r['gap_to_bone_mm']:.1f} mm")
+    return (
+        f"tendon {r['length_mm']:.1f} mm to {r['target']}, {r['rows']} rows every "
+        f"{r['row_spacing_mm']:.2f} mm, gap {r['gap_to_bone_mm']:.1f} mm"
+    )
 
 
 def self_intersections_summary(r):
-    return (f"{r['pairs_before']} intersecting pairs -> {r['pairs_after']}, {r['faces_removed']} faces removed, "
-            f"{r['faces_split']} split")
+    return (
+        f"{r['pairs_before']} intersecting pairs -> {r['pairs_after']}, {r['faces_removed']} faces removed, "
+        f"{r['faces_split']} split"
+    )
 
 
 def overlaps_summary(r):
@@ -859,8 +1001,10 @@ def overlaps_summary(r):
 
 
 def tetmesh_summary(r):
-    return (f"{r['elements']} tets ({r['backend']}), {r['inverted']} inverted, {r['loose_removed']} loose "
-            f"removed, min dihedral {r['min_dihedral_deg']:.1f}°, {r['seconds']:.1f} s")
+    return (
+        f"{r['elements']} tets ({r['backend']}), {r['inverted']} inverted, {r['loose_removed']} loose "
+        f"removed, min dihedral {r['min_dihedral_deg']:.1f}°, {r['seconds']:.1f} s"
+    )
 
 
 # --- the stages, in pipeline order (paper Fig. 1) ----------------------------------------------
@@ -868,34 +1012,92 @@ def tetmesh_summary(r):
 #: hulls come right after smoothing, before the first topology change, from the smoothed vertex
 #: list (paper 3.8); overlaps grow with the neighbours an object meets
 STAGES = (
-    Stage("smooth", "Smooth Surfaces", "Smoothing", "MOD_SMOOTH", "smooth_surfaces",
-          "Taubin-smooth the selected surfaces, keeping their vertex order (paper 3.3)",
-          core_smooth.taubin_smooth, job=smooth_job, outcome=smooth_outcome, doing="smoothing",
-          seconds_per_face=1.5e-8, seconds_times="smooth_iterations", summary=smooth_summary),
-    Stage("hulls", "Build Attachment Hulls", "Attachment Hulls", "MESH_ICOSPHERE", "build_hulls",
-          "Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hulls "
-          "(paper 3.8)", core_hulls.region_hull, per_object=hulls, seconds_per_face=1e-7, summary=hulls_summary),
-    Stage("tendon", "Generate Missing Tendons", "Missing Tendons", "CON_TRACKTO", "generate_tendons",
-          "Extrude each selected muscle's bottom to its foot bone, tagged as tendon with an attachment (paper 3.4)",
-          core_tendons.repair_and_generate_tendon, job=tendon_job, run=run_tendon_job, outcome=tendon_outcome,
-          doing="generating the tendon", seconds_per_face=2.5e-6,
-          applies=lambda obj, scene: tendon_target(obj, scene),
-          not_applicable="No selected muscle has a bone to grow a tendon to: set its Missing Tendon To, or the "
-                         "Foot Bone in this panel", summary=tendon_summary),
-    Stage("self_intersections", "Remove Self-Intersections", "Self-Intersections", "MOD_MESHDEFORM",
-          "remove_self_intersections",
-          "Repair the selected surfaces, remove their inverted folds and degenerate triangles (paper 3.5)",
-          core_self_intersections.remove_self_intersections, job=self_intersections_job,
-          outcome=self_intersections_outcome, doing="removing self-intersections", seconds_per_face=5e-6,
-          summary=self_intersections_summary),
-    Stage("overlaps", "Remove Overlaps", "Overlaps", "MOD_BOOLEAN", "remove_overlaps",
-          "Subtract a grown copy of each later selected object from each earlier one, bones last (paper 3.6)",
-          core_overlaps.remove_overlaps, group=overlaps, seconds_per_face=1.5e-5, needs_role=True,
-          summary=overlaps_summary),
-    Stage("tetmesh", "Tetrahedralize", "Tet Mesh", "MESH_DATA", "tetrahedralize",
-          "Tet-mesh each selected surface with its role's sizing into 'Tet Meshes' (paper 3.7, Table 1)",
-          core_tetmesh.tetrahedralize, job=tetmesh_job, run=run_tetmesh_job, outcome=tetmesh_outcome,
-          needs_role=True, summary=tetmesh_summary),
+    Stage(
+        "smooth",
+        "Smooth Surfaces",
+        "Smoothing",
+        "MOD_SMOOTH",
+        "smooth_surfaces",
+        "Taubin-smooth the selected surfaces, keeping their vertex order (paper 3.3)",
+        core_smooth.taubin_smooth,
+        job=smooth_job,
+        outcome=smooth_outcome,
+        doing="smoothing",
+        seconds_per_face=1.5e-8,
+        seconds_times="smooth_iterations",
+        summary=smooth_summary,
+    ),
+    Stage(
+        "hulls",
+        "Build Attachment Hulls",
+        "Attachment Hulls",
+        "MESH_ICOSPHERE",
+        "build_hulls",
+        "Turn the attachment and tendon vertex groups of the selected surfaces into grown convex hulls (paper 3.8)",
+        core_hulls.region_hull,
+        per_object=hulls,
+        seconds_per_face=1e-7,
+        summary=hulls_summary,
+    ),
+    Stage(
+        "tendon",
+        "Generate Missing Tendons",
+        "Missing Tendons",
+        "CON_TRACKTO",
+        "generate_tendons",
+        "Extrude each selected muscle's bottom to its foot bone, tagged as tendon with an attachment (paper 3.4)",
+        core_tendons.repair_and_generate_tendon,
+        job=tendon_job,
+        run=run_tendon_job,
+        outcome=tendon_outcome,
+        doing="generating the tendon",
+        seconds_per_face=2.5e-6,
+        applies=lambda obj, scene: tendon_target(obj, scene),
+        not_applicable="No selected muscle has a bone to grow a tendon to: set its Missing Tendon To, or the "
+        "Foot Bone in this panel",
+        summary=tendon_summary,
+    ),
+    Stage(
+        "self_intersections",
+        "Remove Self-Intersections",
+        "Self-Intersections",
+        "MOD_MESHDEFORM",
+        "remove_self_intersections",
+        "Repair the selected surfaces, remove their inverted folds and degenerate triangles (paper 3.5)",
+        core_self_intersections.remove_self_intersections,
+        job=self_intersections_job,
+        outcome=self_intersections_outcome,
+        doing="removing self-intersections",
+        seconds_per_face=5e-6,
+        summary=self_intersections_summary,
+    ),
+    Stage(
+        "overlaps",
+        "Remove Overlaps",
+        "Overlaps",
+        "MOD_BOOLEAN",
+        "remove_overlaps",
+        "Subtract a grown copy of each later selected object from each earlier one, bones last (paper 3.6)",
+        core_overlaps.remove_overlaps,
+        group=overlaps,
+        seconds_per_face=1.5e-5,
+        needs_role=True,
+        summary=overlaps_summary,
+    ),
+    Stage(
+        "tetmesh",
+        "Tetrahedralize",
+        "Tet Mesh",
+        "MESH_DATA",
+        "tetrahedralize",
+        "Tet-mesh each selected surface with its role's sizing into 'Tet Meshes' (paper 3.7, Table 1)",
+        core_tetmesh.tetrahedralize,
+        job=tetmesh_job,
+        run=run_tetmesh_job,
+        outcome=tetmesh_outcome,
+        needs_role=True,
+        summary=tetmesh_summary,
+    ),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}
 #: the stage names in pipeline order

@@ -27,6 +27,7 @@ Configurations that are not in general position (coplanar overlaps, a vertex exa
 triangle, curves through vertices) are resolved by moving the vertices involved by ~1e-5 of an
 edge length and trying again; everything away from the intersections keeps its exact positions.
 """
+
 from ..mesh import winding_numbers
 from .degenerate import clean_degenerate
 from .detection import find_intersections_between, find_self_intersections
@@ -34,6 +35,16 @@ from .prepare import seed_face
 from .records import DEFAULT, STAGE, DegenerateResult, SelfIntersectionResult
 from .removal import remove_self_intersections, subtract_by_region_growing
 
-__all__ = ["DEFAULT", "STAGE", "DegenerateResult", "SelfIntersectionResult", "clean_degenerate",
-           "find_intersections_between", "find_self_intersections", "remove_self_intersections", "seed_face",
-           "subtract_by_region_growing", "winding_numbers"]
+__all__ = [
+    "DEFAULT",
+    "STAGE",
+    "DegenerateResult",
+    "SelfIntersectionResult",
+    "clean_degenerate",
+    "find_intersections_between",
+    "find_self_intersections",
+    "remove_self_intersections",
+    "seed_face",
+    "subtract_by_region_growing",
+    "winding_numbers",
+]

@@ -1,4 +1,5 @@
 """Splitting along the intersection curves: each split face re-triangulated by core.cdt."""
+
 import numpy as np
 
 from .. import mesh
@@ -74,8 +75,9 @@ class _Arrangement:
             hit, x, t = self._test_keys(keys)
             true_keys = keys[hit]
             e, face = true_keys // m, true_keys % m
-            more = np.concatenate([np.stack([self.edge_faces[e, 0], face], axis=1),
-                                   np.stack([self.edge_faces[e, 1], face], axis=1)])
+            more = np.concatenate(
+                [np.stack([self.edge_faces[e, 0], face], axis=1), np.stack([self.edge_faces[e, 1], face], axis=1)]
+            )
             more = np.sort(more, axis=1)
             grown = np.union1d(pair_set, more[:, 0] * m + more[:, 1])
             if len(grown) == len(pair_set):
@@ -90,19 +92,19 @@ class _Arrangement:
         pos = np.minimum(pos, max(len(true_keys) - 1, 0))
         found = (true_keys[pos] == pk) if len(true_keys) else np.zeros(pk.shape, dtype=bool)
         count = found.sum(axis=1)
-        shared = (self.f[pairs[:, 0]][:, :, None] == self.f[pairs[:, 1]][:, None, :])
+        shared = self.f[pairs[:, 0]][:, :, None] == self.f[pairs[:, 1]][:, None, :]
         n_shared = shared.any(axis=2).sum(axis=1)
         segment = ((count == 2) & (n_shared == 0)) | ((count == 1) & (n_shared == 1))
-        empty = (count == 0)
+        empty = count == 0
         if (~segment & ~empty).any():
             raise _NotGeneric(pairs[~segment & ~empty].ravel())
         n_v = len(self.v)
-        pid = n_v + pos                                  # point id of key endpoints
+        pid = n_v + pos  # point id of key endpoints
         ends = np.full((len(pairs), 2), -1, dtype=np.int64)
         sel = np.flatnonzero(segment)
         for r in sel.tolist():
             ids = pid[r][found[r]].tolist()
-            if len(ids) == 1:                            # crossing neighbours: starts at the shared vertex
+            if len(ids) == 1:  # crossing neighbours: starts at the shared vertex
                 fa = self.f[pairs[r, 0]]
                 ids.insert(0, int(fa[shared[r].any(axis=1)][0]))
             ends[r] = ids
@@ -153,7 +155,7 @@ class _Arrangement:
             polylines[(a, b)] = [e0] + inner + [e1]
         # which faces to split, and what lies on them
         split_faces = np.unique(self.pairs.ravel())
-        boundary = {}                       # face -> list of (local edge, param along local edge, id)
+        boundary = {}  # face -> list of (local edge, param along local edge, id)
         key_e, key_face = self.keys // m, self.keys % m
         for idx, (e, t) in enumerate(zip(key_e.tolist(), self.key_t.tolist())):
             for face in self.edge_faces[e].tolist():
@@ -182,7 +184,7 @@ class _Arrangement:
                     uv[pid] = (tau, 0.0)
                 elif local == 2:
                     uv[pid] = (0.0, 1.0 - tau)
-                elif tau >= 0.5:               # x + y == 1 exactly (Sterbenz)
+                elif tau >= 0.5:  # x + y == 1 exactly (Sterbenz)
                     uv[pid] = (1.0 - tau, tau)
                 else:
                     x = 1.0 - tau
@@ -195,7 +197,7 @@ class _Arrangement:
                     uv[pid] = (s, t)
             if len(set(uv.values())) != len(uv):
                 raise _NotGeneric([face])
-            order = list(uv)                   # the corners first, counter-clockwise
+            order = list(uv)  # the corners first, counter-clockwise
             local_id = {pid: k for k, pid in enumerate(order)}
             segments = []
             for local in range(3):
@@ -205,8 +207,8 @@ class _Arrangement:
                 segments += [(local_id[p], local_id[q]) for p, q in zip(line[:-1], line[1:])]
             try:
                 triangles = triangulate([uv[pid] for pid in order], segments)
-            except (ConstraintsCross, OutsideTriangle):    # curves crossing where no curve point
-                raise _NotGeneric([face]) from None         # was computed, or a point off the face
+            except (ConstraintsCross, OutsideTriangle):  # curves crossing where no curve point
+                raise _NotGeneric([face]) from None  # was computed, or a point off the face
             new_faces += [[order[a], order[b], order[c]] for a, b, c in triangles]
             parents += [face] * len(triangles)
         keep = np.ones(m, dtype=bool)

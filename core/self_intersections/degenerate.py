@@ -1,4 +1,5 @@
 """Degenerate triangles: short edges collapsed, needle triangles flipped (ε_e, ε_α)."""
+
 import numpy as np
 
 from .. import mesh
@@ -19,10 +20,10 @@ def _remove_duplicate_faces(f):
     """Drop repeated faces (keep one) and pairs of opposite faces (both: they bound no volume)."""
     key = np.sort(f, axis=1)
     n = int(f.max()) + 1
-    flat = (key[:, 0] * n + key[:, 1]) * n + key[:, 2] if n < 2 ** 20 else key
-    _, first, inverse, counts = np.unique(flat, axis=0 if flat.ndim == 2 else None,
-                                          return_index=True, return_inverse=True,
-                                          return_counts=True)
+    flat = (key[:, 0] * n + key[:, 1]) * n + key[:, 2] if n < 2**20 else key
+    _, first, inverse, counts = np.unique(
+        flat, axis=0 if flat.ndim == 2 else None, return_index=True, return_inverse=True, return_counts=True
+    )
     inverse = inverse.reshape(-1)
     if counts.max(initial=1) == 1:
         return f, 0, 0
@@ -154,8 +155,9 @@ def _flip_round(v, f, min_angle_deg, region):
     new_k = np.stack([vh, vi, vg], axis=1)
     new_m = np.stack([vg, vj, vh], axis=1)
     ref = mesh.face_normals(v, f[k], unit=False) + mesh.face_normals(v, f[mate], unit=False)
-    convex = ((np.einsum("ij,ij->i", mesh.face_normals(v, new_k, unit=False), ref) > 0)
-              & (np.einsum("ij,ij->i", mesh.face_normals(v, new_m, unit=False), ref) > 0))
+    convex = (np.einsum("ij,ij->i", mesh.face_normals(v, new_k, unit=False), ref) > 0) & (
+        np.einsum("ij,ij->i", mesh.face_normals(v, new_m, unit=False), ref) > 0
+    )
     old_min = np.minimum(ang[k].min(axis=1), _angles(v, f[mate]).min(axis=1))
     new_min = np.minimum(_angles(v, new_k).min(axis=1), _angles(v, new_m).min(axis=1))
     ok = ~exists & convex & (new_min > old_min) & (vh != vg)
@@ -174,9 +176,14 @@ def _flip_round(v, f, min_angle_deg, region):
     return f, int(sel.sum()), int(needle.sum()) - int(sel.sum())
 
 
-def clean_degenerate(vertices: np.ndarray, faces: np.ndarray, min_edge: float = DEFAULT["degenerate_min_edge"],
-                     min_angle_deg: float = DEFAULT["degenerate_min_angle"], *, region: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, np.ndarray, DegenerateResult]:
+def clean_degenerate(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    min_edge: float = DEFAULT["degenerate_min_edge"],
+    min_angle_deg: float = DEFAULT["degenerate_min_angle"],
+    *,
+    region: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, DegenerateResult]:
     """Collapse edges shorter than ``min_edge`` (mm) to their midpoints, flip the longest edge of
     triangles with an angle below ``min_angle_deg``, and drop duplicated and opposite faces.
 

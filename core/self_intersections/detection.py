@@ -1,4 +1,5 @@
 """Detection: intersecting triangle pairs (k-d trees over bounding spheres, exact tests)."""
+
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -33,8 +34,9 @@ def _spheres(tri):
     """Bounding sphere per triangle (k, 3, 3): the centroid and its largest vertex distance."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     centre = (a + b + c) / 3.0
-    r2 = np.maximum(np.maximum(((a - centre) ** 2).sum(axis=1), ((b - centre) ** 2).sum(axis=1)),
-                    ((c - centre) ** 2).sum(axis=1))
+    r2 = np.maximum(
+        np.maximum(((a - centre) ** 2).sum(axis=1), ((b - centre) ** 2).sum(axis=1)), ((c - centre) ** 2).sum(axis=1)
+    )
     return centre, np.sqrt(r2)
 
 
@@ -60,7 +62,7 @@ def _pieces(tri, owner, limit):
         owners.append(owner[done])
         tri, owner = tri[~done], owner[~done]
         if len(tri):
-            edge = tri[:, [1, 2, 0]] - tri                     # edge k runs from vertex k to k + 1
+            edge = tri[:, [1, 2, 0]] - tri  # edge k runs from vertex k to k + 1
             k = np.einsum("kij,kij->ki", edge, edge).argmax(axis=1)
             rows = np.arange(len(tri))
             a, b, o = tri[rows, k], tri[rows, (k + 1) % 3], tri[rows, (k + 2) % 3]
@@ -80,8 +82,14 @@ def _by_size(centre, radius, owner, reach, top=None):
     levels = []
     for k in np.unique(level):
         at = np.flatnonzero(level == k)
-        levels.append((cKDTree(centre[at], balanced_tree=False, compact_nodes=False), radius[at], owner[at],
-                       float(radius[at].max())))
+        levels.append(
+            (
+                cKDTree(centre[at], balanced_tree=False, compact_nodes=False),
+                radius[at],
+                owner[at],
+                float(radius[at].max()),
+            )
+        )
     return levels
 
 
@@ -104,7 +112,8 @@ class _SphereSet:
     Larger ones meet those as pieces (:func:`_pieces`): a long sliver's one sphere would meet
     thousands of faces, its pieces only what is near it. Among themselves the large faces are
     few (about 1 %) and meet whole: pieces of a fold's wall against each other made 20x the pairs."""
-    PIECE_LEVELS = 3   # pieces up to 8 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
+
+    PIECE_LEVELS = 3  # pieces up to 8 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
 
     def __init__(self, tri, centre, radius, reach):
         self.small = np.flatnonzero(radius <= reach)
@@ -113,7 +122,7 @@ class _SphereSet:
         big = np.flatnonzero(radius > reach)
         self.pieces, self.big = [], []
         if len(big):
-            c, r, owner = _pieces(tri[big], big, reach * 2.0 ** self.PIECE_LEVELS)
+            c, r, owner = _pieces(tri[big], big, reach * 2.0**self.PIECE_LEVELS)
             self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
             self.big = _by_size(centre[big], radius[big], big, reach)
 
@@ -161,8 +170,9 @@ def _reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol):
     """Per pair: does each face's sphere reach the other face's plane? Both must, to intersect;
     a cheap cut for pairs with long faces, whose spheres bound them badly (3x fewer on a fold)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    return ((np.abs(np.einsum("ij,ij->i", na[i], cb[j]) - oa[i]) <= rb[j] + tol)
-            & (np.abs(np.einsum("ij,ij->i", nb[j], ca[i]) - ob[j]) <= ra[i] + tol))
+    return (np.abs(np.einsum("ij,ij->i", na[i], cb[j]) - oa[i]) <= rb[j] + tol) & (
+        np.abs(np.einsum("ij,ij->i", nb[j], ca[i]) - ob[j]) <= ra[i] + tol
+    )
 
 
 def _interval(d, p):
@@ -224,8 +234,7 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
         d_a[shared.any(axis=2)] = 0.0
         d_b[shared.any(axis=1)] = 0.0
     coplanar = (d_b == 0).all(axis=1) | (d_a == 0).all(axis=1)
-    straddle = (((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1))
-                & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1)))
+    straddle = ((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1)) & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1))
     k = np.flatnonzero(straddle & ~coplanar)
     if len(k):
         line = np.cross(na[i[k]], nb[j[k]])
@@ -260,12 +269,18 @@ def _simple_stars(f, tri, normal, n_vertices):
 
     def dot(x, y):
         return np.einsum("ij,ij->i", x, y)
+
     # each corner's angle projected across its vertex normal n, without projecting: the two edges
     # e1, e2 from the corner give (e1 x e2).n, and e1 x e2 is the face normal at every corner,
     # and e1.e2 - (e1.n)(e2.n); at corner a e1 = u0, e2 = -u2, at b u1, -u0, at c u2, -u1
-    x = np.stack([dot(u0, na) * dot(u2, na) - dot(u0, u2),
-                  dot(u1, nb) * dot(u0, nb) - dot(u1, u0),
-                  dot(u2, nc) * dot(u1, nc) - dot(u2, u1)], axis=1)
+    x = np.stack(
+        [
+            dot(u0, na) * dot(u2, na) - dot(u0, u2),
+            dot(u1, nb) * dot(u0, nb) - dot(u1, u0),
+            dot(u2, nc) * dot(u1, nc) - dot(u2, u1),
+        ],
+        axis=1,
+    )
     y = np.stack([dot(normal, na), dot(normal, nb), dot(normal, nc)], axis=1)
     angle = np.arctan2(y, x).ravel()
     turning = np.bincount(p, weights=angle, minlength=n_vertices)
@@ -282,13 +297,13 @@ def _pairs_around(f, marked):
     start = np.flatnonzero(np.r_[True, vertex[1:] != vertex[:-1]])
     size = np.diff(np.r_[start, len(vertex)])
     position = np.arange(len(vertex))
-    partners = np.repeat(start + size, size) - position - 1     # the later faces of the same vertex
+    partners = np.repeat(start + size, size) - position - 1  # the later faces of the same vertex
     a = np.repeat(position, partners)
     b = a + 1 + np.arange(len(a)) - np.repeat(np.cumsum(partners) - partners, partners)
     return np.sort(np.stack([face[a], face[b]], axis=1), axis=1)
 
 
-_SPLIT_FACES = 20000   # below this the ordinary faces are not split between two threads
+_SPLIT_FACES = 20000  # below this the ordinary faces are not split between two threads
 
 
 def _usable_cpus():
@@ -362,11 +377,14 @@ def _self_pairs(v, f):
             axis = int(np.argmax(np.ptp(centre[small], axis=0)))
             x = centre[small, axis]
             cut = float(np.median(x))
-            halves = [pool.submit(among, small[x <= cut], centre, radius, reach),
-                      pool.submit(among, small[x > cut], centre, radius, reach)]
+            halves = [
+                pool.submit(among, small[x <= cut], centre, radius, reach),
+                pool.submit(among, small[x > cut], centre, radius, reach),
+            ]
             left, right = small[(x <= cut) & (x > cut - 2 * reach)], small[(x > cut) & (x <= cut + 2 * reach)]
-            across = cKDTree(centre[left]).sparse_distance_matrix(cKDTree(centre[right]), 2.0 * reach,
-                                                                output_type="ndarray")
+            across = cKDTree(centre[left]).sparse_distance_matrix(
+                cKDTree(centre[right]), 2.0 * reach, output_type="ndarray"
+            )
             pairs = np.sort(np.stack([left[across["i"]], right[across["j"]]], axis=1), axis=1)
             parts = [checked(pairs, centre, radius)]
         with_big = spheres.near(spheres)

@@ -1,4 +1,5 @@
 """Preparing the input (holes, orientation: core.repair) and the seed face (paper eq. 5-7)."""
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
@@ -10,13 +11,26 @@ from .records import DEFAULT, SelfIntersectionResult
 # preparing the input: holes, orientation
 
 
-def _prepare(v, f, close_holes, name, min_piece_volume=0.0, cut_flatness=DEFAULT["cut_flatness"],
-             cut_min_area=DEFAULT["cut_min_area"]):
+def _prepare(
+    v,
+    f,
+    close_holes,
+    name,
+    min_piece_volume=0.0,
+    cut_flatness=DEFAULT["cut_flatness"],
+    cut_min_area=DEFAULT["cut_min_area"],
+):
     """Closed, edge-manifold, consistently and outward oriented (core.repair); else SinewError."""
     res = SelfIntersectionResult()
     v, f, res.repair, res.faces_reoriented = repair_surface(
-        v, f, close_holes=close_holes, min_piece_volume=min_piece_volume, cut_flatness=cut_flatness,
-        cut_min_area=cut_min_area, name=name)
+        v,
+        f,
+        close_holes=close_holes,
+        min_piece_volume=min_piece_volume,
+        cut_flatness=cut_flatness,
+        cut_min_area=cut_min_area,
+        name=name,
+    )
     res.holes_closed = res.repair.holes_closed
     return v, f, res
 
@@ -32,7 +46,7 @@ def _inside_out(v, f):
     """
     face = seed_face(v, f)
     u = v[f[face]].mean(axis=0) - v[f].reshape(-1, 3).mean(axis=0)
-    return float(np.dot(mesh.face_normals(v, f[face:face + 1])[0], u)) < 0
+    return float(np.dot(mesh.face_normals(v, f[face : face + 1])[0], u)) < 0
 
 
 def seed_face(vertices: np.ndarray, faces: np.ndarray, candidates: np.ndarray | None = None) -> int:
@@ -50,12 +64,12 @@ def seed_face(vertices: np.ndarray, faces: np.ndarray, candidates: np.ndarray | 
         hull = idx[ConvexHull(v[idx]).vertices]
     except (QhullError, ValueError):
         hull = idx
-    centre = v[idx].mean(axis=0)                                  # eq. 5
-    vn = mesh.vertex_normals(v, f)                                # eq. 6
+    centre = v[idx].mean(axis=0)  # eq. 5
+    vn = mesh.vertex_normals(v, f)  # eq. 6
     u = v[hull] - centre
     u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
     k = np.argmax(np.einsum("ij,ij->i", vn[hull], u))
-    best = hull[k]                                                # eq. 7
+    best = hull[k]  # eq. 7
     around = np.flatnonzero((f == best).any(axis=1) & (True if candidates is None else candidates))
     # of the faces around it, the one facing most outward: next to a sharp or curled rim (a
     # smoothed cut, before its cap) a face around the best vertex can face inward

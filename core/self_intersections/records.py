@@ -1,4 +1,5 @@
 """Constants and the result records of self-intersection removal."""
+
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -9,9 +10,9 @@ from ..parameters import defaults
 
 STAGE = "self_intersections"
 DEFAULT = defaults()
-_MAX_ROUNDS = 12          # perturbation rounds before giving up on a degenerate configuration
-_PERTURB = 1e-5           # perturbation, as a fraction of the median edge length
-_GENERIC = 1e-3           # "too close to call" band, as a fraction of the perturbation
+_MAX_ROUNDS = 12  # perturbation rounds before giving up on a degenerate configuration
+_PERTURB = 1e-5  # perturbation, as a fraction of the median edge length
+_GENERIC = 1e-3  # "too close to call" band, as a fraction of the perturbation
 
 # ----------------------------------------------------------------------------------------------
 # result records
@@ -20,12 +21,12 @@ _GENERIC = 1e-3           # "too close to call" band, as a fraction of the pertu
 @dataclass
 class DegenerateResult:
     edges_collapsed: int = 0
-    short_edges_left: int = 0       # shorter than min_edge but collapsing would break the surface
+    short_edges_left: int = 0  # shorter than min_edge but collapsing would break the surface
     edges_flipped: int = 0
     needles_left: int = 0
     duplicate_faces_removed: int = 0
     opposite_faces_removed: int = 0
-    sliver_faces_removed: int = 0   # faces of components enclosing no volume (slivers, specks)
+    sliver_faces_removed: int = 0  # faces of components enclosing no volume (slivers, specks)
     faces_before: int = 0
     faces_after: int = 0
 
@@ -37,17 +38,17 @@ class DegenerateResult:
 class SelfIntersectionResult:
     pairs_before: int = 0
     pairs_after: int = 0
-    faces_removed: int = 0          # input faces with no part in the output
-    faces_split: int = 0            # input faces cut along an intersection curve
-    faces_reoriented: int = 0       # faces flipped to make the input consistently oriented
+    faces_removed: int = 0  # input faces with no part in the output
+    faces_split: int = 0  # input faces cut along an intersection curve
+    faces_reoriented: int = 0  # faces flipped to make the input consistently oriented
     holes_closed: int = 0
-    patches: int = 0                # pieces between intersection curves
+    patches: int = 0  # pieces between intersection curves
     patches_kept: int = 0
-    shells: int = 0                 # closed components of the output
-    cavities_filled: int = 0        # inner shells (winding-0 pockets) left out
-    cavity_volume: float = 0.0      # mm^3 they enclosed
-    seed_face: int = -1             # seed triangle (index into the input faces)
-    perturbed_vertices: int = 0     # vertices moved ~1e-5 edge lengths to reach general position
+    shells: int = 0  # closed components of the output
+    cavities_filled: int = 0  # inner shells (winding-0 pockets) left out
+    cavity_volume: float = 0.0  # mm^3 they enclosed
+    seed_face: int = -1  # seed triangle (index into the input faces)
+    perturbed_vertices: int = 0  # vertices moved ~1e-5 edge lengths to reach general position
     volume_before: float = 0.0
     volume_after: float = 0.0
     degenerate: DegenerateResult = field(default_factory=DegenerateResult)

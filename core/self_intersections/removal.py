@@ -1,4 +1,5 @@
 """Removal: patches, winding numbers per patch, region growing from the seed; the subtraction fallback."""
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -34,7 +35,7 @@ def _representatives(v, f, labels, n_labels):
     """Per patch, its roundest face (area over squared perimeter), so the centroid is well inside."""
     area = 0.5 * np.linalg.norm(mesh.face_normals(v, f, unit=False), axis=1)
     perimeter = _edge_lengths(v, f).sum(axis=1)
-    quality = area / np.maximum(perimeter ** 2, 1e-300)
+    quality = area / np.maximum(perimeter**2, 1e-300)
     order = np.lexsort((-quality, labels))
     first = np.searchsorted(labels[order], np.arange(n_labels))
     return order[first]
@@ -52,8 +53,7 @@ def _perturb(v, faces_to_move, f, scale, rng):
 def _signed_volumes(v, f, label, n_label):
     c = v[f].reshape(-1, 3).mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
-    return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0,
-                       minlength=n_label)
+    return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0, minlength=n_label)
 
 
 def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_cavities):
@@ -84,7 +84,7 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     for round_ in range(_MAX_ROUNDS):
         if round_ or cleaned:
             pairs = _self_pairs(v, f)
-        if len(pairs) == 0:      # cleaning or perturbation removed them; still classify shells
+        if len(pairs) == 0:  # cleaning or perturbation removed them; still classify shells
             points, split_f, parent, split_faces = v, f, np.arange(len(f)), np.zeros(0, np.int64)
             break
         try:
@@ -95,8 +95,7 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
             moved.update(idx.tolist())
             res.perturbed_vertices = len(moved)
     else:
-        raise SinewError("could not bring the intersections into general position", obj=name,
-                         stage=STAGE)
+        raise SinewError("could not bring the intersections into general position", obj=name, stage=STAGE)
     res.faces_split = len(split_faces)
     n_patch, label = _patches(split_f)
     rep = _representatives(points, split_f, label, n_patch)
@@ -106,8 +105,9 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     w = winding_numbers(v, f, centroid, skip_face=parent[rep]) - 0.5
     w_front = np.rint(w)
     if (np.abs(w - w_front) > 0.05).any():
-        raise SinewError("winding numbers are not integral: the surface is not closed and oriented",
-                         obj=name, stage=STAGE)
+        raise SinewError(
+            "winding numbers are not integral: the surface is not closed and oriented", obj=name, stage=STAGE
+        )
     valid_patch = w_front == 0
     res.patches, res.patches_kept = int(n_patch), int(valid_patch.sum())
     # region growing from the seed over valid triangles: across a curve only the valid
@@ -120,8 +120,7 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     res.seed_face = seed
     seed_split = np.flatnonzero((parent == seed) & valid_patch[label])
     if len(seed_split) == 0:
-        raise SinewError("seed triangle is classified inverted: orientation is inconsistent",
-                         obj=name, stage=STAGE)
+        raise SinewError("seed triangle is classified inverted: orientation is inconsistent", obj=name, stage=STAGE)
     valid = np.flatnonzero(valid_patch[label])
     n_shell, shell = mesh.face_components(split_f[valid])
     volume = _signed_volumes(points, split_f[valid], shell, n_shell)
@@ -136,21 +135,24 @@ def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_ca
     out_v, out_f, _ = mesh.remove_unused_vertices(points, split_f[keep])
     closed, oriented, shells = _topology(out_f)
     if not (closed and oriented):
-        raise SinewError("self-intersection removal produced an open or misoriented surface",
-                         obj=name, stage=STAGE)
+        raise SinewError("self-intersection removal produced an open or misoriented surface", obj=name, stage=STAGE)
     res.shells = shells
     return out_v, out_f
 
 
-def remove_self_intersections(vertices: np.ndarray, faces: np.ndarray, *,
-                              min_edge: float = DEFAULT["degenerate_min_edge"],
-                              min_angle_deg: float = DEFAULT["degenerate_min_angle"],
-                              close_holes: bool = DEFAULT["close_holes"],
-                              min_piece_volume: float = DEFAULT["min_piece_volume"],
-                              cut_flatness: float = DEFAULT["cut_flatness"],
-                              cut_min_area: float = DEFAULT["cut_min_area"],
-                              keep_cavities: bool = False, name: str | None = None
-                              ) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
+def remove_self_intersections(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    min_edge: float = DEFAULT["degenerate_min_edge"],
+    min_angle_deg: float = DEFAULT["degenerate_min_angle"],
+    close_holes: bool = DEFAULT["close_holes"],
+    min_piece_volume: float = DEFAULT["min_piece_volume"],
+    cut_flatness: float = DEFAULT["cut_flatness"],
+    cut_min_area: float = DEFAULT["cut_min_area"],
+    keep_cavities: bool = False,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
     faces away from the intersections keep their vertex positions.  Returns (v, f, result).
@@ -171,8 +173,9 @@ def remove_self_intersections(vertices: np.ndarray, faces: np.ndarray, *,
     # and the rest of such slivers where an importer dropped one of each pair (Blender does)
     f, slivers = _remove_zero_area_components(v, f)
     if len(f) == 0:
-        raise SinewError("every face is a duplicate of another one: the surface encloses no volume",
-                         obj=name, stage=STAGE)
+        raise SinewError(
+            "every face is a duplicate of another one: the surface encloses no volume", obj=name, stage=STAGE
+        )
     v, f, res = _prepare(v, f, close_holes, name, min_piece_volume, cut_flatness, cut_min_area)
     pairs = _self_pairs(v, f)
     res.pairs_before = len(pairs)
@@ -231,11 +234,18 @@ def _orient_shells_outward(v, f):
     return f, int(wrong.sum())
 
 
-def subtract_by_region_growing(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, *,
-                               min_edge: float = DEFAULT["degenerate_min_edge"],
-                               min_angle_deg: float = DEFAULT["degenerate_min_angle"],
-                               close_holes: bool = False, keep_cavities: bool = True, name: str | None = None
-                               ) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
+def subtract_by_region_growing(
+    va: np.ndarray,
+    fa: np.ndarray,
+    vb: np.ndarray,
+    fb: np.ndarray,
+    *,
+    min_edge: float = DEFAULT["degenerate_min_edge"],
+    min_angle_deg: float = DEFAULT["degenerate_min_angle"],
+    close_holes: bool = False,
+    keep_cavities: bool = True,
+    name: str | None = None,
+) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
     """S_a minus S_b (paper 3.6 fallback): merge S_a with S_b's normals inverted, so the merged
     winding number is w_a - w_b, and resolve it as one self-intersecting surface with the seed on
     S_a.  Returns (v, f, result); ``pairs_before`` counts crossing pairs between a and b."""
@@ -254,9 +264,8 @@ def subtract_by_region_growing(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, f
     v = np.vstack([va, vb])
     f = np.vstack([fa, fb[:, ::-1] + len(va)])
     mark = np.zeros(len(v), dtype=bool)
-    mark[:len(va)] = True
-    out_v, out_f = _resolve(v, f, _self_pairs(v, f), res, mark, min_edge, min_angle_deg, name,
-                            keep_cavities)
+    mark[: len(va)] = True
+    out_v, out_f = _resolve(v, f, _self_pairs(v, f), res, mark, min_edge, min_angle_deg, name, keep_cavities)
     res.pairs_after = len(_self_pairs(out_v, out_f))
     res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res

@@ -7,6 +7,7 @@ rings every 8 mm, so the whole example is ~120 kB of text and runs through every
 well under a minute. The files are committed; tests/core/test_docs_example.py checks that this
 script still writes them byte for byte.
 """
+
 import json
 import re
 import sys
@@ -42,7 +43,7 @@ def write_obj(path, vertices, faces):
 def build():
     """{name: (vertices, faces)} and the manifest."""
     surfaces = {
-        "tibia": tube((0, 0, 80), (0, 0, 420), lambda t: (16 + 4 * t ** 3, 16 + 4 * t ** 3)),
+        "tibia": tube((0, 0, 80), (0, 0, 420), lambda t: (16 + 4 * t**3, 16 + 4 * t**3)),
         "calcaneus": tube((14, -75, 22.5), (14, 25, 22.5), lambda t: (22.5, 22.5)),
         "soleus": tube((14, -35, 157), (14, -35, 333), lambda t: (_belly(t, 16, 6), _belly(t, 26, 8))),
         "tibialis_anterior": tube((0, 26, 120), (0, 26, 390), lambda t: (_belly(t, 12, 5), _belly(t, 12, 5))),
@@ -58,16 +59,24 @@ def build():
         "units": "mm",
         "superior": "+z",
         "description": "docs/format.md's minimal example: four coarse structures of the Sinew phantom, "
-                       "written by docs/example/make_example.py",
+        "written by docs/example/make_example.py",
         "objects": [
             {"name": "tibia", "role": "bone", "surface": "surfaces/tibia.obj"},
             {"name": "calcaneus", "role": "bone", "surface": "surfaces/calcaneus.obj"},
-            {"name": "soleus", "role": "muscle", "surface": "surfaces/soleus.obj",
-             "attachments": [{"bone": "tibia", "vertices": soleus_on_tibia.tolist()}],
-             "missing_tendon": {"towards": "calcaneus"}},
-            {"name": "tibialis_anterior", "role": "muscle", "surface": "surfaces/tibialis_anterior.obj",
-             "attachments": [{"bone": "tibia", "vertices": ta_on_tibia.tolist()}],
-             "tendons": [{"vertices": ta_tendon.tolist()}]},
+            {
+                "name": "soleus",
+                "role": "muscle",
+                "surface": "surfaces/soleus.obj",
+                "attachments": [{"bone": "tibia", "vertices": soleus_on_tibia.tolist()}],
+                "missing_tendon": {"towards": "calcaneus"},
+            },
+            {
+                "name": "tibialis_anterior",
+                "role": "muscle",
+                "surface": "surfaces/tibialis_anterior.obj",
+                "attachments": [{"bone": "tibia", "vertices": ta_on_tibia.tolist()}],
+                "tendons": [{"vertices": ta_tendon.tolist()}],
+            },
         ],
     }
     return surfaces, manifest

@@ -2,6 +2,7 @@
 
 ``BLENDER_USER_RESOURCES`` points at a temporary folder so nothing lands in the home folder.
 """
+
 import os
 import subprocess
 import sys
@@ -28,30 +29,34 @@ import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES is set)
 # would repeat the bpy 5.0.1 run. Listed here (not decorated in place) so the list is one place.
 EVERY_BLENDER = {
     "test_blender_foundation.py": [
-        "test_registers_and_unregisters_twice",       # install from the zip, enable, disable
-        "test_import_real_manifest",                  # import_dataset
-        "test_superior_axis_from_the_tibia",          # detect_superior
-        "test_roles_and_parameter_presets",           # set_role, save/load/reset presets
-        "test_batch_command_on_real_manifest",        # the batch on a real scene (lower leg)
+        "test_registers_and_unregisters_twice",  # install from the zip, enable, disable
+        "test_import_real_manifest",  # import_dataset
+        "test_superior_axis_from_the_tibia",  # detect_superior
+        "test_roles_and_parameter_presets",  # set_role, save/load/reset presets
+        "test_batch_command_on_real_manifest",  # the batch on a real scene (lower leg)
     ],
     "test_blender_pipeline.py": [
-        "test_stages_in_order_on_the_phantom",        # add_phantom and every stage operator, export
+        "test_stages_in_order_on_the_phantom",  # add_phantom and every stage operator, export
         "test_cut_view_shows_the_inside_of_a_tet_mesh",  # tet_cut_view
     ],
     "test_blender_real_operators.py": [
         "test_import_surfaces_and_remove_self_intersections_of_the_acetabulum",  # import_surfaces
     ],
-    "test_blender_ux.py": ["test_poll_says_why_an_operator_is_greyed_out",
-                           "test_preferences_hold_the_machine_settings",
-                           "test_dropping_a_manifest_and_surfaces_on_the_viewport",
-                           "test_fe_model_is_a_collection_exporter",
-                           "test_stages_read_the_evaluated_mesh_and_apply_its_modifiers"],
+    "test_blender_ux.py": [
+        "test_poll_says_why_an_operator_is_greyed_out",
+        "test_preferences_hold_the_machine_settings",
+        "test_dropping_a_manifest_and_surfaces_on_the_viewport",
+        "test_fe_model_is_a_collection_exporter",
+        "test_stages_read_the_evaluated_mesh_and_apply_its_modifiers",
+    ],
     "test_blender_workers.py": ["test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones"],  # run_all
     "test_blender_phantom_batch.py": ["test_batch_on_the_phantom"],
-    "test_blender_install.py": ["test_the_zip_for_the_other_python_is_refused_in_one_line",
-                                "test_a_missing_bundled_wheel_is_named_in_one_line_at_enable",
-                                "test_the_legacy_add_on_installer_gets_one_line",
-                                "test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it"],
+    "test_blender_install.py": [
+        "test_the_zip_for_the_other_python_is_refused_in_one_line",
+        "test_a_missing_bundled_wheel_is_named_in_one_line_at_enable",
+        "test_the_legacy_add_on_installer_gets_one_line",
+        "test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it",
+    ],
 }
 
 
@@ -62,8 +67,9 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.every_blender)
     # a renamed test must not silently drop out of the second Blender's run
     files = {name for name, _ in collected}
-    missing = [f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests
-               if (f, t) not in collected]
+    missing = [
+        f"{f}::{t}" for f, tests in EVERY_BLENDER.items() if f in files for t in tests if (f, t) not in collected
+    ]
     narrowed = config.getoption("-k") or config.getoption("--deselect") or any("::" in a for a in config.args)
     if missing and not narrowed:
         raise pytest.UsageError(f"EVERY_BLENDER in tests/blender/conftest.py names missing tests: {missing}")
@@ -82,11 +88,13 @@ def built_zip():
 @pytest.fixture(scope="session")
 def sinew():
     """The installed and enabled extension package (``bl_ext.user_default.sinew``)."""
-    result = bpy.ops.extensions.package_install_files(filepath=str(built_zip()), repo="user_default",
-                                                      enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(built_zip()), repo="user_default", enable_on_install=True
+    )
     assert result == {"FINISHED"}
     assert MODULE in bpy.context.preferences.addons
     import importlib
+
     return importlib.import_module(MODULE)
 
 
@@ -130,6 +138,7 @@ def call(operator, **props):
 
 def mesh_coordinates(obj):
     import numpy as np
+
     co = np.empty(len(obj.data.vertices) * 3)
     obj.data.vertices.foreach_get("co", co)
     return co.reshape(-1, 3)

@@ -4,6 +4,7 @@ Each case ends as a valid result whose report says what was repaired, or as one 
 object, the stage and the cause; the other objects still finish; no half-written files; inputs and
 existing output folders are never overwritten; a failing operator leaves the scene as it was.
 """
+
 import hashlib
 import json
 import os
@@ -49,8 +50,11 @@ def meshdata():
 
 
 def digest(folder):
-    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(Path(folder).rglob("*"))
+        if p.is_file()
+    }
 
 
 def closed_and_oriented(faces):
@@ -88,6 +92,7 @@ def corpus_run(sinew, corpus_dir, params_file, tmp_path_factory):
 
 
 # --- the batch run -----------------------------------------------------------------------------
+
 
 def test_batch_run_finishes_and_exits_non_zero(corpus_run):
     out, report, code, before, corpus_dir = corpus_run
@@ -135,7 +140,8 @@ def test_batch_result_is_valid(corpus_run, name):
 def test_batch_outputs_are_named_after_the_dataset(corpus_run):
     out = corpus_run[0]
     assert {p.name for p in out.glob("*.*") if p.suffix != ".png" and p.suffix != ".json"} == {
-        f"bad_inputs.{x}" for x in ("feb", "inp", "vtu", "blend")} | {"blender.log"}
+        f"bad_inputs.{x}" for x in ("feb", "inp", "vtu", "blend")
+    } | {"blender.log"}
 
 
 def test_batch_attachments_of_the_control_muscle_reach_the_model(corpus_run):
@@ -152,8 +158,18 @@ def test_batch_tendon_target_above_the_muscle_is_named(corpus_run):
 
 def test_real_slivers_and_duplicated_faces_are_repaired(sinew, tmp_path, params_file):
     manifest = tmp_path / "real.json"
-    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "real", "units": "mm", "objects": [
-        {"name": n, "role": r, "surface": str(DATA / f"{n}.ply")} for n, r in bad_inputs.REAL_CASES.items()]}))
+    manifest.write_text(
+        json.dumps(
+            {
+                "format": "sinew-dataset/1",
+                "name": "real",
+                "units": "mm",
+                "objects": [
+                    {"name": n, "role": r, "surface": str(DATA / f"{n}.ply")} for n, r in bad_inputs.REAL_CASES.items()
+                ],
+            }
+        )
+    )
     out = tmp_path / "out"
     assert cli("run", manifest, "--out", out, "--stages", "smooth,self_intersections", "--params", params_file) == 0
     report = json.loads((out / "report.json").read_text())
@@ -171,6 +187,7 @@ def test_real_slivers_and_duplicated_faces_are_repaired(sinew, tmp_path, params_
 
 
 # --- output folders and inputs ---------------------------------------------------------------
+
 
 @pytest.fixture
 def small_corpus(tmp_path):
@@ -220,28 +237,39 @@ def test_batch_never_overwrites_the_input_blend(scene, tmp_path):
 
 # --- through the operators ---------------------------------------------------------------------
 
+
 def snapshot(scene):
     """Everything a failed operator must leave as it was: geometry, groups, properties, transforms."""
     state = {}
     for obj in scene.objects:
-        entry = {"matrix": [list(r) for r in obj.matrix_world], "parent": obj.parent and obj.parent.name,
-                 "props": {k: (v.to_list() if hasattr(v, "to_list") else v) for k, v in obj.items()},
-                 "sinew": (obj.sinew.role, obj.sinew.kind, obj.sinew.tendon_towards)}
+        entry = {
+            "matrix": [list(r) for r in obj.matrix_world],
+            "parent": obj.parent and obj.parent.name,
+            "props": {k: (v.to_list() if hasattr(v, "to_list") else v) for k, v in obj.items()},
+            "sinew": (obj.sinew.role, obj.sinew.kind, obj.sinew.tendon_towards),
+        }
         if obj.type == "MESH":
             co = np.empty(len(obj.data.vertices) * 3)
             obj.data.vertices.foreach_get("co", co)
             loops = np.empty(len(obj.data.loops), dtype=np.int64)
             obj.data.loops.foreach_get("vertex_index", loops)
             entry["mesh"] = (co.tobytes(), loops.tobytes())
-            entry["groups"] = {g.name: sorted(v.index for v in obj.data.vertices
-                                              if any(x.group == g.index for x in v.groups)) for g in obj.vertex_groups}
+            entry["groups"] = {
+                g.name: sorted(v.index for v in obj.data.vertices if any(x.group == g.index for x in v.groups))
+                for g in obj.vertex_groups
+            }
         state[obj.name] = entry
     return state
 
 
-OPERATORS = {"smooth": "smooth_surfaces", "hulls": "build_hulls", "tendon": "generate_tendons",
-             "self_intersections": "remove_self_intersections", "overlaps": "remove_overlaps",
-             "tetmesh": "tetrahedralize"}
+OPERATORS = {
+    "smooth": "smooth_surfaces",
+    "hulls": "build_hulls",
+    "tendon": "generate_tendons",
+    "self_intersections": "remove_self_intersections",
+    "overlaps": "remove_overlaps",
+    "tetmesh": "tetrahedralize",
+}
 
 
 @pytest.fixture
@@ -259,8 +287,9 @@ def test_import_operator_skips_bad_objects_and_keeps_the_rest(corpus_scene):
     assert imported == set(EXPECTED) - import_failures
 
 
-@pytest.mark.parametrize("name", [n for n, c in EXPECTED.items() if c.stage not in (None, "import")
-                                  and c.outcome != "warns"])
+@pytest.mark.parametrize(
+    "name", [n for n, c in EXPECTED.items() if c.stage not in (None, "import") and c.outcome != "warns"]
+)
 def test_operator_on_the_case(corpus_scene, name):
     scene, case = corpus_scene, EXPECTED[name]
     involved = [o.name for o in case.objects()] if case.stage == "overlaps" else [name]
@@ -322,9 +351,13 @@ def test_unapplied_transforms_and_parents(scene):
     """Core works in world millimetres; the object keeps its transform, its data stay local."""
     case = bad_inputs.control_muscle()
     import_module(MODULE + ".addon.adapters.scene_import").import_dataset(
-        import_module(MODULE + ".core.dataset").Dataset("t", np.array([0, 0, 1.0]), [
-            import_module(MODULE + ".core.dataset").SurfaceObject(case.name, "muscle", case.vertices, case.faces)]),
-        scene)
+        import_module(MODULE + ".core.dataset").Dataset(
+            "t",
+            np.array([0, 0, 1.0]),
+            [import_module(MODULE + ".core.dataset").SurfaceObject(case.name, "muscle", case.vertices, case.faces)],
+        ),
+        scene,
+    )
     obj = scene.objects[case.name]
     parent = bpy.data.objects.new("rig", None)
     scene.collection.objects.link(parent)
@@ -377,6 +410,7 @@ def test_scene_in_metres_or_millimetres(scene, corpus_dir, scale_length):
 def test_two_million_triangles_through_the_operator(scene):
     sys.path.insert(0, str(REPO / "tests" / "core"))
     from test_fuzz import torus
+
     v, f = torus(1000, 1000)
     start = time.perf_counter()
     obj = meshdata().new_mesh_object("huge", scene, v, f, scene.collection)
@@ -391,6 +425,7 @@ def test_two_million_triangles_through_the_operator(scene):
 
 
 # --- faults in the meshing worker --------------------------------------------------------------
+
 
 def _worker_children():
     me = os.getpid()
@@ -427,8 +462,11 @@ def test_worker_killed_by_a_signal_fails_the_operator_cleanly(scene):
     killer = threading.Thread(target=kill_worker)
     killer.start()
     try:
-        with pytest.raises(RuntimeError, match=r"object 'victim', stage tetmesh: worker process crashed "
-                                               r"\(SIGKILL: .*nothing was changed"):
+        with pytest.raises(
+            RuntimeError,
+            match=r"object 'victim', stage tetmesh: worker process crashed "
+            r"\(SIGKILL: .*nothing was changed",
+        ):
             call(bpy.ops.sinew.tetrahedralize)
     finally:
         killed.append(None)

@@ -38,8 +38,9 @@ def test_registers_and_unregisters_twice(sinew):
 
     # one operator per stage record, registered under the record's name
     stages = sinew.addon.pipeline.stages
-    assert [getattr(bpy.ops.sinew, s.operator).idname() for s in stages.STAGES] == \
-        [f"SINEW_OT_{s.operator}" for s in stages.STAGES]
+    assert [getattr(bpy.ops.sinew, s.operator).idname() for s in stages.STAGES] == [
+        f"SINEW_OT_{s.operator}" for s in stages.STAGES
+    ]
 
 
 _OPERATORS_FIRST = """
@@ -60,8 +61,10 @@ def test_operators_import_before_addon():
     operators (which use the addon's runner) first."""
     import subprocess
     import sys
-    done = subprocess.run([sys.executable, "-c", _OPERATORS_FIRST, str(REPO)], capture_output=True, text=True,
-                          timeout=300)
+
+    done = subprocess.run(
+        [sys.executable, "-c", _OPERATORS_FIRST, str(REPO)], capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert int(done.stdout.split()[-1]) > 20
 
@@ -120,6 +123,7 @@ def test_smooth_operator_volume_order_groups_and_undo(scene):
 def test_transforms_and_unit_scale_are_applied(scene, sinew):
     """A rotated, scaled, parented object in a millimetre scene reads the same world millimetres."""
     from importlib import import_module
+
     meshdata = import_module(MODULE + ".addon.adapters.meshdata")
     import_manifest(LOWER_LEG)
     obj = scene.objects["popliteus_l"]
@@ -145,6 +149,7 @@ def test_transforms_and_unit_scale_are_applied(scene, sinew):
     assert np.allclose(again, reference, rtol=1e-5, atol=1e-2)
     # smoothing through the operator equals core smoothing of the world coordinates
     from core.smooth import taubin_smooth
+
     expected, _ = taubin_smooth(reference, faces, iterations=10)
     scene.sinew.parameters.smooth_iterations = 10
     for o in scene.objects:
@@ -164,6 +169,7 @@ def test_operator_without_selection_changes_nothing(scene):
 
 def test_batch_command_on_real_manifest(sinew, tmp_path):
     from importlib import import_module
+
     cli = import_module(MODULE + ".addon.pipeline.cli")
     out = tmp_path / "run"
     assert cli.main(["run", str(LOWER_LEG), "--out", str(out), "--stages", "smooth"]) == 0
@@ -190,15 +196,27 @@ def test_batch_command_on_real_manifest(sinew, tmp_path):
 
 def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
     from importlib import import_module
+
     cli = import_module(MODULE + ".addon.pipeline.cli")
     (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n")
-    manifest = {"format": "sinew-dataset/1", "name": "bad", "units": "mm", "superior": "+z", "objects": [
-        {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")},
-        {"name": "ghost", "role": "muscle", "surface": "missing.ply"},
-        {"name": "skin", "role": "skin", "surface": str(DATA / "popliteus_l.ply")},
-        {"name": "far", "role": "muscle", "surface": str(DATA / "popliteus_l.ply"),
-         "attachments": [{"bone": "tibia_l", "vertices": [0, 5000]}]},
-        {"name": "quads", "role": "muscle", "surface": "quad.obj"}]}
+    manifest = {
+        "format": "sinew-dataset/1",
+        "name": "bad",
+        "units": "mm",
+        "superior": "+z",
+        "objects": [
+            {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")},
+            {"name": "ghost", "role": "muscle", "surface": "missing.ply"},
+            {"name": "skin", "role": "skin", "surface": str(DATA / "popliteus_l.ply")},
+            {
+                "name": "far",
+                "role": "muscle",
+                "surface": str(DATA / "popliteus_l.ply"),
+                "attachments": [{"bone": "tibia_l", "vertices": [0, 5000]}],
+            },
+            {"name": "quads", "role": "muscle", "surface": "quad.obj"},
+        ],
+    }
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(manifest))
     out = tmp_path / "out"
@@ -213,11 +231,17 @@ def test_batch_reports_bad_objects_and_goes_on(sinew, tmp_path):
 
 def test_cohort_of_manifests_runs_each_in_its_own_process(sinew, tmp_path):
     from importlib import import_module
+
     cli = import_module(MODULE + ".addon.pipeline.cli")
     sources = []
     for name in ("subject_a", "subject_b"):
-        manifest = {"format": "sinew-dataset/1", "name": name, "units": "mm", "superior": "+z", "objects": [
-            {"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")}]}
+        manifest = {
+            "format": "sinew-dataset/1",
+            "name": name,
+            "units": "mm",
+            "superior": "+z",
+            "objects": [{"name": "popliteus_l", "role": "muscle", "surface": str(DATA / "popliteus_l.ply")}],
+        }
         path = tmp_path / f"{name}.json"
         path.write_text(json.dumps(manifest))
         sources.append(str(path))
@@ -244,6 +268,7 @@ def test_superior_axis_from_the_tibia(scene):
 
 def test_open_surface_fails_clearly_unless_holes_are_closed(scene):
     import bmesh
+
     import_manifest(LOWER_LEG)
     obj = scene.objects["popliteus_l"]
     bm = bmesh.new()
@@ -259,12 +284,13 @@ def test_open_surface_fails_clearly_unless_holes_are_closed(scene):
     with pytest.raises(RuntimeError, match="popliteus_l.*(open|boundary|hole)"):
         call(bpy.ops.sinew.remove_self_intersections)
     assert np.array_equal(mesh_coordinates(obj), before)
-    scene.sinew.parameters.close_holes = True   # the default
+    scene.sinew.parameters.close_holes = True  # the default
     assert call(bpy.ops.sinew.remove_self_intersections) == {"FINISHED"}
     assert json.loads(scene.sinew.last_report)["objects"]["popliteus_l"]["holes_closed"] >= 1
     loops = np.empty(len(obj.data.loops), dtype=np.int64)
     obj.data.loops.foreach_get("vertex_index", loops)
     from core.mesh import topology
+
     assert topology(loops.reshape(-1, 3)).closed
 
 
@@ -273,6 +299,7 @@ def test_every_icon_the_interface_draws_exists(sinew):
     in a user's Blender (as a TypeError in the panel): check the names against Blender's list."""
     import re
     from pathlib import Path
+
     root = Path(sinew.__file__).parent
     used = {stage.icon for stage in sinew.addon.pipeline.stages.STAGES}
     for path in list((root / "panels").glob("*.py")) + list((root / "operators").glob("*.py")):
@@ -299,6 +326,7 @@ def test_roles_and_parameter_presets(scene, tmp_path):
     assert (params.smooth_iterations, params.tet_backend, params.close_holes) == (250, "tetwild", False)
     # the same file drives the batch run
     from importlib import import_module
+
     assert import_module(MODULE + ".core.parameters").load_toml(preset)["smooth_iterations"] == 250
     preset.write_text("[smooth]\nsmooth_iterations = -5\n")
     with pytest.raises(RuntimeError, match="smooth_iterations"):

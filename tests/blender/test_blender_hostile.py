@@ -4,6 +4,7 @@ Each case: its one line, its exit code (0 ok, 1 some objects failed, 2 bad invoc
 3 internal error, 130 Ctrl-C), the files written, nothing written outside ``--out``, no
 temporary folder or worker process left behind.
 """
+
 import contextlib
 import io
 import json
@@ -25,8 +26,10 @@ import hostile_inputs as hostile
 
 from core.dataset import load_manifest, output_names  # noqa: E402
 
-FAST = "smooth_iterations = 5\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n" \
-       "bone_cell_size = 10.0\nbone_facet_size = 10.0\n"
+FAST = (
+    "smooth_iterations = 5\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n"
+    "bone_cell_size = 10.0\nbone_facet_size = 10.0\n"
+)
 
 
 def cli(*args):
@@ -40,8 +43,11 @@ def cli(*args):
 def listing(folder, skip=None):
     """Every path under ``folder`` (files, folders, links), but not under ``skip``."""
     folder = Path(folder)
-    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
-                  if skip is None or not (p == skip or skip in p.parents))
+    return sorted(
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if skip is None or not (p == skip or skip in p.parents)
+    )
 
 
 def worker_folders():
@@ -61,11 +67,21 @@ def object_run(sinew, tmp_path_factory, fast_params):
     manifest = hostile.write_object_corpus(root / "in")
     before, workers = listing(root.parent), worker_folders()
     out = root / "out"
-    code, stdout, stderr = cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params,
-                               "--workers", "1000")
+    code, stdout, stderr = cli(
+        "run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params, "--workers", "1000"
+    )
     report = json.loads((out / "report.json").read_text())
-    return {"root": root, "out": out, "code": code, "stdout": stdout, "stderr": stderr, "report": report,
-            "before": before, "workers": workers, "manifest": manifest}
+    return {
+        "root": root,
+        "out": out,
+        "code": code,
+        "stdout": stdout,
+        "stderr": stderr,
+        "report": report,
+        "before": before,
+        "workers": workers,
+        "manifest": manifest,
+    }
 
 
 def test_object_run_exits_1_and_writes_only_into_out(object_run):
@@ -102,8 +118,9 @@ def test_good_objects_run_under_safe_unique_names(object_run):
 
 
 def test_workers_are_capped_with_one_line(object_run):
-    assert re.search(r"^\[sinew\] workers: [12], not 1000: at most one per object and per core",
-                     object_run["stdout"], re.MULTILINE), object_run["stdout"]
+    assert re.search(
+        r"^\[sinew\] workers: [12], not 1000: at most one per object and per core", object_run["stdout"], re.MULTILINE
+    ), object_run["stdout"]
 
 
 def test_far_object_is_warned_about(object_run):
@@ -121,16 +138,21 @@ def test_names_that_collide_when_solver_safe_all_reach_the_fe_model(sinew, tmp_p
         surface = hostile.sphere_ply(folder, f"m{i}", 5.0, tuple(16.0 * side))
         v, _ = hostile.icosphere(5.0, 1, centre=16.0 * side)
         facing = np.flatnonzero((v - 16.0 * side) @ -side > 3.0)  # the vertices facing the bone
-        entries.append({"name": name, "role": "muscle", "surface": surface,
-                        "attachments": [{"bone": hostile.GOOD_BONE, "vertices": facing.tolist()}]})
+        entries.append(
+            {
+                "name": name,
+                "role": "muscle",
+                "surface": surface,
+                "attachments": [{"bone": hostile.GOOD_BONE, "vertices": facing.tolist()}],
+            }
+        )
     entries[0]["name"] = "../../Tibia"
     for entry in entries[1:]:
         entry["attachments"][0]["bone"] = "../../Tibia"
     manifest = folder / "m.json"
     manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "../../x", "objects": entries}))
     out = tmp_path / "out"
-    code, _, _ = cli("run", manifest, "--out", out, "--stages", "smooth,hulls,tetmesh,export",
-                          "--params", fast_params)
+    code, _, _ = cli("run", manifest, "--out", out, "--stages", "smooth,hulls,tetmesh,export", "--params", fast_params)
     report = json.loads((out / "report.json").read_text())
     assert code == 0, [e["error"] for e in report["objects"].values()]
     assert sorted(p.name for p in out.glob("x.*")) == ["x.blend", "x.feb", "x.inp", "x.vtu"]
@@ -155,8 +177,9 @@ def test_bad_manifest_exit_2_and_nothing_written(sinew, tmp_path, case):
     assert listing(tmp_path) == before
 
 
-BAD_INVOCATIONS = ([(case, "params") for case in hostile.PARAMS_CASES]
-                   + [(case, "options") for case in hostile.CLI_CASES])
+BAD_INVOCATIONS = [(case, "params") for case in hostile.PARAMS_CASES] + [
+    (case, "options") for case in hostile.CLI_CASES
+]
 
 
 @pytest.mark.parametrize("case, kind", BAD_INVOCATIONS, ids=lambda c: getattr(c, "name", None))
@@ -180,8 +203,11 @@ def test_read_only_out_exit_2_before_any_stage(sinew, tmp_path):
         before = listing(tmp_path)
         code, stdout, stderr = cli("run", manifest, "--out", out, "--force")
     (line,) = stderr.splitlines()
-    assert code == 2 and re.fullmatch(rf"\[sinew\] error: stage output: cannot write {out}: "
-                                      r"(Operation not permitted|Permission denied)", line), line
+    assert code == 2 and re.fullmatch(
+        rf"\[sinew\] error: stage output: cannot write {out}: "
+        r"(Operation not permitted|Permission denied)",
+        line,
+    ), line
     assert "smooth" not in stdout and listing(tmp_path) == before
 
 
@@ -228,8 +254,10 @@ def test_internal_error_exit_3_traceback_in_out(sinew, tmp_path, fast_params, mo
     code, _, stderr = cli("run", manifest, "--out", out, "--stages", "smooth", "--params", fast_params)
     assert code == 3
     (line,) = stderr.splitlines()
-    assert line == f"[sinew] internal error: ZeroDivisionError: a bug; traceback in {out / 'sinew-error.log'} " \
-                   "(please report it)"
+    assert (
+        line == f"[sinew] internal error: ZeroDivisionError: a bug; traceback in {out / 'sinew-error.log'} "
+        "(please report it)"
+    )
     assert listing(out) == ["sinew-error.log"] and "Traceback" in (out / "sinew-error.log").read_text()
     assert not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
     monkeypatch.undo()
@@ -238,6 +266,7 @@ def test_internal_error_exit_3_traceback_in_out(sinew, tmp_path, fast_params, mo
 
 
 # --- interrupted runs, in a process of their own --------------------------------------------------
+
 
 def _session_processes(sid):
     found = []
@@ -257,9 +286,24 @@ def _start_slow_run(tmp_path, out):
     manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
     params = tmp_path / "slow.toml"
     params.write_text("smooth_iterations = 100000\n")
-    proc = subprocess.Popen([sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", str(manifest), "--out",
-                             str(out), "--stages", "smooth", "--params", str(params)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(REPO / "tools" / "run_in_bpy.py"),
+            "run",
+            str(manifest),
+            "--out",
+            str(out),
+            "--stages",
+            "smooth",
+            "--params",
+            str(params),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     lines = []
     deadline = time.monotonic() + 120
     for line in proc.stdout:
@@ -279,7 +323,8 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(sinew, tmp_path):
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stdout + stderr
     assert [line for line in stderr.splitlines() if "[sinew]" in line] == [
-        f"[sinew] interrupted; {out} was left as it was"]
+        f"[sinew] interrupted; {out} was left as it was"
+    ]
     assert not out.exists() and not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
     assert not _session_processes(proc.pid), "worker processes left running"
     assert worker_folders() <= workers
@@ -292,11 +337,14 @@ def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_param
     proc.communicate(timeout=60)
     (left,) = [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
     assert not out.exists()
-    code, stdout, _ = cli("run", tmp_path / "in" / "hostile.json", "--out", out, "--stages", "smooth",
-                          "--params", fast_params)
+    code, stdout, _ = cli(
+        "run", tmp_path / "in" / "hostile.json", "--out", out, "--stages", "smooth", "--params", fast_params
+    )
     assert code == 0
-    assert f"[sinew] note: an earlier run into {out} was interrupted (pid {proc.pid}); removed its temporary " \
-           f"folder {left.name}" in stdout
+    assert (
+        f"[sinew] note: an earlier run into {out} was interrupted (pid {proc.pid}); removed its temporary "
+        f"folder {left.name}" in stdout
+    )
     assert not left.exists() and (out / "report.json").is_file()
 
 
@@ -304,6 +352,7 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
     """A .blend's objects keep their names in the scene's file only: what is written, and the
     attachment groups pointing at a renamed bone, take the output_names() names."""
     import bpy
+
     meshdata = import_module(MODULE + ".addon.adapters.meshdata")
     bone_v, bone_f = hostile.icosphere(12.0, 1)
     bone = meshdata.new_mesh_object("Tibia L", scene, bone_v, bone_f, scene.collection)
@@ -330,11 +379,21 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
 
 # --- limits (issue 17): the object fails with the parameter to raise, the run goes on -------------
 
+
 def _healthy_manifest(folder):
     folder.mkdir(parents=True, exist_ok=True)
     manifest = folder / "pair.json"
-    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "pair", "units": "mm", "superior": "+z",
-                                    "objects": hostile.healthy(folder)}))
+    manifest.write_text(
+        json.dumps(
+            {
+                "format": "sinew-dataset/1",
+                "name": "pair",
+                "units": "mm",
+                "superior": "+z",
+                "objects": hostile.healthy(folder),
+            }
+        )
+    )
     return manifest
 
 
@@ -342,13 +401,16 @@ def test_time_limit_fails_each_object_with_one_line(sinew, tmp_path):
     params = tmp_path / "slow.toml"
     params.write_text("smooth_iterations = 100000\n[limits]\nworker_time_limit = 1\n")
     workers = worker_folders()
-    code, stdout, _ = cli("run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages", "smooth",
-                          "--params", params)
+    code, stdout, _ = cli(
+        "run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages", "smooth", "--params", params
+    )
     assert code == 1
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     for name in (hostile.GOOD_BONE, hostile.GOOD_MUSCLE):
-        line = (f"object {name!r}, stage smooth: stopped after 1 s while smoothing: the time limit per object "
-                "(parameter worker_time_limit)")
+        line = (
+            f"object {name!r}, stage smooth: stopped after 1 s while smoothing: the time limit per object "
+            "(parameter worker_time_limit)"
+        )
         assert report["objects"][name]["error"] == line
         assert f"[sinew] FAILED {line}" in stdout.splitlines()
     assert worker_folders() <= workers
@@ -356,18 +418,24 @@ def test_time_limit_fails_each_object_with_one_line(sinew, tmp_path):
 
 def test_a_sizing_above_the_tet_limit_is_refused_before_meshing(sinew, tmp_path):
     params = tmp_path / "fine.toml"
-    params.write_text("[tetmesh]\nmuscle_cell_size = 0.1\nmuscle_facet_size = 0.1\nmuscle_facet_distance = 0.01\n"
-                      "tet_max_count = 100000\n")
+    params.write_text(
+        "[tetmesh]\nmuscle_cell_size = 0.1\nmuscle_facet_size = 0.1\nmuscle_facet_distance = 0.01\n"
+        "tet_max_count = 100000\n"
+    )
     started = time.perf_counter()
-    code, stdout, _ = cli("run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages",
-                          "tetmesh", "--params", params)
+    code, stdout, _ = cli(
+        "run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages", "tetmesh", "--params", params
+    )
     assert code == 1 and time.perf_counter() - started < 120
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["objects"][hostile.GOOD_BONE]["status"] == "ok"  # bones keep their own sizing
     error = report["objects"][hostile.GOOD_MUSCLE]["error"]
-    assert re.fullmatch(rf"object {hostile.GOOD_MUSCLE!r}, stage tetmesh: the sizing would make about [\d.e+]+ "
-                        r"tets \([\d.e+]+ mm\^3 at a 0\.2 mm edge, set by the cell size\), more than tet_max_count = "
-                        r"100000: raise muscle_cell_size, or raise tet_max_count", error), error
+    assert re.fullmatch(
+        rf"object {hostile.GOOD_MUSCLE!r}, stage tetmesh: the sizing would make about [\d.e+]+ "
+        r"tets \([\d.e+]+ mm\^3 at a 0\.2 mm edge, set by the cell size\), more than tet_max_count = "
+        r"100000: raise muscle_cell_size, or raise tet_max_count",
+        error,
+    ), error
 
 
 def test_workers_of_a_killed_run_exit_and_remove_their_folders(sinew, tmp_path):

@@ -3,6 +3,7 @@
 The zip for the other Python is refused at install time, and an installed Sinew whose bundled
 wheel is missing says so in one line when enabled.
 """
+
 import json
 import os
 import subprocess
@@ -70,11 +71,16 @@ print("RESULT " + json.dumps(result))
 
 def child(zip_path, remove=""):
     with tempfile.TemporaryDirectory(prefix="sinew-install-") as user:
-        proc = subprocess.run([sys.executable, "-c", CHILD, str(zip_path), remove], capture_output=True, text=True,
-                              env={**os.environ, "BLENDER_USER_RESOURCES": user}, timeout=300)
+        proc = subprocess.run(
+            [sys.executable, "-c", CHILD, str(zip_path), remove],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "BLENDER_USER_RESOURCES": user},
+            timeout=300,
+        )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
-    return json.loads(lines[-1][len("RESULT "):]), proc.stdout + proc.stderr
+    return json.loads(lines[-1][len("RESULT ") :]), proc.stdout + proc.stderr
 
 
 def test_the_zip_for_the_other_python_is_refused_in_one_line():
@@ -102,7 +108,7 @@ def test_a_missing_bundled_wheel_is_named_in_one_line_at_enable():
     assert len(error.splitlines()) == 1 and f"Python {sys.version_info[0]}.{sys.version_info[1]}" in error
     assert not result["enabled"]
     # Blender prints the exception of register() with its frame; nothing from deeper imports
-    assert "During handling" not in output and output.count("File \"") <= 2, output[-3000:]
+    assert "During handling" not in output and output.count('File "') <= 2, output[-3000:]
 
 
 def test_the_legacy_add_on_installer_gets_one_line():
@@ -122,8 +128,11 @@ def test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it(sinew):
     would shadow the bundled one on import, so the bundled file is loaded by path."""
     import importlib.util
     import os
-    site = (f"{os.environ['BLENDER_USER_RESOURCES']}/extensions/.local/lib/"
-            f"python{sys.version_info[0]}.{sys.version_info[1]}/site-packages")
+
+    site = (
+        f"{os.environ['BLENDER_USER_RESOURCES']}/extensions/.local/lib/"
+        f"python{sys.version_info[0]}.{sys.version_info[1]}/site-packages"
+    )
     spec = importlib.util.spec_from_file_location("gmsh_bundled", f"{site}/gmsh.py")
     gmsh = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gmsh)

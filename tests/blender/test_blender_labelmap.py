@@ -1,5 +1,6 @@
 """Issue 14's acceptance: the lower leg as a label map (1 x 1 x 4 mm, rotated and mirrored grid,
 .nii.gz with a label table beside it) run by ``sinew run`` into an FE model that CalculiX solves."""
+
 import json
 from importlib import import_module
 
@@ -31,8 +32,9 @@ def labelmap_run(sinew, tmp_path_factory):
     (work / "coarse.toml").write_text(COARSE)
     out = work / "out"
     cli = import_module(MODULE + ".addon.pipeline.cli")
-    code = cli.main(["run", str(work / "leg.nii.gz"), "--out", str(out), "--params", str(work / "coarse.toml"),
-                     "--workers", "2"])
+    code = cli.main(
+        ["run", str(work / "leg.nii.gz"), "--out", str(out), "--params", str(work / "coarse.toml"), "--workers", "2"]
+    )
     return scene, out, json.loads((out / "report.json").read_text()), code
 
 
@@ -49,8 +51,7 @@ def test_every_structure_ok_and_near_its_original(labelmap_run):
         keep = v[:, 2] >= original[0][:, 2].min()  # a generated tendon lies below the original muscle
         rows[name] = distances(v[keep], f, original)
         assert rows[name][0] < 0.5, (name, rows[name])
-    print("output surface to original, mean / p95 (mm):",
-          {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
+    print("output surface to original, mean / p95 (mm):", {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
 
 
 def test_tendons_reach_the_calcaneus(labelmap_run):
@@ -86,10 +87,11 @@ def test_file_import_segmentation(scene, tmp_path):
     """File > Import > Segmentation: one object per label, with role, attachment group and tendon."""
     import bpy
     from conftest import viewport
+
     data = np.zeros((30, 30, 40), dtype=np.uint8)
-    data[10:20, 10:20, 0:5] = 1       # calcaneus, low
-    data[10:20, 5:25, 28:40] = 2      # tibia, beside the muscle's upper part
-    data[10:20, 25:29, 15:38] = 3     # soleus: touches the tibia, its lower end far from every bone
+    data[10:20, 10:20, 0:5] = 1  # calcaneus, low
+    data[10:20, 5:25, 28:40] = 2  # tibia, beside the muscle's upper part
+    data[10:20, 25:29, 15:38] = 3  # soleus: touches the tibia, its lower end far from every bone
     affine = np.diag([-1.0, 1.0, 2.0, 1.0])
     affine[:3, 3] = (40, -10, 100)
     write_nifti(tmp_path / "seg.nii.gz", data, affine)
@@ -97,8 +99,11 @@ def test_file_import_segmentation(scene, tmp_path):
     with viewport():
         assert bpy.ops.sinew.import_segmentation(filepath=str(tmp_path / "seg.nii.gz")) == {"FINISHED"}
     objects = {o.name: o for o in bpy.data.objects if o.sinew.kind == "surface"}
-    assert {n: o.sinew.role for n, o in objects.items()} == {"calcaneus_r": "bone", "tibia_r": "bone",
-                                                            "soleus_r": "muscle"}
+    assert {n: o.sinew.role for n, o in objects.items()} == {
+        "calcaneus_r": "bone",
+        "tibia_r": "bone",
+        "soleus_r": "muscle",
+    }
     soleus = objects["soleus_r"]
     assert "attachment:tibia_r" in soleus.vertex_groups and soleus.sinew.tendon_towards == "calcaneus_r"
     mm = 1000.0 * bpy.context.scene.unit_settings.scale_length  # one Blender unit in mm

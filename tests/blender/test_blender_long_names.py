@@ -1,5 +1,6 @@
 """Object names Blender cannot hold (more than 63 bytes) through File > Import (issue 17): unique,
 traceable to the source name, one line of warning, attachments still pointing at their bone."""
+
 import json
 import sys
 
@@ -22,8 +23,15 @@ def test_long_names_are_shortened_unique_and_traceable(scene, tmp_path, capfd):
         surface = hostile.sphere_ply(tmp_path, f"m{i}", 6.0, centre=centre)
         v, _ = hostile.icosphere(6.0, 1, centre=centre)
         facing = np.flatnonzero(v[:, 2] < 14.0).tolist()  # the vertices facing the bone
-        entries.append({"name": name, "role": "muscle", "surface": surface, "missing_tendon": {"towards": BONE},
-                        "attachments": [{"bone": BONE, "vertices": facing}]})
+        entries.append(
+            {
+                "name": name,
+                "role": "muscle",
+                "surface": surface,
+                "missing_tendon": {"towards": BONE},
+                "attachments": [{"bone": BONE, "vertices": facing}],
+            }
+        )
     manifest = tmp_path / "long.json"
     manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "n" * 80, "objects": entries}))
     assert call(bpy.ops.sinew.import_dataset, filepath=str(manifest)) == {"FINISHED"}
@@ -51,8 +59,9 @@ def test_long_names_are_shortened_unique_and_traceable(scene, tmp_path, capfd):
 def test_short_names_are_kept_as_they_are(scene, tmp_path):
     bone = hostile.sphere_ply(tmp_path, "bone", 12.0)
     manifest = tmp_path / "short.json"
-    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "objects": [
-        {"name": "a" * 52, "role": "bone", "surface": bone}]}))
+    manifest.write_text(
+        json.dumps({"format": "sinew-dataset/1", "objects": [{"name": "a" * 52, "role": "bone", "surface": bone}]})
+    )
     assert call(bpy.ops.sinew.import_dataset, filepath=str(manifest)) == {"FINISHED"}
     (obj,) = [o for o in scene.objects if o.sinew.kind == "surface"]
     assert obj.name == "a" * 52 and "sinew_source_name" not in obj

@@ -1,4 +1,5 @@
 """The batch command on the built-in phantom, every stage, as ``./sinew demo`` runs it."""
+
 import json
 from importlib import import_module
 

@@ -1,4 +1,5 @@
 """Every stage operator on the phantom, as a user runs them one after the other."""
+
 import json
 
 import bpy
@@ -22,6 +23,7 @@ def select(scene, objects):
 
 def world(obj, scene):
     from importlib import import_module
+
     return import_module(MODULE + ".addon.adapters.meshdata").read_mesh(obj, scene)[:2]
 
 
@@ -34,7 +36,7 @@ def phantom_scene(scene):
     assert call(bpy.ops.sinew.add_phantom) == {"FINISHED"}
     params = scene.sinew.parameters
     params.smooth_iterations = 200  # enough to take the noise off; keeps the test quick
-    params.muscle_cell_size = 6.0   # coarser tets than Table 1, for test time only
+    params.muscle_cell_size = 6.0  # coarser tets than Table 1, for test time only
     params.muscle_facet_size = 8.0
     return scene
 
@@ -50,13 +52,19 @@ def test_stages_in_order_on_the_phantom(phantom_scene, tmp_path):
     assert call(bpy.ops.sinew.build_hulls) == {"FINISHED"}
     hulls = [o for o in scene.objects if o.sinew.kind in ("attachment_hull", "tendon_hull")]
     assert {(h.sinew.muscle, h.sinew.bone) for h in hulls if h.sinew.kind == "attachment_hull"} >= {
-        ("soleus", "tibia"), ("soleus", "fibula"), ("tibialis_anterior", "tibia")}
+        ("soleus", "tibia"),
+        ("soleus", "fibula"),
+        ("tibialis_anterior", "tibia"),
+    }
     for h in hulls:
         assert h.parent == scene.objects[h.sinew.muscle]
         assert h["sinew_kind"] == h.sinew.kind and h["sinew_muscle"] == h.sinew.muscle
         colour = h.active_material.diffuse_color
-        assert (colour[0] > 0.9 and colour[1] > 0.7 and colour[2] < 0.2) if h.sinew.kind == "attachment_hull" \
-            else (colour[2] > colour[1])  # yellow attachments, violet tendons
+        assert (
+            (colour[0] > 0.9 and colour[1] > 0.7 and colour[2] < 0.2)
+            if h.sinew.kind == "attachment_hull"
+            else (colour[2] > colour[1])
+        )  # yellow attachments, violet tendons
 
     muscle, bone = KNOWN["missing_tendon"]
     before_vertices = len(scene.objects[muscle].data.vertices)
@@ -122,13 +130,19 @@ def test_tet_meshing_runs_in_the_background_and_cancels_cleanly(phantom_scene):
     """What the Tetrahedralize operator does between its timer events, and on Esc."""
     import time
     from importlib import import_module
+
     stages = import_module(MODULE + ".addon.pipeline.stages")
     properties = import_module(MODULE + ".addon.properties")
     scene = phantom_scene
     scene.sinew.parameters.tet_backend = "tetwild"  # slow enough to cancel mid-way
     n_objects = len(scene.objects)
-    task = stages.WorkerTask("tetmesh", [scene.objects["gastrocnemius"], scene.objects["soleus"]], scene,
-                              properties.parameters_of(scene), workers=2).start()
+    task = stages.WorkerTask(
+        "tetmesh",
+        [scene.objects["gastrocnemius"], scene.objects["soleus"]],
+        scene,
+        properties.parameters_of(scene),
+        workers=2,
+    ).start()
     time.sleep(1.0)
     assert not task.done  # the main thread is free while the workers mesh
     started = time.perf_counter()

@@ -1,5 +1,6 @@
 """preview.png of the real lower leg (issue 18 item 6): titled views, a legend in the scene's
 colours, the generated tendons in their own colour where they are, the same colours in the scene."""
+
 import json
 from importlib import import_module
 
@@ -9,8 +10,10 @@ import pytest
 from conftest import MODULE, SCENES
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
-COARSE = ("smooth_iterations = 100\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n"
-          "bone_cell_size = 12.0\nbone_facet_size = 12.0\n")
+COARSE = (
+    "smooth_iterations = 100\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n"
+    "bone_cell_size = 12.0\nbone_facet_size = 12.0\n"
+)
 
 
 def addon(name):
@@ -60,18 +63,18 @@ def test_three_views_and_a_legend_of_the_scene_colours(leg_run):
     w, h = preview.VIEW_SIZE
     assert pixels.shape[:2] == (preview.TITLE_HEIGHT + preview.HEADER_HEIGHT + h + preview.LEGEND_HEIGHT, 3 * w)
     y0, size = preview.LEGEND_SWATCH
-    legend = pixels[y0:y0 + size, :, :3]
+    legend = pixels[y0 : y0 + size, :, :3]
     for key, _ in appearance.LEGEND:  # each swatch: a square of exactly its colour
         exact = (legend == appearance.srgb(appearance.COLOURS[key])).all(axis=-1)
         assert exact.sum() >= size * size, key
-    views = pixels[preview.LEGEND_HEIGHT:preview.LEGEND_HEIGHT + h]
+    views = pixels[preview.LEGEND_HEIGHT : preview.LEGEND_HEIGHT + h]
     for i in range(3):
-        view = views[:, i * w:(i + 1) * w]
+        view = views[:, i * w : (i + 1) * w]
         assert like(view, "muscle").sum() > 2000, i
         assert like(view, "generated_tendon").sum() > 200, i  # three generated tendons in every view
-    outside = views[:, :2 * w]
+    outside = views[:, : 2 * w]
     assert like(outside, "attachment_hull").sum() > 100
-    bone = (np.abs(outside[..., :3] - appearance.srgb((0.85, 0.80, 0.68))).max(axis=-1) < 40)
+    bone = np.abs(outside[..., :3] - appearance.srgb((0.85, 0.80, 0.68))).max(axis=-1) < 40
     assert bone.sum() > 2000
     assert report["timings_s"]["output_preview"] > 0
 
@@ -86,10 +89,13 @@ def test_the_generated_tendons_are_green_where_they_are(leg_run):
     views, _, _ = preview.layout(scene)
     w, h = preview.VIEW_SIZE
     generated = [o for o in scene.objects if o.sinew.kind == "surface" and "sinew_tendon_length_mm" in o]
-    assert sorted(o.name for o in generated) == ["gastrocnemius_lateral_head_l", "gastrocnemius_medial_head_l",
-                                                 "soleus_l"]
+    assert sorted(o.name for o in generated) == [
+        "gastrocnemius_lateral_head_l",
+        "gastrocnemius_medial_head_l",
+        "soleus_l",
+    ]
     for i, (title, camera, _) in enumerate(views + [("Cut through the tets", views[0][1], None)]):
-        view = pixels[preview.LEGEND_HEIGHT:preview.LEGEND_HEIGHT + h, i * w:(i + 1) * w]
+        view = pixels[preview.LEGEND_HEIGHT : preview.LEGEND_HEIGHT + h, i * w : (i + 1) * w]
         mask = np.zeros((h, w), dtype=bool)
         for obj in generated:
             vertices, faces, _ = stages.read_mesh(obj, scene)
@@ -100,6 +106,7 @@ def test_the_generated_tendons_are_green_where_they_are(leg_run):
             xy = xy[(xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)]
             mask[xy[:, 1], xy[:, 0]] = True
         from scipy.ndimage import binary_dilation
+
         near = binary_dilation(mask, iterations=4)
         green = like(view, "generated_tendon")
         rows = np.flatnonzero(green.any(axis=1))

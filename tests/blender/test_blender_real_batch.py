@@ -1,4 +1,5 @@
 """The whole batch run on the real lower leg (vhf_lower_leg_l), and CalculiX solving what it wrote."""
+
 import json
 import re
 from importlib import import_module

@@ -1,4 +1,5 @@
 """The stage operators on real anatomy (../shared/data), with undo."""
+
 import json
 
 import bpy
@@ -11,6 +12,7 @@ from core.mesh import topology
 
 def read(obj, scene):
     from importlib import import_module
+
     return import_module(MODULE + ".addon.adapters.meshdata").read_mesh(obj, scene)[:2]
 
 
@@ -19,8 +21,12 @@ def last_report(scene):
 
 
 def test_import_surfaces_and_remove_self_intersections_of_the_acetabulum(scene):
-    assert call(bpy.ops.sinew.import_surfaces, directory=str(DATA), files=[{"name": "cartilage_acetabulum_l.ply"}],
-                role="cartilage") == {"FINISHED"}
+    assert call(
+        bpy.ops.sinew.import_surfaces,
+        directory=str(DATA),
+        files=[{"name": "cartilage_acetabulum_l.ply"}],
+        role="cartilage",
+    ) == {"FINISHED"}
     obj = scene.objects["cartilage_acetabulum_l"]
     assert obj.sinew.role == "cartilage"
     before = mesh_coordinates(obj)
@@ -52,6 +58,7 @@ def test_remove_overlaps_of_the_vasti(scene):
     def solid(name):
         v, f = read(scene.objects[name], scene)
         return m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v), tri_verts=f.astype(np.uint32)))
+
     assert (solid(a) ^ solid(b)).volume() < 1e-3
 
 
@@ -97,13 +104,19 @@ def test_a_cut_of_the_field_of_view_becomes_a_region_through_to_the_fe_model(sce
     it and keeps the cap as region cut:1 (a cut hull and a vertex group); tet meshing gives it a
     node set, and the exported .inp and .feb carry it."""
     import bmesh
+
     assert call(bpy.ops.sinew.import_dataset, filepath=str(SCENES / "vhf_lower_leg_l.json")) == {"FINISHED"}
     obj = scene.objects["popliteus_l"]
     bm = bmesh.new()
     bm.from_mesh(obj.data)
     z_cut = float(np.mean([v.co.z for v in bm.verts]))
-    bmesh.ops.bisect_plane(bm, geom=bm.verts[:] + bm.edges[:] + bm.faces[:], plane_co=(0.0, 0.0, z_cut),
-                           plane_no=(0.0, 0.0, 1.0), clear_outer=True)
+    bmesh.ops.bisect_plane(
+        bm,
+        geom=bm.verts[:] + bm.edges[:] + bm.faces[:],
+        plane_co=(0.0, 0.0, z_cut),
+        plane_no=(0.0, 0.0, 1.0),
+        clear_outer=True,
+    )
     bmesh.ops.triangulate(bm, faces=bm.faces[:])
     bm.to_mesh(obj.data)
     bm.free()

@@ -1,5 +1,6 @@
 """A run that fails its input check writes nothing (issue 18 item 5), through the process
 ``./sinew run`` starts (tools/run_in_bpy.py): no output folder, so the corrected rerun runs."""
+
 import subprocess
 import sys
 
@@ -10,8 +11,13 @@ EXAMPLE = REPO / "docs" / "example" / "example_leg.json"
 
 
 def run(*args, cwd):
-    done = subprocess.run([sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", *map(str, args)],
-                          cwd=cwd, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     return done.returncode, [line for line in done.stderr.splitlines() if line.startswith("[sinew]")]
 
 
@@ -20,10 +26,12 @@ def test_a_refused_run_writes_nothing(tmp_path, case):
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "sinew-dataset/1", "objects": [')
     out = tmp_path / "out"
-    args = {"bad manifest": (bad, "--out", out),
-            "stages typo": (EXAMPLE, "--out", out, "--stages", "smoth"),
-            "cohort stages typo": (EXAMPLE, bad, "--out", out, "--stages", "smoth"),
-            "missing params": (EXAMPLE, "--out", out, "--params", tmp_path / "nope.toml")}[case]
+    args = {
+        "bad manifest": (bad, "--out", out),
+        "stages typo": (EXAMPLE, "--out", out, "--stages", "smoth"),
+        "cohort stages typo": (EXAMPLE, bad, "--out", out, "--stages", "smoth"),
+        "missing params": (EXAMPLE, "--out", out, "--params", tmp_path / "nope.toml"),
+    }[case]
     before = sorted(p.name for p in tmp_path.iterdir())
     code, lines = run(*args, cwd=tmp_path)
     assert code == 2 and len(lines) == 1 and lines[0].startswith("[sinew] error: "), lines

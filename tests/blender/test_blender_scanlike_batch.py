@@ -1,6 +1,7 @@
 """Issue 13's acceptance: the real lower leg made scan-like (1 x 1 x 4 mm voxels, surface nets, cut by
 a field of view through the tibia and fibula shafts, specks and touching sheets injected) runs
 through the batch with every structure ok, and CalculiX solves what it wrote."""
+
 import json
 from importlib import import_module
 
@@ -12,8 +13,7 @@ from tests import scanlike
 from tests import ccx
 
 Z_CUT = 390.0  # mm: through the shafts of tibia and fibula
-COARSE = ("muscle_facet_size = 8.0\nmuscle_facet_distance = 1.0\nmuscle_cell_size = 6.0\n"
-          "muscle_cell_radius_edge = 2.0\n")
+COARSE = "muscle_facet_size = 8.0\nmuscle_facet_distance = 1.0\nmuscle_cell_size = 6.0\nmuscle_cell_radius_edge = 2.0\n"
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,8 @@ def scan_run(sinew, tmp_path_factory):
     params.write_text("[tetmesh]\n" + COARSE)
     out = folder / "out"
     code = import_module(MODULE + ".addon.pipeline.cli").main(
-        ["run", str(manifest), "--out", str(out), "--params", str(params), "--workers", "2"])
+        ["run", str(manifest), "--out", str(out), "--params", str(params), "--workers", "2"]
+    )
     return out, json.loads((out / "report.json").read_text()), code
 
 
@@ -33,7 +34,8 @@ def test_every_scan_like_structure_is_ok_and_cut_regions_are_kept(scan_run):
     assert code == 0
     objects = report["objects"]
     assert len(objects) == 10 and all(o["status"] == "ok" for o in objects.values()), {
-        n: o.get("error") for n, o in objects.items() if o["status"] != "ok"}
+        n: o.get("error") for n, o in objects.items() if o["status"] != "ok"
+    }
     for name, entry in objects.items():
         assert entry["stages"]["self_intersections"]["pairs_after"] == 0, name
         assert entry["stages"]["tetmesh"]["inverted"] == 0, name

@@ -8,6 +8,7 @@ Slurm or munge is used or changed), submits three subjects as ``sbatch --array=1
 that each task wrote its own folder and that ``./sinew cohort-report`` gathers them. The daemons
 are stopped at the end.
 """
+
 import csv
 import json
 import os
@@ -48,8 +49,9 @@ def _install_or_skip():
         pytest.skip("slurm-wlm and munge are not installed and installing them needs root (no sudo)")
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
     subprocess.run([*sudo, "apt-get", "update", "-qq"], env=env, capture_output=True)
-    done = subprocess.run([*sudo, "apt-get", "install", "-y", "-qq", *PACKAGES], env=env, capture_output=True,
-                          text=True)
+    done = subprocess.run(
+        [*sudo, "apt-get", "install", "-y", "-qq", *PACKAGES], env=env, capture_output=True, text=True
+    )
     if done.returncode != 0 or not _installed():
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
         pytest.skip(f"slurm-wlm and munge could not be installed with apt-get: {last}")
@@ -70,20 +72,38 @@ def _free_ports(count):
 
 
 def _slurm_conf(folder, node, ports):
-    return "\n".join([
-        "ClusterName=sinewtest", f"SlurmctldHost={node}(127.0.0.1)",
-        f"SlurmctldPort={ports[0]}", f"SlurmdPort={ports[1]}",
-        "SlurmUser=root", "SlurmdUser=root",
-        "AuthType=auth/munge", "CredType=cred/munge", f"AuthInfo=socket={folder}/munge/munge.socket",
-        f"StateSaveLocation={folder}/state", f"SlurmdSpoolDir={folder}/spool",
-        f"SlurmctldPidFile={folder}/slurmctld.pid", f"SlurmdPidFile={folder}/slurmd.pid",
-        f"SlurmctldLogFile={folder}/slurmctld.log", f"SlurmdLogFile={folder}/slurmd.log",
-        "ProctrackType=proctrack/linuxproc", "TaskPlugin=task/none",
-        "SchedulerType=sched/backfill", "SelectType=select/cons_tres", "SelectTypeParameters=CR_CPU",
-        "ReturnToService=2", "MpiDefault=none", "JobAcctGatherType=jobacct_gather/none",
-        "AccountingStorageType=accounting_storage/none", "JobCompType=jobcomp/none",
-        f"NodeName={node} NodeAddr=127.0.0.1 CPUs=2 State=UNKNOWN",
-        f"PartitionName=local Nodes={node} Default=YES MaxTime=INFINITE State=UP", ""])
+    return "\n".join(
+        [
+            "ClusterName=sinewtest",
+            f"SlurmctldHost={node}(127.0.0.1)",
+            f"SlurmctldPort={ports[0]}",
+            f"SlurmdPort={ports[1]}",
+            "SlurmUser=root",
+            "SlurmdUser=root",
+            "AuthType=auth/munge",
+            "CredType=cred/munge",
+            f"AuthInfo=socket={folder}/munge/munge.socket",
+            f"StateSaveLocation={folder}/state",
+            f"SlurmdSpoolDir={folder}/spool",
+            f"SlurmctldPidFile={folder}/slurmctld.pid",
+            f"SlurmdPidFile={folder}/slurmd.pid",
+            f"SlurmctldLogFile={folder}/slurmctld.log",
+            f"SlurmdLogFile={folder}/slurmd.log",
+            "ProctrackType=proctrack/linuxproc",
+            "TaskPlugin=task/none",
+            "SchedulerType=sched/backfill",
+            "SelectType=select/cons_tres",
+            "SelectTypeParameters=CR_CPU",
+            "ReturnToService=2",
+            "MpiDefault=none",
+            "JobAcctGatherType=jobacct_gather/none",
+            "AccountingStorageType=accounting_storage/none",
+            "JobCompType=jobcomp/none",
+            f"NodeName={node} NodeAddr=127.0.0.1 CPUs=2 State=UNKNOWN",
+            f"PartitionName=local Nodes={node} Default=YES MaxTime=INFINITE State=UP",
+            "",
+        ]
+    )
 
 
 def _pid(path):
@@ -119,9 +139,19 @@ def slurm():
     started = []
     try:
         subprocess.run([_tool("mungekey"), "-c", "-k", str(munge / "munge.key")], check=True, capture_output=True)
-        subprocess.run([_tool("munged"), "-f", f"--socket={munge}/munge.socket", f"--key-file={munge}/munge.key",
-                        f"--log-file={munge}/munged.log", f"--pid-file={munge}/munged.pid",
-                        f"--seed-file={munge}/munged.seed"], check=True, capture_output=True)
+        subprocess.run(
+            [
+                _tool("munged"),
+                "-f",
+                f"--socket={munge}/munge.socket",
+                f"--key-file={munge}/munge.key",
+                f"--log-file={munge}/munged.log",
+                f"--pid-file={munge}/munged.pid",
+                f"--seed-file={munge}/munged.seed",
+            ],
+            check=True,
+            capture_output=True,
+        )
         started.append(munge / "munged.pid")
         subprocess.run([_tool("slurmctld"), "-f", str(conf)], check=True, capture_output=True, env=env)
         started.append(folder / "slurmctld.pid")
@@ -132,8 +162,10 @@ def slurm():
             state = subprocess.run(["sinfo", "-h", "-N", "-o", "%T"], capture_output=True, text=True, env=env)
             if state.stdout.strip() == "idle":
                 break
-            assert time.monotonic() < deadline, f"the Slurm node did not come up: {state.stdout} {state.stderr}" \
+            assert time.monotonic() < deadline, (
+                f"the Slurm node did not come up: {state.stdout} {state.stderr}"
                 f"{(folder / 'slurmctld.log').read_text()[-2000:]}"
+            )
             time.sleep(0.5)
         yield folder, env
     finally:
@@ -156,23 +188,38 @@ def test_job_array_on_slurm_writes_each_subject_and_the_cohort_report(slurm, tmp
     scene = json.loads(LOWER_LEG.read_text())
     entries = {o["name"]: dict(o, surface=str((LOWER_LEG.parent / o["surface"]).resolve())) for o in scene["objects"]}
     sources = ["phantom"]
-    for name, objects in (("small_a", [entries["popliteus_l"], entries["tibia_l"]]),
-                          ("small_b", [entries["tibialis_anterior_l"], entries["tibia_l"],
-                                       {"name": "ghost", "role": "muscle", "surface": "missing.ply"}])):
+    for name, objects in (
+        ("small_a", [entries["popliteus_l"], entries["tibia_l"]]),
+        (
+            "small_b",
+            [
+                entries["tibialis_anterior_l"],
+                entries["tibia_l"],
+                {"name": "ghost", "role": "muscle", "surface": "missing.ply"},
+            ],
+        ),
+    ):
         path = tmp_path / f"{name}.json"
-        path.write_text(json.dumps({"format": "sinew-dataset/1", "name": name, "units": "mm",
-                                    "superior": "+z", "objects": objects}))
+        path.write_text(
+            json.dumps({"format": "sinew-dataset/1", "name": name, "units": "mm", "superior": "+z", "objects": objects})
+        )
         sources.append(str(path))
     (tmp_path / "manifests.txt").write_text("\n".join(sources) + "\n")
     (tmp_path / "coarse.toml").write_text(COARSE)
     cohort = tmp_path / "cohort"
     # the README's recipe (one CPU per task here, so that both of the node's CPUs are used)
     script = tmp_path / "cohort.sh"
-    script.write_text("#!/bin/bash\n#SBATCH --array=1-3 --cpus-per-task=1\n"
-                      f'"{REPO}/sinew" run $(cat manifests.txt) --out cohort/ --task-index "$SLURM_ARRAY_TASK_ID" '
-                      "--workers 1 --params coarse.toml\n")
-    submitted = subprocess.run(["sbatch", "--parsable", f"--chdir={tmp_path}", f"--output={tmp_path}/slurm-%A_%a.out",
-                                str(script)], capture_output=True, text=True, env=env)
+    script.write_text(
+        "#!/bin/bash\n#SBATCH --array=1-3 --cpus-per-task=1\n"
+        f'"{REPO}/sinew" run $(cat manifests.txt) --out cohort/ --task-index "$SLURM_ARRAY_TASK_ID" '
+        "--workers 1 --params coarse.toml\n"
+    )
+    submitted = subprocess.run(
+        ["sbatch", "--parsable", f"--chdir={tmp_path}", f"--output={tmp_path}/slurm-%A_%a.out", str(script)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert submitted.returncode == 0, submitted.stderr
     job = submitted.stdout.strip().split(";")[0]
     deadline = time.monotonic() + 1200
@@ -180,8 +227,12 @@ def test_job_array_on_slurm_writes_each_subject_and_the_cohort_report(slurm, tmp
         assert time.monotonic() < deadline, "the job array did not finish in 20 minutes"
         time.sleep(2)
     shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=env).stdout
-    states = {int(field.split("=")[1]): line for line in shown.splitlines()
-              for field in line.split() if field.startswith("ArrayTaskId=")}
+    states = {
+        int(field.split("=")[1]): line
+        for line in shown.splitlines()
+        for field in line.split()
+        if field.startswith("ArrayTaskId=")
+    }
     assert sorted(states) == [1, 2, 3], shown
     logs = {k: (tmp_path / f"slurm-{job}_{k}.out").read_text() for k in (1, 2, 3)}
     # exit codes: 0 for both clean subjects, 1 for small_b (its 'ghost' has no surface file)
@@ -211,5 +262,6 @@ def test_job_array_on_slurm_writes_each_subject_and_the_cohort_report(slurm, tmp
     assert (rows["small_b"]["failed"], rows["small_b"]["status"]) == ("1", "failed")
     assert (rows["phantom"]["failed"], rows["small_a"]["failed"]) == ("0", "0")
     from PIL import Image  # matplotlib's own image library: the plot is a PNG it reads
+
     with Image.open(cohort / "cohort.png") as image:
         assert image.format == "PNG" and image.size[0] > 300

@@ -1,5 +1,6 @@
 """The interface as a user meets it: poll reasons, tooltips, the panel's properties, stage states,
 the preferences, dropping files on the viewport, and stages reading the evaluated mesh."""
+
 import json
 from importlib import import_module
 
@@ -22,6 +23,7 @@ def sinew_operators():
 def cube(scene, name="cube", size=20.0, role="muscle"):
     """A closed triangulated cube of ``size`` mm, a Sinew surface with ``role``."""
     import bmesh
+
     mesh = bpy.data.meshes.new(name)
     bm = bmesh.new()
     bmesh.ops.create_cube(bm, size=size / (scene.unit_settings.scale_length * 1000))
@@ -45,9 +47,15 @@ def test_every_operator_has_a_one_line_tooltip(sinew):
 
 
 def test_poll_says_why_an_operator_is_greyed_out(scene):
-    stage_ops = [bpy.ops.sinew.smooth_surfaces, bpy.ops.sinew.build_hulls, bpy.ops.sinew.generate_tendons,
-                 bpy.ops.sinew.remove_self_intersections, bpy.ops.sinew.remove_overlaps,
-                 bpy.ops.sinew.tetrahedralize, bpy.ops.sinew.run_all]
+    stage_ops = [
+        bpy.ops.sinew.smooth_surfaces,
+        bpy.ops.sinew.build_hulls,
+        bpy.ops.sinew.generate_tendons,
+        bpy.ops.sinew.remove_self_intersections,
+        bpy.ops.sinew.remove_overlaps,
+        bpy.ops.sinew.tetrahedralize,
+        bpy.ops.sinew.run_all,
+    ]
     with viewport():
         for op in stage_ops + [bpy.ops.sinew.set_role]:
             assert not op.poll()
@@ -124,6 +132,7 @@ def test_preferences_hold_the_machine_settings(scene, sinew, tmp_path):
     preferences = addon("addon.preferences")
     assert preferences.PACKAGE == MODULE
     import os
+
     assert prefs.workers == max(1, os.cpu_count() - 1) and prefs.mesher == "auto"
     assert not hasattr(scene.sinew, "workers")  # a machine setting, not the model's
     prefs.temp_folder = str(tmp_path)
@@ -131,6 +140,7 @@ def test_preferences_hold_the_machine_settings(scene, sinew, tmp_path):
     try:
         preferences.apply_temp_folder()
         import tempfile
+
         assert tempfile.gettempdir() == str(tmp_path)
         worker = import_module(MODULE + ".core.workers").Worker()
         try:
@@ -158,27 +168,29 @@ def test_dropping_a_manifest_and_surfaces_on_the_viewport(scene):
     with bpy.context.temp_override(window=win, screen=win.screen, area=outliner):
         assert not dataset.poll_drop(bpy.context)  # dropped on the outliner: not Sinew's
     # a drop calls the import operator with the folder and the file names
-    assert call(bpy.ops.sinew.import_dataset, directory=str(SCENES), files=[{"name": LOWER_LEG.name}]) \
-        == {"FINISHED"}
+    assert call(bpy.ops.sinew.import_dataset, directory=str(SCENES), files=[{"name": LOWER_LEG.name}]) == {"FINISHED"}
     doc = json.loads(LOWER_LEG.read_text())
     assert {o.name for o in scene.objects} == {o["name"] for o in doc["objects"]}
     assert {o.name for o in bpy.context.selected_objects} == {o["name"] for o in doc["objects"]}
     with viewport():  # invoked as the drop does: no file browser, no question
-        assert bpy.ops.sinew.import_dataset("INVOKE_DEFAULT", directory=str(SCENES),
-                                            files=[{"name": "vhf_knee_l.json"}]) == {"FINISHED"}
+        assert bpy.ops.sinew.import_dataset(
+            "INVOKE_DEFAULT", directory=str(SCENES), files=[{"name": "vhf_knee_l.json"}]
+        ) == {"FINISHED"}
     assert "vastus_lateralis_l" in scene.objects
     # a surface set, two files at once, with the role chosen in the drop's dialog
     folder = DATA
     names = sorted(p.name for p in folder.glob("*.ply"))[:2]
-    assert call(bpy.ops.sinew.import_surfaces, directory=str(folder), files=[{"name": n} for n in names],
-                role="bone") == {"FINISHED"}
+    assert call(
+        bpy.ops.sinew.import_surfaces, directory=str(folder), files=[{"name": n} for n in names], role="bone"
+    ) == {"FINISHED"}
     for n in names:
         obj = scene.objects[n.rsplit(".", 1)[0]]
         assert obj.sinew.role == "bone" and len(obj.data.polygons) > 100
 
 
-@pytest.mark.skipif("bl_export_operator" not in bpy.types.FileHandler.bl_rna.properties,
-                    reason="collection exporters need Blender 4.2+")
+@pytest.mark.skipif(
+    "bl_export_operator" not in bpy.types.FileHandler.bl_rna.properties, reason="collection exporters need Blender 4.2+"
+)
 def test_fe_model_is_a_collection_exporter(scene, tmp_path):
     """Collection properties > Exporters > Sinew FE Model: the exporter keeps its own format and
     exports only the collection's model."""
@@ -201,6 +213,7 @@ def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
     """A Subdivision modifier the user added is part of the input: smoothing works on the subdivided
     surface, which becomes the object's mesh, and the modifier goes (one undo step brings it back)."""
     from core.smooth import taubin_smooth
+
     meshdata = addon("addon.adapters.meshdata")
     box = cube(scene)
     box.location = (0.05, 0.0, 0.0)  # the world transform is applied too (50 mm along x)
@@ -242,12 +255,29 @@ def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
     import subprocess
     import sys
     from conftest import REPO
+
     params = tmp_path / "params.toml"
     params.write_text("[smooth]\nsmooth_iterations = 50\n")
     out = tmp_path / "run"
-    done = subprocess.run([sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", "phantom", "--out", str(out),
-                           "--stages", "smooth", "--params", str(params), "--workers", "1"],
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "tools" / "run_in_bpy.py"),
+            "run",
+            "phantom",
+            "--out",
+            str(out),
+            "--stages",
+            "smooth",
+            "--params",
+            str(params),
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr
     terminal = (done.stdout + done.stderr).splitlines()
     assert not [line for line in terminal if "EGL" in line or "Saved" in line or ".tmp." in line], terminal

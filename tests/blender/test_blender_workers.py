@@ -1,5 +1,6 @@
 """Smoothing and tendons run in worker processes: the same results as ``core`` in-process, several
 objects at a time, and a cancelled stage changes nothing."""
+
 import json
 import os
 import time
@@ -75,10 +76,16 @@ def test_smoothing_and_tendons_in_workers_equal_core(scene):
     top = foot_top(read(scene.objects["calcaneus_l"], scene)[0], superior)
     p = scene.sinew.parameters
     for o in objs:
-        ev, ef, result = generate_tendon(*smoothed[o.name], foot_top_height=top, superior=superior,
-                                         theta_deg=p.tendon_theta, row_spacing=p.tendon_row_spacing,
-                                         end_scale=p.tendon_end_scale, min_end_width=p.tendon_min_end_width,
-                                         smooth_iterations=p.tendon_smooth_iterations)
+        ev, ef, result = generate_tendon(
+            *smoothed[o.name],
+            foot_top_height=top,
+            superior=superior,
+            theta_deg=p.tendon_theta,
+            row_spacing=p.tendon_row_spacing,
+            end_scale=p.tendon_end_scale,
+            min_end_width=p.tendon_min_end_width,
+            smooth_iterations=p.tendon_smooth_iterations,
+        )
         assert result.status == "generated"
         got, got_f = read(o, scene)
         assert np.array_equal(got_f, ef) and np.abs(got - ev).max() < 1e-3
@@ -116,8 +123,9 @@ def test_tendon_target_above_or_already_reached_changes_nothing(scene):
     assert above["gap_to_bone_mm"] == pytest.approx(low, abs=1e-3)
     assert reached["status"] == "already_reaches" and reached["target"] == "tibia_l"
     assert reached["gap_to_bone_mm"] < 0
-    assert any(w.startswith("soleus_l: tendon target bone 'popliteus_l' lies above the muscle")
-               for w in last["warnings"])
+    assert any(
+        w.startswith("soleus_l: tendon target bone 'popliteus_l' lies above the muscle") for w in last["warnings"]
+    )
     assert any(w.startswith("gastrocnemius_medial_head_l: already reaches tibia_l") for w in last["warnings"])
     for o in (soleus, medial):
         assert np.array_equal(mesh_coordinates(o), before[o.name])
@@ -227,7 +235,7 @@ def test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones(scene):
     select(scene, {obj.name})
     with pytest.raises(RuntimeError, match="Run All stopped at self_intersections; smooth, hulls stayed applied"):
         call(bpy.ops.sinew.run_all)
-    assert not np.array_equal(mesh_coordinates(obj), before)       # smoothing stayed applied
+    assert not np.array_equal(mesh_coordinates(obj), before)  # smoothing stayed applied
     assert not any(t.sinew.kind == "tet_mesh" for t in scene.objects)
-    assert json.loads(scene.sinew.last_report)["stage"] == "hulls"   # the last stage that finished
+    assert json.loads(scene.sinew.last_report)["stage"] == "hulls"  # the last stage that finished
     assert not worker_processes()

@@ -3,6 +3,7 @@
 The documented key tables of docs/format.md are read from the file itself, so a field added to
 report.json without documentation (or documented but gone) fails here.
 """
+
 import json
 import re
 from importlib import import_module
@@ -23,7 +24,7 @@ OPTIONAL_TOP = {"export_failed", "labelmap"}
 def documented_keys(after, before):
     """The backticked first-column keys of the table between the lines ``after`` and ``before``."""
     text = FORMAT_MD.read_text()
-    section = text[text.index(after):text.index(before)]
+    section = text[text.index(after) : text.index(before)]
     return set(re.findall(r"^\| `([a-z_0-9]+)` \|", section, re.MULTILINE))
 
 
@@ -47,7 +48,7 @@ def test_the_example_runs_with_every_object_ok(example_run):
 def test_the_output_table_lists_what_is_written(example_run):
     _, out, report = example_run
     text = FORMAT_MD.read_text()
-    table = text[text.index("## Output folder"):text.index("## report.json")]
+    table = text[text.index("## Output folder") : text.index("## report.json")]
     listed = re.findall(r"^\| `DIR/([^`]+)` \|", table, re.MULTILINE)
     conditional = {"labelmap/", "sinew-error.log"}
     for rel in listed:

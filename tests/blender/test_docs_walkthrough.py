@@ -1,6 +1,7 @@
 """The README's walk-through (*First model in Blender*) works as written: docs/walkthrough.py
 clicks through it with the installed extension, and every menu item, panel and button the
 section names exists under that name."""
+
 import importlib.util
 import re
 
@@ -20,12 +21,13 @@ def walkthrough():
 
 def section():
     text = README.read_text()
-    return " ".join(text[text.index("## First model in Blender"):text.index("### The Sinew panel and menus")].split())
+    return " ".join(text[text.index("## First model in Blender") : text.index("### The Sinew panel and menus")].split())
 
 
 def interface_names(sinew):
     """What the interface shows: operator labels, panel labels, the File menus' entries."""
     from importlib import import_module
+
     operators = {getattr(bpy.ops.sinew, name).get_rna_type().name for name in dir(bpy.ops.sinew)}
     panels = {cls.bl_label for cls in import_module(MODULE + ".panels").CLASSES}
     menus = set()
@@ -45,10 +47,13 @@ def test_every_name_in_the_walkthrough_is_in_the_interface(sinew):
     places = {"Sinew", "Superior", "Missing Tendon To", "Tet Meshes", "Tet Cut Views", "Run All"}
     for name in named:
         assert name in interface or name in places, name
-    assert "Run All" in operators and "Superior" == bpy.types.Scene.bl_rna.properties["sinew"].fixed_type \
-        .properties["superior"].name
-    assert "Missing Tendon To" == bpy.types.Object.bl_rna.properties["sinew"].fixed_type \
-        .properties["tendon_towards"].name
+    assert (
+        "Run All" in operators
+        and "Superior" == bpy.types.Scene.bl_rna.properties["sinew"].fixed_type.properties["superior"].name
+    )
+    assert (
+        "Missing Tendon To" == bpy.types.Object.bl_rna.properties["sinew"].fixed_type.properties["tendon_towards"].name
+    )
     steps = walkthrough().STEPS
     for words, operator, _, image in steps:  # the script clicks what the README says, in its order
         label = getattr(bpy.ops.sinew, operator).get_rna_type().name
@@ -75,13 +80,19 @@ def test_the_walkthrough_runs_as_written(walked):
     assert scene.sinew.superior == "+z" and surfaces["soleus"].sinew.tendon_towards == "calcaneus"
     assert "sinew_tendon_length_mm" in surfaces["soleus"] and "sinew_tendon_length_mm" not in surfaces["tibia"]
     from importlib import import_module
+
     states = import_module(MODULE + ".operators.common").stage_states(scene)
-    assert {k: v["state"] for k, v in states.items()} == {s: "done" for s in (
-        "smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh")}
+    assert {k: v["state"] for k, v in states.items()} == {
+        s: "done" for s in ("smooth", "hulls", "tendon", "self_intersections", "overlaps", "tetmesh")
+    }
     assert len([o for o in scene.objects if o.sinew.kind == "tet_mesh"]) == 4
     assert len([o for o in scene.objects if o.sinew.kind == "tet_cut"]) == 4
     assert (work / "example_leg.inp").stat().st_size > 0
     assert "Sinew generated tendon" in surfaces["soleus"].data.materials
-    for image in ("walkthrough-1-import.png", "walkthrough-2-hulls.png", "walkthrough-3-tendon.png",
-                  "walkthrough-4-tets.png"):
+    for image in (
+        "walkthrough-1-import.png",
+        "walkthrough-2-hulls.png",
+        "walkthrough-3-tendon.png",
+        "walkthrough-4-tets.png",
+    ):
         assert 1000 < (images / image).stat().st_size < 150_000, image

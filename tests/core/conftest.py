@@ -19,9 +19,11 @@ def _core_runs_without_bpy():
 @pytest.fixture(scope="session")
 def phantom():
     from core.phantom import make_phantom
+
     return make_phantom()
 
 
 def real_surface(name):
     from core.surface_io import read_surface
+
     return read_surface(DATA / f"{name}.ply")

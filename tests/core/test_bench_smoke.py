@@ -1,4 +1,5 @@
 """Every benchmark script runs in its --quick mode (so the benchmarks cannot rot unnoticed)."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -10,14 +11,22 @@ SCRIPTS = sorted((ROOT / "bench").glob("bench_*.py"))
 
 
 def test_every_script_is_covered():
-    assert {p.stem for p in SCRIPTS} >= {"bench_smooth", "bench_self_intersections", "bench_overlaps",
-                                         "bench_tetmesh", "bench_pipeline", "bench_scaling", "bench_repair"}
+    assert {p.stem for p in SCRIPTS} >= {
+        "bench_smooth",
+        "bench_self_intersections",
+        "bench_overlaps",
+        "bench_tetmesh",
+        "bench_pipeline",
+        "bench_scaling",
+        "bench_repair",
+    }
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
 def test_quick_run(script):
-    proc = subprocess.run([sys.executable, str(script), "--quick"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(script), "--quick"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
     lines = proc.stdout.splitlines()

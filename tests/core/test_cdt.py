@@ -6,6 +6,7 @@ circles, points on segments), and where the ``cgal`` package imports (Python 3.1
 self-intersection removal used before: on random inputs, on every face split in the real cases of
 test_self_intersections.py and two folded real muscles, and on the whole removal's output.
 """
+
 import random
 import sys
 from fractions import Fraction
@@ -25,11 +26,11 @@ from common import cgal_triangulate, read_real  # noqa: E402
 
 try:
     import CGAL  # noqa: F401
+
     HAVE_CGAL = True
 except ImportError:
     HAVE_CGAL = False
-needs_cgal = pytest.mark.skipif(not HAVE_CGAL, reason="the cgal package (the reference) has no wheel "
-                                                      "for this Python")
+needs_cgal = pytest.mark.skipif(not HAVE_CGAL, reason="the cgal package (the reference) has no wheel for this Python")
 DOMAIN = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)]
 
 
@@ -56,7 +57,7 @@ def _proper_crossing(P, segments):
     """Do two segments' interiors cross at a single point that is not one of the points?"""
     points = set(P)
     for i, (a, b) in enumerate(segments):
-        for c, d in segments[i + 1:]:
+        for c, d in segments[i + 1 :]:
             A, B, C, D = P[a], P[b], P[c], P[d]
             o1, o2, o3, o4 = _det(A, B, C), _det(A, B, D), _det(C, D, A), _det(C, D, B)
             if o1 * o2 < 0 and o3 * o4 < 0:
@@ -81,10 +82,11 @@ def check_cdt(points, segments, triangles):
             edge = (t[k], t[(k + 1) % 3])
             assert edge not in apex, "two triangles on the same side of an edge: overlap"
             apex[edge] = t[(k + 2) % 3]
-    for a, b in apex:       # an edge with one triangle lies on the domain's boundary
+    for a, b in apex:  # an edge with one triangle lies on the domain's boundary
         if (b, a) not in apex:
-            assert any(_det(P[p], P[q], P[a]) == 0 == _det(P[p], P[q], P[b])
-                       for p, q in ((0, 1), (1, 2), (2, 0))), f"edge {a}-{b} is a hole's edge"
+            assert any(_det(P[p], P[q], P[a]) == 0 == _det(P[p], P[q], P[b]) for p, q in ((0, 1), (1, 2), (2, 0))), (
+                f"edge {a}-{b} is a hole's edge"
+            )
     constrained = set()
     for a, b in segments:
         on = [i for i in range(len(P)) if i in (a, b) or _strictly_between(P[i], P[a], P[b])]
@@ -124,7 +126,7 @@ def test_predicates_are_exact_where_floats_round_wrong():
     wrong = 0
     for i in range(40):
         for j in range(40):
-            p = (0.5 + i * 2.0 ** -53, 0.5 + j * 2.0 ** -53)
+            p = (0.5 + i * 2.0**-53, 0.5 + j * 2.0**-53)
             q, r = (12.0, 12.0), (24.0, 24.0)
             exact = _det(*[(Fraction(x), Fraction(y)) for x, y in (p, q, r)])
             naive = (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
@@ -141,7 +143,7 @@ def test_predicates_are_exact_where_floats_round_wrong():
             a, b = b, a
         exact = _in_circle(*[(Fraction(x), Fraction(y)) for x, y in (a, b, c, d)])
         assert incircle(*a, *b, *c, *d) == (exact > 0) - (exact < 0)
-    assert incircle(0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0) == 0     # a square's corners
+    assert incircle(0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0) == 0  # a square's corners
 
 
 # ---------------------------------------------------------------------------------------------
@@ -153,20 +155,22 @@ def test_collinear_points_on_the_three_edges():
     points = DOMAIN + [(rng.random(), 0.0) for _ in range(6)] + [(0.0, rng.random()) for _ in range(6)]
     points += [hypotenuse(rng.random()) for _ in range(6)] + [(0.2, 0.2), (0.1, 0.6)]
     n = len(points)
-    chains = [[0] + sorted(range(3, 9), key=lambda i: points[i][0]) + [1],
-              [1] + sorted(range(15, 21), key=lambda i: -points[i][0]) + [2],
-              [2] + sorted(range(9, 15), key=lambda i: -points[i][1]) + [0]]
+    chains = [
+        [0] + sorted(range(3, 9), key=lambda i: points[i][0]) + [1],
+        [1] + sorted(range(15, 21), key=lambda i: -points[i][0]) + [2],
+        [2] + sorted(range(9, 15), key=lambda i: -points[i][1]) + [0],
+    ]
     segments = [(p, q) for chain in chains for p, q in zip(chain[:-1], chain[1:])]
     triangles = triangulate(points, segments)
     check_cdt(points, segments, triangles)
     # n points, 18 + 3 of them on the boundary: 2n - 2 - 21 triangles (Euler)
     assert len(triangles) == 2 * n - 2 - 21
-    assert canonical(triangulate(points)) == canonical(triangles)   # boundary edges come anyway
+    assert canonical(triangulate(points)) == canonical(triangles)  # boundary edges come anyway
 
 
 def test_constraint_through_points_is_split_at_them():
     points = DOMAIN + [(0.125, 0.125), (0.25, 0.25), (0.5, 0.5), (0.3, 0.1), (0.1, 0.3), (0.0625, 0.0625)]
-    segments = [(0, 5), (3, 4)]                   # 0 -> (0.5, 0.5) passes 8, 3, 4; then a piece again
+    segments = [(0, 5), (3, 4)]  # 0 -> (0.5, 0.5) passes 8, 3, 4; then a piece again
     triangles = triangulate(points, segments)
     check_cdt(points, segments, triangles)
     edges = {frozenset(e) for t in triangles for e in zip(t, t[1:] + t[:1])}
@@ -230,7 +234,7 @@ def test_bad_input():
 def problems(draw):
     """Points inside and on the edges of the domain (floats, or a dyadic grid full of collinear and
     cocircular ties) and short random segments between near points."""
-    rng = random.Random(draw(st.integers(0, 2 ** 32)))
+    rng = random.Random(draw(st.integers(0, 2**32)))
     grid = draw(st.booleans())
     den = draw(st.sampled_from([4, 8, 16]))
     points, seen = list(DOMAIN), set(DOMAIN)
@@ -240,16 +244,24 @@ def problems(draw):
             p = (i / den, rng.randint(0, den - i) / den)
         else:
             kind = rng.random()
-            p = ((rng.random(), 0.0) if kind < 0.15 else (0.0, rng.random()) if kind < 0.3 else
-                 hypotenuse(rng.random()) if kind < 0.45 else (rng.random() * 0.5, rng.random() * 0.5))
+            p = (
+                (rng.random(), 0.0)
+                if kind < 0.15
+                else (0.0, rng.random())
+                if kind < 0.3
+                else hypotenuse(rng.random())
+                if kind < 0.45
+                else (rng.random() * 0.5, rng.random() * 0.5)
+            )
         if p not in seen:
             seen.add(p)
             points.append(p)
     segments = []
     for _ in range(draw(st.integers(0, 10))):
         a = rng.randrange(len(points))
-        near = sorted(range(len(points)),
-                      key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2)
+        near = sorted(
+            range(len(points)), key=lambda b: (points[a][0] - points[b][0]) ** 2 + (points[a][1] - points[b][1]) ** 2
+        )
         segments.append((a, near[rng.randint(1, min(4, len(points) - 1))]))
     return points, segments
 
@@ -289,6 +301,7 @@ def test_random_problems_match_cgal(problem):
 def _cases():
     from tests.core.test_self_intersections import bent_tube, cap_pushed, sphere
     import core.phantom as phantom
+
     thin_v, thin_f = sphere(3)
     thin_v[:, 2] *= 0.2
     thin_v[thin_v[:, 2] > 1.5, 2] -= 3.4
@@ -299,15 +312,23 @@ def _cases():
         "cap out below the hull": lambda: cap_pushed(26),
         "overlapping lobes": bent_tube,
         "thin fold": lambda: (thin_v, thin_f),
-        "phantom fold": lambda: next((o.vertices, o.faces) for o in phantom.make_phantom().objects
-                                     if o.name == phantom.KNOWN["fold"]),
+        "phantom fold": lambda: next(
+            (o.vertices, o.faces) for o in phantom.make_phantom().objects if o.name == phantom.KNOWN["fold"]
+        ),
         "popliteus_l folded": lambda: (folded(*popliteus), popliteus[1]),
         "vastus_medialis_l folded": lambda: (folded(*vastus), vastus[1]),
     }
 
 
-CASES = ["cap pushed through", "cap out below the hull", "overlapping lobes", "thin fold", "phantom fold",
-         "popliteus_l folded", "vastus_medialis_l folded"]
+CASES = [
+    "cap pushed through",
+    "cap out below the hull",
+    "overlapping lobes",
+    "thin fold",
+    "phantom fold",
+    "popliteus_l folded",
+    "vastus_medialis_l folded",
+]
 
 
 def _shape(v, f):

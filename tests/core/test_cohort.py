@@ -3,6 +3,7 @@
 The CSV is read back with the csv module, the PNG with Pillow (matplotlib's image library), both
 for matplotlib's plot and for the numpy-only one Blender gets.
 """
+
 import csv
 import json
 
@@ -16,8 +17,11 @@ from core.errors import SinewError
 
 def write_subject(folder, name, seconds, objects):
     (folder / name).mkdir(parents=True)
-    report = {"dataset": name, "timings_s": {"smooth": seconds / 4, "tetmesh": seconds / 2, "total": seconds},
-              "objects": objects}
+    report = {
+        "dataset": name,
+        "timings_s": {"smooth": seconds / 4, "tetmesh": seconds / 2, "total": seconds},
+        "objects": objects,
+    }
     (folder / name / "report.json").write_text(json.dumps(report))
 
 

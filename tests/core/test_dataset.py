@@ -36,15 +36,22 @@ def _write_manifest(tmp_path, objects, **extra):
 def test_bad_objects_are_reported_one_line_each(tmp_path):
     (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n")
     popliteus = str(DATA / "popliteus_l.ply")
-    path = _write_manifest(tmp_path, [
-        {"name": "good", "role": "muscle", "surface": popliteus},
-        {"name": "tibia_l", "role": "bone", "surface": popliteus},
-        {"name": "missing", "role": "muscle", "surface": "nowhere.ply"},
-        {"name": "strange", "role": "skin", "surface": popliteus},
-        {"name": "outofrange", "role": "muscle", "surface": popliteus,
-         "attachments": [{"bone": "tibia_l", "vertices": [1, 2, 99999]}]},
-        {"name": "quads", "role": "muscle", "surface": "quad.obj"},
-    ])
+    path = _write_manifest(
+        tmp_path,
+        [
+            {"name": "good", "role": "muscle", "surface": popliteus},
+            {"name": "tibia_l", "role": "bone", "surface": popliteus},
+            {"name": "missing", "role": "muscle", "surface": "nowhere.ply"},
+            {"name": "strange", "role": "skin", "surface": popliteus},
+            {
+                "name": "outofrange",
+                "role": "muscle",
+                "surface": popliteus,
+                "attachments": [{"bone": "tibia_l", "vertices": [1, 2, 99999]}],
+            },
+            {"name": "quads", "role": "muscle", "surface": "quad.obj"},
+        ],
+    )
     ds = load_manifest(path)
     assert ds.names == ["good", "tibia_l"]
     assert set(ds.problems) == {"missing", "strange", "outofrange", "quads"}
@@ -59,8 +66,9 @@ def test_bad_objects_are_reported_one_line_each(tmp_path):
 def test_units_and_superior(tmp_path):
     v, f = read_surface(DATA / "popliteus_l.ply")
     write_ply(tmp_path / "p.ply", v / 10.0, f)  # the same surface in cm
-    ds = load_manifest(_write_manifest(tmp_path, [{"name": "p", "role": "muscle", "surface": "p.ply"}],
-                                       units="cm", superior="-y"))
+    ds = load_manifest(
+        _write_manifest(tmp_path, [{"name": "p", "role": "muscle", "surface": "p.ply"}], units="cm", superior="-y")
+    )
     assert np.allclose(ds.get("p").vertices, v, atol=1e-3)
     assert np.array_equal(ds.superior, [0, -1, 0])
     with pytest.raises(SinewError):

@@ -1,5 +1,6 @@
 """Each default is defined once, in the parameter table (core/parameters.py): a core function
 called without an option does what the pipeline does with the table's value."""
+
 import inspect
 
 import pytest
@@ -12,19 +13,37 @@ DEFAULTS = defaults()
 
 #: core function -> {its keyword: the parameter it takes its default from}
 KEYWORDS = {
-    smooth.taubin_smooth: {"lam": "smooth_lambda", "mu": "smooth_mu", "iterations": "smooth_iterations",
-                           "keep_volume": "smooth_keep_volume", "volume_warning_percent": "smooth_volume_warning",
-                           "max_volume_change_percent": "smooth_max_volume_change",
-                           "max_volume_growth_percent": "smooth_max_volume_growth"},
-    tendons.generate_tendon: {"theta_deg": "tendon_theta", "row_spacing": "tendon_row_spacing",
-                              "end_scale": "tendon_end_scale", "min_end_width": "tendon_min_end_width",
-                              "smooth_iterations": "tendon_smooth_iterations"},
+    smooth.taubin_smooth: {
+        "lam": "smooth_lambda",
+        "mu": "smooth_mu",
+        "iterations": "smooth_iterations",
+        "keep_volume": "smooth_keep_volume",
+        "volume_warning_percent": "smooth_volume_warning",
+        "max_volume_change_percent": "smooth_max_volume_change",
+        "max_volume_growth_percent": "smooth_max_volume_growth",
+    },
+    tendons.generate_tendon: {
+        "theta_deg": "tendon_theta",
+        "row_spacing": "tendon_row_spacing",
+        "end_scale": "tendon_end_scale",
+        "min_end_width": "tendon_min_end_width",
+        "smooth_iterations": "tendon_smooth_iterations",
+    },
     tendons.bottom_region: {"theta_deg": "tendon_theta"},
-    repair.repair_surface: {"close_holes": "close_holes", "min_piece_volume": "min_piece_volume",
-                            "cut_flatness": "cut_flatness", "cut_min_area": "cut_min_area"},
+    repair.repair_surface: {
+        "close_holes": "close_holes",
+        "min_piece_volume": "min_piece_volume",
+        "cut_flatness": "cut_flatness",
+        "cut_min_area": "cut_min_area",
+    },
     self_intersections.remove_self_intersections: {
-        "min_edge": "degenerate_min_edge", "min_angle_deg": "degenerate_min_angle", "close_holes": "close_holes",
-        "min_piece_volume": "min_piece_volume", "cut_flatness": "cut_flatness", "cut_min_area": "cut_min_area"},
+        "min_edge": "degenerate_min_edge",
+        "min_angle_deg": "degenerate_min_angle",
+        "close_holes": "close_holes",
+        "min_piece_volume": "min_piece_volume",
+        "cut_flatness": "cut_flatness",
+        "cut_min_area": "cut_min_area",
+    },
     self_intersections.clean_degenerate: {"min_edge": "degenerate_min_edge", "min_angle_deg": "degenerate_min_angle"},
     overlaps.remove_overlaps: {"offset": "overlap_offset"},
     hulls.region_hull: {"grow": "hull_grow"},
@@ -55,6 +74,7 @@ def export_parameters_read_by_configure():
     table: attachments, fibres, interfaces, materials, the bone step) reads, on a model with every
     kind of part and interface."""
     from tests.core.test_fe_interfaces import columns
+
     params = ReadKeys(DEFAULTS)
     fe_model.configure(columns(), params)
     for a in ROLES:  # and the kind of interface of every pair of roles

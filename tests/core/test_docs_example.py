@@ -1,4 +1,5 @@
 """docs/example/: the minimal dataset of docs/format.md stays what its script writes, and loads."""
+
 import importlib.util
 import json
 
@@ -19,8 +20,9 @@ def make_example():
 def test_the_committed_example_is_what_its_script_writes(tmp_path):
     manifest = make_example().write(tmp_path)
     written = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
-    committed = sorted(p.relative_to(EXAMPLE).as_posix() for p in EXAMPLE.rglob("*")
-                       if p.is_file() and p.suffix in (".json", ".obj"))
+    committed = sorted(
+        p.relative_to(EXAMPLE).as_posix() for p in EXAMPLE.rglob("*") if p.is_file() and p.suffix in (".json", ".obj")
+    )
     assert written == committed
     for rel in written:
         assert (tmp_path / rel).read_bytes() == (EXAMPLE / rel).read_bytes(), rel

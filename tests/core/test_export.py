@@ -1,5 +1,6 @@
 """FE model, FEBio / CalculiX / VTU exporters: files read back by readers written here, and a
 real CalculiX solve checked against the analytic sag of a column hanging under its own weight."""
+
 import base64
 import json
 import os
@@ -29,8 +30,19 @@ def box_tets(shape, size, origin=(0.0, 0.0, 0.0)):
     axes = [np.linspace(0.0, s, n + 1) for s, n in zip(size, shape)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) + np.asarray(origin, float)
     idx = np.arange(len(nodes)).reshape(nx + 1, ny + 1, nz + 1)
-    cube = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
-                     idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], -1).reshape(-1, 8)
+    cube = np.stack(
+        [
+            idx[:-1, :-1, :-1],
+            idx[1:, :-1, :-1],
+            idx[1:, 1:, :-1],
+            idx[:-1, 1:, :-1],
+            idx[:-1, :-1, 1:],
+            idx[1:, :-1, 1:],
+            idx[1:, 1:, 1:],
+            idx[:-1, 1:, 1:],
+        ],
+        -1,
+    ).reshape(-1, 8)
     kuhn = [(0, 1, 2, 6), (0, 2, 3, 6), (0, 3, 7, 6), (0, 7, 4, 6), (0, 4, 5, 6), (0, 5, 1, 6)]
     tets = np.concatenate([cube[:, k] for k in kuhn])
     a, b, c, d = (nodes[tets[:, i]] for i in range(4))
@@ -51,11 +63,14 @@ def hanging_model():
     top = np.flatnonzero(np.isclose(mus_n[:, 2], LENGTH))
     tendon = np.flatnonzero(mus_n[:, 2] <= TENDON_LENGTH + 1e-9)
     float_n, float_t = box_tets((2, 2, 2), (10.0, 10.0, 10.0), (60.0, 0.0, 0.0))
-    return FEModel("hanging", [
-        Part("tibia_l", "bone", bone_n, bone_t),
-        Part("soleus_l", "muscle", mus_n, mus_t, {"attachment:tibia_l": top, "tendon": tendon}),
-        Part("floating_l", "muscle", float_n, float_t),
-    ])
+    return FEModel(
+        "hanging",
+        [
+            Part("tibia_l", "bone", bone_n, bone_t),
+            Part("soleus_l", "muscle", mus_n, mus_t, {"attachment:tibia_l": top, "tendon": tendon}),
+            Part("floating_l", "muscle", float_n, float_t),
+        ],
+    )
 
 
 # ---------------------------------------------------------------- independent readers
@@ -137,8 +152,9 @@ def read_vtu(path):
 
 def id_names(field_data, prefix):
     """Names by id from FieldData arrays ``<prefix>:<name>`` = [id] (the .vtu's name tables)."""
-    table = {int(np.asarray(v).ravel()[0]): k.split(":", 1)[1] for k, v in field_data.items()
-             if k.startswith(prefix + ":")}
+    table = {
+        int(np.asarray(v).ravel()[0]): k.split(":", 1)[1] for k, v in field_data.items() if k.startswith(prefix + ":")
+    }
     assert sorted(table) == list(range(len(table))), "ids are not 0..n-1"
     return [table[i] for i in range(len(table))]
 
@@ -147,8 +163,7 @@ def run_ccx(workdir, job):
     if shutil.which("ccx") is None:
         pytest.fail("CalculiX 'ccx' is not on PATH (apt-get install -y calculix-ccx)")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run(["ccx", "-i", job], cwd=workdir, capture_output=True, text=True,
-                          timeout=300, env=env)
+    return subprocess.run(["ccx", "-i", job], cwd=workdir, capture_output=True, text=True, timeout=300, env=env)
 
 
 # ---------------------------------------------------------------- model
@@ -213,13 +228,16 @@ def test_unconstrained_parts_are_found_and_reasons_given():
     # a second, disconnected piece of the same part, with no attached node
     n2 = np.vstack([n, n + [30.0, 0, 0]])
     t2 = np.vstack([t, t + len(n)])
-    model = FEModel("m", [
-        bone,
-        Part("held", "muscle", n, t, {"attachment:tibia_l": top}),
-        Part("no_attachment", "muscle", n, t),
-        Part("collinear", "muscle", n, t, {"attachment:tibia_l": edge}),
-        Part("two_pieces", "muscle", n2, t2, {"attachment:tibia_l": top}),
-    ])
+    model = FEModel(
+        "m",
+        [
+            bone,
+            Part("held", "muscle", n, t, {"attachment:tibia_l": top}),
+            Part("no_attachment", "muscle", n, t),
+            Part("collinear", "muscle", n, t, {"attachment:tibia_l": edge}),
+            Part("two_pieces", "muscle", n2, t2, {"attachment:tibia_l": top}),
+        ],
+    )
     problems = model.constraint_problems()
     assert set(problems) == {"no_attachment", "collinear", "two_pieces"}
     assert "no attachment" in problems["no_attachment"]
@@ -256,7 +274,7 @@ def test_calculix_solves_the_hanging_column(tmp_path, solver):
     # sag of a column hanging under its own weight: rho g L^2 / (2 E), the stiff tendon at
     # the bottom carrying its share without stretching
     m = MATERIALS["muscle"]
-    expected = m.density * GRAVITY_MM_S2 * (LENGTH ** 2 - TENDON_LENGTH ** 2) / (2 * m.E)
+    expected = m.density * GRAVITY_MM_S2 * (LENGTH**2 - TENDON_LENGTH**2) / (2 * m.E)
     assert -u[:, 2].min() == pytest.approx(expected, rel=0.15)
     assert u[:, 2].max() <= 1e-9  # everything moves down, along gravity
 
@@ -348,12 +366,20 @@ def test_feb_is_well_formed_and_every_reference_resolves(tmp_path):
     bone2 = Part("calcaneus_l", "bone", *box_tets((1, 1, 1), (20.0, 20.0, 5.0), (0.0, 0.0, -10.0)))
     soleus = model.get("soleus_l")
     bottom = np.flatnonzero(np.isclose(soleus.nodes[:, 2], 0.0))
-    low_corner = np.flatnonzero((soleus.nodes[:, 2] <= 0.0) | (np.isclose(soleus.nodes[:, 2], 5.0)
-                                                               & np.isclose(soleus.nodes[:, 0], 5.0)))
+    low_corner = np.flatnonzero(
+        (soleus.nodes[:, 2] <= 0.0) | (np.isclose(soleus.nodes[:, 2], 5.0) & np.isclose(soleus.nodes[:, 0], 5.0))
+    )
     soleus.node_sets["attachment:calcaneus_l"] = bottom
     soleus.node_sets["attachment:tibia_l"] = np.union1d(soleus.node_sets["attachment:tibia_l"], low_corner[:3])
-    model = FEModel(model.name, [model.parts[0], bone2, Part(soleus.name, soleus.role, soleus.nodes, soleus.tets,
-                                                             soleus.node_sets), model.parts[2]])
+    model = FEModel(
+        model.name,
+        [
+            model.parts[0],
+            bone2,
+            Part(soleus.name, soleus.role, soleus.nodes, soleus.tets, soleus.node_sets),
+            model.parts[2],
+        ],
+    )
     result = write_feb(tmp_path / "m.feb", model)
     root = ET.parse(tmp_path / "m.feb").getroot()
     assert root.tag == "febio_spec" and root.get("version") == "4.0"
@@ -400,8 +426,9 @@ def test_feb_is_well_formed_and_every_reference_resolves(tmp_path):
 
     node_sets = {s.get("name"): _ids(s.text) for s in mesh.findall("NodeSet")}
     assert all(1 <= i <= len(node_ids) for ids in node_sets.values() for i in ids)
-    assert len(node_sets["soleus_l_attach_calcaneus_l"]) == result.parts["soleus_l"]["node_sets"][
-        "attachment:calcaneus_l"]
+    assert (
+        len(node_sets["soleus_l_attach_calcaneus_l"]) == result.parts["soleus_l"]["node_sets"]["attachment:calcaneus_l"]
+    )
     bound = []
     for bc in root.findall("Boundary/bc"):
         assert bc.get("type") == "rigid" and bc.get("node_set") in node_sets

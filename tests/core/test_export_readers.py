@@ -1,5 +1,6 @@
 """The export files read by tools Sinew did not write: meshio (.vtu, .inp) and VTK (.vtu), and
 ccx for both .inp flavours. Skipped with the reason when meshio or vtk is not installed."""
+
 import numpy as np
 import pytest
 
@@ -20,6 +21,7 @@ def _meshio():
 def _vtk_reader(path):
     pytest.importorskip("vtkmodules", reason="vtk not installed (pip install vtk==9.7.1)")
     from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridReader
+
     reader = vtkXMLUnstructuredGridReader()
     reader.SetFileName(str(path))
     reader.Update()
@@ -69,6 +71,7 @@ def test_vtk_reads_the_vtu_with_every_array_and_the_names(vtu):
     model, result, path, own = vtu
     grid = _vtk_reader(path)
     from vtkmodules.util.numpy_support import vtk_to_numpy
+
     assert grid.GetNumberOfCells() == result.elements and grid.GetNumberOfPoints() == result.nodes
     assert {grid.GetCellType(k) for k in range(grid.GetNumberOfCells())} == {10}
     assert np.array_equal(vtk_to_numpy(grid.GetPoints().GetData()), own["Points"]["Points"])
@@ -85,8 +88,7 @@ def test_vtk_reads_the_vtu_with_every_array_and_the_names(vtu):
         assert np.array_equal(values, own["PointData"][name]) and values.sum() > 0
     assert id_names(field, "object_id") == [p.name for p in model.parts]
     roles = id_names(field, "role_id")
-    assert [roles[r] for r in np.unique(cell["role_id"])] == sorted({p.role for p in model.parts},
-                                                                    key=roles.index)
+    assert [roles[r] for r in np.unique(cell["role_id"])] == sorted({p.role for p in model.parts}, key=roles.index)
 
 
 @pytest.mark.parametrize("flavour", ["calculix", "abaqus"])
@@ -170,6 +172,7 @@ def test_meshio_and_vtk_read_the_phantom_exports_with_sinews_node_sets(tmp_path,
     mesh = meshio.read(tmp_path / "p.vtu")
     grid = _vtk_reader(tmp_path / "p.vtu")
     from vtkmodules.util.numpy_support import vtk_to_numpy
+
     vtk_object_id = vtk_to_numpy(grid.GetCellData().GetArray("object_id"))
     assert np.array_equal(vtk_object_id, mesh.cell_data["object_id"][0])
     names = id_names(mesh.field_data, "object_id")
@@ -195,8 +198,16 @@ def test_meshio_and_vtk_read_the_phantom_exports_with_sinews_node_sets(tmp_path,
                 got = inp.points[inp.point_sets[name]]
                 assert np.allclose(_sorted_rows(got), _sorted_rows(part.nodes[ids])), name
     bones = np.vstack([p.nodes for p in parts if p.role == "bone"])
-    attached = [p.nodes[np.unique(np.concatenate([ids for k, ids in p.node_sets.items()
-                                                  if k.startswith("attachment:")] or [[]]).astype(int))]
-                for p in parts if p.role != "bone"]
+    attached = [
+        p.nodes[
+            np.unique(
+                np.concatenate([ids for k, ids in p.node_sets.items() if k.startswith("attachment:")] or [[]]).astype(
+                    int
+                )
+            )
+        ]
+        for p in parts
+        if p.role != "bone"
+    ]
     expected = np.vstack([bones, *attached])
     assert np.allclose(_sorted_rows(inp.points[inp.point_sets["FIXED"]]), _sorted_rows(expected))

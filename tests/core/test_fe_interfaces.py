@@ -8,6 +8,7 @@ built to have each case, checked by the solvers (ccx, FEBio) against the analyti
 
 Step 2 moves the calcaneus 2 mm down: the first column (E along its fibres = muscle E + fibre
 modulus) pulls on it with E A d / L, L the muscle part above the stiff tendon."""
+
 import re
 import subprocess
 from pathlib import Path
@@ -26,7 +27,7 @@ from tests.ccx import read_frd_displacements
 from tests.core.test_export import box_tets, run_ccx
 
 FEBIO = Path(__file__).resolve().parents[2].parent / "shared" / "tools" / "febio" / "bin" / "febio4"
-MUSCLE_LENGTH = 95.0   # the first column's muscle above its 10 mm tendon
+MUSCLE_LENGTH = 95.0  # the first column's muscle above its 10 mm tendon
 AREA = 100.0
 STEP_MM = 2.0
 
@@ -38,14 +39,28 @@ def columns(bottom_nodes=None, top2=None):
     m2_n, m2_t = box_tets((3, 3, 20), (10.0, 10.0, 100.0), (11.0, 0.0, 0.0))
     c_n, c_t = box_tets((3, 3, 1), (10.0, 10.0, 3.0), (11.0, 0.0, -4.0))
     bottom = np.flatnonzero(np.isclose(m1_n[:, 2], -5.0))
-    return FEModel("columns", [
-        Part("tibia", "bone", a_n, a_t), Part("calcaneus", "bone", b_n, b_t),
-        Part("m1", "muscle", m1_n, m1_t, {"attachment:tibia": np.flatnonzero(np.isclose(m1_n[:, 2], 100.0)),
-                                          "attachment:calcaneus": bottom[:bottom_nodes],
-                                          "tendon": np.flatnonzero(m1_n[:, 2] <= 5.0 + 1e-9)}),
-        Part("m2", "muscle", m2_n, m2_t,
-             {"attachment:tibia": np.flatnonzero(np.isclose(m2_n[:, 2], 100.0))[:top2]}),
-        Part("cart", "cartilage", c_n, c_t)])
+    return FEModel(
+        "columns",
+        [
+            Part("tibia", "bone", a_n, a_t),
+            Part("calcaneus", "bone", b_n, b_t),
+            Part(
+                "m1",
+                "muscle",
+                m1_n,
+                m1_t,
+                {
+                    "attachment:tibia": np.flatnonzero(np.isclose(m1_n[:, 2], 100.0)),
+                    "attachment:calcaneus": bottom[:bottom_nodes],
+                    "tendon": np.flatnonzero(m1_n[:, 2] <= 5.0 + 1e-9),
+                },
+            ),
+            Part(
+                "m2", "muscle", m2_n, m2_t, {"attachment:tibia": np.flatnonzero(np.isclose(m2_n[:, 2], 100.0))[:top2]}
+            ),
+            Part("cart", "cartilage", c_n, c_t),
+        ],
+    )
 
 
 def configured(**params):
@@ -101,7 +116,8 @@ def test_a_generated_tendon_binds_its_whole_end_cap_and_weak_attachments_warn():
     assert cap == {"nodes": 16, "nodes_in_hull": 3}  # the 4 x 4 nodes of the column's bottom face
     assert record["attachments"]["m2"]["tibia"]["nodes"] == 3
     assert [w for w in warnings if "attachment" in w] == [
-        "m2: its attachment to tibia binds only 3 tet nodes (fewer than attachment_min_nodes = 10): a weak hold"]
+        "m2: its attachment to tibia binds only 3 tet nodes (fewer than attachment_min_nodes = 10): a weak hold"
+    ]
 
 
 def _ccx_forces(dat):
@@ -110,7 +126,7 @@ def _ccx_forces(dat):
     for i, line in enumerate(lines):
         m = re.search(r"total force .* time\s+(\S+)", line)
         if m:
-            row = next(r for r in lines[i + 1:] if r.strip())
+            row = next(r for r in lines[i + 1 :] if r.strip())
             out[float(m.group(1))] = np.array([float(x) for x in row.split()])
     return out
 
@@ -118,16 +134,18 @@ def _ccx_forces(dat):
 @pytest.fixture(scope="module")
 def ccx_runs(tmp_path_factory):
     out = {}
-    for tag, params, flavour in (("fibres", {}, "calculix"), ("abaqus", {}, "abaqus"),
-                                 ("isotropic", {"muscle_material": "neo-Hookean"}, "calculix")):
+    for tag, params, flavour in (
+        ("fibres", {}, "calculix"),
+        ("abaqus", {}, "abaqus"),
+        ("isotropic", {"muscle_material": "neo-Hookean"}, "calculix"),
+    ):
         work = tmp_path_factory.mktemp(tag)
         model = columns()
         configure(model, validated(params))
         result = write_inp(work / "job.inp", model, flavour=flavour)
         proc = run_ccx(work, "job")
         assert proc.returncode == 0 and "*ERROR" not in proc.stdout, proc.stdout[-2000:]
-        out[tag] = (model, result, _ccx_forces(work / "job.dat"), read_frd_displacements(work / "job.frd"),
-                    proc.stdout)
+        out[tag] = (model, result, _ccx_forces(work / "job.dat"), read_frd_displacements(work / "job.frd"), proc.stdout)
     return out
 
 
@@ -179,8 +197,9 @@ def test_febio_solves_both_steps_with_interfaces_and_fibres(tmp_path, ccx_runs):
     text = (tmp_path / "job.feb").read_text()
     assert text.count('type="sliding-elastic"') == 3 and text.count('type="tied-facet-on-facet"') == 1
     assert 'ElementData type="mat_axis" elem_set="m1"' in text
-    proc = subprocess.run([str(FEBIO), "-i", "job.feb", "-silent"], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [str(FEBIO), "-i", "job.feb", "-silent"], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     log = (tmp_path / "job.log").read_text(errors="replace")
     assert "N O R M A L   T E R M I N A T I O N" in log, (proc.stdout + log)[-3000:]
     ids = {m.group(2): int(m.group(1)) for m in re.finditer(r'<material id="(\d+)" name="([^"]+)"', text)}

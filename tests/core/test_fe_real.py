@@ -19,8 +19,14 @@ from tests.fe_pipeline import SCENES, build
 pytestmark = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
 #: coarse enough for FEBio's skyline solver; 300 smoothing iterations (the shape, not the noise, is
 #: what the FE model needs here)
-COARSE = {"muscle_facet_size": 15.0, "muscle_facet_distance": 2.0, "muscle_cell_size": 12.0,
-          "bone_facet_size": 25.0, "bone_facet_distance": 3.0, "smooth_iterations": 300}
+COARSE = {
+    "muscle_facet_size": 15.0,
+    "muscle_facet_distance": 2.0,
+    "muscle_cell_size": 12.0,
+    "bone_facet_size": 25.0,
+    "bone_facet_distance": 3.0,
+    "smooth_iterations": 300,
+}
 
 
 @pytest.fixture(scope="module", params=["vhf_lower_leg_l", "vhf_knee_l"])
@@ -29,8 +35,11 @@ def scene(request, tmp_path_factory):
     assert manifest.exists(), "the real data in ../shared/data are missing"
     model, record, warnings, params = build(manifest, COARSE)
     out = tmp_path_factory.mktemp(request.param)
-    files = {"feb": write_feb(out / "model.feb", model), "inp": write_inp(out / "model.inp", model),
-             "vtu": write_vtu(out / "model.vtu", model)}
+    files = {
+        "feb": write_feb(out / "model.feb", model),
+        "inp": write_inp(out / "model.inp", model),
+        "vtu": write_vtu(out / "model.vtu", model),
+    }
     return request.param, model, record, warnings, params, out, files
 
 
@@ -42,7 +51,7 @@ def test_every_neighbouring_pair_within_the_distance_has_an_interface(scene):
     # brute force: the smallest centroid-to-triangle distance between the two boundaries
     missing = []
     for i, a in enumerate(model.parts):
-        for b in model.parts[i + 1:]:
+        for b in model.parts[i + 1 :]:
             if a.role == "bone" and b.role == "bone":
                 continue
             ba, bb = bounds[a.name], bounds[b.name]
@@ -102,6 +111,7 @@ def test_meshio_and_vtk_read_the_fibres(scene):
     pytest.importorskip("vtkmodules", reason="vtk not installed")
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridReader
+
     reader = vtkXMLUnstructuredGridReader()
     reader.SetFileName(str(out / "model.vtu"))
     reader.Update()
@@ -127,15 +137,20 @@ def test_calculix_solves_the_knee_in_both_steps_with_contact_and_ties(scene):
     bone, displacement = model.bone_step
     disp = read_frd_displacements(out / "model.frd")
     written = list(files["inp"].parts)  # in the file's order
-    start = {n: 1 + sum(files["inp"].parts[m]["nodes"] for m in written[:written.index(n)]) for n in written}
+    start = {n: 1 + sum(files["inp"].parts[m]["nodes"] for m in written[: written.index(n)]) for n in written}
 
     def moved(part):
         return np.array([disp[k] for k in range(start[part], start[part] + files["inp"].parts[part]["nodes"])])
 
     assert np.allclose(moved(bone), displacement, atol=1e-9)  # step 2 moved the bone as prescribed
-    tied_only = [p.name for p in model.parts if p.soft and not p.attachments and p.name in written
-                 and {f.secondary.part for f in model.interfaces if f.kind == "tied" and f.primary.part == p.name}
-                 == {bone}]
+    tied_only = [
+        p.name
+        for p in model.parts
+        if p.soft
+        and not p.attachments
+        and p.name in written
+        and {f.secondary.part for f in model.interfaces if f.kind == "tied" and f.primary.part == p.name} == {bone}
+    ]
     assert tied_only == ["ligament_lcl_l"]
     assert moved("ligament_lcl_l").mean(axis=0) == pytest.approx(displacement, abs=0.1)
     assert np.isfinite(np.array(list(disp.values()))).all()

@@ -5,6 +5,7 @@ worker process must contain (native crash, timeout) and a 2M-triangle smoothing 
 
 Small meshes and few, derandomized examples keep this under a minute.
 """
+
 import os
 from pathlib import Path
 
@@ -18,12 +19,18 @@ from bad_inputs import icosphere
 from core import hulls, overlaps, self_intersections, smooth, tendons, tetmesh, workers  # noqa: E402
 from core.errors import SinewError  # noqa: E402
 
-FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 FEW = settings(FUZZ, max_examples=15)
 
 
 # --- independent checks --------------------------------------------------------------------
+
 
 def closed_and_oriented(faces):
     """Every undirected edge used exactly twice, once each way (no shared code with core.mesh)."""
@@ -42,11 +49,12 @@ def enclosed_volume(v, f):
 
 # --- random meshes -------------------------------------------------------------------------
 
+
 @st.composite
 def closed_meshes(draw, max_subdivisions=2):
     """A perturbed icosphere: smooth bumps up to 3D noise large enough to fold it over itself."""
     v, f = icosphere(radius=draw(st.floats(2.0, 30.0)), subdivisions=draw(st.integers(0, max_subdivisions)))
-    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     edge = np.linalg.norm(v[f[0, 0]] - v[f[0, 1]])
     noise = draw(st.sampled_from([0.0, 0.1, 0.4, 1.5]))
     v = v + noise * edge * rng.normal(size=v.shape)
@@ -113,14 +121,22 @@ def _only_slivers(v, f, rng):
 
 
 # repairable defects several times over, input errors (rejected by validation) once
-MUTATIONS = 3 * [_drop_faces, _flip_faces, _invert, _duplicate_faces, _fin, _loose_vertices, _second_shell,
-                 _collapse] + [_non_finite, _bad_index, _only_slivers]
+MUTATIONS = 3 * [
+    _drop_faces,
+    _flip_faces,
+    _invert,
+    _duplicate_faces,
+    _fin,
+    _loose_vertices,
+    _second_shell,
+    _collapse,
+] + [_non_finite, _bad_index, _only_slivers]
 
 
 @st.composite
 def broken_meshes(draw, max_subdivisions=2):
     v, f = draw(closed_meshes(max_subdivisions))
-    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     for mutate in draw(st.lists(st.sampled_from(MUTATIONS), min_size=1, max_size=3)):
         v, f = mutate(v, f, rng)
     return v, f
@@ -142,6 +158,7 @@ def run(stage_call):
 
 
 # --- the stages ----------------------------------------------------------------------------
+
 
 @FUZZ
 @given(any_meshes, st.integers(0, 30))
@@ -171,10 +188,14 @@ def test_self_intersections(mesh):
 @given(any_meshes, any_meshes, st.sampled_from(["muscle", "bone"]), st.floats(0.0, 3.0))
 def test_overlaps(mesh_a, mesh_b, role_b, offset):
     (va, fa), (vb, fb) = mesh_a, mesh_b
-    vb = np.asarray(vb) - np.nanmean(np.where(np.isfinite(vb), vb, np.nan), axis=0) \
-        + np.nanmean(np.where(np.isfinite(va), va, np.nan), axis=0)  # make them meet
-    out = run(lambda: overlaps.remove_overlaps({"a": (va, fa), "b": (vb, fb)}, {"a": "muscle", "b": role_b},
-                                               offset=offset))
+    vb = (
+        np.asarray(vb)
+        - np.nanmean(np.where(np.isfinite(vb), vb, np.nan), axis=0)
+        + np.nanmean(np.where(np.isfinite(va), va, np.nan), axis=0)
+    )  # make them meet
+    out = run(
+        lambda: overlaps.remove_overlaps({"a": (va, fa), "b": (vb, fb)}, {"a": "muscle", "b": role_b}, offset=offset)
+    )
     if out is not None:
         surfaces, result = out
         for name, state in result.objects.items():
@@ -206,8 +227,11 @@ def test_tendons(mesh, below, theta):
     v, f = mesh
     finite = np.asarray(v)[np.isfinite(v).all(axis=1)]
     foot = (finite[:, 2].min() if len(finite) else 0.0) + below
-    out = run(lambda: tendons.generate_tendon(v, f, foot_top_height=foot, superior=(0, 0, 1), theta_deg=theta,
-                                              smooth_iterations=5))
+    out = run(
+        lambda: tendons.generate_tendon(
+            v, f, foot_top_height=foot, superior=(0, 0, 1), theta_deg=theta, smooth_iterations=5
+        )
+    )
     if out is not None:
         new_v, new_f, result = out
         assert closed_and_oriented(new_f) and np.isfinite(new_v).all()
@@ -219,16 +243,24 @@ TINY = tetmesh.Sizing(facet_size=4.0, facet_distance=0.5, cell_radius_edge=2.0, 
 
 
 @FEW
-@given(st.one_of(closed_meshes(max_subdivisions=1), closed_meshes(max_subdivisions=1),
-                 broken_meshes(max_subdivisions=1)))
-@pytest.mark.parametrize("backend", [
-    pytest.param("gmsh", marks=pytest.mark.skipif(tetmesh.gmsh_unavailable() is not None, reason="gmsh unavailable")),
-    pytest.param("cgal", marks=pytest.mark.skipif(not tetmesh.cgal_available(), reason="cgal not installed"))])
+@given(
+    st.one_of(closed_meshes(max_subdivisions=1), closed_meshes(max_subdivisions=1), broken_meshes(max_subdivisions=1))
+)
+@pytest.mark.parametrize(
+    "backend",
+    [
+        pytest.param(
+            "gmsh", marks=pytest.mark.skipif(tetmesh.gmsh_unavailable() is not None, reason="gmsh unavailable")
+        ),
+        pytest.param("cgal", marks=pytest.mark.skipif(not tetmesh.cgal_available(), reason="cgal not installed")),
+    ],
+)
 def test_tetmesh_clean_surface_backends(backend, mesh):
     v, f = mesh
     scale = np.ptp(np.asarray(v)[np.isfinite(v).all(axis=1)], axis=0).max(initial=1.0) / 20.0
-    sizing = tetmesh.Sizing(facet_size=4.0 * scale, facet_distance=0.5 * scale, cell_radius_edge=2.0,
-                            cell_size=4.0 * scale)
+    sizing = tetmesh.Sizing(
+        facet_size=4.0 * scale, facet_distance=0.5 * scale, cell_radius_edge=2.0, cell_size=4.0 * scale
+    )
     out = run(lambda: tetmesh.tetrahedralize(v, f, sizing=sizing, backend=backend))
     if out is not None:
         nodes, tets, result = out
@@ -249,16 +281,21 @@ def test_tetmesh_meshes_every_shell():
     centroid = nodes[tets].mean(axis=1)
     assert (centroid[:, 1] > 0).sum() > 10 and (centroid[:, 1] < 0).sum() > 10
     assert not (np.linalg.norm(centroid - (0, -15, 0), axis=1) < 2.5).any()  # the cavity stays empty
-    exact = 4 / 3 * np.pi * (8 ** 3 + 5 ** 3 - 3 ** 3)
+    exact = 4 / 3 * np.pi * (8**3 + 5**3 - 3**3)
     assert 0.8 * exact < result.volume_mm3 < exact
 
 
 # --- faults in the worker process ----------------------------------------------------------
 
+
 def test_native_crash_in_worker_is_a_sinew_error():
     import faulthandler
-    with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: worker process crashed \(SIGSEGV: "
-                                         r"segmentation fault.*\) while running faulthandler._sigsegv"):
+
+    with pytest.raises(
+        SinewError,
+        match=r"object 'm', stage tetmesh: worker process crashed \(SIGSEGV: "
+        r"segmentation fault.*\) while running faulthandler._sigsegv",
+    ):
         workers.call_in_subprocess(faulthandler._sigsegv, stage="tetmesh", name="m")
     with pytest.raises(SinewError, match=r"object 'm', stage smooth: worker process crashed \(SIGABRT"):
         workers.call_in_subprocess(os.abort, stage="smooth", name="m")
@@ -266,11 +303,21 @@ def test_native_crash_in_worker_is_a_sinew_error():
 
 def test_mesher_timeout_kills_the_worker():
     v, f = icosphere(10.0, 3)
-    with pytest.raises(SinewError, match=r"object 'slow', stage tetmesh: stopped after 0.5 s while "
-                                         r"tetrahedralizing 1280 triangles \(backend tetwild\): the time limit per "
-                                         r"object \(parameter worker_time_limit\)"):
-        tetmesh.tetrahedralize_in_subprocess(v, f, sizing=tetmesh.MUSCLE_SIZING, backend="tetwild", name="slow",
-                                             tetwild_options={"edge_length_abs": 0.2}, timeout=0.5)
+    with pytest.raises(
+        SinewError,
+        match=r"object 'slow', stage tetmesh: stopped after 0.5 s while "
+        r"tetrahedralizing 1280 triangles \(backend tetwild\): the time limit per "
+        r"object \(parameter worker_time_limit\)",
+    ):
+        tetmesh.tetrahedralize_in_subprocess(
+            v,
+            f,
+            sizing=tetmesh.MUSCLE_SIZING,
+            backend="tetwild",
+            name="slow",
+            tetwild_options={"edge_length_abs": 0.2},
+            timeout=0.5,
+        )
     children = [int(p) for p in os.listdir("/proc") if p.isdigit() and _parent(p) == os.getpid()]
     assert not [c for c in children if b"sinew_worker_" in Path(f"/proc/{c}/cmdline").read_bytes()]
 
@@ -287,18 +334,21 @@ def test_mesher_error_in_worker_is_a_sinew_error():
     with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: gmsh needs a clean closed surface"):
         tetmesh.tetrahedralize_in_subprocess(v, f[1:], sizing=TINY, backend="gmsh", name="m")
     with pytest.raises(SinewError, match=r"object 'm', stage tetmesh: unknown tetwild option"):
-        tetmesh.tetrahedralize_in_subprocess(v, f, sizing=TINY, backend="tetwild", name="m",
-                                             tetwild_options={"no_such_option": 1})
+        tetmesh.tetrahedralize_in_subprocess(
+            v, f, sizing=TINY, backend="tetwild", name="m", tetwild_options={"no_such_option": 1}
+        )
 
 
 # --- a huge mesh -----------------------------------------------------------------------------
+
 
 def torus(n_major, n_minor, major=200.0, minor=60.0):
     """Closed torus of ``2 * n_major * n_minor`` triangles, built without Python loops."""
     i, j = np.meshgrid(np.arange(n_major), np.arange(n_minor), indexing="ij")
     a, b = 2 * np.pi * i / n_major, 2 * np.pi * j / n_minor
-    v = np.stack([(major + minor * np.cos(b)) * np.cos(a), (major + minor * np.cos(b)) * np.sin(a),
-                  minor * np.sin(b)], axis=-1).reshape(-1, 3)
+    v = np.stack(
+        [(major + minor * np.cos(b)) * np.cos(a), (major + minor * np.cos(b)) * np.sin(a), minor * np.sin(b)], axis=-1
+    ).reshape(-1, 3)
     k = (i * n_minor + j).ravel()
     right = (((i + 1) % n_major) * n_minor + j).ravel()
     up = (i * n_minor + (j + 1) % n_minor).ravel()
@@ -309,6 +359,7 @@ def torus(n_major, n_minor, major=200.0, minor=60.0):
 def test_two_million_triangles_smooth_in_bounded_memory():
     import time
     import tracemalloc
+
     v, f = torus(1000, 1000)
     assert len(f) == 2_000_000
     tracemalloc.start()  # numpy reports its buffers to tracemalloc
@@ -320,7 +371,7 @@ def test_two_million_triangles_smooth_in_bounded_memory():
     finally:
         tracemalloc.stop()
     assert result.vertices == 1_000_000 and result.faces == 2_000_000  # the record tells the size...
-    assert 0 < result.seconds <= seconds                                # ... and the time it took
+    assert 0 < result.seconds <= seconds  # ... and the time it took
     assert abs(result.volume_change_percent) < 0.1
     # the peak grows by well under a gigabyte: ~14x the input arrays (vertices 24 MB, faces 48 MB)
     assert grown < 1.0e9, f"peak memory grew by {grown / 1e6:.0f} MB"

@@ -1,6 +1,7 @@
 """The hostile-input corpus (tests/hostile_inputs.py, issue 17) through core: every bad manifest,
 surface and parameter file gives its one line; names become safe, unique file and solver names;
 the output folder is written all at once and only what a run owns is replaced."""
+
 import json
 import os
 import re
@@ -36,8 +37,7 @@ def test_bad_object_is_one_line_and_the_rest_loads(corpus, case):
 
 
 def test_every_good_object_of_the_corpus_loads(corpus):
-    assert set(corpus.names) == {hostile.GOOD_BONE, hostile.GOOD_MUSCLE, *hostile.NAME_CASES, "off_sphere",
-                                 "far_away"}
+    assert set(corpus.names) == {hostile.GOOD_BONE, hostile.GOOD_MUSCLE, *hostile.NAME_CASES, "off_sphere", "far_away"}
     assert len(corpus.problems) == len(hostile.OBJECT_CASES)
     assert corpus.get(hostile.GOOD_MUSCLE).attachments[0].bone == hostile.GOOD_BONE
     assert len(corpus.get("off_sphere").faces) == 80
@@ -78,6 +78,7 @@ def test_real_scenes_still_load(tmp_path):
 
 
 # --- names ------------------------------------------------------------------------------------
+
 
 def test_output_names_are_safe_unique_and_short():
     names = [*hostile.NAME_CASES, "a\nb", "", "..", "x" * 300 + "y", "SOLEUS", "A_B"]
@@ -121,6 +122,7 @@ def test_control_characters_never_reach_a_line():
 
 # --- the output folder ------------------------------------------------------------------------
 
+
 def _write(folder, files):
     for rel, text in files.items():
         (folder / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -143,7 +145,10 @@ def test_output_folder_appears_at_once_and_nothing_is_left_beside_it(tmp_path):
     out = tmp_path / "out"
     _run(out, {"a.feb": "1", "surfaces/s.ply": "2"})
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [
-        "a.feb", "report.json", "surfaces/s.ply"]
+        "a.feb",
+        "report.json",
+        "surfaces/s.ply",
+    ]
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
     assert (out.stat().st_mode & 0o777) == 0o777 & ~_umask()
 
@@ -180,7 +185,7 @@ def test_report_outputs_never_remove_files_outside_out(tmp_path):
 def test_interrupted_runs_are_named(tmp_path):
     out = tmp_path / "out"
     # killed while its stages ran: a temporary folder of a dead process is left beside --out
-    dead = tmp_path / f".out.sinew-partial-{2 ** 22 + 12345}-abc"
+    dead = tmp_path / f".out.sinew-partial-{2**22 + 12345}-abc"
     dead.mkdir()
     (dead / "half.feb").write_text("x")
     folder = _run(out, {"a.feb": "1"})
@@ -226,19 +231,28 @@ def test_read_only_output_folder_is_refused_before_the_run(tmp_path):
     assert not any(parent.iterdir())
     out = tmp_path / "existing"
     out.mkdir()
-    with hostile.read_only(out), pytest.raises(SinewError, match=r"cannot write .*existing: (Operation not "
-                                                               r"permitted|Permission denied)"):
+    with (
+        hostile.read_only(out),
+        pytest.raises(
+            SinewError,
+            match=r"cannot write .*existing: (Operation not "
+            r"permitted|Permission denied)",
+        ),
+    ):
         OutputFolder(out, force=True).start()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["existing", "ro"]  # its temporary folder is gone
 
 
 def test_surface_readers_never_allocate_what_a_header_claims(tmp_path):
     from core.surface_io import read_surface
+
     sparse = tmp_path / "sparse.ply"
     with open(sparse, "wb") as fh:
-        fh.write(b"ply\nformat binary_little_endian 1.0\nelement vertex 3000000\nproperty float x\n"
-                 b"property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                 b"end_header\n")
+        fh.write(
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3000000\nproperty float x\n"
+            b"property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+            b"end_header\n"
+        )
         fh.truncate(1 << 30)  # a 1 GiB hole: only the 36 MB the header asks for are read
     start = time.perf_counter()
     with pytest.raises(SinewError, match=r"not a triangle mesh \(faces with \[0\] vertices\)"):
@@ -251,7 +265,8 @@ def test_utf8_manifest_with_a_byte_order_mark_loads(tmp_path):
     entries[0]["name"] = "fémur"
     entries[1]["attachments"][0]["bone"] = "fémur"
     path = tmp_path / "m.json"
-    path.write_bytes(b"\xef\xbb\xbf" + json.dumps({"format": "sinew-dataset/1", "objects": entries},
-                                                   ensure_ascii=False).encode())
+    path.write_bytes(
+        b"\xef\xbb\xbf" + json.dumps({"format": "sinew-dataset/1", "objects": entries}, ensure_ascii=False).encode()
+    )
     ds = load_manifest(path)
     assert ds.problems == {} and ds.names == ["fémur", hostile.GOOD_MUSCLE] and ds.name == "m"

@@ -55,7 +55,7 @@ def test_grown_hull_distance_is_grow_on_an_irregular_patch():
     hv0, _ = region_hull(v, np.arange(300), grow=0.0)
     hv, hf = region_hull(v, np.arange(300), grow=grow)
     eq = ConvexHull(hv0).equations  # independent planes of the plain hull (outward unit normals)
-    plane_dist = (hv @ eq[:, :3].T + eq[:, 3]).max(axis=1)        # <= true distance to the hull
+    plane_dist = (hv @ eq[:, :3].T + eq[:, 3]).max(axis=1)  # <= true distance to the hull
     vertex_dist = np.linalg.norm(hv[:, None] - hv0[None], axis=2).min(axis=1)  # >= true distance
     assert vertex_dist.max() <= grow + 1e-9
     assert plane_dist.min() > 0.3 * grow  # every grown vertex is clearly outside the plain hull
@@ -111,20 +111,25 @@ def test_node_sets_on_a_cylinder_tet_mesh_match_an_independent_check():
     g = np.mgrid[-10:10.1:1.25, -10:10.1:1.25, 0:60.1:1.5].reshape(3, -1).T
     nodes = g[np.hypot(g[:, 0], g[:, 1]) <= 10.0]
     ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+
     def ring(z, r=10.0):
         return np.c_[r * np.cos(ang), r * np.sin(ang), np.full(len(ang), z)]
+
     surface = np.concatenate([ring(z) for z in np.arange(0, 60.1, 2.0)])
-    top = np.flatnonzero(surface[:, 2] >= 52)          # attachment: the top 8 mm of the wall
+    top = np.flatnonzero(surface[:, 2] >= 52)  # attachment: the top 8 mm of the wall
     side = np.flatnonzero((surface[:, 2] <= 10) & (surface[:, 0] > 5))  # tendon: a patch low on +x
-    hulls = {"attachment:bone": region_hull(surface, top, grow=0.5),
-             "tendon": [region_hull(surface, side, grow=0.5), region_hull(surface, top, grow=0.5)]}
+    hulls = {
+        "attachment:bone": region_hull(surface, top, grow=0.5),
+        "tendon": [region_hull(surface, side, grow=0.5), region_hull(surface, top, grow=0.5)],
+    }
     sets = node_sets(nodes, hulls)
     att = sets["attachment:bone"]
     assert att.dtype == np.int64 and len(att) > 0
     expected = np.flatnonzero(nodes[:, 2] >= 52 - 0.5 - 1e-9)  # the hull of the wall rings is the full disc slab
     near_edge = np.abs(nodes[:, 2] - 51.5) < 0.3
-    np.testing.assert_array_equal(np.setdiff1d(att, np.flatnonzero(near_edge)),
-                                  np.setdiff1d(expected, np.flatnonzero(near_edge)))
+    np.testing.assert_array_equal(
+        np.setdiff1d(att, np.flatnonzero(near_edge)), np.setdiff1d(expected, np.flatnonzero(near_edge))
+    )
     hv, _ = hulls["attachment:bone"]
     np.testing.assert_array_equal(np.sort(att), np.flatnonzero(inside_by_delaunay(hv, nodes)))
     tendon = sets["tendon"]
@@ -153,6 +158,7 @@ def test_object_hulls_need_the_file_order_vertex_list(phantom):
 
 def test_phantom_soleus_tet_node_sets(phantom):
     from core.tetmesh import MUSCLE_SIZING, tetrahedralize
+
     obj = phantom.get("soleus")
     hulls = object_hulls(obj)
     nodes, _, _ = tetrahedralize(obj.vertices, obj.faces, sizing=MUSCLE_SIZING)
@@ -160,7 +166,7 @@ def test_phantom_soleus_tet_node_sets(phantom):
     for att in obj.attachments:
         got = sets[f"attachment:{att.bone}"]
         assert len(got) > 0
-        (hv, _), = hulls[f"attachment:{att.bone}"]
+        ((hv, _),) = hulls[f"attachment:{att.bone}"]
         np.testing.assert_array_equal(got, np.flatnonzero(inside_by_delaunay(hv, nodes)))
         # attachment vertices were taken above z = 250: their grown hull cannot reach below
         assert nodes[got, 2].min() > obj.vertices[att.vertices, 2].min() - 0.5 - 1e-9

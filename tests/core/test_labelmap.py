@@ -4,6 +4,7 @@ The label map is made from the real lower-leg surfaces (tests/labelmap_data.py):
 1 x 1 x 4 mm on a rotated, mirrored, offset grid, written as .nii.gz and .seg.nrrd; the
 extracted surfaces must land on the originals.
 """
+
 import gzip
 import json
 import struct
@@ -84,17 +85,26 @@ def test_surfaces_land_on_the_originals(scene, extracted):
         top = topology(obj.faces)
         assert top.closed and top.oriented, obj.name
         assert signed_volume(obj.vertices, obj.faces) > 0, obj.name  # outward
-    print("mean / p95 distance to the originals (mm):",
-          {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
+    print("mean / p95 distance to the originals (mm):", {k: (round(m, 2), round(p, 2)) for k, (m, p) in rows.items()})
     assert np.mean([m for m, _ in rows.values()]) < 0.32
 
 
 def test_roles_from_names(scene, extracted):
     assert {o.name: o.role for o in extracted.dataset.objects} == dict(zip(scene.names, scene.roles))
-    assert [guess_role(n) for n in ("femur_left", "hip_right", "Patella", "medial meniscus", "ACL ligament",
-                                    "Achilles tendon", "femoral_cartilage", "vastus_lateralis",
-                                    "os_coxae")] == \
-        ["bone", "bone", "bone", "cartilage", "ligament", "tendon", "cartilage", "muscle", "bone"]
+    assert [
+        guess_role(n)
+        for n in (
+            "femur_left",
+            "hip_right",
+            "Patella",
+            "medial meniscus",
+            "ACL ligament",
+            "Achilles tendon",
+            "femoral_cartilage",
+            "vastus_lateralis",
+            "os_coxae",
+        )
+    ] == ["bone", "bone", "bone", "cartilage", "ligament", "tendon", "cartilage", "muscle", "bone"]
 
 
 def test_attachments_cover_the_manifests(scene, extracted):
@@ -165,16 +175,24 @@ def test_manifest_written_and_rerun(extracted, tmp_path):
     assert again.names == extracted.dataset.names and not again.problems
     for a, b in zip(again.objects, extracted.dataset.objects):
         assert np.allclose(a.vertices, b.vertices, atol=1e-4) and np.array_equal(a.faces, b.faces)
-        assert [(x.bone, x.vertices.tolist()) for x in a.attachments] == \
-            [(x.bone, x.vertices.tolist()) for x in b.attachments]
+        assert [(x.bone, x.vertices.tolist()) for x in a.attachments] == [
+            (x.bone, x.vertices.tolist()) for x in b.attachments
+        ]
         assert a.missing_tendon == b.missing_tendon
 
 
 def test_manifest_pointing_at_a_labelmap(nifti_source, tmp_path):
     manifest = tmp_path / "m.json"
-    manifest.write_text(json.dumps({"format": "sinew-dataset/1", "name": "leg_from_volume",
-                                    "labelmap": str(nifti_source), "label_table": str(nifti_source.with_suffix("")
-                                                                                      .with_suffix(".json"))}))
+    manifest.write_text(
+        json.dumps(
+            {
+                "format": "sinew-dataset/1",
+                "name": "leg_from_volume",
+                "labelmap": str(nifti_source),
+                "label_table": str(nifti_source.with_suffix("").with_suffix(".json")),
+            }
+        )
+    )
     ds = load_manifest(manifest)
     assert ds.name == "leg_from_volume" and len(ds.objects) == 11 and ds.labelmap is not None
     manifest.write_text(json.dumps({"format": "sinew-dataset/1", "labelmap": str(nifti_source), "objects": []}))
@@ -183,6 +201,7 @@ def test_manifest_pointing_at_a_labelmap(nifti_source, tmp_path):
 
 
 # ------------------------------------------------------------------------------ bad input
+
 
 def _small(tmp_path, data, affine=None, table=None):
     affine = np.diag([1.0, 1.0, 2.0, 1.0]) if affine is None else affine
@@ -210,10 +229,20 @@ def test_label_without_voxels_and_unknown_value(tmp_path):
     assert all("\n" not in p for p in problems.values())
 
 
-@pytest.mark.parametrize("case, message", [
-    ("float", "non-integer values"), ("4d", "4-D volume"), ("header", "missing NIfTI-1 header"),
-    ("short", "cut short"), ("singular", "singular"), ("magic", "NIfTI-1 magic"), ("gzip", "gzip"),
-    ("nrrd_header", "NRRD header"), ("nrrd_space", "space directions")])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("float", "non-integer values"),
+        ("4d", "4-D volume"),
+        ("header", "missing NIfTI-1 header"),
+        ("short", "cut short"),
+        ("singular", "singular"),
+        ("magic", "NIfTI-1 magic"),
+        ("gzip", "gzip"),
+        ("nrrd_header", "NRRD header"),
+        ("nrrd_space", "space directions"),
+    ],
+)
 def test_bad_volumes_are_one_line(tmp_path, case, message):
     path = tmp_path / ("v.nrrd" if case.startswith("nrrd") else "v.nii")
     if case == "float":

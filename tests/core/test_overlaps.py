@@ -3,6 +3,7 @@
 Volumes are re-measured here with manifold3d on the returned arrays, and gaps with plain
 distances, independently of the stage's own bookkeeping.
 """
+
 import json
 from pathlib import Path
 
@@ -29,8 +30,9 @@ def box(lo, hi):
 
 
 def solid(v, f):
-    return m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64),
-                                 tri_verts=np.ascontiguousarray(f, np.uint32)))
+    return m3.Manifold(
+        m3.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64), tri_verts=np.ascontiguousarray(f, np.uint32))
+    )
 
 
 def overlap_volume(a, b):
@@ -38,8 +40,14 @@ def overlap_volume(a, b):
 
 
 def test_processing_order_soft_tissue_first_bones_last():
-    objects = [("femur", "bone", 500.0), ("vl", "muscle", 300.0), ("acl", "ligament", 5.0),
-               ("patella", "bone", 50.0), ("vm", "muscle", 400.0), ("cart", "cartilage", 20.0)]
+    objects = [
+        ("femur", "bone", 500.0),
+        ("vl", "muscle", 300.0),
+        ("acl", "ligament", 5.0),
+        ("patella", "bone", 50.0),
+        ("vm", "muscle", 400.0),
+        ("cart", "cartilage", 20.0),
+    ]
     assert processing_order(objects) == ["vm", "vl", "cart", "acl", "femur", "patella"]
 
 
@@ -53,8 +61,8 @@ def test_raw_offset_moves_along_normals():
 def test_spheres_and_bone():
     big = sphere([0, 0, 0], 10.0)
     small = sphere([12, 0, 0], 5.0)
-    bone = box([-4, -4, -30], [4, 4, -6])           # pokes into the big sphere from below
-    far = sphere([200, 0, 0], 3.0)                  # touches nothing
+    bone = box([-4, -4, -30], [4, 4, -6])  # pokes into the big sphere from below
+    far = sphere([200, 0, 0], 3.0)  # touches nothing
     surfaces = {"bone": bone, "small": small, "far": far, "big": big}
     roles = {"bone": "bone", "small": "muscle", "far": "muscle", "big": "muscle"}
     new, res = remove_overlaps(surfaces, roles, offset=1.0)
@@ -109,8 +117,7 @@ def test_object_cut_in_two_keeps_both_pieces():
 def test_small_pieces_are_dropped_and_counted():
     bar = box([-30, -3, -3], [30, 3, 3])
     slab = box([-26, -10, -10], [-22, 10, 10])  # leaves a ~3 mm end piece (~100 mm3)
-    new, res = remove_overlaps({"bar": bar, "slab": slab}, {"bar": "muscle", "slab": "bone"},
-                               min_piece_volume=200.0)
+    new, res = remove_overlaps({"bar": bar, "slab": slab}, {"bar": "muscle", "slab": "bone"}, min_piece_volume=200.0)
     rec = res.objects["bar"]
     assert rec.status == "cut" and rec.pieces == 1 and rec.dropped_pieces == 1
     assert 50 < rec.dropped_volume_mm3 < 200
@@ -122,8 +129,7 @@ def test_mesh_with_a_hole_falls_back_or_fails_clearly():
     holed_v, holed_f = sphere([0, 0, 0], 10.0)
     holed_f = holed_f[1:]  # manifold3d rejects an open surface
     bone = sphere([10, 0, 0], 4.0)
-    new, res = remove_overlaps({"muscle": (holed_v, holed_f), "bone": bone},
-                               {"muscle": "muscle", "bone": "bone"})
+    new, res = remove_overlaps({"muscle": (holed_v, holed_f), "bone": bone}, {"muscle": "muscle", "bone": "bone"})
     (pair,) = res.pairs
     assert pair.method in ("region_growing", "failed")
     assert pair.volume_before_mm3 is None  # not measurable: manifold3d rejects the muscle
@@ -140,6 +146,7 @@ def test_mesh_with_a_hole_falls_back_or_fails_clearly():
 
 def test_phantom_overlap_with_bone():
     from core.phantom import KNOWN, make_phantom
+
     ds = make_phantom()
     muscle, bone = KNOWN["overlap"]
     surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects if o.name in (muscle, bone)}
@@ -156,6 +163,7 @@ def test_phantom_overlap_with_bone():
 def knee():
     assert KNEE.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
+
     return load_manifest(KNEE)
 
 
@@ -178,6 +186,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
     a worker process, gives the same result as running them here in order."""
     from core.phantom import make_phantom
     from core.workers import Worker, call_in_subprocess
+
     ds = make_phantom()
     surfaces = {o.name: (o.vertices, o.faces) for o in ds.objects}
     roles = {o.name: o.role for o in ds.objects}
@@ -186,7 +195,7 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
 
     def backwards_in_a_worker(function, jobs):
         with Worker() as worker:
-            out = [call_in_subprocess(function, stage='overlaps', worker=worker, job=job) for job in reversed(jobs)]
+            out = [call_in_subprocess(function, stage="overlaps", worker=worker, job=job) for job in reversed(jobs)]
         return out[::-1]
 
     def oriented_faces(v, f):
@@ -236,8 +245,12 @@ def test_a_job_that_fails_in_its_worker_fails_that_object_only():
     from core.errors import SinewError
     from core.overlaps import failed_job
     from core.workers import Worker, call_in_subprocess
-    surfaces = {"big": sphere([0, 0, 0], 10.0), "small": sphere([0, 0, -20], 5.0),  # the bone pokes into it
-                "bone": box([-4, -4, -30], [4, 4, -6])}
+
+    surfaces = {
+        "big": sphere([0, 0, 0], 10.0),
+        "small": sphere([0, 0, -20], 5.0),  # the bone pokes into it
+        "bone": box([-4, -4, -30], [4, 4, -6]),
+    }
     roles = {"big": "muscle", "small": "muscle", "bone": "bone"}
 
     def in_a_worker(function, jobs):
@@ -245,14 +258,25 @@ def test_a_job_that_fails_in_its_worker_fails_that_object_only():
         with Worker() as worker:
             for job in jobs:
                 try:  # the big muscle gets no time at all
-                    out.append(call_in_subprocess(function, stage="overlaps", name=job["name"], worker=worker,
-                                                  timeout=0.0 if job["name"] == "big" else None, job=job))
+                    out.append(
+                        call_in_subprocess(
+                            function,
+                            stage="overlaps",
+                            name=job["name"],
+                            worker=worker,
+                            timeout=0.0 if job["name"] == "big" else None,
+                            job=job,
+                        )
+                    )
                 except SinewError as err:
                     out.append(failed_job(job, err.message))
         return out
+
     new, res = remove_overlaps(surfaces, roles, run_each=in_a_worker)
     assert res.objects["big"].status == "failed" and "big" not in new
-    assert res.objects["big"].error.startswith("stopped after 0 s while running core.overlaps.subtract_later: the "
-                                               "time limit per object (parameter worker_time_limit)")
+    assert res.objects["big"].error.startswith(
+        "stopped after 0 s while running core.overlaps.subtract_later: the "
+        "time limit per object (parameter worker_time_limit)"
+    )
     assert res.objects["small"].status == "pieces" and overlap_volume(new["small"], surfaces["bone"]) < 1e-6
     assert res.objects["bone"].status == "unchanged"

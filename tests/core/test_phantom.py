@@ -27,8 +27,9 @@ def test_closed_oriented_surfaces(phantom):
 def test_known_overlap_is_the_only_one(phantom):
     solids = {o.name: manifold(o) for o in phantom.objects}
     names = phantom.names
-    overlapping = {(a, b) for i, a in enumerate(names) for b in names[i + 1:]
-                   if (solids[a] ^ solids[b]).volume() > 1.0}
+    overlapping = {
+        (a, b) for i, a in enumerate(names) for b in names[i + 1 :] if (solids[a] ^ solids[b]).volume() > 1.0
+    }
     a, b = KNOWN["overlap"]
     assert overlapping == {tuple(sorted((a, b), key=names.index))}
     assert (solids[a] ^ solids[b]).volume() > 1000  # a few mm deep along the whole belly

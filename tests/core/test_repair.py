@@ -28,8 +28,9 @@ def independent_check(v, f):
     topo = ms.get_topological_measures()
     ms.compute_selection_by_self_intersections_per_face()
     crossing = ms.current_mesh().selected_face_number()
-    m = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(v, np.float32),
-                                            tri_verts=np.asarray(f, np.uint32)))
+    m = manifold3d.Manifold(
+        manifold3d.Mesh(vert_properties=np.asarray(v, np.float32), tri_verts=np.asarray(f, np.uint32))
+    )
     assert m.status() == manifold3d.Error.NoError
     return crossing, topo["non_two_manifold_edges"], topo["boundary_edges"]
 
@@ -45,7 +46,7 @@ def voxel_blocks(*blocks, shape=(12, 12, 8)):
     """A mask of boxes ``(lo, hi)`` of voxel indices, all one label."""
     mask = np.zeros(shape, dtype=bool)
     for lo, hi in blocks:
-        mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+        mask[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = True
     return mask
 
 
@@ -56,8 +57,8 @@ def test_blocks_touching_along_an_edge_and_at_a_corner_become_separate_sheets():
     """Two voxel blocks of one label meeting along one voxel edge, a third meeting one of them at
     a corner: surface nets gives edges of four faces and a pinched vertex, as segmentations do."""
     a = ((1, 1, 1), (4, 4, 3))
-    b = ((4, 4, 1), (7, 7, 3))        # meets a along the vertical edge x = y = 4
-    c = ((7, 7, 3), (10, 10, 5))      # meets b at the corner (7, 7, 3)
+    b = ((4, 4, 1), (7, 7, 3))  # meets a along the vertical edge x = y = 4
+    c = ((7, 7, 3), (10, 10, 5))  # meets b at the corner (7, 7, 3)
     v, f = scanlike.surface_nets(voxel_blocks(a, b, c), GRID)
     topo = mesh.topology(f)
     assert topo.nonmanifold_edges > 0
@@ -111,9 +112,9 @@ def test_non_planar_non_convex_hole_is_closed_without_crossings():
     """A saddle-shaped, star-like hole: a fan from its centroid would cross the surface."""
     v, f = sphere(5)
     theta = np.arctan2(v[:, 1], v[:, 0])
-    star = 4.0 + 2.5 * np.cos(5 * theta)                 # non-convex outline
+    star = 4.0 + 2.5 * np.cos(5 * theta)  # non-convex outline
     r_xy = np.hypot(v[:, 0], v[:, 1])
-    saddle = v[:, 2] > 6.0 + 1.5 * np.sin(2 * theta)     # non-planar rim
+    saddle = v[:, 2] > 6.0 + 1.5 * np.sin(2 * theta)  # non-planar rim
     cut = (saddle & (r_xy < star + 1.0))[f].all(axis=1)
     out_v, out_f, res = remove_self_intersections(v, f[~cut])
     assert res.repair.holes_closed == 1
@@ -140,14 +141,14 @@ def test_planar_cut_is_a_named_region_and_a_pinhole_is_not():
     v, f = sphere(4)
     centroid = v[f].mean(axis=1)
     top = centroid[:, 2] > 6.0
-    pin = np.flatnonzero(centroid[:, 2] < -9.9)[:1]   # one triangle: a pinhole
+    pin = np.flatnonzero(centroid[:, 2] < -9.9)[:1]  # one triangle: a pinhole
     keep = ~top
     keep[pin] = False
     res = cap_holes(v, f[keep])[2]
     assert res.holes_closed == 2
     assert [c.name for c in res.cuts] == [CUT_PREFIX + "1"]
     cut = res.cuts[0]
-    assert cut.normal[2] == pytest.approx(1.0, abs=0.05)        # outward: up
+    assert cut.normal[2] == pytest.approx(1.0, abs=0.05)  # outward: up
     assert cut.rim[:, 2].min() > 5.0
     # the cap's area is the area of its rim's polygon, about pi r^2 at the cut height
     r = np.hypot(cut.rim[:, 0], cut.rim[:, 1]).mean()
@@ -156,8 +157,8 @@ def test_planar_cut_is_a_named_region_and_a_pinhole_is_not():
 
 def test_small_pieces_are_dropped_and_large_ones_kept():
     big_v, big_f = sphere(3, 10.0)
-    small_v, small_f = sphere(1, 1.0)          # 4 mm^3
-    other_v, other_f = sphere(2, 5.0)          # 520 mm^3: a second real piece
+    small_v, small_f = sphere(1, 1.0)  # 4 mm^3
+    other_v, other_f = sphere(2, 5.0)  # 520 mm^3: a second real piece
     v = np.vstack([big_v, small_v + 30, other_v - 30])
     f = np.vstack([big_f, small_f + len(big_v), other_f + len(big_v) + len(small_v)])
     _, out_f, res, _ = repair_surface(v, f, min_piece_volume=10.0)
@@ -205,7 +206,7 @@ def test_scanlike_cut_leg_is_repaired_close_to_the_original():
     s = scanlike.scan_like(originals, z_min=z_min, z_max=z_max, specks=2, touching=2)
     for n in names:
         v, f = s.surfaces[n]
-        assert mesh.topology(f).boundary_edges > 0            # open at the field of view
+        assert mesh.topology(f).boundary_edges > 0  # open at the field of view
         with pytest.raises(SinewError, match=r"open \(\d+ boundary edges\)"):
             remove_self_intersections(v, f, close_holes=False, name=n)
         out_v, out_f, res = remove_self_intersections(v, f, min_piece_volume=10.0, name=n)
@@ -220,8 +221,10 @@ def test_scanlike_cut_leg_is_repaired_close_to_the_original():
             assert np.ptp(c.rim[:, 2]) < 1e-6 and c.rim[0, 2] in (z_min, z_max)
         mean, p95 = scanlike.distances(out_v, out_f, *originals[n], z_range=(z_min, z_max))
         kept = mesh.signed_volume(out_v, out_f) / scanlike.volume_in_slab(*originals[n], z_min, z_max)
-        print(f"{n}: distance mean {mean:.3f} mm, p95 {p95:.3f} mm, volume kept {kept:.4f}, "
-              f"{'; '.join(res.repair.report_lines())}")
+        print(
+            f"{n}: distance mean {mean:.3f} mm, p95 {p95:.3f} mm, volume kept {kept:.4f}, "
+            f"{'; '.join(res.repair.report_lines())}"
+        )
         assert mean < 0.4 and p95 < 1.0
         assert 0.97 < kept < 1.01
 
@@ -253,8 +256,7 @@ def cut_model(tmp_path_factory):
     low = np.flatnonzero(nodes[:, 2] < nodes[:, 2].min() + 4.0)
     sets = node_sets(nodes, hulls, min_nodes=3) | {"attachment:tibia_l": low}
     bone_n, bone_t = box_tets((2, 2, 2), (20.0, 20.0, 10.0), nodes.min(axis=0) - (0, 0, 30))
-    model = FEModel("cut", [Part("tibia_l", "bone", bone_n, bone_t),
-                            Part("popliteus_l", "muscle", nodes, tets, sets)])
+    model = FEModel("cut", [Part("tibia_l", "bone", bone_n, bone_t), Part("popliteus_l", "muscle", nodes, tets, sets)])
     assert model.constraint_problems() == {}
     folder = tmp_path_factory.mktemp("cut")
     write_inp(folder / "cut.inp", model)
@@ -270,7 +272,7 @@ def test_cut_region_holds_the_nodes_on_the_cut(cut_model):
     assert abs(top - Z_CUT) < 0.25
     on_cut = np.flatnonzero(np.abs(nodes[:, 2] - top) < 1e-6)
     assert len(on_cut) >= 10 and set(on_cut) <= set(sets["cut:1"])
-    assert np.abs(nodes[sets["cut:1"], 2] - Z_CUT).max() <= 0.5 + 1e-3   # within the hull's growth
+    assert np.abs(nodes[sets["cut:1"], 2] - Z_CUT).max() <= 0.5 + 1e-3  # within the hull's growth
 
 
 def test_cut_region_reaches_the_inp_and_ccx_solves(cut_model):
@@ -309,10 +311,10 @@ def test_cut_region_reaches_the_feb_as_node_set_and_surface(cut_model):
     pts = np.array([[feb_nodes[k] for k in row] for row in facets])
     assert len(facets) >= 10 and np.abs(pts[:, :, 2] - Z_CUT).max() < 0.5
     top = pts[:, :, 2].max()
-    assert abs(top - Z_CUT) < 0.25                                  # the cap, within the mesher's offset
-    assert np.median(np.abs(pts[:, :, 2] - top)) < 1e-6             # the cap's facets, one plane
+    assert abs(top - Z_CUT) < 0.25  # the cap, within the mesher's offset
+    assert np.median(np.abs(pts[:, :, 2] - top)) < 1e-6  # the cap's facets, one plane
     normal = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
-    assert (normal[:, 2] > 0).all()                                    # outward: up, off the cut
+    assert (normal[:, 2] > 0).all()  # outward: up, off the cut
 
 
 @needs_data
@@ -331,10 +333,12 @@ def test_thin_scanlike_structures_are_repaired():
         kept = mesh.signed_volume(out_v, out_f) / mesh.signed_volume(*originals[n])
         # the repair's own share: against the (non-manifold) input's divergence-theorem volume
         kept_by_repair = mesh.signed_volume(out_v, out_f) / mesh.signed_volume(v, f)
-        print(f"{n}: distance mean {mean:.3f} mm, p95 {p95:.3f} mm, volume kept {kept:.3f} of the "
-              f"original, {kept_by_repair:.4f} of the scan's; " + "; ".join(res.repair.report_lines()))
+        print(
+            f"{n}: distance mean {mean:.3f} mm, p95 {p95:.3f} mm, volume kept {kept:.3f} of the "
+            f"original, {kept_by_repair:.4f} of the scan's; " + "; ".join(res.repair.report_lines())
+        )
         assert mean < 0.5 and p95 < 1.5
-        assert 0.85 < kept < 1.1          # thin at 4 mm slices: the segmentation itself loses ~10 %
+        assert 0.85 < kept < 1.1  # thin at 4 mm slices: the segmentation itself loses ~10 %
         assert 0.99 < kept_by_repair < 1.01
 
 
@@ -348,8 +352,8 @@ def test_tendon_stage_repairs_an_open_muscle_first():
     s = scanlike.scan_like({"g": (v0, f0)}, z_max=480.0)
     v, f = s.surfaces["g"]
     out_v, out_f, result, repaired = repair_and_generate_tendon(
-        v, f, repair_options={"min_piece_volume": 10.0}, foot_top_height=150.0,
-        superior=np.array([0.0, 0.0, 1.0]))
+        v, f, repair_options={"min_piece_volume": 10.0}, foot_top_height=150.0, superior=np.array([0.0, 0.0, 1.0])
+    )
     assert result.status == "generated" and repaired.holes_closed == 1
     assert [c.name for c in repaired.cuts] == ["cut:1"]
     assert np.ptp(repaired.cuts[0].rim[:, 2]) < 1e-6

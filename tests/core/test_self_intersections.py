@@ -4,6 +4,7 @@ Outputs are checked independently of the code that made them: a brute-force edge
 test (or PyMeshLab), edge counts, manifold3d's status, and the positive-winding volume of the
 input measured by vertical rays.
 """
+
 from pathlib import Path
 
 import manifold3d
@@ -15,9 +16,13 @@ from hypothesis import given, settings, strategies as st
 
 from core import mesh
 from core.errors import SinewError
-from core.self_intersections import (clean_degenerate, find_intersections_between,
-                                     find_self_intersections, remove_self_intersections,
-                                     subtract_by_region_growing)
+from core.self_intersections import (
+    clean_degenerate,
+    find_intersections_between,
+    find_self_intersections,
+    remove_self_intersections,
+    subtract_by_region_growing,
+)
 from core.surface_io import read_surface
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "du_visible_human_female_left_leg"
@@ -34,7 +39,7 @@ def crossing_count(v, f):
     n = np.cross(t1 - t0, t2 - t0)
     hits = 0
     for s in range(0, len(edges), 256):
-        e = edges[s:s + 256]
+        e = edges[s : s + 256]
         a, b = v[e[:, 0]][:, None], v[e[:, 1]][:, None]
         da, db = ((a - t0) * n).sum(-1), ((b - t0) * n).sum(-1)
         cross = da * db < 0
@@ -60,8 +65,9 @@ def assert_closed_manifold(v, f):
     assert (count == 2).all(), "every edge must be shared by exactly two faces"
     directed = np.unique(he, axis=0)
     assert len(directed) == len(he), "a directed edge is used twice: misoriented"
-    m = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(v, np.float32),
-                                            tri_verts=np.asarray(f, np.uint32)))
+    m = manifold3d.Manifold(
+        manifold3d.Mesh(vert_properties=np.asarray(v, np.float32), tri_verts=np.asarray(f, np.uint32))
+    )
     assert m.status() == manifold3d.Error.NoError
 
 
@@ -152,7 +158,7 @@ def bent_tube(turns=1.2, sub=3):
     angle = (v[:, 0] * half + half) / 12.0
     radius = 12.0 + 3.0 * v[:, 1]
     bent = np.stack([radius * np.cos(angle), radius * np.sin(angle), 3.0 * v[:, 2]], 1)
-    return bent, f[:, ::-1].copy()   # the bend mirrors, so flip back to outward
+    return bent, f[:, ::-1].copy()  # the bend mirrors, so flip back to outward
 
 
 def test_detection_matches_brute_force_and_excludes_neighbours():
@@ -201,7 +207,7 @@ def test_fold_touching_the_convex_hull():
     v, f = cap_pushed(26)
     assert v[:, 2].argmin() in np.flatnonzero(np.abs(v[:, 2] + 20) < 1.0) or v[:, 2].min() < -15
     out_v, out_f, res, _ = check_removal(v, f, h=0.1)
-    assert out_v[:, 2].min() > -10.5   # the inverted lump is gone
+    assert out_v[:, 2].min() > -10.5  # the inverted lump is gone
     assert res.seed_face >= 0
 
 
@@ -219,6 +225,7 @@ def test_thin_fold():
 
 def test_phantom_fold():
     import core.phantom as phantom
+
     fold = [o for o in phantom.make_phantom().objects if o.name == phantom.KNOWN["fold"]][0]
     v, f = fold.vertices, fold.faces
     assert pymeshlab_faces(v, f) > 0
@@ -281,8 +288,10 @@ def test_subtraction_matches_manifold3d():
     out_v, out_f, res = subtract_by_region_growing(va, fa, vb, fb)
     assert_closed_manifold(out_v, out_f)
     assert res.pairs_before > 0
+
     def to_m(v, f):
         return manifold3d.Manifold(manifold3d.Mesh(vert_properties=v.astype(np.float32), tri_verts=f.astype(np.uint32)))
+
     expected = (to_m(va, fa) - to_m(vb, fb)).volume()
     assert mesh.signed_volume(out_v, out_f) == pytest.approx(expected, rel=0.005)
     # nothing of the result is inside S_b
@@ -296,9 +305,8 @@ def test_subtraction_of_disjoint_and_enclosed_surfaces():
     assert mesh.signed_volume(out_v, out_f) == pytest.approx(mesh.signed_volume(va, fa))
     small = sphere(2, 3.0)
     out_v, out_f, res = subtract_by_region_growing(va, fa, *small)
-    assert res.shells == 2      # the enclosed surface becomes a cavity
-    assert mesh.signed_volume(out_v, out_f) == pytest.approx(
-        mesh.signed_volume(va, fa) - mesh.signed_volume(*small))
+    assert res.shells == 2  # the enclosed surface becomes a cavity
+    assert mesh.signed_volume(out_v, out_f) == pytest.approx(mesh.signed_volume(va, fa) - mesh.signed_volume(*small))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,7 +343,7 @@ def test_clean_degenerate_in_a_region_changes_only_that_region():
     v, f = sphere(3)
     edges = mesh.unique_edges(f)[0]
     centre = v[edges].mean(axis=1)
-    near_a, near_b = np.argmin(centre[:, 0]), np.argmax(centre[:, 0])    # opposite sides
+    near_a, near_b = np.argmin(centre[:, 0]), np.argmax(centre[:, 0])  # opposite sides
     for a, b in edges[[near_a, near_b]]:
         v[b] = v[a] + 0.01 * (v[b] - v[a])
     region = v[:, 0] < v[:, 0].min() + 0.3 * np.ptp(v[:, 0])
@@ -370,11 +378,10 @@ def test_acetabulum_cartilage():
     # Blender's BVHTree.overlap reports 8 ordered = 4 pairs; PyMeshLab flags 6 faces, as we do
     assert len(pairs) >= 4 and len(np.unique(pairs)) == pymeshlab_faces(v, f)
     out_v, out_f, res = remove_self_intersections(v, f)
-    assert res.faces_reoriented == 1          # one face was wound the wrong way round
+    assert res.faces_reoriented == 1  # one face was wound the wrong way round
     assert res.pairs_after == 0 and pymeshlab_faces(out_v, out_f) == 0
     assert_closed_manifold(out_v, out_f)
     assert res.volume_after == pytest.approx(res.volume_before, rel=1e-3)
     # only the neighbourhood of the fold changed
-    same = np.isin(np.round(v, 9).view([("", float)] * 3).ravel(),
-                   np.round(out_v, 9).view([("", float)] * 3).ravel())
+    same = np.isin(np.round(v, 9).view([("", float)] * 3).ravel(), np.round(out_v, 9).view([("", float)] * 3).ravel())
     assert same.mean() > 0.99

@@ -75,7 +75,7 @@ def test_one_step_matches_the_definition():
     assert np.allclose(out, x)
 
 
-@pytest.mark.parametrize("kwargs", [dict(lam=0.5, mu=-0.4), dict(iterations=-1), dict(fixed=[10 ** 6])])
+@pytest.mark.parametrize("kwargs", [dict(lam=0.5, mu=-0.4), dict(iterations=-1), dict(fixed=[10**6])])
 def test_bad_parameters_raise_sinew_error(phantom, kwargs):
     obj = phantom.get("fibula")
     with pytest.raises(SinewError):

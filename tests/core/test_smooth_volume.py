@@ -5,6 +5,7 @@ voxel, the centre's inside/outside) and extracted as the 0.5 level set of the la
 marching cubes extracts it from a label image (over Kuhn's tetrahedra, which makes it closed and
 manifold without marching cubes' ambiguous cases). The original surface is the known answer.
 """
+
 import numpy as np
 import pymeshlab
 import pytest
@@ -64,8 +65,9 @@ def label_surface(labels, origin, spacing=SCAN_SPACING):
     strides = np.array([lab.shape[1] * lab.shape[2], lab.shape[2], 1])
     flat = lab.ravel()
     cubes = np.stack(np.meshgrid(*[np.arange(s - 1) for s in lab.shape], indexing="ij"), -1).reshape(-1, 3)
-    corner = np.array([(c & 1) * strides[0] + ((c >> 1) & 1) * strides[1] + ((c >> 2) & 1) * strides[2]
-                       for c in range(8)])
+    corner = np.array(
+        [(c & 1) * strides[0] + ((c >> 1) & 1) * strides[1] + ((c >> 2) & 1) * strides[2] for c in range(8)]
+    )
     base = cubes @ strides
     values = flat[base[:, None] + corner]
     mixed = values.any(axis=1) & ~values.all(axis=1)
@@ -108,8 +110,10 @@ def scan_like(vertices, faces, spacing=SCAN_SPACING):
 def closest_on_triangles(p, a, b, c):
     """Closest points on triangles (a, b, c) to points p, row by row (Ericson, Real-Time Collision
     Detection, 5.1.5)."""
+
     def dot(x, y):
         return np.einsum("ij,ij->i", x, y)
+
     ab, ac = b - a, c - a
     d1, d2 = dot(ab, p - a), dot(ac, p - a)
     d3, d4 = dot(ab, p - b), dot(ac, p - b)
@@ -118,11 +122,15 @@ def closest_on_triangles(p, a, b, c):
     out, done = np.empty_like(p), np.zeros(len(p), bool)
     with np.errstate(divide="ignore", invalid="ignore"):
         denom = 1.0 / (va + vb + vc)
-        regions = [((d1 <= 0) & (d2 <= 0), a), ((d3 >= 0) & (d4 <= d3), b), ((d6 >= 0) & (d5 <= d6), c),
-                   ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / (d1 - d3))[:, None] * ab),
-                   ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / (d2 - d6))[:, None] * ac),
-                   ((va <= 0) & (d4 >= d3) & (d5 >= d6), b + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[:, None] * (c - b)),
-                   (np.ones(len(p), bool), a + (vb * denom)[:, None] * ab + (vc * denom)[:, None] * ac)]
+        regions = [
+            ((d1 <= 0) & (d2 <= 0), a),
+            ((d3 >= 0) & (d4 <= d3), b),
+            ((d6 >= 0) & (d5 <= d6), c),
+            ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / (d1 - d3))[:, None] * ab),
+            ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / (d2 - d6))[:, None] * ac),
+            ((va <= 0) & (d4 >= d3) & (d5 >= d6), b + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[:, None] * (c - b)),
+            (np.ones(len(p), bool), a + (vb * denom)[:, None] * ab + (vc * denom)[:, None] * ac),
+        ]
         for mask, point in regions:
             m = mask & ~done
             out[m] = point[m]
@@ -173,6 +181,7 @@ def scans():
 
 # --- the scan-like fixture itself --------------------------------------------------------------
 
+
 def test_scan_like_surface_is_closed_manifold_and_near_the_original(scans):
     v, f, sv, sf = scans["tibialis_anterior_l"]
     t = topology(sf)
@@ -191,8 +200,9 @@ def test_distance_agrees_with_pymeshlab_hausdorff(scans):
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(sv, sf))
     ms.add_mesh(pymeshlab.Mesh(v, f))
-    theirs = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplevert=True, sampleedge=False,
-                                       sampleface=False, samplenum=len(sv))
+    theirs = ms.get_hausdorff_distance(
+        sampledmesh=0, targetmesh=1, samplevert=True, sampleedge=False, sampleface=False, samplenum=len(sv)
+    )
     ours = distance_to_surface(sv, v, f)
     assert ours.mean() == pytest.approx(theirs["mean"], rel=0.02)
     assert ours.max() == pytest.approx(theirs["max"], rel=0.02)
@@ -201,9 +211,21 @@ def test_distance_agrees_with_pymeshlab_hausdorff(scans):
 # --- volume --------------------------------------------------------------------------------------
 
 #: the surfaces plain Taubin shrinks most (-48 % to -2 %), a cartilage sheet and three fine ones
-REPRESENTATIVE = ("ligament_lcl_l", "gemellus_inferior_l", "gemellus_superior_l", "extensor_hallucis_longus_l",
-                  "cartilage_tibia_distal_l", "plantaris_l", "ligament_mcl_l", "coccyx", "popliteus_l",
-                  "cartilage_talus_l", "intermediate_cuneiform_l", "soleus_l", "tibia_l")
+REPRESENTATIVE = (
+    "ligament_lcl_l",
+    "gemellus_inferior_l",
+    "gemellus_superior_l",
+    "extensor_hallucis_longus_l",
+    "cartilage_tibia_distal_l",
+    "plantaris_l",
+    "ligament_mcl_l",
+    "coccyx",
+    "popliteus_l",
+    "cartilage_talus_l",
+    "intermediate_cuneiform_l",
+    "soleus_l",
+    "tibia_l",
+)
 
 
 @pytest.mark.parametrize("name", REPRESENTATIVE)
@@ -238,6 +260,7 @@ def test_coarse_versions_keep_their_volume_and_come_closer_to_the_original(name)
 
     def mean_distance(x):
         return 0.5 * (distance_to_surface(x, v, f).mean() + distance_to_surface(v, x, cf, candidates=16).mean())
+
     assert mean_distance(kept) < 0.9 * mean_distance(plain)
 
 
@@ -268,6 +291,7 @@ def test_open_surface_keeps_the_volume_of_its_cones():
 
 # --- the staircase -------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", ["tibialis_anterior_l", "plantaris_l", "ligament_lcl_l"])
 def test_scan_staircase_is_removed_and_the_volume_kept(scans, name):
     v, f, sv, sf = scans[name]
@@ -286,6 +310,7 @@ def test_scan_staircase_is_removed_and_the_volume_kept(scans, name):
 
 
 # --- plain Taubin, fixed and subset, failures ------------------------------------------------------
+
 
 def test_plain_taubin_is_trimesh_filter_taubin():
     """keep_volume=False is the paper's plain Taubin, as trimesh computes it (single steps, so 2N)."""
@@ -329,9 +354,12 @@ def test_a_shape_grown_by_the_iterations_is_a_named_failure():
     """Growth is what too many iterations do (N=100000: the intermediate cuneiform +63 %, the
     volume then kept by shrinking the inflated shape); a stronger μ shows it in 300 iterations."""
     v, f = real_surface("intermediate_cuneiform_l")
-    with pytest.raises(SinewError, match=r"object 'cuneiform', stage smooth: smoothing distorted the shape: 300 "
-                                         r"λ\|μ iterations grew the volume by \+24\.0 % \(more than the 10 % "
-                                         r"allowed, smooth_max_volume_growth"):
+    with pytest.raises(
+        SinewError,
+        match=r"object 'cuneiform', stage smooth: smoothing distorted the shape: 300 "
+        r"λ\|μ iterations grew the volume by \+24\.0 % \(more than the 10 % "
+        r"allowed, smooth_max_volume_growth",
+    ):
         taubin_smooth(v, f, mu=-0.36, iterations=300, name="cuneiform")
     _, result = taubin_smooth(v, f, mu=-0.36, iterations=300, max_volume_growth_percent=30.0)
     assert result.taubin_volume_change_percent == pytest.approx(24.0, abs=0.1)

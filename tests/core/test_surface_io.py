@@ -17,9 +17,11 @@ def test_ply_roundtrip_keeps_order(tmp_path):
 
 
 def test_ascii_ply_and_obj_and_stl(tmp_path):
-    (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                                    "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    (tmp_path / "a.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
     v, f = read_surface(tmp_path / "a.ply")
     assert v.shape == (3, 3) and f.tolist() == [[0, 1, 2]]
     (tmp_path / "a.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2/5 4\n")
@@ -27,8 +29,9 @@ def test_ascii_ply_and_obj_and_stl(tmp_path):
     assert f.tolist() == [[0, 2, 1], [0, 1, 3]]
     # binary STL: two triangles sharing an edge -> 4 merged vertices in first-seen order
     tris = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 0], [0, 1, 0]]], dtype="<f4")
-    data = b"\0" * 80 + struct.pack("<I", 2) + b"".join(
-        np.zeros(3, "<f4").tobytes() + t.tobytes() + b"\0\0" for t in tris)
+    data = (
+        b"\0" * 80 + struct.pack("<I", 2) + b"".join(np.zeros(3, "<f4").tobytes() + t.tobytes() + b"\0\0" for t in tris)
+    )
     (tmp_path / "a.stl").write_bytes(data)
     v, f = read_surface(tmp_path / "a.stl")
     assert len(v) == 4 and f.tolist() == [[0, 1, 2], [1, 3, 2]]

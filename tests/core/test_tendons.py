@@ -5,6 +5,7 @@ self-intersection selection (wheels for Python 3.11 and 3.13, where CGAL has non
 candidates; its floating-point test also flags faces that only come close (MeshLab issue 50,
 seen here on tapered tendons), so each flagged pair is confirmed with an exact edge-triangle test.
 """
+
 from fractions import Fraction
 from itertools import combinations
 from pathlib import Path
@@ -24,8 +25,7 @@ Z = np.array([0.0, 0.0, 1.0])
 
 def _orient3d(a, b, c, d):
     """Exact sign of the volume of tetrahedron (a, b, c, d)."""
-    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = ([Fraction(x) - Fraction(y) for x, y in zip(p, d)]
-                                                for p in (a, b, c))
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = ([Fraction(x) - Fraction(y) for x, y in zip(p, d)] for p in (a, b, c))
     det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
     return (det > 0) - (det < 0)
 
@@ -52,8 +52,9 @@ def self_intersecting_pairs(v, f):
         if set(f[i]) & set(f[j]):
             continue
         ti, tj = v[f[i]].tolist(), v[f[j]].tolist()
-        pairs += any(_edge_meets_triangle(a, b, tj) for a, b in zip(ti, ti[1:] + ti[:1])) or \
-            any(_edge_meets_triangle(a, b, ti) for a, b in zip(tj, tj[1:] + tj[:1]))
+        pairs += any(_edge_meets_triangle(a, b, tj) for a, b in zip(ti, ti[1:] + ti[:1])) or any(
+            _edge_meets_triangle(a, b, ti) for a, b in zip(tj, tj[1:] + tj[:1])
+        )
     return pairs
 
 
@@ -62,8 +63,10 @@ def revolved(profile, segments=32):
     pole to the top pole, both poles excluded. Outward faces."""
     profile = np.asarray(profile, dtype=float)
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
-    rings = np.stack([profile[:, :1] * np.cos(phi), profile[:, :1] * np.sin(phi),
-                      np.repeat(profile[:, 1:], segments, axis=1)], axis=2)
+    rings = np.stack(
+        [profile[:, :1] * np.cos(phi), profile[:, :1] * np.sin(phi), np.repeat(profile[:, 1:], segments, axis=1)],
+        axis=2,
+    )
     bottom = [0, 0, profile[0, 1] - 0.5 * abs(profile[1, 1] - profile[0, 1]) - 1e-9]
     top = [0, 0, profile[-1, 1] + 0.5 * abs(profile[-1, 1] - profile[-2, 1]) + 1e-9]
     v = np.vstack([rings.reshape(-1, 3), bottom, top])
@@ -92,8 +95,14 @@ def capsule_muscle(bottom_z=60.0, radius=10.0, length=80.0, seed=0):
 def dimpled_muscle(bottom_z=60.0):
     """A bottom with a deep dimple: lowest on a ring; the dimple's walls are steeper than 60°,
     its ceiling faces down, so the grown region has the ceiling as an island."""
-    profile = [(3.0, bottom_z + 10.0), (3.5, bottom_z + 6.0), (4.0, bottom_z + 2.0), (6.0, bottom_z),
-               (9.0, bottom_z + 0.5), (10.0, bottom_z + 4.0)]
+    profile = [
+        (3.0, bottom_z + 10.0),
+        (3.5, bottom_z + 6.0),
+        (4.0, bottom_z + 2.0),
+        (6.0, bottom_z),
+        (9.0, bottom_z + 0.5),
+        (10.0, bottom_z + 4.0),
+    ]
     profile += [(10.0, bottom_z + 4.0 + 3.0 * i) for i in range(1, 20)]
     return revolved(profile, segments=36)
 
@@ -157,6 +166,7 @@ def check_generated(v0, f0, v, f, r, top, superior):
 def volume_below(v, f, height):
     """Volume of the solid ``(v, f)`` below the plane z = ``height`` (manifold3d's trim)."""
     import manifold3d as m3
+
     solid = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v), tri_verts=f.astype(np.uint32)))
     return solid.trim_by_plane([0.0, 0.0, -1.0], -height).volume()
 
@@ -168,8 +178,9 @@ def test_capsule_above_box_foot(theta, end_scale):
     foot = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-40, 5.0)])
     top = foot_top(foot, Z)
     assert top == 5.0
-    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale,
-                              min_end_width=0.0)
+    v, f, r = generate_tendon(
+        v0, f0, foot_top_height=top, superior=Z, theta_deg=theta, end_scale=end_scale, min_end_width=0.0
+    )
     assert r.status == "generated" and r.end_scale == end_scale
     check_generated(v0, f0, v, f, r, top, Z)
     # the added volume (smoothing aside): the loop's cross-section swept over the drop, its area
@@ -178,10 +189,10 @@ def test_capsule_above_box_foot(theta, end_scale):
     loop = v[r.rows[0]]
     x, y = loop[:, 0], loop[:, 1]
     area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    wall = area * r.moved_mm * (1 + end_scale + end_scale ** 2) / 3
+    wall = area * r.moved_mm * (1 + end_scale + end_scale**2) / 3
     cap = volume_below(v0, f0, r.cut_height_mm)
     added = signed_volume(v, f) - signed_volume(v0, f0)
-    assert added == pytest.approx(wall - (1 - end_scale ** 2) * cap, rel=0.15)
+    assert added == pytest.approx(wall - (1 - end_scale**2) * cap, rel=0.15)
     assert r.moved_mm == pytest.approx(v0[:, 2].min() - top)
     d = r.as_dict()
     assert d["status"] == "generated" and d["rows"] == len(r.rows)
@@ -192,8 +203,9 @@ def test_capsule_above_box_foot(theta, end_scale):
 def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     v0, f0 = dimpled_muscle()  # its loop is not centred on the z axis after this shift
     v0 = v0 * [1.0, 0.6, 1.0] + [3.0, -2.0, 0.0]
-    v, f, r = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=end_scale, min_end_width=0.0,
-                              smooth_iterations=0)
+    v, f, r = generate_tendon(
+        v0, f0, foot_top_height=10.0, superior=Z, end_scale=end_scale, min_end_width=0.0, smooth_iterations=0
+    )
     rows = v[r.rows]
     n = len(rows) - 1
     centre = loop_centroid(rows[0], Z)
@@ -206,12 +218,12 @@ def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
     # includes the points where the cut crosses the dimple's walls, so compared with the straight
     # extrusion (same topology) rather than with the input
     moved = np.setdiff1d(np.unique(f[r.bottom_faces]), r.rows[-1])
-    straight, f_straight, _ = generate_tendon(v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0,
-                                              min_end_width=0.0, smooth_iterations=0)
+    straight, f_straight, _ = generate_tendon(
+        v0, f0, foot_top_height=10.0, superior=Z, end_scale=1.0, min_end_width=0.0, smooth_iterations=0
+    )
     np.testing.assert_array_equal(f, f_straight)
     np.testing.assert_allclose(v[moved, 2], straight[moved, 2], atol=1e-9)
-    np.testing.assert_allclose(v[moved, :2] - centre[:2], end_scale * (straight[moved, :2] - centre[:2]),
-                               atol=1e-9)
+    np.testing.assert_allclose(v[moved, :2] - centre[:2], end_scale * (straight[moved, :2] - centre[:2]), atol=1e-9)
     inputs = moved[moved < len(v0)]
     assert len(inputs) > 10
     np.testing.assert_allclose(straight[inputs], v0[inputs] - [0, 0, r.moved_mm], atol=1e-9)
@@ -225,6 +237,7 @@ def test_taper_scales_rows_and_cap_about_the_loop_centroid(end_scale):
 
 def test_bottom_region_is_the_papers_growth():
     from core.mesh import face_components, face_normals
+
     v0, f0 = capsule_muscle()
     region = bottom_region(v0, f0, Z, 60.0)
     lowest = int(np.argmin(v0[:, 2]))
@@ -289,7 +302,7 @@ def test_other_shells_are_left_alone():
     high += [40.0, 0.0, 0.0]
     v0, f0 = np.vstack([low, high]), np.vstack([f_low, f_high + len(low)])
     v, f, r = generate_tendon(v0, f0, foot_top_height=5.0, superior=Z)
-    np.testing.assert_array_equal(v[len(low):len(v0)], high)
+    np.testing.assert_array_equal(v[len(low) : len(v0)], high)
     tv = r.tendon_vertices
     assert not ((tv >= len(low)) & (tv < len(v0))).any()
     assert topology(f).components == 2 and self_intersecting_pairs(v, f) == 0
@@ -297,6 +310,7 @@ def test_other_shells_are_left_alone():
 
 def test_superior_from_tibia_points_to_the_plateau():
     from core.phantom import make_phantom
+
     tibia = make_phantom().get("tibia").vertices
     assert superior_from_tibia(tibia) @ Z > 0.99
     assert superior_from_tibia(tibia * [1, 1, -1]) @ Z < -0.99
@@ -304,6 +318,7 @@ def test_superior_from_tibia_points_to_the_plateau():
 
 def test_phantom_soleus_reaches_the_foot():
     from core.phantom import KNOWN, make_phantom
+
     ds = make_phantom()
     muscle, bone = KNOWN["missing_tendon"]
     obj = ds.get(muscle)
@@ -320,6 +335,7 @@ def test_phantom_soleus_reaches_the_foot():
 def lower_leg():
     assert LOWER_LEG.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
+
     return load_manifest(LOWER_LEG)
 
 
@@ -334,8 +350,12 @@ def test_real_muscles_reach_the_calcaneus(lower_leg, muscle):
     assert obj.missing_tendon == "calcaneus_l"
     calcaneus = lower_leg.get("calcaneus_l")
     top = float((calcaneus.vertices @ lower_leg.superior).max())
-    v, f, r = generate_tendon(obj.vertices, obj.faces, foot_top_height=foot_top(calcaneus.vertices, lower_leg.superior),
-                              superior=lower_leg.superior)
+    v, f, r = generate_tendon(
+        obj.vertices,
+        obj.faces,
+        foot_top_height=foot_top(calcaneus.vertices, lower_leg.superior),
+        superior=lower_leg.superior,
+    )
     assert r.status == "generated" and r.moved_mm > 35
     check_generated(obj.vertices, obj.faces, v, f, r, top, lower_leg.superior)
     for att in obj.attachments:
@@ -348,8 +368,7 @@ def test_taper_stops_at_the_minimum_end_width():
     top = foot_top(foot, Z)
     v1, _, free = generate_tendon(v0, f0, foot_top_height=top, superior=Z, end_scale=1.0)
     loop_width = diameter(v1[free.rows[0]], Z)
-    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, end_scale=0.1,
-                              min_end_width=0.5 * loop_width)
+    v, f, r = generate_tendon(v0, f0, foot_top_height=top, superior=Z, end_scale=0.1, min_end_width=0.5 * loop_width)
     assert r.end_scale == pytest.approx(0.5, rel=0.05)
     assert r.end_width_mm == pytest.approx(0.5 * loop_width, rel=0.25)
     assert topology(f).closed and self_intersecting_pairs(v, f) == 0

@@ -7,6 +7,7 @@ first, being largest) cut the soleus into two pieces and left its tendon and cal
 attachment empty. This runs the pipeline's stages on the real data as the batch run does:
 Taubin smoothing, tendon generation (default taper), overlap removal.
 """
+
 from pathlib import Path
 
 import numpy as np
@@ -30,21 +31,29 @@ BONES = ("calcaneus_l", "tibia_l", "fibula_l", "talus_l")
 def pipeline():
     assert LOWER_LEG.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
+
     ds = load_manifest(LOWER_LEG)
     p = defaults()
     smoothed = {}
     for name in MUSCLES + BONES:
         obj = ds.get(name)
-        v, _ = taubin_smooth(obj.vertices, obj.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"],
-                             iterations=p["smooth_iterations"])
+        v, _ = taubin_smooth(
+            obj.vertices, obj.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"], iterations=p["smooth_iterations"]
+        )
         smoothed[name] = (v, obj.faces)
     top = foot_top(smoothed["calcaneus_l"][0], ds.superior)
     generated = {}
     for name in MUSCLES:
         assert ds.get(name).missing_tendon == "calcaneus_l"
-        generated[name] = generate_tendon(*smoothed[name], foot_top_height=top, superior=ds.superior,
-                                          theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
-                                          smooth_iterations=p["tendon_smooth_iterations"], name=name)
+        generated[name] = generate_tendon(
+            *smoothed[name],
+            foot_top_height=top,
+            superior=ds.superior,
+            theta_deg=p["tendon_theta"],
+            row_spacing=p["tendon_row_spacing"],
+            smooth_iterations=p["tendon_smooth_iterations"],
+            name=name,
+        )
     surfaces = {name: generated[name][:2] if name in generated else smoothed[name] for name in smoothed}
     roles = {name: ds.get(name).role for name in surfaces}
     assert {roles[m] for m in MUSCLES} == {"muscle"} and {roles[b] for b in BONES} == {"bone"}
@@ -94,6 +103,7 @@ def test_every_muscle_keeps_its_tendon_through_the_overlap_stage(pipeline):
 def test_cut_surfaces_stay_free_of_self_intersections_in_float32(pipeline):
     """Blender stores float32 coordinates: the boolean's slivers must not cross after rounding."""
     from core.self_intersections import find_self_intersections
+
     _, _, _, after, result = pipeline
     for name, (v, f) in after.items():
         if result.objects[name].status == "unchanged":

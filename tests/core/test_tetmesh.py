@@ -14,18 +14,34 @@ from scipy.spatial import ConvexHull, Delaunay
 from core.errors import SinewError
 from core.mesh import signed_volume, topology
 from core.phantom import swept_tube
-from core.tetmesh import (BONE_SIZING, MUSCLE_SIZING, Sizing, cgal_available, check_tet_output, clean_tets,
-                          expected_tets, gmsh_unavailable, nonmanifold_vertices, sizing_for_role, surface_problem,
-                          tet_boundary_faces, tet_element_quality, tet_quality, tetrahedralize,
-                          tetrahedralize_in_subprocess)
+from core.tetmesh import (
+    BONE_SIZING,
+    MUSCLE_SIZING,
+    Sizing,
+    cgal_available,
+    check_tet_output,
+    clean_tets,
+    expected_tets,
+    gmsh_unavailable,
+    nonmanifold_vertices,
+    sizing_for_role,
+    surface_problem,
+    tet_boundary_faces,
+    tet_element_quality,
+    tet_quality,
+    tetrahedralize,
+    tetrahedralize_in_subprocess,
+)
 from core.workers import FAULT_VARIABLE, WorkerCrash, call_in_subprocess
 
-needs_cgal = pytest.mark.skipif(not cgal_available(), reason="the optional cgal package is not installed "
-                                "(no wheels for Python 3.13)")
+needs_cgal = pytest.mark.skipif(
+    not cgal_available(), reason="the optional cgal package is not installed (no wheels for Python 3.13)"
+)
 needs_gmsh = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
 
 
 # --- independent checks ---------------------------------------------------------------------------
+
 
 def volumes(nodes, tets):
     a, b, c, d = (nodes[tets[:, i]] for i in range(4))
@@ -34,8 +50,9 @@ def volumes(nodes, tets):
 
 def face_incidence(tets):
     """Sparse tet x face incidence (faces as sorted node triples, via np.unique)."""
-    tri = np.sort(np.concatenate([tets[:, [0, 1, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 3]],
-                                  tets[:, [1, 2, 3]]]), axis=1)
+    tri = np.sort(
+        np.concatenate([tets[:, [0, 1, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 3]], tets[:, [1, 2, 3]]]), axis=1
+    )
     _, face_id = np.unique(tri, axis=0, return_inverse=True)
     owner = np.tile(np.arange(len(tets)), 4)
     return sp.csr_matrix((np.ones(len(owner)), (owner, face_id.reshape(-1))))
@@ -57,7 +74,7 @@ def assert_clean_mesh(nodes, tets, result, surface_volume, rel=0.03):
     assert tets.dtype == np.int64 and tets.shape[1] == 4
     vol = volumes(nodes, tets)
     assert (vol > 0).all()
-    assert face_neighbour_counts(tets).min() >= 2          # no loose tets left
+    assert face_neighbour_counts(tets).min() >= 2  # no loose tets left
     assert n_components(tets) == 1
     assert np.array_equal(np.unique(tets), np.arange(len(nodes)))  # every node used
     assert vol.sum() == pytest.approx(surface_volume, rel=rel)
@@ -71,7 +88,7 @@ def assert_clean_mesh(nodes, tets, result, surface_volume, rel=0.03):
 
 def sphere(radius=15.0, n=600, centre=(0.0, 0.0, 0.0)):
     i = np.arange(n) + 0.5
-    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5 ** 0.5) * i
+    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
     p = np.c_[np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)]
     hull = ConvexHull(p)
     f = hull.simplices.copy()
@@ -83,11 +100,22 @@ def sphere(radius=15.0, n=600, centre=(0.0, 0.0, 0.0)):
 
 # --- sizing ---------------------------------------------------------------------------------------
 
+
 def test_table_1_sizing():
-    assert (MUSCLE_SIZING.facet_angle, MUSCLE_SIZING.facet_size, MUSCLE_SIZING.facet_distance,
-            MUSCLE_SIZING.cell_radius_edge, MUSCLE_SIZING.cell_size) == (30, 5, 0.5, 1.25, 3)
-    assert (BONE_SIZING.facet_angle, BONE_SIZING.facet_size, BONE_SIZING.facet_distance,
-            BONE_SIZING.cell_radius_edge, BONE_SIZING.cell_size) == (30, 15, 0.75, 4.0, 100)
+    assert (
+        MUSCLE_SIZING.facet_angle,
+        MUSCLE_SIZING.facet_size,
+        MUSCLE_SIZING.facet_distance,
+        MUSCLE_SIZING.cell_radius_edge,
+        MUSCLE_SIZING.cell_size,
+    ) == (30, 5, 0.5, 1.25, 3)
+    assert (
+        BONE_SIZING.facet_angle,
+        BONE_SIZING.facet_size,
+        BONE_SIZING.facet_distance,
+        BONE_SIZING.cell_radius_edge,
+        BONE_SIZING.cell_size,
+    ) == (30, 15, 0.75, 4.0, 100)
     assert sizing_for_role("bone") is BONE_SIZING
     assert all(sizing_for_role(r) is MUSCLE_SIZING for r in ("muscle", "tendon", "ligament", "cartilage"))
     with pytest.raises(SinewError):
@@ -95,6 +123,7 @@ def test_table_1_sizing():
 
 
 # --- quality and cleanup on constructed tets ------------------------------------------------------
+
 
 def test_tet_quality_of_known_tets():
     corner = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
@@ -116,8 +145,8 @@ def test_clean_tets_orients_removes_loose_tets_and_small_pieces():
     rng = np.random.default_rng(0)
     grid = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T * 2.0 + rng.uniform(-0.2, 0.2, (216, 3))
     box = Delaunay(grid).simplices
-    small = Delaunay(grid[:27] * 0.2 + 100).simplices + len(grid)        # far away, tiny volume
-    big2 = Delaunay(grid + [50, 0, 0]).simplices + len(grid) + 27        # far away, same volume
+    small = Delaunay(grid[:27] * 0.2 + 100).simplices + len(grid)  # far away, tiny volume
+    big2 = Delaunay(grid + [50, 0, 0]).simplices + len(grid) + 27  # far away, same volume
     nodes = np.concatenate([grid, grid[:27] * 0.2 + 100, grid + [50, 0, 0]])
     # a tet hanging on one boundary face of the box: one face neighbour -> loose
     hull = ConvexHull(grid)
@@ -132,9 +161,9 @@ def test_clean_tets_orients_removes_loose_tets_and_small_pieces():
     assert (volumes(out_nodes, out_tets) > 0).all()
     assert face_neighbour_counts(out_tets).min() >= 2
     assert loose >= 1 and pieces >= 1
-    assert n_components(out_tets) == 2                                     # box and its copy
-    assert not np.isclose(out_nodes, tip).all(axis=1).any()               # loose tip node dropped
-    assert not (out_nodes > 90).all(axis=1).any()                         # tiny piece dropped
+    assert n_components(out_tets) == 2  # box and its copy
+    assert not np.isclose(out_nodes, tip).all(axis=1).any()  # loose tip node dropped
+    assert not (out_nodes > 90).all(axis=1).any()  # tiny piece dropped
     assert np.array_equal(np.unique(out_tets), np.arange(len(out_nodes)))
 
 
@@ -148,6 +177,7 @@ def test_boundary_faces_of_one_tet_point_outward():
 
 
 # --- surface checks (no mesher needed) ------------------------------------------------------------
+
 
 def test_surface_problem_names_each_defect():
     v, f = sphere(10.0, n=200)
@@ -191,18 +221,19 @@ def test_gmsh_meshes_every_shell_and_keeps_a_cavity():
     vb, fb = sphere(10.0, n=400, centre=(40, 0, 0))
     vc, fc = sphere(4.0, n=200, centre=(40, 0, 0))
     v = np.concatenate([va, vb, vc])
-    f = np.concatenate([fa, fb + len(va), fc[:, ::-1] + len(va) + len(vb)])   # the small one a cavity
+    f = np.concatenate([fa, fb + len(va), fc[:, ::-1] + len(va) + len(vb)])  # the small one a cavity
     nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
     assert result.backend == "gmsh" and n_components(tets) == 2
     expected = signed_volume(v, f)  # the cavity's inward shell counts negative
     assert volumes(nodes, tets).sum() == pytest.approx(expected, rel=0.02)
     centre = nodes[tets].mean(axis=1)
-    assert not (np.linalg.norm(centre - [40, 0, 0], axis=1) < 3.5).any()   # nothing inside the cavity
+    assert not (np.linalg.norm(centre - [40, 0, 0], axis=1) < 3.5).any()  # nothing inside the cavity
 
 
 @needs_gmsh
-@pytest.mark.parametrize("name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)),
-                                                  ("tibia_l", BONE_SIZING, (1500, 15000))])
+@pytest.mark.parametrize(
+    "name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)), ("tibia_l", BONE_SIZING, (1500, 15000))]
+)
 def test_gmsh_real_surfaces(name, sizing, elements):
     v, f = real_surface(name)
     nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name)
@@ -212,7 +243,6 @@ def test_gmsh_real_surfaces(name, sizing, elements):
     dihedral, _ = tet_element_quality(nodes, tets)
     assert result.min_dihedral_deg > 12 and np.percentile(dihedral, 1) > 15
     assert result.input_faces < len(f)  # remeshed coarser than the segmentation's triangles
-
 
 
 @needs_gmsh
@@ -226,16 +256,26 @@ def test_gmsh_generated_tendon_of_the_real_medial_gastrocnemius():
     from core.smooth import taubin_smooth
     from core.tendons import foot_top, generate_tendon
     from core.tetmesh import REMESH_MIN_ANGLE_DEG, min_triangle_angle, remesh_surface
+
     ds, p = load_manifest(SCENES / "vhf_lower_leg_l.json"), defaults()
     smoothed = {}
     for name in ("gastrocnemius_medial_head_l", "calcaneus_l"):
         obj = ds.get(name)
-        smoothed[name] = taubin_smooth(obj.vertices, obj.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"],
-                                       iterations=p["smooth_iterations"])[0], obj.faces
-    v, f, tendon = generate_tendon(*smoothed["gastrocnemius_medial_head_l"], superior=ds.superior,
-                                   foot_top_height=foot_top(smoothed["calcaneus_l"][0], ds.superior),
-                                   theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
-                                   smooth_iterations=p["tendon_smooth_iterations"], name="gastrocnemius")
+        smoothed[name] = (
+            taubin_smooth(
+                obj.vertices, obj.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"], iterations=p["smooth_iterations"]
+            )[0],
+            obj.faces,
+        )
+    v, f, tendon = generate_tendon(
+        *smoothed["gastrocnemius_medial_head_l"],
+        superior=ds.superior,
+        foot_top_height=foot_top(smoothed["calcaneus_l"][0], ds.superior),
+        theta_deg=p["tendon_theta"],
+        row_spacing=p["tendon_row_spacing"],
+        smooth_iterations=p["tendon_smooth_iterations"],
+        name="gastrocnemius",
+    )
     assert tendon.status == "generated" and surface_problem(v, f) is None
     u, g = remesh_surface(v, f, MUSCLE_SIZING.cell_size, MUSCLE_SIZING.facet_distance)
     assert min_triangle_angle(u, g) > REMESH_MIN_ANGLE_DEG
@@ -247,6 +287,7 @@ def test_gmsh_generated_tendon_of_the_real_medial_gastrocnemius():
     assert 20000 < len(tets) < 60000
     dihedral, _ = tet_element_quality(nodes, tets)
     assert result.min_dihedral_deg > 12 and np.percentile(dihedral, 1) > 15
+
 
 @needs_gmsh
 @pytest.mark.parametrize("thickness", [0.6, 0.3])
@@ -268,6 +309,7 @@ def test_gmsh_real_cartilage_thinned_by_an_offset():
     the pipeline would: it still gets tets keeping its volume."""
     from core.overlaps import raw_offset
     from core.self_intersections import remove_self_intersections
+
     pytest.importorskip("CGAL", reason="stage 4's splitting of intersecting faces still uses CGAL here")
     v, f = real_surface("cartilage_tibia_distal_l")
     v, f, _ = remove_self_intersections(raw_offset(v, f, -0.4), f)
@@ -283,6 +325,7 @@ def test_gmsh_keeps_the_input_triangles_of_a_thin_plate_between_two_balls():
     3 mm muscle edge applies, and the remesher shrinks the plate to a sliver. The plate's input
     vertices are kept (or the edge halved) so the plate keeps its tets."""
     import manifold3d
+
     ball = manifold3d.Manifold.sphere(10.0, 96)
     solid = ball.translate([-18, 0, 0]) + ball.translate([18, 0, 0]) + manifold3d.Manifold.cube([36, 12, 0.8], True)
     mesh = solid.refine_to_length(1.0).to_mesh()
@@ -303,13 +346,16 @@ def test_auto_without_gmsh_says_so():
     and the reason names what is missing."""
     import subprocess
     import sys
+
     root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
-    code = (f"import sys; sys.modules['gmsh'] = None; sys.path[:0] = [{root!r}, {str(Path(__file__).parent)!r}]\n"
-            "from test_tetmesh import sphere\n"
-            "from core.tetmesh import tetrahedralize, MUSCLE_SIZING\n"
-            "v, f = sphere(8.0, n=200)\n"
-            "nodes, tets, r = tetrahedralize(v, f, sizing=MUSCLE_SIZING)\n"
-            "print(r.backend, len(tets), r.inverted, '|', r.reason)\n")
+    code = (
+        f"import sys; sys.modules['gmsh'] = None; sys.path[:0] = [{root!r}, {str(Path(__file__).parent)!r}]\n"
+        "from test_tetmesh import sphere\n"
+        "from core.tetmesh import tetrahedralize, MUSCLE_SIZING\n"
+        "v, f = sphere(8.0, n=200)\n"
+        "nodes, tets, r = tetrahedralize(v, f, sizing=MUSCLE_SIZING)\n"
+        "print(r.backend, len(tets), r.inverted, '|', r.reason)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     backend, count, inverted, _, reason = out.stdout.split(maxsplit=4)
@@ -330,16 +376,20 @@ def test_gmsh_loads_from_the_layout_blender_extracts(tmp_path):
     look: import_gmsh finds it there."""
     import subprocess
     import sys
+
     gmsh_spec = __import__("importlib").util.find_spec("gmsh")
     if gmsh_spec is None:
         pytest.skip("gmsh is not installed")
     import glob
     import os
     import shutil
+
     prefix = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(gmsh_spec.origin))))
-    libraries = (glob.glob(os.path.join(prefix, "lib", "*gmsh*.so*"))
-                 + glob.glob(os.path.join(prefix, "lib", "*gmsh*.dylib"))
-                 + glob.glob(os.path.join(prefix, "Lib", "gmsh-*.dll")))
+    libraries = (
+        glob.glob(os.path.join(prefix, "lib", "*gmsh*.so*"))
+        + glob.glob(os.path.join(prefix, "lib", "*gmsh*.dylib"))
+        + glob.glob(os.path.join(prefix, "Lib", "gmsh-*.dll"))
+    )
     if not libraries:
         pytest.skip("gmsh's library is not in <prefix>/lib")
     site = tmp_path / "site-packages"
@@ -349,20 +399,37 @@ def test_gmsh_loads_from_the_layout_blender_extracts(tmp_path):
     os.symlink(libraries[0], lib / os.path.basename(libraries[0]))
     root = str(__import__("pathlib").Path(__file__).resolve().parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), root]))
-    plain = subprocess.run([sys.executable, "-I", "-c", (f"import sys; sys.path[:0] = {[str(site)]!r}; import gmsh; "
-                                                          "gmsh.initialize()")],
-                           capture_output=True, text=True, env=env, check=False)
-    assert plain.returncode != 0   # gmsh.py alone does not find it
-    ours = subprocess.run([sys.executable, "-I", "-c", (f"import sys; sys.path[:0] = {[str(site), root]!r}; "
-                                                         "from core.tetmesh import import_gmsh; g = import_gmsh(); "
-                                                         "g.initialize(); print(g.__file__, "
-                                                         "g.option.getString('General.Version'))")],
-                          capture_output=True, text=True, env=env, check=False)
+    plain = subprocess.run(
+        [sys.executable, "-I", "-c", (f"import sys; sys.path[:0] = {[str(site)]!r}; import gmsh; gmsh.initialize()")],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    assert plain.returncode != 0  # gmsh.py alone does not find it
+    ours = subprocess.run(
+        [
+            sys.executable,
+            "-I",
+            "-c",
+            (
+                f"import sys; sys.path[:0] = {[str(site), root]!r}; "
+                "from core.tetmesh import import_gmsh; g = import_gmsh(); "
+                "g.initialize(); print(g.__file__, "
+                "g.option.getString('General.Version'))"
+            ),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
     assert ours.returncode == 0, ours.stderr
     assert str(site) in ours.stdout and "4.15" in ours.stdout
 
 
 # --- CGAL (optional) ------------------------------------------------------------------------------
+
 
 @needs_cgal
 def test_cgal_sphere():
@@ -395,8 +462,9 @@ def test_cgal_cylinder_from_the_phantom_sweep():
 
 
 @needs_cgal
-@pytest.mark.parametrize("name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)),
-                                                  ("tibia_l", BONE_SIZING, (1500, 6000))])
+@pytest.mark.parametrize(
+    "name,sizing,elements", [("soleus_l", MUSCLE_SIZING, (30000, 90000)), ("tibia_l", BONE_SIZING, (1500, 6000))]
+)
 def test_cgal_real_surfaces(name, sizing, elements):
     v, f = real_surface(name)
     nodes, tets, result = tetrahedralize(v, f, sizing=sizing, name=name, backend="cgal")
@@ -430,6 +498,7 @@ def test_bad_arguments_raise_sinew_error():
 
 # --- fTetWild -------------------------------------------------------------------------------------
 
+
 def test_tetwild_on_a_sphere_with_a_hole():
     v, f = sphere(15.0, n=400)
     holed = f[4:]
@@ -449,7 +518,7 @@ def test_tetwild_on_self_intersecting_spheres_meshes_their_union():
     nodes, tets, result = tetrahedralize(v, f, sizing=MUSCLE_SIZING)
     assert result.backend == "tetwild"
     lens = np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
-    union = 2 * signed_volume(va, fa) - lens * signed_volume(va, fa) / (4 / 3 * np.pi * r ** 3)
+    union = 2 * signed_volume(va, fa) - lens * signed_volume(va, fa) / (4 / 3 * np.pi * r**3)
     assert_clean_mesh(nodes, tets, result, union, rel=0.05)
 
 
@@ -476,6 +545,7 @@ def test_tetwild_real_surfaces(name, sizing):
 
 # --- worker process -------------------------------------------------------------------------------
 
+
 def _hook_kill_self():
     os.kill(os.getpid(), signal.SIGKILL)
 
@@ -497,7 +567,7 @@ def _hook_double(x):
 
 
 def test_worker_returns_results_and_forwards_errors():
-    out = call_in_subprocess(_hook_double, stage='tetmesh', x=np.arange(3))
+    out = call_in_subprocess(_hook_double, stage="tetmesh", x=np.arange(3))
     np.testing.assert_array_equal(out["x"], [0, 2, 4])
     with pytest.raises(SinewError, match="the hook refuses") as err:
         call_in_subprocess(_hook_raise, stage="tetmesh", name="m")
@@ -523,7 +593,7 @@ def test_worker_cancel_event_kills_it():
     threading.Timer(0.5, cancel.set).start()
     start = time.perf_counter()
     with pytest.raises(SinewError, match="cancelled"):
-        call_in_subprocess(_hook_sleep, stage='tetmesh', cancel=cancel, timeout=50)
+        call_in_subprocess(_hook_sleep, stage="tetmesh", cancel=cancel, timeout=50)
     assert time.perf_counter() - start < 20
 
 
@@ -535,8 +605,9 @@ def test_tetrahedralize_in_subprocess_matches_in_process():
     _, _, result2 = tetrahedralize(v, f, sizing=FINE)
     assert result.volume_mm3 == pytest.approx(result2.volume_mm3, rel=0.01)
     with pytest.raises(SinewError, match="boundary edges"):
-        tetrahedralize_in_subprocess(v, f[2:], backend="gmsh", sizing=Sizing(
-            facet_size=5, facet_distance=0.5, cell_radius_edge=2, cell_size=4))
+        tetrahedralize_in_subprocess(
+            v, f[2:], backend="gmsh", sizing=Sizing(facet_size=5, facet_distance=0.5, cell_radius_edge=2, cell_size=4)
+        )
 
 
 @pytest.mark.slow
@@ -553,10 +624,17 @@ TETRA_V = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10.0]])
 TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
 
 
-@pytest.mark.parametrize("scale,message", [
-    (1e38, r"^object 'm', stage tetmesh: coordinates reach 1e\+39 mm, beyond the 1e\+06 mm a body can span: "
-           r"check the surface's units$"),
-    (1e29, r"coordinates reach 1e\+30 mm")])
+@pytest.mark.parametrize(
+    "scale,message",
+    [
+        (
+            1e38,
+            r"^object 'm', stage tetmesh: coordinates reach 1e\+39 mm, beyond the 1e\+06 mm a body can span: "
+            r"check the surface's units$",
+        ),
+        (1e29, r"coordinates reach 1e\+30 mm"),
+    ],
+)
 def test_huge_coordinates_are_refused_before_meshing(scale, message):
     with pytest.raises(SinewError, match=message):
         tetrahedralize_in_subprocess(TETRA_V * scale, TETRA_F, name="m")
@@ -564,8 +642,11 @@ def test_huge_coordinates_are_refused_before_meshing(scale, message):
 
 def test_all_duplicate_vertices_are_refused_before_meshing():
     v, f = sphere(10.0, n=100)
-    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the surface has 1 distinct vertex "
-                                         r"position\(s\): it encloses no volume$"):
+    with pytest.raises(
+        SinewError,
+        match=r"^object 'm', stage tetmesh: the surface has 1 distinct vertex "
+        r"position\(s\): it encloses no volume$",
+    ):
         tetrahedralize_in_subprocess(np.zeros_like(v) + 5.0, f, name="m")
     flat = v.copy()
     flat[:, 2] = 0.0
@@ -582,9 +663,12 @@ def test_a_four_triangle_tetrahedron_is_meshed():
 def test_a_sizing_that_would_swamp_the_mesher_is_refused_with_its_name():
     v, f = sphere(20.0, n=300)
     tiny = Sizing(facet_size=0.1, facet_distance=0.01, cell_radius_edge=1.25, cell_size=0.1)
-    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the sizing would make about 1\.9\de\+07 tets "
-                                         r"\(3\.2\d+e\+04 mm\^3 at a 0\.2 mm edge, set by the cell size\), more than "
-                                         r"tet_max_count = 2000000: raise muscle_cell_size, or raise tet_max_count$"):
+    with pytest.raises(
+        SinewError,
+        match=r"^object 'm', stage tetmesh: the sizing would make about 1\.9\de\+07 tets "
+        r"\(3\.2\d+e\+04 mm\^3 at a 0\.2 mm edge, set by the cell size\), more than "
+        r"tet_max_count = 2000000: raise muscle_cell_size, or raise tet_max_count$",
+    ):
         tetrahedralize_in_subprocess(v, f, sizing=tiny, name="m", sizing_prefix="muscle")
     # the estimate is near what gmsh makes (the check must not refuse what would work)
     nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, name="m", timeout=120)
@@ -596,8 +680,11 @@ def test_tet_output_check_names_a_mesh_that_does_not_fill_its_surface():
     small, big = sphere(10.0, n=300), sphere(20.0, n=300)
     nodes, tets, result = tetrahedralize(*small, sizing=FINE)
     check_tet_output(nodes, tets, *small, result.backend)  # the mesh of this surface passes
-    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: the tets hold 4\d{3} mm\^3, the surface "
-                                         r"3\.\d+e\+04 mm\^3 \(1[23] %, outside 75-125 %\): gmsh made a wrong mesh"):
+    with pytest.raises(
+        SinewError,
+        match=r"^object 'm', stage tetmesh: the tets hold 4\d{3} mm\^3, the surface "
+        r"3\.\d+e\+04 mm\^3 \(1[23] %, outside 75-125 %\): gmsh made a wrong mesh",
+    ):
         check_tet_output(nodes, tets, *big, "gmsh", name="m")
     with pytest.raises(SinewError, match=r"gmsh left \d+ inverted tets"):
         check_tet_output(nodes, tets[:, [1, 0, 2, 3]], *small, "gmsh", name="m")

@@ -7,6 +7,7 @@ needles the remesher kept, gave HXT slivers of 0.2 degrees (and minutes of work;
 288k tets); the soleus's tendon end, thinner than the edge after the overlap stage, kept the
 input's smoothed triangles and got 4.2 degrees, then 395k tets from halving the edge.
 """
+
 from math import sqrt
 
 import numpy as np
@@ -19,13 +20,29 @@ from core.parameters import defaults
 from core.self_intersections import remove_self_intersections
 from core.smooth import taubin_smooth
 from core.tendons import foot_top, generate_tendon
-from core.tetmesh import (gmsh_unavailable, sizing_from_parameters, tet_boundary_faces, tet_element_quality,
-                          tet_volumes, tetrahedralize)
+from core.tetmesh import (
+    gmsh_unavailable,
+    sizing_from_parameters,
+    tet_boundary_faces,
+    tet_element_quality,
+    tet_volumes,
+    tetrahedralize,
+)
 
 MANIFEST = SCENES / "vhf_lower_leg_l.json"
-OBJECTS = ("tibia_l", "fibula_l", "talus_l", "calcaneus_l", "soleus_l", "gastrocnemius_medial_head_l",
-           "gastrocnemius_lateral_head_l", "tibialis_anterior_l", "tibialis_posterior_l", "peroneus_longus_l",
-           "popliteus_l")
+OBJECTS = (
+    "tibia_l",
+    "fibula_l",
+    "talus_l",
+    "calcaneus_l",
+    "soleus_l",
+    "gastrocnemius_medial_head_l",
+    "gastrocnemius_lateral_head_l",
+    "tibialis_anterior_l",
+    "tibialis_posterior_l",
+    "peroneus_longus_l",
+    "popliteus_l",
+)
 
 pytestmark = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
 
@@ -35,26 +52,35 @@ def stages():
     """``(surfaces after the overlap stage, roles, parameters)``."""
     assert MANIFEST.exists(), "the real data in ../shared/data are missing"
     from core.dataset import load_manifest
+
     ds, p = load_manifest(MANIFEST), defaults()
     assert sorted(o.name for o in ds.objects) == sorted(OBJECTS)
     surfaces = {}
     for o in ds.objects:
-        v, _ = taubin_smooth(o.vertices, o.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"],
-                             iterations=p["smooth_iterations"])
+        v, _ = taubin_smooth(
+            o.vertices, o.faces, lam=p["smooth_lambda"], mu=p["smooth_mu"], iterations=p["smooth_iterations"]
+        )
         surfaces[o.name] = (v, o.faces)
     generated = 0
     for o in ds.objects:
         if o.missing_tendon:
             top = foot_top(surfaces[o.missing_tendon][0], ds.superior)
-            v, f, r = generate_tendon(*surfaces[o.name], foot_top_height=top, superior=ds.superior,
-                                      theta_deg=p["tendon_theta"], row_spacing=p["tendon_row_spacing"],
-                                      smooth_iterations=p["tendon_smooth_iterations"], name=o.name)
+            v, f, r = generate_tendon(
+                *surfaces[o.name],
+                foot_top_height=top,
+                superior=ds.superior,
+                theta_deg=p["tendon_theta"],
+                row_spacing=p["tendon_row_spacing"],
+                smooth_iterations=p["tendon_smooth_iterations"],
+                name=o.name,
+            )
             if r.status == "generated":
                 surfaces[o.name], generated = (v, f), generated + 1
     assert generated == 3
     for name, (v, f) in surfaces.items():
-        v, f, _ = remove_self_intersections(v, f, min_edge=p["degenerate_min_edge"],
-                                            min_angle_deg=p["degenerate_min_angle"], name=name)
+        v, f, _ = remove_self_intersections(
+            v, f, min_edge=p["degenerate_min_edge"], min_angle_deg=p["degenerate_min_angle"], name=name
+        )
         surfaces[name] = (v, f)
     roles = {o.name: o.role for o in ds.objects}
     after, result = remove_overlaps(surfaces, roles, offset=p["overlap_offset"])
@@ -78,5 +104,5 @@ def test_every_object_of_the_lower_leg_gets_tets_without_slivers(stages, name):
     if roles[name] != "bone":
         # about one regular tet of the cell size's edge per its volume (0.5-1 on these); halving the
         # edge everywhere would give 4-8
-        regular = sizing.cell_size ** 3 / (6.0 * sqrt(2.0))
+        regular = sizing.cell_size**3 / (6.0 * sqrt(2.0))
         assert len(tets) < 1.5 * signed_volume(v, f) / regular, result.refinement

@@ -1,4 +1,5 @@
 """core.workers.Worker: one interpreter for many calls; a crash, timeout or cancel ends only that call."""
+
 import os
 import threading
 import time
@@ -32,21 +33,21 @@ def _alive(pid):
 
 def test_a_worker_runs_many_calls_in_one_process_and_ends_on_close():
     with Worker() as worker:
-        pid, total = call_in_subprocess(_pid_and_sum, stage='test', worker=worker, x=np.arange(4))
-        again, total2 = call_in_subprocess(_pid_and_sum, stage='test', worker=worker, x=np.ones(3))
+        pid, total = call_in_subprocess(_pid_and_sum, stage="test", worker=worker, x=np.arange(4))
+        again, total2 = call_in_subprocess(_pid_and_sum, stage="test", worker=worker, x=np.ones(3))
         assert (total, total2) == (6.0, 3.0)
         assert again == pid != os.getpid()
-        assert call_in_subprocess(_pid_and_sum, stage='test', x=np.ones(1))[0] not in (pid, os.getpid())  # one-shot
+        assert call_in_subprocess(_pid_and_sum, stage="test", x=np.ones(1))[0] not in (pid, os.getpid())  # one-shot
         assert _alive(pid)
     assert not _alive(pid)  # close() waits for it to end
 
 
 def test_after_a_crash_or_cancel_the_next_call_gets_a_new_process():
     with Worker() as worker:
-        first, _ = worker.call(_pid_and_sum, stage='smooth', x=np.ones(2))
+        first, _ = worker.call(_pid_and_sum, stage="smooth", x=np.ones(2))
         with pytest.raises(SinewError, match=r"object 'm', stage smooth: worker process crashed \(SIGKILL"):
             worker.call(_crash, stage="smooth", name="m")
-        second, _ = worker.call(_pid_and_sum, stage='smooth', x=np.ones(2))
+        second, _ = worker.call(_pid_and_sum, stage="smooth", x=np.ones(2))
         assert second != first
         cancel = threading.Event()
         threading.Timer(0.3, cancel.set).start()
@@ -55,22 +56,26 @@ def test_after_a_crash_or_cancel_the_next_call_gets_a_new_process():
             worker.call(_sleep, stage="smooth", cancel=cancel, name="m")
         assert time.perf_counter() - started < 10 and not _alive(second)
         with pytest.raises(SinewError, match="cancelled"):  # a set event: nothing is started
-            worker.call(_pid_and_sum, stage='smooth', cancel=cancel, x=np.ones(1))
-        third, total = worker.call(_pid_and_sum, stage='smooth', x=np.arange(3))
+            worker.call(_pid_and_sum, stage="smooth", cancel=cancel, x=np.ones(1))
+        third, total = worker.call(_pid_and_sum, stage="smooth", x=np.arange(3))
         assert third not in (first, second) and total == 3.0
 
 
 def _allocate(megabytes):
-    block = np.ones(int(megabytes * 2 ** 20 // 8))
+    block = np.ones(int(megabytes * 2**20 // 8))
     return float(block[-1])
 
 
 def test_memory_limit_fails_the_call_not_the_machine():
     with Worker() as worker:
-        with pytest.raises(SinewError, match=r"object 'big', stage tetmesh: ran out of memory while allocating: more "
-                                             r"than the worker's limit of 1500 MB \(parameter worker_memory_limit\)"):
-            worker.call(_allocate, stage="tetmesh", name="big", memory_limit_mb=1500, doing="allocating",
-                        megabytes=4000)
+        with pytest.raises(
+            SinewError,
+            match=r"object 'big', stage tetmesh: ran out of memory while allocating: more "
+            r"than the worker's limit of 1500 MB \(parameter worker_memory_limit\)",
+        ):
+            worker.call(
+                _allocate, stage="tetmesh", name="big", memory_limit_mb=1500, doing="allocating", megabytes=4000
+            )
         pid = worker.pid
         # the same process goes on, and a call without a limit may use more than the last one's
         assert worker.call(_allocate, stage="tetmesh", megabytes=1600) == 1.0
@@ -79,8 +84,9 @@ def test_memory_limit_fails_the_call_not_the_machine():
 
 def test_a_signal_names_the_signal_what_was_done_and_the_memory():
     with pytest.raises(SinewError) as err:
-        call_in_subprocess(_crash, stage="overlaps", name="m", doing="subtracting 2 later objects",
-                           memory_limit_mb=2000)
+        call_in_subprocess(
+            _crash, stage="overlaps", name="m", doing="subtracting 2 later objects", memory_limit_mb=2000
+        )
     text = str(err.value)
     assert text.startswith("object 'm', stage overlaps: worker process crashed (SIGKILL: killed from outside")
     assert "while subtracting 2 later objects; its peak memory was" in text and "(limit 2000 MB" in text
@@ -88,8 +94,11 @@ def test_a_signal_names_the_signal_what_was_done_and_the_memory():
 
 def test_time_limit_names_the_parameter():
     started = time.perf_counter()
-    with pytest.raises(SinewError, match=r"^object 'm', stage smooth: stopped after 0.5 s while smoothing: the time "
-                                         r"limit per object \(parameter worker_time_limit\)$"):
+    with pytest.raises(
+        SinewError,
+        match=r"^object 'm', stage smooth: stopped after 0.5 s while smoothing: the time "
+        r"limit per object \(parameter worker_time_limit\)$",
+    ):
         call_in_subprocess(_sleep, stage="smooth", name="m", timeout=0.5, doing="smoothing")
     assert time.perf_counter() - started < 10
 
@@ -111,9 +120,11 @@ def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder():
     import subprocess
     import sys
     from pathlib import Path
+
     root = Path(__file__).resolve().parents[2]
-    parent = subprocess.Popen([sys.executable, "-c", _ORPHAN_PARENT, str(root)], stdout=subprocess.PIPE, text=True,
-                              cwd=root)
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_PARENT, str(root)], stdout=subprocess.PIPE, text=True, cwd=root
+    )
     pid, folder = parent.stdout.readline().split()
     pid = int(pid)
     time.sleep(1.0)  # the worker is in its call
@@ -132,6 +143,9 @@ def _native_bad_alloc():
 
 
 def test_a_native_allocation_failure_is_named_as_memory():
-    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: ran out of memory while meshing: more than "
-                                         r"the worker's limit of 1000 MB \(parameter worker_memory_limit\)$"):
+    with pytest.raises(
+        SinewError,
+        match=r"^object 'm', stage tetmesh: ran out of memory while meshing: more than "
+        r"the worker's limit of 1000 MB \(parameter worker_memory_limit\)$",
+    ):
         call_in_subprocess(_native_bad_alloc, stage="tetmesh", name="m", memory_limit_mb=1000, doing="meshing")
