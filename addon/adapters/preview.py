@@ -180,25 +180,15 @@ def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
     """Render ``shown`` through ``camera`` into ``path``; the scene is left as it was."""
     saved_hide = {o.name: o.hide_render for o in scene.objects}
     render, shading, view = scene.render, scene.display.shading, scene.view_settings
-    saved = (
-        scene.camera,
-        render.engine,
-        render.resolution_x,
-        render.resolution_y,
-        render.resolution_percentage,
-        render.filepath,
-        render.film_transparent,
-        shading.light,
-        shading.color_type,
-        shading.show_cavity,
-        shading.show_object_outline,
-        scene.display.render_aa,
-        view.view_transform,
-        view.look,
-        view.exposure,
-        view.gamma,
-        render.image_settings.file_format,
-    )
+    # every setting the render changes, restored afterwards
+    settings = [(scene, "camera"), (scene.display, "render_aa"), (render.image_settings, "file_format")]
+    settings += [
+        (render, a)
+        for a in ("engine", "resolution_x", "resolution_y", "resolution_percentage", "filepath", "film_transparent")
+    ]
+    settings += [(shading, a) for a in ("light", "color_type", "show_cavity", "show_object_outline")]
+    settings += [(view, a) for a in ("view_transform", "look", "exposure", "gamma")]
+    saved = [getattr(owner, name) for owner, name in settings]
     cam = camera.make(scene, units_per_mm, depth_mm)
     try:
         names = {o.name for o in shown}
@@ -219,25 +209,8 @@ def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
         render.filepath = str(path)
         bpy.ops.render.render(write_still=True)
     finally:
-        (
-            scene.camera,
-            render.engine,
-            render.resolution_x,
-            render.resolution_y,
-            render.resolution_percentage,
-            render.filepath,
-            render.film_transparent,
-            shading.light,
-            shading.color_type,
-            shading.show_cavity,
-            shading.show_object_outline,
-            scene.display.render_aa,
-            view.view_transform,
-            view.look,
-            view.exposure,
-            view.gamma,
-            render.image_settings.file_format,
-        ) = saved
+        for (owner, name), value in zip(settings, saved):
+            setattr(owner, name, value)
         data = cam.data
         bpy.data.objects.remove(cam)
         bpy.data.cameras.remove(data)
