@@ -852,7 +852,7 @@ class WorkerTask:
             try:
                 self.jobs[obj.name] = self.record.job(obj, scene, params)
             except SinewError as err:
-                self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=stage))
+                self.failures[obj.name] = str(err.with_context(obj=obj.name, stage=self.stage))
         self._own_processes = processes is None
         self.processes = (
             [core_workers.Worker() for _ in range(max(1, workers))] if processes is None else list(processes)
