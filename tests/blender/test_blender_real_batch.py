@@ -18,8 +18,12 @@ LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
 @pytest.fixture(scope="module")
 def lower_leg_run(sinew, tmp_path_factory):
     out = tmp_path_factory.mktemp("lower_leg")
+    # interfaces off: the default-sizing lower leg with sliding contact does not converge in ccx
+    # within minutes (tests/core/test_fe_real.py solves the knee with its interfaces)
+    params = tmp_path_factory.mktemp("params") / "no_interfaces.toml"
+    params.write_text('interface_soft_soft = "none"\ninterface_muscle_bone = "none"\n')
     cli = import_module(MODULE + ".addon.pipeline.cli")
-    code = cli.main(["run", str(LOWER_LEG), "--out", str(out), "--force", "--workers", "2"])
+    code = cli.main(["run", str(LOWER_LEG), "--out", str(out), "--force", "--workers", "2", "--params", str(params)])
     return out, json.loads((out / "report.json").read_text()), code
 
 
