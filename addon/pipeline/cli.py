@@ -105,7 +105,7 @@ def _child_command(source, out, options):
     package = __package__.rsplit(".", 2)[0]
     if package.startswith("bl_ext."):  # installed extension in the bpy module
         return [sys.executable, "-c", _CHILD_BOOT, package, *args]
-    runner = Path(__file__).resolve().parents[3] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
+    runner = Path(__file__).resolve().parents[2] / "tools" / "run_in_bpy.py"  # the bpy module, from a checkout
     return [sys.executable, str(runner), *args]
 
 
