@@ -7,42 +7,33 @@ from .dataset_import import SINEW_OT_import_dataset, SINEW_OT_import_segmentatio
 from .export import SINEW_OT_export_fe_model
 
 
-def in_viewport(context):
+class DropsOnViewport:
     """Files dropped elsewhere (the outliner, a text editor) are not Sinew's to take."""
-    return context.area is not None and context.area.type == "VIEW_3D"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return context.area is not None and context.area.type == "VIEW_3D"
 
 
-class SINEW_FH_dataset(bpy.types.FileHandler):
+class SINEW_FH_dataset(DropsOnViewport, bpy.types.FileHandler):
     bl_idname = "SINEW_FH_dataset"
     bl_label = "Sinew Dataset"
     bl_import_operator = SINEW_OT_import_dataset.bl_idname
     bl_file_extensions = ".json"
 
-    @classmethod
-    def poll_drop(cls, context):
-        return in_viewport(context)
 
-
-class SINEW_FH_surfaces(bpy.types.FileHandler):
+class SINEW_FH_surfaces(DropsOnViewport, bpy.types.FileHandler):
     bl_idname = "SINEW_FH_surfaces"
     bl_label = "Sinew Surfaces"
     bl_import_operator = SINEW_OT_import_surfaces.bl_idname
     bl_file_extensions = ".ply;.stl;.obj;.off"
 
-    @classmethod
-    def poll_drop(cls, context):
-        return in_viewport(context)
 
-
-class SINEW_FH_segmentation(bpy.types.FileHandler):
+class SINEW_FH_segmentation(DropsOnViewport, bpy.types.FileHandler):
     bl_idname = "SINEW_FH_segmentation"
     bl_label = "Sinew Segmentation"
     bl_import_operator = SINEW_OT_import_segmentation.bl_idname
     bl_file_extensions = ".nii;.gz;.nrrd"
-
-    @classmethod
-    def poll_drop(cls, context):
-        return in_viewport(context)
 
 
 #: collection exporters came with Blender 4.2's FileHandler.bl_export_operator
