@@ -86,7 +86,10 @@ def test_the_documented_sets_and_arrays_are_in_the_files(example_run):
     assert {"NALL", "SOLEUS_N", "SOLEUS_ATTACH_TIBIA", "SOLEUS_TENDON_N", "FIXED"} <= set(inp.point_sets)
     assert {"SOLEUS", "SOLEUS_BODY", "SOLEUS_TENDON", "SOFT_TISSUE"} <= set(inp.cell_sets)
     vtu = meshio.read(out / "example_leg.vtu")
-    assert set(vtu.cell_data) == {"object_id", "role_id", "tendon", "in_solve"}
+    assert set(vtu.cell_data) == {"object_id", "role_id", "tendon", "in_solve", "fibre"}
+    fibre, role = vtu.cell_data["fibre"][0], vtu.cell_data["role_id"][0]
+    muscle = role == int(vtu.field_data["role_id:muscle"][0])
+    assert np.allclose(np.linalg.norm(fibre[muscle], axis=1), 1.0) and not fibre[~muscle].any()
     assert {"nodeset_attachment:tibia", "nodeset_tendon"} <= set(vtu.point_data)
     assert int(vtu.field_data["object_id:soleus"][0]) == 1 and int(vtu.field_data["role_id:muscle"][0]) == 1
     assert len(vtu.points) == len(inp.points)
