@@ -231,7 +231,7 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
     rigid = ET.Element("Rigid")
     loads = ET.Element("Loads")
     contact = ET.Element("Contact")
-    mesh_data = ET.Element("MeshData")
+    mesh_data = []  # text of each fibred domain's ElementData
     gravity_body_force = 0.0 - np.asarray(model.gravity, dtype=np.float64)
     bone_of, bound_twice = attachment_binding(asm)
     interfaces = solver_interfaces(model, asm)
@@ -277,7 +277,7 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
                 fibred = role == "muscle" and anisotropic and p.fibres is not None
                 _sub(domains, "SolidDomain", name=part_name, mat=mat_name["muscle_fibres" if fibred else role])
                 if fibred:
-                    _fibre_data(mesh_data, part_name, p, asm, i, elems)
+                    mesh_data.append(_fibre_data(part_name, p, asm, i, elems))
                 bl = _sub(loads, "body_load", name=f"gravity_{part_name}", type="const", elem_set=part_name)
                 for axis, value in zip("xyz", gravity_body_force):
                     _sub(bl, axis, f"{value:.12g}", lc=1)
@@ -341,7 +341,11 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
             )
         fh.write("  </Mesh>\n")
 
-        for section in (domains, mesh_data, boundary, rigid, loads, contact):
+        if len(domains):
+            fh.write(_xml(domains))
+        if mesh_data:
+            fh.write("  <MeshData>\n" + "".join(mesh_data) + "  </MeshData>\n")
+        for section in (boundary, rigid, loads, contact):
             if len(section):
                 fh.write(_xml(section))
         if moved:
@@ -420,15 +424,17 @@ def _rigid_bcs(rigid, base, rb, displacement):
         _sub(bc, "relative", 0)
 
 
-def _fibre_data(mesh_data, elem_set, part, asm, i, elems):
-    """``ElementData type="mat_axis"`` of one muscle domain: a = fibre, d perpendicular to it,
-    ``lid`` = position in the domain's element list."""
+def _fibre_data(elem_set, part, asm, i, elems):
+    """``ElementData type="mat_axis"`` of one muscle domain as text: a = fibre, d perpendicular to
+    it, ``lid`` = position in the domain's element list (formatted in bulk: an element tree of
+    the lower leg's 140k muscle elements took 14 s)."""
     local = np.empty(len(part.tets), dtype=np.int64)
     local[asm.elem_maps[i] - asm.elem_start[i]] = np.arange(len(part.tets))
     a = part.fibres[local[elems - asm.elem_start[i]]]
-    d = _perpendicular(a)
-    data = _sub(mesh_data, "ElementData", type="mat_axis", elem_set=elem_set)
-    for k, (av, dv) in enumerate(zip(a, d), 1):
-        e = _sub(data, "elem", lid=k)
-        _sub(e, "a", _vec(av))
-        _sub(e, "d", _vec(dv))
+    rows = np.column_stack([np.arange(1, len(a) + 1), a, _perpendicular(a)])
+    elem = '      <elem lid="%d">\n        <a>%.12g,%.12g,%.12g</a>\n        <d>%.12g,%.12g,%.12g</d>\n      </elem>\n'
+    return (
+        f'    <ElementData type="mat_axis" elem_set="{elem_set}">\n'
+        + "".join(format_rows(elem, rows))
+        + "    </ElementData>\n"
+    )
