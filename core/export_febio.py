@@ -20,9 +20,12 @@ Layout (FEBio 4.0 user manual, chapter 3):
 - Interfaces (core.interfaces): per interface two Surfaces ``if_<name>_primary`` /
   ``_secondary``, a SurfacePair ``if_<name>`` and a ``sliding-elastic``
   contact (penalty with auto-penalty, symmetric stiffness: the skyline solver is symmetric) or a
-  ``tied-facet-on-facet`` one (penalty 10 E / h of the softer side). FEBio's ``tied-elastic`` ended
-  in negative jacobians on a cartilage block tied across the 1 mm gap to a rigid bone, with every
-  penalty tried (0.1-10, with and without auto-penalty); facet-on-facet keeps the gap and solves.
+  ``tied-facet-on-facet`` one (penalty 0.5 E / h of the softer side, ``gap_offset`` on: tied at
+  the gap the faces start with, not pulled across it). FEBio's ``tied-elastic`` ended in negative
+  jacobians on a cartilage block tied across the 1 mm gap to a rigid bone, with every penalty tried
+  (0.1-10, with and without auto-penalty).
+- Control: the solver reorders the equations (``optimize_bw``): FEBio's skyline solver's time
+  grows with the profile of the matrix.
 - Loads: a constant body load (gravity) on every soft-tissue domain, ramped by load curve 1.
 - Steps: with ``FEModel.bone_step`` a second step moves that bone (``rigid_displacement`` along
   load curve 2, zero in step 1) with gravity still on; its rotations stay fixed.
@@ -117,8 +120,15 @@ SLIDING = (
     ("tension", 0),
     ("fric_coeff", 0),
 )
-TIED = (("laugon", 0), ("tolerance", 0.1))  # search_tol 0.01 made the tie singular (negative jacobians)
-TIED_PENALTY = 10.0  # tied penalty: this many times the softer side's E over its median edge (N/mm^3)
+# gap_offset 1: tie the faces at the gap they start with. Without it the tie pulls the primary onto
+# the secondary across the up to 2 mm gap overlap removal leaves, a force independent of the load:
+# on the real knee the patellar cartilage (gap up to 2 mm, penalty 6.5) inverted 16 tets in the first
+# iteration at every time step down to 0.017. search_tol 0.01 made the tie singular (negative jacobians).
+TIED = (("laugon", 0), ("tolerance", 0.1), ("gap_offset", 1))
+# tied penalty: this many times the softer side's E over its median edge (N/mm^3). With gap_offset the
+# medial tibial cartilage of the real knee (1377 faces, E 1 MPa, h 1.1 mm) still inverted 3 tets in the
+# first iteration at 2.5 and 10 E / h, and solved at 1, 0.5 and 0.05 E / h.
+TIED_PENALTY = 0.5
 
 
 def _cut_faces(nodes, tets, node_ids):
@@ -169,6 +179,9 @@ def _control(step_size=1.0 / TIME_STEPS):
     s = _sub(c, "solver", type="solid")
     _sub(s, "symmetric_stiffness", "symmetric")
     _sub(s, "max_refs", 25)
+    # reorder the equations for the skyline solver: on the real knee's medial tibial cartilage its
+    # profile fell from 2.3M to 0.70M entries and the time in the linear solver from 79 s to 10 s
+    _sub(s, "optimize_bw", 1)
     _sub(s, "qn_method", type="BFGS")
     return c
 

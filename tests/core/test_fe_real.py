@@ -3,6 +3,8 @@ coarse sizing, tests/fe_pipeline.py): every neighbouring pair within the interfa
 an interface, every muscle's fibres run from origin to insertion, meshio and VTK read the .vtu
 with the fibres, and both solvers end normally with the interfaces and fibres active."""
 
+import subprocess
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,7 @@ from core.interfaces import boundary_of, point_triangle_distance
 from core.tetmesh import gmsh_unavailable
 from tests.ccx import read_frd_displacements
 from tests.core.test_export import run_ccx
-from tests.core.test_fe_interfaces import _ccx_forces
+from tests.core.test_fe_interfaces import FEBIO, _ccx_forces
 from tests.fe_pipeline import SCENES, build
 
 pytestmark = pytest.mark.skipif(gmsh_unavailable() is not None, reason=f"gmsh: {gmsh_unavailable()}")
@@ -154,3 +156,46 @@ def test_calculix_solves_the_knee_in_both_steps_with_contact_and_ties(scene):
     assert tied_only == ["ligament_lcl_l"]
     assert moved("ligament_lcl_l").mean(axis=0) == pytest.approx(displacement, abs=0.1)
     assert np.isfinite(np.array(list(disp.values()))).all()
+
+
+def _febio_nodes(path):
+    """{time: (n, 3) ux, uy, uz} from a node_data log file (rows: node id, ux, uy, uz)."""
+    out, time, rows = {}, None, []
+    for line in path.read_text().splitlines():
+        if line.startswith("*Time"):
+            time = float(line.split("=")[1])
+            rows = out[time] = []
+        elif line and not line.startswith("*"):
+            rows.append([float(x) for x in line.split()[1:]])
+    return {t: np.array(r) for t, r in out.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not FEBIO.exists(), reason="FEBio is not in ../shared/tools/febio")
+def test_febio_solves_the_knee_in_both_steps_with_ties_contact_and_fibres(scene):
+    """The knee in FEBio with default interfaces and fibres: the ties keep the gap they start with
+    (gap_offset) at a penalty of 0.5 E / h; gravity sags the soft tissue by a plausible amount, and
+    step 2 moves the fibula 2 mm down with the lateral collateral ligament tied to it."""
+    name, model, _, _, _, out, files = scene
+    if name != "vhf_knee_l":
+        pytest.skip("the lower leg: see test_calculix_solves_the_knee_in_both_steps_with_contact_and_ties")
+    text = (out / "model.feb").read_text()
+    assert text.count('type="tied-facet-on-facet"') >= 5 and text.count('type="sliding-elastic"') >= 3
+    proc = subprocess.run(
+        [str(FEBIO), "-i", "model.feb", "-silent"], cwd=out, capture_output=True, text=True, timeout=900
+    )
+    log = (out / "model.log").read_text(errors="replace")
+    assert "N O R M A L   T E R M I N A T I O N" in log, (proc.stdout + log)[-3000:]
+    assert "negative jacobian" not in log.lower()
+    u = _febio_nodes(out / "model_nodes.txt")
+    assert max(u) == pytest.approx(2.0)
+    after_gravity = u[min((t for t in u if t >= 1.0 - 1e-9), key=lambda t: abs(t - 1.0))]
+    sag = np.linalg.norm(after_gravity, axis=1)
+    assert np.isfinite(sag).all() and 1e-3 < sag.max() < 50.0
+    written = list(files["feb"].parts)
+    start = {n: sum(files["feb"].parts[m]["nodes"] for m in written[: written.index(n)]) for n in written}
+    lcl = slice(start["ligament_lcl_l"], start["ligament_lcl_l"] + files["feb"].parts["ligament_lcl_l"]["nodes"])
+    bone, displacement = model.bone_step
+    step = u[max(u)][lcl] - after_gravity[lcl]
+    assert step.mean(axis=0) == pytest.approx(displacement, abs=0.2)  # the ligament followed the fibula
+    assert np.abs(u[max(u)]).max() < 50.0
