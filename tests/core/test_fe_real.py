@@ -126,7 +126,7 @@ def test_calculix_solves_the_knee_in_both_steps_with_contact_and_ties(scene):
     ligament, tied to it alone, follows it. (The lower leg: with muscle-muscle contact ccx did not
     converge within 10 min here -- the gastrocnemius heads, held by their 4 tendon-cap nodes, fall
     onto the soleus; with muscle-bone contact only it solved both steps in 218 s, too long for
-    this test; FEBio stopped at t = 0.25 after 8 min on it and in negative jacobians on the knee.)"""
+    this test; with muscle-muscle ties instead, 330 s.)"""
     name, model, _, _, _, out, files = scene
     if name != "vhf_knee_l":
         pytest.skip("the lower leg's contact solve takes minutes here (see the docstring)")
