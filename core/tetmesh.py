@@ -858,9 +858,15 @@ def face_neighbour_pairs(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(pairs (p,2) of tets sharing a face, boundary (f,) flat indices 4*tet+local of faces used once)``."""
     t = np.asarray(tets, dtype=np.int64)
     tri = np.sort(t[:, TET_FACES].reshape(-1, 3), axis=1)
-    order = np.lexsort((tri[:, 2], tri[:, 1], tri[:, 0]))
-    s = tri[order]
-    same = (s[1:] == s[:-1]).all(axis=1)
+    n = int(t.max()) + 1 if len(t) else 1
+    if n < 2**21:  # one int64 key per face: one argsort instead of a three-column lexsort (3x faster)
+        key = (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
+        order = np.argsort(key, kind="stable")
+        same = key[order[1:]] == key[order[:-1]]
+    else:
+        order = np.lexsort((tri[:, 2], tri[:, 1], tri[:, 0]))
+        s = tri[order]
+        same = (s[1:] == s[:-1]).all(axis=1)
     pair_starts = np.flatnonzero(same)
     pairs = np.column_stack([order[pair_starts], order[pair_starts + 1]]) // 4
     shared = np.zeros(len(tri), dtype=bool)
