@@ -57,10 +57,12 @@ from .fe_model import (
     summarize,
 )
 from .atomic import atomic_write
+from .parameters import BY_NAME
 
 MAX_NAME = 80
 SOLVERS = ("ITERATIVE CHOLESKY", "SPOOLES", "PARDISO", "ITERATIVE SCALING")
-FLAVOURS = ("calculix", "abaqus")
+#: the parameter table's (core.parameters ``inp_flavour``)
+FLAVOURS = BY_NAME["inp_flavour"].choices
 IDS_PER_LINE = 10  # 10 ids of up to 10 digits plus ", " stay under ccx's 132-character lines
 CCX_FACE = np.array([3, 4, 2, 1])  # row of core.tetmesh.TET_FACES -> C3D4 face S1..S4
 CONTACT_PENALTY = 10.0  # pressure-overclosure slope: this many times E / edge length
@@ -95,7 +97,7 @@ def _id_lines(ids):
 
 
 def write_inp(
-    path: Path | str, model: FEModel, *, flavour: str = "calculix", solver: str | None = None
+    path: Path | str, model: FEModel, *, flavour: str = BY_NAME["inp_flavour"].default, solver: str | None = None
 ) -> ExportResult:
     """Write ``model`` to ``path`` (.inp); return an ExportResult of what was written.
 

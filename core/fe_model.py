@@ -455,7 +455,7 @@ def superior_of(model: FEModel) -> np.ndarray:
 
 def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     """Set up ``model`` (in place) from the parameter table (core.parameters, stage ``export``):
-    tendon attachments grown over their end caps, fibres of every muscle, interfaces between
+    generated tendons' attachments grown over their ends, fibres of every muscle, interfaces between
     neighbours, the muscle material and the bone step. Returns ``(record, warnings)``: the
     report's ``attachments`` (nodes per attachment), ``fibres`` and ``interfaces`` entries."""
     from .fibres import muscle_fibres
@@ -465,7 +465,9 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
         raise SinewError(f"unknown muscle material {params['muscle_material']!r}", obj=model.name, stage=STAGE)
     warnings = []
     up = superior_of(model)
-    grown = grow_tendon_attachments(model.parts, up, max(params["interface_distance"], 1.0))
+    grown = grow_tendon_attachments(
+        model.parts, up, max(params["interface_distance"], 1.0), params["tendon_bind_length"]
+    )
     attachments = {}
     for p in model.parts:
         for bone, idx in p.attachments.items():

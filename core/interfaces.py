@@ -292,58 +292,41 @@ def _patch(side, mask):
     return Patch(part.name, b.faces[mask], b.elements[mask], b.sides[mask], float(b.areas[mask].sum()))
 
 
-def _face_components(faces, mask):
-    """Edge-connected components of the faces ``faces[mask]``: labels (k,) for the masked faces."""
-    sub = faces[mask]
-    edges = np.sort(np.concatenate([sub[:, [0, 1]], sub[:, [1, 2]], sub[:, [2, 0]]]), axis=1)
-    owner = np.tile(np.arange(len(sub)), 3)
-    key = edges[:, 0] * (int(faces.max()) + 1) + edges[:, 1]
-    order = np.argsort(key, kind="stable")
-    same = key[order][1:] == key[order][:-1]
-    a, b = owner[order][:-1][same], owner[order][1:][same]
-    graph = sp.csr_matrix((np.ones(len(a)), (a, b)), shape=(len(sub), len(sub)))
-    return connected_components(graph, directed=False)[1]
-
-
-CAP_DEGREES = 60.0  # a tendon's end cap: its faces within this angle of pointing down
-
-
-def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float) -> dict:
-    """A generated tendon binds its whole end cap: for every soft part's attachment whose nodes are
-    mostly tendon nodes (a generated tendon's attachment to the foot bone), the set grows to the
-    nodes of the tendon's end cap: its tendon boundary faces pointing down (within
-    :data:`CAP_DEGREES` of ``-superior``) that reach within ``band`` mm of the part's lowest node
-    and are connected (over shared edges) to a face touching the set, or all of them when none
-    touches it. The hull of a generated tendon's cap is made before overlap removal and tet
-    meshing move the end, so on its own it holds only a few nodes (3-7 on the lower leg).
-    Changes ``Part.node_sets`` in place; returns ``{(part, bone): (nodes before, nodes after)}``."""
+def grow_tendon_attachments(parts: list, superior: np.ndarray, band: float, length: float) -> dict:
+    """A generated tendon binds its whole end to the foot bone: for every soft part's attachment
+    whose nodes are mostly tendon nodes and reach within ``band`` mm of the part's lowest node (a
+    generated tendon's attachment to the foot bone, which the tendon stage makes at the tendon's
+    bottom), the set grows to every tendon node, surface and interior, at most ``length`` mm
+    (along ``superior``) above the part's lowest node and connected to the set through tet edges
+    between such nodes. The hull of a generated tendon's end is made before overlap removal and
+    tet meshing move and round the end, so on its own it holds only the few nodes at the tip (3 on
+    the docs example, 3-4 on the lower leg). Changes ``Part.node_sets`` in place; returns
+    ``{(part, bone): (nodes before, nodes after)}``."""
     up = np.asarray(superior, dtype=np.float64)
     up = up / np.linalg.norm(up)
     grown = {}
     for p in parts:
         tendon = p.node_sets.get("tendon")
-        if p.role == "bone" or tendon is None or not len(tendon):
+        if p.role == "bone" or tendon is None or not len(tendon) or length <= 0:
             continue
-        own = None
+        height = p.nodes @ up
+        lowest = float(height[np.unique(p.tets)].min())
+        end = np.zeros(len(p.nodes), dtype=bool)
+        end[tendon] = True
+        end &= height <= lowest + length
+        edges = p.tets[:, [0, 0, 0, 1, 1, 2]].ravel(), p.tets[:, [1, 2, 3, 2, 3, 3]].ravel()
         for key, idx in list(p.node_sets.items()):
             if not key.startswith("attachment:") or not len(idx) or np.isin(idx, tendon).mean() < 0.5:
                 continue
-            if own is None:
-                own = boundary_of(p.nodes, p.tets, p.role, tendon)
-                lowest = float((p.nodes[np.unique(p.tets)] @ up).min())
-                cap = (
-                    (own.tissue == "tendon")
-                    & (own.normals @ -up > np.cos(np.radians(CAP_DEGREES)))
-                    & ((own.corners @ up).min(axis=1) <= lowest + band)
-                )
-            if not cap.any():
+            if height[idx].min() > lowest + band:  # a tendon bound at its top: not a generated end
                 continue
-            labels = _face_components(own.faces, cap)
-            in_set = np.zeros(len(p.nodes), dtype=bool)
-            in_set[idx] = True
-            touching = np.unique(labels[in_set[own.faces[cap]].any(axis=1)])
-            faces = own.faces[cap][np.isin(labels, touching)] if len(touching) else own.faces[cap]
-            new = np.union1d(idx, faces.ravel())
+            mask = end.copy()
+            mask[idx] = True
+            inside = mask[edges[0]] & mask[edges[1]]
+            a, b = edges[0][inside], edges[1][inside]
+            graph = sp.csr_matrix((np.ones(len(a)), (a, b)), shape=(len(p.nodes),) * 2)
+            labels = connected_components(graph, directed=False)[1]
+            new = np.flatnonzero(mask & np.isin(labels, labels[idx]))
             if len(new) > len(idx):
                 grown[(p.name, key[len("attachment:") :])] = (int(len(idx)), int(len(new)))
                 p.node_sets[key] = new

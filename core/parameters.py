@@ -466,6 +466,18 @@ PARAMETERS = (
         100000,
     ),
     Parameter(
+        "tendon_bind_length",
+        10.0,
+        "export",
+        "Tendon end bound",
+        "A generated tendon's attachment to its foot bone binds every tendon node up to this far "
+        "(mm) above the tendon's lowest node: its whole end (about its last five 2 mm rows), not only "
+        "the few tip nodes its hull, made before meshing, holds; 0: the hull's nodes only",
+        0.0,
+        100.0,
+        unit="mm",
+    ),
+    Parameter(
         "muscle_material",
         "trans iso Mooney-Rivlin",
         "export",
@@ -494,6 +506,16 @@ PARAMETERS = (
         "Passes of averaging the fibre field over neighbouring tets (through their nodes) after the Laplace solve",
         0,
         100,
+    ),
+    Parameter(
+        "inp_flavour",
+        "calculix",
+        "export",
+        ".inp flavour",
+        "The .inp for CalculiX (its equation solver named on *STATIC, SOLVER=..., a parameter Abaqus "
+        "refuses) or for Abaqus (only keywords and parameters both accept; ccx solves it too, with its "
+        "default solver)",
+        choices=("calculix", "abaqus"),
     ),
     Parameter("fibre_lines", 200, "export", "Fibre lines", "Fibre lines per muscle shown in Blender", 0, 10000),
     Parameter(

@@ -2,6 +2,7 @@ import bpy
 from bpy_extras.io_utils import ExportHelper
 
 from ..addon.adapters import fe_export
+from ..addon.properties import parameters_of
 from ..core.errors import SinewError
 
 
@@ -18,7 +19,12 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
         default="feb",
         items=[
             ("feb", "FEBio (.feb)", "FEBio 4.0: rigid bones, neo-Hookean soft tissue, attachments bound"),
-            ("inp", "Abaqus/CalculiX (.inp)", "C3D4 elements, fixed bones and attachments, gravity step"),
+            (
+                "inp",
+                "Abaqus/CalculiX (.inp)",
+                "C3D4 elements, fixed bones and attachments, gravity step; for CalculiX or Abaqus by the "
+                "export parameter .inp flavour",
+            ),
             ("vtu", "VTK (.vtu)", "All tet meshes for ParaView, with object/role cell data"),
         ],
     )
@@ -49,8 +55,9 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
                 self.report({"ERROR"}, f"collection {self.collection!r} holds no Sinew surface or tet mesh")
                 return {"CANCELLED"}
         try:
-            model, dropped = fe_export.build_model(scene, self.collection or scene.name, names)
-            result = fe_export.export(model, self.filepath, self.file_format)
+            params = parameters_of(scene)
+            model, dropped = fe_export.build_model(scene, self.collection or scene.name, names, params)
+            result = fe_export.export(model, self.filepath, self.file_format, params)
         except SinewError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}

@@ -14,6 +14,7 @@ from ...core.export_vtu import write_vtu
 from ...core.fe_model import FEModel, Part, configure
 from ...core.fibres import fibre_lines
 from ..pipeline import stages
+from . import appearance
 from .meshdata import collection, mm_per_unit
 from .scene_import import superior_of
 
@@ -77,13 +78,19 @@ def show_fibres(scene, model, count):
         mesh = bpy.data.meshes.new(f"{part.name} fibres")
         mesh.from_pydata(verts.tolist(), edges.tolist(), [])
         obj = bpy.data.objects.new(f"{part.name} fibres", mesh)
+        obj.sinew.kind, obj.sinew.role, obj.sinew.muscle = "fibres", "none", part.name
         obj["sinew_kind"], obj["sinew_muscle"] = "fibres", part.name
+        appearance.assign(obj, "fibres")
         coll.objects.link(obj)
         made.append(obj)
     return made
 
 
-def export(model, path, fmt):
+def export(model, path, fmt, params):
+    """Write ``model`` as ``fmt`` (a key of WRITERS) to ``path``; the ``.inp`` in the flavour the
+    parameters ``params`` name (``inp_flavour``)."""
     if fmt not in WRITERS:
         raise SinewError(f"unknown export format {fmt!r} (one of {', '.join(WRITERS)})", stage="export")
+    if fmt == "inp":
+        return write_inp(path, model, flavour=params["inp_flavour"])
     return WRITERS[fmt](path, model)

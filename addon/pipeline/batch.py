@@ -373,7 +373,7 @@ def write_fe_model(report, objects, scene, out, name, log, values):
     report["files"] = {}
     for fmt in fe_export.WRITERS:
         try:
-            result = fe_export.export(model, out / f"{name}.{fmt}", fmt)
+            result = fe_export.export(model, out / f"{name}.{fmt}", fmt, values)
         except SinewError as err:
             report["warnings"].append(f"export {fmt}: {err}")
             report.setdefault("export_failed", []).append(fmt)

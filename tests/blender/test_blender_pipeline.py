@@ -99,6 +99,14 @@ def test_stages_in_order_on_the_phantom(phantom_scene, tmp_path):
         path = tmp_path / f"model.{fmt}"
         assert call(bpy.ops.sinew.export_fe_model, filepath=str(path), file_format=fmt) == {"FINISHED"}
         assert path.stat().st_size > 1000
+    inp = (tmp_path / "model.inp").read_text()
+    assert "*STATIC, SOLVER=" in inp
+    scene.sinew.parameters.inp_flavour = "abaqus"  # the export parameter: an Abaqus-valid .inp
+    path = tmp_path / "abaqus.inp"
+    assert call(bpy.ops.sinew.export_fe_model, filepath=str(path), file_format="inp") == {"FINISHED"}
+    abaqus = path.read_text()
+    assert "*STATIC\n" in abaqus and "SOLVER=" not in abaqus
+    scene.sinew.parameters.inp_flavour = "calculix"
     feb = (tmp_path / "model.feb").read_text()
     assert 'version="4.0"' in feb and 'NodeSet name="soleus_attach_calcaneus"' in feb and "soleus_tendon" in feb
 

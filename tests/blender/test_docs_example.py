@@ -99,3 +99,26 @@ def test_ccx_solves_the_example_as_format_md_says(example_run, tmp_path):
     _, out, _ = example_run
     _, displacement = ccx.solve(out / "example_leg.inp", tmp_path)
     assert len(displacement) > 0 and np.isfinite(displacement).all() and np.abs(displacement).max() > 0
+
+
+def test_the_batch_writes_the_abaqus_inp_when_asked(example_run, tmp_path):
+    """``inp_flavour = "abaqus"`` (export parameter): the batch's .inp has only keywords Abaqus
+    takes (no ``SOLVER=``), meshio reads it with every set filled; the default one names the
+    CalculiX solver (and ccx solves it, above)."""
+    _, out, _ = example_run
+    params = tmp_path / "abaqus.toml"
+    params.write_text('[export]\ninp_flavour = "abaqus"\n')
+    cli = import_module(MODULE + ".addon.pipeline.cli")
+    again = tmp_path / "out"
+    code = cli.main(
+        ["run", str(out / "example_leg.blend"), "--out", str(again), "--stages", "export", "--params", str(params)]
+    )
+    assert code == 0
+    abaqus = (again / "example_leg.inp").read_text()
+    assert "*STATIC\n" in abaqus and "SOLVER=" not in abaqus
+    assert "*STATIC, SOLVER=" in (out / "example_leg.inp").read_text()
+    mesh = meshio.read(again / "example_leg.inp", file_format="abaqus")
+    assert len(mesh.points) == len(meshio.read(out / "example_leg.inp", file_format="abaqus").points)
+    assert mesh.point_sets and all(len(ids) for ids in mesh.point_sets.values())
+    report = json.loads((again / "report.json").read_text())
+    assert report["parameters"]["inp_flavour"] == "abaqus"

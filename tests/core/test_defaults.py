@@ -5,7 +5,19 @@ import inspect
 
 import pytest
 
-from core import fe_model, fibres, hulls, interfaces, overlaps, repair, self_intersections, smooth, tendons, tetmesh
+from core import (
+    export_calculix,
+    fe_model,
+    fibres,
+    hulls,
+    interfaces,
+    overlaps,
+    repair,
+    self_intersections,
+    smooth,
+    tendons,
+    tetmesh,
+)
 from core.dataset import ROLES, SOFT_TISSUE_ROLES
 from core.parameters import PARAMETERS, defaults
 
@@ -54,6 +66,7 @@ KEYWORDS = {
     fibres.laplace_fibres: {"smoothing": "fibre_smoothing"},
     fibres.muscle_fibres: {"smoothing": "fibre_smoothing"},
     fibres.fibre_lines: {"count": "fibre_lines"},
+    export_calculix.write_inp: {"flavour": "inp_flavour"},
 }
 
 

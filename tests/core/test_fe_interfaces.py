@@ -77,7 +77,8 @@ def test_every_facing_neighbour_gets_an_interface_of_its_kind():
     assert found["cart__calcaneus_tied"].primary.part == "cart"  # the soft side against a bone
     # the facing sides: 10 x 100 mm between the columns, 10 x 10 mm under the cartilage
     assert found["m1__m2"].secondary.area_mm2 == pytest.approx(1000.0, rel=1e-9)
-    assert found["m1__m2"].primary.area_mm2 == pytest.approx(1000.0, rel=0.05)
+    # less m1's tendon from 0 to 5 mm, bound to the calcaneus (its whole end)
+    assert found["m1__m2"].primary.area_mm2 == pytest.approx(950.0, rel=0.05)
     assert found["cart__calcaneus_tied"].primary.area_mm2 == pytest.approx(100.0, rel=1e-9)
     assert all(f.gap_mm == pytest.approx(1.0) for f in found.values())
     assert [r["name"] for r in record["interfaces"]] == [f.name for f in model.interfaces]
@@ -113,7 +114,20 @@ def test_a_generated_tendon_binds_its_whole_end_cap_and_weak_attachments_warn():
     model = columns(bottom_nodes=3, top2=3)
     record, warnings = configure(model, validated({}))
     cap = record["attachments"]["m1"]["calcaneus"]
-    assert cap == {"nodes": 16, "nodes_in_hull": 3}  # the 4 x 4 nodes of the column's bottom face
+    # the 3 hull nodes grow to every tendon node within 10 mm of the bottom: its 3 layers of 4 x 4
+    assert cap == {"nodes": 48, "nodes_in_hull": 3}
+    assert np.array_equal(model.get("m1").node_sets["attachment:calcaneus"], model.get("m1").node_sets["tendon"])
+    for length, nodes in ((4.0, 16), (0.0, 3)):  # the bottom layer only; the hull's nodes only
+        shorter = columns(bottom_nodes=3)
+        assert configure(shorter, validated({"tendon_bind_length": length}))[0]["attachments"]["m1"]["calcaneus"] == {
+            "nodes": nodes,
+            "nodes_in_hull": 3,
+        }
+    # a tendon bound at its top is not a generated tendon's end: not grown
+    top = columns()
+    m1 = top.get("m1")
+    m1.node_sets["attachment:calcaneus"] = np.flatnonzero(np.isclose(m1.nodes[:, 2], 5.0))[:3]
+    assert configure(top, validated({}))[0]["attachments"]["m1"]["calcaneus"]["nodes"] == 3
     assert record["attachments"]["m2"]["tibia"]["nodes"] == 3
     assert [w for w in warnings if "attachment" in w] == [
         "m2: its attachment to tibia binds only 3 tet nodes (fewer than attachment_min_nodes = 10): a weak hold"
