@@ -28,6 +28,7 @@ KIND_ITEMS = (
     ("tet_mesh", "Tet mesh", "Tetrahedral mesh made from a surface"),
     ("tet_cut", "Tet cut view", "The tets of a tet mesh on one side of a plane, for looking inside"),
     ("original", "Original", "Input kept unchanged for comparison"),
+    ("fibres", "Fibres", "Lines along a muscle's fibre directions, made by the FE model export"),
 )
 
 

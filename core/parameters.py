@@ -517,7 +517,16 @@ PARAMETERS = (
         "default solver)",
         choices=("calculix", "abaqus"),
     ),
-    Parameter("fibre_lines", 200, "export", "Fibre lines", "Fibre lines per muscle shown in Blender", 0, 10000),
+    Parameter(
+        "fibre_lines",
+        200,
+        "export",
+        "Fibre lines",
+        "Fibre lines per muscle shown in Blender (the collection Fibres; preview.png's fibre view draws up to 50 "
+        "of them); 0: none",
+        0,
+        10000,
+    ),
     Parameter(
         "bone_step_displacement",
         2.0,

@@ -23,6 +23,7 @@ COLOURS = {  # RGBA, linear
     "tendon_hull": (0.55, 0.15, 0.85, 0.55),
     "generated_tendon_hull": (0.30, 0.80, 0.05, 0.45),
     "cut_hull": (0.10, 0.20, 0.90, 0.55),
+    "fibres": (0.0, 0.20, 0.60, 1.0),  # blue, opposite the muscle's red: reads across it and on white
     "none": (0.6, 0.6, 0.6, 1.0),
 }
 
@@ -34,6 +35,9 @@ LEGEND = (
     ("generated_tendon", "Generated tendon"),
     ("attachment_hull", "Attachment hull"),
 )
+
+#: the legend entry of preview.png's fibre view, shown when there are fibres
+FIBRES_LEGEND = ("fibres", "Fibres")
 
 #: the face regions a surface is coloured by (``set_region_materials``)
 REGION_KEYS = ("tendon", "generated_tendon")

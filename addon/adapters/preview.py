@@ -45,6 +45,13 @@ MARGIN = 1.06  # the views' extent over the model's
 MAX_LABELS = 8  # per view
 MIN_LABEL_AREA = 0.04  # a structure is labelled when its outline covers this fraction of the view
 SUPERSAMPLE = 2  # rendered at this many times the view size, then averaged
+FIBRE_FADE = 0.45  # the fibre view's background: the anterior view, this much of it over white
+FIBRE_ALPHA = 0.5  # one fibre line's opacity (where lines cross they darken)
+#: lines per muscle in the fibre view (of the ``fibre_lines`` in Blender): 200 per muscle made the
+#: lower leg's muscles one blue mass at 440 pixels
+FIBRE_LINES = 50
+#: the muscles' fibres alternate between these shades of the fibre colour, so neighbours part
+FIBRE_SHADES = (1.0, 0.6)
 TEXT = (0.1, 0.1, 0.1, 1.0)
 BACKGROUND = 255
 
@@ -220,6 +227,68 @@ def _render(scene, camera, shown, path, colour_type, units_per_mm, depth_mm):
     return _load_pixels(path)
 
 
+def fibre_objects(scene):
+    """The visible fibre-line objects (``fe_export.show_fibres``: ``<muscle> fibres``, in the
+    collection ``Fibres``) whose muscle is in the scene."""
+    return [
+        o
+        for o in scene.objects
+        if o.type == "MESH"
+        and o.get("sinew_kind") == "fibres"
+        and o.visible_get()
+        and scene.objects.get(o.get("sinew_muscle", "")) is not None
+    ]
+
+
+def fibre_segments(obj, units_per_mm, most=FIBRE_LINES):
+    """(n, 2, 3) millimetre end points of the segments of at most ``most`` of the lines of a
+    fibre-line object (every k-th line: ``show_fibres`` writes each line's vertices in order,
+    an edge from each to the next)."""
+    mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    edges = np.empty(len(mesh.edges) * 2, dtype=np.int64)
+    mesh.edges.foreach_get("vertices", edges)
+    edges = edges.reshape(-1, 2)
+    world = np.array(obj.matrix_world)
+    co = (co.reshape(-1, 3) @ world[:3, :3].T + world[:3, 3]) / units_per_mm
+    starts = np.ones(len(co), dtype=bool)  # a vertex no edge reaches from the one before starts a line
+    starts[edges.max(axis=1)[np.abs(edges[:, 0] - edges[:, 1]) == 1]] = False
+    line = np.cumsum(starts) - 1
+    every = max(1, int(np.ceil((line[-1] + 1) / most))) if len(line) else 1
+    edges = edges[line[edges[:, 0]] % every == 0]
+    return co[edges]
+
+
+def line_coverage(camera, segments, alpha=FIBRE_ALPHA):
+    """(h, w) opacity of the lines ``segments`` (n, 2, 3 mm) drawn through ``camera``: each line
+    about one pixel wide, drawn at SUPERSAMPLE times the size (points every half sub-pixel, each
+    covering 2 x 2 sub-pixels) and averaged down; where lines cross they darken
+    (``1 - (1 - alpha)^lines``)."""
+    w, h = camera.size
+    sw, sh = SUPERSAMPLE * w, SUPERSAMPLE * h
+    if not len(segments):
+        return np.zeros((h, w), dtype=np.float32)
+    ends = camera.pixels(segments.reshape(-1, 3)).reshape(-1, 2, 2) * SUPERSAMPLE
+    steps = np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / 0.5).astype(np.int64) + 1
+    owner = np.repeat(np.arange(len(ends)), steps)
+    t = (np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps)) / np.repeat(
+        np.maximum(steps - 1, 1), steps
+    )
+    points = ends[owner, 0] + t[:, None] * (ends[owner, 1] - ends[owner, 0])
+    corner = np.floor(points - 0.5).astype(np.int64)
+    hits = []
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        x, y = corner[:, 0] + dx, corner[:, 1] + dy
+        ok = (x >= 0) & (x < sw) & (y >= 0) & (y < sh)
+        hits.append(owner[ok] * (sw * sh) + y[ok] * sw + x[ok])
+    # each segment darkens a sub-pixel once (neighbouring segments of a line overlap at their ends)
+    pixel = np.unique(np.concatenate(hits)) % (sw * sh)
+    count = np.bincount(pixel, minlength=sw * sh).reshape(sh, sw)
+    cover = 1.0 - (1.0 - alpha) ** count
+    return cover.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).mean(axis=(1, 3)).astype(np.float32)
+
+
 def _labels(objects, camera, scene):
     """``[(name, [(x, y), ...], area)]`` of the objects whose outline covers enough of the view,
     largest first; the spots lie on the object at its middle height, then higher and lower (an
@@ -262,6 +331,17 @@ class Canvas:
         h, w = over.shape[0] // SUPERSAMPLE, over.shape[1] // SUPERSAMPLE
         over = over[: h * SUPERSAMPLE, : w * SUPERSAMPLE].reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).mean(axis=(1, 3))
         self.pixels[y : y + h, x : x + w, :3] = over
+
+    def fade(self, x, y, w, h, keep=FIBRE_FADE):
+        """The region of size (w, h) at (x, y) faded towards the background (``keep`` of it left)."""
+        region = self.pixels[y : y + h, x : x + w, :3]
+        region[:] = BACKGROUND + (region - BACKGROUND) * keep
+
+    def lines(self, x, y, coverage, rgb):
+        """Lines of opacity ``coverage`` (h, w) in ``rgb`` (0-255) over the region at (x, y)."""
+        h, w = coverage.shape
+        region = self.pixels[y : y + h, x : x + w, :3]
+        region[:] = region * (1 - coverage[..., None]) + np.asarray(rgb, dtype=np.float32) * coverage[..., None]
 
     def fill(self, x0, y0, x1, y1, rgb, alpha=1.0):
         region = self.pixels[y0:y1, x0:x1, :3]
@@ -368,16 +448,32 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
     cut = _tet_cut(scene, -anterior_camera.forward, float(anterior_camera.centre @ -anterior_camera.forward))
     if cut:
         views.append(("Cut through the tets", anterior_camera, cut, "VERTEX"))
+    fibres = fibre_objects(scene)
+    if fibres:  # drawn over the anterior view's render: no render of its own
+        muscles = [scene.objects[o["sinew_muscle"]] for o in fibres]
+        views.append(("Fibres (anterior)", anterior_camera, muscles, None))
     w, h = view_size
     width = w * len(views)
     height = TITLE_HEIGHT + HEADER_HEIGHT + h + LEGEND_HEIGHT
     canvas = Canvas(width, height)
+    anterior = None
     try:
         with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
             for i, (title, camera, objects, colour_type) in enumerate(views):
-                pixels = _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm, depth)
                 x0 = i * w
-                canvas.paste(pixels, x0, LEGEND_HEIGHT)
+                if colour_type is None:  # the fibre view
+                    canvas.paste(anterior, x0, LEGEND_HEIGHT)
+                    canvas.fade(x0, LEGEND_HEIGHT, w, h)
+                    for k, obj in enumerate(fibres):
+                        rgb = appearance.srgb(appearance.COLOURS["fibres"]) * FIBRE_SHADES[k % len(FIBRE_SHADES)]
+                        coverage = line_coverage(camera, fibre_segments(obj, units_per_mm))
+                        canvas.lines(x0, LEGEND_HEIGHT, coverage, rgb)
+                else:
+                    path_i = Path(tmp) / f"view{i}.png"
+                    pixels = _render(scene, camera, objects, path_i, colour_type, units_per_mm, depth)
+                    if i == 0:
+                        anterior = pixels  # the fibre view's background
+                    canvas.paste(pixels, x0, LEGEND_HEIGHT)
                 canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
                 candidates = [o for o in objects if o.sinew.kind == "surface" or o.get("sinew_preview_of")]
                 placed = 0
@@ -396,7 +492,7 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
             bpy.data.meshes.remove(mesh)
     canvas.text(title_of(scene, name or scene.name), 10, height - TITLE_HEIGHT + 9, 20)
     x = 10
-    for key, text in appearance.LEGEND:
+    for key, text in appearance.LEGEND + ((appearance.FIBRES_LEGEND,) if fibres else ()):
         canvas.fill(
             x,
             LEGEND_SWATCH[0],

@@ -1,5 +1,6 @@
 """preview.png of the real lower leg (issue 18 item 6): titled views, a legend in the scene's
-colours, the generated tendons in their own colour where they are, the same colours in the scene."""
+colours, the generated tendons in their own colour where they are, the same colours in the scene,
+and the muscles' fibres as lines (issue 15 item 3)."""
 
 import json
 from importlib import import_module
@@ -57,14 +58,14 @@ def leg_run(sinew, tmp_path_factory):
     return report, np.round(pixels.reshape(h, w, 4) * 255)  # rows from the bottom
 
 
-def test_three_views_and_a_legend_of_the_scene_colours(leg_run):
+def test_four_views_and_a_legend_of_the_scene_colours(leg_run):
     report, pixels = leg_run
     preview, appearance = addon("preview"), addon("appearance")
     w, h = preview.VIEW_SIZE
-    assert pixels.shape[:2] == (preview.TITLE_HEIGHT + preview.HEADER_HEIGHT + h + preview.LEGEND_HEIGHT, 3 * w)
+    assert pixels.shape[:2] == (preview.TITLE_HEIGHT + preview.HEADER_HEIGHT + h + preview.LEGEND_HEIGHT, 4 * w)
     y0, size = preview.LEGEND_SWATCH
     legend = pixels[y0 : y0 + size, :, :3]
-    for key, _ in appearance.LEGEND:  # each swatch: a square of exactly its colour
+    for key, _ in appearance.LEGEND + (appearance.FIBRES_LEGEND,):  # each swatch: a square of exactly its colour
         exact = (legend == appearance.srgb(appearance.COLOURS[key])).all(axis=-1)
         assert exact.sum() >= size * size, key
     views = pixels[preview.LEGEND_HEIGHT : preview.LEGEND_HEIGHT + h]
@@ -126,3 +127,38 @@ def test_the_scene_has_the_preview_colours(leg_run):
     hulls = [o for o in scene.objects if o.sinew.kind == "tendon_hull" and o.sinew.muscle == "soleus_l"]
     assert hulls and all(h.get("sinew_generated") for h in hulls)
     assert scene.objects["tibia_l"].data.materials[0].name == "Sinew bone"
+
+
+def test_the_fibre_view_draws_each_muscles_fibres_inside_the_muscles(leg_run):
+    """The fourth view: the anterior view faded, the fibre lines of every muscle over it in the
+    fibre colour, only inside the muscles' outlines (projected with the anterior camera), and
+    running down most of their height; the other views have no fibre colour."""
+    from scipy.ndimage import binary_dilation, binary_fill_holes
+
+    _, pixels = leg_run
+    preview, stages = addon("preview"), addon("stages")
+    scene = bpy.context.scene
+    fibres = [o for o in scene.objects if o.sinew.kind == "fibres"]
+    muscles = sorted(o.name for o in scene.objects if o.sinew.kind == "surface" and o.sinew.role == "muscle")
+    assert sorted(o.sinew.muscle for o in fibres) == muscles and len(muscles) == 7
+    assert preview.title_of(scene, "x").startswith("x · 11 structures")  # fibre lines are no structure
+    views, _, _ = preview.layout(scene)
+    camera = views[0][1]
+    w, h = preview.VIEW_SIZE
+    band = pixels[preview.LEGEND_HEIGHT : preview.LEGEND_HEIGHT + h]
+    view = band[:, 3 * w : 4 * w]
+    outline = np.zeros((h, w), dtype=bool)
+    for name in muscles:
+        xy = np.round(camera.pixels(stages.read_mesh(scene.objects[name], scene)[0])).astype(int)
+        xy = xy[(xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)]
+        outline[xy[:, 1], xy[:, 0]] = True
+    outline = binary_dilation(binary_fill_holes(binary_dilation(outline, iterations=2)), iterations=3)
+    blue = like(view, "fibres")
+    assert blue.sum() > 5000, blue.sum()
+    assert blue[~outline].sum() < 0.02 * blue.sum()
+    rows = np.flatnonzero(blue.any(axis=1))
+    assert np.ptp(rows) > 0.8 * np.ptp(np.flatnonzero(outline.any(axis=1)))
+    for i in range(3):
+        assert like(band[:, i * w : (i + 1) * w], "fibres").sum() < 20, i
+    # faded: no muscle red at full strength is left in the fibre view
+    assert like(view, "muscle").sum() < 0.05 * like(band[:, :w], "muscle").sum()
