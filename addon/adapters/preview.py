@@ -1,10 +1,13 @@
 """``preview.png``: one picture a researcher can check a whole subject on.
 
-Three titled orthographic views side by side, superior axis up, at the same scale: from the
+Titled orthographic views side by side, superior axis up, at the same scale: from the
 front (anterior), from the side (lateral), and a cut through the tet meshes (the posterior half
 of every tet mesh seen from the front, each tet shaded a little differently so the elements
-show). The larger structures carry their names, a legend below gives the colours
-(``appearance.LEGEND``: the scene's own colours), and the title names the dataset.
+show), and, when the FE export made fibre lines (``fe_export.show_fibres``), a fourth: the
+anterior render faded, with the muscles' fibre lines drawn over it (projected with numpy, no
+render of its own), so they show through the muscle surfaces from origin to insertion. The
+larger structures carry their names, a legend below gives the colours (``appearance.LEGEND``:
+the scene's own colours), and the title names the dataset.
 
 Rendered with Workbench (no GPU compute needed in the ``bpy`` module) at twice the size without
 Blender's anti-aliasing, then averaged over 2 x 2 pixels: the same smooth edges as Workbench's
