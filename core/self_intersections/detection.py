@@ -14,6 +14,16 @@ from .records import STAGE
 # detection
 
 
+def _cross(x, y):
+    """Row-wise cross product of (k, 3) arrays: the same products and differences as
+    ``np.cross`` (so the same bits), without its general-axis overhead (~10x on 100k rows)."""
+    out = np.empty_like(x)
+    out[:, 0] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
+    out[:, 1] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
+    out[:, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
+    return out
+
+
 def _planes(normal, corner):
     """Unit normals (zero for zero-area faces) and plane offsets from area normals and one corner
     per face."""
@@ -23,7 +33,8 @@ def _planes(normal, corner):
 
 
 def _face_frames(v, f):
-    return _planes(mesh.face_normals(v, f, unit=False), v[f[:, 0]])
+    tri = v[f]
+    return _planes(_cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri[:, 0])
 
 
 def _scale(v):
@@ -142,14 +153,20 @@ class _SphereSet:
         return found
 
 
+def _ordered(i, j):
+    """Pairs (k, 2) with the smaller of ``i``, ``j`` first (``np.sort`` along a length-2 axis is
+    several times slower)."""
+    return np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)
+
+
 def _unique_pairs(parts, n, *, ordered):
     """One copy of each pair (pieces of one face find the same partner many times); ``ordered``
     (a surface with itself): (i, j) and (j, i) are one pair, given as i < j, and (i, i) is none."""
     p = np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
+    first, second = p[:, 0].astype(np.int64), p[:, 1]
     if ordered:
-        p = np.sort(p, axis=1)
-        p = p[p[:, 0] != p[:, 1]]
-    key = np.unique(p[:, 0].astype(np.int64) * n + p[:, 1])
+        first, second = np.minimum(first, second)[first != second], np.maximum(first, second)[first != second]
+    key = np.unique(first * n + second)
     return np.stack([key // n, key % n], axis=1)
 
 
@@ -175,6 +192,29 @@ def _reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol):
     )
 
 
+# reductions over the 3 vertices of (k, 3) arrays, column by column: numpy's ``any`` / ``min``
+# along a length-3 axis cost several times as much (they were a third of the triangle tests)
+def _any3(x):
+    return x[:, 0] | x[:, 1] | x[:, 2]
+
+
+def _all3(x):
+    return x[:, 0] & x[:, 1] & x[:, 2]
+
+
+def _min3(x):
+    return np.minimum(np.minimum(x[:, 0], x[:, 1]), x[:, 2])
+
+
+def _max3(x):
+    return np.maximum(np.maximum(x[:, 0], x[:, 1]), x[:, 2])
+
+
+def _straddles(d):
+    """Per row of signed distances (k, 3): vertices on both sides of the plane."""
+    return _any3(d > 0) & _any3(d < 0)
+
+
 def _interval(d, p):
     """Interval, along the line of two planes, of the part of a triangle on the other plane.
 
@@ -186,17 +226,17 @@ def _interval(d, p):
     with np.errstate(divide="ignore", invalid="ignore"):
         t = p + (pn - p) * (d / np.where(crossing, d - dn, 1.0))
     on = d == 0
-    lo = np.minimum(np.where(crossing, t, np.inf).min(axis=1), np.where(on, p, np.inf).min(axis=1))
-    hi = np.maximum(np.where(crossing, t, -np.inf).max(axis=1), np.where(on, p, -np.inf).max(axis=1))
+    lo = np.minimum(_min3(np.where(crossing, t, np.inf)), _min3(np.where(on, p, np.inf)))
+    hi = np.maximum(_max3(np.where(crossing, t, -np.inf)), _max3(np.where(on, p, -np.inf)))
     return lo, hi
 
 
 def _coplanar_overlap(tri_a, tri_b, normal, tol):
     """Do coplanar triangles overlap in more than a point or an edge? Separating axes in 2D."""
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = np.cross(normal, helper)
+    u = _cross(normal, np.broadcast_to(helper, normal.shape))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    w = np.cross(normal, u)
+    w = _cross(normal, u)
     a2 = np.stack([np.einsum("kij,kj->ki", tri_a, u), np.einsum("kij,kj->ki", tri_a, w)], axis=2)
     b2 = np.stack([np.einsum("kij,kj->ki", tri_b, u), np.einsum("kij,kj->ki", tri_b, w)], axis=2)
     separated = np.zeros(len(tri_a), dtype=bool)
@@ -207,7 +247,7 @@ def _coplanar_overlap(tri_a, tri_b, normal, tol):
         for k in range(3):
             pa = np.einsum("kij,kj->ki", a2, axes[:, k])
             pb = np.einsum("kij,kj->ki", b2, axes[:, k])
-            separated |= (pa.max(axis=1) <= pb.min(axis=1) + tol) | (pb.max(axis=1) <= pa.min(axis=1) + tol)
+            separated |= (_max3(pa) <= _min3(pb) + tol) | (_max3(pb) <= _min3(pa) + tol)
     return ~separated
 
 
@@ -222,7 +262,7 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
     # plane are zero, which also covers shared vertices up to rounding
     d_b = np.einsum("kij,kj->ki", tri_b[pairs[:, 1]], na[pairs[:, 0]]) - oa[pairs[:, 0]][:, None]
     d_b[np.abs(d_b) <= tol] = 0.0
-    keep = (d_b > 0).any(axis=1) & (d_b < 0).any(axis=1) | (d_b == 0).all(axis=1)
+    keep = _straddles(d_b) | _all3(d_b == 0)
     sub = np.flatnonzero(keep)
     i, j = pairs[sub, 0], pairs[sub, 1]
     ta, tb = tri_a[i], tri_b[j]
@@ -230,14 +270,15 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
     d_a = np.einsum("kij,kj->ki", ta, nb[j]) - ob[j][:, None]
     d_a[np.abs(d_a) <= tol] = 0.0
     if same_mesh:
-        shared = fa[i][:, :, None] == fb[j][:, None, :]
-        d_a[shared.any(axis=2)] = 0.0
-        d_b[shared.any(axis=1)] = 0.0
-    coplanar = (d_b == 0).all(axis=1) | (d_a == 0).all(axis=1)
-    straddle = ((d_b > 0).any(axis=1) & (d_b < 0).any(axis=1)) & ((d_a > 0).any(axis=1) & (d_a < 0).any(axis=1))
+        corners_a, corners_b = fa[i], fb[j]
+        for k in range(3):
+            d_a[:, k][_any3(corners_b == corners_a[:, k : k + 1])] = 0.0
+            d_b[:, k][_any3(corners_a == corners_b[:, k : k + 1])] = 0.0
+    coplanar = _all3(d_b == 0) | _all3(d_a == 0)
+    straddle = _straddles(d_b) & _straddles(d_a)
     k = np.flatnonzero(straddle & ~coplanar)
     if len(k):
-        line = np.cross(na[i[k]], nb[j[k]])
+        line = _cross(na[i[k]], nb[j[k]])
         length = np.linalg.norm(line, axis=1)
         ok = length > 1e-12
         line = line / np.where(ok, length, 1.0)[:, None]
@@ -246,7 +287,7 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
         result[sub[k]] = ok & (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) > tol)
     # a zero-area face has no plane of its own (its normal is zero, so everything seems to lie
     # in it): it bounds nothing and crosses nothing; degenerate cleanup removes it
-    k = np.flatnonzero(coplanar & na[i].any(axis=1) & nb[j].any(axis=1))
+    k = np.flatnonzero(coplanar & _any3(na[i] != 0) & _any3(nb[j] != 0))
     if len(k):
         result[sub[k]] = _coplanar_overlap(ta[k], tb[k], na[i[k]], tol)
     return result
@@ -258,33 +299,29 @@ def _simple_stars(f, tri, normal, n_vertices):
     Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
     vertex need a test only around vertices where this fails (folds, sharp cones).
     """
-    p = f.ravel()
-    area_n = np.repeat(normal, 3, axis=0)
-    vn = np.stack([np.bincount(p, weights=area_n[:, k], minlength=n_vertices) for k in range(3)], axis=1)
-    length = np.sqrt(np.einsum("ij,ij->i", vn, vn))
-    vn /= np.where(length > 0, length, 1.0)[:, None]
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    u0, u1, u2 = b - a, c - b, a - c
-    na, nb, nc = vn[f[:, 0]], vn[f[:, 1]], vn[f[:, 2]]
+    corners = f.ravel()
+    # on separate coordinate arrays: operations on (k, 3) rows cost 2-3x as much
+    normal = [np.ascontiguousarray(normal[:, c]) for c in range(3)]
+    vn = [np.bincount(corners, weights=np.repeat(x, 3), minlength=n_vertices) for x in normal]
+    length = np.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2])
+    vn = [x / np.where(length > 0, length, 1.0) for x in vn]
+    a, b, c = ([np.ascontiguousarray(tri[:, k, i]) for i in range(3)] for k in range(3))
+    u0, u1, u2 = ([q[i] - p[i] for i in range(3)] for p, q in ((a, b), (b, c), (c, a)))
 
     def dot(x, y):
-        return np.einsum("ij,ij->i", x, y)
+        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
 
     # each corner's angle projected across its vertex normal n, without projecting: the two edges
     # e1, e2 from the corner give (e1 x e2).n, and e1 x e2 is the face normal at every corner,
     # and e1.e2 - (e1.n)(e2.n); at corner a e1 = u0, e2 = -u2, at b u1, -u0, at c u2, -u1
-    x = np.stack(
-        [
-            dot(u0, na) * dot(u2, na) - dot(u0, u2),
-            dot(u1, nb) * dot(u0, nb) - dot(u1, u0),
-            dot(u2, nc) * dot(u1, nc) - dot(u2, u1),
-        ],
-        axis=1,
-    )
-    y = np.stack([dot(normal, na), dot(normal, nb), dot(normal, nc)], axis=1)
+    x, y = np.empty((len(f), 3)), np.empty((len(f), 3))
+    for k, (e1, e2) in enumerate(((u0, u2), (u1, u0), (u2, u1))):
+        n = [w[f[:, k]] for w in vn]
+        x[:, k] = dot(e1, n) * dot(e2, n) - dot(e1, e2)
+        y[:, k] = dot(normal, n)
     angle = np.arctan2(y, x).ravel()
-    turning = np.bincount(p, weights=angle, minlength=n_vertices)
-    positive = np.bincount(p, weights=angle <= 1e-9, minlength=n_vertices) == 0
+    turning = np.bincount(corners, weights=angle, minlength=n_vertices)
+    positive = np.bincount(corners, weights=angle <= 1e-9, minlength=n_vertices) == 0
     return positive & (np.abs(turning - 2 * np.pi) < 1e-6)
 
 
@@ -300,7 +337,7 @@ def _pairs_around(f, marked):
     partners = np.repeat(start + size, size) - position - 1  # the later faces of the same vertex
     a = np.repeat(position, partners)
     b = a + 1 + np.arange(len(a)) - np.repeat(np.cumsum(partners) - partners, partners)
-    return np.sort(np.stack([face[a], face[b]], axis=1), axis=1)
+    return _ordered(face[a], face[b])
 
 
 _SPLIT_FACES = 20000  # below this the ordinary faces are not split between two threads
@@ -346,7 +383,7 @@ def _self_pairs(v, f):
         return centre, radius, reach, _SphereSet(tri, centre, radius, reach)
 
     def planes_and_stars():
-        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         unit_n, o = _planes(normal, tri[:, 0])
         # neighbours sharing a vertex can cross only around a vertex whose star is not simple
         around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
@@ -360,9 +397,17 @@ def _self_pairs(v, f):
         reach_sum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
         return pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]
 
-    def among(faces, centre, radius, reach):
-        tree = cKDTree(centre[faces], balanced_tree=False, compact_nodes=False)
-        return checked(faces[tree.query_pairs(2.0 * reach, output_type="ndarray")], centre, radius)
+    def among(faces, centre, radius, reach, tree=None):
+        # on the faces' own copies of the columns, centres and radii: the million candidate
+        # pairs index those directly, and only the few that remain are mapped back to faces
+        local_centre, local_radius = centre[faces], radius[faces]
+        if tree is None:
+            tree = cKDTree(local_centre, balanced_tree=False, compact_nodes=False)
+        pairs = tree.query_pairs(2.0 * reach, output_type="ndarray")
+        pairs = pairs[~_shares_vertex([c[faces] for c in columns], pairs)]
+        d = local_centre[pairs[:, 0]] - local_centre[pairs[:, 1]]
+        reach_sum = local_radius[pairs[:, 0]] + local_radius[pairs[:, 1]]
+        return faces[pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]]
 
     two = _usable_cpus() >= 2
     with ThreadPoolExecutor(max_workers=2) if two else _Now() as pool:
@@ -370,7 +415,7 @@ def _self_pairs(v, f):
         centre, radius, reach, spheres = spheres_and_trees()
         small = spheres.small
         if not two or len(small) < _SPLIT_FACES:
-            halves, parts = [pool.submit(among, small, centre, radius, reach)], []
+            halves, parts = [pool.submit(among, small, centre, radius, reach, spheres.tree)], []
         else:
             # the ordinary faces in two halves across their longest extent, one thread each,
             # and the pairs across the cut here
@@ -385,7 +430,7 @@ def _self_pairs(v, f):
             across = cKDTree(centre[left]).sparse_distance_matrix(
                 cKDTree(centre[right]), 2.0 * reach, output_type="ndarray"
             )
-            pairs = np.sort(np.stack([left[across["i"]], right[across["j"]]], axis=1), axis=1)
+            pairs = _ordered(left[across["i"]], right[across["j"]])
             parts = [checked(pairs, centre, radius)]
         with_big = spheres.near(spheres)
         unit_n, o, around = planes.result()
