@@ -42,6 +42,7 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import scipy.fft
 import scipy.sparse as sp
 
 from .errors import SinewError
@@ -107,6 +108,57 @@ def _mask(indices, n, what):
         raise SinewError(f"{what} vertex indices out of range 0..{n - 1}", stage="smooth")
     mask[idx] = True
     return mask
+
+
+#: Chebyshev coefficients of the filter below this (relative to its gain 1 at frequency 0) are
+#: dropped: the smoothed vertices then differ from the step-by-step iterations' by ~1e-13 of the
+#: object's size (tests/core/test_smooth.py)
+CHEBYSHEV_TOLERANCE = 1e-14
+
+
+def _filter_chebyshev(lam, mu, iterations):
+    """Chebyshev coefficients of Taubin's filter, or None when they would not save steps.
+
+    N iterations of the two steps multiply the vertices by the polynomial
+    f(K) = ((I - λK)(I - μK))^N of the uniform Laplacian K = I - mean (Taubin's transfer
+    function), whose spectrum lies in [0, 2] (the mean over neighbours is a stochastic matrix).
+    f is smooth there (1 at 0, ~0 beyond the pass band), so its Chebyshev series in K - I
+    converges fast: N=1000 needs 80 terms where the iterations take 2000 mat-vec products."""
+    n = 64
+    while n < 2 * iterations:
+        k = np.cos(np.pi * (np.arange(n) + 0.5) / n) + 1.0  # Chebyshev points of [0, 2]
+        c = scipy.fft.dct(((1.0 - lam * k) * (1.0 - mu * k)) ** iterations, type=2) / n
+        c[0] /= 2.0
+        if np.abs(c[n // 2 :]).max() < CHEBYSHEV_TOLERANCE:
+            return c[: np.flatnonzero(np.abs(c) >= CHEBYSHEV_TOLERANCE).max() + 1]
+        n *= 2
+    return None
+
+
+def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool) -> int:
+    """About how many products of the mean over the neighbours with the (n, 3) vertices
+    :func:`taubin_smooth` computes: its cost in units the stage's time estimate scales."""
+    series = _filter_chebyshev(lam, mu, iterations)
+    products = 2 * iterations if series is None else len(series)
+    # the give-back: its averaging steps are on one column, the normals and the volume's cubic
+    # cost about a dozen products more, as does building the operator
+    return products + 12 + ((RESTORE_AVERAGING_STEPS // 2 + 12) if keep_volume else 0)
+
+
+def _apply_chebyshev(mean_op, x, coefficients):
+    """sum_k c_k T_k(K - I) x with K - I = -mean_op, by the three-term recurrence
+    T_k+1 = 2 (K - I) T_k - T_k-1 (stable: the spectrum of K - I lies in [-1, 1])."""
+    centre = x.mean(axis=0)  # f(K) keeps constants exactly; the truncated series nearly
+    previous = x - centre
+    current = -(mean_op @ previous)
+    out = coefficients[0] * previous + coefficients[1] * current
+    for c in coefficients[2:]:
+        following = mean_op @ current
+        following *= -2.0
+        following -= previous
+        previous, current = current, following
+        out += c * current
+    return out + centre
 
 
 #: faces per block in the volume polynomial, which bounds its temporaries (~100 MB)
@@ -238,13 +290,25 @@ def taubin_smooth(
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     movable &= degree > 0  # loose vertices have no neighbours to average
     rows = np.flatnonzero(movable)
-    # one step x <- x + f (mean(neighbours) - x) as a single sparse operator per factor,
-    # restricted to the rows that move: (|rows|, n)
+    # the mean over the neighbours, restricted to the rows that move: (|rows|, n)
     mean_op = sp.diags(1.0 / degree[rows]) @ adjacency[rows]
-    keep = sp.csr_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows)), shape=(len(rows), n))
-    steps = [((1.0 - factor) * keep + factor * mean_op).tocsr() for factor in (lam, mu)]
     out = v.copy()
-    if len(rows) == n:  # the common case: no indexing in the loop
+    series = _filter_chebyshev(lam, mu, iterations) if len(rows) else None
+    if series is None and len(rows):
+        # few iterations: one step x <- x + f (mean(neighbours) - x) as a single sparse
+        # operator per factor
+        keep = sp.csr_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows)), shape=(len(rows), n))
+        steps = [((1.0 - factor) * keep + factor * mean_op).tocsr() for factor in (lam, mu)]
+    if series is not None:
+        # the iterations' polynomial directly; vertices that stay are rows of the identity
+        # (the spectrum stays in [0, 2]: the moving rows' mean is substochastic)
+        mean_all = mean_op
+        if len(rows) < n:
+            spread = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n, len(rows)))
+            mean_all = (spread @ mean_op + sp.diags((~movable).astype(float))).tocsr()
+        out = _apply_chebyshev(mean_all, out, series)
+        out[~movable] = v[~movable]  # exactly, not to the series' 1e-14
+    elif len(rows) == n:
         for _ in range(iterations):
             for step in steps:
                 out = step @ out

@@ -82,9 +82,10 @@ class Stage:
     doing: str = None  # what a worker is doing, for a crash's or a timeout's line
     # seconds per input triangle on one core of this project's 2-core machine, from
     # bench_pipeline.py on vhf_lower_leg_l (about linear in the triangle count, bench_scaling.py);
-    # ``seconds_times``: a parameter the time is also proportional to (smoothing's iterations)
+    # ``seconds_times``: (params) -> a factor the time is also proportional to (smoothing's
+    # mat-vec products over all vertices)
     seconds_per_face: float = None
-    seconds_times: str = None
+    seconds_times: Callable = None
     applies: Callable = None  # (obj, scene) -> whether the batch runs the stage on obj; None: all
     not_applicable: str = None  # why the operator is greyed out when it applies to no selected object
     needs_role: bool = False  # its objects need a role (it picks the sizing or the order)
@@ -107,7 +108,7 @@ class Stage:
         if self.seconds_per_face is None:
             return None
         faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
-        return self.seconds_per_face * faces * (params[self.seconds_times] if self.seconds_times else 1)
+        return self.seconds_per_face * faces * (self.seconds_times(params) if self.seconds_times else 1)
 
     def run_job(self, job, cancel=None, worker=None):
         return (self.run or run_in_worker)(self, job, cancel, worker)
@@ -1009,6 +1010,11 @@ def tetmesh_summary(r):
 
 # --- the stages, in pipeline order (paper Fig. 1) ----------------------------------------------
 
+#: smoothing's seconds per input triangle and mat-vec product (core.smooth.mat_vec_products) on
+#: one core of this machine, measured on a 1.8 M-triangle muscle (bench_smooth.py), where the
+#: products no longer fit in the cache: the estimate is meant for the big objects that take long
+SMOOTH_SECONDS_PER_FACE = 1.5e-8
+
 #: hulls come right after smoothing, before the first topology change, from the smoothed vertex
 #: list (paper 3.8); overlaps grow with the neighbours an object meets
 STAGES = (
@@ -1023,8 +1029,10 @@ STAGES = (
         job=smooth_job,
         outcome=smooth_outcome,
         doing="smoothing",
-        seconds_per_face=1.5e-8,
-        seconds_times="smooth_iterations",
+        seconds_per_face=SMOOTH_SECONDS_PER_FACE,
+        seconds_times=lambda p: core_smooth.mat_vec_products(
+            p["smooth_lambda"], p["smooth_mu"], p["smooth_iterations"], p["smooth_keep_volume"]
+        ),
         summary=smooth_summary,
     ),
     Stage(

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from conftest import real_surface
 
 from core.errors import SinewError
@@ -73,6 +74,25 @@ def test_one_step_matches_the_definition():
         mean = np.array([(x.sum(0) - x[i]) / 3 for i in range(4)])
         x = x + factor * (mean - x)
     assert np.allclose(out, x)
+
+
+@pytest.mark.parametrize("iterations, every_vertex", [(1000, True), (10000, True), (1000, False)])
+def test_chebyshev_series_matches_the_iterations(iterations, every_vertex):
+    """The filter's Chebyshev series gives the vertices the 2N mat-vec steps give, written out
+    here step by step with an independently built mean over the neighbours (also with every
+    7th vertex fixed)."""
+    v, f = real_surface("gemellus_inferior_l")
+    fixed = np.zeros(len(v), bool) if every_vertex else np.arange(len(v)) % 7 == 0
+    out, _ = taubin_smooth(v, f, iterations=iterations, keep_volume=False, fixed=fixed)
+    adj = vertex_adjacency_matrix(f, len(v))
+    mean = sp.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
+    x = v.copy()
+    for _ in range(iterations):
+        for factor in (0.33, -0.331):
+            x[~fixed] = (x + factor * (mean @ x - x))[~fixed]
+    assert np.abs(out - x).max() < 1e-8 * np.ptp(v, axis=0).max()
+    assert np.array_equal(out[fixed], v[fixed])
+    assert np.abs(out - v).max() > 0.1  # it did smooth
 
 
 @pytest.mark.parametrize("kwargs", [dict(lam=0.5, mu=-0.4), dict(iterations=-1), dict(fixed=[10**6])])
