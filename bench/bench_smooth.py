@@ -6,6 +6,9 @@ trimesh's ``filter_taubin`` counts single steps (λ, μ alternating) as iteratio
 2N to do the same work. Sinew is timed twice: plain Taubin (``keep_volume=False``, what the
 peers do) and the default, which then gives the lost volume back. Prints seconds and each peer's
 time relative to Sinew's default (>1: Sinew faster). ``--quick``: popliteus_l only, N=50.
+The largest case (soleus_l subdivided to 1.8 M triangles) is left to trimesh, the peer of
+the issue's 2 M-triangle goal: PyMeshLab would take minutes there. ``seconds est.``: the
+stage's time estimate for the same mesh.
 """
 
 import sys
@@ -14,7 +17,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import best_of, parse_args, print_table, ratio, read_real, subdivided  # noqa: E402
 
-from core.smooth import taubin_smooth  # noqa: E402
+from core.smooth import SECONDS_PER_FACE_AND_PRODUCT, mat_vec_products, taubin_smooth  # noqa: E402
+
+#: above this many vertices PyMeshLab is not run (see the docstring)
+PYMESHLAB_MAX_VERTICES = 500_000
+
+
+def estimate(faces, n):
+    """The smoothing stage's printed estimate (addon/pipeline/stages.py) for the default run."""
+    return SECONDS_PER_FACE_AND_PRODUCT * faces * mat_vec_products(0.33, -0.331, n, True)
 
 
 def main():
@@ -26,11 +37,13 @@ def main():
         n, cases = 50, [("popliteus_l", *read_real("popliteus_l"))]
     else:
         v2, f2 = subdivided(*read_real("soleus_l"), times=2)
+        v3, f3 = subdivided(v2, f2)
         n, cases = (
             1000,
             [
                 ("vastus_lateralis_l", *read_real("vastus_lateralis_l")),
-                (f"soleus_l x16 ({len(v2) // 1000}k vertices)", v2, f2),
+                (f"soleus_l x16 ({len(f2) // 1000}k triangles)", v2, f2),
+                (f"soleus_l x64 ({len(f3) / 1e6:.1f} M triangles)", v3, f3),
             ],
         )
     rows = []
@@ -39,20 +52,23 @@ def main():
         t_sinew, _ = best_of(lambda: taubin_smooth(v, f, iterations=n))
         mesh = trimesh.Trimesh(v.copy(), f, process=False)
         t_trimesh, _ = best_of(lambda: trimesh.smoothing.filter_taubin(mesh, lamb=0.33, nu=0.331, iterations=2 * n))
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(pymeshlab.Mesh(v, f))
-        t_pml, _ = best_of(lambda: ms.apply_coord_taubin_smoothing(lambda_=0.33, mu=-0.331, stepsmoothnum=n))
+        t_pml = None
+        if len(v) <= PYMESHLAB_MAX_VERTICES:
+            ms = pymeshlab.MeshSet()
+            ms.add_mesh(pymeshlab.Mesh(v, f))
+            t_pml, _ = best_of(lambda: ms.apply_coord_taubin_smoothing(lambda_=0.33, mu=-0.331, stepsmoothnum=n))
         rows.append(
             [
                 name,
                 len(v),
                 t_plain,
                 t_sinew,
+                estimate(len(f), n),
                 t_trimesh,
-                t_pml,
+                "-" if t_pml is None else t_pml,
                 ratio(t_sinew, t_plain),
                 ratio(t_trimesh, t_sinew),
-                ratio(t_pml, t_sinew),
+                "-" if t_pml is None else ratio(t_pml, t_sinew),
             ]
         )
     print_table(
@@ -61,6 +77,7 @@ def main():
             "vertices",
             "sinew plain s",
             "sinew s",
+            "seconds est.",
             "trimesh s",
             "pymeshlab s",
             "sinew/plain",

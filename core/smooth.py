@@ -135,6 +135,12 @@ def _filter_chebyshev(lam, mu, iterations):
     return None
 
 
+#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on one core of this
+#: project's 2-core machine, measured on a 1.8 M-triangle muscle (bench/bench_smooth.py), where
+#: the products no longer fit in the cache: the stage's time estimate, meant for the big objects
+SECONDS_PER_FACE_AND_PRODUCT = 1.5e-8
+
+
 def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool) -> int:
     """About how many products of the mean over the neighbours with the (n, 3) vertices
     :func:`taubin_smooth` computes: its cost in units the stage's time estimate scales."""

@@ -1010,11 +1010,6 @@ def tetmesh_summary(r):
 
 # --- the stages, in pipeline order (paper Fig. 1) ----------------------------------------------
 
-#: smoothing's seconds per input triangle and mat-vec product (core.smooth.mat_vec_products) on
-#: one core of this machine, measured on a 1.8 M-triangle muscle (bench_smooth.py), where the
-#: products no longer fit in the cache: the estimate is meant for the big objects that take long
-SMOOTH_SECONDS_PER_FACE = 1.5e-8
-
 #: hulls come right after smoothing, before the first topology change, from the smoothed vertex
 #: list (paper 3.8); overlaps grow with the neighbours an object meets
 STAGES = (
@@ -1029,7 +1024,7 @@ STAGES = (
         job=smooth_job,
         outcome=smooth_outcome,
         doing="smoothing",
-        seconds_per_face=SMOOTH_SECONDS_PER_FACE,
+        seconds_per_face=core_smooth.SECONDS_PER_FACE_AND_PRODUCT,
         seconds_times=lambda p: core_smooth.mat_vec_products(
             p["smooth_lambda"], p["smooth_mu"], p["smooth_iterations"], p["smooth_keep_volume"]
         ),
