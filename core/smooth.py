@@ -46,7 +46,7 @@ import scipy.fft
 import scipy.sparse as sp
 
 from .errors import SinewError
-from .mesh import as_surface, signed_volume, vertex_adjacency_matrix
+from .mesh import as_surface, vertex_adjacency_matrix
 from .parameters import BY_NAME
 
 LAMBDA = BY_NAME["smooth_lambda"].default
@@ -135,20 +135,23 @@ def _filter_chebyshev(lam, mu, iterations):
     return None
 
 
-#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on one core of this
-#: project's 2-core machine, measured on a 1.8 M-triangle muscle (bench/bench_smooth.py), where
-#: the products no longer fit in the cache: the stage's time estimate, meant for the big objects
-SECONDS_PER_FACE_AND_PRODUCT = 1.5e-8
+#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on one idle core of
+#: this project's 2-core machine at 2 M triangles, where the products no longer fit in the cache:
+#: the issue-19 muscle's 66 s for N=1000 step by step (2000 products). The stage's time estimate,
+#: meant for the big objects (small ones run up to 2x faster per product)
+SECONDS_PER_FACE_AND_PRODUCT = 1.65e-8
+#: the rest of the work in the same units, from a profile at 1.8 M triangles (bench_smooth.py's
+#: largest case): the operator (its edge sort), the volumes and the loop's elementwise work; and
+#: the give-back (normals, the 50 averaging steps on one column, the volume's cubic)
+OVERHEAD_PRODUCTS, KEEP_VOLUME_PRODUCTS = 60, 80
 
 
 def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool) -> int:
-    """About how many products of the mean over the neighbours with the (n, 3) vertices
-    :func:`taubin_smooth` computes: its cost in units the stage's time estimate scales."""
+    """The cost of :func:`taubin_smooth` in products of the mean over the neighbours with the
+    (n, 3) vertices: what the stage's time estimate scales with the triangle count."""
     series = _filter_chebyshev(lam, mu, iterations)
     products = 2 * iterations if series is None else len(series)
-    # the give-back: its averaging steps are on one column, the normals and the volume's cubic
-    # cost about a dozen products more, as does building the operator
-    return products + 12 + ((RESTORE_AVERAGING_STEPS // 2 + 12) if keep_volume else 0)
+    return products + OVERHEAD_PRODUCTS + (KEEP_VOLUME_PRODUCTS if keep_volume else 0)
 
 
 def _apply_chebyshev(mean_op, x, coefficients):
@@ -158,12 +161,13 @@ def _apply_chebyshev(mean_op, x, coefficients):
     previous = x - centre
     current = -(mean_op @ previous)
     out = coefficients[0] * previous + coefficients[1] * current
+    twice = -2.0 * mean_op  # 2 (K - I)
+    scaled = np.empty_like(out)
     for c in coefficients[2:]:
-        following = mean_op @ current
-        following *= -2.0
+        following = twice @ current
         following -= previous
         previous, current = current, following
-        out += c * current
+        out += np.multiply(current, c, out=scaled)
     return out + centre
 
 
@@ -184,9 +188,8 @@ def _area_normals(v, f):
     """Unit vertex normals weighted by face area: the direction in which moving a vertex changes
     the enclosed volume fastest."""
     fn = _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        vn += np.stack([np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for c in range(3)], axis=1)
+    corners = f.ravel()
+    vn = np.stack([np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
     length = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.divide(vn, length, out=np.zeros_like(vn), where=length > 0)
 
@@ -322,7 +325,10 @@ def taubin_smooth(
         for _ in range(iterations):
             for step in steps:
                 out[rows] = step @ out
-    vol0, vol1 = signed_volume(v, f), signed_volume(out, f)
+    # the volume: cones from the input's centroid (mesh.signed_volume's apex, without its (k, 3, 3)
+    # temporaries, which took as long as the smoothing on 2 M triangles)
+    apex = np.bincount(f.ravel(), minlength=n) @ v / (3 * len(f))
+    vol0, vol1 = _cone_volume(v, f, apex), _cone_volume(out, f, apex)
     taubin_change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
     if not np.isfinite(out).all() or abs(taubin_change) > max_volume_change_percent:
         what = "collapsed" if taubin_change < 0 else "blew up"
@@ -344,8 +350,6 @@ def taubin_smooth(
         )
     restore = (0.0, 0.0, 0.0)
     if keep_volume and vol0 and len(rows) and iterations:
-        # the same apex as signed_volume's for the input, so that the target is vol0
-        apex = v[f].mean(axis=(0, 1))
         average = mean_op if len(rows) == n else sp.diags(1.0 / np.maximum(degree, 1)) @ adjacency
         kept = _give_back_volume(v, out, f, movable, average, apex, vol0)
         if kept is None:
