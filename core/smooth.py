@@ -3,7 +3,10 @@
 Uniform ("umbrella") Laplacian weights as in Taubin's paper: each step moves a vertex
 towards the mean of its edge neighbours, ``x += f * (mean(neighbours) - x)``, with
 ``f = λ`` then ``f = μ``. Vertex order and count never change, so attachment indices stay
-valid. The two steps are two sparse mat-vec products over all coordinates at once.
+valid. N iterations multiply the vertices by a polynomial of degree 2N in the Laplacian
+(Taubin's transfer function); it is evaluated from its Chebyshev series, which for N=1000 needs
+about 80 sparse mat-vec products over all coordinates at once instead of the 2000 of the steps
+(the same vertices to ~1e-10 mm; few iterations still run step by step).
 
 Keeping the volume (``keep_volume``, parameter ``smooth_keep_volume``, on by default) departs
 from the paper. With λ=0.33, μ=-0.331 the filter passes only frequencies below
