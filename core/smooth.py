@@ -3,7 +3,10 @@
 Uniform ("umbrella") Laplacian weights as in Taubin's paper: each step moves a vertex
 towards the mean of its edge neighbours, ``x += f * (mean(neighbours) - x)``, with
 ``f = λ`` then ``f = μ``. Vertex order and count never change, so attachment indices stay
-valid. The two steps are two sparse mat-vec products over all coordinates at once.
+valid. N iterations multiply the vertices by a polynomial of degree 2N in the Laplacian
+(Taubin's transfer function); it is evaluated from its Chebyshev series, which for N=1000 needs
+about 80 sparse mat-vec products over all coordinates at once instead of the 2000 of the steps
+(the same vertices to ~1e-10 mm; few iterations still run step by step).
 
 Keeping the volume (``keep_volume``, parameter ``smooth_keep_volume``, on by default) departs
 from the paper. With λ=0.33, μ=-0.331 the filter passes only frequencies below
@@ -42,10 +45,11 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import scipy.fft
 import scipy.sparse as sp
 
 from .errors import SinewError
-from .mesh import as_surface, signed_volume, vertex_adjacency_matrix
+from .mesh import as_surface, vertex_adjacency_matrix
 from .parameters import BY_NAME
 
 LAMBDA = BY_NAME["smooth_lambda"].default
@@ -109,6 +113,67 @@ def _mask(indices, n, what):
     return mask
 
 
+#: Chebyshev coefficients of the filter below this (relative to its gain 1 at frequency 0) are
+#: dropped: the smoothed vertices then differ from the step-by-step iterations' by ~1e-13 of the
+#: object's size (tests/core/test_smooth.py)
+CHEBYSHEV_TOLERANCE = 1e-14
+
+
+def _filter_chebyshev(lam, mu, iterations):
+    """Chebyshev coefficients of Taubin's filter, or None when they would not save steps.
+
+    N iterations of the two steps multiply the vertices by the polynomial
+    f(K) = ((I - λK)(I - μK))^N of the uniform Laplacian K = I - mean (Taubin's transfer
+    function), whose spectrum lies in [0, 2] (the mean over neighbours is a stochastic matrix).
+    f is smooth there (1 at 0, ~0 beyond the pass band), so its Chebyshev series in K - I
+    converges fast: N=1000 needs 80 terms where the iterations take 2000 mat-vec products."""
+    n = 64
+    while n < 2 * iterations:
+        k = np.cos(np.pi * (np.arange(n) + 0.5) / n) + 1.0  # Chebyshev points of [0, 2]
+        c = scipy.fft.dct(((1.0 - lam * k) * (1.0 - mu * k)) ** iterations, type=2) / n
+        c[0] /= 2.0
+        if np.abs(c[n // 2 :]).max() < CHEBYSHEV_TOLERANCE:
+            return c[: np.flatnonzero(np.abs(c) >= CHEBYSHEV_TOLERANCE).max() + 1]
+        n *= 2
+    return None
+
+
+#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on one idle core of
+#: this project's 2-core machine at 2 M triangles, where the products no longer fit in the cache:
+#: the issue-19 muscle's 66 s for N=1000 step by step (2000 products). The stage's time estimate,
+#: meant for the big objects (small ones run up to 2x faster per product)
+SECONDS_PER_FACE_AND_PRODUCT = 1.65e-8
+#: the rest of the work in the same units, from a profile at 1.8 M triangles (bench_smooth.py's
+#: largest case): the operator (its edge sort), the volumes and the loop's elementwise work; and
+#: the give-back (normals, the 50 averaging steps on one column, the volume's cubic)
+OVERHEAD_PRODUCTS, KEEP_VOLUME_PRODUCTS = 60, 80
+
+
+def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool) -> int:
+    """The cost of :func:`taubin_smooth` in products of the mean over the neighbours with the
+    (n, 3) vertices: what the stage's time estimate scales with the triangle count."""
+    series = _filter_chebyshev(lam, mu, iterations)
+    products = 2 * iterations if series is None else len(series)
+    return products + OVERHEAD_PRODUCTS + (KEEP_VOLUME_PRODUCTS if keep_volume else 0)
+
+
+def _apply_chebyshev(mean_op, x, coefficients):
+    """sum_k c_k T_k(K - I) x with K - I = -mean_op, by the three-term recurrence
+    T_k+1 = 2 (K - I) T_k - T_k-1 (stable: the spectrum of K - I lies in [-1, 1])."""
+    centre = x.mean(axis=0)  # f(K) keeps constants exactly; the truncated series nearly
+    previous = x - centre
+    current = -(mean_op @ previous)
+    out = coefficients[0] * previous + coefficients[1] * current
+    twice = -2.0 * mean_op  # 2 (K - I)
+    scaled = np.empty_like(out)
+    for c in coefficients[2:]:
+        following = twice @ current
+        following -= previous
+        previous, current = current, following
+        out += np.multiply(current, c, out=scaled)
+    return out + centre
+
+
 #: faces per block in the volume polynomial, which bounds its temporaries (~100 MB)
 FACE_BLOCK = 1 << 18
 
@@ -126,9 +191,8 @@ def _area_normals(v, f):
     """Unit vertex normals weighted by face area: the direction in which moving a vertex changes
     the enclosed volume fastest."""
     fn = _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        vn += np.stack([np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for c in range(3)], axis=1)
+    corners = f.ravel()
+    vn = np.stack([np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
     length = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.divide(vn, length, out=np.zeros_like(vn), where=length > 0)
 
@@ -238,13 +302,25 @@ def taubin_smooth(
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     movable &= degree > 0  # loose vertices have no neighbours to average
     rows = np.flatnonzero(movable)
-    # one step x <- x + f (mean(neighbours) - x) as a single sparse operator per factor,
-    # restricted to the rows that move: (|rows|, n)
+    # the mean over the neighbours, restricted to the rows that move: (|rows|, n)
     mean_op = sp.diags(1.0 / degree[rows]) @ adjacency[rows]
-    keep = sp.csr_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows)), shape=(len(rows), n))
-    steps = [((1.0 - factor) * keep + factor * mean_op).tocsr() for factor in (lam, mu)]
     out = v.copy()
-    if len(rows) == n:  # the common case: no indexing in the loop
+    series = _filter_chebyshev(lam, mu, iterations) if len(rows) else None
+    if series is None and len(rows):
+        # few iterations: one step x <- x + f (mean(neighbours) - x) as a single sparse
+        # operator per factor
+        keep = sp.csr_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows)), shape=(len(rows), n))
+        steps = [((1.0 - factor) * keep + factor * mean_op).tocsr() for factor in (lam, mu)]
+    if series is not None:
+        # the iterations' polynomial directly; vertices that stay are rows of the identity
+        # (the spectrum stays in [0, 2]: the moving rows' mean is substochastic)
+        mean_all = mean_op
+        if len(rows) < n:
+            spread = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n, len(rows)))
+            mean_all = (spread @ mean_op + sp.diags((~movable).astype(float))).tocsr()
+        out = _apply_chebyshev(mean_all, out, series)
+        out[~movable] = v[~movable]  # exactly, not to the series' 1e-14
+    elif len(rows) == n:
         for _ in range(iterations):
             for step in steps:
                 out = step @ out
@@ -252,7 +328,10 @@ def taubin_smooth(
         for _ in range(iterations):
             for step in steps:
                 out[rows] = step @ out
-    vol0, vol1 = signed_volume(v, f), signed_volume(out, f)
+    # the volume: cones from the input's centroid (mesh.signed_volume's apex, without its (k, 3, 3)
+    # temporaries, which took as long as the smoothing on 2 M triangles)
+    apex = np.bincount(f.ravel(), minlength=n) @ v / (3 * len(f))
+    vol0, vol1 = _cone_volume(v, f, apex), _cone_volume(out, f, apex)
     taubin_change = 100.0 * (vol1 - vol0) / abs(vol0) if vol0 else 0.0
     if not np.isfinite(out).all() or abs(taubin_change) > max_volume_change_percent:
         what = "collapsed" if taubin_change < 0 else "blew up"
@@ -274,8 +353,6 @@ def taubin_smooth(
         )
     restore = (0.0, 0.0, 0.0)
     if keep_volume and vol0 and len(rows) and iterations:
-        # the same apex as signed_volume's for the input, so that the target is vol0
-        apex = v[f].mean(axis=(0, 1))
         average = mean_op if len(rows) == n else sp.diags(1.0 / np.maximum(degree, 1)) @ adjacency
         kept = _give_back_volume(v, out, f, movable, average, apex, vol0)
         if kept is None:
