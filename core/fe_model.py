@@ -453,6 +453,33 @@ def superior_of(model: FEModel) -> np.ndarray:
     return -g / max(np.linalg.norm(g), 1e-300)
 
 
+#: a part bound only within this lowest share of its height stands on its binding (see held_only_below)
+LOWER_END_SHARE = 0.25
+
+
+def held_only_below(model: FEModel, up: np.ndarray) -> list[str]:
+    """One warning per soft part whose attachment nodes all lie in the lowest ``LOWER_END_SHARE``
+    of its height and that no tied interface holds: it stands on its lower end like an inverted
+    pendulum and tips over under gravity (the lower leg's lateral gastrocnemius, whose femur is
+    not in the scene, fell 54 mm in FEBio and kept CalculiX from converging)."""
+    tied = {side for f in model.interfaces if f.kind == "tied" for side in (f.primary.part, f.secondary.part)}
+    warnings = []
+    for p in model.parts:
+        bound = [idx for idx in p.attachments.values() if len(idx)]
+        if not p.soft or not bound or p.name in tied:
+            continue
+        height = p.nodes[np.unique(p.tets)] @ up
+        low, span = float(height.min()), float(np.ptp(height))
+        top_bound = float(max((p.nodes[idx] @ up).max() for idx in bound))
+        if span > 0 and top_bound - low < LOWER_END_SHARE * span:
+            warnings.append(
+                f"{p.name}: held only at its lower end (every bound node in the lowest "
+                f"{(top_bound - low) / span:.0%} of its height): under gravity it tips over; add the bone "
+                'it comes from, or tie it to its neighbours (interface_soft_soft = "tied")'
+            )
+    return warnings
+
+
 def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     """Set up ``model`` (in place) from the parameter table (core.parameters, stage ``export``):
     generated tendons' attachments grown over their ends, fibres of every muscle, interfaces between
@@ -491,6 +518,7 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
         p.fibres = fibres
         model.fibre_results[p.name] = result
     model.interfaces = find_interfaces(model.parts, params)
+    warnings.extend(held_only_below(model, up))
     model.muscle_material = params["muscle_material"]
     model.fibre_modulus = float(params["muscle_fibre_modulus"])
     bones = [p for p in model.parts if p.role == "bone"]

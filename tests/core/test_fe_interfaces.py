@@ -241,3 +241,19 @@ def test_vtu_carries_the_fibres_for_meshio(tmp_path):
     assert (fibre[object_id == m1][:, 2] < -0.99).all()
     bones = np.isin(object_id, [0, 1])
     assert (fibre[bones] == 0).all()
+
+
+def test_a_part_held_only_at_its_lower_end_is_named():
+    model = columns()
+    m2 = model.get("m2")
+    m2.node_sets = {"attachment:calcaneus": np.flatnonzero(np.isclose(m2.nodes[:, 2], 0.0))}
+    _, warnings = configure(model, validated({}))
+    assert [w for w in warnings if "lower end" in w] == [
+        "m2: held only at its lower end (every bound node in the lowest 0% of its height): under gravity it "
+        'tips over; add the bone it comes from, or tie it to its neighbours (interface_soft_soft = "tied")'
+    ]
+    # hanging from its top (the columns as built), or tied to its neighbours: held
+    assert not [w for w in configure(columns(), validated({}))[1] if "lower end" in w]
+    tied = columns()
+    tied.get("m2").node_sets = dict(m2.node_sets)
+    assert not [w for w in configure(tied, validated({"interface_soft_soft": "tied"}))[1] if "lower end" in w]
