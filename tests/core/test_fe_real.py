@@ -4,7 +4,6 @@ an interface, every muscle's fibres run from origin to insertion, meshio and VTK
 with the fibres, and both solvers end normally with the interfaces and fibres active."""
 
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -173,9 +172,6 @@ def _febio_nodes(path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not FEBIO.exists(), reason="FEBio is not in ../shared/tools/febio")
-@pytest.mark.skipif(
-    sys.version_info >= (3, 13), reason="a 5-minute solve of the same export: the Python 3.11 run solves it"
-)
 def test_febio_solves_the_knee_in_both_steps_with_ties_contact_and_fibres(scene):
     """The knee in FEBio with default interfaces and fibres: the ties keep the gap they start with
     (gap_offset) at a penalty of 0.5 E / h; gravity sags the soft tissue by a plausible amount, and
