@@ -14,12 +14,16 @@ from tests import ccx
 from tests.labelmap_data import distances, scene_labelmap
 
 LOWER_LEG = SCENES / "vhf_lower_leg_l.json"
+# no interfaces: the lower leg's gastrocnemius heads stand on their tendon ends (no femur in the scene) and
+# sliding contact keeps ccx from converging for minutes (issue 15); tests/core/test_fe_real.py solves contact
 COARSE = """[tetmesh]
 muscle_facet_size = 8.0
 muscle_cell_size = 8.0
 muscle_facet_distance = 1.0
 bone_facet_size = 20.0
 bone_facet_distance = 1.5
+[export]
+interface_distance = 0.0
 """
 
 

@@ -14,6 +14,9 @@ from tests import ccx
 
 Z_CUT = 390.0  # mm: through the shafts of tibia and fibula
 COARSE = "muscle_facet_size = 8.0\nmuscle_facet_distance = 1.0\nmuscle_cell_size = 6.0\nmuscle_cell_radius_edge = 2.0\n"
+# no interfaces: this lower leg's gastrocnemius heads stand on their tendon ends (no femur in the scene) and
+# sliding contact keeps ccx from converging for minutes (issue 15); tests/core/test_fe_real.py solves contact
+NO_INTERFACES = "[export]\ninterface_distance = 0.0\n"
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +24,7 @@ def scan_run(sinew, tmp_path_factory):
     folder = tmp_path_factory.mktemp("scanlike")
     manifest = scanlike.write_dataset(SCENES / "vhf_lower_leg_l.json", folder / "in", z_max=Z_CUT)
     params = folder / "coarse.toml"
-    params.write_text("[tetmesh]\n" + COARSE)
+    params.write_text("[tetmesh]\n" + COARSE + NO_INTERFACES)
     out = folder / "out"
     code = import_module(MODULE + ".addon.pipeline.cli").main(
         ["run", str(manifest), "--out", str(out), "--params", str(params), "--workers", "2"]
