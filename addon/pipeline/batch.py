@@ -170,7 +170,12 @@ def worker_count(requested, n_objects, log):
     return count
 
 
-def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=None, log=print):
+def print_now(text):
+    """A progress line, on the terminal at once (a pipe, e.g. ``| tee``, would hold it until the end)."""
+    print(text, flush=True)
+
+
+def run_batch(source, out_dir, *, stage_names=None, params=None, force=False, workers=None, log=print_now):
     """Run the pipeline; returns ``(report, exit_code)``.
 
     Bad input (manifest, stages, parameters, output folder) raises SinewError before anything is
