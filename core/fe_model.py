@@ -465,7 +465,7 @@ def held_only_below(model: FEModel, up: np.ndarray) -> list[str]:
     tied = {side for f in model.interfaces if f.kind == "tied" for side in (f.primary.part, f.secondary.part)}
     warnings = []
     for p in model.parts:
-        bound = [idx for idx in p.attachments.values() if len(idx)]
+        bound = list(p.attachments.values())  # the non-empty attachment sets
         if not p.soft or not bound or p.name in tied:
             continue
         height = p.nodes[np.unique(p.tets)] @ up
