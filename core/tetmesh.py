@@ -187,7 +187,7 @@ class TetResult:
     elements: int
     inverted: int  # tets with non-positive volume after the orientation fix; must be 0
     reoriented: int  # tets the backend delivered with negative volume (fixed by a swap)
-    loose_removed: int  # tets with < 2 face neighbours, removed until none were left
+    loose_removed: int  # tets with < 2 face neighbours or at a pinched boundary edge, removed until none were left
     pieces_removed: int  # small disconnected pieces removed
     min_dihedral_deg: float
     max_radius_edge: float
@@ -845,6 +845,7 @@ def simplify_surface(vertices: np.ndarray, faces: np.ndarray, tolerance: float) 
 
 # faces of tet (a, b, c, d) with outward normals when det[b-a, c-a, d-a] > 0
 TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
 
 def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -882,10 +883,34 @@ def tet_boundary_faces(tets: np.ndarray) -> np.ndarray:
     return t[:, TET_FACES].reshape(-1, 3)[boundary]
 
 
+# Removing the tets at a pinched edge can pinch a neighbouring edge; a few rounds settle it.
+MAX_PINCH_ROUNDS = 8
+
+
+def _tets_at_pinched_edges(tets: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """Alive tets holding a boundary edge shared by more than two boundary faces: two parts of the
+    mesh that touch only along an edge, which leaves the boundary surface non-manifold."""
+    live = tets[alive]
+    if not len(live):
+        return np.zeros(len(tets), dtype=bool)
+    _, boundary = face_neighbour_pairs(live)
+    faces = live[:, TET_FACES].reshape(-1, 3)[boundary]
+    edges, inv = unique_edges(faces)
+    bad = edges[np.bincount(inv, minlength=len(edges)) > 2]
+    if not len(bad):
+        return np.zeros(len(tets), dtype=bool)
+    n = int(tets.max()) + 1
+    bad_keys = bad.min(axis=1) * n + bad.max(axis=1)
+    a, b = tets[:, TET_EDGES[:, 0]], tets[:, TET_EDGES[:, 1]]
+    keys = np.minimum(a, b) * n + np.maximum(a, b)
+    return alive & np.isin(keys, bad_keys).any(axis=1)
+
+
 def clean_tets(
     nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float = MIN_PIECE_FRACTION
 ) -> tuple[np.ndarray, np.ndarray, int, int, int]:
-    """Orient, drop loose tets and small pieces, drop unused nodes.
+    """Orient, drop loose tets, tets where parts touch only along an edge, and small pieces; drop
+    unused nodes.
 
     Returns ``(nodes, tets, reoriented, loose_removed, pieces_removed)``.
     """
@@ -897,13 +922,18 @@ def clean_tets(
     vol = np.abs(vol)
     pairs, _ = face_neighbour_pairs(tets)
     alive = np.ones(len(tets), dtype=bool)
-    while True:
-        live_pairs = pairs[alive[pairs[:, 0]] & alive[pairs[:, 1]]]
-        degree = np.bincount(live_pairs.ravel(), minlength=len(tets))
-        loose = alive & (degree < 2)
-        if not loose.any():
+    for _ in range(MAX_PINCH_ROUNDS):
+        while True:
+            live_pairs = pairs[alive[pairs[:, 0]] & alive[pairs[:, 1]]]
+            degree = np.bincount(live_pairs.ravel(), minlength=len(tets))
+            loose = alive & (degree < 2)
+            if not loose.any():
+                break
+            alive &= ~loose
+        pinched = _tets_at_pinched_edges(tets, alive)
+        if not pinched.any():
             break
-        alive &= ~loose
+        alive &= ~pinched
     loose_removed = int(len(tets) - alive.sum())
     pieces_removed = 0
     if alive.any():

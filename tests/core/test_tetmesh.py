@@ -167,6 +167,34 @@ def test_clean_tets_orients_removes_loose_tets_and_small_pieces():
     assert np.array_equal(np.unique(out_tets), np.arange(len(out_nodes)))
 
 
+def kuhn_box(lo, cells, size):
+    """Tets of a box of ``cells`` unit cubes from corner ``lo`` on a lattice of ``size`` points per
+    axis (node = lattice index, so boxes on one lattice share their nodes), six tets per cube."""
+    steps = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
+    tets = []
+    for corner in np.ndindex(*cells):
+        base = np.add(lo, corner)
+        for order in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+            path = [base]
+            for axis in order:
+                path.append(path[-1] + steps[axis])
+            tets.append([np.ravel_multi_index(tuple(q), (size,) * 3) for q in path])
+    return np.array(tets)
+
+
+def test_clean_tets_parts_touching_along_an_edge_leave_a_manifold_boundary():
+    # the CI's fTetWild mesh of the phantom's folded gastrocnemius had such an edge
+    size = 7
+    nodes = np.indices((size,) * 3).reshape(3, -1).T.astype(np.float64)
+    tets = np.concatenate([kuhn_box((0, 0, 0), (3, 3, 3), size), kuhn_box((3, 3, 0), (3, 3, 3), size)])
+    assert topology(tet_boundary_faces(tets)).nonmanifold_edges == 3  # the shared edge x = y = 3
+    out_nodes, out_tets, reoriented, loose, pieces = clean_tets(nodes, tets)
+    topo = topology(tet_boundary_faces(out_tets))
+    assert topo.closed and topo.oriented and topo.nonmanifold_edges == 0
+    assert 0 < loose < 0.1 * len(tets) and pieces == 0
+    assert volumes(out_nodes, out_tets).sum() == pytest.approx(54.0 - loose / 6)
+
+
 def test_boundary_faces_of_one_tet_point_outward():
     nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     bf = tet_boundary_faces(np.array([[0, 1, 2, 3]]))
