@@ -1,23 +1,26 @@
-"""How each stage's time and peak memory grow with the input: ~16k, 65k, 260k, 1M triangles.
+"""How each stage's time and peak memory grow with the input: ~16k, 65k, 260k, 1M, 2M triangles.
 
-    python bench/bench_scaling.py [--quick] [--levels 0 1 2 3] [--timeout 300]
+    python bench/bench_scaling.py [--quick] [--levels 0 1 2 3 4] [--timeout 900]
 
-The input is the real peroneus_longus_l (16,216 triangles) after 0-3 midpoint subdivisions: the
-same shape with 4x the triangles per level. Every (stage, size) runs in a fresh process; memory
+The input is the real peroneus_longus_l (16,216 triangles) with each triangle cut into n²
+(``common.split``, n = 1, 2, 4, 8, 11 for levels 0-4): the same shape with 4x the triangles per
+level up to 1M, then 1.96 M. Every (stage, size) runs in a fresh process; memory
 is its peak RSS minus the baseline of an interpreter with the libraries loaded. The exponent k
 of time ~ triangles^k is fitted on the log-log points (k ~ 1: linear).
 
 - smooth: Taubin, N=200 iteration pairs (the time is proportional to N; the pipeline uses 1000);
 - self-intersection detection: ``find_self_intersections`` on the (clean) surface;
-- overlaps: ``remove_overlaps`` on two copies, the second shifted by a third of the length, so
-  every size has the same overlap to subtract;
+- overlaps: ``remove_overlaps`` on two copies, the second shifted by a tenth of the length
+  (32 mm, ~47k mm³ of overlap; a third cleared the curved muscle), so every size has the same
+  overlap to subtract;
 - tendon: ``generate_tendon`` down to a foot top 60 mm below the muscle (30 rows of 2 mm);
 - hulls: the attachment hull of the lowest 10 % of the vertices, and its node set on the surface;
 - tet meshing: CGAL with the muscle criteria of the paper's Table 1. The sizing is fixed in mm,
   so the tet count stays about the same and the growth is the cost of the finer input surface.
   The export writes those tets, so it does not grow with the input surface and is not here.
 
-``--quick``: plantaris_l (1.9k triangles) at levels 0 and 1.
+``--quick``: plantaris_l (1.9k triangles) at levels 0 and 1. ``--levels``: the sizes to run
+(e.g. ``--levels 4`` alone, the others in another process side by side).
 """
 
 import math
@@ -37,20 +40,22 @@ from common import (
     parse_args,
     print_table,
     read_real,
-    subdivided,
+    split,
 )
 
 SMOOTH_ITERATIONS = 200
+#: each level's cut of every triangle into n² (16k to 1.96 M triangles on peroneus_longus_l)
+SPLITS = (1, 2, 4, 8, 11)
 STAGES = ("smooth", "self_intersections", "tendon", "overlaps", "hulls", "tetmesh")
 
 
 def _mesh(name, level):
     v, f = read_real(name)
-    return subdivided(v, f, level)
+    return split(v, f, SPLITS[level])
 
 
 def run_case(stage, name, level):
-    """``stage`` on ``name`` subdivided ``level`` times: (triangles, seconds of the stage, note)."""
+    """``stage`` on ``name`` at ``level`` (:data:`SPLITS`): (triangles, seconds of the stage, note)."""
     import_libraries()
     v, f = _mesh(name, level)
     t = time.perf_counter()
@@ -67,7 +72,7 @@ def run_case(stage, name, level):
         from core.overlaps import remove_overlaps
 
         extent = np.ptp(v, axis=0)
-        shift = np.where(extent == extent.max(), extent / 3, 0.0)  # along the length: always overlaps
+        shift = np.where(extent == extent.max(), extent / 10, 0.0)  # along the length
         _, r = remove_overlaps({"a": (v, f), "b": (v + shift, f)}, {"a": "muscle", "b": "muscle"})
         note = f"removed {sum(p.removed_mm3 for p in r.pairs):.0f} mm3"
     elif stage == "tendon":
@@ -95,13 +100,16 @@ def main():
     args = parse_args(
         __doc__,
         lambda ap: (
-            ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3]),
-            ap.add_argument("--timeout", type=float, default=300.0),
+            ap.add_argument(
+                "--levels", type=int, nargs="+", default=list(range(len(SPLITS))), choices=range(len(SPLITS))
+            ),
+            ap.add_argument("--timeout", type=float, default=900.0),
         ),
     )
     name, levels = ("plantaris_l", [0, 1]) if args.quick else ("peroneus_longus_l", args.levels)
     base = baseline_rss_mb()
-    print(f"{name}, midpoint-subdivided; baseline RSS {base:.0f} MB (subtracted); noisy shared machine")
+    cuts = ", ".join(f"{SPLITS[i]}²" for i in levels)
+    print(f"{name}, each triangle cut into {cuts}; baseline RSS {base:.0f} MB (subtracted); noisy shared machine")
     rows, summary = [], []
     for stage in STAGES:
         sizes, times, mems = [], [], []

@@ -1,6 +1,6 @@
 """Taubin N=1000 (λ=0.33, μ=-0.331): Sinew vs trimesh vs PyMeshLab on the same meshes, same run.
 
-    python bench/bench_smooth.py [--quick]
+    python bench/bench_smooth.py [--quick] [--estimate [--repeat 3]]
 
 trimesh's ``filter_taubin`` counts single steps (λ, μ alternating) as iterations, so it gets
 2N to do the same work. Sinew is timed twice: plain Taubin (``keep_volume=False``, what the
@@ -9,13 +9,19 @@ time relative to Sinew's default (>1: Sinew faster). ``--quick``: popliteus_l on
 The largest case (soleus_l subdivided to 1.8 M triangles) is left to trimesh, the peer of
 the issue's 2 M-triangle goal: PyMeshLab would take minutes there. ``seconds est.``: the
 stage's time estimate for the same mesh.
+
+``--estimate``: Sinew alone (N=1000, the default run), the stage's estimate against the time
+taken on peroneus_longus_l with each triangle cut into 1, 4, 16, 64 and 121 (16k to 1.96 M
+triangles), ``--repeat`` runs each (``--quick``: 16k only, N=50, once).
 """
+
+import statistics
 
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import best_of, parse_args, print_table, ratio, read_real, subdivided  # noqa: E402
+from common import best_of, parse_args, print_table, ratio, read_real, split, subdivided  # noqa: E402
 
 from core.smooth import SECONDS_PER_FACE_AND_PRODUCT, mat_vec_products, taubin_smooth  # noqa: E402
 
@@ -28,8 +34,43 @@ def estimate(faces, n):
     return SECONDS_PER_FACE_AND_PRODUCT * faces * mat_vec_products(0.33, -0.331, n, True)
 
 
+#: the cuts of peroneus_longus_l for ``--estimate`` (each triangle into n²)
+ESTIMATE_SPLITS = (1, 2, 4, 8, 11)
+
+
+def estimate_table(n, splits, repeat):
+    """The estimate against the time taken, ``repeat`` runs per size (one table)."""
+    v0, f0 = read_real("peroneus_longus_l")
+    rows = []
+    for cut in splits:
+        v, f = split(v0, f0, cut)
+        times = []
+        for _ in range(repeat):
+            t, _ = best_of(lambda: taubin_smooth(v, f, iterations=n))
+            times.append(t)
+        median = statistics.median(times)
+        rows.append([len(f), estimate(len(f), n), min(times), median, max(times), median / estimate(len(f), n)])
+    print_table(
+        ["triangles", "estimate s", "fastest s", "median s", "slowest s", "median / estimate"],
+        rows,
+        title=f"the smoothing stage's estimate, N={n}, peroneus_longus_l cut (shared machine, noisy)",
+    )
+
+
 def main():
-    args = parse_args(__doc__)
+    args = parse_args(
+        __doc__,
+        lambda ap: (
+            ap.add_argument("--estimate", action="store_true", help="the estimate against the time, 16k-2M"),
+            ap.add_argument("--repeat", type=int, default=3),
+        ),
+    )
+    if args.estimate or args.quick:
+        estimate_table(
+            50 if args.quick else 1000, (1,) if args.quick else ESTIMATE_SPLITS, 1 if args.quick else args.repeat
+        )
+        if args.estimate:
+            return
     import pymeshlab
     import trimesh
 

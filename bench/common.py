@@ -66,6 +66,49 @@ def subdivided(v, f, times=1):
     return v, f
 
 
+def split(v, f, n):
+    """Each triangle cut into n² (each edge into n parts, the points on the flat triangle): the
+    same shape with n² the triangles, for counts that midpoint subdivision (n = 2, 4, 8, ...)
+    does not reach; n = 2^k gives the points of k midpoint subdivisions."""
+    if n == 1:
+        return v, f
+    edges, inv = unique_edges(f)  # half-edge 3i+s of face i: (a,b), (b,c), (c,a)
+    edge_of = inv.reshape(-1, 3)
+    forward = edges[edge_of][..., 0] == f  # the half-edge runs as its unique edge does
+    # the lattice of one triangle: points (j, k), j + k <= n, at a + j/n (b - a) + k/n (c - a)
+    j, k = (x.ravel() for x in np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"))
+    keep = j + k <= n
+    j, k = j[keep], k[keep]
+    index = np.full((n + 1, n + 1), -1)
+    index[j, k] = np.arange(len(j))
+    up = [(a, b) for a in range(n) for b in range(n - a)]
+    down = [(a, b) for a in range(n - 1) for b in range(n - 1 - a)]
+    cells = np.array(
+        [(index[a, b], index[a + 1, b], index[a, b + 1]) for a, b in up]
+        + [(index[a + 1, b], index[a + 1, b + 1], index[a, b + 1]) for a, b in down]
+    )
+    n_edge, inner = n - 1, (n - 1) * (n - 2) // 2
+    ids = np.empty((len(f), len(j)), dtype=np.int64)
+    corner = {(0, 0): 0, (n, 0): 1, (0, n): 2}
+    # per side s (a->b, b->c, c->a): the lattice points on it and their step t from its start
+    sides = [(k == 0, j), (j + k == n, k), (j == 0, n - k)]
+    interior = (j > 0) & (k > 0) & (j + k < n)
+    ids[:, interior] = len(v) + len(edges) * n_edge + np.arange(len(f))[:, None] * inner + np.arange(inner)
+    for s, (on, t) in enumerate(sides):
+        cols = np.flatnonzero(on & (t > 0) & (t < n))
+        step = np.where(forward[:, s, None], t[cols] - 1, n - 1 - t[cols])
+        ids[:, cols] = len(v) + edge_of[:, s, None] * n_edge + step
+    for (a, b), c in corner.items():
+        ids[:, index[a, b]] = f[:, c]
+    t = np.arange(1, n)[None, :, None] / n
+    on_edges = v[edges[:, 0], None] * (1 - t) + v[edges[:, 1], None] * t
+    jj, kk = j[interior, None] / n, k[interior, None] / n
+    a, b, c = (v[f[:, s], None] for s in range(3))
+    inside = a + jj * (b - a) + kk * (c - a)
+    new_v = np.concatenate([v, on_edges.reshape(-1, 3), inside.reshape(-1, 3)])
+    return new_v, ids[:, cells].reshape(-1, 3)
+
+
 def log_log_slope(sizes, values):
     """Exponent k of ``value ~ size**k`` (least squares on the logs); nan with < 2 usable points."""
     x, y = np.asarray(sizes, float), np.asarray(values, float)

@@ -42,6 +42,7 @@ at most 0.25 equivalent-sphere radii from its input, the gemellus inferior at th
 """
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -138,26 +139,44 @@ def _filter_chebyshev(lam, mu, iterations):
     return None
 
 
-#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on one idle core of
-#: this project's 2-core machine at 2 M triangles, where the products no longer fit in the cache:
-#: the issue-19 muscle's 66 s for N=1000 step by step (2000 products). The stage's time estimate,
-#: meant for the big objects (small ones run up to 2x faster per product)
-SECONDS_PER_FACE_AND_PRODUCT = 1.65e-8
-#: the rest of the work in the same units, from a profile at 1.8 M triangles (bench_smooth.py's
-#: largest case): the operator (its edge sort), the volumes and the loop's elementwise work; and
-#: the give-back (normals, the 50 averaging steps on one column, the volume's cubic)
-OVERHEAD_PRODUCTS, KEEP_VOLUME_PRODUCTS = 60, 80
+#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`): the stage's time
+#: estimate. Measured on this project's 2-core machine with the other sessions running (load 4-5),
+#: N=1000 on real surfaces cut to 16k-1.8 M triangles (bench_smooth.py --estimate): 4.6e-8 to
+#: 1.6e-7 from run to run, 8-10e-8 typical at 1-2 M triangles, where the estimate matters. A
+#: product of the Chebyshev recurrence reads and writes the (n, 3) vectors three more times than
+#: a plain step (its subtraction and the sum), hence ~3x the step's 1.65e-8 of the issue.
+SECONDS_PER_FACE_AND_PRODUCT = 9e-8
+#: the rest of the work in the same units, each phase timed against the products of the same run
+#: (16k-1.8 M triangles): the operator (the adjacency's edge sort), the volumes before and after
+#: with their checks; the give-back's 50 averaging steps (one column each, ~0.5 product) and the
+#: rest of it (the normals, the volume's cubic, the volume after, the displacements)
+SETUP_PRODUCTS, VOLUME_PRODUCTS, AVERAGING_PRODUCTS, OFFSET_PRODUCTS = 25, 20, 25, 30
 
 
-def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool) -> int:
+def mat_vec_products(lam: float, mu: float, iterations: int, keep_volume: bool, *, series=False) -> int:
     """The cost of :func:`taubin_smooth` in products of the mean over the neighbours with the
-    (n, 3) vertices: what the stage's time estimate scales with the triangle count."""
-    series = _filter_chebyshev(lam, mu, iterations)
+    (n, 3) vertices: what the stage's time estimate scales with the triangle count.
+    ``series``: the filter's Chebyshev coefficients when already computed."""
+    if series is False:
+        series = _filter_chebyshev(lam, mu, iterations)
     products = 2 * iterations if series is None else len(series)
-    return products + OVERHEAD_PRODUCTS + (KEEP_VOLUME_PRODUCTS if keep_volume else 0)
+    return products + SETUP_PRODUCTS + VOLUME_PRODUCTS + (AVERAGING_PRODUCTS + OFFSET_PRODUCTS if keep_volume else 0)
 
 
-def _apply_chebyshev(mean_op, x, coefficients):
+class _Progress:
+    """The fraction of :func:`taubin_smooth` done, in the units of :func:`mat_vec_products`, for
+    a ``progress(fraction)`` callback (None: nothing is reported)."""
+
+    def __init__(self, report, total):
+        self.report, self.total, self.done = report, max(total, 1), 0.0
+
+    def advance(self, products):
+        self.done += products
+        if self.report is not None:
+            self.report(min(self.done / self.total, 1.0))
+
+
+def _apply_chebyshev(mean_op, x, coefficients, progress):
     """sum_k c_k T_k(K - I) x with K - I = -mean_op, by the three-term recurrence
     T_k+1 = 2 (K - I) T_k - T_k-1 (stable: the spectrum of K - I lies in [-1, 1])."""
     centre = x.mean(axis=0)  # f(K) keeps constants exactly; the truncated series nearly
@@ -171,6 +190,7 @@ def _apply_chebyshev(mean_op, x, coefficients):
         following -= previous
         previous, current = current, following
         out += np.multiply(current, c, out=scaled)
+        progress.advance(1)
     return out + centre
 
 
@@ -243,7 +263,7 @@ def _offset_for_volume(v, f, direction, apex, target):
     return t if abs(np.polyval(cubic, t)) <= VOLUME_TOLERANCE * abs(target) else None
 
 
-def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
+def _give_back_volume(v_in, v_out, f, movable, average, apex, target, progress):
     """Move the movable vertices of ``v_out`` along their normals: the low-passed normal
     displacement from ``v_in``, then a uniform offset to reach the ``target`` volume.
     Returns (vertices, per-vertex offset in mm, the uniform part in mm) or None."""
@@ -251,6 +271,7 @@ def _give_back_volume(v_in, v_out, f, movable, average, apex, target):
     inward = np.einsum("ij,ij->i", v_in - v_out, normal)  # 0 where nothing moved
     for _ in range(RESTORE_AVERAGING_STEPS):
         inward = 0.5 * (inward + average @ inward)
+        progress.advance(AVERAGING_PRODUCTS / RESTORE_AVERAGING_STEPS)
     inward[~movable] = 0.0
     out = v_out + inward[:, None] * normal
     # the uniform part moves along the same normals: the give-back hardly turns them, and the
@@ -277,6 +298,7 @@ def taubin_smooth(
     max_volume_change_percent: float = MAX_VOLUME_CHANGE_PERCENT,
     max_volume_growth_percent: float = MAX_VOLUME_GROWTH_PERCENT,
     name: str | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> tuple[np.ndarray, SmoothResult]:
     """Smooth a triangle surface; returns ``(new_vertices, SmoothResult)``.
 
@@ -306,6 +328,8 @@ def taubin_smooth(
     mean_op = sp.diags(1.0 / degree[rows]) @ adjacency[rows]
     out = v.copy()
     series = _filter_chebyshev(lam, mu, iterations) if len(rows) else None
+    done = _Progress(progress, mat_vec_products(lam, mu, iterations, keep_volume, series=series))
+    done.advance(SETUP_PRODUCTS)
     if series is None and len(rows):
         # few iterations: one step x <- x + f (mean(neighbours) - x) as a single sparse
         # operator per factor
@@ -318,16 +342,18 @@ def taubin_smooth(
         if len(rows) < n:
             spread = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n, len(rows)))
             mean_all = (spread @ mean_op + sp.diags((~movable).astype(float))).tocsr()
-        out = _apply_chebyshev(mean_all, out, series)
+        out = _apply_chebyshev(mean_all, out, series, done)
         out[~movable] = v[~movable]  # exactly, not to the series' 1e-14
     elif len(rows) == n:
         for _ in range(iterations):
             for step in steps:
                 out = step @ out
+            done.advance(2)
     elif len(rows):
         for _ in range(iterations):
             for step in steps:
                 out[rows] = step @ out
+            done.advance(2)
     # the volume: cones from the input's centroid (mesh.signed_volume's apex, without its (k, 3, 3)
     # temporaries, which took as long as the smoothing on 2 M triangles)
     apex = np.bincount(f.ravel(), minlength=n) @ v / (3 * len(f))
@@ -354,7 +380,8 @@ def taubin_smooth(
     restore = (0.0, 0.0, 0.0)
     if keep_volume and vol0 and len(rows) and iterations:
         average = mean_op if len(rows) == n else sp.diags(1.0 / np.maximum(degree, 1)) @ adjacency
-        kept = _give_back_volume(v, out, f, movable, average, apex, vol0)
+        done.advance(VOLUME_PRODUCTS)
+        kept = _give_back_volume(v, out, f, movable, average, apex, vol0, done)
         if kept is None:
             raise SinewError(
                 f"smoothing could not keep the volume ({taubin_change:+.1f} % after the λ|μ "
@@ -374,6 +401,8 @@ def taubin_smooth(
             f"the mesh is coarse for {iterations} iterations"
         )
     disp = np.linalg.norm(out - v, axis=1)
+    if progress is not None:
+        progress(1.0)
     return out, SmoothResult(
         iterations=int(iterations),
         lam=float(lam),

@@ -18,6 +18,7 @@ A worker whose parent died (``kill -9``) notices within :data:`PARENT_POLL_S` se
 its ``sinew_worker_*`` folder and exits.
 """
 
+import contextlib
 import os
 import pickle
 import shutil
@@ -58,13 +59,16 @@ def crash_here_if_injected(where: str) -> None:
 TIME_LIMIT_PARAMETER = "worker_time_limit"
 MEMORY_LIMIT_PARAMETER = "worker_memory_limit"
 PARENT_POLL_S = 0.5
+#: how often a call's progress is written by the worker and read by the parent (seconds)
+PROGRESS_EVERY_S = 0.2
 FOLDER_PREFIX = "sinew_worker_"
 
 # The worker gets the caller's sys.path (site-packages, Blender's extension wheels) and registers
 # this package under the caller's name for it (``core``, ``sinew.core``, ``bl_ext.<repo>.sinew.core``:
 # the packages above it as empty namespaces), so functions and the results they return (dataclasses
 # of core) are the same classes on both sides of the pipe. It runs one call per line "N" on stdin
-# (in<N>.pkl -> out<N>.pkl) until stdin closes. A thread watches the parent: once it is gone (its
+# (in<N>.pkl -> out<N>.pkl) until stdin closes; a call that reports progress gets a ``progress``
+# argument writing its fraction done to progress<N>. A thread watches the parent: once it is gone (its
 # pid is no longer our parent), the folder goes too.
 _BOOTSTRAP = """
 import importlib, importlib.util, os, pickle, shutil, sys, threading, time, types
@@ -84,6 +88,19 @@ def watch_parent():
     os._exit(70)
 
 threading.Thread(target=watch_parent, daemon=True).start()
+
+class Progress:
+    # the call's progress(fraction): written to a file the parent polls, at most every
+    # %(every)r s (a write per call could cost more than the work between calls)
+    def __init__(self, path):
+        self.path, self.last = path, 0.0
+    def __call__(self, fraction):
+        now = time.monotonic()
+        if now - self.last >= %(every)r or fraction >= 1.0:
+            self.last = now
+            with open(self.path + ".tmp", "w") as fh:
+                fh.write(repr(float(fraction)))
+            os.replace(self.path + ".tmp", self.path)
 with open(job + "/path.pkl", "rb") as fh:
     path, package, folder = pickle.load(fh)
 sys.path[:0] = path
@@ -99,8 +116,10 @@ spec.loader.exec_module(sys.modules[package])
 for line in iter(sys.stdin.readline, ""):
     n = line.strip()
     with open(f"{job}/in{n}.pkl", "rb") as fh:
-        module, function, memory = pickle.load(fh)
+        module, function, memory, reports = pickle.load(fh)
         kwargs = pickle.load(fh)
+    if reports:
+        kwargs["progress"] = Progress(f"{job}/progress{n}")
     if resource is not None and hasattr(resource, "RLIMIT_AS"):
         hard = resource.getrlimit(resource.RLIMIT_AS)[1]
         soft = hard if memory is None else memory if hard == resource.RLIM_INFINITY else min(memory, hard)
@@ -121,7 +140,7 @@ for line in iter(sys.stdin.readline, ""):
     os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
 if orphaned():
     shutil.rmtree(job, ignore_errors=True)
-""".replace("%(poll)r", repr(PARENT_POLL_S))
+""".replace("%(poll)r", repr(PARENT_POLL_S)).replace("%(every)r", repr(PROGRESS_EVERY_S))
 
 
 class Worker:
@@ -161,6 +180,7 @@ class Worker:
         memory_limit_mb: float | None = None,
         cancel: threading.Event | None = None,
         doing: str | None = None,
+        progress: Callable[[float], None] | None = None,
         **kwargs: object,
     ) -> object:
         """``function(**kwargs)`` in this worker; see :func:`call_in_subprocess`."""
@@ -175,7 +195,7 @@ class Worker:
         reply = os.path.join(self._job, f"out{self._calls}.pkl")
         memory = None if memory_limit_mb is None else int(memory_limit_mb * 2**20)
         with open(request, "wb") as fh:
-            pickle.dump((module, function.__qualname__, memory), fh)
+            pickle.dump((module, function.__qualname__, memory, progress is not None), fh)
             pickle.dump(kwargs, fh, protocol=pickle.HIGHEST_PROTOCOL)
         try:
             try:
@@ -183,7 +203,7 @@ class Worker:
                 self._proc.stdin.flush()
             except OSError:  # it died before reading the request: report how, below
                 pass
-            code = self._wait(reply, timeout, cancel, name, stage, doing)
+            code = self._wait(reply, timeout, cancel, name, stage, doing, progress)
         except BaseException:  # timeout, cancel, KeyboardInterrupt: never leave a mesher running
             self.close(kill=True)
             raise
@@ -201,6 +221,9 @@ class Worker:
             out = pickle.load(fh)
         os.remove(request)
         os.remove(reply)
+        if progress is not None:
+            with contextlib.suppress(FileNotFoundError):  # a call shorter than the first write has none
+                os.remove(os.path.join(self._job, f"progress{self._calls}"))
         if out[0] == "error" and "bad_alloc" in str(out[2]):  # C++ (gmsh, CGAL) out of memory, as an exception
             out = ("memory",)
         if out[0] == "memory":
@@ -268,11 +291,20 @@ class Worker:
         limit = f" (limit {limit_mb:g} MB, parameter {MEMORY_LIMIT_PARAMETER})" if limit_mb is not None else ""
         return f"; its peak memory was {self._peak_kb / 1024:.0f} MB{limit}"
 
-    def _wait(self, reply, timeout, cancel, name, stage, doing):
-        """None once ``reply`` exists, or the exit code of a worker that died without it."""
+    def _wait(self, reply, timeout, cancel, name, stage, doing, progress):
+        """None once ``reply`` exists, or the exit code of a worker that died without it.
+        ``progress``: called with each new fraction the worker wrote."""
         deadline = None if timeout is None else time.monotonic() + timeout
         delay = 0.001
+        fraction_file = os.path.join(self._job, f"progress{self._calls}")
+        fraction, read_at = None, time.monotonic()
         while not os.path.exists(reply):
+            if progress is not None and time.monotonic() - read_at >= PROGRESS_EVERY_S:
+                read_at = time.monotonic()
+                now = _read_fraction(fraction_file)
+                if now is not None and now != fraction:
+                    fraction = now
+                    progress(now)
             code = self._poll()
             if code is not None:
                 return None if os.path.exists(reply) else code
@@ -290,6 +322,15 @@ class Worker:
         return None
 
 
+def _read_fraction(path):
+    """The fraction a worker wrote last (None: none yet)."""
+    try:
+        with open(path) as fh:
+            return float(fh.read())
+    except (OSError, ValueError):
+        return None
+
+
 def call_in_subprocess(
     function: Callable,
     *,
@@ -300,13 +341,16 @@ def call_in_subprocess(
     cancel: threading.Event | None = None,
     doing: str | None = None,
     worker: Worker | None = None,
+    progress: Callable[[float], None] | None = None,
     **kwargs: object,
 ) -> object:
     """Run ``function(**kwargs)`` (a module-level function taking and returning picklable plain
     data) in another interpreter; its exceptions, a crash, ``timeout`` (seconds), running out of
     ``memory_limit_mb`` or ``cancel`` (a ``threading.Event``, set from another thread) raise
     :class:`SinewError` for object ``name`` in ``stage`` (the caller's stage: the error names it).
-    ``doing`` says what the call does, for the message of a crash or a timeout.
+    ``doing`` says what the call does, for the message of a crash or a timeout. ``progress``:
+    ``function`` gets a ``progress(fraction)`` argument too, and the fractions it reports reach this
+    callable (on the calling thread, at most every :data:`PROGRESS_EVERY_S` seconds).
 
     ``worker``: a :class:`Worker` to run it in (kept for the next call); None: a new interpreter
     for this call only. The worker is ``sys.executable`` (inside Blender: its bundled Python) with
@@ -319,6 +363,7 @@ def call_in_subprocess(
         "memory_limit_mb": memory_limit_mb,
         "cancel": cancel,
         "doing": doing,
+        "progress": progress,
     }
     if worker is not None:
         return worker.call(function, **options, **kwargs)

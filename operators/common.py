@@ -82,11 +82,20 @@ def run_stage(operator, context, stage, objects=None):
             scene,
             params,
             workers=preferences(context).workers,
-            progress=lambda i, n: wm.progress_update(i),
+            progress=lambda i, n, running=None, work=None: wm.progress_update(i if work is None else n * work),
         )
     finally:
         wm.progress_end()
     return finish_run(operator, context, run)
+
+
+def progress_status(label, task):
+    """The status bar's line while a background stage runs: ``Smooth Surfaces: 3/11 done,
+    soleus_l 40 %`` (the objects in the workers, with their own progress where the stage has it)."""
+    running = ", ".join(
+        f"{name} {100 * x:.0f} %" if task.record.reports_progress else name for name, x in task.running.items()
+    )
+    return f"{label}: {task.finished_count}/{len(task.jobs)} done" + (f", {running}" if running else "")
 
 
 def set_stage_state(scene, stage, state, message):

@@ -14,6 +14,7 @@ from .common import (
     finish_run,
     poll_object_mode,
     poll_surfaces,
+    progress_status,
     run_stage,
     selected_surfaces,
 )
@@ -102,7 +103,10 @@ class SINEW_OT_run_all(bpy.types.Operator):
             return {"FINISHED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
-        context.window_manager.progress_update(len(self._done))
+        task = self._task
+        context.window_manager.progress_update(len(self._done) + (task.work_done if task is not None else 0.0))
+        if task is not None:
+            context.workspace.status_text_set(f"Run All, {progress_status(task.stage, task)}")
         result = self._step(context)
         if result is None:
             return {"PASS_THROUGH"}
@@ -163,6 +167,7 @@ class SINEW_OT_run_all(bpy.types.Operator):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()
+        context.workspace.status_text_set(None)
         self._close()
 
     def _close(self):

@@ -5,7 +5,7 @@ import bpy
 from ..addon.pipeline import stages
 from ..addon.properties import parameters_of
 from ..addon.preferences import apply_temp_folder, preferences
-from .common import NOTHING_SELECTED, finish_run, poll_surfaces, run_stage, selected_surfaces
+from .common import NOTHING_SELECTED, finish_run, poll_surfaces, progress_status, run_stage, selected_surfaces
 
 #: said in every stage's tooltip: what a stage reads and what becomes of the modifiers
 READS = (
@@ -62,7 +62,8 @@ class BackgroundStage(StageOperator):
             return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
-        context.window_manager.progress_update(self._task.finished_count)
+        context.window_manager.progress_update(len(self._task.jobs) * self._task.work_done)
+        context.workspace.status_text_set(progress_status(self.bl_label, self._task))
         if not self._task.done:
             return {"PASS_THROUGH"}
         self._end(context)
@@ -72,6 +73,7 @@ class BackgroundStage(StageOperator):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()
+        context.workspace.status_text_set(None)
 
 
 def stage_operator(stage):

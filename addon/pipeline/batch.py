@@ -298,18 +298,39 @@ def write_preview(report, scene, out, log):
         log(f"[sinew] warning preview: {err}")
 
 
-def progress_log(stage, log):
-    """A ``progress(i, n)`` that logs a line when ``i`` changed, with the time since the stage
-    began and, from the second object on, an estimate of the time left."""
-    started, last = time.perf_counter(), [0]
+#: an object's own progress is shown once it has run this long (seconds): most objects take less
+#: and get only the line of their end
+OBJECT_PROGRESS_AFTER_S = 2.0
 
-    def progress(i, n):
-        if i == last[0]:
+
+def progress_log(stage, log):
+    """A ``progress(i, n, running=None, work=None)`` (see ``stages.compute``) that logs a line
+    when there is news: an object finished, or one running for over
+    :data:`OBJECT_PROGRESS_AFTER_S` reached the next tenth of its own work. The line has the
+    time since the stage began and an estimate of the time left: from ``work`` (by object size,
+    with the running objects' parts) once a tenth is done or an object has finished, else from
+    the count from the second object on."""
+    started, last, seen = time.perf_counter(), [0, {}], {}
+
+    def progress(i, n, running=None, work=None):
+        now = time.perf_counter()
+        elapsed = now - started
+        tenths = {}
+        for name, fraction in (running or {}).items():
+            seen.setdefault(name, now)
+            if fraction > 0 and now - seen[name] >= OBJECT_PROGRESS_AFTER_S and fraction < 1:
+                tenths[name] = int(10 * fraction)
+        if i == last[0] and all(t <= last[1].get(name, 0) for name, t in tenths.items()):
             return
-        last[0] = i
-        elapsed = time.perf_counter() - started
-        left = f", about {elapsed / i * (n - i):.0f} s left" if 1 < i < n else ""
-        log(f"[sinew] {stage}: {i}/{n} objects done, {elapsed:.1f} s{left}")
+        last[0], last[1] = i, {**last[1], **tenths}
+        objects = "".join(f", {name} {10 * t} %" for name, t in tenths.items())
+        if work is not None and 0 < work < 1 and (i >= 1 or work >= 0.1):
+            left = f", about {elapsed / work * (1 - work):.0f} s left"
+        elif work is None and 1 < i < n:
+            left = f", about {elapsed / i * (n - i):.0f} s left"
+        else:
+            left = ""
+        log(f"[sinew] {stage}: {i}/{n} objects done{objects}, {elapsed:.1f} s{left}")
 
     return progress
 

@@ -90,6 +90,9 @@ class Stage:
     not_applicable: str = None  # why the operator is greyed out when it applies to no selected object
     needs_role: bool = False  # its objects need a role (it picks the sizing or the order)
     summary: Callable = None  # (record) -> one line of the panel's report
+    # the core function takes ``progress(fraction)`` and reports how far one object is (the
+    # batch's lines and Blender's progress show it; only with the default ``run``)
+    reports_progress: bool = False
 
     @property
     def parameters(self):
@@ -110,13 +113,17 @@ class Stage:
         faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
         return self.seconds_per_face * faces * (self.seconds_times(params) if self.seconds_times else 1)
 
-    def run_job(self, job, cancel=None, worker=None):
-        return (self.run or run_in_worker)(self, job, cancel, worker)
+    def run_job(self, job, cancel=None, worker=None, progress=None):
+        """The job's output; ``progress(fraction)`` hears how far it is when the stage reports it."""
+        if self.run is not None:
+            return self.run(self, job, cancel, worker)
+        return run_in_worker(self, job, cancel, worker, progress if self.reports_progress else None)
 
 
-def run_in_worker(stage, job, cancel=None, worker=None):
+def run_in_worker(stage, job, cancel=None, worker=None, progress=None):
     """A worker stage's default run: ``stage.core_function(vertices, faces, **job["options"])`` in
-    a worker process (a native crash cannot take Blender down; a cancelled one changes nothing)."""
+    a worker process (a native crash cannot take Blender down; a cancelled one changes nothing).
+    ``progress``: the core function reports its fraction done to it."""
     return core_workers.call_in_subprocess(
         stage.core_function,
         name=job["name"],
@@ -124,6 +131,7 @@ def run_in_worker(stage, job, cancel=None, worker=None):
         cancel=cancel,
         worker=worker,
         doing=stage.doing,
+        progress=progress,
         **job["limits"],
         vertices=job["vertices"],
         faces=job["faces"],
@@ -177,7 +185,10 @@ def compute(stage, objects, scene, params, *, progress=None, workers=1, processe
     bad input.
 
     ``workers``: worker processes for the stages that run in them; ``processes``: see
-    :class:`WorkerTask`."""
+    :class:`WorkerTask`. ``progress(done, n, running=None, work=None)``: ``done`` of ``n`` objects
+    finished; for a stage in workers also ``running`` (``{name: fraction done}`` of the objects in
+    the workers) and ``work`` (the fraction of the stage's work done, by object size), every half
+    second."""
     stage = stage_of(stage)
     start = time.perf_counter()
     if stage.in_workers:
@@ -847,6 +858,7 @@ class WorkerTask:
         self.scene = scene
         self.objects = list(objects)
         self.failures, self.jobs, self.results = {}, {}, {}
+        self.fractions = {}  # object name -> fraction done, while it runs (stages that report it)
         # what each object was when read: the user may delete or edit it while the workers run
         self.read_as = {obj.name: (obj, _mesh_size(obj)) for obj in self.objects}
         for obj in self.objects:
@@ -865,7 +877,12 @@ class WorkerTask:
     def _work(self):
         from concurrent.futures import ThreadPoolExecutor, as_completed
 
-        run = _lent(self.processes, lambda job, process: self.record.run_job(job, self._cancel, process))
+        def run(job, process):
+            name = job["name"]
+            self.fractions[name] = 0.0  # kept after the end: :attr:`running` leaves out the finished
+            return self.record.run_job(job, self._cancel, process, lambda x: self.fractions.__setitem__(name, x))
+
+        run = _lent(self.processes, run)
         try:
             with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
                 order = sorted(self.jobs, key=lambda name: -_size(self.jobs[name]))
@@ -894,6 +911,25 @@ class WorkerTask:
     @property
     def finished_count(self):
         return len(self.results)
+
+    @property
+    def running(self):
+        """``{object name: fraction done}`` of the objects in the workers now, biggest first (0.0
+        for a stage that does not report within an object)."""
+        now = {name: x for name, x in dict(self.fractions).items() if name not in self.results}
+        return {name: now[name] for name in sorted(now, key=lambda n: -_size(self.jobs[n]))}
+
+    @property
+    def work_done(self):
+        """The fraction of the task's work done: the objects finished and the parts of those
+        running, weighted by their size (:func:`_size`)."""
+        sizes = {name: _size(job) for name, job in self.jobs.items()}
+        total = sum(sizes.values())
+        if not total:
+            return 1.0
+        running = self.running
+        done = sum(sizes[n] for n in self.results) + sum(sizes[n] * x for n, x in running.items())
+        return min(done / total, 1.0)
 
     def wait(self, timeout=None):
         self._thread.join(timeout)
@@ -951,13 +987,13 @@ def _changed_since(obj, name, size):
 
 
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
+    """``progress(done, n, running, work)``: see :func:`compute`; called every half second while
+    the task runs (the caller decides what is news)."""
     task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
-    reported = 0
     try:
         while not task.wait(0.5):
-            if progress and task.finished_count != reported:  # only news: one call per finished object
-                reported = task.finished_count
-                progress(reported, len(task.jobs))
+            if progress:
+                progress(task.finished_count, len(task.jobs), task.running, task.work_done)
     except BaseException:  # Ctrl-C: stop the workers, and no job may start a new one
         task.cancel()
         raise
@@ -1024,6 +1060,7 @@ STAGES = (
         job=smooth_job,
         outcome=smooth_outcome,
         doing="smoothing",
+        reports_progress=True,
         seconds_per_face=core_smooth.SECONDS_PER_FACE_AND_PRODUCT,
         seconds_times=lambda p: core_smooth.mat_vec_products(
             p["smooth_lambda"], p["smooth_mu"], p["smooth_iterations"], p["smooth_keep_volume"]

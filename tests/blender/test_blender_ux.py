@@ -248,6 +248,64 @@ def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
     assert hull_vertices[:, 0].max() == pytest.approx(shown[:, 0].max() + 0.5, abs=0.3)
 
 
+def test_batch_shows_the_progress_within_one_long_smoothing(tmp_path):
+    """One muscle that smooths for seconds (soleus cut to 455k triangles by trimesh, 10000
+    iterations): the terminal shows its own progress while it runs, rising tenths with the time
+    so far and the time left, not only the line of its end."""
+    import re
+    import subprocess
+    import sys
+
+    import trimesh
+    from conftest import REPO
+
+    from core.surface_io import read_surface, write_ply
+
+    v, f = read_surface(DATA / "soleus_l.ply")
+    for _ in range(2):
+        v, f = trimesh.remesh.subdivide(v, f)
+    write_ply(tmp_path / "soleus_l.ply", v, f)
+    manifest = tmp_path / "one.json"
+    manifest.write_text(
+        json.dumps(
+            {
+                "format": "sinew-dataset/1",
+                "name": "one",
+                "units": "mm",
+                "superior": "+z",
+                "objects": [{"name": "soleus_l", "role": "muscle", "surface": "soleus_l.ply"}],
+            }
+        )
+    )
+    params = tmp_path / "params.toml"
+    params.write_text("[smooth]\nsmooth_iterations = 10000\n")
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", str(manifest), "--out", str(out)]
+        + ["--stages", "smooth", "--params", str(params), "--workers", "1"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    terminal = done.stdout.splitlines()
+    announced = rf"\[sinew\] smooth: 1 object\(s\), {len(f)} triangles, expected about \d+ s"
+    assert any(re.match(announced, line) for line in terminal), terminal
+    within = [
+        re.match(r"\[sinew\] smooth: 0/1 objects done, soleus_l (\d+) %, ([\d.]+) s, about (\d+) s left$", line)
+        for line in terminal
+    ]
+    within = [(int(m[1]), float(m[2]), int(m[3])) for m in within if m]
+    assert len(within) >= 2, terminal
+    tenths, elapsed, left = zip(*within)
+    assert list(tenths) == sorted(set(tenths)) and all(0 < t < 100 and t % 10 == 0 for t in tenths), within
+    assert list(elapsed) == sorted(elapsed) and elapsed[0] >= 2.0  # from 2 s on
+    smoothing = json.loads((out / "report.json").read_text())["timings_s"]["smooth"]
+    assert elapsed[-1] <= smoothing
+    # the time left, from the object's own progress, brackets the stage's end loosely
+    assert all(e + s_left > 0.3 * smoothing for e, s_left in zip(elapsed, left))
+
+
 def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
     """What a user's terminal shows of a batch run: a progress line per finished object, with the
     time; Blender's and the GPU driver's own lines go to blender.log in the output folder."""

@@ -100,3 +100,50 @@ def test_bad_parameters_raise_sinew_error(phantom, kwargs):
     obj = phantom.get("fibula")
     with pytest.raises(SinewError):
         taubin_smooth(obj.vertices, obj.faces, **kwargs)
+
+
+def _subdivided(v, f, times):
+    """Midpoint subdivision by trimesh (a library we did not write): 4x the triangles a time."""
+    import trimesh
+
+    for _ in range(times):
+        v, f = trimesh.remesh.subdivide(v, f)
+    return v, f
+
+
+def test_progress_rises_to_one_through_the_work_on_a_big_mesh():
+    """The fractions a long smoothing reports (what the batch line and Blender's bar show) rise
+    from near 0 to exactly 1, in many steps, and track the time spent: the half-way report comes
+    neither in the first nor in the last fifth of the run."""
+    import time
+
+    v, f = _subdivided(*real_surface("soleus_l"), 2)  # 455k triangles
+    assert len(f) > 400_000
+    times, fractions = [], []
+    start = time.perf_counter()
+
+    def progress(fraction):
+        times.append(time.perf_counter() - start)
+        fractions.append(fraction)
+
+    out, result = taubin_smooth(v, f, progress=progress)
+    total = time.perf_counter() - start
+    fractions = np.array(fractions)
+    assert len(fractions) >= 100  # one per product of the filter and per averaging step
+    assert fractions[0] < 0.25 and fractions[-1] == 1.0
+    assert np.all(np.diff(fractions) >= 0) and np.all((0 < fractions) & (fractions <= 1))
+    half = times[int(np.searchsorted(fractions, 0.5))] / total
+    assert 0.2 < half < 0.8, half
+    # the same vertices as without a callback
+    plain, _ = taubin_smooth(v, f)
+    assert np.array_equal(out, plain) and result.keep_volume
+
+
+def test_progress_of_the_step_by_step_iterations_and_of_plain_taubin():
+    """Few iterations run step by step and plain Taubin skips the give-back: both still report
+    increasing fractions ending at 1."""
+    v, f = real_surface("popliteus_l")
+    for options in ({"iterations": 10}, {"keep_volume": False}):
+        fractions = []
+        taubin_smooth(v, f, progress=fractions.append, **options)
+        assert len(fractions) > 5 and fractions[-1] == 1.0 and np.all(np.diff(fractions) >= 0), options

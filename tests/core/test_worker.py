@@ -149,3 +149,31 @@ def test_a_native_allocation_failure_is_named_as_memory():
         r"the worker's limit of 1000 MB \(parameter worker_memory_limit\)$",
     ):
         call_in_subprocess(_native_bad_alloc, stage="tetmesh", name="m", memory_limit_mb=1000, doing="meshing")
+
+
+def test_progress_reaches_the_caller_from_the_worker():
+    """A call with ``progress`` gets the fractions the function reports in the worker process,
+    increasing, while it runs (not only at the end), and its file is gone afterwards."""
+    from conftest import real_surface
+
+    import trimesh
+    from core.smooth import taubin_smooth
+
+    v, f = real_surface("soleus_l")
+    v, f = trimesh.remesh.subdivide(*trimesh.remesh.subdivide(v, f))  # 455k triangles: seconds
+    heard = []
+    with Worker() as worker:
+        out, result = call_in_subprocess(
+            taubin_smooth,
+            stage="smooth",
+            worker=worker,
+            progress=lambda x: heard.append((time.perf_counter(), x)),
+            vertices=v,
+            faces=f,
+        )
+        assert not [p for p in os.listdir(worker.folder) if p.startswith("progress")]
+    ended = time.perf_counter()
+    fractions = [x for _, x in heard]
+    assert len(fractions) >= 5 and fractions == sorted(fractions) and 0 < fractions[0] < 0.5
+    assert ended - heard[0][0] > 1.0  # heard while it ran
+    assert out.shape == v.shape and result.faces == len(f)
