@@ -1,6 +1,6 @@
 """How each stage's time and peak memory grow with the input: ~16k, 65k, 260k, 1M, 2M triangles.
 
-    python bench/bench_scaling.py [--quick] [--levels 0 1 2 3 4] [--timeout 900]
+    python bench/bench_scaling.py [--quick] [--levels 0 1 2 3 4] [--stages ...] [--repeat 1] [--timeout 900]
 
 The input is the real peroneus_longus_l (16,216 triangles) with each triangle cut into n²
 (``common.split``, n = 1, 2, 4, 8, 11 for levels 0-4): the same shape with 4x the triangles per
@@ -104,6 +104,8 @@ def main():
                 "--levels", type=int, nargs="+", default=list(range(len(SPLITS))), choices=range(len(SPLITS))
             ),
             ap.add_argument("--timeout", type=float, default=900.0),
+            ap.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES),
+            ap.add_argument("--repeat", type=int, default=1, help="runs per case; the fastest counts"),
         ),
     )
     name, levels = ("plantaris_l", [0, 1]) if args.quick else ("peroneus_longus_l", args.levels)
@@ -111,10 +113,13 @@ def main():
     cuts = ", ".join(f"{SPLITS[i]}²" for i in levels)
     print(f"{name}, each triangle cut into {cuts}; baseline RSS {base:.0f} MB (subtracted); noisy shared machine")
     rows, summary = [], []
-    for stage in STAGES:
+    for stage in args.stages:
         sizes, times, mems = [], [], []
         for level in levels:
-            m = measure(run_case, stage=stage, name=name, level=level, timeout=args.timeout)
+            runs = [
+                measure(run_case, stage=stage, name=name, level=level, timeout=args.timeout) for _ in range(args.repeat)
+            ]
+            m = min(runs, key=lambda r: math.inf if r.error else r.result[1])
             if m.error:
                 rows.append([stage, "-", math.nan, math.nan, m.error[:70]])
                 continue

@@ -239,3 +239,32 @@ def test_run_all_stops_at_the_failing_stage_and_keeps_the_earlier_ones(scene):
     assert not any(t.sinew.kind == "tet_mesh" for t in scene.objects)
     assert json.loads(scene.sinew.last_report)["stage"] == "hulls"  # the last stage that finished
     assert not worker_processes()
+
+
+def test_a_background_smooth_reports_each_objects_progress(scene):
+    """While a worker smooths, the task knows how far each object is (what Blender's progress bar
+    and status line show): rising fractions of the object running, the stage's work done, and
+    the status line naming it; the object waiting for a worker has none yet."""
+    import re
+
+    lower_leg(scene)
+    stages, properties = addon("addon.pipeline.stages"), addon("addon.properties")
+    common = addon("operators.common")
+    scene.sinew.parameters.smooth_iterations = 200000  # step by step: minutes, progress all along
+    objs = [scene.objects["soleus_l"], scene.objects["popliteus_l"]]
+    task = stages.WorkerTask("smooth", objs, scene, properties.parameters_of(scene), workers=1).start()
+    fractions, work, status = [], [], None
+    deadline = time.perf_counter() + 8
+    while time.perf_counter() < deadline:
+        running = task.running
+        assert set(running) <= {"soleus_l"}  # the biggest first; popliteus waits for the worker
+        if running.get("soleus_l"):
+            fractions.append(running["soleus_l"])
+            work.append(task.work_done)
+            status = common.progress_status("Smooth Surfaces", task)
+        time.sleep(0.1)
+    task.cancel()
+    assert task.finish().failures.keys() == {"soleus_l", "popliteus_l"}
+    assert len(set(fractions)) >= 3 and fractions == sorted(fractions) and 0 < fractions[-1] < 1
+    assert work == sorted(work) and 0 < work[-1] < fractions[-1]  # popliteus not begun
+    assert re.fullmatch(r"Smooth Surfaces: 0/2 done, soleus_l \d+ %", status), status
