@@ -12,8 +12,10 @@ parts in model order, within a part the non-tendon elements first, then the tend
 elements; unused nodes dropped), and its report is computed from those written arrays.
 """
 
+import copy
 import re
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +31,33 @@ from .tetmesh import tet_element_quality, tet_volumes
 
 STAGE = "export"
 GRAVITY_MM_S2 = 9810.0
+
+#: inside :func:`writing_files`: what the exporters computed, by what it was computed from
+_shared = None
+
+
+@contextmanager
+def writing_files() -> Iterator[None]:
+    """Inside: the exporters writing one model share its checks, assemblies and per-part summaries
+    (each file's are the same; on the whole leg they were most of the .vtu's time). The model must
+    not change inside."""
+    global _shared
+    outer = _shared
+    _shared = {} if outer is None else outer
+    try:
+        yield
+    finally:
+        _shared = outer
+
+
+def _once(key, of, compute):
+    """``compute()``, or inside :func:`writing_files` what it gave for ``key`` before; ``of``: the
+    objects the key's ids name, kept so that the ids stay theirs."""
+    if _shared is None:
+        return compute()
+    if key not in _shared:
+        _shared[key] = (of, compute())
+    return copy.deepcopy(_shared[key][1])
 
 
 @dataclass(frozen=True)
@@ -177,6 +206,9 @@ class FEModel:
 
     def validate(self) -> None:
         """Raise SinewError on anything a solver would reject or misread."""
+        _once(("validate", id(self)), self, self._validate)
+
+    def _validate(self):
         if not self.parts:
             raise SinewError("the model has no parts", obj=self.name, stage=STAGE)
         names = [p.name for p in self.parts]
@@ -318,6 +350,17 @@ class Assembly:
 
 
 def assemble(parts: Sequence[Part]) -> Assembly:
+    """The shared numbering of ``parts`` (inside :func:`writing_files`, once per list of parts)."""
+    parts = list(parts)
+    if _shared is None:
+        return _assemble(parts)
+    key = ("assemble", tuple(id(p) for p in parts))
+    if key not in _shared:
+        _shared[key] = (parts, _assemble(parts))
+    return _shared[key][1]  # nothing changes an Assembly
+
+
+def _assemble(parts):
     nodes, elements, sets = [], [], []
     n_body, dropped, node_maps, elem_maps = [], [], [], []
     node_start, elem_start = [0], [0]
@@ -357,22 +400,28 @@ def summarize(asm: Assembly) -> dict[str, dict]:
     out = {}
     for i, p in enumerate(asm.parts):
         el = asm.elements[asm.elem_start[i] : asm.elem_start[i + 1]]
-        vol = tet_volumes(asm.nodes, el)
-        dihedral, ratio = tet_element_quality(asm.nodes, el)
-        out[p.name] = {
-            "role": p.role,
-            "materials": sorted({r for r, n in ((p.role, asm.n_body[i]), (TENDON, len(el) - asm.n_body[i])) if n}),
-            "nodes": int(asm.node_start[i + 1] - asm.node_start[i]),
-            "elements": int(len(el)),
-            "tendon_elements": int(len(el) - asm.n_body[i]),
-            "inverted": int((vol <= 0).sum()),
-            "volume_mm3": float(vol.sum()),
-            "min_dihedral_deg": _finite(dihedral.min()),
-            "max_radius_edge": _finite(ratio.max()),
-            "unused_nodes_dropped": int(asm.unused_dropped[i]),
-            "node_sets": {k: int(len(v)) for k, v in asm.node_sets[i].items()},
-        }
+        # a part's entry depends on its own nodes and elements only, not on the other parts
+        out[p.name] = _once(("summary", id(p)), p, lambda: _part_summary(asm, i, el))
     return out
+
+
+def _part_summary(asm, i, el):
+    p = asm.parts[i]
+    vol = tet_volumes(asm.nodes, el)
+    dihedral, ratio = tet_element_quality(asm.nodes, el)
+    return {
+        "role": p.role,
+        "materials": sorted({r for r, n in ((p.role, asm.n_body[i]), (TENDON, len(el) - asm.n_body[i])) if n}),
+        "nodes": int(asm.node_start[i + 1] - asm.node_start[i]),
+        "elements": int(len(el)),
+        "tendon_elements": int(len(el) - asm.n_body[i]),
+        "inverted": int((vol <= 0).sum()),
+        "volume_mm3": float(vol.sum()),
+        "min_dihedral_deg": _finite(dihedral.min()),
+        "max_radius_edge": _finite(ratio.max()),
+        "unused_nodes_dropped": int(asm.unused_dropped[i]),
+        "node_sets": {k: int(len(v)) for k, v in asm.node_sets[i].items()},
+    }
 
 
 def _finite(x):

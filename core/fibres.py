@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import cg, spsolve
+from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from .dataset import ATTACHMENT_PREFIX as ATTACHMENT
@@ -122,13 +122,42 @@ def _gradients(nodes, tets):
     return g, np.abs(det) / 6.0
 
 
+def _conjugate_gradients(a: sp.csr_matrix, b: np.ndarray, inverse_diagonal: np.ndarray, rtol: float, maxiter: int):
+    """``(x, info)`` of ``scipy.sparse.linalg.cg(a, b, M=diags(inverse_diagonal), rtol=rtol)``: its
+    iteration step by step, the same arithmetic (so the same values), without its LinearOperator
+    wrappers, which cost as much as the matrix products on a muscle's few hundred iterations."""
+    norm_b = np.linalg.norm(b)
+    if norm_b == 0:
+        return b, 0
+    atol = rtol * norm_b
+    x = np.zeros_like(b)
+    r = b.copy()
+    p, rho_prev = None, None
+    for iteration in range(maxiter):
+        if np.linalg.norm(r) < atol:
+            return x, 0
+        z = inverse_diagonal * r
+        rho = np.dot(r, z)
+        if iteration > 0:
+            p *= rho / rho_prev
+            p += z
+        else:
+            p = z.copy()
+        q = a @ p
+        alpha = rho / np.dot(p, q)
+        x += alpha * p
+        r -= alpha * q
+        rho_prev = rho
+    return x, maxiter
+
+
 def _solve_laplace(kff: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
     """The free nodes' values: conjugate gradients with a diagonal preconditioner (the matrix is a
     symmetric positive definite stiffness; 6x faster than a direct solve on a 50k-tet muscle, the
     same values to 1e-10), the direct solve when that does not converge."""
     diagonal = kff.diagonal()
     if (diagonal > 0).all():
-        x, info = cg(kff, rhs, M=sp.diags(1.0 / diagonal), rtol=1e-10, maxiter=10 * kff.shape[0])
+        x, info = _conjugate_gradients(kff, rhs, 1.0 / diagonal, 1e-10, 10 * kff.shape[0])
         if info == 0:
             return x
     return spsolve(kff.tocsc(), rhs)
@@ -138,6 +167,11 @@ def laplace_fibres(
     nodes: np.ndarray, tets: np.ndarray, origin: np.ndarray, insertion: np.ndarray, *, smoothing: float = SMOOTHING
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-tet unit fibre directions (k, 3) and the nodal Laplace solution u (n,)."""
+    return _laplace_fibres(nodes, tets, origin, insertion, smoothing)[:3]
+
+
+def _laplace_fibres(nodes, tets, origin, insertion, smoothing):
+    """``laplace_fibres``'s ``(fibres, u, no gradient)`` and the tets' volumes."""
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
     n = len(nodes)
@@ -158,20 +192,24 @@ def laplace_fibres(
     fixed |= ~held[piece]
     free = np.flatnonzero(~fixed)
     if len(free):
-        kff = k[free][:, free].tocsr()
-        rhs = -k[free][:, np.flatnonzero(fixed)] @ u[fixed]
+        k_free = k[free]
+        kff = k_free[:, free].tocsr()
+        rhs = -(k_free @ u)  # u is 0 on the free nodes: the fixed columns' products alone
         u[free] = _solve_laplace(kff, rhs)
     grad = np.einsum("ki,kia->ka", u[tets], g)
     flat = tets.ravel()
-    for _ in range(smoothing):
-        weighted = np.repeat(grad * vol[:, None], 4, axis=0)
-        acc = np.stack([np.bincount(flat, weighted[:, a], minlength=n) for a in range(3)], axis=1)
-        grad = acc[tets].mean(axis=1)
+    acc = np.empty((n, 3))
+    for _ in range(smoothing):  # volume-weighted sums at the nodes, then each tet's mean of its 4
+        weighted = grad * vol[:, None]
+        for a in range(3):
+            acc[:, a] = np.bincount(flat, np.repeat(weighted[:, a], 4), minlength=n)
+        corners = acc[tets]
+        grad = (corners[:, 0] + corners[:, 1] + corners[:, 2] + corners[:, 3]) / 4
     length = np.linalg.norm(grad, axis=1)
     ok = length > 1e-9 * max(np.abs(grad).max(), 1e-300)
     fibres = np.zeros_like(grad)
     fibres[ok] = grad[ok] / length[ok, None]
-    return fibres, u, ~ok
+    return fibres, u, ~ok, vol
 
 
 def muscle_fibres(
@@ -189,11 +227,10 @@ def muscle_fibres(
     origin, insertion, o_keys, i_keys = muscle_ends(nodes, tets, node_sets, superior, name=name)
     if not len(origin) or not len(insertion):
         raise SinewError("no separate origin and insertion nodes for fibre directions", obj=name, stage="export")
-    fibres, u, fallback = laplace_fibres(nodes, tets, origin, insertion, smoothing=smoothing)
+    fibres, u, fallback, vol = _laplace_fibres(nodes, tets, origin, insertion, smoothing)
     axis = nodes[insertion].mean(axis=0) - nodes[origin].mean(axis=0)
     axis /= max(np.linalg.norm(axis), 1e-12)
     fibres[fallback] = axis
-    _, vol = _gradients(nodes, tets)
     cos = fibres @ axis
     angle = np.degrees(np.arccos(np.clip(np.abs(cos), 0.0, 1.0)))
     result = FibreResult(
@@ -227,14 +264,15 @@ def fibre_lines(
     halves = []
     for sign in (1.0, -1.0):
         p = seeds.copy()
-        alive = np.ones(len(p), dtype=bool)
+        alive = np.arange(len(p))  # the seeds whose line is still inside the mesh
         path = [p.copy()]
         for _ in range(max_steps):
-            d, idx = tree.query(p)
-            alive &= d <= 2.0 * step  # left the mesh
-            if not alive.any():
+            d, idx = tree.query(p[alive])
+            inside = d <= 2.0 * step  # else it left the mesh: that line ends
+            alive, idx = alive[inside], idx[inside]
+            if not len(alive):
                 break
-            p = np.where(alive[:, None], p + sign * step * fibres[idx], p)
+            p[alive] += sign * step * fibres[idx]
             path.append(p.copy())
         halves.append(np.stack(path, axis=1))  # (seeds, steps, 3)
     lines = []

@@ -180,16 +180,18 @@ def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.nda
     return np.where(inside, np.abs(plane) * np.sqrt(nn), edge)
 
 
-def _facing(src, dst, distance):
+def _facing(src, dst, distance, candidates):
     """For each face of ``src``: the nearest face of ``dst`` that faces it within ``distance``
-    (-1: none), and the distance to it."""
+    (-1: none), and the distance to it. Only the faces ``candidates`` (indices) of ``src`` can be
+    near ``dst`` (:class:`_Grid`); the others get -1."""
     cos_limit = -np.cos(np.radians(FACING_DEGREES))  # n_a . n_b below -0.5: at least 120 degrees apart
     k = min(NEAREST, len(dst.faces))
     # a face of dst whose centroid lies farther than distance + its corners' reach cannot be within it
-    _, idx = dst.tree.query(src.centroids, k=k, distance_upper_bound=distance + dst.reach)
-    idx = idx.reshape(len(src.centroids), k)
+    _, idx = dst.tree.query(src.centroids[candidates], k=k, distance_upper_bound=distance + dst.reach)
+    idx = idx.reshape(len(candidates), k)
     rows, cols = np.nonzero(idx < len(dst.faces))
     cand = idx[rows, cols]
+    rows = candidates[rows]
     facing = np.einsum("ij,ij->i", src.normals[rows], dst.normals[cand]) < cos_limit
     rows, cand = rows[facing], cand[facing]
     d = point_triangle_distance(src.centroids[rows], dst.corners[cand])
@@ -201,6 +203,38 @@ def _facing(src, dst, distance):
     best[rows[order]] = cand[order]
     best_d[rows[order]] = d[order]
     return best, best_d
+
+
+class _Grid:
+    """Cubic cells as large as the farthest a face centroid can lie from a face it comes within the
+    distance of (the distance plus the largest corner reach): such faces' cells are neighbours
+    (26-connected) or the same. Each boundary's faces get their cell, and each boundary the sorted
+    cells next to or under one of its faces, so a pair looks up only the faces that can meet
+    (a muscle meets a long bone along a small part of its length)."""
+
+    def __init__(self, bounds, distance):
+        self.size = (distance + max(b.reach for b in bounds)) * (1 + 1e-6) + 1e-9  # a little more, for rounding
+        self.origin = np.min([b.lo for b in bounds], axis=0) - 2 * self.size
+        top = np.max([b.hi for b in bounds], axis=0) + 2 * self.size
+        self.shape = np.ceil((top - self.origin) / self.size).astype(np.int64) + 1
+        steps = np.stack(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.cells, self.near = [], []  # per boundary: each face's cell; the cells at or next to its faces
+        for b in bounds:
+            ijk = np.floor((b.centroids - self.origin) / self.size).astype(np.int64)
+            self.cells.append(self._keys(ijk))
+            occupied = np.unique(ijk, axis=0)
+            self.near.append(np.unique(self._keys((occupied[:, None, :] + steps).reshape(-1, 3))))
+
+    def _keys(self, ijk):
+        return (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
+
+    def candidates(self, src, dst):
+        """Indices of the faces of boundary ``src`` lying in cells next to a face of ``dst``."""
+        near, keys = self.near[dst], self.cells[src]
+        if not len(near):
+            return np.zeros(0, dtype=np.int64)
+        found = near[np.minimum(np.searchsorted(near, keys), len(near) - 1)] == keys
+        return np.flatnonzero(found)
 
 
 def _attached(part):
@@ -215,6 +249,7 @@ def find_interfaces(parts: list, params: dict) -> list:
     if distance <= 0 or len(parts) < 2:
         return []
     bounds = [boundary_of(p.nodes, p.tets, p.role, p.node_sets.get("tendon"), _attached(p)) for p in parts]
+    grid = _Grid(bounds, distance)
     out = []
     for i in range(len(parts)):
         for j in range(i + 1, len(parts)):
@@ -223,10 +258,13 @@ def find_interfaces(parts: list, params: dict) -> list:
                 continue
             if ((a.lo - distance > b.hi) | (b.lo - distance > a.hi)).any():
                 continue
-            ab = _facing(a, b, distance)
+            near_b = grid.candidates(i, j)
+            if not len(near_b):
+                continue
+            ab = _facing(a, b, distance, near_b)
             if not (ab[0] >= 0).any():
                 continue
-            ba = _facing(b, a, distance)
+            ba = _facing(b, a, distance, grid.candidates(j, i))
             if not (ba[0] >= 0).any():
                 continue
             out += _pair_interfaces((parts[i], a, ab), (parts[j], b, ba), params)
