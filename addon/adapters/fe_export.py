@@ -68,15 +68,18 @@ def show_fibres(scene, model, count):
         if not lines:
             continue
         verts = np.concatenate(lines) / scale
-        starts = np.cumsum([0] + [len(line) for line in lines[:-1]])
-        edges = np.concatenate(
-            [
-                np.column_stack([s + np.arange(len(line) - 1), s + np.arange(1, len(line))])
-                for s, line in zip(starts, lines)
-            ]
-        )
+        # an edge from each vertex to the next, but from a line's last to the next line's first
+        ends = np.cumsum([len(line) for line in lines]) - 1
+        starts = np.setdiff1d(np.arange(len(verts) - 1), ends)
+        edges = np.column_stack([starts, starts + 1])
         mesh = bpy.data.meshes.new(f"{part.name} fibres")
-        mesh.from_pydata(verts.tolist(), edges.tolist(), [])
+        # what Mesh.from_pydata(verts, edges, []) does, from arrays (its lists took seconds)
+        mesh.vertices.add(len(verts))
+        mesh.edges.add(len(edges))
+        mesh.vertices.foreach_set("co", verts.astype(np.float32).ravel())
+        mesh.edges.foreach_set("vertices", edges.astype(np.int32).ravel())
+        mesh.shade_flat()
+        mesh.update(calc_edges=False, calc_edges_loose=True)
         obj = bpy.data.objects.new(f"{part.name} fibres", mesh)
         obj.sinew.kind, obj.sinew.role, obj.sinew.muscle = "fibres", "none", part.name
         obj["sinew_kind"], obj["sinew_muscle"] = "fibres", part.name

@@ -98,9 +98,22 @@ def _read(obj, scene, mesh):
         mesh.loop_triangles.foreach_get("vertices", tris)
         tris = tris.reshape(-1, 3)
         triangulated = int((sizes > 3).sum())
+    return _world_mm(obj, scene, co), tris, triangulated
+
+
+def _world_mm(obj, scene, co):
     m = _matrix(obj)
     world = co @ m[:3, :3].T + m[:3, 3]
-    return world * mm_per_unit(scene), tris, triangulated
+    return world * mm_per_unit(scene)
+
+
+def read_vertices(obj, scene):
+    """``read_mesh(obj, scene, evaluated=False)[0]`` without reading the faces: world-space
+    millimetre vertices of ``obj.data``."""
+    mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    return _world_mm(obj, scene, co.reshape(-1, 3))
 
 
 def write_coordinates(obj, scene, vertices_mm):

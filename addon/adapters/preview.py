@@ -36,7 +36,7 @@ from ...core.errors import SinewError
 from ...core.tetmesh import TET_FACES, face_neighbour_pairs
 from ..pipeline import stages
 from . import appearance
-from .meshdata import fill_mesh, read_mesh
+from .meshdata import fill_mesh, read_mesh, read_vertices
 from .scene_import import superior_of
 
 #: objects shown in the outside views; tendon hulls are not: the tendon faces carry its colour
@@ -161,7 +161,9 @@ def _tet_cut(scene, anterior, plane):
     rng = np.random.default_rng(0)
     for t in [o for o in scene.objects if o.sinew.kind == "tet_mesh"]:
         nodes, tets = stages.tet_arrays(t, scene)
-        keep = tets[nodes[tets].mean(axis=1) @ anterior <= plane]
+        corners = [nodes[tets[:, k]] for k in range(4)]
+        centroids = (corners[0] + corners[1] + corners[2] + corners[3]) / 4  # .mean(axis=1), without the (k, 4, 3) copy
+        keep = tets[centroids @ anterior <= plane]
         if not len(keep):
             continue
         _, boundary = face_neighbour_pairs(keep)
@@ -292,16 +294,19 @@ def line_coverage(camera, segments, alpha=FIBRE_ALPHA):
     return cover.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).mean(axis=(1, 3)).astype(np.float32)
 
 
-def _labels(objects, camera, scene):
+def _labels(objects, camera, scene, samples=None):
     """``[(name, [(x, y), ...], area)]`` of the objects whose outline covers enough of the view,
     largest first; the spots lie on the object at its middle height, then higher and lower (an
-    elongated structure offers several places for its name)."""
+    elongated structure offers several places for its name). ``samples``: object name -> the
+    vertices looked at, filled as they are read (the views show the same objects)."""
     w, h = camera.size
     found = []
+    samples = {} if samples is None else samples
     for o in objects:
-        vertices = read_mesh(o, scene, evaluated=False)[0]
-        if len(vertices) > 4000:
-            vertices = vertices[:: len(vertices) // 4000]
+        if o.name not in samples:
+            vertices = read_vertices(o, scene)
+            samples[o.name] = vertices[:: len(vertices) // 4000] if len(vertices) > 4000 else vertices
+        vertices = samples[o.name]
         p = camera.pixels(vertices)
         p = p[(p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)]
         if len(p) < 3:
@@ -460,6 +465,7 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
     height = TITLE_HEIGHT + HEADER_HEIGHT + h + LEGEND_HEIGHT
     canvas = Canvas(width, height)
     anterior = None
+    samples = {}  # the labels' vertices, per object
     try:
         with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
             for i, (title, camera, objects, colour_type) in enumerate(views):
@@ -481,7 +487,7 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
                 candidates = [o for o in objects if o.sinew.kind == "surface" or o.get("sinew_preview_of")]
                 placed = 0
                 bounds = (x0 + 2, LEGEND_HEIGHT + 2, x0 + w - 2, LEGEND_HEIGHT + h - 2)
-                for label, spots, _ in _labels(candidates, camera, scene):
+                for label, spots, _ in _labels(candidates, camera, scene, samples):
                     if placed < MAX_LABELS and any(
                         canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds) for x, y in spots
                     ):

@@ -21,11 +21,11 @@ from ...core import parameters as core_parameters
 from ...core import workers as core_workers
 from ...core.dataset import load_manifest, output_names
 from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
+from ...core.fe_model import writing_files
 from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
 from ...core.mesh import summary
 from ...core.output_folder import REPORT, OutputFolder
 from ...core.phantom import make_phantom
-from ...core.self_intersections import find_self_intersections
 from ...core.atomic import atomic_write
 from ...core.surface_io import write_ply
 from ...core.volume_io import volume_kind
@@ -354,7 +354,7 @@ def write_surfaces(report, objects, scene, out):
         vertices, faces, _ = read_mesh(obj, scene)
         write_ply(out / "surfaces" / f"{obj.name}.ply", vertices, faces)
         record = summary(vertices, faces)
-        record["self_intersections"] = len(find_self_intersections(vertices, faces))
+        record["self_intersections"] = stages.self_intersection_count(vertices, faces)
         report["objects"][obj.name]["surface"] = record
 
 
@@ -376,29 +376,30 @@ def write_fe_model(report, objects, scene, out, name, log, values):
         report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
         log(f"[sinew] warning export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
     report["files"] = {}
-    for fmt in fe_export.WRITERS:
-        try:
-            result = fe_export.export(model, out / f"{name}.{fmt}", fmt, values)
-        except SinewError as err:
-            report["warnings"].append(f"export {fmt}: {err}")
-            report.setdefault("export_failed", []).append(fmt)
-            log(f"[sinew] FAILED export {fmt}: {err}")
-            continue
-        report["files"][fmt] = result.as_dict()
-        for part, why in result.left_out.items():
-            report["warnings"].append(f"export {fmt}: {part} left out: {why}")
-            if fmt == "inp":  # the same parts for each solver format: said once
-                log(f"[sinew] warning export: {part} left out of the solve: {why}")
-        if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
-            for part, entry in result.parts.items():
-                obj = report["objects"][part]
-                obj["tets"] = {
-                    k: entry[k]
-                    for k in ("nodes", "elements", "inverted", "min_dihedral_deg", "max_radius_edge")
-                    if k in entry
-                }
-                obj["tets"]["loose_removed"] = obj["stages"].get("tetmesh", {}).get("loose_removed", 0)
-                obj["node_sets"] = entry.get("node_sets", {})
+    with writing_files():  # the three files share the model's checks and summaries
+        for fmt in fe_export.WRITERS:
+            try:
+                result = fe_export.export(model, out / f"{name}.{fmt}", fmt, values)
+            except SinewError as err:
+                report["warnings"].append(f"export {fmt}: {err}")
+                report.setdefault("export_failed", []).append(fmt)
+                log(f"[sinew] FAILED export {fmt}: {err}")
+                continue
+            report["files"][fmt] = result.as_dict()
+            for part, why in result.left_out.items():
+                report["warnings"].append(f"export {fmt}: {part} left out: {why}")
+                if fmt == "inp":  # the same parts for each solver format: said once
+                    log(f"[sinew] warning export: {part} left out of the solve: {why}")
+            if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
+                for part, entry in result.parts.items():
+                    obj = report["objects"][part]
+                    obj["tets"] = {
+                        k: entry[k]
+                        for k in ("nodes", "elements", "inverted", "min_dihedral_deg", "max_radius_edge")
+                        if k in entry
+                    }
+                    obj["tets"]["loose_removed"] = obj["stages"].get("tetmesh", {}).get("loose_removed", 0)
+                    obj["node_sets"] = entry.get("node_sets", {})
 
 
 def save_blend(path):

@@ -16,6 +16,7 @@ changes an object's topology first makes sure the object's vertex groups have hu
 afterwards re-derives the groups from the hulls on the new surface.
 """
 
+import hashlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -336,6 +337,34 @@ def colour_tendon_faces(obj, scene, vertices, faces, generated_faces=None):
     appearance.set_region_materials(obj, regions)
 
 
+#: fingerprints of surfaces (vertices as read back from the scene, faces) found free of
+#: self-intersections in this session: the output step's recheck of a surface the overlap stage's
+#: writer checked as stored is a look-up (find_self_intersections of the same arrays gives the same)
+_FOUND_CLEAN = set()
+
+
+def _fingerprint(vertices, faces):
+    digest = hashlib.blake2b(digest_size=16)
+    for a in (np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)):
+        digest.update(str(a.shape).encode())
+        digest.update(a.data)
+    return digest.hexdigest()
+
+
+def self_intersection_count(vertices, faces):
+    """``len(find_self_intersections(vertices, faces))``; 0 at once for a surface found free of them
+    before (in this session)."""
+    key = _fingerprint(vertices, faces)
+    if key in _FOUND_CLEAN:
+        return 0
+    count = len(core_self_intersections.find_self_intersections(vertices, faces))
+    if count == 0:
+        if len(_FOUND_CLEAN) > 100000:  # a long session: forget, the check only takes longer
+            _FOUND_CLEAN.clear()
+        _FOUND_CLEAN.add(key)
+    return count
+
+
 def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
     """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
     cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
@@ -348,7 +377,7 @@ def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer
         if stored_clean:
             for _ in range(3):
                 stored_v, stored_f, _ = read_mesh(obj, scene)
-                if not len(core_self_intersections.find_self_intersections(stored_v, stored_f)):
+                if not self_intersection_count(stored_v, stored_f):
                     break
                 v, f, _ = core_self_intersections.remove_self_intersections(stored_v, stored_f, min_piece_volume=0.0)
                 write_mesh(obj, scene, v, f)
