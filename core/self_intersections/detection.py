@@ -33,22 +33,33 @@ def _planes(normal, corner):
 
 
 def _face_frames(v, f):
-    tri = v[f]
+    tri = np.take(v, f, axis=0)
     return _planes(_cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri[:, 0])
 
 
+def _corner_columns(tri):
+    """(3 corners, 3 coordinates, k) contiguous copy of (k, 3, 3) triangles: arithmetic on
+    contiguous coordinate rows costs a third of the same on (k, 3) columns."""
+    return np.ascontiguousarray(tri.transpose(1, 2, 0))
+
+
 def _scale(v):
-    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) or 1.0
+    # per coordinate column: ``max(axis=0)`` on (n, 3) rows costs 50x as much
+    lo_hi = [(v[:, c].min(), v[:, c].max()) for c in range(3)]
+    return float(np.sqrt(sum((hi - lo) ** 2 for lo, hi in lo_hi))) or 1.0
 
 
-def _spheres(tri):
-    """Bounding sphere per triangle (k, 3, 3): the centroid and its largest vertex distance."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    centre = (a + b + c) / 3.0
-    r2 = np.maximum(
-        np.maximum(((a - centre) ** 2).sum(axis=1), ((b - centre) ** 2).sum(axis=1)), ((c - centre) ** 2).sum(axis=1)
-    )
-    return centre, np.sqrt(r2)
+def _spheres(tri, corners=None):
+    """Bounding sphere per triangle (k, 3, 3): the centroid (k, 3) and its largest vertex
+    distance; ``corners``: the triangles' :func:`_corner_columns` when already made."""
+    t = _corner_columns(tri) if corners is None else corners
+    centre = (t[0] + t[1] + t[2]) / 3.0
+    r2 = None
+    for corner in t:
+        d = corner - centre
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        r2 = d2 if r2 is None else np.maximum(r2, d2)
+    return np.ascontiguousarray(centre.T), np.sqrt(r2)
 
 
 def _reach(*radii):
@@ -119,34 +130,47 @@ def _overlapping(level_a, level_b=None):
 
 
 class _SphereSet:
-    """The faces of one surface as spheres in k-d trees. Faces up to ``reach`` are one level.
-    Larger ones meet those as pieces (:func:`_pieces`): a long sliver's one sphere would meet
-    thousands of faces, its pieces only what is near it. Among themselves the large faces are
-    few (about 1 %) and meet whole: pieces of a fold's wall against each other made 20x the pairs."""
+    """The faces of one surface as spheres in k-d trees.
 
-    PIECE_LEVELS = 3  # pieces up to 8 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
+    Faces up to ``reach`` and pieces (:func:`_pieces`) of faces up to twice that, cut to
+    ``reach``, are the points of one tree (``points``): a long sliver's one sphere would meet
+    thousands of faces, its pieces only what is near it, and a face a little over ``reach`` is
+    cut in 2-4 pieces that cost no more than faces. Larger faces (about 1 % on a fold) meet the
+    points as pieces up to 4 x reach and each other whole: pieces of a fold's wall against each
+    other made 20x the pairs."""
+
+    PIECE_LEVELS = 2  # pieces up to 4 x reach: the fastest of 1-4 levels on a folded 109k-face muscle
 
     def __init__(self, tri, centre, radius, reach):
-        self.small = np.flatnonzero(radius <= reach)
-        self.tree = cKDTree(centre[self.small], balanced_tree=False, compact_nodes=False)
-        self.small_level = (self.tree, radius[self.small], self.small, reach)
-        big = np.flatnonzero(radius > reach)
-        self.pieces, self.big = [], []
-        if len(big):
-            c, r, owner = _pieces(tri[big], big, reach * 2.0**self.PIECE_LEVELS)
+        small = radius <= reach
+        whole = np.flatnonzero(small)
+        medium = np.flatnonzero(~small & (radius <= 2.0 * reach))
+        if len(medium):
+            c, r, owner = _pieces(tri[medium], medium, reach)
+            self.centre = np.concatenate([centre[whole], c])
+            self.radius = np.concatenate([radius[whole], r])
+            self.owner = np.concatenate([whole, owner])
+        else:
+            self.centre, self.radius, self.owner = centre[whole], radius[whole], whole
+        self.tree = cKDTree(self.centre, balanced_tree=False, compact_nodes=False)
+        self.points = (self.tree, self.radius, self.owner, reach)
+        large = np.flatnonzero(radius > 2.0 * reach)
+        self.pieces, self.large = [], []
+        if len(large):
+            c, r, owner = _pieces(tri[large], large, reach * 2.0**self.PIECE_LEVELS)
             self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
-            self.big = _by_size(centre[big], radius[big], big, reach)
+            self.large = _by_size(centre[large], radius[large], large, reach)
 
     def near(self, other: "_SphereSet") -> list[np.ndarray]:
         """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
-        the pairs among the small faces are left to the caller (they are most of them, and
-        cheaper to test for shared vertices first)."""
-        found = [] if other is self else [_overlapping(self.small_level, other.small_level)]
-        found += [_overlapping(piece, other.small_level) for piece in self.pieces]
+        the pairs among the points are left to the caller (they are most of them, and cheaper to
+        test for shared vertices first)."""
+        found = [] if other is self else [_overlapping(self.points, other.points)]
+        found += [_overlapping(piece, other.points) for piece in self.pieces]
         if other is not self:
-            found += [_overlapping(self.small_level, piece) for piece in other.pieces]
-        for a, level_a in enumerate(self.big):
-            for b, level_b in enumerate(other.big):
+            found += [_overlapping(self.points, piece) for piece in other.pieces]
+        for a, level_a in enumerate(self.large):
+            for b, level_b in enumerate(other.large):
                 if other is self and b < a:
                     continue
                 found.append(_overlapping(level_a, None if other is self and a == b else level_b))
@@ -170,17 +194,25 @@ def _unique_pairs(parts, n, *, ordered):
     return np.stack([key // n, key % n], axis=1)
 
 
-def _shares_vertex(columns, pairs):
-    """Per pair of faces: do they have a vertex index in common? ``columns``: the three vertex
-    columns of the faces as separate contiguous arrays (gathering from them is twice as fast
-    as gathering rows, and this runs on a million pairs)."""
-    i, j = pairs[:, 0], pairs[:, 1]
-    b0, b1, b2 = (c[j] for c in columns)
-    share = np.zeros(len(pairs), dtype=bool)
+def _shares_vertex(columns, i, j):
+    """Per pair of faces ``i[k]``, ``j[k]`` (contiguous index arrays): do they have a vertex index
+    in common? ``columns``: the three vertex columns of the faces as separate contiguous arrays
+    (gathering from them is twice as fast as gathering rows, and this runs on a million pairs)."""
+    b0, b1, b2 = (c.take(j) for c in columns)
+    share = np.zeros(len(i), dtype=bool)
     for c in columns:
-        a = c[i]
-        share |= (a == b0) | (a == b1) | (a == b2)
+        a = c.take(i)
+        share |= a == b0
+        share |= a == b1
+        share |= a == b2
     return share
+
+
+def _where(keep, *arrays):
+    """``arrays`` at the rows where ``keep`` holds: a boolean mask on a million rows costs 2-3x
+    as much as gathering at its ``flatnonzero``."""
+    at = np.flatnonzero(keep)
+    return [a.take(at, axis=0) for a in arrays]
 
 
 def _reach_planes(ca, ra, na, oa, cb, rb, nb, ob, pairs, tol):
@@ -293,20 +325,23 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
     return result
 
 
-def _simple_stars(f, tri, normal, n_vertices):
+def _simple_stars(f, corners, normal, n_vertices, columns):
     """Per vertex: do its faces project one-to-one onto the plane across its normal?
 
     Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
     vertex need a test only around vertices where this fails (folds, sharp cones).
+    ``corners``: the faces' :func:`_corner_columns`, ``normal``: their area normals (k, 3),
+    ``columns``: their vertex columns as contiguous arrays.
     """
-    corners = f.ravel()
+    corner_vertex = f.ravel()
     # on separate coordinate arrays: operations on (k, 3) rows cost 2-3x as much
     normal = [np.ascontiguousarray(normal[:, c]) for c in range(3)]
-    vn = [np.bincount(corners, weights=np.repeat(x, 3), minlength=n_vertices) for x in normal]
+    vn = [np.bincount(corner_vertex, weights=np.repeat(x, 3), minlength=n_vertices) for x in normal]
     length = np.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2])
-    vn = [x / np.where(length > 0, length, 1.0) for x in vn]
-    a, b, c = ([np.ascontiguousarray(tri[:, k, i]) for i in range(3)] for k in range(3))
-    u0, u1, u2 = ([q[i] - p[i] for i in range(3)] for p, q in ((a, b), (b, c), (c, a)))
+    length[length == 0] = 1.0
+    vn = [x / length for x in vn]
+    a, b, c = corners
+    u0, u1, u2 = (q - p for p, q in ((a, b), (b, c), (c, a)))
 
     def dot(x, y):
         return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
@@ -316,12 +351,12 @@ def _simple_stars(f, tri, normal, n_vertices):
     # and e1.e2 - (e1.n)(e2.n); at corner a e1 = u0, e2 = -u2, at b u1, -u0, at c u2, -u1
     x, y = np.empty((len(f), 3)), np.empty((len(f), 3))
     for k, (e1, e2) in enumerate(((u0, u2), (u1, u0), (u2, u1))):
-        n = [w[f[:, k]] for w in vn]
+        n = [w.take(columns[k]) for w in vn]
         x[:, k] = dot(e1, n) * dot(e2, n) - dot(e1, e2)
         y[:, k] = dot(normal, n)
     angle = np.arctan2(y, x).ravel()
-    turning = np.bincount(corners, weights=angle, minlength=n_vertices)
-    positive = np.bincount(corners, weights=angle <= 1e-9, minlength=n_vertices) == 0
+    turning = np.bincount(corner_vertex, weights=angle, minlength=n_vertices)
+    positive = np.bincount(corner_vertex[angle <= 1e-9], minlength=n_vertices) == 0
     return positive & (np.abs(turning - 2 * np.pi) < 1e-6)
 
 
@@ -371,14 +406,15 @@ class _Now:
 def _self_pairs(v, f):
     """Intersecting face pairs of one surface (unsorted), on two threads when two CPUs are free
     (the k-d tree queries and numpy's gathers release the GIL; Blender's BVHTree.overlap uses
-    every core too): the ordinary faces' candidates in two spatial halves, planes and stars,
+    every core too): the tree's points' candidates in two spatial halves, planes and stars,
     and the large faces meanwhile. 1.6-1.8x on 2 cores."""
-    tri = v[f]
+    tri = np.take(v, f, axis=0)  # 4x faster than v[f]
+    corners = _corner_columns(tri)
     columns = [np.ascontiguousarray(f[:, k], dtype=np.int32) for k in range(3)]
     tol = 1e-10 * _scale(v)
 
     def spheres_and_trees():
-        centre, radius = _spheres(tri)
+        centre, radius = _spheres(tri, corners)
         reach = _reach(radius)
         return centre, radius, reach, _SphereSet(tri, centre, radius, reach)
 
@@ -386,62 +422,84 @@ def _self_pairs(v, f):
         normal = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         unit_n, o = _planes(normal, tri[:, 0])
         # neighbours sharing a vertex can cross only around a vertex whose star is not simple
-        around = _pairs_around(f, ~_simple_stars(f, tri, normal, len(v)))
+        around = _pairs_around(f, ~_simple_stars(f, corners, normal, len(v), columns))
         return unit_n, o, _unique_pairs([around], len(f), ordered=True)
 
-    def checked(pairs, centre, radius):
-        # most candidates are neighbours sharing a vertex, so that (integer) test goes first and
-        # the sphere test after it
-        pairs = pairs[~_shares_vertex(columns, pairs)]
-        d = centre[pairs[:, 0]] - centre[pairs[:, 1]]
-        reach_sum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
-        return pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]
-
-    def among(faces, centre, radius, reach, tree=None):
-        # on the faces' own copies of the columns, centres and radii: the million candidate
-        # pairs index those directly, and only the few that remain are mapped back to faces
-        local_centre, local_radius = centre[faces], radius[faces]
+    def among(points, spheres, tree=None):
+        """Candidate pairs of faces among ``points`` of the tree (indices into its arrays): the
+        million pairs index the points' own copies of the columns, centres and radii, and only
+        the few that remain are mapped to faces."""
+        owner = spheres.owner[points]
+        centre = [np.ascontiguousarray(spheres.centre[points, c]) for c in range(3)]
         if tree is None:
-            tree = cKDTree(local_centre, balanced_tree=False, compact_nodes=False)
-        pairs = tree.query_pairs(2.0 * reach, output_type="ndarray")
-        pairs = pairs[~_shares_vertex([c[faces] for c in columns], pairs)]
-        d = local_centre[pairs[:, 0]] - local_centre[pairs[:, 1]]
-        reach_sum = local_radius[pairs[:, 0]] + local_radius[pairs[:, 1]]
-        return faces[pairs[np.einsum("ij,ij->i", d, d) <= reach_sum * reach_sum]]
+            tree = cKDTree(spheres.centre[points], balanced_tree=False, compact_nodes=False)
+        pairs = tree.query_pairs(2.0 * spheres.points[3], output_type="ndarray")
+        return owner[_checked(pairs, [c.take(owner) for c in columns], centre, spheres.radius[points])]
+
+    def across(left, right, spheres):
+        """Candidate pairs of faces between two sets of points."""
+        reach = spheres.points[3]
+        q = cKDTree(spheres.centre[left]).sparse_distance_matrix(
+            cKDTree(spheres.centre[right]), 2.0 * reach, output_type="ndarray"
+        )
+        points = np.stack([left[q["i"]], right[q["j"]]], axis=1)
+        owner = spheres.owner
+        centre = [np.ascontiguousarray(spheres.centre[:, c]) for c in range(3)]
+        return owner[_checked(points, [c[owner] for c in columns], centre, spheres.radius)]
 
     two = _usable_cpus() >= 2
     with ThreadPoolExecutor(max_workers=2) if two else _Now() as pool:
         planes = pool.submit(planes_and_stars)
         centre, radius, reach, spheres = spheres_and_trees()
-        small = spheres.small
-        if not two or len(small) < _SPLIT_FACES:
-            halves, parts = [pool.submit(among, small, centre, radius, reach, spheres.tree)], []
+        everything = np.arange(len(spheres.owner))
+        if not two or len(everything) < _SPLIT_FACES:
+            halves, parts = [pool.submit(among, everything, spheres, spheres.tree)], []
         else:
-            # the ordinary faces in two halves across their longest extent, one thread each,
-            # and the pairs across the cut here
-            axis = int(np.argmax(np.ptp(centre[small], axis=0)))
-            x = centre[small, axis]
+            # the points in two halves across their longest extent, one thread each, and the
+            # pairs across the cut here
+            axis = int(np.argmax(np.ptp(spheres.centre, axis=0)))
+            x = spheres.centre[:, axis]
             cut = float(np.median(x))
             halves = [
-                pool.submit(among, small[x <= cut], centre, radius, reach),
-                pool.submit(among, small[x > cut], centre, radius, reach),
+                pool.submit(among, np.flatnonzero(x <= cut), spheres),
+                pool.submit(among, np.flatnonzero(x > cut), spheres),
             ]
-            left, right = small[(x <= cut) & (x > cut - 2 * reach)], small[(x > cut) & (x <= cut + 2 * reach)]
-            across = cKDTree(centre[left]).sparse_distance_matrix(
-                cKDTree(centre[right]), 2.0 * reach, output_type="ndarray"
-            )
-            pairs = _ordered(left[across["i"]], right[across["j"]])
-            parts = [checked(pairs, centre, radius)]
-        with_big = spheres.near(spheres)
+            parts = [
+                across(
+                    np.flatnonzero((x <= cut) & (x > cut - 2 * reach)),
+                    np.flatnonzero((x > cut) & (x <= cut + 2 * reach)),
+                    spheres,
+                )
+            ]
+        with_large = spheres.near(spheres)
         unit_n, o, around = planes.result()
-        parts.append(around)
-        if with_big:
-            pairs = _unique_pairs(with_big, len(f), ordered=True)
+        if with_large:
+            pairs = _unique_pairs(with_large, len(f), ordered=True)
             pairs = pairs[_reach_planes(centre, radius, unit_n, o, centre, radius, unit_n, o, pairs, tol)]
-            parts.append(pairs[~_shares_vertex(columns, pairs)])
+            parts.append(pairs[~_shares_vertex(columns, pairs[:, 0].copy(), pairs[:, 1].copy())])
         parts += [half.result() for half in halves]
-    pairs = np.concatenate(parts)
+    # the points' pairs: pieces of one face meet the same partner several times
+    pairs = np.concatenate([around, _unique_pairs(parts, len(f), ordered=True)])
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
+
+
+_CHUNK = 1 << 17
+
+
+def _checked(pairs, columns, centre, radius):
+    """The candidate pairs (k, 2) of points that share no vertex and whose spheres overlap;
+    ``columns``, ``centre``: the points' vertex columns and coordinates as separate arrays.
+    Most candidates are neighbours sharing a vertex, so that (integer) test goes first. In
+    chunks that stay in the cache: 15-20 % faster than on the million pairs at once."""
+    if len(pairs) > _CHUNK:
+        parts = [_checked(pairs[s : s + _CHUNK], columns, centre, radius) for s in range(0, len(pairs), _CHUNK)]
+        return np.concatenate(parts)
+    i, j = np.ascontiguousarray(pairs.T)
+    i, j = _where(~_shares_vertex(columns, i, j), i, j)
+    d = [c.take(i) - c.take(j) for c in centre]
+    reach_sum = radius.take(i) + radius.take(j)
+    i, j = _where(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= reach_sum * reach_sum, i, j)
+    return np.stack([i, j], axis=1)
 
 
 def find_self_intersections(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
