@@ -1,5 +1,6 @@
 """Detection: intersecting triangle pairs (k-d trees over bounding spheres, exact tests)."""
 
+import functools
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -152,8 +153,7 @@ class _SphereSet:
             self.owner = np.concatenate([whole, owner])
         else:
             self.centre, self.radius, self.owner = centre[whole], radius[whole], whole
-        self.tree = cKDTree(self.centre, balanced_tree=False, compact_nodes=False)
-        self.points = (self.tree, self.radius, self.owner, reach)
+        self.reach = reach
         large = np.flatnonzero(radius > 2.0 * reach)
         self.pieces, self.large = [], []
         if len(large):
@@ -161,12 +161,19 @@ class _SphereSet:
             self.pieces = _by_size(c, r, owner, reach, self.PIECE_LEVELS)
             self.large = _by_size(centre[large], radius[large], large, reach)
 
+    @functools.cached_property
+    def points(self) -> tuple:
+        """The points as a level of :func:`_by_size` (built when needed: on two CPUs the
+        surface's own pairs come from one tree per half)."""
+        return (cKDTree(self.centre, balanced_tree=False, compact_nodes=False), self.radius, self.owner, self.reach)
+
     def near(self, other: "_SphereSet") -> list[np.ndarray]:
         """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
         the pairs among the points are left to the caller (they are most of them, and cheaper to
         test for shared vertices first)."""
         found = [] if other is self else [_overlapping(self.points, other.points)]
-        found += [_overlapping(piece, other.points) for piece in self.pieces]
+        if self.pieces:
+            found += [_overlapping(piece, other.points) for piece in self.pieces]
         if other is not self:
             found += [_overlapping(self.points, piece) for piece in other.pieces]
         for a, level_a in enumerate(self.large):
@@ -330,12 +337,11 @@ def _simple_stars(f, corners, normal, n_vertices, columns):
 
     Such a star is a height field, so no two of its faces can cross; neighbour pairs sharing a
     vertex need a test only around vertices where this fails (folds, sharp cones).
-    ``corners``: the faces' :func:`_corner_columns`, ``normal``: their area normals (k, 3),
-    ``columns``: their vertex columns as contiguous arrays.
+    ``corners``: the faces' :func:`_corner_columns`, ``normal``: their area normals as three
+    coordinate arrays, ``columns``: their vertex columns as contiguous arrays (on separate arrays:
+    operations on (k, 3) rows cost 2-3x as much).
     """
     corner_vertex = f.ravel()
-    # on separate coordinate arrays: operations on (k, 3) rows cost 2-3x as much
-    normal = [np.ascontiguousarray(normal[:, c]) for c in range(3)]
     vn = [np.bincount(corner_vertex, weights=np.repeat(x, 3), minlength=n_vertices) for x in normal]
     length = np.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2])
     length[length == 0] = 1.0
@@ -419,8 +425,15 @@ def _self_pairs(v, f):
         return centre, radius, reach, _SphereSet(tri, centre, radius, reach)
 
     def planes_and_stars():
-        normal = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        unit_n, o = _planes(normal, tri[:, 0])
+        # the area normals and unit normals as _cross and _planes make them (the same bits), on
+        # the corner columns; the offsets by _planes' row-wise product
+        e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
+        normal = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
+        length = np.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2])
+        unit_n = np.zeros((len(f), 3))
+        for c in range(3):
+            np.divide(normal[c], length, out=unit_n[:, c], where=length > 0)
+        o = np.einsum("ij,ij->i", unit_n, tri[:, 0])
         # neighbours sharing a vertex can cross only around a vertex whose star is not simple
         around = _pairs_around(f, ~_simple_stars(f, corners, normal, len(v), columns))
         return unit_n, o, _unique_pairs([around], len(f), ordered=True)
@@ -433,12 +446,12 @@ def _self_pairs(v, f):
         centre = [np.ascontiguousarray(spheres.centre[points, c]) for c in range(3)]
         if tree is None:
             tree = cKDTree(spheres.centre[points], balanced_tree=False, compact_nodes=False)
-        pairs = tree.query_pairs(2.0 * spheres.points[3], output_type="ndarray")
+        pairs = tree.query_pairs(2.0 * spheres.reach, output_type="ndarray")
         return owner[_checked(pairs, [c.take(owner) for c in columns], centre, spheres.radius[points])]
 
     def across(left, right, spheres):
         """Candidate pairs of faces between two sets of points."""
-        reach = spheres.points[3]
+        reach = spheres.reach
         q = cKDTree(spheres.centre[left]).sparse_distance_matrix(
             cKDTree(spheres.centre[right]), 2.0 * reach, output_type="ndarray"
         )
@@ -453,7 +466,7 @@ def _self_pairs(v, f):
         centre, radius, reach, spheres = spheres_and_trees()
         everything = np.arange(len(spheres.owner))
         if not two or len(everything) < _SPLIT_FACES:
-            halves, parts = [pool.submit(among, everything, spheres, spheres.tree)], []
+            halves, parts = [pool.submit(among, everything, spheres, spheres.points[0])], []
         else:
             # the points in two halves across their longest extent, one thread each, and the
             # pairs across the cut here
