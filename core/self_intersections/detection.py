@@ -163,19 +163,20 @@ class _SphereSet:
 
     @functools.cached_property
     def points(self) -> tuple:
-        """The points as a level of :func:`_by_size` (built when needed: on two CPUs the
-        surface's own pairs come from one tree per half)."""
+        """The points as a level of :func:`_by_size` (built when needed: on two CPUs a surface's
+        own pairs come from one tree per half)."""
         return (cKDTree(self.centre, balanced_tree=False, compact_nodes=False), self.radius, self.owner, self.reach)
 
     def near(self, other: "_SphereSet") -> list[np.ndarray]:
-        """Pairs (face here, face of other) whose spheres overlap, maybe repeated; with itself,
-        the pairs among the points are left to the caller (they are most of them, and cheaper to
-        test for shared vertices first)."""
-        found = [] if other is self else [_overlapping(self.points, other.points)]
-        if self.pieces:
-            found += [_overlapping(piece, other.points) for piece in self.pieces]
-        if other is not self:
-            found += [_overlapping(self.points, piece) for piece in other.pieces]
+        """Pairs (face here, face of other surface) whose spheres overlap, maybe repeated."""
+        found = [_overlapping(self.points, other.points)]
+        found += [_overlapping(piece, other.points) for piece in self.pieces]
+        found += [_overlapping(self.points, piece) for piece in other.pieces]
+        return found + self.large_pairs(other)
+
+    def large_pairs(self, other: "_SphereSet") -> list[np.ndarray]:
+        """Pairs of large faces, here and in ``other`` (maybe itself), whose spheres overlap."""
+        found = []
         for a, level_a in enumerate(self.large):
             for b, level_b in enumerate(other.large):
                 if other is self and b < a:
@@ -412,8 +413,8 @@ class _Now:
 def _self_pairs(v, f):
     """Intersecting face pairs of one surface (unsorted), on two threads when two CPUs are free
     (the k-d tree queries and numpy's gathers release the GIL; Blender's BVHTree.overlap uses
-    every core too): the tree's points' candidates in two spatial halves, planes and stars,
-    and the large faces meanwhile. 1.6-1.8x on 2 cores."""
+    every core too): the tree's points' candidates and the large faces' pieces' in two spatial
+    halves, planes and stars meanwhile. 1.6-1.8x on 2 cores."""
     tri = np.take(v, f, axis=0)  # 4x faster than v[f]
     corners = _corner_columns(tri)
     columns = [np.ascontiguousarray(f[:, k], dtype=np.int32) for k in range(3)]
@@ -439,15 +440,18 @@ def _self_pairs(v, f):
         return unit_n, o, _unique_pairs([around], len(f), ordered=True)
 
     def among(points, spheres, tree=None):
-        """Candidate pairs of faces among ``points`` of the tree (indices into its arrays): the
-        million pairs index the points' own copies of the columns, centres and radii, and only
-        the few that remain are mapped to faces."""
+        """Candidate pairs of faces among ``points`` of the tree (indices into its arrays), and
+        the large faces' pieces' pairs with them (raw): the million pairs index the points' own
+        copies of the columns, centres and radii, and only the few that remain are mapped to
+        faces."""
         owner = spheres.owner[points]
         centre = [np.ascontiguousarray(spheres.centre[points, c]) for c in range(3)]
+        radius = spheres.radius[points]
         if tree is None:
             tree = cKDTree(spheres.centre[points], balanced_tree=False, compact_nodes=False)
         pairs = tree.query_pairs(2.0 * spheres.reach, output_type="ndarray")
-        return owner[_checked(pairs, [c.take(owner) for c in columns], centre, spheres.radius[points])]
+        found = owner[_checked(pairs, [c.take(owner) for c in columns], centre, radius)]
+        return found, [_overlapping(piece, (tree, radius, owner, spheres.reach)) for piece in spheres.pieces]
 
     def across(left, right, spheres):
         """Candidate pairs of faces between two sets of points."""
@@ -484,13 +488,16 @@ def _self_pairs(v, f):
                     spheres,
                 )
             ]
-        with_large = spheres.near(spheres)
+        with_large = spheres.large_pairs(spheres)
         unit_n, o, around = planes.result()
+        for half in halves:
+            found, with_pieces = half.result()
+            parts.append(found)
+            with_large += with_pieces
         if with_large:
             pairs = _unique_pairs(with_large, len(f), ordered=True)
             pairs = pairs[_reach_planes(centre, radius, unit_n, o, centre, radius, unit_n, o, pairs, tol)]
             parts.append(pairs[~_shares_vertex(columns, pairs[:, 0].copy(), pairs[:, 1].copy())])
-        parts += [half.result() for half in halves]
     # the points' pairs: pieces of one face meet the same partner several times
     pairs = np.concatenate([around, _unique_pairs(parts, len(f), ordered=True)])
     return pairs[_triangles_intersect(tri, f, unit_n, o, tri, f, unit_n, o, pairs, tol, same_mesh=True)]
