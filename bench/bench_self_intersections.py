@@ -4,9 +4,10 @@ Blender's BVHTree.  Run: python bench/bench_self_intersections.py [--quick]
 The muscle is vastus_medialis_l (27k faces) after one Loop subdivision (109k faces).  A clean copy
 measures detection cost; a copy with a fold (a band of vertices pushed through the opposite side)
 measures removal.  Blender is timed with its tree build (FromPolygons needs Python lists).
-BVHTree.overlap runs on every core, the others on one, so each detection is also timed in a
-child process bound to one CPU (``one core``): the per-core cost, which is what the batch run's
-one-object-per-worker parallelism sees.
+BVHTree.overlap and Sinew's detection use every core (two threads), PyMeshLab one, so each
+detection is also timed in a child process bound to one CPU (``one core``): the per-core cost,
+which is what the batch run's one-object-per-worker parallelism sees. The detectors take turns
+within each repeat (best of 5), so that all see the same load.
 The split of the folded copy's intersecting faces is timed with core.cdt's triangulation and,
 where the ``cgal`` package imports (not on Python 3.13), with CGAL's, which it replaced.
 ``--quick``: popliteus_l (3k faces) without subdivision, one repeat.
@@ -59,16 +60,26 @@ def folded(v, f):
 
 
 def detection_times(v, vf, f, repeat, have_bpy):
-    """Seconds and result of each detector on the clean and the folded copy."""
+    """Seconds (best of ``repeat``) and result of each detector on the clean and the folded copy.
+    The detectors take turns within each repeat: on a shared machine whose load changes by the
+    second, timing each one's repeats in a block compared them under different loads."""
+    detectors = {"sinew": lambda x: find_self_intersections(x, f), "pymeshlab": lambda x: pymeshlab_detect(x, f)}
+    if have_bpy:
+        detectors["blender BVHTree"] = lambda x: bvh_detect(x, f)
+    describe = {
+        "sinew": lambda pairs: f"{len(pairs)} pairs, {len(np.unique(pairs))} faces",
+        "pymeshlab": lambda n: f"{n} faces",
+        "blender BVHTree": lambda n: f"{n} pairs",
+    }
     rows = {}
     for label, verts in (("clean", v), ("folded", vf)):
-        t, pairs = best_of(lambda: find_self_intersections(verts, f), repeat)
-        rows[f"detect {label}: sinew"] = (t, f"{len(pairs)} pairs, {len(np.unique(pairs))} faces")
-        t, n = best_of(lambda: pymeshlab_detect(verts, f), repeat)
-        rows[f"detect {label}: pymeshlab"] = (t, f"{n} faces")
-        if have_bpy:
-            t, n = best_of(lambda: bvh_detect(verts, f), repeat)
-            rows[f"detect {label}: blender BVHTree"] = (t, f"{n} pairs")
+        best, out = {}, {}
+        for _ in range(repeat):
+            for name, detect in detectors.items():
+                t, out[name] = best_of(lambda: detect(verts))
+                best[name] = min(best.get(name, t), t)
+        for name in detectors:
+            rows[f"detect {label}: {name}"] = (best[name], describe[name](out[name]))
     return rows
 
 
@@ -107,7 +118,7 @@ def split_times(v, f, repeat):
 
 def one_core_times(args):
     """The same detections in a child process bound to one CPU before Blender starts its
-    threads: BVHTree.overlap runs on every core, Sinew's and PyMeshLab's detection on one."""
+    threads: BVHTree.overlap and Sinew's detection use every core they have, PyMeshLab one."""
     command = [sys.executable, __file__, "--one-core"] + (["--quick"] if args.quick else [])
     out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -120,7 +131,7 @@ def main():
     )
     if args.one_core:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    repeat = 1 if args.quick else 3
+    repeat = 1 if args.quick else 5
     name = "popliteus_l" if args.quick else "vastus_medialis_l"
     v, f = read_real(name)
     if not args.quick:

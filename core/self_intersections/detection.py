@@ -454,15 +454,14 @@ def _self_pairs(v, f):
         return found, [_overlapping(piece, (tree, radius, owner, spheres.reach)) for piece in spheres.pieces]
 
     def across(left, right, spheres):
-        """Candidate pairs of faces between two sets of points."""
-        reach = spheres.reach
-        q = cKDTree(spheres.centre[left]).sparse_distance_matrix(
-            cKDTree(spheres.centre[right]), 2.0 * reach, output_type="ndarray"
-        )
-        points = np.stack([left[q["i"]], right[q["j"]]], axis=1)
-        owner = spheres.owner
-        centre = [np.ascontiguousarray(spheres.centre[:, c]) for c in range(3)]
-        return owner[_checked(points, [c[owner] for c in columns], centre, spheres.radius)]
+        """Candidate pairs of faces between two sets of points (indices into the tree's arrays)."""
+        trees = [cKDTree(spheres.centre[p], balanced_tree=False, compact_nodes=False) for p in (left, right)]
+        q = trees[0].sparse_distance_matrix(trees[1], 2.0 * spheres.reach, output_type="ndarray")
+        points = np.concatenate([left, right])
+        owner = spheres.owner[points]
+        centre = [np.ascontiguousarray(spheres.centre[points, c]) for c in range(3)]
+        pairs = np.stack([q["i"], q["j"] + len(left)], axis=1)
+        return owner[_checked(pairs, [c.take(owner) for c in columns], centre, spheres.radius[points])]
 
     two = _usable_cpus() >= 2
     with ThreadPoolExecutor(max_workers=2) if two else _Now() as pool:
