@@ -4,6 +4,7 @@ from bpy_extras.io_utils import ExportHelper
 from ..addon.adapters import fe_export
 from ..addon.properties import parameters_of
 from ..core.errors import SinewError
+from ..core.export_files import write_file
 
 
 class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
@@ -57,7 +58,7 @@ class SINEW_OT_export_fe_model(bpy.types.Operator, ExportHelper):
         try:
             params = parameters_of(scene)
             model, dropped = fe_export.build_model(scene, self.collection or scene.name, names, params)
-            result = fe_export.export(model, self.filepath, self.file_format, params)
+            result = write_file(model, self.filepath, self.file_format, params["inp_flavour"])
         except SinewError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}

@@ -8,17 +8,12 @@ import numpy as np
 
 from ...core import hulls as core_hulls
 from ...core.errors import SinewError
-from ...core.export_calculix import write_inp
-from ...core.export_febio import write_feb
-from ...core.export_vtu import write_vtu
 from ...core.fe_model import FEModel, Part, configure
 from ...core.fibres import fibre_lines
 from ..pipeline import stages
 from . import appearance
 from .meshdata import collection, mm_per_unit
 from .scene_import import superior_of
-
-WRITERS = {"feb": write_feb, "inp": write_inp, "vtu": write_vtu}
 
 
 def tet_objects(scene, names=None):
@@ -87,13 +82,3 @@ def show_fibres(scene, model, count):
         coll.objects.link(obj)
         made.append(obj)
     return made
-
-
-def export(model, path, fmt, params):
-    """Write ``model`` as ``fmt`` (a key of WRITERS) to ``path``; the ``.inp`` in the flavour the
-    parameters ``params`` name (``inp_flavour``)."""
-    if fmt not in WRITERS:
-        raise SinewError(f"unknown export format {fmt!r} (one of {', '.join(WRITERS)})", stage="export")
-    if fmt == "inp":
-        return write_inp(path, model, flavour=params["inp_flavour"])
-    return WRITERS[fmt](path, model)

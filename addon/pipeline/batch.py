@@ -11,6 +11,7 @@ gives the objects and the dataset.
 
 import json
 import os
+import threading
 import time
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -21,7 +22,7 @@ from ...core import parameters as core_parameters
 from ...core import workers as core_workers
 from ...core.dataset import load_manifest, output_names
 from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
-from ...core.fe_model import writing_files
+from ...core.export_files import WRITERS, write_files
 from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
 from ...core.mesh import summary
 from ...core.output_folder import REPORT, OutputFolder
@@ -273,18 +274,29 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
 
     def timed(key, write, *args):
         start = time.perf_counter()
-        write(*args)
+        written = write(*args)
         timings[f"output_{key}"] = round(time.perf_counter() - start, 3)
+        return written
 
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
+    files = None
     if "export" in report["stages_run"]:
-        timed("fe_model", write_fe_model, report, live, scene, out, file_name, log, values)
-    with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
-        timed("preview", write_preview, report, scene, out, log)
-        # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
-        with open(blender_log, "a") as fh, redirect_stdout(fh):
-            timed("blend", save_blend, out / f"{file_name}.blend")
+        files = timed("fe_model", write_fe_model, report, live, scene, out, file_name, log, values)
+    try:
+        with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
+            timed("preview", write_preview, report, scene, out, log)
+            # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
+            with open(blender_log, "a") as fh, redirect_stdout(fh):
+                timed("blend", save_blend, out / f"{file_name}.blend")
+    except BaseException:  # Ctrl-C or a failure here: the files' worker must not go on writing
+        if files is not None:
+            files.cancel()
+        raise
+    if files is not None:
+        start = time.perf_counter()
+        files.finish(report, log)
+        timings["output_fe_model"] = round(timings["output_fe_model"] + time.perf_counter() - start, 3)
     timings["output"] = round(time.perf_counter() - t0, 3)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
     return EXIT_OBJECTS_FAILED if failed or report.get("export_failed") else EXIT_OK
@@ -380,7 +392,8 @@ def write_surfaces(report, objects, scene, out):
 
 
 def write_fe_model(report, objects, scene, out, name, log, values):
-    """.feb, .inp, .vtu from the tet meshes; per-object tets and node sets from what was written."""
+    """The FE model set up from the tet meshes, its fibres shown, and its .feb, .inp, .vtu begun in
+    a worker (:class:`FilesInWorker`; None when there is no model)."""
     names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
     try:
         model, dropped = fe_export.build_model(scene, name, names, values)
@@ -396,15 +409,48 @@ def write_fe_model(report, objects, scene, out, name, log, values):
     for part, bone in dropped:
         report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
         log(f"[sinew] warning export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
-    report["files"] = {}
-    with writing_files():  # the three files share the model's checks and summaries
-        for fmt in fe_export.WRITERS:
-            try:
-                result = fe_export.export(model, out / f"{name}.{fmt}", fmt, values)
-            except SinewError as err:
-                report["warnings"].append(f"export {fmt}: {err}")
+    paths = {fmt: str(out / f"{name}.{fmt}") for fmt in WRITERS}
+    return FilesInWorker(model, paths, values["inp_flavour"])
+
+
+class FilesInWorker:
+    """The FE files written in a worker process (started at once) while Blender renders the
+    preview and saves the .blend; :meth:`finish` waits and puts the results in the report."""
+
+    def __init__(self, model, paths, inp_flavour):
+        self._worker = core_workers.Worker()
+        self._cancel = threading.Event()
+        self._written = {}
+        kwargs = {"model": model, "paths": paths, "inp_flavour": inp_flavour}
+        self._thread = threading.Thread(target=self._write, kwargs=kwargs, daemon=True)
+        self._thread.start()
+
+    def _write(self, **kwargs):
+        try:
+            self._written = self._worker.call(
+                write_files, stage="export", doing="writing the FE files", cancel=self._cancel, **kwargs
+            )
+        except SinewError as err:  # the worker itself failed (crashed, ran out of memory): every file
+            self._written = {fmt: str(err) for fmt in kwargs["paths"]}
+        finally:
+            self._worker.close()
+
+    def cancel(self):
+        self._cancel.set()
+        self._thread.join()
+
+    def finish(self, report, log):
+        try:
+            self._thread.join()
+        except BaseException:  # Ctrl-C while waiting
+            self.cancel()
+            raise
+        report["files"] = {}
+        for fmt, result in self._written.items():
+            if isinstance(result, str):
+                report["warnings"].append(f"export {fmt}: {result}")
                 report.setdefault("export_failed", []).append(fmt)
-                log(f"[sinew] FAILED export {fmt}: {err}")
+                log(f"[sinew] FAILED export {fmt}: {result}")
                 continue
             report["files"][fmt] = result.as_dict()
             for part, why in result.left_out.items():

@@ -9,11 +9,13 @@ from scipy.spatial import cKDTree
 from core import fe_model
 from core.export_calculix import write_inp
 from core.export_febio import write_feb
+from core.export_files import WRITERS, write_file, write_files
 from core.export_vtu import write_vtu
 from core.fe_model import configure
 from core.fibres import _conjugate_gradients, _gradients, muscle_ends
 from core.interfaces import _Grid, boundary_of
 from core.parameters import validated
+from core.workers import Worker
 from tests.core.test_fe_interfaces import columns
 
 
@@ -72,3 +74,21 @@ def test_files_written_together_are_the_files_written_one_by_one(tmp_path):
     assert together == alone
     assert {fmt: (tmp_path / f"alone.{fmt}").read_bytes() for fmt in writers} == alone_bytes
     assert alone["vtu"]["parts"]["m1"]["elements"] == len(model.get("m1").tets)
+
+
+def test_files_written_in_a_worker_are_the_files_written_here_and_a_failure_is_one_line(tmp_path):
+    model = columns()
+    configure(model, validated({}))
+    (tmp_path / "here").mkdir()
+    (tmp_path / "worker").mkdir()
+    here = {fmt: write_file(model, tmp_path / "here" / f"m.{fmt}", fmt, "calculix").as_dict() for fmt in WRITERS}
+    paths = {fmt: str(tmp_path / "worker" / f"m.{fmt}") for fmt in WRITERS}
+    (tmp_path / "a-file").write_text("")
+    paths["vtu"] = str(tmp_path / "a-file" / "m.vtu")  # cannot be written
+    with Worker() as worker:
+        written = worker.call(write_files, stage="export", model=model, paths=paths, inp_flavour="calculix")
+    for fmt in ("feb", "inp"):
+        assert {**written[fmt].as_dict(), "path": ""} == {**here[fmt], "path": ""}
+        assert (tmp_path / "worker" / f"m.{fmt}").read_bytes() == (tmp_path / "here" / f"m.{fmt}").read_bytes()
+    assert isinstance(written["vtu"], str) and "\n" not in written["vtu"] and "m.vtu" in written["vtu"]
+    assert (tmp_path / "a-file").read_text() == ""
