@@ -7,6 +7,7 @@ k-d trees, star shortcuts or shared-vertex skips. Detection must report exactly 
 surfaces, one with intersections as segmented.
 """
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,9 @@ import trimesh
 from core.self_intersections import find_intersections_between, find_self_intersections
 from core.self_intersections.detection import _face_frames, _scale, _triangles_intersect
 from core.surface_io import read_surface
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from bench_self_intersections import folded  # noqa: E402  (the bench's fold: the same input)
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "du_visible_human_female_left_leg"
 
@@ -68,19 +72,6 @@ def reference_between(va, fa, vb, fb):
     return pairs[_triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_mesh=False)]
 
 
-def folded(v):
-    """bench_self_intersections.py's fold: a band of the front pushed through the back."""
-    v = v.copy()
-    centre = v.mean(axis=0)
-    axis = np.linalg.svd(v - centre, full_matrices=False)[2]
-    t = (v - centre) @ axis[0]
-    band = np.abs(t) < 0.08 * np.ptp(t)
-    across = (v - centre) @ axis[2]
-    front = band & (across > 0)
-    v[front] -= np.outer(1.6 * across[front], axis[2])
-    return v
-
-
 def real(name):
     v, f = read_surface(DATA / f"{name}.ply")
     return np.asarray(v, np.float64), np.asarray(f, np.int64)
@@ -100,7 +91,7 @@ def muscle_109k():
 def test_detection_matches_reference_on_109k_muscle(muscle_109k, fold):
     v, f = muscle_109k
     if fold:
-        v = folded(v)
+        v = folded(v, f)
     pairs = find_self_intersections(v, f)
     assert np.array_equal(pairs, sorted_pairs(reference_self(v, f)))
     assert (len(pairs) > 600) == fold  # the fold's walls cross the back (679 pairs)
@@ -113,7 +104,7 @@ def test_detection_matches_reference_on_109k_muscle(muscle_109k, fold):
 def test_detection_matches_reference_on_real_surfaces(name, fold):
     v, f = real(name)
     if fold:
-        v = folded(v)
+        v = folded(v, f)
     pairs = find_self_intersections(v, f)
     assert len(pairs) > 0  # the acetabulum's cartilage intersects itself as segmented
     assert np.array_equal(pairs, sorted_pairs(reference_self(v, f)))
