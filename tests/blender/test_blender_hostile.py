@@ -303,6 +303,9 @@ def _start_slow_run(tmp_path, out):
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        # a terminal's foreground job has SIGINT at its default; a shell that started these tests
+        # in the background (`cmd &`) passes SIGINT down ignored, and the run would never see it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     lines = []
     deadline = time.monotonic() + 120
