@@ -418,7 +418,6 @@ class FilesInWorker:
     preview and saves the .blend; :meth:`finish` waits and puts the results in the report."""
 
     def __init__(self, model, paths, inp_flavour):
-        self._worker = core_workers.Worker()
         self._cancel = threading.Event()
         self._written = {}
         kwargs = {"model": model, "paths": paths, "inp_flavour": inp_flavour}
@@ -427,13 +426,11 @@ class FilesInWorker:
 
     def _write(self, **kwargs):
         try:
-            self._written = self._worker.call(
+            self._written = core_workers.call_in_subprocess(
                 write_files, stage="export", doing="writing the FE files", cancel=self._cancel, **kwargs
             )
         except SinewError as err:  # the worker itself failed (crashed, ran out of memory): every file
             self._written = {fmt: str(err) for fmt in kwargs["paths"]}
-        finally:
-            self._worker.close()
 
     def cancel(self):
         self._cancel.set()
