@@ -25,11 +25,12 @@ from .errors import SinewError
 from .mesh import as_surface, signed_volume, vertex_normals, winding_numbers
 from .parameters import BY_NAME
 from .self_intersections import (
-    clean_degenerate,
     find_self_intersections,
     remove_self_intersections,
     subtract_by_region_growing,
 )
+from .self_intersections.degenerate import _clean_degenerate
+from .self_intersections.records import DEFAULT as SELF_INTERSECTION_DEFAULT
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -430,21 +431,24 @@ def _made_by_cut(v, original_vertices):
     return ~np.isin(np.ascontiguousarray(v, dtype=np.float64).view(rows).ravel(), original)
 
 
-def _crossings_near_cut(v, f, original_vertices):
+def _crossings_near_cut(v, f, made):
     """Whether the surface crosses itself, looked for among the faces that could: the input was
-    free of crossings, so a crossing pair has a face the cut made (a vertex not in the input), and
-    its other face lies within reach of one of those."""
+    free of crossings, so a crossing pair has a face the cut made (``made``: bool per vertex, not
+    in the input), and its other face lies within reach of one of those."""
     from scipy.spatial import cKDTree
 
-    new = _made_by_cut(v, original_vertices)[f].any(axis=1)
+    new = made[f].any(axis=1)
     if not new.any():
         return False
     tri = v[f]
     centre = tri.mean(axis=1)
     radius = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)
     reach = radius + radius[new].max()
-    distance, _ = cKDTree(centre[new]).query(centre, distance_upper_bound=float(reach.max()) * (1 + 1e-9))
-    near = distance <= reach * (1 + 1e-9)
+    # the cut is local: a box around its faces' centres leaves the k-d tree a few faces to query
+    lo, hi = centre[new].min(axis=0), centre[new].max(axis=0)
+    boxed = np.flatnonzero(np.all((centre >= lo - reach[:, None]) & (centre <= hi + reach[:, None]), axis=1))
+    distance, _ = cKDTree(centre[new]).query(centre[boxed], distance_upper_bound=float(reach[boxed].max()) * (1 + 1e-9))
+    near = boxed[distance <= reach[boxed] * (1 + 1e-9)]
     return bool(len(find_self_intersections(v, f[near])))
 
 
@@ -456,19 +460,29 @@ def _clean_cut(a, original_vertices, record):
     surface, its volume in ``record``."""
     v, f = a.v, a.f
     try:
-        v, f, _ = clean_degenerate(v, f, region=_made_by_cut(v, original_vertices))
+        made = _made_by_cut(v, original_vertices)
+        v, f, _, used = _clean_degenerate(
+            v,
+            f,
+            SELF_INTERSECTION_DEFAULT["degenerate_min_edge"],
+            SELF_INTERSECTION_DEFAULT["degenerate_min_angle"],
+            made,
+        )
+        made = made[used]  # the cleanup moves only vertices the cut made, and keeps their order
         # manifold3d's output is closed and oriented: only crossings need the full removal. The
         # scene stores float32: slivers that cross only once rounded are removed on the rounded
         # coordinates (a scan-like tibialis posterior had 3 such pairs after its cut)
         for _ in range(3):
-            if not _crossings_near_cut(v, f, original_vertices):
+            if not _crossings_near_cut(v, f, made):
                 break
             v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0, keep_cavities=True)
             record.crossings_cleaned += int(cleanup.pairs_before)
+            made = _made_by_cut(v, original_vertices)
             rounded = v.astype(np.float32).astype(np.float64)
-            if not _crossings_near_cut(rounded, f, original_vertices):
+            made_rounded = made | (rounded != v).any(axis=1)
+            if not _crossings_near_cut(rounded, f, made_rounded):
                 break
-            v = rounded
+            v, made = rounded, made_rounded
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
         return a.v, a.f

@@ -65,20 +65,28 @@ def _angles(v, f):
     return np.degrees(np.arctan2(cross, dot))
 
 
-def _collapse_round(v, f, min_edge, region):
-    """One round of simultaneous, independent short-edge collapses. Returns (v, f, done, left)."""
+def _collapse_round(v, f, min_edge, region, hot):
+    """One round of simultaneous, independent short-edge collapses on the faces with a vertex in
+    ``hot`` (bool per vertex): the round's short edges have both ends there. Returns ``(v, faces
+    untouched, faces of the round, done, left, hot for the next round)``."""
+    around = hot[f].any(axis=1)
+    rest, f = f[~around], f[around]
+    n = len(v)
     edges, _ = mesh.unique_edges(f)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    short = length < min_edge
+    short = (length < min_edge) & hot[edges[:, 0]] & hot[edges[:, 1]]
     if region is not None:
         short &= region[edges[:, 0]] & region[edges[:, 1]]
     cand = np.flatnonzero(short)
     if len(cand) == 0:
-        return v, f, 0, 0
-    n = len(v)
+        return v, rest, f, 0, 0, np.zeros(n, dtype=bool)
+    # next round's short edges are this round's left over or at a vertex it moved: their ends,
+    # and the moved vertices' neighbours
+    next_hot = np.zeros(n, dtype=bool)
+    next_hot[edges[cand].ravel()] = True
     adj = mesh.vertex_adjacency_matrix(f, n).tocsr()
     # link condition: an edge of a closed manifold may collapse iff its ends share exactly two
-    # neighbours (otherwise the surface pinches)
+    # neighbours (otherwise the surface pinches); every face at both ends is in this round's
     a, b = edges[cand, 0], edges[cand, 1]
     common = np.asarray(adj[a].multiply(adj[b]).sum(axis=1)).ravel()
     cand = cand[common == 2]
@@ -88,7 +96,7 @@ def _collapse_round(v, f, min_edge, region):
     for _ in range(20):
         live = cand[~rejected[cand]]
         if len(live) == 0:
-            return v, f, 0, left + len(cand)
+            return v, rest, f, 0, left + len(cand), next_hot
         # independent set: an edge collapses if it is the shortest within the 1-ring of both ends
         rank = np.full(len(edges), np.iinfo(np.int64).max)
         rank[live[np.argsort(length[live], kind="stable")]] = np.arange(len(live))
@@ -121,8 +129,12 @@ def _collapse_round(v, f, min_edge, region):
             continue
         f = remap[f]
         f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
-        return new_v, f, len(chosen), left
-    return v, f, 0, left + len(cand)
+        moved = np.zeros(n, dtype=bool)
+        moved[keep_v] = True
+        next_hot[f[moved[f].any(axis=1)].ravel()] = True
+        next_hot[drop_v] = False
+        return new_v, rest, f, len(chosen), left, next_hot
+    return v, rest, f, 0, left + len(cand), next_hot
 
 
 def _flip_round(v, f, min_angle_deg, region):
@@ -218,15 +230,21 @@ def _clean_degenerate(v, f, min_edge, min_angle_deg, region):
         f = f.reshape(-1, 3)
         full_v, v, region = v, v[sub], region[sub]
     found = res.duplicate_faces_removed + res.opposite_faces_removed
+    # a round changes only the faces at the vertices it moves: the next looks at those and at the
+    # short edges left over, not at the whole surface again (the rounds after the first touch a
+    # few dozen edges)
+    hot = np.ones(len(v), dtype=bool) if region is None else region.copy()
     for _ in range(64):
-        v, f, done, left = _collapse_round(v, f, min_edge, region)
+        v, rest, f, done, left, hot = _collapse_round(v, f, min_edge, region, hot)
         res.edges_collapsed += done
         res.short_edges_left = left
+        if done:  # duplicated and opposite faces come only from the collapses, among these faces
+            f, dup, opp = _remove_duplicate_faces(f)
+            res.duplicate_faces_removed += dup
+            res.opposite_faces_removed += opp
+        f = np.concatenate([rest, f])
         if done == 0:
             break
-        f, dup, opp = _remove_duplicate_faces(f)
-        res.duplicate_faces_removed += dup
-        res.opposite_faces_removed += opp
     for _ in range(16):
         f, flips, left = _flip_round(v, f, min_angle_deg, region)
         res.edges_flipped += flips
