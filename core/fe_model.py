@@ -588,6 +588,13 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     return record, warnings
 
 
+def configured(model: FEModel, params: dict) -> FEModel:
+    """``model`` set up by :func:`configure` and returned: for a worker process, whose changes
+    to ``model`` would not reach the caller otherwise."""
+    configure(model, params)
+    return model
+
+
 def attachment_binding(asm: Assembly) -> tuple[np.ndarray, int]:
     """Per global node: the index (into ``asm.parts``) of the bone its soft part binds it to, or -1;
     a node in two attachment sets goes to the first (one rigid body per node in FEBio). Also the

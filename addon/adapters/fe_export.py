@@ -21,10 +21,9 @@ def tet_objects(scene, names=None):
     return sorted(found, key=lambda t: t.sinew.muscle)
 
 
-def build_model(scene, name, names=None, params=None):
+def model_of(scene, name, names=None):
     """``(FEModel, dropped)`` from the scene's tet meshes (of the surfaces ``names``, default all),
-    set up by ``core.fe_model.configure`` with ``params`` (default: the scene's parameters):
-    interfaces, fibres, the bone step (its record and warnings in ``model.setup``).
+    not yet set up (:func:`build_model` does that).
 
     Attachments to bones that have no tet mesh (failed earlier, or not in the data) are dropped
     and returned as ``[(part, bone)]`` so the caller can report them."""
@@ -37,7 +36,14 @@ def build_model(scene, name, names=None, params=None):
         parts.append(Part(t.sinew.muscle, t.sinew.role, nodes, tets, node_sets=sets))
     if not parts:
         raise SinewError("no tet meshes in the scene: run Tetrahedralize first", stage="export")
-    model, dropped = FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
+    return FEModel.with_superior(name, parts, superior_of(scene)).without_missing_bones()
+
+
+def build_model(scene, name, names=None, params=None):
+    """``(FEModel, dropped)`` of :func:`model_of`, set up by ``core.fe_model.configure`` with
+    ``params`` (default: the scene's parameters): interfaces, fibres, the bone step (its record and
+    warnings in ``model.setup``)."""
+    model, dropped = model_of(scene, name, names)
     if params is None:
         from ..properties import parameters_of
 

@@ -446,9 +446,11 @@ def layout(scene, view_size=VIEW_SIZE):
     return views, units_per_mm, depth
 
 
-def render(scene, path, *, view_size=VIEW_SIZE, name=None):
+def render(scene, path, *, view_size=VIEW_SIZE, name=None, before_fibres=None):
     """The preview at ``path`` (written through a temporary name), titled with ``name`` (default:
-    the scene's); returns ``path``."""
+    the scene's); returns ``path``. ``before_fibres()``, if given, is called once the views are
+    rendered and before the fibre lines are looked up: the batch's FE set-up, which makes them,
+    runs in a worker meanwhile."""
     path = Path(path)
     views, units_per_mm, depth = layout(scene, view_size)
     views = [(title, camera, objects, "MATERIAL") for title, camera, objects in views]
@@ -456,44 +458,45 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None):
     cut = _tet_cut(scene, -anterior_camera.forward, float(anterior_camera.centre @ -anterior_camera.forward))
     if cut:
         views.append(("Cut through the tets", anterior_camera, cut, "VERTEX"))
-    fibres = fibre_objects(scene)
-    if fibres:  # drawn over the anterior view's render: no render of its own
-        muscles = [scene.objects[o["sinew_muscle"]] for o in fibres]
-        views.append(("Fibres (anterior)", anterior_camera, muscles, None))
-    w, h = view_size
-    width = w * len(views)
-    height = TITLE_HEIGHT + HEADER_HEIGHT + h + LEGEND_HEIGHT
-    canvas = Canvas(width, height)
-    anterior = None
     samples = {}  # the labels' vertices, per object
     try:
         with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
-            for i, (title, camera, objects, colour_type) in enumerate(views):
-                x0 = i * w
-                if colour_type is None:  # the fibre view
-                    canvas.paste(anterior, x0, LEGEND_HEIGHT)
-                    canvas.fade(x0, LEGEND_HEIGHT, w, h)
-                    for k, obj in enumerate(fibres):
-                        rgb = appearance.srgb(appearance.COLOURS["fibres"]) * FIBRE_SHADES[k % len(FIBRE_SHADES)]
-                        coverage = line_coverage(camera, fibre_segments(obj, units_per_mm))
-                        canvas.lines(x0, LEGEND_HEIGHT, coverage, rgb)
-                else:
-                    path_i = Path(tmp) / f"view{i}.png"
-                    pixels = _render(scene, camera, objects, path_i, colour_type, units_per_mm, depth)
-                    if i == 0:
-                        anterior = pixels  # the fibre view's background
-                    canvas.paste(pixels, x0, LEGEND_HEIGHT)
-                canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
-                candidates = [o for o in objects if o.sinew.kind == "surface" or o.get("sinew_preview_of")]
-                placed = 0
-                bounds = (x0 + 2, LEGEND_HEIGHT + 2, x0 + w - 2, LEGEND_HEIGHT + h - 2)
-                for label, spots, _ in _labels(candidates, camera, scene, samples):
-                    if placed < MAX_LABELS and any(
-                        canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds) for x, y in spots
-                    ):
-                        placed += 1
-                if i:
-                    canvas.fill(x0, LEGEND_HEIGHT, x0 + 1, LEGEND_HEIGHT + h + HEADER_HEIGHT, (200, 200, 200))
+            rendered = [
+                _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm, depth)
+                for i, (_, camera, objects, colour_type) in enumerate(views)
+            ]
+        if before_fibres is not None:
+            before_fibres()
+        fibres = fibre_objects(scene)
+        if fibres:  # drawn over the anterior view's render: no render of its own
+            muscles = [scene.objects[o["sinew_muscle"]] for o in fibres]
+            views.append(("Fibres (anterior)", anterior_camera, muscles, None))
+        w, h = view_size
+        width = w * len(views)
+        height = TITLE_HEIGHT + HEADER_HEIGHT + h + LEGEND_HEIGHT
+        canvas = Canvas(width, height)
+        for i, (title, camera, objects, colour_type) in enumerate(views):
+            x0 = i * w
+            if colour_type is None:  # the fibre view, over the anterior view's render
+                canvas.paste(rendered[0], x0, LEGEND_HEIGHT)
+                canvas.fade(x0, LEGEND_HEIGHT, w, h)
+                for k, obj in enumerate(fibres):
+                    rgb = appearance.srgb(appearance.COLOURS["fibres"]) * FIBRE_SHADES[k % len(FIBRE_SHADES)]
+                    coverage = line_coverage(camera, fibre_segments(obj, units_per_mm))
+                    canvas.lines(x0, LEGEND_HEIGHT, coverage, rgb)
+            else:
+                canvas.paste(rendered[i], x0, LEGEND_HEIGHT)
+            canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
+            candidates = [o for o in objects if o.sinew.kind == "surface" or o.get("sinew_preview_of")]
+            placed = 0
+            bounds = (x0 + 2, LEGEND_HEIGHT + 2, x0 + w - 2, LEGEND_HEIGHT + h - 2)
+            for label, spots, _ in _labels(candidates, camera, scene, samples):
+                if placed < MAX_LABELS and any(
+                    canvas.label(label, x0 + x, LEGEND_HEIGHT + y, bounds) for x, y in spots
+                ):
+                    placed += 1
+            if i:
+                canvas.fill(x0, LEGEND_HEIGHT, x0 + 1, LEGEND_HEIGHT + h + HEADER_HEIGHT, (200, 200, 200))
     finally:
         for obj in cut:
             mesh = obj.data

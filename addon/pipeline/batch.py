@@ -23,6 +23,7 @@ from ...core import workers as core_workers
 from ...core.dataset import load_manifest, output_names
 from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
 from ...core.export_files import WRITERS, write_files
+from ...core.fe_model import configured
 from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
 from ...core.mesh import summary
 from ...core.output_folder import REPORT, OutputFolder
@@ -280,34 +281,55 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
 
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
-    files = None
+    fe = None
     if "export" in report["stages_run"]:
-        files = timed("fe_model", write_fe_model, report, live, scene, out, file_name, log, values)
+        fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
+
+    def fe_model_ready():  # the preview's views are rendered: its fibre view needs the set-up model
+        start = time.perf_counter()
+        fe.show(report)
+        waited = time.perf_counter() - start
+        timings["output_fe_model"] += waited
+        return waited
+
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
-            timed("preview", write_preview, report, scene, out, log)
+            waited = timed("preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None)
+            timings["output_preview"] = round(timings["output_preview"] - waited, 3)
+            if fe is not None:
+                fe.show(report)  # when the preview could not render (it then never asked)
             # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
             with open(blender_log, "a") as fh, redirect_stdout(fh):
                 timed("blend", save_blend, out / f"{file_name}.blend")
-    except BaseException:  # Ctrl-C or a failure here: the files' worker must not go on writing
-        if files is not None:
-            files.cancel()
+    except BaseException:  # Ctrl-C or a failure here: the FE worker must not go on writing
+        if fe is not None:
+            fe.cancel()
         raise
-    if files is not None:
+    if fe is not None:
         start = time.perf_counter()
-        files.finish(report, log)
+        fe.finish(report)
         timings["output_fe_model"] = round(timings["output_fe_model"] + time.perf_counter() - start, 3)
     timings["output"] = round(time.perf_counter() - t0, 3)
     failed = [n for n, o in report["objects"].items() if o["status"] != "ok"]
     return EXIT_OBJECTS_FAILED if failed or report.get("export_failed") else EXIT_OK
 
 
-def write_preview(report, scene, out, log):
+def write_preview(report, scene, out, log, before_fibres=None):
+    """``preview.png``; the time ``before_fibres()`` (the FE set-up's wait, which returns it)
+    took is the FE model's, not the preview's."""
+    waited = [0.0]
+
+    def wait():
+        waited[0] = before_fibres()
+
     try:
-        preview.render(scene, out / "preview.png", name=report["dataset"])
+        preview.render(
+            scene, out / "preview.png", name=report["dataset"], before_fibres=wait if before_fibres else None
+        )
     except SinewError as err:
         report["warnings"].append(f"preview: {err}")
         log(f"[sinew] warning preview: {err}")
+    return waited[0]
 
 
 #: an object's own progress is shown once it has run this long (seconds): most objects take less
@@ -391,69 +413,110 @@ def write_surfaces(report, objects, scene, out):
         report["objects"][obj.name]["surface"] = record
 
 
-def write_fe_model(report, objects, scene, out, name, log, values):
-    """The FE model set up from the tet meshes, its fibres shown, and its .feb, .inp, .vtu begun in
-    a worker (:class:`FilesInWorker`; None when there is no model)."""
-    names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
-    try:
-        model, dropped = fe_export.build_model(scene, name, names, values)
-    except SinewError as err:
-        report["warnings"].append(f"export: {err}")
-        log(f"[sinew] warning export: {err}")
-        return
-    report["fe_model"] = model.setup
-    for warning in model.setup_warnings:
-        report["warnings"].append(f"export: {warning}")
-        log(f"[sinew] warning export: {warning}")
-    fe_export.show_fibres(scene, model, values["fibre_lines"])
-    for part, bone in dropped:
-        report["warnings"].append(f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
-        log(f"[sinew] warning export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
-    paths = {fmt: str(out / f"{name}.{fmt}") for fmt in WRITERS}
-    return FilesInWorker(model, paths, values["inp_flavour"])
+class InWorker:
+    """``function(**kwargs)`` (core, plain data) in a worker process, from a thread started at
+    once, so that Blender goes on meanwhile; :meth:`result` waits for it."""
 
-
-class FilesInWorker:
-    """The FE files written in a worker process (started at once) while Blender renders the
-    preview and saves the .blend; :meth:`finish` waits and puts the results in the report."""
-
-    def __init__(self, model, paths, inp_flavour):
+    def __init__(self, function, doing, **kwargs):
         self._cancel = threading.Event()
-        self._written = {}
-        kwargs = {"model": model, "paths": paths, "inp_flavour": inp_flavour}
-        self._thread = threading.Thread(target=self._write, kwargs=kwargs, daemon=True)
+        self._outcome = (None, None)
+        self._thread = threading.Thread(target=self._run, args=(function, doing, kwargs), daemon=True)
         self._thread.start()
 
-    def _write(self, **kwargs):
+    def _run(self, function, doing, kwargs):
         try:
-            self._written = core_workers.call_in_subprocess(
-                write_files, stage="export", doing="writing the FE files", cancel=self._cancel, **kwargs
+            value = core_workers.call_in_subprocess(
+                function, stage="export", doing=doing, cancel=self._cancel, **kwargs
             )
-        except SinewError as err:  # the worker itself failed (crashed, ran out of memory): every file
-            self._written = {fmt: str(err) for fmt in kwargs["paths"]}
+            self._outcome = (value, None)
+        except SinewError as err:  # its own error, or the worker failed (crashed, ran out of memory)
+            self._outcome = (None, err)
 
     def cancel(self):
         self._cancel.set()
         self._thread.join()
 
-    def finish(self, report, log):
+    def result(self):
+        """The function's value; its SinewError raised here."""
         try:
             self._thread.join()
         except BaseException:  # Ctrl-C while waiting
             self.cancel()
             raise
+        value, err = self._outcome
+        if err is not None:
+            raise err
+        return value
+
+
+class FEOutputs:
+    """The FE model's outputs, in a worker process while Blender renders the preview: the model
+    is read from the tet meshes here and set up (fibres, interfaces: ``core.fe_model.configure``)
+    in the worker; :meth:`show` takes it back, shows its fibres in the scene (the preview's fibre
+    view draws them) and has the worker write the .feb, .inp and .vtu; :meth:`finish` waits for
+    them and puts their results in the report."""
+
+    def __init__(self, report, objects, scene, out, name, log, values):
+        self.log, self.values, self.scene = log, values, scene
+        self.paths = {fmt: str(out / f"{name}.{fmt}") for fmt in WRITERS}
+        self.setup = self.files = None
+        names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
+        try:
+            model, self.dropped = fe_export.model_of(scene, name, names)
+        except SinewError as err:
+            self._warn(report, f"export: {err}")
+            return
+        self.setup = InWorker(configured, "setting up the FE model", model=model, params=values)
+
+    def _warn(self, report, text):
+        report["warnings"].append(text)
+        self.log(f"[sinew] warning {text}")
+
+    def show(self, report):
+        """The set-up model's record and fibres into the report and the scene; starts the files.
+        Once: later calls do nothing."""
+        setup, self.setup = self.setup, None
+        if setup is None:
+            return
+        try:
+            model = setup.result()
+        except SinewError as err:
+            self._warn(report, f"export: {err}")
+            return
+        report["fe_model"] = model.setup
+        for warning in model.setup_warnings:
+            self._warn(report, f"export: {warning}")
+        fe_export.show_fibres(self.scene, model, self.values["fibre_lines"])
+        for part, bone in self.dropped:
+            self._warn(report, f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
+        self.files = InWorker(
+            write_files, "writing the FE files", model=model, paths=self.paths, inp_flavour=self.values["inp_flavour"]
+        )
+
+    def cancel(self):
+        for job in (self.setup, self.files):
+            if job is not None:
+                job.cancel()
+
+    def finish(self, report):
+        if self.files is None:
+            return
+        try:
+            written = self.files.result()
+        except SinewError as err:  # the worker itself failed: every file
+            written = {fmt: str(err) for fmt in self.paths}
         report["files"] = {}
-        for fmt, result in self._written.items():
+        for fmt, result in written.items():
             if isinstance(result, str):
                 report["warnings"].append(f"export {fmt}: {result}")
                 report.setdefault("export_failed", []).append(fmt)
-                log(f"[sinew] FAILED export {fmt}: {result}")
+                self.log(f"[sinew] FAILED export {fmt}: {result}")
                 continue
             report["files"][fmt] = result.as_dict()
             for part, why in result.left_out.items():
                 report["warnings"].append(f"export {fmt}: {part} left out: {why}")
                 if fmt == "inp":  # the same parts for each solver format: said once
-                    log(f"[sinew] warning export: {part} left out of the solve: {why}")
+                    self.log(f"[sinew] warning export: {part} left out of the solve: {why}")
             if fmt == "vtu":  # every part is in the .vtu: take the per-object numbers from it
                 for part, entry in result.parts.items():
                     obj = report["objects"][part]
