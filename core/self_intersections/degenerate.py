@@ -65,6 +65,23 @@ def _angles(v, f):
     return np.degrees(np.arctan2(cross, dot))
 
 
+def _common_neighbours(edges, which, n):
+    """For the edges ``edges[which]`` (``edges``: unique pairs lo < hi in lexicographic order, of
+    vertices < ``n``): how many vertices are neighbours of both ends."""
+    a, b = edges[which, 0], edges[which, 1]
+    ends = np.concatenate([edges[:, 0], edges[:, 1]])
+    others = np.concatenate([edges[:, 1], edges[:, 0]])[np.argsort(ends, kind="stable")]
+    count = np.bincount(ends, minlength=n)
+    first = np.cumsum(count) - count
+    # each neighbour c of a, paired with b: (b, c) an edge means c is a shared neighbour
+    owner = np.repeat(np.arange(len(a)), count[a])
+    c = others[first[a][owner] + np.arange(len(owner)) - np.repeat(np.cumsum(count[a]) - count[a], count[a])]
+    key = np.minimum(b[owner], c) * n + np.maximum(b[owner], c)
+    edge_keys = edges[:, 0] * n + edges[:, 1]
+    at = np.minimum(np.searchsorted(edge_keys, key), len(edge_keys) - 1)
+    return np.bincount(owner, weights=edge_keys[at] == key, minlength=len(a))
+
+
 def _collapse_round(v, f, min_edge, region, hot):
     """One round of simultaneous, independent short-edge collapses on the faces with a vertex in
     ``hot`` (bool per vertex): the round's short edges have both ends there. Returns ``(v, faces
@@ -84,12 +101,9 @@ def _collapse_round(v, f, min_edge, region, hot):
     # and the moved vertices' neighbours
     next_hot = np.zeros(n, dtype=bool)
     next_hot[edges[cand].ravel()] = True
-    adj = mesh.vertex_adjacency_matrix(f, n).tocsr()
     # link condition: an edge of a closed manifold may collapse iff its ends share exactly two
     # neighbours (otherwise the surface pinches); every face at both ends is in this round's
-    a, b = edges[cand, 0], edges[cand, 1]
-    common = np.asarray(adj[a].multiply(adj[b]).sum(axis=1)).ravel()
-    cand = cand[common == 2]
+    cand = cand[_common_neighbours(edges, cand, n) == 2]
     left = int(short.sum()) - len(cand)
     rejected = np.zeros(len(edges), dtype=bool)
     ei, ej = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])

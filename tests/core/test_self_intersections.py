@@ -385,3 +385,26 @@ def test_acetabulum_cartilage():
     # only the neighbourhood of the fold changed
     same = np.isin(np.round(v, 9).view([("", float)] * 3).ravel(), np.round(out_v, 9).view([("", float)] * 3).ravel())
     assert same.mean() > 0.99
+
+
+def test_clean_degenerate_after_a_boolean_leaves_nothing_a_second_pass_would_collapse():
+    # a boolean's cut of a fine sphere: a band of needles whose collapses make new short edges, so
+    # the cleanup takes several rounds, each after the first looking only where the last changed
+    # (and at the short edges it left): nothing it skipped may still be collapsible
+    v, f = (np.asarray(x).view(np.ndarray) for x in sphere(4))  # edges ~0.6 mm: the cut makes the short ones
+
+    def to_solid(v, f):
+        mesh64 = manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v), tri_verts=f.astype(np.uint32))
+        return manifold3d.Manifold(mesh64)
+
+    cut = (to_solid(v, f) - to_solid(v * 0.9 + [6.5, 1.3, 0.7], f)).to_mesh64()
+    cv, cf = np.asarray(cut.vert_properties)[:, :3], np.asarray(cut.tri_verts, dtype=np.int64)
+
+    def made_by_cut(u):  # vertices not in the sphere (the cut's, then their collapses' midpoints)
+        return ~np.isin(u.view([("", u.dtype)] * 3).ravel(), v.view([("", v.dtype)] * 3).ravel())
+
+    out_v, out_f, res = clean_degenerate(cv, cf, min_edge=0.5, region=made_by_cut(cv))
+    assert res.edges_collapsed > 50 and res.short_edges_left > 0  # some a collapse would pinch or fold
+    assert_closed_manifold(out_v, out_f)
+    _, _, again = clean_degenerate(out_v, out_f, min_edge=0.5, region=made_by_cut(out_v))
+    assert again.edges_collapsed == 0 and again.short_edges_left == res.short_edges_left
