@@ -77,12 +77,13 @@ class Topology:
         return self.misoriented_edges == 0
 
 
-def topology(faces: np.ndarray) -> Topology:
+def topology(faces: np.ndarray, edges: tuple[np.ndarray, np.ndarray] | None = None) -> Topology:
+    """``edges``: :func:`unique_edges` of ``faces`` when the caller has it already."""
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return Topology(0, 0, 0, 0)
     he = edges_of(f)
-    edges, inv = unique_edges(f)
+    edges, inv = unique_edges(f) if edges is None else edges
     count = np.bincount(inv, minlength=len(edges))
     # orientation: on a consistently oriented 2-manifold, each edge is used once a->b, once b->a
     forward = (he[:, 0] < he[:, 1]).astype(np.int64)
@@ -93,7 +94,7 @@ def topology(faces: np.ndarray) -> Topology:
         boundary_edges=int((count == 1).sum()),
         nonmanifold_edges=int((count > 2).sum()),
         misoriented_edges=misoriented,
-        components=int(face_components(f)[0]),
+        components=int(face_components(f, inv)[0]),
     )
 
 
@@ -109,10 +110,11 @@ def face_adjacency_matrix(faces: np.ndarray) -> sp.csr_matrix:
     return adj
 
 
-def face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
-    """(count, labels) of edge-connected face components."""
+def face_components(faces: np.ndarray, edge_ids: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """(count, labels) of edge-connected face components. ``edge_ids``: the half-edges' edge ids
+    (:func:`unique_edges`' second array) when the caller has them already."""
     f = np.asarray(faces, dtype=np.int64)
-    _, inv = unique_edges(f)
+    inv = unique_edges(f)[1] if edge_ids is None else edge_ids
     # chain the faces around each edge: consecutive half-edges of one edge join their faces
     order = np.argsort(inv, kind="stable")
     same = inv[order[1:]] == inv[order[:-1]]

@@ -90,6 +90,7 @@ import threading
 import time
 import types
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import cached_property
 from math import sqrt
 from pathlib import Path
 
@@ -202,6 +203,38 @@ class TetResult:
         return asdict(self)
 
 
+class _Surface:
+    """A surface and its measures, each computed once when first asked for: the stage needs the
+    input's volume, edges, components and face centroids again for every remesh it tries."""
+
+    def __init__(self, vertices, faces):
+        self.v, self.f = vertices, faces
+
+    @cached_property
+    def volume(self):
+        return signed_volume(self.v, self.f)
+
+    @cached_property
+    def area(self):
+        return surface_area(self.v, self.f)
+
+    @cached_property
+    def edges(self):
+        return unique_edges(self.f)
+
+    @cached_property
+    def topology(self):
+        return topology(self.f, self.edges)
+
+    @cached_property
+    def used(self):
+        return np.unique(self.f)
+
+    @cached_property
+    def centroids(self):
+        return self.v[self.f].mean(axis=1)
+
+
 def tetrahedralize(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -221,7 +254,8 @@ def tetrahedralize(
         raise SinewError(f"unknown tet backend {backend!r} (one of {', '.join(BACKENDS)})", obj=name, stage=STAGE)
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
-    problem = surface_problem(v, f) if backend != "tetwild" else None
+    surface = _Surface(v, f)
+    problem = _surface_problem(surface) if backend != "tetwild" else None
     if backend in ("gmsh", "cgal") and problem:
         raise SinewError(
             f"{backend} needs a clean closed surface, but it {problem}; use the tetwild backend", obj=name, stage=STAGE
@@ -229,12 +263,12 @@ def tetrahedralize(
     used, reason = backend, "requested"
     if backend == "auto":
         used, reason = _auto_choice(problem)
-    refinement, surface_edge = "", 0.0
+    refinement, surface_edge, raw = "", 0.0, None
     if used == "tetwild":
         nodes, tets, input_faces = _mesh_tetwild(v, f, sizing, tetwild_options or {}, name)
     elif used == "gmsh":
         try:
-            nodes, tets, input_faces, surface_edge, refinement = _mesh_gmsh(v, f, sizing, name)
+            nodes, tets, input_faces, surface_edge, refinement, raw = _mesh_gmsh(surface, sizing, name)
         except SinewError as err:
             if backend != "auto":
                 raise
@@ -246,10 +280,16 @@ def tetrahedralize(
         input_faces = len(f)
     if len(tets) == 0:
         raise SinewError(f"{used} produced no tetrahedra", obj=name, stage=STAGE)
-    nodes, tets, reoriented, loose, pieces = clean_tets(nodes, tets, min_piece_fraction=min_piece_fraction)
+    raw_count = len(nodes)
+    nodes, tets, reoriented, loose, pieces = clean_tets(
+        nodes, tets, min_piece_fraction=min_piece_fraction, volumes=None if raw is None else raw[0]
+    )
     if len(tets) == 0:
         raise SinewError(f"no tetrahedra left after removing loose ones ({used})", obj=name, stage=STAGE)
-    q = tet_quality(nodes, tets)
+    if raw is not None and reoriented == loose == pieces == 0 and len(nodes) == raw_count:
+        q = _quality(*raw)  # the cleanup changed nothing: the same arrays as measured while meshing
+    else:
+        q = tet_quality(nodes, tets)
     result = TetResult(
         backend=used,
         reason=reason,
@@ -263,7 +303,7 @@ def tetrahedralize(
         min_dihedral_deg=q["min_dihedral_deg"],
         max_radius_edge=q["max_radius_edge"],
         volume_mm3=q["volume_mm3"],
-        surface_volume_mm3=signed_volume(v, f),
+        surface_volume_mm3=surface.volume,
         seconds=time.perf_counter() - start,
         sizing=sizing.as_dict(),
         surface_edge_mm=float(surface_edge),
@@ -288,29 +328,37 @@ def _auto_choice(problem):
 def surface_problem(vertices: np.ndarray, faces: np.ndarray) -> str | None:
     """``None`` if gmsh or CGAL can mesh the surface (closed, oriented, manifold, free of
     self-intersections), else what is wrong with it (for messages)."""
+    v, f = as_surface(vertices, faces, stage=STAGE)
+    return _surface_problem(_Surface(v, f))
+
+
+def _surface_problem(surface):
     from .self_intersections import find_self_intersections
 
-    v, f = as_surface(vertices, faces, stage=STAGE)
-    topo = topology(f)
+    topo = surface.topology
     if topo.boundary_edges:
         return f"has {topo.boundary_edges} boundary edges (holes)"
     if topo.nonmanifold_edges:
         return f"has {topo.nonmanifold_edges} non-manifold edges"
     if topo.misoriented_edges:
         return f"has {topo.misoriented_edges} inconsistently oriented edges"
-    pinched = nonmanifold_vertices(f)
+    pinched = nonmanifold_vertices(surface.f, edge_ids=surface.edges[1], used=surface.used)
     if pinched:
         return f"has {pinched} non-manifold vertices (sheets touching at a vertex)"
-    if len(find_self_intersections(v, f)):
+    if len(find_self_intersections(surface.v, surface.f)):
         return "intersects itself"
     return None
 
 
-def nonmanifold_vertices(faces: np.ndarray) -> int:
+def nonmanifold_vertices(
+    faces: np.ndarray, *, edge_ids: np.ndarray | None = None, used: np.ndarray | None = None
+) -> int:
     """Vertices whose faces form more than one fan (umbrella), on an edge-manifold surface: the
-    corners of a vertex are joined across the edges they share, one component per fan."""
+    corners of a vertex are joined across the edges they share, one component per fan.
+    ``edge_ids`` (:func:`unique_edges`' second array), ``used`` (``np.unique(faces)``): when the
+    caller has them already."""
     f = np.asarray(faces, dtype=np.int64)
-    _, inv = unique_edges(f)
+    inv = unique_edges(f)[1] if edge_ids is None else edge_ids
     corner = np.arange(3 * len(f)).reshape(-1, 3)
     # half-edge k of face i runs f[i, k] -> f[i, k+1]; its two ends are corners k and k+1
     start_corner, end_corner = corner.ravel(), np.roll(corner, -1, axis=1).ravel()
@@ -322,7 +370,7 @@ def nonmanifold_vertices(faces: np.ndarray) -> int:
     cols = np.concatenate([end_corner[b], start_corner[b]])
     graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * len(f), 3 * len(f)))
     fans = connected_components(graph, directed=False)[0]
-    return int(fans - len(np.unique(f)))
+    return int(fans - len(np.unique(f) if used is None else used))
 
 
 def cgal_available() -> bool:
@@ -348,10 +396,14 @@ def surface_edge_length(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing)
       h = sqrt(8 R facet_distance), with R the 10th percentile of the local radii of curvature;
     - thin structures: the edge is at most the mean thickness 2V/A (a slab of thickness t: t),
       so that a cartilage a few voxels thick still gets tets across it."""
+    return _edge_length(_Surface(vertices, faces), sizing)
+
+
+def _edge_length(surface, sizing):
     bounds = {"facet size": sqrt(3.0) * sizing.facet_size, "cell size": sizing.cell_size}
-    radius = np.percentile(curvature_radii(vertices, faces), CURVATURE_PERCENTILE)
+    radius = np.percentile(_curvature_radii(surface), CURVATURE_PERCENTILE)
     bounds["facet distance"] = max(MIN_CURVATURE_EDGE_MM, sqrt(8.0 * radius * sizing.facet_distance))
-    bounds["thickness"] = 2.0 * signed_volume(vertices, faces) / surface_area(vertices, faces)
+    bounds["thickness"] = 2.0 * surface.volume / surface.area
     why = min(bounds, key=bounds.get)
     return max(MIN_EDGE_MM, bounds[why]), why
 
@@ -363,22 +415,32 @@ def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
 def curvature_radii(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per vertex, the smallest radius of curvature over its edges: edge length / angle between
     the two vertex normals (area-weighted)."""
-    normals = vertex_normals(vertices, faces)
-    edges, _ = unique_edges(faces)
+    return _curvature_radii(_Surface(vertices, faces))
+
+
+def _curvature_radii(surface):
+    vertices, (edges, _) = surface.v, surface.edges
+    normals = vertex_normals(vertices, surface.f)
     length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
     angle = np.arccos(np.clip(np.einsum("ij,ij->i", normals[edges[:, 0]], normals[edges[:, 1]]), -1.0, 1.0))
-    curvature = np.zeros(len(vertices))
     k = angle / np.maximum(length, 1e-12)
-    np.maximum.at(curvature, edges[:, 0], k)
-    np.maximum.at(curvature, edges[:, 1], k)
-    return 1.0 / np.maximum(curvature[np.unique(faces)], 1e-9)
+    # each vertex's largest k over its edges (all k >= 0): one sort and a segmented maximum
+    # (np.maximum.at is 10x slower)
+    ends = edges.T.ravel()
+    order = np.argsort(ends, kind="stable")
+    ends = ends[order]
+    starts = np.flatnonzero(np.concatenate([[True], ends[1:] != ends[:-1]]))
+    curvature = np.zeros(len(vertices))
+    curvature[ends[starts]] = np.maximum.reduceat(np.tile(k, 2)[order], starts)
+    return 1.0 / np.maximum(curvature[surface.used], 1e-9)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n = face_normals(vertices, faces, unit=False)
-    out = np.zeros_like(np.asarray(vertices, dtype=np.float64))
-    for k in range(3):
-        np.add.at(out, faces[:, k], n)
+    # per coordinate, a bincount over the corners in np.add.at's order (column 0's faces, then
+    # 1's, then 2's): the same sums, bit for bit, 5x faster
+    corners = np.asarray(faces).T.ravel()
+    out = np.column_stack([np.bincount(corners, np.tile(n[:, c], 3), minlength=len(vertices)) for c in range(3)])
     length = np.linalg.norm(out, axis=1, keepdims=True)
     return out / np.where(length > 0, length, 1.0)
 
@@ -392,6 +454,11 @@ def remesh_surface(
     vertices lie on the surface, so every chord cuts a little in; at most ``facet_distance``).
     ``keep``: indices of input vertices that stay as they are (with the input's triangles between
     them), for parts thinner than the edge."""
+    return _remesh(_Surface(vertices, faces), edge, facet_distance, keep=keep)
+
+
+def _remesh(source, edge, facet_distance, *, keep=None):
+    vertices, faces = source.v, source.f
     v, f, simplified = vertices, faces, False
     fixed = np.zeros(0, dtype=np.int32)
     if keep is not None and len(keep):
@@ -400,7 +467,7 @@ def remesh_surface(
         position = np.empty(len(vertices), dtype=np.int64)
         position[order] = np.arange(len(vertices))
         v, f, fixed = vertices[order], position[faces], np.arange(len(keep), dtype=np.int32)
-    elif len(faces) > PRESIMPLIFY_FACTOR * surface_area(vertices, faces) / (0.43 * edge * edge):
+    elif len(faces) > PRESIMPLIFY_FACTOR * source.area / (0.43 * edge * edge):
         # far finer than the target: a cheap error-bounded simplification first (tibia_l: remeshing
         # 59k triangles took 2.2 s, the 2.4k-triangle simplification 0.2 s)
         v, f = simplify_surface(vertices, faces, facet_distance * PRESIMPLIFY_DISTANCE)
@@ -415,7 +482,7 @@ def remesh_surface(
     if len(g) == 0:
         return u, g
     u, g, _ = remove_unused_vertices(u, g)
-    offset = (signed_volume(vertices, faces) - signed_volume(u, g)) / surface_area(u, g)
+    offset = (source.volume - signed_volume(u, g)) / surface_area(u, g)
     return u + np.clip(offset, -facet_distance, facet_distance) * vertex_normals(u, g), g
 
 
@@ -504,8 +571,10 @@ def _gmsh_library(site):
     return None
 
 
-def _mesh_gmsh(vertices, faces, sizing, name):
-    """``(nodes, tets, surface triangles meshed, edge length, refinement note)``.
+def _mesh_gmsh(surface, sizing, name):
+    """``(nodes, tets, surface triangles meshed, edge length, refinement note, raw)`` of the
+    :class:`_Surface`; ``raw``: the tets' signed volumes, dihedral angles and radius-edge ratios
+    as measured here (None if not measured), so that the cleanup need not measure them again.
 
     The surface is remeshed to the edge of :func:`surface_edge_length`, then gmsh's HXT fills it
     (Delaunay refinement and optimisation, one thread: the objects run in parallel processes).
@@ -525,14 +594,15 @@ def _mesh_gmsh(vertices, faces, sizing, name):
     if missing:
         raise SinewError(f"the gmsh backend is unavailable: {missing}", obj=name, stage=STAGE)
     gmsh = import_gmsh()
-    edge, why = surface_edge_length(vertices, faces, sizing)
+    vertices, faces = surface.v, surface.f
+    edge, why = _edge_length(surface, sizing)
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
-    surface_volume = signed_volume(vertices, faces)
+    surface_volume = surface.volume
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    keep, source, refinements, halvings, best = None, (vertices, faces), [], 0, None
+    keep, source, refinements, halvings, best = None, surface, [], 0, None
     while True:
-        v, f = remesh_surface(*source, edge, sizing.facet_distance, keep=keep)
-        problem, far = _remeshed_problem(v, f, vertices, faces, edge + sizing.facet_distance)
+        v, f = _remesh(source, edge, sizing.facet_distance, keep=keep)
+        problem, far = _remeshed_problem(v, f, surface, edge + sizing.facet_distance)
         off = f"{len(far)} input vertices farther than {edge + sizing.facet_distance:.2g} mm from the remesh"
         # a few far vertices are a rounded corner (a tendon's cut end): meshed, as a candidate
         few = len(far) <= FAR_FRACTION * len(vertices)
@@ -542,22 +612,24 @@ def _mesh_gmsh(vertices, faces, sizing, name):
             except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
                 problem = f"gmsh: {str(err)[:80]}"
             else:
-                kept = abs(tet_volumes(nodes, tets)).sum() / surface_volume if len(tets) else 0.0
+                volumes = tet_volumes(nodes, tets)
+                kept = abs(volumes).sum() / surface_volume if len(tets) else 0.0
                 if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
-                    worst = float(np.nan_to_num(tet_element_quality(nodes, tets)[0], nan=0.0).min())
+                    raw = (volumes, *tet_element_quality(nodes, tets))
+                    worst = float(np.nan_to_num(raw[1], nan=0.0).min())
                     if worst >= THIN_MIN_DIHEDRAL_DEG and len(far) == 0:
-                        return nodes, tets, len(f), edge, "; ".join(notes)
+                        return nodes, tets, len(f), edge, "; ".join(notes), raw
                     # kept input triangles of poor shape make slivers; a rounded corner is off by
                     # more than the facet distance: kept as candidates, the best angles win
                     if best is None:  # the coarsest: finer ones are taken only if they pass
-                        best = (worst, nodes, tets, len(f), edge, len(notes), off if len(far) else "")
+                        best = (worst, nodes, tets, len(f), edge, len(notes), off if len(far) else "", raw)
                     problem = off if len(far) else f"slivers (min dihedral {worst:.2g} degrees)"
                 else:
                     problem = f"{len(tets)} tets keeping {kept:.0%} of the volume"
         elif problem is None:
             problem = off
         if len(far) and keep is None:
-            refinements = _local_refinements(vertices, faces, far, edge, sizing.facet_distance)
+            refinements = _local_refinements(surface, far, edge, sizing.facet_distance)
         if refinements:
             source, keep, kept = refinements.pop(0)
             notes.append(f"edge {edge:.2g} mm: {problem}; kept {kept} there")
@@ -569,22 +641,22 @@ def _mesh_gmsh(vertices, faces, sizing, name):
         if halvings == THIN_REFINEMENTS or (best is not None and halvings >= SLIVER_HALVINGS):
             break
         notes.append(f"edge {edge:.2g} mm: {problem}; remeshed at {edge / 2:.2g} mm")
-        edge, interior, keep, source, halvings = edge / 2.0, edge / 2.0, None, (vertices, faces), halvings + 1
+        edge, interior, keep, source, halvings = edge / 2.0, edge / 2.0, None, surface, halvings + 1
     if best is not None:
-        worst, nodes, tets, count, edge, at, off = best
+        worst, nodes, tets, count, edge, at, off, raw = best
         why = f"{off}, " if off else ""
         notes = notes[:at] + [f"used the remesh at {edge:.2g} mm ({why}min dihedral {worst:.2g} degrees)"]
-        return nodes, tets, count, edge, "; ".join(notes)
+        return nodes, tets, count, edge, "; ".join(notes), raw
     # the input surface itself is clean and closed: gmsh fills it as it is (its triangles, finer)
     notes.append(f"edge {edge:.2g} mm: {problem}; meshed the input surface as it is")
     try:
         nodes, tets = _gmsh_volume(gmsh, vertices, faces, first_interior)
     except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
         raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})", obj=name, stage=STAGE)
-    return nodes, tets, len(faces), 0.0, "; ".join(notes)
+    return nodes, tets, len(faces), 0.0, "; ".join(notes), None
 
 
-def _local_refinements(vertices, faces, far, edge, facet_distance):
+def _local_refinements(surface, far, edge, facet_distance):
     """Local refinements to try, in order, around the input vertices ``far`` that a remesh at
     ``edge`` left far off (a part thinner than the edge, shrunk): ``[(surface, indices of its
     vertices to keep, what they are)]``; the rest is remeshed from that surface at the edge.
@@ -595,19 +667,20 @@ def _local_refinements(vertices, faces, far, edge, facet_distance):
     tendon's 2.3 x 2 mm end: 4.2 degrees, then halving the edge everywhere gave 395k tets; from
     the half-edge remesh: 51k tets, 14.8 degrees), but they hold a plate thinner than half the
     edge, which the half-edge remesh meshes with slivers."""
-    fine = edge / 2.0
-    u, g = remesh_surface(vertices, faces, fine, facet_distance)
-    problem, fine_far = _remeshed_problem(u, g, vertices, faces, fine + facet_distance)
+    fine, vertices = edge / 2.0, surface.v
+    u, g = _remesh(surface, fine, facet_distance)
+    problem, fine_far = _remeshed_problem(u, g, surface, fine + facet_distance)
     refinements = []
     if problem is None and len(fine_far) == 0:
         keep = np.unique(np.concatenate(cKDTree(u).query_ball_point(vertices[far], 2.0 * edge)))
-        refinements.append(((u, g), keep, f"the {len(keep)} vertices of a remesh at {fine:.2g} mm"))
+        refinements.append((_Surface(u, g), keep, f"the {len(keep)} vertices of a remesh at {fine:.2g} mm"))
     keep = np.unique(np.concatenate(cKDTree(vertices).query_ball_point(vertices[far], 2.0 * edge)))
-    return refinements + [((vertices, faces), keep, f"the input's {len(keep)} vertices")]
+    return refinements + [(surface, keep, f"the input's {len(keep)} vertices")]
 
 
-def _remeshed_problem(v, f, input_vertices, input_faces, reach):
-    """``(why the remeshed surface cannot be meshed or None, input vertices far from it)``.
+def _remeshed_problem(v, f, surface, reach):
+    """``(why the remeshed surface cannot be meshed or None, input vertices far from it)`` of a
+    remesh of the input :class:`_Surface`.
     ``reach``: edge + facet distance, the farthest an input point may be from the nearest
     remeshed vertex on a faithful remesh (~0.6 edge + the facet distance)."""
     if len(f) == 0:
@@ -618,11 +691,11 @@ def _remeshed_problem(v, f, input_vertices, input_faces, reach):
     # a part thinner than the edge can shrink to a sliver that still closes: input points then lie
     # far from every remeshed vertex
     tree = cKDTree(v)
-    used = np.unique(input_faces)
-    far_vertices = used[np.isinf(tree.query(input_vertices[used], distance_upper_bound=reach)[0])]
-    far_faces = np.isinf(tree.query(input_vertices[input_faces].mean(axis=1), distance_upper_bound=reach)[0])
+    used, input_faces = surface.used, surface.f
+    far_vertices = used[np.isinf(tree.query(surface.v[used], distance_upper_bound=reach)[0])]
+    far_faces = np.isinf(tree.query(surface.centroids, distance_upper_bound=reach)[0])
     far = np.union1d(far_vertices, input_faces[far_faces].ravel())
-    if topo.components != face_components(input_faces)[0]:
+    if topo.components != surface.topology.components:
         return "remeshing cut a thin part through or collapsed a shell", far
     from .self_intersections import find_self_intersections
 
@@ -857,6 +930,13 @@ def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 def face_neighbour_pairs(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(pairs (p,2) of tets sharing a face, boundary (f,) flat indices 4*tet+local of faces used once)``."""
+    face_pairs, boundary, _ = _face_pairs(tets)
+    return face_pairs // 4, boundary
+
+
+def _face_pairs(tets):
+    """``(pairs (p,2) of flat face indices 4*tet+local of the same triangle, boundary (f,) faces
+    used once, whether no triangle is used more than twice)``."""
     t = np.asarray(tets, dtype=np.int64)
     tri = np.sort(t[:, TET_FACES].reshape(-1, 3), axis=1)
     n = int(t.max()) + 1 if len(t) else 1
@@ -869,11 +949,11 @@ def face_neighbour_pairs(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = tri[order]
         same = (s[1:] == s[:-1]).all(axis=1)
     pair_starts = np.flatnonzero(same)
-    pairs = np.column_stack([order[pair_starts], order[pair_starts + 1]]) // 4
+    pairs = np.column_stack([order[pair_starts], order[pair_starts + 1]])
     shared = np.zeros(len(tri), dtype=bool)
     shared[order[pair_starts]] = True
     shared[order[pair_starts + 1]] = True
-    return pairs, np.flatnonzero(~shared)
+    return pairs, np.flatnonzero(~shared), not (same[1:] & same[:-1]).any()
 
 
 def tet_boundary_faces(tets: np.ndarray) -> np.ndarray:
@@ -887,14 +967,23 @@ def tet_boundary_faces(tets: np.ndarray) -> np.ndarray:
 MAX_PINCH_ROUNDS = 8
 
 
-def _tets_at_pinched_edges(tets: np.ndarray, alive: np.ndarray) -> np.ndarray:
+def _tets_at_pinched_edges(tets: np.ndarray, alive: np.ndarray, face_pairs=None) -> np.ndarray:
     """Alive tets holding a boundary edge shared by more than two boundary faces: two parts of the
-    mesh that touch only along an edge, which leaves the boundary surface non-manifold."""
+    mesh that touch only along an edge, which leaves the boundary surface non-manifold.
+    ``face_pairs``: :func:`_face_pairs` of all ``tets`` when no triangle is in more than two tets;
+    then the alive tets' boundary is the faces without an alive partner (the same faces the pairs
+    of the alive tets alone give, in another order: without a second sort)."""
     live = tets[alive]
     if not len(live):
         return np.zeros(len(tets), dtype=bool)
-    _, boundary = face_neighbour_pairs(live)
-    faces = live[:, TET_FACES].reshape(-1, 3)[boundary]
+    if face_pairs is None:
+        _, boundary = face_neighbour_pairs(live)
+        faces = live[:, TET_FACES].reshape(-1, 3)[boundary]
+    else:
+        partnered = np.zeros(4 * len(tets), dtype=bool)
+        partnered[face_pairs[:, 0]] = alive[face_pairs[:, 1] // 4]
+        partnered[face_pairs[:, 1]] = alive[face_pairs[:, 0] // 4]
+        faces = tets[:, TET_FACES].reshape(-1, 3)[np.repeat(alive, 4) & ~partnered]
     edges, inv = unique_edges(faces)
     bad = edges[np.bincount(inv, minlength=len(edges)) > 2]
     if not len(bad):
@@ -907,20 +996,26 @@ def _tets_at_pinched_edges(tets: np.ndarray, alive: np.ndarray) -> np.ndarray:
 
 
 def clean_tets(
-    nodes: np.ndarray, tets: np.ndarray, *, min_piece_fraction: float = MIN_PIECE_FRACTION
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    *,
+    min_piece_fraction: float = MIN_PIECE_FRACTION,
+    volumes: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int, int]:
     """Orient, drop loose tets, tets where parts touch only along an edge, and small pieces; drop
-    unused nodes.
+    unused nodes. ``volumes``: :func:`tet_volumes` of the input when the caller has them already.
 
     Returns ``(nodes, tets, reoriented, loose_removed, pieces_removed)``.
     """
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.array(tets, dtype=np.int64)
-    vol = tet_volumes(nodes, tets)
+    vol = tet_volumes(nodes, tets) if volumes is None else volumes
     negative = vol < 0
     tets[negative] = tets[negative][:, [1, 0, 2, 3]]
     vol = np.abs(vol)
-    pairs, _ = face_neighbour_pairs(tets)
+    # a swap of two vertices keeps each tet's triangles: the pairs are those of the input's tets
+    face_pairs, _, at_most_two = _face_pairs(tets)
+    pairs = face_pairs // 4
     alive = np.ones(len(tets), dtype=bool)
     for _ in range(MAX_PINCH_ROUNDS):
         while True:
@@ -930,7 +1025,7 @@ def clean_tets(
             if not loose.any():
                 break
             alive &= ~loose
-        pinched = _tets_at_pinched_edges(tets, alive)
+        pinched = _tets_at_pinched_edges(tets, alive, face_pairs if at_most_two else None)
         if not pinched.any():
             break
         alive &= ~pinched
@@ -987,8 +1082,10 @@ def tet_quality(nodes: np.ndarray, tets: np.ndarray) -> dict[str, float | int]:
     inverted = tets with signed volume <= 0."""
     if len(tets) == 0:
         return {"min_dihedral_deg": 0.0, "max_radius_edge": 0.0, "inverted": 0, "volume_mm3": 0.0}
-    volume = tet_volumes(nodes, tets)
-    dihedral, ratio = tet_element_quality(nodes, tets)
+    return _quality(tet_volumes(nodes, tets), *tet_element_quality(nodes, tets))
+
+
+def _quality(volume, dihedral, ratio):
     return {
         "min_dihedral_deg": float(np.nan_to_num(dihedral, nan=0.0).min()),
         "max_radius_edge": float(np.nan_to_num(ratio, nan=np.inf).max()),
@@ -1014,8 +1111,12 @@ _SIZING_FIELD = {"facet size": "facet_size", "cell size": "cell_size", "facet di
 def expected_tets(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing) -> tuple[float, float, str]:
     """``(tets, edge mm, what bounds the edge)``: about how many tets the sizing gives this closed
     surface: its volume over the volume of a tet of the gmsh edge (:func:`surface_edge_length`)."""
-    edge, why = surface_edge_length(vertices, faces, sizing)
-    volume = abs(signed_volume(vertices, faces))
+    return _expected_tets(_Surface(vertices, faces), sizing)
+
+
+def _expected_tets(surface, sizing):
+    edge, why = _edge_length(surface, sizing)
+    volume = abs(surface.volume)
     return TETS_PER_REGULAR_TET * volume / (edge**3 / (6.0 * sqrt(2.0))), edge, why
 
 
@@ -1043,20 +1144,21 @@ def check_mesh_input(
             obj=name,
             stage=STAGE,
         )
-    used = v[np.unique(f)]
-    distinct = len(np.unique(used, axis=0))
+    surface = _Surface(v, f)
+    used = v[surface.used]
+    distinct = _distinct_rows(used, 4)
     if distinct < 4:
         raise SinewError(
             f"the surface has {distinct} distinct vertex position(s): it encloses no volume", obj=name, stage=STAGE
         )
     extent = float(np.ptp(used, axis=0).max())
-    volume = abs(signed_volume(v, f))
+    volume = abs(surface.volume)
     if volume <= 1e-9 * extent**3:
         raise SinewError(
             f"the surface encloses no volume ({volume:.3g} mm^3 in a box of {extent:.3g} mm)", obj=name, stage=STAGE
         )
     if max_tets:
-        tets, edge, why = expected_tets(v, f, sizing)
+        tets, edge, why = _expected_tets(surface, sizing)
         if tets > max_tets:
             field_name = _SIZING_FIELD.get(why)
             prefix = f"{sizing_prefix}_" if sizing_prefix else ""
@@ -1072,6 +1174,16 @@ def check_mesh_input(
                 obj=name,
                 stage=STAGE,
             )
+
+
+def _distinct_rows(points, enough):
+    """How many distinct rows ``points`` has, counted only up to ``enough`` (then ``enough``): a
+    pass per distinct row found instead of sorting every row (np.unique(axis=0): 1 s on a leg)."""
+    found, rest = 0, points
+    while len(rest) and found < enough:
+        found += 1
+        rest = rest[(rest != rest[0]).any(axis=1)]
+    return found
 
 
 def check_tet_output(
