@@ -244,18 +244,36 @@ def tetrahedralize(
     tetwild_options: dict | None = None,
     min_piece_fraction: float = MIN_PIECE_FRACTION,
     name: str | None = None,
+    free_of_self_intersections: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """Tet-mesh the solid bounded by ``(vertices, faces)``: ``(nodes (n,3) float64, tets (k,4) int64,
     TetResult)``. ``tetwild_options`` override :func:`tetwild_parameters` (keys of
-    ``pytetwild.tetrahedralize`` plus ``presimplify``)."""
+    ``pytetwild.tetrahedralize`` plus ``presimplify``). ``free_of_self_intersections``: the caller
+    has found these very arrays free of self-intersections (the batch checks every surface the
+    overlap stage stores), so that check (0.1 s on 45k triangles) is not done again."""
     start = time.perf_counter()
     v, f = as_surface(vertices, faces, name=name, stage=STAGE)
+    return _tetrahedralize(
+        _Surface(v, f),
+        start=start,
+        sizing=sizing,
+        backend=backend,
+        tetwild_options=tetwild_options,
+        min_piece_fraction=min_piece_fraction,
+        name=name,
+        free_of_self_intersections=free_of_self_intersections,
+    )
+
+
+def _tetrahedralize(
+    surface, *, start, sizing, backend, tetwild_options, min_piece_fraction, name, free_of_self_intersections
+):
+    v, f = surface.v, surface.f
     if backend not in BACKENDS:
         raise SinewError(f"unknown tet backend {backend!r} (one of {', '.join(BACKENDS)})", obj=name, stage=STAGE)
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
-    surface = _Surface(v, f)
-    problem = _surface_problem(surface) if backend != "tetwild" else None
+    problem = _surface_problem(surface, free_of_self_intersections) if backend != "tetwild" else None
     if backend in ("gmsh", "cgal") and problem:
         raise SinewError(
             f"{backend} needs a clean closed surface, but it {problem}; use the tetwild backend", obj=name, stage=STAGE
@@ -332,7 +350,7 @@ def surface_problem(vertices: np.ndarray, faces: np.ndarray) -> str | None:
     return _surface_problem(_Surface(v, f))
 
 
-def _surface_problem(surface):
+def _surface_problem(surface, free_of_self_intersections=False):
     from .self_intersections import find_self_intersections
 
     topo = surface.topology
@@ -345,7 +363,7 @@ def _surface_problem(surface):
     pinched = nonmanifold_vertices(surface.f, edge_ids=surface.edges[1], used=surface.used)
     if pinched:
         return f"has {pinched} non-manifold vertices (sheets touching at a vertex)"
-    if len(find_self_intersections(surface.v, surface.f)):
+    if not free_of_self_intersections and len(find_self_intersections(surface.v, surface.f)):
         return "intersects itself"
     return None
 
@@ -1133,9 +1151,14 @@ def check_mesh_input(
     finite or beyond 1e6 mm (1e30 kept tetmesh running forever, 1e39 crashed CGAL), fewer than four
     distinct vertices or no enclosed volume (all-duplicate vertices crashed CGAL), and sizings that
     would make more than ``max_tets`` tets (the smallest sizes grew a worker to 14 GB)."""
+    v, f = as_surface(vertices, faces, name=name, stage=STAGE)
+    _check_mesh_input(_Surface(v, f), sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
+
+
+def _check_mesh_input(surface, *, sizing, max_tets, sizing_prefix, name):
     from .dataset import MAX_COORDINATE_MM
 
-    v, f = as_surface(vertices, faces, name=name, stage=STAGE)
+    v = surface.v
     reach = float(np.abs(v).max())
     if reach >= MAX_COORDINATE_MM:
         raise SinewError(
@@ -1144,7 +1167,6 @@ def check_mesh_input(
             obj=name,
             stage=STAGE,
         )
-    surface = _Surface(v, f)
     used = v[surface.used]
     distinct = _distinct_rows(used, 4)
     if distinct < 4:
@@ -1197,11 +1219,15 @@ def check_tet_output(
 ) -> None:
     """The stage's own output check: no inverted tet, and the tets hold the surface's volume
     within :data:`TET_VOLUME_BOUNDS`; otherwise the object fails by name instead of being ``ok``."""
+    _check_tet_output(nodes, tets, abs(signed_volume(vertices, faces)), backend, name)
+
+
+def _check_tet_output(nodes, tets, surface_volume, backend, name):
     volumes = tet_volumes(nodes, tets)
     inverted = int((volumes <= 0).sum())
     if inverted:
         raise SinewError(f"{backend} left {inverted} inverted tets; the mesh is not passed on", obj=name, stage=STAGE)
-    tet_volume, surface_volume = float(volumes.sum()), abs(signed_volume(vertices, faces))
+    tet_volume = float(volumes.sum())
     low, high = TET_VOLUME_BOUNDS.get(backend, TET_VOLUME_BOUNDS["tetwild"])
     if not low * surface_volume <= tet_volume <= high * surface_volume:
         raise SinewError(
@@ -1228,22 +1254,24 @@ def tetrahedralize_in_subprocess(
     worker: Worker | None = None,
     max_tets: int = MAX_TETS,
     sizing_prefix: str | None = None,
+    free_of_self_intersections: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, TetResult]:
     """:func:`tetrahedralize` in another Python process (``worker``, or a fresh one,
     :mod:`core.workers`): a native crash, ``timeout`` (seconds), ``memory_limit_mb`` or ``cancel``
     (a ``threading.Event``, set from another thread) ends the worker and raises
     :class:`SinewError` instead of killing the caller (Blender). The input is checked first
-    (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names).
+    (:func:`check_mesh_input`; ``sizing_prefix``: ``muscle``/``bone``, for the parameter names),
+    the output last (:func:`check_tet_output`), both in the worker before and after meshing, on
+    the measures the mesher needs too (the input's volume and edge length, computed once).
     With ``auto``, a native crash of gmsh (or CGAL) is followed by fTetWild in a new worker."""
     from .workers import WorkerCrash, call_in_subprocess
 
     if not isinstance(sizing, Sizing):
         raise SinewError("sizing must be a core.tetmesh.Sizing", obj=name, stage=STAGE)
-    check_mesh_input(vertices, faces, sizing=sizing, max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
 
     def mesh_with(chosen):
         return call_in_subprocess(
-            tetrahedralize,
+            _checked_tetrahedralize,
             stage=STAGE,
             timeout=timeout,
             memory_limit_mb=memory_limit_mb,
@@ -1257,6 +1285,9 @@ def tetrahedralize_in_subprocess(
             backend=chosen,
             tetwild_options=tetwild_options,
             min_piece_fraction=min_piece_fraction,
+            max_tets=max_tets,
+            sizing_prefix=sizing_prefix,
+            free_of_self_intersections=free_of_self_intersections,
         )
 
     try:
@@ -1268,5 +1299,16 @@ def tetrahedralize_in_subprocess(
             raise
         nodes, tets, result = mesh_with("tetwild")
         result = replace(result, reason=f"auto: the clean-surface mesher crashed ({crash.signal_name}): fTetWild")
-    check_tet_output(nodes, tets, vertices, faces, result.backend, name=name)
+    return nodes, tets, result
+
+
+def _checked_tetrahedralize(vertices, faces, *, max_tets, sizing_prefix, name=None, **options):
+    """:func:`check_mesh_input`, :func:`tetrahedralize` and :func:`check_tet_output` on one
+    :class:`_Surface` (in the worker)."""
+    start = time.perf_counter()
+    v, f = as_surface(vertices, faces, name=name, stage=STAGE)
+    surface = _Surface(v, f)
+    _check_mesh_input(surface, sizing=options["sizing"], max_tets=max_tets, sizing_prefix=sizing_prefix, name=name)
+    nodes, tets, result = _tetrahedralize(surface, start=start, name=name, **options)
+    _check_tet_output(nodes, tets, abs(surface.volume), result.backend, name)
     return nodes, tets, result

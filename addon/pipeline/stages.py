@@ -810,6 +810,8 @@ def tetmesh_job(obj, scene, params):
         "sizing_prefix": "bone" if obj.sinew.role == "bone" else "muscle",
         "max_tets": params["tet_max_count"],
         "limits": core_workers.limits_from_parameters(params),
+        # the overlap stage checked the surface it stored (these bits): the worker need not again
+        "free_of_self_intersections": _fingerprint(vertices, faces) in _FOUND_CLEAN,
     }
 
 
@@ -826,6 +828,7 @@ def run_tetmesh_job(stage, job, cancel=None, worker=None):
         worker=worker,
         max_tets=job["max_tets"],
         sizing_prefix=job["sizing_prefix"],
+        free_of_self_intersections=job["free_of_self_intersections"],
         **job["limits"],
     )
     sets = core_hulls.node_sets(nodes, job["hulls"], min_nodes=core_hulls.MIN_ATTACHMENT_NODES) if job["hulls"] else {}

@@ -2,6 +2,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -716,3 +717,63 @@ def test_tet_output_check_names_a_mesh_that_does_not_fill_its_surface():
         check_tet_output(nodes, tets, *big, "gmsh", name="m")
     with pytest.raises(SinewError, match=r"gmsh left \d+ inverted tets"):
         check_tet_output(nodes, tets[:, [1, 0, 2, 3]], *small, "gmsh", name="m")
+
+
+# --- the stage's own work, done once (issue 19) --------------------------------------------------
+
+
+def test_vertex_normals_and_curvature_are_the_per_element_accumulations_bit_for_bit():
+    """The bincount and segmented-maximum forms give np.add.at's and np.maximum.at's numbers."""
+    from core.mesh import face_normals, unique_edges
+    from core.tetmesh import curvature_radii, vertex_normals
+
+    v, f = real_surface("fibula_l")
+    n = face_normals(v, f, unit=False)
+    summed = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(summed, f[:, k], n)
+    length = np.linalg.norm(summed, axis=1, keepdims=True)
+    normals = summed / np.where(length > 0, length, 1.0)
+    assert np.array_equal(vertex_normals(v, f), normals)
+    edges, _ = unique_edges(f)
+    k = np.arccos(np.clip(np.einsum("ij,ij->i", normals[edges[:, 0]], normals[edges[:, 1]]), -1.0, 1.0))
+    k /= np.maximum(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1), 1e-12)
+    largest = np.zeros(len(v))
+    np.maximum.at(largest, edges[:, 0], k)
+    np.maximum.at(largest, edges[:, 1], k)
+    assert np.array_equal(curvature_radii(v, f), 1.0 / np.maximum(largest[np.unique(f)], 1e-9))
+
+
+@needs_gmsh
+def test_pinched_edges_from_the_whole_meshs_face_pairs_match_a_fresh_sort():
+    from core.tetmesh import _face_pairs, _tets_at_pinched_edges
+
+    nodes, tets, _ = tetrahedralize(*sphere(12.0, n=300), sizing=FINE)
+    face_pairs, _, at_most_two = _face_pairs(tets)
+    assert at_most_two
+    rng = np.random.default_rng(0)
+    pinched = 0
+    for fraction in (0.3, 0.6, 0.9):
+        alive = rng.random(len(tets)) < fraction
+        fresh = _tets_at_pinched_edges(tets, alive)
+        assert np.array_equal(_tets_at_pinched_edges(tets, alive, face_pairs), fresh)
+        pinched += fresh.sum()
+    assert pinched > 0  # random holes do pinch edges: the comparison saw some
+    # a triangle in three tets: no shortcut
+    assert not _face_pairs(np.array([[0, 1, 2, 3], [0, 1, 2, 4], [0, 1, 2, 5]]))[2]
+
+
+@needs_gmsh
+def test_a_surface_found_free_of_self_intersections_meshes_the_same_in_a_worker():
+    """``free_of_self_intersections`` skips only that check; the checks moved into the worker
+    give the same mesh as meshing in this process, bit for bit, and still refuse bad input."""
+    v, f = real_surface("fibula_l")
+    nodes, tets, result = tetrahedralize(v, f, sizing=BONE_SIZING, name="fibula_l")
+    for kwargs in ({}, {"free_of_self_intersections": True}):
+        n2, t2, r2 = tetrahedralize_in_subprocess(v, f, sizing=BONE_SIZING, name="fibula_l", timeout=120, **kwargs)
+        assert np.array_equal(n2, nodes) and np.array_equal(t2, tets)
+        assert replace(r2, seconds=0) == replace(result, seconds=0)
+    with pytest.raises(SinewError, match=r"^object 'm', stage tetmesh: gmsh needs a clean closed surface.*boundary"):
+        tetrahedralize_in_subprocess(
+            v, f[1:], sizing=BONE_SIZING, backend="gmsh", name="m", free_of_self_intersections=True
+        )
