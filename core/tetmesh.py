@@ -76,9 +76,15 @@ reoriented); CGAL's and gmsh's come out positive. All are checked and fixed per 
 goes to fTetWild too.
 
 Native crashes: every backend is C++; a segfault would take Blender with it.
-:func:`tetrahedralize_in_subprocess` checks the input (:func:`check_mesh_input`) and runs the
-same call in another Python process (:mod:`core.workers`), which turns a crash, a timeout or
-running out of memory into a :class:`SinewError`.
+:func:`tetrahedralize_in_subprocess` runs the same call in another Python process
+(:mod:`core.workers`), which turns a crash, a timeout or running out of memory into a
+:class:`SinewError`; the worker checks the input (:func:`check_mesh_input`) before meshing and the
+output (:func:`check_tet_output`) after.
+
+Time (issue 19, the whole left leg's 63 surfaces as the overlap stage leaves them, one process,
+1.14 M tets): of ~70 s, gmsh's ``generate(3)`` takes 8-9 s and the remesher (``remesh_botsch``)
+~37 s; the rest is Sinew's numpy (checks, edge length, cleanup, quality: each input measure is
+computed once, see :class:`_Surface`) and self-intersection checks of the remeshes.
 """
 
 import importlib.util
