@@ -240,6 +240,10 @@ class _Surface:
     def centroids(self):
         return self.v[self.f].mean(axis=1)
 
+    @cached_property
+    def curvature_radii(self):
+        return _curvature_radii(self)
+
 
 def tetrahedralize(
     vertices: np.ndarray,
@@ -425,7 +429,7 @@ def surface_edge_length(vertices: np.ndarray, faces: np.ndarray, sizing: Sizing)
 
 def _edge_length(surface, sizing):
     bounds = {"facet size": sqrt(3.0) * sizing.facet_size, "cell size": sizing.cell_size}
-    radius = np.percentile(_curvature_radii(surface), CURVATURE_PERCENTILE)
+    radius = np.percentile(surface.curvature_radii, CURVATURE_PERCENTILE)
     bounds["facet distance"] = max(MIN_CURVATURE_EDGE_MM, sqrt(8.0 * radius * sizing.facet_distance))
     bounds["thickness"] = 2.0 * surface.volume / surface.area
     why = min(bounds, key=bounds.get)
