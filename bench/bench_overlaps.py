@@ -8,9 +8,13 @@ intersection volumes, the unchanged-object detection and the piece split; the ra
     python bench/bench_overlaps.py [--quick] [--leg]
 
 ``--quick``: only the vastus intermedius / lateralis pair (the data's one real 6.6 mm^3 overlap).
+The stage runs twice: in this process, and as the batch runs it, its objects' subtractions in two
+worker processes (``run_each``); the bare loop uses manifold3d's own threads on both cores.
 """
 
+import queue
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import manifold3d as m3
@@ -20,7 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import SCENES, best_of, parse_args, print_table, ratio  # noqa: E402
 
 from core.dataset import load_manifest  # noqa: E402
-from core.overlaps import OFFSET_MM, raw_offset, remove_overlaps  # noqa: E402
+from core.overlaps import OFFSET_MM, raw_offset, release_cache, remove_overlaps  # noqa: E402
+from core.workers import Worker, call_in_subprocess  # noqa: E402
 
 KNEE = SCENES / "vhf_knee_l.json"
 LEG = SCENES / "vhf_left_leg_l.json"
@@ -49,6 +54,33 @@ def bare(surfaces, order):
     return done
 
 
+def in_workers(processes):
+    """A ``run_each`` over worker processes, largest job first (as the batch's stage does)."""
+
+    def run_each(function, jobs):
+        idle = queue.SimpleQueue()
+        for process in processes:
+            idle.put(process)
+
+        def one(job):
+            process = idle.get()
+            try:
+                return call_in_subprocess(function, stage="overlaps", worker=process, job=job)
+            finally:
+                idle.put(process)
+
+        size = [len(job["faces"]) + sum(len(later[2]) for later in job["later"]) for job in jobs]
+        order = sorted(range(len(jobs)), key=lambda k: -size[k])
+        with ThreadPoolExecutor(len(processes)) as pool:
+            done = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
+        results = [done[k] for k in range(len(jobs))]
+        for process in processes:
+            call_in_subprocess(release_cache, stage="overlaps", worker=process)
+        return results
+
+    return run_each
+
+
 def main():
     args = parse_args(
         __doc__, lambda ap: ap.add_argument("--leg", action="store_true", help="the whole left leg instead of the knee")
@@ -68,20 +100,29 @@ def main():
     triangles = sum(len(f) for _, f in surfaces.values())
 
     t_stage, (_, res) = best_of(lambda: remove_overlaps(surfaces, roles))
+    processes = [Worker() for _ in range(2)]
+    try:
+        for process in processes:  # started before the clock: the batch's workers outlive a stage
+            call_in_subprocess(release_cache, stage="overlaps", worker=process)
+        t_workers, _ = best_of(lambda: remove_overlaps(surfaces, roles, run_each=in_workers(processes)))
+    finally:
+        for process in processes:
+            process.close()
     t_bare, done = best_of(lambda: bare(surfaces, res.order))
 
     print_table(
         ["run", "time s", "subtractions", "skipped (bbox)"],
         [
             ["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
+            ["sinew, 2 worker processes", t_workers, res.subtractions, res.pairs_skipped_bbox],
             ["bare manifold3d a - off(b)", t_bare, done, ""],
         ],
         title=f"{scene.stem}{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
         f"{triangles} triangles, offset {OFFSET_MM} mm",
     )
     print(
-        f"bare/sinew: {ratio(t_bare, t_stage)} (< 1 is Sinew's overhead: per-pair before/after volumes, "
-        "change detection, pieces, sliver cleanup; noisy machine)"
+        f"bare/sinew: {ratio(t_bare, t_stage)} in one process, {ratio(t_bare, t_workers)} in 2 workers (< 1 is "
+        "Sinew's overhead: per-pair before/after volumes, change detection, pieces, sliver cleanup; noisy machine)"
     )
     top = sorted(res.pairs, key=lambda p: -p.removed_mm3)[:5]
     print_table(
