@@ -294,7 +294,9 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
 
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
-            waited = timed("preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None)
+            waited = timed(
+                "preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None
+            )
             timings["output_preview"] = round(timings["output_preview"] - waited, 3)
             if fe is not None:
                 fe.show(report)  # when the preview could not render (it then never asked)
