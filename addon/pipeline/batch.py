@@ -285,19 +285,18 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     if "export" in report["stages_run"]:
         fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
 
+    waited = [0.0]  # in the preview, for the FE set-up: the FE model's time, not the preview's
+
     def fe_model_ready():  # the preview's views are rendered: its fibre view needs the set-up model
         start = time.perf_counter()
         fe.show(report)
-        waited = time.perf_counter() - start
-        timings["output_fe_model"] += waited
-        return waited
+        waited[0] = time.perf_counter() - start
+        timings["output_fe_model"] += waited[0]
 
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
-            waited = timed(
-                "preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None
-            )
-            timings["output_preview"] = round(timings["output_preview"] - waited, 3)
+            timed("preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None)
+            timings["output_preview"] = round(timings["output_preview"] - waited[0], 3)
             if fe is not None:
                 fe.show(report)  # when the preview could not render (it then never asked)
             # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
@@ -317,21 +316,12 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
 
 
 def write_preview(report, scene, out, log, before_fibres=None):
-    """``preview.png``; the time ``before_fibres()`` (the FE set-up's wait, which returns it)
-    took is the FE model's, not the preview's."""
-    waited = [0.0]
-
-    def wait():
-        waited[0] = before_fibres()
-
+    """``preview.png``; ``before_fibres``: see ``preview.render``."""
     try:
-        preview.render(
-            scene, out / "preview.png", name=report["dataset"], before_fibres=wait if before_fibres else None
-        )
+        preview.render(scene, out / "preview.png", name=report["dataset"], before_fibres=before_fibres)
     except SinewError as err:
         report["warnings"].append(f"preview: {err}")
         log(f"[sinew] warning preview: {err}")
-    return waited[0]
 
 
 #: an object's own progress is shown once it has run this long (seconds): most objects take less
