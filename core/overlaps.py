@@ -431,6 +431,20 @@ def _made_by_cut(v, original_vertices):
     return ~np.isin(np.ascontiguousarray(v, dtype=np.float64).view(rows).ravel(), original)
 
 
+def _canonical(v, f):
+    """The boolean's surface numbered by its geometry: vertices in coordinate order, each face from
+    its lowest vertex (the same orientation), faces in order. manifold3d's numbering of a result
+    depends on what its solids went through before (a worker that built an object's solid as a
+    later one of an earlier job numbers the cut differently), and the cleanup and the tet mesher
+    follow the numbering: without this, two runs of a subject gave different tets."""
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty(len(v), dtype=np.int64)
+    rank[order] = np.arange(len(v))
+    f = rank[f]
+    f = np.take_along_axis(f, (np.argmin(f, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    return v[order], f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
+
+
 def _crossings_near_cut(v, f, made):
     """Whether the surface crosses itself, looked for among the faces that could: the input was
     free of crossings, so a crossing pair has a face the cut made (``made``: bool per vertex, not
@@ -458,7 +472,7 @@ def _clean_cut(a, original_vertices, record):
     cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
     input), then self-intersection removal, so the tet mesher gets a clean surface. Returns the
     surface, its volume in ``record``."""
-    v, f = a.v, a.f
+    v, f = _canonical(a.v, a.f)
     try:
         made = _made_by_cut(v, original_vertices)
         v, f, _, used = _clean_degenerate(
@@ -485,7 +499,7 @@ def _clean_cut(a, original_vertices, record):
             v, made = rounded, made_rounded
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
-        return a.v, a.f
+        return _canonical(a.v, a.f)
     record.volume_after_mm3 = float(signed_volume(v, f))  # the cleanup moves vertices: measure what is returned
     return v, f
 

@@ -183,7 +183,7 @@ def test_real_vasti_overlap(knee):
 
 def test_objects_subtract_independently_in_any_order_and_in_workers():
     """Each earlier object needs only the later ones' originals: running the jobs backwards, each in
-    a worker process, gives the same result as running them here in order."""
+    a worker process, gives the same result as running them here in order, the same arrays."""
     from core.phantom import make_phantom
     from core.workers import Worker, call_in_subprocess
 
@@ -198,27 +198,15 @@ def test_objects_subtract_independently_in_any_order_and_in_workers():
             out = [call_in_subprocess(function, stage="overlaps", worker=worker, job=job) for job in reversed(jobs)]
         return out[::-1]
 
-    def oriented_faces(v, f):
-        # manifold3d numbers its triangles by the order its solids were made in: compare the faces
-        # as a set, each rotated to start at its smallest vertex index (orientation kept)
-        f = np.asarray(f)
-        first = f.argmin(axis=1)[:, None]
-        rotated = np.take_along_axis(f, (first + np.arange(3)) % 3, axis=1)
-        return rotated[np.lexsort(rotated.T[::-1])]
-
     there, result = remove_overlaps(surfaces, roles, run_each=backwards_in_a_worker)
     assert result.as_dict() == expected.as_dict()
     assert set(there) == set(here)
+    # bit for bit, numbering included: manifold3d numbers a cut by what its solids went through
+    # before (here the worker built the later objects' solids first), the stage by the geometry,
+    # so that the cleanup and the tet mesher after it see the same surface in every run
     for name in here:
         (v1, f1), (v2, f2) = here[name], there[name]
-        if len(v1) == len(v2) and np.array_equal(v1, v2):
-            assert np.array_equal(oriented_faces(v1, f1), oriented_faces(v2, f2)), name
-        else:  # a cut object: the same vertices, maybe numbered differently
-            order1, order2 = np.lexsort(v1.T[::-1]), np.lexsort(v2.T[::-1])
-            assert np.array_equal(v1[order1], v2[order2]), name
-            rank1, rank2 = np.empty_like(order1), np.empty_like(order2)
-            rank1[order1], rank2[order2] = np.arange(len(v1)), np.arange(len(v2))
-            assert np.array_equal(oriented_faces(v1, rank1[f1]), oriented_faces(v2, rank2[f2])), name
+        assert np.array_equal(v1, v2) and np.array_equal(f1, f2), name
 
 
 def test_bone_inside_a_muscle_leaves_a_cavity():
