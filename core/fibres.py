@@ -5,8 +5,8 @@ need next), and fibre lines to show them.
    along its principal axis (the largest direction of spread of its nodes): sets on the lower half
    of that axis form one end, the others the other end. An end without a set (the data have no
    femur, so the gastrocnemius heads have only their tendon) is *inferred*: the nodes within
-   :data:`END_FRACTION` of the axis's extent from that extreme. The end lying more superior is the
-   origin, the other the insertion.
+   :data:`END_FRACTION` of the axis's extent from that extreme, among the nodes the other end does
+   not hold. The end lying more superior is the origin, the other the insertion.
 2. **Laplace** (:func:`laplace_fibres`): P1 stiffness matrix of the tets (assembled at once with
    scipy.sparse), ``u = 0`` on the origin nodes and ``1`` on the insertion nodes, solved for the
    rest; the fibre of a tet is its normalised ``grad u``, which runs from origin to insertion by
@@ -90,14 +90,17 @@ def muscle_ends(
         side = int(s[idx].mean() >= 0.5)
         ends[side][0].append(key)
         ends[side][1].append(np.asarray(idx, dtype=np.int64))
-    chosen = {}
+    chosen = {side: (keys, np.unique(np.concatenate(sets))) for side, (keys, sets) in ends.items() if sets}
     for side in (0, 1):
-        keys, sets = ends[side]
-        if sets:
-            chosen[side] = (keys, np.unique(np.concatenate(sets)))
-        else:
-            near = s[used] <= END_FRACTION if side == 0 else s[used] >= 1 - END_FRACTION
-            chosen[side] = (["inferred"], used[near])
+        if side not in chosen:
+            # from the nodes the other end does not hold: an attachment that covers the far
+            # extreme too (the popliteus's to the tibia) would otherwise leave no end of its own
+            held = chosen[1 - side][1] if 1 - side in chosen else np.empty(0, dtype=np.int64)
+            free = np.setdiff1d(used, held)
+            free = free if len(free) else used
+            t_free = s[free]
+            near = t_free <= t_free.min() + END_FRACTION if side == 0 else t_free >= t_free.max() - END_FRACTION
+            chosen[side] = (["inferred"], free[near])
     up = np.asarray(superior, dtype=np.float64)
     height = [nodes[chosen[k][1]].mean(axis=0) @ up for k in (0, 1)]
     o, i = (0, 1) if height[0] >= height[1] else (1, 0)

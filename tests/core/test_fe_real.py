@@ -12,7 +12,7 @@ from core.export_calculix import write_inp
 from core.export_febio import write_feb
 from core.export_vtu import write_vtu
 from core.interfaces import boundary_of, point_triangle_distance
-from core.tetmesh import gmsh_unavailable
+from core.tetmesh import gmsh_unavailable, tet_volumes
 from tests.ccx import read_frd_displacements
 from tests.core.test_export import run_ccx
 from tests.core.test_fe_interfaces import FEBIO, _ccx_forces
@@ -186,14 +186,23 @@ def test_febio_solves_the_knee_in_both_steps_with_ties_contact_and_fibres(scene)
     )
     log = (out / "model.log").read_text(errors="replace")
     assert "N O R M A L   T E R M I N A T I O N" in log, (proc.stdout + log)[-3000:]
-    assert "negative jacobian" not in log.lower()
     u = _febio_nodes(out / "model_nodes.txt")
+    # no accepted state inverts a tet: FEBio rejects a trial iterate with negative jacobians and
+    # retries the step smaller (the femoral cartilage, whose femur the data lack, is held by ties
+    # to the patella and, when its faces come within the interface distance, to the tibia: without
+    # that tie its first gravity step overshoots and is retried)
+    written = list(files["feb"].parts)
+    start = {n: sum(files["feb"].parts[m]["nodes"] for m in written[: written.index(n)]) for n in written}
+    for time, displacement in u.items():
+        for part in model.parts:
+            if part.name in start:
+                assert files["feb"].parts[part.name]["nodes"] == len(part.nodes)
+                moved = part.nodes + displacement[start[part.name] : start[part.name] + len(part.nodes)]
+                assert (tet_volumes(moved, part.tets) > 0).all(), (part.name, time)
     assert max(u) == pytest.approx(2.0)
     after_gravity = u[min((t for t in u if t >= 1.0 - 1e-9), key=lambda t: abs(t - 1.0))]
     sag = np.linalg.norm(after_gravity, axis=1)
     assert np.isfinite(sag).all() and 1e-3 < sag.max() < 50.0
-    written = list(files["feb"].parts)
-    start = {n: sum(files["feb"].parts[m]["nodes"] for m in written[: written.index(n)]) for n in written}
     lcl = slice(start["ligament_lcl_l"], start["ligament_lcl_l"] + files["feb"].parts["ligament_lcl_l"]["nodes"])
     bone, displacement = model.bone_step
     step = u[max(u)][lcl] - after_gravity[lcl]
