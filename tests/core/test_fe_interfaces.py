@@ -20,7 +20,7 @@ from core.export_calculix import write_inp
 from core.export_febio import write_feb
 from core.export_vtu import write_vtu
 from core.fe_model import MATERIALS, FEModel, Part, configure
-from core.fibres import fibre_lines
+from core.fibres import fibre_lines, muscle_ends, muscle_fibres
 from core.interfaces import find_interfaces
 from core.parameters import validated
 from tests.ccx import read_frd_displacements
@@ -108,6 +108,22 @@ def test_fibres_run_from_origin_to_insertion_and_lines_follow_them():
         steps = np.diff(line, axis=0)
         assert (np.abs(steps[:, 2]) > 0.99 * np.linalg.norm(steps, axis=1)).all()
     assert max(np.ptp(line[:, 2]) for line in lines) > 90.0  # some run (almost) the whole column
+
+
+def test_an_attachment_over_both_extremes_still_leaves_an_inferred_end():
+    """The popliteus: one attachment (to the tibia) that holds its lower 60 % and its top layer
+    too; the other end is inferred from the nodes it does not hold, at their far extreme (before:
+    the top layer, all held, and no fibres)."""
+    nodes, tets = box_tets((2, 2, 10), (10.0, 10.0, 100.0))
+    z = nodes[:, 2]
+    attached = np.flatnonzero((z <= 60.0) | (z >= 100.0))  # mean height 39 mm: the lower end
+    sets, up = {"attachment:tibia": attached}, np.array([0.0, 0.0, 1.0])
+    origin, insertion, o_keys, i_keys = muscle_ends(nodes, tets, sets, up)
+    assert i_keys == ["attachment:tibia"] and o_keys == ["inferred"]
+    assert np.array_equal(insertion, attached)
+    assert len(origin) == 9 and (z[origin] == 90.0).all()  # the highest layer not held
+    fibres, _, result = muscle_fibres(nodes, tets, sets, up)
+    assert np.allclose(np.linalg.norm(fibres, axis=1), 1.0) and result.origin == ["inferred"]
 
 
 def test_a_generated_tendon_binds_its_whole_end_cap_and_weak_attachments_warn():
