@@ -215,6 +215,9 @@ class _Surface:
 
     def __init__(self, vertices, faces):
         self.v, self.f = vertices, faces
+        # plain remeshes by (edge, facet distance): a thin part asks for the half-edge remesh
+        # twice, once for its local refinement and once when the edge is halved
+        self.remeshes = {}
 
     @cached_property
     def volume(self):
@@ -486,6 +489,15 @@ def remesh_surface(
 
 
 def _remesh(source, edge, facet_distance, *, keep=None):
+    if keep is None or not len(keep):
+        key = (edge, facet_distance)
+        if key not in source.remeshes:
+            source.remeshes[key] = _remesh_once(source, edge, facet_distance)
+        return source.remeshes[key]
+    return _remesh_once(source, edge, facet_distance, keep=keep)
+
+
+def _remesh_once(source, edge, facet_distance, *, keep=None):
     vertices, faces = source.v, source.f
     v, f, simplified = vertices, faces, False
     fixed = np.zeros(0, dtype=np.int32)
