@@ -27,9 +27,15 @@ from .dataset import ROLES
 from .dataset import SOFT_TISSUE_ROLES as SOFT_ROLES
 from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
+from .interfaces import boundary_of
 from .tetmesh import tet_element_quality, tet_volumes
 
 STAGE = "export"
+#: a cartilage tied to bones over less of its surface than this lies on none of them: its own
+#: bone is missing and the ties are joint neighbours across the gap (the real knee, no femur: the
+#: femoral cartilage tied to the patella over 1.1-1.4 %; the tibial and patellar cartilages to
+#: their bones over 40-47 %). Hanging from such a patch it swung under gravity and FEBio failed.
+CARTILAGE_MIN_TIED_SHARE = 0.1
 GRAVITY_MM_S2 = 9810.0
 
 #: inside :func:`writing_files`: what the exporters computed, by what it was computed from
@@ -259,8 +265,9 @@ class FEModel:
 
     def constraint_problems(self) -> dict[str, str]:
         """Soft-tissue part name -> why a static solve could not hold it (no attachment to a
-        bone of the model, or a connected piece with fewer than three non-collinear attached
-        nodes). Such parts are left out of the solver files and reported."""
+        bone of the model, a cartilage tied to bones over less than CARTILAGE_MIN_TIED_SHARE of
+        its surface, or a connected piece with fewer than three non-collinear attached nodes).
+        Such parts are left out of the solver files and reported."""
         bones = self.bones
         problems = {}
         for p in self.parts:
@@ -270,9 +277,22 @@ class FEModel:
             for bone, idx in p.attachments.items():
                 if bone in bones:
                     held[idx] = True
-            for face in self.interfaces:  # tied to a bone beyond the attachments
-                if face.kind == "tied" and face.primary.part == p.name and face.secondary.part in bones:
-                    held[face.primary.nodes] = True
+            ties = [
+                face
+                for face in self.interfaces  # tied to a bone beyond the attachments
+                if face.kind == "tied" and face.primary.part == p.name and face.secondary.part in bones
+            ]
+            if p.role == "cartilage" and ties and not p.attachments:
+                tied = sum(face.primary.area_mm2 for face in ties) / boundary_of(p.nodes, p.tets, p.role).areas.sum()
+                if tied < CARTILAGE_MIN_TIED_SHARE:
+                    names = ", ".join(sorted({face.secondary.part for face in ties}))
+                    problems[p.name] = (
+                        f"tied to {names} over only {tied:.1%} of its surface: a cartilage is held by the bone "
+                        "it lies on, which is not in the model"
+                    )
+                    continue
+            for face in ties:
+                held[face.primary.nodes] = True
             held_used = held & _used_nodes(p)
             if not held_used.any():
                 problems[p.name] = "no attachment to a bone of the model (nor tied to one)"

@@ -180,17 +180,20 @@ def test_febio_solves_the_knee_in_both_steps_with_ties_contact_and_fibres(scene)
     if name != "vhf_knee_l":
         pytest.skip("the lower leg: see test_calculix_solves_the_knee_in_both_steps_with_contact_and_ties")
     text = (out / "model.feb").read_text()
-    assert text.count('type="tied-facet-on-facet"') >= 5 and text.count('type="sliding-elastic"') >= 3
+    assert text.count('type="tied-facet-on-facet"') >= 5 and text.count('type="sliding-elastic"') >= 2
+    # the femoral cartilage's femur is not in the data: its ties (to the patella, at most the
+    # tibia) cover about 1 % of it, it is left out and named, and the rest solves without retries
+    assert "cartilage_femur_distal_l" not in files["feb"].parts
+    assert "cartilage_femur_distal_l (tied to patella_l" in text and "which is not in the model" in text
     proc = subprocess.run(
         [str(FEBIO), "-i", "model.feb", "-silent"], cwd=out, capture_output=True, text=True, timeout=900
     )
     log = (out / "model.log").read_text(errors="replace")
     assert "N O R M A L   T E R M I N A T I O N" in log, (proc.stdout + log)[-3000:]
+    assert "negative jacobian" not in log.lower()
     u = _febio_nodes(out / "model_nodes.txt")
-    # no accepted state inverts a tet: FEBio rejects a trial iterate with negative jacobians and
-    # retries the step smaller (the femoral cartilage, whose femur the data lack, is held by ties
-    # to the patella and, when its faces come within the interface distance, to the tibia: without
-    # that tie its first gravity step overshoots and is retried)
+    # no accepted state inverts a tet (FEBio rejects a trial iterate with negative jacobians and
+    # retries the step smaller), checked on FEBio's own node output
     written = list(files["feb"].parts)
     start = {n: sum(files["feb"].parts[m]["nodes"] for m in written[: written.index(n)]) for n in written}
     for time, displacement in u.items():
