@@ -844,8 +844,8 @@ def tetmesh_outcome(obj, scene, job, output):
         n for k, n in record["node_sets"].items() if k.startswith(ATTACHMENT_PREFIX)
     ):
         warnings.append(
-            "unconstrained: no tet node lies in an attachment hull, so the FE model cannot "
-            "hold it (it is left out of the solve)"
+            "no tet node lies in an attachment hull: the FE export leaves it out of the solve "
+            "unless a tie to a bone holds it"
         )
 
     def write():
