@@ -27,8 +27,7 @@ from .dataset import ROLES
 from .dataset import SOFT_TISSUE_ROLES as SOFT_ROLES
 from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
-from .interfaces import boundary_of
-from .tetmesh import tet_element_quality, tet_volumes
+from .tetmesh import surface_area, tet_boundary_faces, tet_element_quality, tet_volumes
 
 STAGE = "export"
 #: a cartilage tied to bones over less of its surface than this lies on none of them: its own
@@ -283,7 +282,7 @@ class FEModel:
                 if face.kind == "tied" and face.primary.part == p.name and face.secondary.part in bones
             ]
             if p.role == "cartilage" and ties and not p.attachments:
-                tied = sum(face.primary.area_mm2 for face in ties) / boundary_of(p.nodes, p.tets, p.role).areas.sum()
+                tied = sum(face.primary.area_mm2 for face in ties) / surface_area(p.nodes, tet_boundary_faces(p.tets))
                 if tied < CARTILAGE_MIN_TIED_SHARE:
                     names = ", ".join(sorted({face.secondary.part for face in ties}))
                     problems[p.name] = (

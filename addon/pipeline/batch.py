@@ -285,18 +285,19 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     if "export" in report["stages_run"]:
         fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
 
-    waited = [0.0]  # in the preview, for the FE set-up: the FE model's time, not the preview's
+    waited = 0.0  # in the preview, for the FE set-up: the FE model's time, not the preview's
 
     def fe_model_ready():  # the preview's views are rendered: its fibre view needs the set-up model
+        nonlocal waited
         start = time.perf_counter()
         fe.show(report)
-        waited[0] = time.perf_counter() - start
-        timings["output_fe_model"] += waited[0]
+        waited = time.perf_counter() - start
+        timings["output_fe_model"] += waited
 
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
             timed("preview", write_preview, report, scene, out, log, fe_model_ready if fe is not None else None)
-            timings["output_preview"] = round(timings["output_preview"] - waited[0], 3)
+            timings["output_preview"] = round(timings["output_preview"] - waited, 3)
             if fe is not None:
                 fe.show(report)  # when the preview could not render (it then never asked)
             # the saver's "Info: Saved copy as ..." is an operator report, printed through sys.stdout
