@@ -526,20 +526,35 @@ LOWER_END_SHARE = 0.25
 
 
 def held_only_below(model: FEModel, up: np.ndarray) -> list[str]:
-    """One warning per soft part whose attachment nodes all lie in the lowest ``LOWER_END_SHARE``
-    of its height and that no tied interface holds: it stands on its lower end like an inverted
-    pendulum and tips over under gravity (the lower leg's lateral gastrocnemius, whose femur is
-    not in the scene, fell 54 mm in FEBio and kept CalculiX from converging)."""
-    tied = {side for f in model.interfaces if f.kind == "tied" for side in (f.primary.part, f.secondary.part)}
+    """One warning per soft part whose bound nodes (its attachments and its ties to bones) all lie
+    in the lowest ``LOWER_END_SHARE`` of its height, on a base narrower than its height, and that no
+    tie to a soft neighbour holds: it stands on its lower end like an inverted pendulum and tips
+    over under gravity. The lower leg's lateral gastrocnemius (its femur not in the scene) fell
+    54 mm in FEBio and kept CalculiX from converging; the knee's lateral collateral ligament, tied
+    to the fibula only, made FEBio invert tets when its tie came out at 16 nodes."""
+    bones = model.bones
+    tied_soft = {
+        side
+        for f in model.interfaces
+        if f.kind == "tied" and f.secondary.part not in bones
+        for side in (f.primary.part, f.secondary.part)
+    }
+    tied_to_bone = {}
+    for f in model.interfaces:
+        if f.kind == "tied" and f.secondary.part in bones:
+            tied_to_bone.setdefault(f.primary.part, []).append(f.primary.nodes)
     warnings = []
     for p in model.parts:
-        bound = list(p.attachments.values())  # the non-empty attachment sets
-        if not p.soft or not bound or p.name in tied:
+        bound = [idx for idx in [*p.attachments.values(), *tied_to_bone.get(p.name, [])] if len(idx)]
+        if not p.soft or not bound or p.name in tied_soft:
             continue
         height = p.nodes[np.unique(p.tets)] @ up
         low, span = float(height.min()), float(np.ptp(height))
-        top_bound = float(max((p.nodes[idx] @ up).max() for idx in bound))
-        if span > 0 and top_bound - low < LOWER_END_SHARE * span:
+        bound_nodes = p.nodes[np.unique(np.concatenate(bound))]
+        top_bound = float((bound_nodes @ up).max())
+        # a base as wide as the part is tall does not tip (a cartilage tied over its underside)
+        base = float(np.linalg.norm(np.ptp(bound_nodes - np.outer(bound_nodes @ up, up), axis=0)))
+        if span > 0 and top_bound - low < LOWER_END_SHARE * span and base < span:
             warnings.append(
                 f"{p.name}: held only at its lower end (every bound node in the lowest "
                 f"{(top_bound - low) / span:.0%} of its height): under gravity it tips over; add the bone "

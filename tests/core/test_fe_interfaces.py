@@ -244,6 +244,32 @@ def test_febio_solves_both_steps_with_interfaces_and_fibres(tmp_path, ccx_runs):
     assert pull == pytest.approx(ccx_pull, rel=0.2)  # the same stretch in both solvers
 
 
+def test_a_ligament_tied_to_a_bone_only_at_its_lower_end_is_named():
+    # the knee's lateral collateral ligament, its femur not in the data: tied to the fibula only
+    bone_n, bone_t = box_tets((3, 3, 1), (30.0, 30.0, 10.0), (0.0, 0.0, -10.0))
+    lig_n, lig_t = box_tets((2, 2, 10), (6.0, 6.0, 50.0), (12.0, 12.0, 0.5))
+    plate_n, plate_t = box_tets((3, 6, 1), (9.0, 28.0, 3.0), (1.0, 1.0, 0.5))  # on the bone, beside it
+
+    def model():
+        return FEModel(
+            "knee",
+            [
+                Part("fibula", "bone", bone_n, bone_t),
+                Part("lcl", "ligament", lig_n, lig_t),
+                Part("plate", "cartilage", plate_n, plate_t),
+            ],
+        )
+
+    held = model()
+    _, warnings = configure(held, validated({}))
+    assert {f.name for f in held.interfaces} >= {"lcl__fibula_tied", "plate__fibula_tied"}
+    lower = [w for w in warnings if "lower end" in w]
+    # both are tied over their lowest faces only; the cartilage's tie is wider than it is tall
+    assert len(lower) == 1 and lower[0].startswith("lcl: held only at its lower end (every bound node in the lowest 0%")
+    _, warnings = configure(model(), validated({"interface_ligament_bone": "none"}))
+    assert not [w for w in warnings if w.startswith("lcl:") and "lower end" in w]
+
+
 def test_vtu_carries_the_fibres_for_meshio(tmp_path):
     meshio = pytest.importorskip("meshio", reason="meshio not installed (pip install meshio==5.3.5)")
     model, _, _ = configured()
