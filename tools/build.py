@@ -28,6 +28,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import tempfile
 import tomllib
 import zipfile
 from pathlib import Path
@@ -193,9 +194,8 @@ def bundled_wheels(python, platform, quiet):
 
 def stage(python, quiet):
     """A copy of the extension's sources with the manifest for one Python and its wheels."""
-    staging = DIST / f".stage-py{python.replace('.', '')}"
-    if staging.exists():
-        shutil.rmtree(staging)
+    # a folder of this build's own: two builds at once (two test runs) must not share one
+    staging = Path(tempfile.mkdtemp(prefix=f".stage-py{python.replace('.', '')}-", dir=DIST)) / "sinew"
     skip = {
         ".git",
         "wheels",
@@ -241,7 +241,8 @@ def wrap_in_folder(source, target, folder):
     """The zip with its files under one folder: Blender 4.2+ finds the manifest there as well,
     and Blender 4.1 and older then install the folder as an add-on whose register() says that
     it needs 4.2 (Blender's own build puts the files at the top, which the legacy installer
-    refuses or spreads over its add-ons folder)."""
+    refuses or spreads over its add-ons folder). ``target`` is written in full before it is put
+    in place: a test run beside the build sees the old zip or the new one, never half of one."""
     with zipfile.ZipFile(source) as src, zipfile.ZipFile(target, "w") as dst:
         for info in src.infolist():
             data = src.read(info)
@@ -253,39 +254,43 @@ def wrap_in_folder(source, target, folder):
 def build(quiet):
     DIST.mkdir(exist_ok=True)
     WHEELS.mkdir(exist_ok=True)
-    for old in DIST.glob("sinew-*.zip"):
-        old.unlink()
     zips = []
     for python in PYTHONS:
         staging = stage(python, quiet)
-        out = subprocess.run(
-            [
-                sys.executable,
-                str(EXT_TOOL),
-                "build",
-                "--source-dir",
-                str(staging),
-                "--output-dir",
-                str(staging),
-                "--split-platforms",
-            ],
-            capture_output=True,
-            text=True,
-        )
-        if out.returncode != 0:
-            raise SystemExit(f"extension build failed:\n{out.stdout}\n{out.stderr}")
-        for z in sorted(staging.glob("sinew-*.zip")):
-            # sinew-0.1.0-linux_x64.zip -> sinew-0.1.0-py311-linux_x64.zip
-            name, version, platform = z.name.split("-", 2)
-            target = DIST / f"{name}-{version}-py{python.replace('.', '')}-{platform}"
-            wrap_in_folder(z, target, name)
-            check = subprocess.run(
-                [sys.executable, str(EXT_TOOL), "validate", str(target)], capture_output=True, text=True
+        try:
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    str(EXT_TOOL),
+                    "build",
+                    "--source-dir",
+                    str(staging),
+                    "--output-dir",
+                    str(staging),
+                    "--split-platforms",
+                ],
+                capture_output=True,
+                text=True,
             )
-            if check.returncode != 0:
-                raise SystemExit(f"validation of {target.name} failed:\n{check.stdout}\n{check.stderr}")
-            zips.append(target)
-        shutil.rmtree(staging)
+            if out.returncode != 0:
+                raise SystemExit(f"extension build failed:\n{out.stdout}\n{out.stderr}")
+            for z in sorted(staging.glob("sinew-*.zip")):
+                # sinew-0.1.0-linux_x64.zip -> sinew-0.1.0-py311-linux_x64.zip
+                name, version, platform = z.name.split("-", 2)
+                target = DIST / f"{name}-{version}-py{python.replace('.', '')}-{platform}"
+                wrapped = staging.parent / target.name
+                wrap_in_folder(z, wrapped, name)
+                check = subprocess.run(
+                    [sys.executable, str(EXT_TOOL), "validate", str(wrapped)], capture_output=True, text=True
+                )
+                if check.returncode != 0:
+                    raise SystemExit(f"validation of {target.name} failed:\n{check.stdout}\n{check.stderr}")
+                wrapped.replace(target)
+                zips.append(target)
+        finally:
+            shutil.rmtree(staging.parent, ignore_errors=True)
+    for old in set(DIST.glob("sinew-*.zip")) - set(zips):  # another version's
+        old.unlink(missing_ok=True)
     if not quiet:
         for z in zips:
             print(f"{z.relative_to(ROOT)}  {z.stat().st_size / 1e6:.1f} MB")

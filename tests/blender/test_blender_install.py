@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import zipfile
 
 import pytest
 from conftest import REPO, built_zip
@@ -120,6 +121,29 @@ def test_the_legacy_add_on_installer_gets_one_line():
     assert error.startswith("Sinew is an extension, installed here as a legacy add-on"), (error, output[-2000:])
     assert "Get Extensions > Install from Disk" in error and len(error.splitlines()) == 1
     assert not result["enabled"]
+
+
+def test_two_builds_at_once_both_finish_with_whole_zips():
+    """Two test runs (or a build beside one) build into the same dist/: neither may delete the
+    other's staging or zips, and dist/ never holds half a zip."""
+    builds = [
+        subprocess.Popen(
+            [sys.executable, str(REPO / "tools" / "build.py"), "--quiet"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for _ in range(2)
+    ]
+    outputs = [b.communicate(timeout=600)[0] for b in builds]
+    assert [b.returncode for b in builds] == [0, 0], outputs
+    zips = sorted((REPO / "dist").glob("sinew-*.zip"))
+    assert len(zips) == 6, zips  # two Pythons, three platforms
+    for z in zips:
+        with zipfile.ZipFile(z) as archive:
+            assert archive.testzip() is None, z
+            assert "sinew/blender_manifest.toml" in archive.namelist(), z
+    assert not [p.name for p in (REPO / "dist").iterdir() if p.name.startswith(".stage")]
 
 
 def test_the_bundled_gmsh_loads_its_library_from_where_blender_put_it(sinew):
