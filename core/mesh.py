@@ -176,6 +176,30 @@ def remove_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.
     return np.asarray(vertices)[used], remap[faces], used
 
 
+def to_local(vertices_mm: np.ndarray, matrix: np.ndarray, mm_per_unit: float) -> np.ndarray:
+    """World millimetres -> an object's own coordinates (``matrix``: object to world, 4 x 4, in
+    scene units of ``mm_per_unit`` mm). The one definition Blender's writer and the stored check use."""
+    m_inv = np.linalg.inv(np.asarray(matrix, dtype=np.float64))
+    world = np.asarray(vertices_mm, dtype=np.float64) / mm_per_unit
+    return world @ m_inv[:3, :3].T + m_inv[:3, 3]
+
+
+def to_world_mm(local: np.ndarray, matrix: np.ndarray, mm_per_unit: float) -> np.ndarray:
+    """An object's own coordinates -> world millimetres (the inverse of :func:`to_local`)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return (np.asarray(local, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]) * mm_per_unit
+
+
+def as_stored(vertices_mm: np.ndarray, matrix: np.ndarray | None = None, mm_per_unit: float = 1.0) -> np.ndarray:
+    """The vertices as a scene gives them back once stored: float32 in the object's own frame
+    (None: the identity, millimetres). A surface free of crossings in float64 can cross once
+    stored (the needle slivers a boolean leaves)."""
+    if matrix is None:
+        return np.asarray(vertices_mm, dtype=np.float64).astype(np.float32).astype(np.float64)
+    local = to_local(vertices_mm, matrix, mm_per_unit).astype(np.float32)
+    return to_world_mm(local, matrix, mm_per_unit)
+
+
 def summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, object]:
     """The ``surface`` record of report.json for one closed surface."""
     topo = topology(faces)

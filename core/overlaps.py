@@ -24,13 +24,10 @@ import numpy as np
 from .errors import SinewError
 from .mesh import as_surface, signed_volume, vertex_normals, winding_numbers
 from .parameters import BY_NAME
-from .self_intersections import (
-    find_self_intersections,
-    remove_self_intersections,
-    subtract_by_region_growing,
-)
+from .self_intersections import clean_as_stored, subtract_by_region_growing
 from .self_intersections.degenerate import _clean_degenerate
 from .self_intersections.records import DEFAULT as SELF_INTERSECTION_DEFAULT
+from .self_intersections.removal import index_in
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -87,6 +84,9 @@ class OverlapObject:
     dropped_pieces: int = 0  # slivers below MIN_PIECE_VOLUME_MM3
     dropped_volume_mm3: float = 0.0
     crossings_cleaned: int = 0  # crossing sliver pairs the boolean left, removed afterwards
+    # the cut surface returned, as stored, is free of crossings (checked around the cut of an
+    # input known to be free of them: ``inputs_clean``)
+    clean_as_stored: bool = False
     error: str = None
 
     def as_dict(self) -> dict[str, object]:
@@ -253,6 +253,8 @@ def remove_overlaps(
     offset: float = OFFSET_MM,
     min_piece_volume: float = MIN_PIECE_VOLUME_MM3,
     run_each: Callable[[Callable, list[dict]], list] | None = None,
+    stored_as: dict[str, tuple[np.ndarray, float]] | None = None,
+    inputs_clean: frozenset[str] = frozenset(),
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], OverlapResult]:
     """Subtract later objects' offsets from earlier ones; returns ``(new_surfaces, OverlapResult)``.
 
@@ -263,6 +265,11 @@ def remove_overlaps(
     (:func:`subtract_later`, on plain data) can run in any order or at once: ``run_each(function,
     jobs) -> results in the jobs' order`` runs them (the Blender stage passes worker processes);
     None runs them here one after another.
+
+    A cut surface comes back as it will be stored (:func:`core.mesh.as_stored`; ``stored_as``:
+    name -> ``(matrix, mm per unit)`` of its object, else float32 millimetres), the crossings that
+    appear only once stored removed. ``inputs_clean``: the objects whose input is known to be free
+    of crossings; their cut is then checked around the cut only (``clean_as_stored``).
     """
     missing = sorted(set(surfaces) - set(roles))
     if missing:
@@ -293,6 +300,8 @@ def remove_overlaps(
                 "later": [(b, *arrays[b]) for b in near],
                 "offset": float(offset),
                 "min_piece_volume": float(min_piece_volume),
+                "stored_as": (stored_as or {}).get(name_a),
+                "input_clean": name_a in inputs_clean,
             }
         )
     if run_each is None:
@@ -338,7 +347,8 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
     """One object's part of :func:`remove_overlaps`, on plain data so that it can run in a worker
     process. ``job``: ``run`` (an id), ``name``, ``role``, ``index`` (in the processing order),
     ``vertices``, ``faces``, ``later`` (``[(name, vertices, faces)]``, originals, in processing
-    order), ``offset``, ``min_piece_volume``. Returns ``(new (vertices, faces) or None if unchanged
+    order), ``offset``, ``min_piece_volume``, ``stored_as``, ``input_clean`` (see
+    :func:`remove_overlaps`). Returns ``(new (vertices, faces) or None if unchanged
     or removed, OverlapObject dict, [OverlapPair dict], pairs skipped by their boxes)``."""
     name_a, offset, run = job["name"], job["offset"], job["run"]
     # this object's original is also a later object of the earlier ones: built once per process
@@ -404,7 +414,7 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
     surface = None if record.status in ("unchanged", "removed") else (a.v, a.f)
     if record.status in ("cut", "pieces"):
         boolean_volume = record.volume_after_mm3
-        surface = _clean_cut(a, job["vertices"], record)
+        surface = _clean_cut(a, job, record)
         _check_volume(record, boolean_volume)
     return surface, record.as_dict(), [p.as_dict() for p in pairs], skipped
 
@@ -426,9 +436,7 @@ def failed_job(job: dict, error: str) -> tuple[None, dict, list[dict], int]:
 
 
 def _made_by_cut(v, original_vertices):
-    rows = np.dtype((np.void, 3 * 8))
-    original = np.ascontiguousarray(original_vertices, dtype=np.float64).view(rows).ravel()
-    return ~np.isin(np.ascontiguousarray(v, dtype=np.float64).view(rows).ravel(), original)
+    return index_in(v, original_vertices) < 0
 
 
 def _canonical(v, f):
@@ -445,61 +453,30 @@ def _canonical(v, f):
     return v[order], f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
 
 
-def _crossings_near_cut(v, f, made):
-    """Whether the surface crosses itself, looked for among the faces that could: the input was
-    free of crossings, so a crossing pair has a face the cut made (``made``: bool per vertex, not
-    in the input), and its other face lies within reach of one of those."""
-    from scipy.spatial import cKDTree
-
-    new = made[f].any(axis=1)
-    if not new.any():
-        return False
-    tri = v[f]
-    centre = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)
-    reach = radius + radius[new].max()
-    # the cut is local: a box around its faces' centres leaves the k-d tree a few faces to query
-    lo, hi = centre[new].min(axis=0), centre[new].max(axis=0)
-    boxed = np.flatnonzero(np.all((centre >= lo - reach[:, None]) & (centre <= hi + reach[:, None]), axis=1))
-    distance, _ = cKDTree(centre[new]).query(centre[boxed], distance_upper_bound=float(reach[boxed].max()) * (1 + 1e-9))
-    near = boxed[distance <= reach[boxed] * (1 + 1e-9)]
-    return bool(len(find_self_intersections(v, f[near])))
-
-
-def _clean_cut(a, original_vertices, record):
+def _clean_cut(a, job, record):
     """Booleans leave needle slivers (edges of 1e-4 mm) along the cut, some crossing each other and
-    more that cross once the coordinates are rounded (Blender stores float32). The degenerate-triangle
-    cleanup of stage 3.5 runs on the vertices the cut made (the others are bit-identical to the
-    input), then self-intersection removal, so the tet mesher gets a clean surface. Returns the
+    more that cross once the coordinates are stored in float32. The degenerate-triangle cleanup of
+    stage 3.5 runs on the vertices the cut made (the others are bit-identical to the input), then
+    the crossings are removed on the coordinates as stored (:func:`clean_as_stored`: the input's
+    faces are not checked against each other), so the tet mesher gets a clean surface. Returns the
     surface, its volume in ``record``."""
     v, f = _canonical(a.v, a.f)
+    stored_as = job.get("stored_as") or (None, 1.0)
     try:
-        made = _made_by_cut(v, original_vertices)
-        v, f, _, used = _clean_degenerate(
+        made = _made_by_cut(v, job["vertices"])
+        v, f, _, _ = _clean_degenerate(
             v,
             f,
             SELF_INTERSECTION_DEFAULT["degenerate_min_edge"],
             SELF_INTERSECTION_DEFAULT["degenerate_min_angle"],
             made,
         )
-        made = made[used]  # the cleanup moves only vertices the cut made, and keeps their order
-        # manifold3d's output is closed and oriented: only crossings need the full removal. The
-        # scene stores float32: slivers that cross only once rounded are removed on the rounded
-        # coordinates (a scan-like tibialis posterior had 3 such pairs after its cut)
-        for _ in range(3):
-            if not _crossings_near_cut(v, f, made):
-                break
-            v, f, cleanup = remove_self_intersections(v, f, min_piece_volume=0.0, keep_cavities=True)
-            record.crossings_cleaned += int(cleanup.pairs_before)
-            made = _made_by_cut(v, original_vertices)
-            rounded = v.astype(np.float32).astype(np.float64)
-            made_rounded = made | (rounded != v).any(axis=1)
-            if not _crossings_near_cut(rounded, f, made_rounded):
-                break
-            v, made = rounded, made_rounded
+        v, f, crossings, clean = clean_as_stored(v, f, job["vertices"], job["faces"], *stored_as)
     except SinewError as err:
         record.error = f"cleanup after the boolean failed: {err.message}"
         return _canonical(a.v, a.f)
+    record.crossings_cleaned += int(crossings)
+    record.clean_as_stored = bool(clean and job.get("input_clean"))
     record.volume_after_mm3 = float(signed_volume(v, f))  # the cleanup moves vertices: measure what is returned
     return v, f
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from ...core.dataset import ATTACHMENT_PREFIX, TENDON_GROUP  # noqa: F401  (the stages import them from here)
 from ...core.errors import SinewError
+from ...core.mesh import to_local, to_world_mm
 from ...core.repair import CUT_PREFIX  # noqa: F401  (caps where the scan's field of view cut a structure)
 
 
@@ -102,9 +103,13 @@ def _read(obj, scene, mesh):
 
 
 def _world_mm(obj, scene, co):
-    m = _matrix(obj)
-    world = co @ m[:3, :3].T + m[:3, 3]
-    return world * mm_per_unit(scene)
+    return to_world_mm(co, _matrix(obj), mm_per_unit(scene))
+
+
+def stored_frame(obj, scene):
+    """``(matrix, mm per unit)`` of ``obj``: what :func:`core.mesh.as_stored` needs to give the
+    coordinates the scene will hand back for a surface written to ``obj``."""
+    return _matrix(obj), mm_per_unit(scene)
 
 
 def read_vertices(obj, scene):
@@ -127,9 +132,7 @@ def write_coordinates(obj, scene, vertices_mm):
 
 
 def _to_local(obj, scene, vertices_mm):
-    m_inv = np.linalg.inv(_matrix(obj))
-    world = np.asarray(vertices_mm, dtype=np.float64) / mm_per_unit(scene)
-    return world @ m_inv[:3, :3].T + m_inv[:3, 3]
+    return to_local(vertices_mm, _matrix(obj), mm_per_unit(scene))
 
 
 def fill_mesh(mesh, vertices_local, faces):

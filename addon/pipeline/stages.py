@@ -46,6 +46,7 @@ from ..adapters.meshdata import (
     new_mesh_object,
     read_mesh,
     set_vertex_group,
+    stored_frame,
     vertex_groups,
     write_coordinates,
     write_mesh,
@@ -362,6 +363,17 @@ def _fingerprint(vertices, faces):
     return digest.hexdigest()
 
 
+def _note_clean(key):
+    if len(_FOUND_CLEAN) > 100000:  # a long session: forget, the check only takes longer
+        _FOUND_CLEAN.clear()
+    _FOUND_CLEAN.add(key)
+
+
+def known_clean(vertices, faces):
+    """Whether this surface (these bits) was found free of self-intersections in this session."""
+    return _fingerprint(vertices, faces) in _FOUND_CLEAN
+
+
 def self_intersection_count(vertices, faces):
     """``len(find_self_intersections(vertices, faces))``; 0 at once for a surface found free of them
     before (in this session)."""
@@ -370,28 +382,37 @@ def self_intersection_count(vertices, faces):
         return 0
     count = len(core_self_intersections.find_self_intersections(vertices, faces))
     if count == 0:
-        if len(_FOUND_CLEAN) > 100000:  # a long session: forget, the check only takes longer
-            _FOUND_CLEAN.clear()
-        _FOUND_CLEAN.add(key)
+        _note_clean(key)
     return count
 
 
-def _topology_writer(obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False):
-    """``stored_clean``: the scene stores float32 in its own units, so slivers a boolean left can
-    cross once stored; then the crossings are removed on the stored coordinates (at most 3 rounds)."""
+def _topology_writer(
+    obj, scene, vertices, faces, hulls_by_key, new_hulls_writer, after=None, stored_clean=False, checked=False
+):
+    """``checked``: the worker found ``(vertices, faces)`` free of crossings as the scene will store
+    them (``core.mesh.as_stored`` with :func:`stored_frame`); once the stored bits are those, the
+    surface is known clean and not checked again. ``stored_clean``: otherwise the stored surface is
+    checked, and crossings that appeared once stored are removed on its coordinates (at most 3
+    rounds; the scene stores float32 in its own units, and slivers a boolean left can cross then)."""
 
     def write():
         if new_hulls_writer:
             new_hulls_writer()
         v = vertices
         write_mesh(obj, scene, v, faces)
-        if stored_clean:
-            for _ in range(3):
-                stored_v, stored_f, _ = read_mesh(obj, scene)
-                if not self_intersection_count(stored_v, stored_f):
-                    break
-                v, f, _ = core_self_intersections.remove_self_intersections(stored_v, stored_f, min_piece_volume=0.0)
-                write_mesh(obj, scene, v, f)
+        if checked or stored_clean:
+            stored_v, stored_f, _ = read_mesh(obj, scene)
+            if checked and np.array_equal(stored_v, vertices) and np.array_equal(stored_f, faces):
+                _note_clean(_fingerprint(stored_v, stored_f))
+            elif stored_clean:
+                for _ in range(3):
+                    if not self_intersection_count(stored_v, stored_f):
+                        break
+                    v, f, _ = core_self_intersections.remove_self_intersections(
+                        stored_v, stored_f, min_piece_volume=0.0
+                    )
+                    write_mesh(obj, scene, v, f)
+                    stored_v, stored_f, _ = read_mesh(obj, scene)
         _rederive_groups(obj, v, hulls_by_key)
         if TENDON_GROUP in hulls_by_key:
             colour_tendon_faces(obj, scene, *read_mesh(obj, scene)[:2])
@@ -572,6 +593,8 @@ def self_intersections_job(obj, scene, params):
             "min_edge": params["degenerate_min_edge"],
             "min_angle_deg": params["degenerate_min_angle"],
             **_repair_options(params),
+            # checked as the scene will store it: the later stages need not check it again
+            "stored_as": stored_frame(obj, scene),
         },
         "limits": core_workers.limits_from_parameters(params),
     }
@@ -621,6 +644,8 @@ def self_intersections_outcome(obj, scene, job, output):
         and np.array_equal(new_f, faces)
         and np.array_equal(new_v, vertices)
     ):
+        if result.clean_as_stored:  # the scene holds these bits
+            _note_clean(_fingerprint(vertices, faces))
         return Outcome(obj, record, None, warnings)
     hulls_by_key, new_hulls = _existing_or_new_hulls(obj, scene, vertices, faces, job["params"])
     hulls_by_key, cut_writer = _with_cuts(obj, scene, hulls_by_key, cuts)
@@ -631,7 +656,8 @@ def self_intersections_outcome(obj, scene, job, output):
         if cut_writer:
             cut_writer()
 
-    return Outcome(obj, record, _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_hulls), warnings)
+    writer = _topology_writer(obj, scene, new_v, new_f, hulls_by_key, write_hulls, checked=result.clean_as_stored)
+    return Outcome(obj, record, writer, warnings)
 
 
 def _lent(processes, call):
@@ -731,6 +757,8 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
             roles,
             offset=params["overlap_offset"],
             run_each=each_in_workers(processes, "overlaps", core_workers.limits_from_parameters(params)),
+            stored_as={name: stored_frame(obj, scene) for name, obj in inputs.items()},
+            inputs_clean=frozenset(name for name, (v, f) in surfaces.items() if known_clean(v, f)),
         )
     except SinewError as err:
         message = str(err.with_context(stage="overlaps"))
@@ -775,7 +803,9 @@ def overlaps(run, objects, scene, params, *, workers=1, processes=None):
             Outcome(
                 obj,
                 record,
-                _topology_writer(obj, scene, new_v, new_f, hulls_by_key, new_hulls, stored_clean=True),
+                _topology_writer(
+                    obj, scene, new_v, new_f, hulls_by_key, new_hulls, stored_clean=True, checked=state.clean_as_stored
+                ),
                 warnings,
             )
         )

@@ -30,17 +30,19 @@ edge length and trying again; everything away from the intersections keeps its e
 
 from ..mesh import winding_numbers
 from .degenerate import clean_degenerate
-from .detection import find_intersections_between, find_self_intersections
+from .detection import crosses_near, find_intersections_between, find_self_intersections
 from .prepare import seed_face
 from .records import DEFAULT, STAGE, DegenerateResult, SelfIntersectionResult
-from .removal import remove_self_intersections, subtract_by_region_growing
+from .removal import clean_as_stored, remove_self_intersections, subtract_by_region_growing
 
 __all__ = [
     "DEFAULT",
     "STAGE",
     "DegenerateResult",
     "SelfIntersectionResult",
+    "clean_as_stored",
     "clean_degenerate",
+    "crosses_near",
     "find_intersections_between",
     "find_self_intersections",
     "remove_self_intersections",

@@ -529,6 +529,27 @@ def find_self_intersections(vertices: np.ndarray, faces: np.ndarray) -> np.ndarr
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
+def crosses_near(vertices: np.ndarray, faces: np.ndarray, suspect: np.ndarray) -> bool:
+    """Whether the surface crosses itself, looked for among the faces that could: ``suspect``
+    (bool per face) marks the faces that may cross; the others are known not to cross each other.
+    A crossing pair then has a suspect face, and its other face lies within reach of one: only the
+    faces in a box around the suspects go to the k-d tree (a boolean's cut is local)."""
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    if not suspect.any():
+        return False
+    tri = v[f]
+    centre = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)
+    reach = radius + radius[suspect].max()
+    lo, hi = centre[suspect].min(axis=0), centre[suspect].max(axis=0)
+    boxed = np.flatnonzero(np.all((centre >= lo - reach[:, None]) & (centre <= hi + reach[:, None]), axis=1))
+    distance, _ = cKDTree(centre[suspect]).query(
+        centre[boxed], distance_upper_bound=float(reach[boxed].max()) * (1 + 1e-9)
+    )
+    near = boxed[distance <= reach[boxed] * (1 + 1e-9)]
+    return bool(len(find_self_intersections(v, f[near])))
+
+
 def find_intersections_between(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray) -> np.ndarray:
     """Intersecting pairs (k, 2) of (face of a, face of b) between two surfaces."""
     va, fa = mesh.as_surface(va, fa, stage=STAGE)

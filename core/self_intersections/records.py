@@ -51,6 +51,10 @@ class SelfIntersectionResult:
     perturbed_vertices: int = 0  # vertices moved ~1e-5 edge lengths to reach general position
     volume_before: float = 0.0
     volume_after: float = 0.0
+    # with ``stored_as``: crossing pairs that appeared once stored (float32), removed; whether the
+    # surface returned, as stored, was checked free of crossings
+    crossings_once_stored: int = 0
+    clean_as_stored: bool = False
     degenerate: DegenerateResult = field(default_factory=DegenerateResult)
     repair: RepairResult = field(default_factory=RepairResult)  # split, holes, pieces
 

@@ -9,7 +9,7 @@ from ..mesh import winding_numbers
 from ..errors import SinewError
 from .arrangement import _Arrangement
 from .degenerate import _clean_degenerate, _edge_lengths, _remove_duplicate_faces, _topology
-from .detection import _self_pairs, find_intersections_between
+from .detection import _self_pairs, crosses_near, find_intersections_between
 from .prepare import _inside_out, _prepare, seed_face
 from .records import DEFAULT, STAGE, _GENERIC, _MAX_ROUNDS, _NotGeneric, _PERTURB, SelfIntersectionResult
 
@@ -152,6 +152,7 @@ def remove_self_intersections(
     cut_min_area: float = DEFAULT["cut_min_area"],
     keep_cavities: bool = False,
     name: str | None = None,
+    stored_as: tuple[np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, SelfIntersectionResult]:
     """Remove inverted folds and merge overlapping lobes: the output bounds the region of positive
     winding number of the input, is closed, 2-manifold, oriented and free of self-intersections;
@@ -165,6 +166,9 @@ def remove_self_intersections(
     than ``min_piece_volume`` mm^3 dropped.  A surface without intersections comes back with its
     vertices unchanged; only repeated faces and opposite face pairs (zero-volume slivers) are
     dropped and shells re-oriented (outward, or inward for cavities) where they were not.
+
+    ``stored_as``: ``(matrix, mm per unit)`` of the object the result will be stored in (see
+    :func:`clean_as_stored`): the vertices come back as stored, checked there (``clean_as_stored``).
     """
     v, f = mesh.as_surface(vertices, faces, name=name, stage=STAGE)
     # repeated faces make non-manifold edges, and face pairs running opposite ways are the
@@ -196,7 +200,88 @@ def remove_self_intersections(
     res.degenerate.duplicate_faces_removed += duplicates
     res.degenerate.opposite_faces_removed += opposite
     res.degenerate.sliver_faces_removed += slivers
+    if stored_as is not None and res.pairs_after == 0:
+        out_v, out_f, res.crossings_once_stored, res.clean_as_stored = clean_as_stored(
+            out_v, out_f, out_v, out_f, *stored_as
+        )
+        res.volume_after = mesh.signed_volume(out_v, out_f)
     return out_v, out_f, res
+
+
+def index_in(points: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """For each point the index of a bit-identical row of ``known``, -1 for none. By a hash of the
+    coordinates' bits, sorted and searched (3x ``np.isin`` on rows), every hit compared in full."""
+    k = np.ascontiguousarray(known, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    q = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    if not len(k) or not len(q):
+        return np.full(len(q), -1, dtype=np.int64)
+    key, query = _row_hash(k), _row_hash(q)
+    order = np.argsort(key, kind="stable")
+    at = order[np.minimum(np.searchsorted(key[order], query), len(k) - 1)]
+    found = (k[at] == q).all(axis=1)
+    # two rows of one key (a collision, ~n^2 / 2^64): those points looked up among all of that key
+    for i in np.flatnonzero(~found & (key[at] == query)):
+        same = np.flatnonzero((key == query[i]) & (k == q[i]).all(axis=1))
+        found[i], at[i] = len(same) > 0, same[0] if len(same) else at[i]
+    return np.where(found, at, -1)
+
+
+def _row_hash(rows):
+    """splitmix64's finaliser over the three words of each row (coordinates like 5.0 have 50 zero
+    bits: a plain product of them collides)."""
+
+    def mix(z):
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+    with np.errstate(over="ignore"):
+        return mix(mix(mix(rows[:, 0]) ^ rows[:, 1]) ^ rows[:, 2])
+
+
+def _known_faces(v, f, known_v, known_f):
+    """Which faces of ``(v, f)`` are faces of ``(known_v, known_f)``: the same three corner
+    positions, bit for bit."""
+    if f is known_f:  # the same faces: a face is known while its corners have not moved
+        return ~(v != known_v).any(axis=1)[f].any(axis=1)
+    corner = index_in(v, known_v)[f]
+    known = (corner >= 0).all(axis=1)
+    known[known] = np.isin(_face_keys(corner[known], len(known_v)), _face_keys(known_f, len(known_v)))
+    return known
+
+
+def _face_keys(faces, n):
+    """One comparable key per face, whatever its corners' order: int64, or rows of a big mesh."""
+    c = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
+    if n < 2**20:
+        return (c[:, 0] * n + c[:, 1]) * n + c[:, 2]
+    c = np.ascontiguousarray(c)
+    return c.view(np.dtype((np.void, 24))).ravel()
+
+
+def clean_as_stored(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    known_vertices: np.ndarray,
+    known_faces: np.ndarray,
+    matrix: np.ndarray | None = None,
+    mm_per_unit: float = 1.0,
+    rounds: int = 3,
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """The surface as the scene will store it (:func:`core.mesh.as_stored`), with the crossings
+    that appear only once stored removed on the stored coordinates. ``(known_vertices,
+    known_faces)``: a surface free of crossings; the faces the two share (bit for bit) are not
+    checked against each other, so the check looks only around what changed. Returns ``(vertices
+    as stored, faces, crossing pairs removed, clean)``; ``clean``: no crossing involves a face that
+    is not a known one (after ``rounds`` removals without that: False)."""
+    v, f, removed = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), 0
+    for _ in range(rounds):
+        stored = mesh.as_stored(v, matrix, mm_per_unit)
+        if not crosses_near(stored, f, ~_known_faces(stored, f, known_vertices, known_faces)):
+            return stored, f, removed, True
+        v, f, res = remove_self_intersections(stored, f, min_piece_volume=0.0, keep_cavities=True)
+        removed += res.pairs_before
+    return mesh.as_stored(v, matrix, mm_per_unit), f, removed, False
 
 
 def _remove_zero_area_components(v, f):

@@ -49,6 +49,32 @@ def test_every_object_finishes_with_a_valid_tet_mesh(lower_leg_run):
     assert not list(out.rglob("*.tmp*"))
 
 
+def test_each_surface_is_checked_free_of_crossings_once_where_it_is_made(lower_leg_run):
+    """The self-intersection and overlap stages check their result as the scene stores it (float32),
+    in their workers; the later stages then look that up instead of checking again. What they
+    found is what an independent check of the written surfaces finds (PyMeshLab)."""
+    pymeshlab = pytest.importorskip("pymeshlab", reason="PyMeshLab not installed")
+    import bpy
+
+    out, report, _ = lower_leg_run
+    pipeline_stages = import_module(MODULE + ".addon.pipeline.stages")
+    read_mesh = import_module(MODULE + ".addon.adapters.meshdata").read_mesh
+    surfaces = [o for o in bpy.context.scene.objects if o.sinew.kind == "surface" and o.name in report["objects"]]
+    assert len(surfaces) == len(report["objects"])
+    for obj in surfaces:  # the tet stage and the outputs' recheck find each as it is in the scene
+        assert pipeline_stages.known_clean(*read_mesh(obj, bpy.context.scene)[:2]), obj.name
+    for name, entry in report["objects"].items():
+        stages = entry["stages"]
+        assert stages["self_intersections"]["clean_as_stored"], name
+        if stages["overlaps"]["status"] in ("cut", "pieces"):
+            assert stages["overlaps"]["clean_as_stored"], name
+        v, f = read_surface(out / "surfaces" / f"{name}.ply")
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(v, f.astype(np.int32)))
+        ms.compute_selection_by_self_intersections_per_face()
+        assert ms.current_mesh().selected_face_number() == 0, name
+
+
 def test_generated_tendons_reach_the_foot_and_are_in_the_export(lower_leg_run):
     out, report, _ = lower_leg_run
     calcaneus, _ = read_surface(out / "surfaces" / "calcaneus_l.ply")

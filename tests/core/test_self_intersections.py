@@ -408,3 +408,98 @@ def test_clean_degenerate_after_a_boolean_leaves_nothing_a_second_pass_would_col
     assert_closed_manifold(out_v, out_f)
     _, _, again = clean_degenerate(out_v, out_f, min_edge=0.5, region=made_by_cut(out_v))
     assert again.edges_collapsed == 0 and again.short_edges_left == res.short_edges_left
+
+
+# ---------------------------------------------------------------------------------------------
+# as the scene stores it (float32)
+
+FAR_MM = 10000.0  # float32 steps there are ~1e-3 mm, a scan placed 10 m from the origin
+
+
+def touching_once_stored():
+    """A box and a tetrahedron whose tip stops 1e-4 mm above the box's (tilted) top: clean in
+    float64, crossing once the coordinates are float32."""
+    rng = np.random.default_rng(0)
+    b = trimesh.creation.box(bounds=[[0, 0, -10], [10, 10, 0]])
+    va, fa = np.asarray(b.vertices, float), np.asarray(b.faces, np.int64)
+    top = va[:, 2] == 0
+    va[top, 2] += rng.uniform(0, 1e-3, top.sum())
+    tip = np.array([rng.uniform(2, 8), rng.uniform(2, 8), 0.0])
+    tv = np.array([tip, tip + [-2, -2, 5], tip + [3, -1, 5], tip + [-1, 3, 5]])
+    tf = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 3], [1, 2, 3]])
+    v, f = np.vstack([va, tv]) + FAR_MM, np.vstack([fa, tf + len(va)])
+    lo, hi = 0.0, 2e-3
+    for _ in range(40):  # the lowest tip height without a crossing, then a little above it
+        v[len(va), 2] = FAR_MM + (lo + hi) / 2
+        lo, hi = ((lo + hi) / 2, hi) if len(find_self_intersections(v, f)) else (lo, (lo + hi) / 2)
+    v[len(va), 2] = FAR_MM + hi + rng.uniform(0, 3e-4)
+    return v, f
+
+
+def box_surface(size):
+    b = trimesh.creation.box(extents=[size] * 3)
+    return np.asarray(b.vertices, float), np.asarray(b.faces, np.int64)
+
+
+def test_crossings_that_appear_once_stored_are_removed_on_the_stored_coordinates():
+    v, f = touching_once_stored()
+    assert pymeshlab_faces(v, f) == 0 and len(find_self_intersections(v, f)) == 0
+    assert pymeshlab_faces(mesh.as_stored(v), f) > 0  # the case: crossing once stored
+    out_v, out_f, result = remove_self_intersections(v, f, stored_as=(np.eye(4), 1.0))
+    assert result.crossings_once_stored > 0 and result.clean_as_stored
+    assert np.array_equal(mesh.as_stored(out_v), out_v)  # returned as stored: storing changes nothing
+    assert crossing_count(out_v, out_f) == 0 and len(find_self_intersections(out_v, out_f)) == 0
+    # Not asked of it: PyMeshLab also flags the faces where the shells now touch. The tip poked
+    # through by less than a float32 step, so the three points where it is cut off are one point
+    # once stored, and the faces between them have no area (touching, not crossing).
+    # storing moves the vertices by up to a float32 step (1e-3 mm here, over the box's 100 mm^2 top)
+    assert mesh.signed_volume(out_v, out_f) == pytest.approx(mesh.signed_volume(v, f), abs=0.1)
+    # stored in a metre scene, the object turned and moved
+    turn = trimesh.transformations.rotation_matrix(0.3, [1, 2, 3])
+    turn[:3, 3] = [0.5, -2.0, 1.0]
+    out_v, out_f, result = remove_self_intersections(v, f, stored_as=(turn, 1000.0))
+    assert np.array_equal(mesh.as_stored(out_v, turn, 1000.0), out_v) and result.clean_as_stored
+    assert crossing_count(out_v, out_f) == 0
+
+
+def test_a_clean_surface_as_stored_comes_back_unchanged_and_clean():
+    v, f = box_surface(10.0)
+    v = mesh.as_stored(v + FAR_MM)
+    out_v, out_f, result = remove_self_intersections(v, f, stored_as=(np.eye(4), 1.0))
+    assert np.array_equal(out_v, v) and np.array_equal(out_f, f) and result.clean_as_stored
+    assert result.crossings_once_stored == 0
+
+
+def test_only_faces_of_the_known_surface_are_left_out_of_the_stored_check():
+    from core.self_intersections.removal import _known_faces
+
+    v, f = box_surface(10.0)
+    # renumbered vertices, each face starting at another corner: the same faces
+    order = np.random.default_rng(2).permutation(len(v))
+    rank = np.argsort(order)
+    assert _known_faces(v[order], np.roll(rank[f], 1, axis=1), v, f).all()
+    # the diagonal between two triangles of one side turned: their corners are known, they are not
+    pairs = [(i, j) for i in range(len(f)) for j in range(i + 1, len(f)) if len(np.intersect1d(f[i], f[j])) == 2]
+    i, j = next((i, j) for i, j in pairs if np.allclose(mesh.face_normals(v, f[[i]]), mesh.face_normals(v, f[[j]])))
+    shared = [c for c in f[i] if c in f[j]]
+    ri, rj = (np.setdiff1d(f[i], shared)[0], np.setdiff1d(f[j], shared)[0])
+    turned = f.copy()
+    turned[i], turned[j] = [ri, rj, shared[0]], [rj, ri, shared[1]]
+    known = _known_faces(v, turned, v, f)
+    assert not known[[i, j]].any() and known.sum() == len(f) - 2
+
+
+def test_points_are_found_by_their_bits_even_when_their_hashes_collide(monkeypatch):
+    from core.self_intersections import removal
+
+    rng = np.random.default_rng(1)
+    known = rng.integers(-3, 3, (500, 3)).astype(float) * 0.5  # many repeated coordinates
+    points = np.vstack([known[::3], rng.random((50, 3)), [[-0.0, 0.0, 0.5]]])  # -0.0: other bits
+    bits = lambda a: a.view(np.uint64)  # noqa: E731
+    expected = np.array([(bits(p) == bits(known)).all(axis=1).any() for p in points])
+    assert not expected[-1] and expected[:167].all()
+    for hashing in (removal._row_hash, lambda rows: rows[:, 0] * np.uint64(0)):  # real, all colliding
+        monkeypatch.setattr(removal, "_row_hash", hashing)
+        found = removal.index_in(points, known)
+        assert np.array_equal(found >= 0, expected)
+        assert (bits(known[found[found >= 0]]) == bits(points[found >= 0])).all()
