@@ -362,22 +362,25 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
             break
         b = _later_solid(run, (name_b, None), lambda: _Solid(v_b, f_b))
         b_offset = _later_solid(run, (name_b, offset), lambda: _Solid.raw_offset_of(b, offset))
-        # a cut by b's offset keeps nothing of b when b lies within its offset (as it does but where
-        # the raw offset folds): then no boolean per pair is needed for the volume after
-        within = _later_solid(run, (name_b, offset, "within"), lambda: _within(b, b_offset))
         if not _boxes_touch(a.box, b_offset.box):
             skipped += 1
             continue
-        before = _intersection_volume(original_a, b.solid)
+        # a cut by b's offset keeps nothing of b when b lies within its offset (as it does but where
+        # the raw offset folds): then no boolean per pair is needed for the volume after
+        within = _later_solid(run, (name_b, offset, "within"), lambda: _within(b, b_offset))
         if a.solid is not None and b_offset.solid is not None:
             cut = a.solid - b_offset.solid
             removed = a.solid.volume() - cut.volume()
-            if cut.num_tri() != a.solid.num_tri() or removed > VOLUME_TOLERANCE_MM3:
+            untouched = cut.num_tri() == a.solid.num_tri() and removed <= VOLUME_TOLERANCE_MM3
+            # a still whole and missed by b's offset, which holds b: it misses b too, no boolean needed
+            before = 0.0 if untouched and within and not changed else _intersection_volume(original_a, b.solid)
+            if not untouched:
                 a.set_solid(cut)
                 changed = True
             after = 0.0 if within else _intersection_volume(a.solid, b.solid)
             pairs.append(OverlapPair(name_a, name_b, before, after, max(float(removed), 0.0), "manifold3d"))
             continue
+        before = _intersection_volume(original_a, b.solid)
         rejected = (
             f"manifold3d rejects {name_a} ({a.rejected})"
             if a.solid is None
