@@ -200,6 +200,37 @@ def as_stored(vertices_mm: np.ndarray, matrix: np.ndarray | None = None, mm_per_
     return to_world_mm(local, matrix, mm_per_unit)
 
 
+def index_in(points: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """For each point the index of a bit-identical row of ``known``, -1 for none. By a hash of the
+    coordinates' bits, sorted and searched (3x ``np.isin`` on rows), every hit compared in full."""
+    k = np.ascontiguousarray(known, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    q = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    if not len(k) or not len(q):
+        return np.full(len(q), -1, dtype=np.int64)
+    key, query = _row_hash(k), _row_hash(q)
+    order = np.argsort(key, kind="stable")
+    at = order[np.minimum(np.searchsorted(key[order], query), len(k) - 1)]
+    found = (k[at] == q).all(axis=1)
+    # two rows of one key (a collision, ~n^2 / 2^64): those points looked up among all of that key
+    for i in np.flatnonzero(~found & (key[at] == query)):
+        same = np.flatnonzero((key == query[i]) & (k == q[i]).all(axis=1))
+        found[i], at[i] = len(same) > 0, same[0] if len(same) else at[i]
+    return np.where(found, at, -1)
+
+
+def _row_hash(rows):
+    """splitmix64's finaliser over the three words of each row (coordinates like 5.0 have 50 zero
+    bits: a plain product of them collides)."""
+
+    def mix(z):
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+    with np.errstate(over="ignore"):
+        return mix(mix(mix(rows[:, 0]) ^ rows[:, 1]) ^ rows[:, 2])
+
+
 def summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, object]:
     """The ``surface`` record of report.json for one closed surface."""
     topo = topology(faces)

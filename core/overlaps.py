@@ -22,12 +22,10 @@ import manifold3d as m3
 import numpy as np
 
 from .errors import SinewError
-from .mesh import as_surface, signed_volume, vertex_normals, winding_numbers
+from .mesh import as_surface, index_in, signed_volume, vertex_normals, winding_numbers
 from .parameters import BY_NAME
-from .self_intersections import clean_as_stored, subtract_by_region_growing
-from .self_intersections.degenerate import _clean_degenerate
+from .self_intersections import clean_as_stored, clean_degenerate, subtract_by_region_growing
 from .self_intersections.records import DEFAULT as SELF_INTERSECTION_DEFAULT
-from .self_intersections.removal import index_in
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -438,10 +436,6 @@ def failed_job(job: dict, error: str) -> tuple[None, dict, list[dict], int]:
     return None, record.as_dict(), [], 0
 
 
-def _made_by_cut(v, original_vertices):
-    return index_in(v, original_vertices) < 0
-
-
 def _canonical(v, f):
     """The boolean's surface numbered by its geometry: vertices in coordinate order, each face from
     its lowest vertex (the same orientation), faces in order. manifold3d's numbering of a result
@@ -466,13 +460,13 @@ def _clean_cut(a, job, record):
     v, f = _canonical(a.v, a.f)
     stored_as = job.get("stored_as") or (None, 1.0)
     try:
-        made = _made_by_cut(v, job["vertices"])
-        v, f, _, _ = _clean_degenerate(
+        made = index_in(v, job["vertices"]) < 0  # the others are the input's, bit for bit
+        v, f, _ = clean_degenerate(
             v,
             f,
             SELF_INTERSECTION_DEFAULT["degenerate_min_edge"],
             SELF_INTERSECTION_DEFAULT["degenerate_min_angle"],
-            made,
+            region=made,
         )
         v, f, crossings, clean = clean_as_stored(v, f, job["vertices"], job["faces"], *stored_as)
     except SinewError as err:

@@ -208,43 +208,12 @@ def remove_self_intersections(
     return out_v, out_f, res
 
 
-def index_in(points: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """For each point the index of a bit-identical row of ``known``, -1 for none. By a hash of the
-    coordinates' bits, sorted and searched (3x ``np.isin`` on rows), every hit compared in full."""
-    k = np.ascontiguousarray(known, dtype=np.float64).view(np.uint64).reshape(-1, 3)
-    q = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
-    if not len(k) or not len(q):
-        return np.full(len(q), -1, dtype=np.int64)
-    key, query = _row_hash(k), _row_hash(q)
-    order = np.argsort(key, kind="stable")
-    at = order[np.minimum(np.searchsorted(key[order], query), len(k) - 1)]
-    found = (k[at] == q).all(axis=1)
-    # two rows of one key (a collision, ~n^2 / 2^64): those points looked up among all of that key
-    for i in np.flatnonzero(~found & (key[at] == query)):
-        same = np.flatnonzero((key == query[i]) & (k == q[i]).all(axis=1))
-        found[i], at[i] = len(same) > 0, same[0] if len(same) else at[i]
-    return np.where(found, at, -1)
-
-
-def _row_hash(rows):
-    """splitmix64's finaliser over the three words of each row (coordinates like 5.0 have 50 zero
-    bits: a plain product of them collides)."""
-
-    def mix(z):
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return z ^ (z >> np.uint64(31))
-
-    with np.errstate(over="ignore"):
-        return mix(mix(mix(rows[:, 0]) ^ rows[:, 1]) ^ rows[:, 2])
-
-
 def _known_faces(v, f, known_v, known_f):
     """Which faces of ``(v, f)`` are faces of ``(known_v, known_f)``: the same three corner
     positions, bit for bit."""
     if f is known_f:  # the same faces: a face is known while its corners have not moved
         return ~(v != known_v).any(axis=1)[f].any(axis=1)
-    corner = index_in(v, known_v)[f]
+    corner = mesh.index_in(v, known_v)[f]
     known = (corner >= 0).all(axis=1)
     known[known] = np.isin(_face_keys(corner[known], len(known_v)), _face_keys(known_f, len(known_v)))
     return known

@@ -490,16 +490,14 @@ def test_only_faces_of_the_known_surface_are_left_out_of_the_stored_check():
 
 
 def test_points_are_found_by_their_bits_even_when_their_hashes_collide(monkeypatch):
-    from core.self_intersections import removal
-
     rng = np.random.default_rng(1)
     known = rng.integers(-3, 3, (500, 3)).astype(float) * 0.5  # many repeated coordinates
     points = np.vstack([known[::3], rng.random((50, 3)), [[-0.0, 0.0, 0.5]]])  # -0.0: other bits
     bits = lambda a: a.view(np.uint64)  # noqa: E731
     expected = np.array([(bits(p) == bits(known)).all(axis=1).any() for p in points])
     assert not expected[-1] and expected[:167].all()
-    for hashing in (removal._row_hash, lambda rows: rows[:, 0] * np.uint64(0)):  # real, all colliding
-        monkeypatch.setattr(removal, "_row_hash", hashing)
-        found = removal.index_in(points, known)
+    for hashing in (mesh._row_hash, lambda rows: rows[:, 0] * np.uint64(0)):  # real, all colliding
+        monkeypatch.setattr(mesh, "_row_hash", hashing)
+        found = mesh.index_in(points, known)
         assert np.array_equal(found >= 0, expected)
         assert (bits(known[found[found >= 0]]) == bits(points[found >= 0])).all()
