@@ -202,7 +202,8 @@ def as_stored(vertices_mm: np.ndarray, matrix: np.ndarray | None = None, mm_per_
 
 def index_in(points: np.ndarray, known: np.ndarray) -> np.ndarray:
     """For each point the index of a bit-identical row of ``known``, -1 for none. By a hash of the
-    coordinates' bits, sorted and searched (3x ``np.isin`` on rows), every hit compared in full."""
+    coordinates' bits, sorted and searched (a third of ``np.isin`` on rows' time), every hit
+    compared in full."""
     k = np.ascontiguousarray(known, dtype=np.float64).view(np.uint64).reshape(-1, 3)
     q = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
     if not len(k) or not len(q):
