@@ -16,13 +16,20 @@ def _topology(f):
     return topo.closed, topo.oriented, topo.components
 
 
+def _face_keys(faces, n):
+    """One comparable key per face whatever its corners' order (``n``: above every vertex index):
+    int64, or for a big mesh the rows of its sorted corners."""
+    key = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
+    if n < 2**20:
+        return (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
+    return np.ascontiguousarray(key).view(np.dtype((np.void, 24))).ravel()
+
+
 def _remove_duplicate_faces(f):
     """Drop repeated faces (keep one) and pairs of opposite faces (both: they bound no volume)."""
     key = np.sort(f, axis=1)
-    n = int(f.max()) + 1
-    flat = (key[:, 0] * n + key[:, 1]) * n + key[:, 2] if n < 2**20 else key
     _, first, inverse, counts = np.unique(
-        flat, axis=0 if flat.ndim == 2 else None, return_index=True, return_inverse=True, return_counts=True
+        _face_keys(key, int(f.max()) + 1), return_index=True, return_inverse=True, return_counts=True
     )
     inverse = inverse.reshape(-1)
     if counts.max(initial=1) == 1:

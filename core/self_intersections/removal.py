@@ -8,7 +8,7 @@ from .. import mesh
 from ..mesh import winding_numbers
 from ..errors import SinewError
 from .arrangement import _Arrangement
-from .degenerate import _clean_degenerate, _edge_lengths, _remove_duplicate_faces, _topology
+from .degenerate import _clean_degenerate, _edge_lengths, _face_keys, _remove_duplicate_faces, _topology
 from .detection import _self_pairs, crosses_near, find_intersections_between
 from .prepare import _inside_out, _prepare, seed_face
 from .records import DEFAULT, STAGE, _GENERIC, _MAX_ROUNDS, _NotGeneric, _PERTURB, SelfIntersectionResult
@@ -217,15 +217,6 @@ def _known_faces(v, f, known_v, known_f):
     known = (corner >= 0).all(axis=1)
     known[known] = np.isin(_face_keys(corner[known], len(known_v)), _face_keys(known_f, len(known_v)))
     return known
-
-
-def _face_keys(faces, n):
-    """One comparable key per face, whatever its corners' order: int64, or rows of a big mesh."""
-    c = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
-    if n < 2**20:
-        return (c[:, 0] * n + c[:, 1]) * n + c[:, 2]
-    c = np.ascontiguousarray(c)
-    return c.view(np.dtype((np.void, 24))).ravel()
 
 
 def clean_as_stored(
