@@ -4,6 +4,9 @@ whole left leg, 63 objects).
 The bare run does only what any overlap removal must: build each solid, offset it, and subtract
 the offsets of later objects whose boxes touch. Sinew's stage adds the per-pair before/after
 intersection volumes, the unchanged-object detection and the piece split; the ratio is that cost.
+A second bare run subtracts all of an object's later offsets in one ``batch_boolean`` (one
+boolean per object instead of one per pair); both bare runs report CPU seconds too, since on two
+cores manifold3d's own threads already use both.
 
     python bench/bench_overlaps.py [--quick] [--leg]
 
@@ -14,6 +17,7 @@ worker processes (``run_each``); the bare loop uses manifold3d's own threads on 
 
 import queue
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -52,6 +56,31 @@ def bare(surfaces, order):
                 done += 1
         cut.to_mesh64()  # force the lazy booleans, as a caller needing arrays would
     return done
+
+
+def bare_batched(surfaces, order):
+    """The same subtractions, all of an object's in one ``batch_boolean`` (its original's box
+    against the later offsets': the cut's box is known only after the boolean)."""
+    solids = {n: solid(*surfaces[n]) for n in order}
+    offsets = {n: solid(raw_offset(*surfaces[n], OFFSET_MM), surfaces[n][1]) for n in order}
+    boxes = {n: np.array(offsets[n].bounding_box()).reshape(2, 3) for n in order}
+    done = 0
+    for i, a in enumerate(order):
+        box_a = np.array(solids[a].bounding_box()).reshape(2, 3)
+        near = [
+            offsets[b] for b in order[i + 1 :] if np.all(box_a[0] <= boxes[b][1]) and np.all(boxes[b][0] <= box_a[1])
+        ]
+        done += len(near)
+        cut = m3.Manifold.batch_boolean([solids[a], *near], m3.OpType.Subtract) if near else solids[a]
+        cut.to_mesh64()
+    return done
+
+
+def timed(fn):
+    """``(wall s, CPU s of this process, result)``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - wall, time.process_time() - cpu, out
 
 
 def in_workers(processes):
@@ -99,7 +128,7 @@ def main():
     roles = {o.name: o.role for o in objects}
     triangles = sum(len(f) for _, f in surfaces.values())
 
-    t_stage, (_, res) = best_of(lambda: remove_overlaps(surfaces, roles))
+    t_stage, cpu_stage, (_, res) = timed(lambda: remove_overlaps(surfaces, roles))
     processes = [Worker() for _ in range(2)]
     try:
         for process in processes:  # started before the clock: the batch's workers outlive a stage
@@ -108,14 +137,16 @@ def main():
     finally:
         for process in processes:
             process.close()
-    t_bare, done = best_of(lambda: bare(surfaces, res.order))
+    t_bare, cpu_bare, done = timed(lambda: bare(surfaces, res.order))
+    t_batched, cpu_batched, done_batched = timed(lambda: bare_batched(surfaces, res.order))
 
     print_table(
-        ["run", "time s", "subtractions", "skipped (bbox)"],
+        ["run", "time s", "CPU s", "subtractions", "skipped (bbox)"],
         [
-            ["sinew remove_overlaps", t_stage, res.subtractions, res.pairs_skipped_bbox],
-            ["sinew, 2 worker processes", t_workers, res.subtractions, res.pairs_skipped_bbox],
-            ["bare manifold3d a - off(b)", t_bare, done, ""],
+            ["sinew remove_overlaps", t_stage, cpu_stage, res.subtractions, res.pairs_skipped_bbox],
+            ["sinew, 2 worker processes", t_workers, "", res.subtractions, res.pairs_skipped_bbox],
+            ["bare manifold3d a - off(b)", t_bare, cpu_bare, done, ""],
+            ["bare, one batch_boolean per object", t_batched, cpu_batched, done_batched, ""],
         ],
         title=f"{scene.stem}{' (--quick pair)' if args.quick else ''}: {len(surfaces)} objects, "
         f"{triangles} triangles, offset {OFFSET_MM} mm",
@@ -124,6 +155,7 @@ def main():
         f"bare/sinew: {ratio(t_bare, t_stage)} in one process, {ratio(t_bare, t_workers)} in 2 workers (< 1 is "
         "Sinew's overhead: per-pair before/after volumes, change detection, pieces, sliver cleanup; noisy machine)"
     )
+    print(f"bare/batched: {ratio(t_bare, t_batched)} (< 1: one boolean per object is slower than one per pair)")
     top = sorted(res.pairs, key=lambda p: -p.removed_mm3)[:5]
     print_table(
         ["a", "b", "before mm3", "after mm3", "removed mm3"],
