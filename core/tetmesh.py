@@ -87,6 +87,7 @@ Time (issue 19, the whole left leg's 63 surfaces as the overlap stage leaves the
 computed once, see :class:`_Surface`) and self-intersection checks of the remeshes.
 """
 
+import contextlib
 import importlib.util
 import os
 import re
@@ -932,10 +933,15 @@ def _mesh_tetwild(vertices, faces, sizing, options, name):
     params.update(options)
     tolerance = params.pop("presimplify")
     v, f = simplify_surface(vertices, faces, tolerance) if tolerance > 0 else (vertices, faces)
-    try:
-        nodes, tets = pytetwild.tetrahedralize(v, f.astype(np.int32), quiet=True, **params)
-    except (RuntimeError, ValueError, TypeError) as err:
-        raise SinewError(f"fTetWild failed: {err}", obj=name, stage=STAGE)
+    # fTetWild writes its tracked surface (``__tracked_surface.stl``, a few MB) into the working
+    # directory and pytetwild has no option for the path: the call runs in a folder of its own,
+    # removed after it, so nothing lands where the user started Sinew (outside ``--out``). The
+    # pipeline meshes in worker processes, where changing the directory touches no other thread.
+    with tempfile.TemporaryDirectory(prefix="sinew_tetwild_") as scratch, contextlib.chdir(scratch):
+        try:
+            nodes, tets = pytetwild.tetrahedralize(v, f.astype(np.int32), quiet=True, **params)
+        except (RuntimeError, ValueError, TypeError) as err:
+            raise SinewError(f"fTetWild failed: {err}", obj=name, stage=STAGE)
     return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64), len(f)
 
 

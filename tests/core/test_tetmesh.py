@@ -528,11 +528,14 @@ def test_bad_arguments_raise_sinew_error():
 # --- fTetWild -------------------------------------------------------------------------------------
 
 
-def test_tetwild_on_a_sphere_with_a_hole():
+def test_tetwild_on_a_sphere_with_a_hole(tmp_path, monkeypatch):
     v, f = sphere(15.0, n=400)
     holed = f[4:]
     assert "boundary edges" in surface_problem(v, holed)
+    monkeypatch.chdir(tmp_path)
     nodes, tets, result = tetrahedralize(v, holed, sizing=MUSCLE_SIZING)
+    # fTetWild's own __tracked_surface.stl does not land in the working directory, which stays
+    assert Path.cwd() == tmp_path and list(tmp_path.iterdir()) == []
     assert result.backend == "tetwild" and "boundary edges" in result.reason
     assert result.reoriented > 0  # fTetWild delivers negative tets: the fix is exercised
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.05)
@@ -551,13 +554,15 @@ def test_tetwild_on_self_intersecting_spheres_meshes_their_union():
     assert_clean_mesh(nodes, tets, result, union, rel=0.05)
 
 
-def test_a_gmsh_crash_is_followed_by_tetwild_with_auto_and_named_otherwise(monkeypatch):
+def test_a_gmsh_crash_is_followed_by_tetwild_with_auto_and_named_otherwise(monkeypatch, tmp_path):
     # a real SIGSEGV inside the worker's gmsh call (core.workers.FAULT_VARIABLE), as gmsh 4.15's
     # HXT gives on some scan-like cartilage
     monkeypatch.setenv(FAULT_VARIABLE, "gmsh")
+    monkeypatch.chdir(tmp_path)  # the workers start here, as in the folder a user runs Sinew from
     v, f = sphere(12.0, n=300)
     nodes, tets, result = tetrahedralize_in_subprocess(v, f, sizing=FINE, timeout=300, name="cartilage")
     assert result.backend == "tetwild" and "crashed (SIGSEGV)" in result.reason
+    assert list(tmp_path.iterdir()) == []  # neither fTetWild's tracked surface nor a crash's leftovers
     assert_clean_mesh(nodes, tets, result, signed_volume(v, f), rel=0.15)
     with pytest.raises(WorkerCrash, match=r"cartilage.*crashed \(SIGSEGV: .*\(backend gmsh\)"):
         tetrahedralize_in_subprocess(v, f, sizing=FINE, backend="gmsh", timeout=300, name="cartilage")
