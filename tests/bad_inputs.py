@@ -441,7 +441,7 @@ def write_surface(path, vertices, faces):
     """PLY (through core's writer, any vertex count incl. NaN) or OBJ (polygons of any size)."""
     path = Path(path)
     if path.suffix == ".obj":
-        lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
+        lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=np.float64).tolist()]
         lines += ["f " + " ".join(str(i + 1) for i in poly) for poly in faces]
         path.write_text("\n".join(lines) + "\n")
         return
