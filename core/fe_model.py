@@ -563,21 +563,67 @@ def held_only_below(model: FEModel, up: np.ndarray) -> list[str]:
     return warnings
 
 
-def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
+def _grown(model: FEModel, params: dict) -> dict:
+    """Generated tendons' attachments grown over their ends (``Part.node_sets``, in place): what
+    the fibres and the interfaces both read. Returns grow_tendon_attachments' record."""
+    from .interfaces import grow_tendon_attachments
+
+    return grow_tendon_attachments(
+        model.parts, superior_of(model), max(params["interface_distance"], 1.0), params["tendon_bind_length"]
+    )
+
+
+def model_fibres(model: FEModel, params: dict) -> dict:
+    """Every muscle's fibres: ``{part: (fibres (k, 3), FibreResult)}``, or the reason it has none
+    (a str). One of :func:`configure`'s two costly halves, for a process of its own (its copy of
+    the model not yet configured)."""
+    _grown(model, params)
+    return _fibres(model, params)
+
+
+def model_interfaces(model: FEModel, params: dict) -> list:
+    """The interfaces between the model's parts (core.interfaces.find_interfaces): the other of
+    :func:`configure`'s two costly halves, as :func:`model_fibres`."""
+    from .interfaces import find_interfaces
+
+    _grown(model, params)
+    return find_interfaces(model.parts, params)
+
+
+def _fibres(model, params):
+    """:func:`model_fibres` on a model whose attachments are grown."""
+    from .fibres import muscle_fibres
+
+    up = superior_of(model)
+    out = {}
+    for p in model.parts:
+        if p.role != "muscle":
+            continue
+        try:
+            fibres, _, result = muscle_fibres(
+                p.nodes, p.tets, p.node_sets, up, smoothing=params["fibre_smoothing"], name=p.name
+            )
+        except SinewError as err:
+            out[p.name] = err.message
+            continue
+        out[p.name] = (fibres, result)
+    return out
+
+
+def configure(
+    model: FEModel, params: dict, *, fibres: dict | None = None, interfaces: list | None = None
+) -> tuple[dict, list[str]]:
     """Set up ``model`` (in place) from the parameter table (core.parameters, stage ``export``):
     generated tendons' attachments grown over their ends, fibres of every muscle, interfaces between
     neighbours, the muscle material and the bone step. Returns ``(record, warnings)``: the
-    report's ``attachments`` (nodes per attachment), ``fibres`` and ``interfaces`` entries."""
-    from .fibres import muscle_fibres
-    from .interfaces import find_interfaces, grow_tendon_attachments
-
+    report's ``attachments`` (nodes per attachment), ``fibres`` and ``interfaces`` entries.
+    ``fibres``, ``interfaces``: what :func:`model_fibres` and :func:`model_interfaces` returned for
+    this model (run elsewhere, side by side), instead of computing them here."""
     if params["muscle_material"] not in MUSCLE_MATERIALS:
         raise SinewError(f"unknown muscle material {params['muscle_material']!r}", obj=model.name, stage=STAGE)
     warnings = []
     up = superior_of(model)
-    grown = grow_tendon_attachments(
-        model.parts, up, max(params["interface_distance"], 1.0), params["tendon_bind_length"]
-    )
+    grown = _grown(model, params)
     attachments = {}
     for p in model.parts:
         for bone, idx in p.attachments.items():
@@ -588,19 +634,20 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
                     f"{p.name}: its attachment to {bone} binds only {len(idx)} tet nodes (fewer than "
                     f"attachment_min_nodes = {params['attachment_min_nodes']}): a weak hold"
                 )
+    if fibres is None:
+        fibres = _fibres(model, params)
     for p in model.parts:
-        if p.role != "muscle":
+        if p.name not in fibres:
             continue
-        try:
-            fibres, _, result = muscle_fibres(
-                p.nodes, p.tets, p.node_sets, up, smoothing=params["fibre_smoothing"], name=p.name
-            )
-        except SinewError as err:
-            warnings.append(f"{p.name}: no fibres: {err.message}")
+        if isinstance(fibres[p.name], str):
+            warnings.append(f"{p.name}: no fibres: {fibres[p.name]}")
             continue
-        p.fibres = fibres
-        model.fibre_results[p.name] = result
-    model.interfaces = find_interfaces(model.parts, params)
+        p.fibres, model.fibre_results[p.name] = fibres[p.name]
+    if interfaces is None:
+        from .interfaces import find_interfaces
+
+        interfaces = find_interfaces(model.parts, params)
+    model.interfaces = interfaces
     warnings.extend(held_only_below(model, up))
     model.muscle_material = params["muscle_material"]
     model.fibre_modulus = float(params["muscle_fibre_modulus"])
@@ -620,13 +667,6 @@ def configure(model: FEModel, params: dict) -> tuple[dict, list[str]]:
     }
     model.setup, model.setup_warnings = record, warnings
     return record, warnings
-
-
-def configured(model: FEModel, params: dict) -> FEModel:
-    """``model`` set up by :func:`configure` and returned: for a worker process, whose changes
-    to ``model`` would not reach the caller otherwise."""
-    configure(model, params)
-    return model
 
 
 def attachment_binding(asm: Assembly) -> tuple[np.ndarray, int]:

@@ -23,7 +23,7 @@ from ...core import workers as core_workers
 from ...core.dataset import load_manifest, output_names
 from ...core.errors import EXIT_OBJECTS_FAILED, EXIT_OK, SinewError, one_line
 from ...core.export_files import WRITERS, write_files
-from ...core.fe_model import configured
+from ...core.fe_model import configure, model_fibres, model_interfaces
 from ...core.labelmap import load_labelmap_dataset, table_path_beside, write_manifest
 from ...core.mesh import summary
 from ...core.output_folder import REPORT, OutputFolder
@@ -279,11 +279,11 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
         timings[f"output_{key}"] = round(time.perf_counter() - start, 3)
         return written
 
+    fe = None
+    if "export" in report["stages_run"]:  # first: its set-up runs in a worker while the surfaces are written
+        fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
-    fe = None
-    if "export" in report["stages_run"]:
-        fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
 
     waited = 0.0  # in the preview, for the FE set-up: the FE model's time, not the preview's
 
@@ -444,8 +444,9 @@ class InWorker:
 
 class FEOutputs:
     """The FE model's outputs, in a worker process while Blender renders the preview: the model
-    is read from the tet meshes here and set up (fibres, interfaces: ``core.fe_model.configure``)
-    in the worker; :meth:`show` takes it back, shows its fibres in the scene (the preview's fibre
+    is read from the tet meshes here, its fibres and interfaces computed in two workers
+    (``core.fe_model.model_fibres``, ``model_interfaces``); :meth:`show` sets it up with them
+    (``core.fe_model.configure``), shows its fibres in the scene (the preview's fibre
     view draws them) and has the worker write the .feb, .inp and .vtu; :meth:`finish` waits for
     them and puts their results in the report."""
 
@@ -459,7 +460,12 @@ class FEOutputs:
         except SinewError as err:
             self._warn(report, f"export: {err}")
             return
-        self.setup = InWorker(configured, "setting up the FE model", model=model, params=values)
+        self.model = model
+        # configure's two costly halves side by side, each in a worker of its own
+        self.setup = (
+            InWorker(model_fibres, "computing the muscles' fibres", model=model, params=values),
+            InWorker(model_interfaces, "finding the interfaces", model=model, params=values),
+        )
 
     def _warn(self, report, text):
         report["warnings"].append(text)
@@ -471,23 +477,28 @@ class FEOutputs:
         setup, self.setup = self.setup, None
         if setup is None:
             return
+        model = self.model
         try:
-            model = setup.result()
+            fibres, interfaces = (job.result() for job in setup)
+            configure(model, self.values, fibres=fibres, interfaces=interfaces)
         except SinewError as err:
+            for job in setup:
+                job.cancel()
             self._warn(report, f"export: {err}")
             return
         report["fe_model"] = model.setup
         for warning in model.setup_warnings:
             self._warn(report, f"export: {warning}")
-        fe_export.show_fibres(self.scene, model, self.values["fibre_lines"])
-        for part, bone in self.dropped:
-            self._warn(report, f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
+        # the files first: the worker writes them while Blender draws the fibre lines (which only read the model)
         self.files = InWorker(
             write_files, "writing the FE files", model=model, paths=self.paths, inp_flavour=self.values["inp_flavour"]
         )
+        fe_export.show_fibres(self.scene, model, self.values["fibre_lines"])
+        for part, bone in self.dropped:
+            self._warn(report, f"export: {part}: attachment to {bone} dropped (no tet mesh of {bone})")
 
     def cancel(self):
-        for job in (self.setup, self.files):
+        for job in (*(self.setup or ()), self.files):
             if job is not None:
                 job.cancel()
 

@@ -9,6 +9,7 @@ built to have each case, checked by the solvers (ccx, FEBio) against the analyti
 Step 2 moves the calcaneus 2 mm down: the first column (E along its fibres = muscle E + fibre
 modulus) pulls on it with E A d / L, L the muscle part above the stiff tendon."""
 
+import pickle
 import re
 import subprocess
 from pathlib import Path
@@ -19,7 +20,7 @@ import pytest
 from core.export_calculix import write_inp
 from core.export_febio import write_feb
 from core.export_vtu import write_vtu
-from core.fe_model import MATERIALS, FEModel, Part, configure
+from core.fe_model import MATERIALS, FEModel, Part, configure, model_fibres, model_interfaces
 from core.fibres import fibre_lines, muscle_ends, muscle_fibres
 from core.interfaces import find_interfaces
 from core.parameters import validated
@@ -67,6 +68,26 @@ def configured(**params):
     model = columns()
     record, warnings = configure(model, validated(params))
     return model, record, warnings
+
+
+def test_fibres_and_interfaces_computed_apart_set_up_the_same_model():
+    """The batch computes configure's two halves in two workers, each on its own copy of the model
+    (the tendon attachment grown in each), and sets the model up with them."""
+    params = validated({})
+    whole, apart = columns(bottom_nodes=3), columns(bottom_nodes=3)
+    record, warnings = configure(whole, params)
+    fibres = model_fibres(pickle.loads(pickle.dumps(apart)), params)
+    interfaces = model_interfaces(pickle.loads(pickle.dumps(apart)), params)
+    assert configure(apart, params, fibres=fibres, interfaces=interfaces) == (record, warnings)
+    grown = record["attachments"]["m1"]["calcaneus"]
+    assert grown["nodes"] > grown["nodes_in_hull"] == 3  # the tendon's end grown over, in each half too
+    for a, b in zip(whole.parts, apart.parts):
+        assert a.node_sets.keys() == b.node_sets.keys() and all(
+            np.array_equal(a.node_sets[k], b.node_sets[k]) for k in a.node_sets
+        )
+        assert (a.fibres is None) == (b.fibres is None) and (a.fibres is None or np.array_equal(a.fibres, b.fibres))
+    assert [f.as_dict() for f in whole.interfaces] == [f.as_dict() for f in apart.interfaces]
+    assert set(record["fibres"]) == {"m1", "m2"} and len(record["interfaces"]) == 4
 
 
 def test_every_facing_neighbour_gets_an_interface_of_its_kind():
