@@ -452,6 +452,7 @@ class FEOutputs:
 
     def __init__(self, report, objects, scene, out, name, log, values):
         self.log, self.values, self.scene = log, values, scene
+        self.out = out
         self.paths = {fmt: str(out / f"{name}.{fmt}") for fmt in WRITERS}
         self.setup = self.files = None
         names = {o.name for o in objects if stages.tet_object_of(o, scene) is not None}
@@ -516,7 +517,8 @@ class FEOutputs:
                 report.setdefault("export_failed", []).append(fmt)
                 self.log(f"[sinew] FAILED export {fmt}: {result}")
                 continue
-            report["files"][fmt] = result.as_dict()
+            # relative to the output folder: ``out`` is the staging folder, renamed when the run ends
+            report["files"][fmt] = result.as_dict() | {"path": Path(result.path).relative_to(self.out).as_posix()}
             for part, why in result.left_out.items():
                 report["warnings"].append(f"export {fmt}: {part} left out: {why}")
                 if fmt == "inp":  # the same parts for each solver format: said once

@@ -30,4 +30,7 @@ def test_batch_on_the_phantom(sinew, tmp_path):
         assert entry["tets"]["elements"] > 100 and entry["tets"]["inverted"] == 0, name
     for ext in ("inp", "feb", "vtu", "blend"):
         assert (out / f"phantom.{ext}").stat().st_size > 0, ext
+    # each FE file's entry names it relative to the output folder (not the run's staging folder)
+    paths = {fmt: entry["path"] for fmt, entry in report["files"].items()}
+    assert paths == {fmt: f"phantom.{fmt}" for fmt in ("feb", "inp", "vtu")}
     assert inp_tetrahedra(out / "phantom.inp") == sum(e["tets"]["elements"] for e in report["objects"].values())
