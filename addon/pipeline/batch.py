@@ -280,7 +280,7 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
         return written
 
     fe = None
-    if "export" in report["stages_run"]:  # first: its set-up runs in a worker while the surfaces are written
+    if "export" in report["stages_run"]:  # first: its set-up runs in workers while the surfaces are written
         fe = timed("fe_model", FEOutputs, report, live, scene, out, file_name, log, values)
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
@@ -443,7 +443,7 @@ class InWorker:
 
 
 class FEOutputs:
-    """The FE model's outputs, in a worker process while Blender renders the preview: the model
+    """The FE model's outputs, in worker processes while Blender renders the preview: the model
     is read from the tet meshes here, its fibres and interfaces computed in two workers
     (``core.fe_model.model_fibres``, ``model_interfaces``); :meth:`show` sets it up with them
     (``core.fe_model.configure``), shows its fibres in the scene (the preview's fibre
