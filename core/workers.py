@@ -69,7 +69,7 @@ FOLDER_PREFIX = "sinew_worker_"
 # of core) are the same classes on both sides of the pipe. It runs one call per line "N" on stdin
 # (in<N>.pkl -> out<N>.pkl) until stdin closes; a call that reports progress gets a ``progress``
 # argument writing its fraction done to progress<N>. A thread watches the parent: once it is gone (its
-# pid is no longer our parent), the folder goes too.
+# pid is no longer our parent), the folder goes too; and at the end of requests.
 _BOOTSTRAP = """
 import importlib, importlib.util, os, pickle, shutil, sys, threading, time, types
 job, parent = sys.argv[1], int(sys.argv[2])
@@ -81,10 +81,18 @@ except ImportError:
 def orphaned():
     return os.getppid() != parent
 
+def remove_job():
+    # the main thread may write a progress file into it meanwhile: until it is gone
+    for _ in range(100):
+        shutil.rmtree(job, ignore_errors=True)
+        if not os.path.exists(job):
+            return
+        time.sleep(0.01)
+
 def watch_parent():
     while not orphaned():
         time.sleep(%(poll)r)
-    shutil.rmtree(job, ignore_errors=True)
+    remove_job()
     os._exit(70)
 
 threading.Thread(target=watch_parent, daemon=True).start()
@@ -113,33 +121,42 @@ spec = importlib.util.spec_from_file_location(package, os.path.join(folder, "__i
                                               submodule_search_locations=[folder])
 sys.modules[package] = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(sys.modules[package])
-for line in iter(sys.stdin.readline, ""):
-    n = line.strip()
-    with open(f"{job}/in{n}.pkl", "rb") as fh:
-        module, function, memory, reports = pickle.load(fh)
-        kwargs = pickle.load(fh)
-    if reports:
-        kwargs["progress"] = Progress(f"{job}/progress{n}")
-    if resource is not None and hasattr(resource, "RLIMIT_AS"):
-        hard = resource.getrlimit(resource.RLIMIT_AS)[1]
-        soft = hard if memory is None else memory if hard == resource.RLIM_INFINITY else min(memory, hard)
+def serve():
+    for line in iter(sys.stdin.readline, ""):
+        n = line.strip()
+        with open(f"{job}/in{n}.pkl", "rb") as fh:
+            module, function, memory, reports = pickle.load(fh)
+            kwargs = pickle.load(fh)
+        if reports:
+            kwargs["progress"] = Progress(f"{job}/progress{n}")
+        if resource is not None and hasattr(resource, "RLIMIT_AS"):
+            hard = resource.getrlimit(resource.RLIMIT_AS)[1]
+            soft = hard if memory is None else memory if hard == resource.RLIM_INFINITY else min(memory, hard)
+            try:
+                resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+            except (ValueError, OSError):  # macOS refuses some values: the call runs without the cap
+                pass
         try:
-            resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
-        except (ValueError, OSError):  # macOS refuses some values: the call runs without the cap
-            pass
-    try:
-        out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
-    except MemoryError:
-        out = ("memory",)
-    except Exception as err:
-        out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
-    del kwargs
-    with open(f"{job}/out{n}.tmp", "wb") as fh:
-        pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    del out
-    os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
-if orphaned():
-    shutil.rmtree(job, ignore_errors=True)
+            out = ("ok", getattr(importlib.import_module(module), function)(**kwargs))
+        except MemoryError:
+            out = ("memory",)
+        except Exception as err:
+            out = ("error", type(err).__name__, getattr(err, "message", str(err)), getattr(err, "stage", None))
+        del kwargs
+        with open(f"{job}/out{n}.tmp", "wb") as fh:
+            pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        del out
+        os.replace(f"{job}/out{n}.tmp", f"{job}/out{n}.pkl")
+try:
+    serve()
+except BaseException:
+    if os.path.isdir(job) and not orphaned():
+        raise  # the parent reads the last line of log.txt
+    remove_job()  # the watch thread removed files under the call's feet: it is going
+    os._exit(70)
+# no more requests: the parent closed them, or died (the kernel closes the pipe before the
+# worker is reparented, so orphaned() may not yet say so); the parent removes it too, once done
+shutil.rmtree(job, ignore_errors=True)
 """.replace("%(poll)r", repr(PARENT_POLL_S)).replace("%(every)r", repr(PROGRESS_EVERY_S))
 
 

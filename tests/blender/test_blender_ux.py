@@ -307,28 +307,26 @@ def test_batch_shows_the_progress_within_one_long_smoothing(tmp_path):
 
 
 def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
-    """What a user's terminal shows of a batch run: a progress line per finished object, with the
-    time; Blender's and the GPU driver's own lines go to blender.log in the output folder."""
+    """What a user's terminal shows of a batch run: every half second in which objects finished, a
+    line with the count and the time; Blender's and the GPU driver's own lines go to blender.log in
+    the output folder. The knee's 21 objects take 1.5-3 s to smooth in one worker, past a half
+    second with news (the phantom's 6 take 1 s, and on a fast machine all may end in one)."""
     import re
     import subprocess
     import sys
-    from conftest import REPO
+    from conftest import REPO, SCENES
 
-    params = tmp_path / "params.toml"
-    params.write_text("[smooth]\nsmooth_iterations = 50\n")
     out = tmp_path / "run"
     done = subprocess.run(
         [
             sys.executable,
             str(REPO / "tools" / "run_in_bpy.py"),
             "run",
-            "phantom",
+            str(SCENES / "vhf_knee_l.json"),
             "--out",
             str(out),
             "--stages",
             "smooth",
-            "--params",
-            str(params),
             "--workers",
             "1",
         ],
@@ -339,8 +337,8 @@ def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
     assert done.returncode == 0, done.stderr
     terminal = (done.stdout + done.stderr).splitlines()
     assert not [line for line in terminal if "EGL" in line or "Saved" in line or ".tmp." in line], terminal
-    progress = [line for line in terminal if re.match(r"\[sinew\] smooth: \d+/6 objects done, [\d.]+ s", line)]
-    assert progress and len(progress) == len({line.split(",")[0] for line in progress}) <= 6, progress
+    progress = [line for line in terminal if re.match(r"\[sinew\] smooth: \d+/21 objects done, [\d.]+ s", line)]
+    assert progress and len(progress) == len({line.split(",")[0] for line in progress}) <= 21, terminal
     log = (out / "blender.log").read_text()
     assert re.search(r"Saved: '.*view0\.png'", log) and "Saved copy as" in log  # the preview's render, the .blend
     assert "blender.log" in json.loads((out / "report.json").read_text())["outputs"]

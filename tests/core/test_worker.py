@@ -107,15 +107,20 @@ _ORPHAN_PARENT = """
 import sys, time
 sys.path.insert(0, sys.argv[1])
 from core.workers import Worker
-from tests.core.test_worker import _sleep
+from tests.core.test_worker import _pid_and_sum, _sleep
 worker = Worker()
 worker._start()
+if sys.argv[2] == "idle":  # between two calls, waiting for the next request
+    worker.call(_pid_and_sum, stage="smooth", x=[1.0])
 print(worker.pid, worker.folder, flush=True)
-worker.call(_sleep, stage="tetmesh")
+worker.call(_sleep, stage="tetmesh") if sys.argv[2] == "busy" else time.sleep(60)
 """
 
 
-def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder():
+@pytest.mark.parametrize("state", ["busy", "idle"])
+def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder(state):
+    """Busy: its watch thread notices. Idle: its requests end as the parent dies, before the
+    worker is anyone else's child (the kernel closes the pipe first), and it must still go."""
     import signal
     import subprocess
     import sys
@@ -123,7 +128,7 @@ def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder():
 
     root = Path(__file__).resolve().parents[2]
     parent = subprocess.Popen(
-        [sys.executable, "-c", _ORPHAN_PARENT, str(root)], stdout=subprocess.PIPE, text=True, cwd=root
+        [sys.executable, "-c", _ORPHAN_PARENT, str(root), state], stdout=subprocess.PIPE, text=True, cwd=root
     )
     pid, folder = parent.stdout.readline().split()
     pid = int(pid)
