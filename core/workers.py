@@ -15,7 +15,8 @@ several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per c
 - ``cancel`` (a ``threading.Event``): killed at once (Esc in Blender, Ctrl-C in the batch).
 
 A worker whose parent died (``kill -9``) notices within :data:`PARENT_POLL_S` seconds, removes
-its ``sinew_worker_*`` folder and exits.
+its ``sinew_worker_<parent pid>_*`` folder and exits; the folders of workers killed with their
+parent (``kill -9`` of the process group) go when the next worker starts.
 """
 
 import contextlib
@@ -273,7 +274,8 @@ class Worker:
         self._proc = self._job = None
 
     def _start(self):
-        self._job = tempfile.mkdtemp(prefix=FOLDER_PREFIX)
+        remove_folders_of_dead_parents()
+        self._job = tempfile.mkdtemp(prefix=f"{FOLDER_PREFIX}{os.getpid()}_")
         self._peak_kb = None
         with open(os.path.join(self._job, "path.pkl"), "wb") as fh:
             pickle.dump(
@@ -337,6 +339,27 @@ class Worker:
             time.sleep(delay)
             delay = min(2 * delay, 0.005)
         return None
+
+
+def remove_folders_of_dead_parents() -> int:
+    """Remove the worker folders whose parent process is gone, left by a run killed together with
+    its workers; returns how many. POSIX only: elsewhere there is no harmless way to ask whether a
+    process exists (``os.kill(pid, 0)`` ends it on Windows)."""
+    if os.name != "posix":
+        return 0
+    removed = 0
+    for entry in os.scandir(tempfile.gettempdir()):
+        pid = entry.name[len(FOLDER_PREFIX) :].split("_")[0]
+        if not entry.name.startswith(FOLDER_PREFIX) or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed += 1
+        except PermissionError:  # another user's process: alive
+            pass
+    return removed
 
 
 def _read_fraction(path):

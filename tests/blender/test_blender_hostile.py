@@ -333,11 +333,25 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(sinew, tmp_path):
     assert worker_folders() <= workers
 
 
+def _worker_folders_of(proc):
+    """The folders of a run's workers: each one's command line's last but one argument."""
+    folders = set()
+    for pid in _session_processes(proc.pid):
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if len(argv) > 3 and b"sinew_worker_" in argv[-3]:
+            folders.add(Path(argv[-3].decode()))
+    return folders
+
+
 def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_params):
+    """``kill -9`` of the process group: the rerun removes the run's partial output and its
+    workers' folders."""
     out = tmp_path / "out"
     proc, _ = _start_slow_run(tmp_path, out)
+    workers = _worker_folders_of(proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
+    assert workers and all(folder.is_dir() for folder in workers)
     (left,) = [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
     assert not out.exists()
     code, stdout, _ = cli(
@@ -349,6 +363,7 @@ def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_param
         f"folder {left.name}" in stdout
     )
     assert not left.exists() and (out / "report.json").is_file()
+    assert not [folder for folder in workers if folder.exists()]
 
 
 def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params):
@@ -444,11 +459,7 @@ def test_a_sizing_above_the_tet_limit_is_refused_before_meshing(sinew, tmp_path)
 def test_workers_of_a_killed_run_exit_and_remove_their_folders(sinew, tmp_path):
     """``kill -9`` of the run alone (not its process group): its workers notice and go."""
     proc, _ = _start_slow_run(tmp_path, tmp_path / "out")
-    folders = set()  # each worker's folder is its command line's last but one argument
-    for pid in _session_processes(proc.pid):
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        if len(argv) > 3 and b"sinew_worker_" in argv[-3]:
-            folders.add(Path(argv[-3].decode()))
+    folders = _worker_folders_of(proc)
     assert folders and all(folder.is_dir() for folder in folders)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)

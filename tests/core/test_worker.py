@@ -143,6 +143,41 @@ def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder(state):
     assert not _alive(pid) or Path(f"/proc/{pid}/stat").read_text().split(")")[1].split()[0] == "Z"
 
 
+def test_folders_of_workers_killed_with_their_parent_go_when_the_next_worker_starts():
+    """``kill -9`` of the process group: nothing of the run is left to clean up, so the next
+    worker started (by any run) removes the folders whose parent is gone, and only those."""
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_PARENT, str(root), "busy"],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=root,
+        start_new_session=True,
+    )
+    pid, folder = parent.stdout.readline().split()
+    time.sleep(1.0)  # the worker is in its call
+    os.killpg(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(int(pid)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert Path(folder).is_dir()  # nobody was left to remove it
+    with Worker() as live:
+        live.call(_pid_and_sum, stage="smooth", x=[1.0])
+        assert not Path(folder).exists()
+        assert Path(live.folder).is_dir() and Path(live.folder).name.startswith(f"sinew_worker_{os.getpid()}_")
+        with Worker() as other:  # a live parent's folders stay
+            other.call(_pid_and_sum, stage="smooth", x=[1.0])
+            assert Path(live.folder).is_dir()
+    assert Path(folder).parent == Path(tempfile.gettempdir())
+
+
 def _native_bad_alloc():
     raise RuntimeError("std::bad_alloc")  # what gmsh's and CGAL's bindings raise when malloc fails
 
