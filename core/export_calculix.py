@@ -275,7 +275,7 @@ def _write_fibres(fh, fibred, flavour, unique):
     else:
         fh.write(f"*DISTRIBUTION, NAME={unique('FIBRES_D')}\n")
     fh.write(", 1, 0, 0, 0, 1, 0\n")  # the default line, for elements not listed
-    for text in format_rows("%d, %.9g, %.9g, %.9g, %.9g, %.9g, %.9g\n", np.column_stack([elems + 1, a, b])):
+    for text in format_rows("%d, %.9f, %.9f, %.9f, %.9f, %.9f, %.9f\n", np.column_stack([elems + 1, a, b])):
         fh.write(text)
     fh.write(
         f"*ORIENTATION, NAME={unique('FIBRES')}"

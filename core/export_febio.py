@@ -445,7 +445,7 @@ def _fibre_data(elem_set, part, asm, i, elems):
     local[asm.elem_maps[i] - asm.elem_start[i]] = np.arange(len(part.tets))
     a = part.fibres[local[elems - asm.elem_start[i]]]
     rows = np.column_stack([np.arange(1, len(a) + 1), a, _perpendicular(a)])
-    elem = '      <elem lid="%d">\n        <a>%.12g,%.12g,%.12g</a>\n        <d>%.12g,%.12g,%.12g</d>\n      </elem>\n'
+    elem = '      <elem lid="%d">\n        <a>%.9f,%.9f,%.9f</a>\n        <d>%.9f,%.9f,%.9f</d>\n      </elem>\n'
     return (
         f'    <ElementData type="mat_axis" elem_set="{elem_set}">\n'
         + "".join(format_rows(elem, rows))

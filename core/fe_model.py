@@ -503,11 +503,89 @@ def id_lines(ids: np.ndarray, per_line: int, sep: str, indent: str = "") -> list
     return lines
 
 
+#: the fields :func:`format_rows` writes with numpy: ``%d`` and ``%.Nf``
+_NUMPY_FIELD = re.compile(r"%(?:d|\.(\d)f)")
+_NUMPY_FIELD_SPLIT = re.compile(r"%(?:d|\.\df)")
+
+
+def _four_digit_table():
+    """Groups of four digits as the four bytes of a uint32: rows 0-9999 with their leading zeros
+    (a group below the first), 10000-19999 without (the first group: zero bytes instead, but 0 is
+    "0"), 20000-29999 without and 0 as nothing (above the first group)."""
+    padded = [f"{i:04d}".encode() for i in range(10000)]
+    first = [str(i).encode().rjust(4, b"\0") for i in range(10000)]
+    above = [b"\0\0\0\0"] + first[1:]
+    return np.frombuffer(b"".join(padded + first + above), np.uint32)
+
+
+_FOUR_DIGITS = _four_digit_table()
+
+
 def format_rows(fmt: str, rows: np.ndarray, chunk: int = 65536) -> Iterator[str]:
-    """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row."""
+    """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row, as
+    ``fmt % tuple(row)`` would. A format whose fields are all ``%d`` and ``%.Nf`` is written by
+    numpy (the same text as Python's, bar the last digit's rounding in a tie: the value is scaled
+    to an integer first); on the whole left leg the FE files spent 5 of their 9 s formatting ids
+    and fibre vectors in Python."""
+    literals = _NUMPY_FIELD_SPLIT.split(fmt)
+    numeric = "%" not in "".join(literals)
     for s in range(0, len(rows), chunk):
         block = rows[s : s + chunk]
-        yield (fmt * len(block)) % tuple(block.ravel().tolist())
+        # NaN, inf and numbers beyond int64 once scaled: Python's text (or error)
+        if numeric and len(block) and np.abs(block).max() < 1e9 and np.isfinite(block).all():
+            yield _numpy_rows(literals, _NUMPY_FIELD.findall(fmt), np.asarray(block))
+        else:
+            yield (fmt * len(block)) % tuple(block.ravel().tolist())
+
+
+def _numpy_rows(literals, decimals, rows):
+    """The rows' text: ``literals[k]`` before field k; field k an integer (``decimals[k] == ""``)
+    or a fixed-point number with that many decimals. One byte table of the rows: the literals in
+    their columns, each number right-aligned in its own with zero bytes before it; read row by
+    row with the zeros dropped."""
+    fields = []  # (literal before, digits (n, w) uint8, sign or None)
+    for k, places in enumerate(decimals):
+        column = rows[:, k]
+        if places == "":
+            values = column.astype(np.int64)
+            fields.append((literals[k], _digits(np.abs(values)), values < 0))
+            continue
+        scale = 10 ** int(places)
+        scaled = np.rint(np.abs(column.astype(np.float64)) * scale).astype(np.int64)
+        fields.append((literals[k], _digits(scaled // scale), np.signbit(column)))
+        if scale > 1:
+            fields.append((".", _digits(scaled % scale, fixed=int(places)), None))
+    template = b""
+    for literal, digits, sign in fields:
+        template += literal.encode() + b"\0" * ((sign is not None) + digits.shape[1])
+    template += literals[-1].encode()
+    table = np.empty((len(rows), len(template)), np.uint8)
+    table[:] = np.frombuffer(template, np.uint8)
+    at = 0
+    for literal, digits, sign in fields:
+        at += len(literal.encode())
+        if sign is not None:
+            table[:, at] = sign * ord("-")
+            at += 1
+        table[:, at : at + digits.shape[1]] = digits
+        at += digits.shape[1]
+    return table[table != 0].tobytes().decode("ascii")
+
+
+def _digits(magnitude, fixed=None):
+    """``(n, w)`` ASCII digits of the non-negative integers, right-aligned, zero bytes before the
+    first (``fixed``: exactly that many digits, leading zeros written: a fixed-point number's
+    decimals). Four at a time, from :data:`_FOUR_DIGITS`."""
+    width = fixed or len(str(int(magnitude.max(initial=0))))
+    groups = -(-width // 4)
+    rest = magnitude.astype(np.uint32) if width < 10 else magnitude  # uint32 divides ~2x faster
+    quads = np.empty((len(magnitude), groups), np.uint32)
+    for g in range(groups):
+        rest, quad = np.divmod(rest, 10000)
+        if not fixed:  # the first group (nothing above it) without leading zeros; above it nothing
+            quad = quad + (rest == 0) * (10000 if g == 0 else 20000)
+        quads[:, groups - 1 - g] = _FOUR_DIGITS[quad]
+    return quads.view(np.uint8).reshape(len(magnitude), 4 * groups)[:, 4 * groups - width :]
 
 
 # FEBio's "muscle material" (Blemker) ended in negative jacobians under gravity alone on a test
