@@ -146,7 +146,7 @@ def write_inp(
         fh.write(f"*HEADING\nSinew model {safe_name(model.name)}\n")
         fh.write("*NODE\n")
         for text in format_rows(
-            "%d, %.12g, %.12g, %.12g\n", np.column_stack([np.arange(1, len(asm.nodes) + 1), asm.nodes])
+            "%d, %.9f, %.9f, %.9f\n", np.column_stack([np.arange(1, len(asm.nodes) + 1), asm.nodes])
         ):
             fh.write(text)
         # NALL as its own *NSET: meshio ignores the NSET parameter of *NODE

@@ -272,7 +272,7 @@ def write_feb(path: Path | str, model: FEModel) -> ExportResult:
             lo, hi = asm.node_start[i], asm.node_start[i + 1]
             fh.write(f'    <Nodes name="{unique(base + "_nodes")}">\n')
             rows = np.column_stack([np.arange(lo + 1, hi + 1), asm.nodes[lo:hi]])
-            for text in format_rows('      <node id="%d">%.12g,%.12g,%.12g</node>\n', rows):
+            for text in format_rows('      <node id="%d">%.9f,%.9f,%.9f</node>\n', rows):
                 fh.write(text)
             fh.write("    </Nodes>\n")
             for elems, suffix, role in ((asm.body(i), "", p.role), (asm.tendon(i), "_tendon", TENDON)):
