@@ -266,15 +266,17 @@ def fibre_segments(obj, units_per_mm, most=FIBRE_LINES):
 
 
 def line_coverage(camera, segments, alpha=FIBRE_ALPHA):
-    """(h, w) opacity of the lines ``segments`` (n, 2, 3 mm) drawn through ``camera``: each line
-    about one pixel wide, drawn at SUPERSAMPLE times the size (points every half sub-pixel, each
-    covering 2 x 2 sub-pixels) and averaged down; where lines cross they darken
-    (``1 - (1 - alpha)^lines``)."""
+    """``(coverage, x, y)``: the (h, w) opacity of the lines ``segments`` (n, 2, 3 mm) drawn
+    through ``camera``, over the part of the view they cross, whose top left pixel is (x, y).
+    Each line is about one pixel wide, drawn at SUPERSAMPLE times the size (points every half
+    sub-pixel, each covering 2 x 2 sub-pixels) and averaged down; where lines cross they darken
+    (``1 - (1 - alpha)^lines``). Only the lines' part of the view: one muscle's lines cover a
+    few percent of it, and the whole view per muscle was most of the fibre view's time."""
     w, h = camera.size
-    sw, sh = SUPERSAMPLE * w, SUPERSAMPLE * h
+    s = SUPERSAMPLE
     if not len(segments):
-        return np.zeros((h, w), dtype=np.float32)
-    ends = camera.pixels(segments.reshape(-1, 3)).reshape(-1, 2, 2) * SUPERSAMPLE
+        return np.zeros((0, 0), dtype=np.float32), 0, 0
+    ends = camera.pixels(segments.reshape(-1, 3)).reshape(-1, 2, 2) * s
     steps = np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / 0.5).astype(np.int64) + 1
     owner = np.repeat(np.arange(len(ends)), steps)
     t = (np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps)) / np.repeat(
@@ -282,16 +284,22 @@ def line_coverage(camera, segments, alpha=FIBRE_ALPHA):
     )
     points = ends[owner, 0] + t[:, None] * (ends[owner, 1] - ends[owner, 0])
     corner = np.floor(points - 0.5).astype(np.int64)
+    # the view's pixels the points' 2 x 2 sub-pixels can reach, clipped to the view
+    x0, y0 = (max(0, int(corner[:, k].min()) // s) for k in (0, 1))
+    x1, y1 = (min(n, int(corner[:, k].max()) // s + 2) for k, n in ((0, w), (1, h)))
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 0), dtype=np.float32), 0, 0
+    sw, sh = s * (x1 - x0), s * (y1 - y0)
     hits = []
     for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-        x, y = corner[:, 0] + dx, corner[:, 1] + dy
+        x, y = corner[:, 0] + dx - s * x0, corner[:, 1] + dy - s * y0
         ok = (x >= 0) & (x < sw) & (y >= 0) & (y < sh)
         hits.append(owner[ok] * (sw * sh) + y[ok] * sw + x[ok])
     # each segment darkens a sub-pixel once (neighbouring segments of a line overlap at their ends)
     pixel = np.unique(np.concatenate(hits)) % (sw * sh)
     count = np.bincount(pixel, minlength=sw * sh).reshape(sh, sw)
     cover = 1.0 - (1.0 - alpha) ** count
-    return cover.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).mean(axis=(1, 3)).astype(np.float32)
+    return cover.reshape(y1 - y0, s, x1 - x0, s).mean(axis=(1, 3)).astype(np.float32), x0, y0
 
 
 def _labels(objects, camera, scene, samples=None):
@@ -482,8 +490,8 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None, before_fibres=None):
                 canvas.fade(x0, LEGEND_HEIGHT, w, h)
                 for k, obj in enumerate(fibres):
                     rgb = appearance.srgb(appearance.COLOURS["fibres"]) * FIBRE_SHADES[k % len(FIBRE_SHADES)]
-                    coverage = line_coverage(camera, fibre_segments(obj, units_per_mm))
-                    canvas.lines(x0, LEGEND_HEIGHT, coverage, rgb)
+                    coverage, x, y = line_coverage(camera, fibre_segments(obj, units_per_mm))
+                    canvas.lines(x0 + x, LEGEND_HEIGHT + y, coverage, rgb)
             else:
                 canvas.paste(rendered[i], x0, LEGEND_HEIGHT)
             canvas.text(title, x0 + 10, LEGEND_HEIGHT + h + 7, 17)
