@@ -454,11 +454,13 @@ def layout(scene, view_size=VIEW_SIZE):
     return views, units_per_mm, depth
 
 
-def render(scene, path, *, view_size=VIEW_SIZE, name=None, before_fibres=None):
+def render(scene, path, *, view_size=VIEW_SIZE, name=None, fibres_ready=None):
     """The preview at ``path`` (written through a temporary name), titled with ``name`` (default:
-    the scene's); returns ``path``. ``before_fibres()``, if given, is called once the views are
-    rendered and before the fibre lines are looked up: the batch's FE set-up, which makes them,
-    runs in a worker meanwhile."""
+    the scene's); returns ``path``. ``fibres_ready(wait)``, if given, is called before each
+    view's render with ``wait=False`` (it may add fibre lines to the scene then, if it has them:
+    the renders leave them out) and once the views are rendered with ``wait=True`` (the fibre
+    lines are looked up when it returns): the batch's FE set-up, which makes them, runs in
+    workers meanwhile, and its FE files start as soon as it is back."""
     path = Path(path)
     views, units_per_mm, depth = layout(scene, view_size)
     views = [(title, camera, objects, "MATERIAL") for title, camera, objects in views]
@@ -469,12 +471,15 @@ def render(scene, path, *, view_size=VIEW_SIZE, name=None, before_fibres=None):
     samples = {}  # the labels' vertices, per object
     try:
         with tempfile.TemporaryDirectory(prefix="sinew-preview-") as tmp:
-            rendered = [
-                _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm, depth)
-                for i, (_, camera, objects, colour_type) in enumerate(views)
-            ]
-        if before_fibres is not None:
-            before_fibres()
+            rendered = []
+            for i, (_, camera, objects, colour_type) in enumerate(views):
+                if fibres_ready is not None:
+                    fibres_ready(False)
+                rendered.append(
+                    _render(scene, camera, objects, Path(tmp) / f"view{i}.png", colour_type, units_per_mm, depth)
+                )
+        if fibres_ready is not None:
+            fibres_ready(True)
         fibres = fibre_objects(scene)
         if fibres:  # drawn over the anterior view's render: no render of its own
             muscles = [scene.objects[o["sinew_muscle"]] for o in fibres]

@@ -285,14 +285,16 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     (out / "surfaces").mkdir()
     timed("surfaces", write_surfaces, report, live, scene, out)
 
-    waited = 0.0  # in the preview, for the FE set-up: the FE model's time, not the preview's
+    waited = 0.0  # in the preview, for the FE set-up and showing it: the FE model's time, not the preview's
 
-    def fe_model_ready():  # the preview's views are rendered: its fibre view needs the set-up model
+    def fe_model_ready(wait):  # see preview.render: the FE files start as soon as the set-up is back
         nonlocal waited
+        if not wait and not fe.set_up():
+            return
         start = time.perf_counter()
         fe.show(report)
-        waited = time.perf_counter() - start
-        timings["output_fe_model"] += waited
+        waited += time.perf_counter() - start
+        timings["output_fe_model"] += time.perf_counter() - start
 
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
@@ -316,10 +318,10 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
     return EXIT_OBJECTS_FAILED if failed or report.get("export_failed") else EXIT_OK
 
 
-def write_preview(report, scene, out, log, before_fibres=None):
-    """``preview.png``; ``before_fibres``: see ``preview.render``."""
+def write_preview(report, scene, out, log, fibres_ready=None):
+    """``preview.png``; ``fibres_ready``: see ``preview.render``."""
     try:
-        preview.render(scene, out / "preview.png", name=report["dataset"], before_fibres=before_fibres)
+        preview.render(scene, out / "preview.png", name=report["dataset"], fibres_ready=fibres_ready)
     except SinewError as err:
         report["warnings"].append(f"preview: {err}")
         log(f"[sinew] warning preview: {err}")
@@ -429,6 +431,10 @@ class InWorker:
         self._cancel.set()
         self._thread.join()
 
+    def done(self):
+        """Whether :meth:`result` would return at once."""
+        return not self._thread.is_alive()
+
     def result(self):
         """The function's value; its SinewError raised here."""
         try:
@@ -467,6 +473,10 @@ class FEOutputs:
             InWorker(model_fibres, "computing the muscles' fibres", model=model, params=values),
             InWorker(model_interfaces, "finding the interfaces", model=model, params=values),
         )
+
+    def set_up(self):
+        """Whether :meth:`show` would not wait: the set-up's workers are done (or there are none)."""
+        return self.setup is None or all(job.done() for job in self.setup)
 
     def _warn(self, report, text):
         report["warnings"].append(text)
