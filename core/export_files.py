@@ -1,7 +1,7 @@
 """The FE model's files: one writer per format, and the three written together.
 
-The batch writes them in a worker process while Blender renders the preview and saves the
-.blend (on the whole left leg the files take ~13 s and the preview ~16 s, one core each).
+The batch writes them in a worker process while Blender draws the preview's fibre view and
+saves the .blend.
 """
 
 from pathlib import Path
