@@ -1,6 +1,6 @@
 """The FE model's files: one writer per format, and the three written together.
 
-The batch writes them in a worker process while Blender draws the preview's fibre view and
+The batch writes them in a worker process while Blender finishes the preview and
 saves the .blend.
 """
 
