@@ -16,7 +16,7 @@ several objects (start-up: 0.2-0.3 s, more than smoothing a small muscle). Per c
 
 A worker whose parent died (``kill -9``) notices within :data:`PARENT_POLL_S` seconds, removes
 its ``sinew_worker_<parent pid>_*`` folder and exits; the folders of workers killed with their
-parent (``kill -9`` of the process group) go when the next worker starts.
+parent (``kill -9`` of the process group) go when a worker starts :data:`STALE_FOLDER_S` later.
 """
 
 import contextlib
@@ -63,6 +63,9 @@ PARENT_POLL_S = 0.5
 #: how often a call's progress is written by the worker and read by the parent (seconds)
 PROGRESS_EVERY_S = 0.2
 FOLDER_PREFIX = "sinew_worker_"
+#: a worker folder whose parent is gone is removed once untouched this long (seconds): a process
+#: in another PID namespace sharing /tmp (a container) looks gone from here
+STALE_FOLDER_S = 600.0
 
 # The worker gets the caller's sys.path (site-packages, Blender's extension wheels) and registers
 # this package under the caller's name for it (``core``, ``sinew.core``, ``bl_ext.<repo>.sinew.core``:
@@ -342,15 +345,21 @@ class Worker:
 
 
 def remove_folders_of_dead_parents() -> int:
-    """Remove the worker folders whose parent process is gone, left by a run killed together with
-    its workers; returns how many. POSIX only: elsewhere there is no harmless way to ask whether a
-    process exists (``os.kill(pid, 0)`` ends it on Windows)."""
+    """Remove the worker folders whose parent process is gone and that were untouched for
+    :data:`STALE_FOLDER_S`, left by a run killed together with its workers; returns how many.
+    POSIX only: elsewhere there is no harmless way to ask whether a process exists
+    (``os.kill(pid, 0)`` ends it on Windows)."""
     if os.name != "posix":
         return 0
-    removed = 0
+    removed, now = 0, time.time()
     for entry in os.scandir(tempfile.gettempdir()):
         pid = entry.name[len(FOLDER_PREFIX) :].split("_")[0]
         if not entry.name.startswith(FOLDER_PREFIX) or not pid.isdigit():
+            continue
+        try:
+            if now - entry.stat().st_mtime < STALE_FOLDER_S:
+                continue
+        except OSError:  # removed meanwhile
             continue
         try:
             os.kill(int(pid), 0)

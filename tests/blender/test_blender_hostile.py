@@ -25,6 +25,7 @@ from conftest import MODULE, REPO
 import hostile_inputs as hostile
 
 from core.dataset import load_manifest, output_names  # noqa: E402
+from core.workers import STALE_FOLDER_S  # noqa: E402
 
 FAST = (
     "smooth_iterations = 5\n[tetmesh]\nmuscle_cell_size = 6.0\nmuscle_facet_size = 6.0\n"
@@ -352,6 +353,9 @@ def test_killed_run_is_named_and_cleaned_up_on_rerun(sinew, tmp_path, fast_param
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
     assert workers and all(folder.is_dir() for folder in workers)
+    stale = time.time() - STALE_FOLDER_S - 1
+    for folder in workers:
+        os.utime(folder, (stale, stale))
     (left,) = [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
     assert not out.exists()
     code, stdout, _ = cli(

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.errors import SinewError
-from core.workers import Worker, call_in_subprocess
+from core.workers import STALE_FOLDER_S, Worker, call_in_subprocess
 
 
 def _pid_and_sum(x):
@@ -144,8 +144,8 @@ def test_a_worker_whose_parent_was_killed_exits_and_removes_its_folder(state):
 
 
 def test_folders_of_workers_killed_with_their_parent_go_when_the_next_worker_starts():
-    """``kill -9`` of the process group: nothing of the run is left to clean up, so the next
-    worker started (by any run) removes the folders whose parent is gone, and only those."""
+    """``kill -9`` of the process group: nothing of the run is left to clean up, so a worker
+    started (by any run) later removes the folders whose parent is gone, and only those."""
     import signal
     import subprocess
     import sys
@@ -170,8 +170,14 @@ def test_folders_of_workers_killed_with_their_parent_go_when_the_next_worker_sta
     assert Path(folder).is_dir()  # nobody was left to remove it
     with Worker() as live:
         live.call(_pid_and_sum, stage="smooth", x=[1.0])
+        assert Path(folder).is_dir()  # touched just now: its parent may live in another PID namespace
+    stale = time.time() - STALE_FOLDER_S - 1
+    os.utime(folder, (stale, stale))
+    with Worker() as live:
+        live.call(_pid_and_sum, stage="smooth", x=[1.0])
         assert not Path(folder).exists()
         assert Path(live.folder).is_dir() and Path(live.folder).name.startswith(f"sinew_worker_{os.getpid()}_")
+        os.utime(live.folder, (stale, stale))
         with Worker() as other:  # a live parent's folders stay
             other.call(_pid_and_sum, stage="smooth", x=[1.0])
             assert Path(live.folder).is_dir()
