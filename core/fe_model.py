@@ -503,9 +503,8 @@ def id_lines(ids: np.ndarray, per_line: int, sep: str, indent: str = "") -> list
     return lines
 
 
-#: the fields :func:`format_rows` writes with numpy: ``%d`` and ``%.Nf``
+#: the fields :func:`format_rows` writes with numpy: ``%d`` and ``%.Nf`` (N, a digit, captured)
 _NUMPY_FIELD = re.compile(r"%(?:d|\.(\d)f)")
-_NUMPY_FIELD_SPLIT = re.compile(r"%(?:d|\.\df)")
 
 
 def _four_digit_table():
@@ -525,28 +524,29 @@ def format_rows(fmt: str, rows: np.ndarray, chunk: int = 65536) -> Iterator[str]
     """Yield text for each chunk of ``rows`` (2-D array) formatted with ``fmt`` per row, as
     ``fmt % tuple(row)`` would. A format whose fields are all ``%d`` and ``%.Nf`` is written by
     numpy (the same text as Python's, bar the last digit's rounding in a tie: the value is scaled
-    to an integer first); on the whole left leg the FE files spent 5 of their 9 s formatting ids
-    and fibre vectors in Python."""
-    literals = _NUMPY_FIELD_SPLIT.split(fmt)
+    to an integer first); the three files of a 631k-tet model spent 3.6 of their 9.3 CPU s
+    formatting ids, coordinates and fibre vectors in Python."""
+    parts = _NUMPY_FIELD.split(fmt)  # literal, the field's decimals (None for %d), literal, ...
+    literals, decimals = parts[::2], parts[1::2]
     numeric = "%" not in "".join(literals)
     for s in range(0, len(rows), chunk):
         block = rows[s : s + chunk]
         # NaN, inf and numbers beyond int64 once scaled: Python's text (or error)
         if numeric and len(block) and np.abs(block).max() < 1e9 and np.isfinite(block).all():
-            yield _numpy_rows(literals, _NUMPY_FIELD.findall(fmt), np.asarray(block))
+            yield _numpy_rows(literals, decimals, np.asarray(block))
         else:
             yield (fmt * len(block)) % tuple(block.ravel().tolist())
 
 
 def _numpy_rows(literals, decimals, rows):
-    """The rows' text: ``literals[k]`` before field k; field k an integer (``decimals[k] == ""``)
+    """The rows' text: ``literals[k]`` before field k; field k an integer (``decimals[k]`` None)
     or a fixed-point number with that many decimals. One byte table of the rows: the literals in
     their columns, each number right-aligned in its own with zero bytes before it; read row by
     row with the zeros dropped."""
     fields = []  # (literal before, digits (n, w) uint8, sign or None)
     for k, places in enumerate(decimals):
         column = rows[:, k]
-        if places == "":
+        if places is None:
             values = column.astype(np.int64)
             fields.append((literals[k], _digits(np.abs(values)), values < 0))
             continue

@@ -293,8 +293,9 @@ def run_into(out, report, scene, objects, values, file_name, workers, log):
             return
         start = time.perf_counter()
         fe.show(report)
-        waited += time.perf_counter() - start
-        timings["output_fe_model"] += time.perf_counter() - start
+        showing = time.perf_counter() - start
+        waited += showing
+        timings["output_fe_model"] += showing
 
     try:
         with native_output_to(out / LOG_NAME) as blender_log:  # the render's and the saver's lines: not the user's
