@@ -335,12 +335,13 @@ OBJECT_PROGRESS_AFTER_S = 2.0
 
 def progress_log(stage, log):
     """A ``progress(i, n, running=None, work=None)`` (see ``stages.compute``) that logs a line
-    when there is news: an object finished, or one running for over
-    :data:`OBJECT_PROGRESS_AFTER_S` reached the next tenth of its own work. The line has the
-    time since the stage began and an estimate of the time left: from ``work`` (by object size,
-    with the running objects' parts) once a tenth is done or an object has finished, else from
-    the count from the second object on."""
-    started, last, seen = time.perf_counter(), [0, {}], {}
+    when there is news: objects finished (at most one such line per ``stages.PROGRESS_POLL_S``:
+    a stage run here rather than in workers reports every object, and the hulls' 63 on the whole
+    leg took 0.8 s), or one running for over :data:`OBJECT_PROGRESS_AFTER_S` reached the next
+    tenth of its own work. The line has the time since the stage began and an estimate of the
+    time left: from ``work`` (by object size, with the running objects' parts) once a tenth is
+    done or an object has finished, else from the count from the second object on."""
+    started, last, seen = time.perf_counter(), [0, {}, 0], {}
 
     def progress(i, n, running=None, work=None):
         now = time.perf_counter()
@@ -350,9 +351,12 @@ def progress_log(stage, log):
             seen.setdefault(name, now)
             if fraction > 0 and now - seen[name] >= OBJECT_PROGRESS_AFTER_S and fraction < 1:
                 tenths[name] = int(10 * fraction)
-        if i == last[0] and all(t <= last[1].get(name, 0) for name, t in tenths.items()):
+        risen = any(t > last[1].get(name, 0) for name, t in tenths.items())
+        # the workers' polls come at least PROGRESS_POLL_S apart, so each lands in a later interval
+        interval = int(elapsed / stages.PROGRESS_POLL_S)
+        if not risen and (i == last[0] or interval <= last[2]):
             return
-        last[0], last[1] = i, {**last[1], **tenths}
+        last[0], last[1], last[2] = i, {**last[1], **tenths}, interval
         objects = "".join(f", {name} {10 * t} %" for name, t in tenths.items())
         if work is not None and 0 < work < 1 and (i >= 1 or work >= 0.1):
             left = f", about {elapsed / work * (1 - work):.0f} s left"

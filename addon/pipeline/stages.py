@@ -1048,12 +1048,16 @@ def _changed_since(obj, name, size):
     return None
 
 
+#: seconds between two looks at the workers' progress
+PROGRESS_POLL_S = 0.5
+
+
 def run_in_workers(stage, objects, scene, params, *, workers=1, processes=None, progress=None):
-    """``progress(done, n, running, work)``: see :func:`compute`; called every half second while
-    the task runs (the caller decides what is news)."""
+    """``progress(done, n, running, work)``: see :func:`compute`; called every
+    :data:`PROGRESS_POLL_S` while the task runs (the caller decides what is news)."""
     task = WorkerTask(stage, objects, scene, params, workers=workers, processes=processes).start()
     try:
-        while not task.wait(0.5):
+        while not task.wait(PROGRESS_POLL_S):
             if progress:
                 progress(task.finished_count, len(task.jobs), task.running, task.work_done)
     except BaseException:  # Ctrl-C: stop the workers, and no job may start a new one

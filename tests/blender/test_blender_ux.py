@@ -342,3 +342,33 @@ def test_batch_terminal_shows_progress_news_and_no_library_noise(tmp_path):
     log = (out / "blender.log").read_text()
     assert re.search(r"Saved: '.*view0\.png'", log) and "Saved copy as" in log  # the preview's render, the .blend
     assert "blender.log" in json.loads((out / "report.json").read_text())["outputs"]
+
+
+def test_batch_terminal_reports_a_stage_run_in_blender_at_most_every_half_second(tmp_path):
+    """The hulls stage runs in Blender itself and hears of every object as it ends: the terminal
+    still gets at most one line of news per half second (the knee's 21 objects, about 0.3 s: no
+    line before its end), as the stages in workers do."""
+    import re
+    import subprocess
+    import sys
+    from conftest import REPO, SCENES
+
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "run_in_bpy.py"), "run", str(SCENES / "vhf_knee_l.json")]
+        + ["--out", str(out), "--stages", "hulls", "--workers", "1"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr
+    terminal = done.stdout.splitlines()
+    news = [
+        float(m[1])
+        for m in (re.match(r"\[sinew\] hulls: \d+/21 objects done, ([\d.]+) s", line) for line in terminal)
+        if m
+    ]
+    seconds = json.loads((out / "report.json").read_text())["timings_s"]["hulls"]
+    assert re.search(r"\[sinew\] hulls: 21 done, 0 failed", done.stdout), terminal
+    assert len(news) <= seconds / 0.5, (news, seconds)
+    assert all(b - a >= 0.5 - 0.1 for a, b in zip(news, news[1:])), news  # printed with one decimal
