@@ -23,15 +23,16 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import best_of, parse_args, print_table, ratio, read_real, split, subdivided  # noqa: E402
 
-from core.smooth import SECONDS_PER_FACE_AND_PRODUCT, mat_vec_products, taubin_smooth  # noqa: E402
+from core.smooth import expected_seconds, taubin_smooth  # noqa: E402
 
 #: above this many vertices PyMeshLab is not run (see the docstring)
 PYMESHLAB_MAX_VERTICES = 500_000
 
 
 def estimate(faces, n):
-    """The smoothing stage's printed estimate (addon/pipeline/stages.py) for the default run."""
-    return SECONDS_PER_FACE_AND_PRODUCT * faces * mat_vec_products(0.33, -0.331, n, True)
+    """The smoothing stage's printed estimate for one surface (core.smooth.expected_seconds, its
+    yardstick measured now) for the default run."""
+    return expected_seconds([faces], 0.33, -0.331, n, True)
 
 
 #: the cuts of peroneus_longus_l for ``--estimate`` (each triangle into n²)
@@ -45,11 +46,12 @@ def estimate_table(n, splits, repeat):
     for cut in splits:
         v, f = split(v0, f0, cut)
         times = []
+        expected = estimate(len(f), n)  # measured just before, as the stage does
         for _ in range(repeat):
             t, _ = best_of(lambda: taubin_smooth(v, f, iterations=n))
             times.append(t)
         median = statistics.median(times)
-        rows.append([len(f), estimate(len(f), n), min(times), median, max(times), median / estimate(len(f), n)])
+        rows.append([len(f), expected, min(times), median, max(times), median / expected])
     print_table(
         ["triangles", "estimate s", "fastest s", "median s", "slowest s", "median / estimate"],
         rows,

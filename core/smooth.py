@@ -139,13 +139,74 @@ def _filter_chebyshev(lam, mu, iterations):
     return None
 
 
-#: seconds per input triangle and mat-vec product (:func:`mat_vec_products`): the stage's time
-#: estimate. Measured on this project's 2-core machine with the other sessions running (load 4-5),
-#: N=1000 on real surfaces cut to 16k-1.8 M triangles (bench_smooth.py --estimate): 4.6e-8 to
-#: 1.6e-7 from run to run, 8-10e-8 typical at 1-2 M triangles, where the estimate matters. A
-#: product of the Chebyshev recurrence reads and writes the (n, 3) vectors three more times than
-#: a plain step (its subtraction and the sum), hence ~3x the step's 1.65e-8 of the issue.
-SECONDS_PER_FACE_AND_PRODUCT = 9e-8
+#: the yardstick of the stage's time estimate (:func:`seconds_per_face_and_product`): a torus of
+#: this many rows and columns of quads, 16,200 triangles (0.07 s to smooth on an idle machine)
+YARDSTICK_GRID = 90
+#: surfaces of more triangles than this take longer per triangle and product than the yardstick:
+#: their vectors and matrix outgrow the cache (real surfaces cut to 260k-2 M triangles: 1.3-2.5x
+#: the yardstick's time, 1.5x typical; 16k and 65k: 1.1 and 1.0x)
+IN_CACHE_FACES = 150_000
+OUT_OF_CACHE_FACTOR = 1.5
+
+
+def yardstick_surface() -> tuple[np.ndarray, np.ndarray]:
+    """The torus the time estimate smooths (:data:`YARDSTICK_GRID`), its vertices shuffled: in
+    grid order each product reads neighbours next to each other in memory, and took 0.75x the
+    time per triangle of a real surface of that size."""
+    n = YARDSTICK_GRID
+    i, j = (k.ravel() for k in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    a, b = 2 * np.pi * i / n, 2 * np.pi * j / n
+    radius = 20.0 + 8.0 * np.cos(b)
+    place = np.random.default_rng(0).permutation(n * n)  # grid point -> vertex index
+
+    def vertex(row, column):
+        return place[(row % n) * n + column % n]
+
+    vertices = np.empty((n * n, 3))
+    vertices[place] = np.column_stack([radius * np.cos(a), radius * np.sin(a), 8.0 * np.sin(b)])
+    corner, diagonal = vertex(i, j), vertex(i + 1, j + 1)
+    faces = np.concatenate(
+        [np.column_stack([corner, vertex(i + 1, j), diagonal]), np.column_stack([corner, diagonal, vertex(i, j + 1)])]
+    )
+    return vertices, faces
+
+
+def seconds_per_face_and_product() -> float:
+    """Seconds per input triangle and mat-vec product (:func:`mat_vec_products`) on this machine
+    now: the default smoothing of :func:`yardstick_surface`, timed (the faster of two runs)."""
+    vertices, faces = yardstick_surface()
+    products = mat_vec_products(LAMBDA, MU, ITERATIONS, True)
+    best = float("inf")
+    for _ in range(2):
+        start = time.perf_counter()
+        taubin_smooth(vertices, faces)
+        best = min(best, time.perf_counter() - start)
+    return best / (len(faces) * products)
+
+
+def expected_seconds(
+    face_counts: list[int],
+    lam: float,
+    mu: float,
+    iterations: int,
+    keep_volume: bool,
+    workers: int = 1,
+    serial_products: float = 0.0,
+) -> float:
+    """The stage's time estimate for surfaces of ``face_counts`` triangles in ``workers``
+    processes: each surface's products (:func:`mat_vec_products`) at this machine's speed now
+    (:func:`seconds_per_face_and_product`; a fitted constant, 9e-8 s with other work running, said
+    3-4x the time an idle machine took), the surfaces shared out over the workers, the largest
+    alone at least; plus ``serial_products`` per triangle of all surfaces, the caller's own work
+    one surface after another (reading and writing them)."""
+    if not face_counts:
+        return 0.0
+    unit = seconds_per_face_and_product()
+    products = mat_vec_products(lam, mu, iterations, keep_volume)
+    each = [unit * products * n * (OUT_OF_CACHE_FACTOR if n > IN_CACHE_FACES else 1.0) for n in face_counts]
+    return max(sum(each) / max(workers, 1), max(each)) + unit * serial_products * sum(face_counts)
+
+
 #: the rest of the work in the same units, each phase timed against the products of the same run
 #: (16k-1.8 M triangles): the operator (the adjacency's edge sort), the volumes before and after
 #: with their checks; the give-back's 50 averaging steps (one column each, ~0.5 product) and the

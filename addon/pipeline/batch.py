@@ -376,7 +376,7 @@ def run_stages(report, objects, scene, values, processes, log):
     for record in [s for s in stages.STAGES if s.name in report["stages_run"]]:
         stage = record.name
         todo = [o for o in live if record.applies_to(o, scene)]
-        expected = record.expected_seconds(todo, values)
+        expected = record.expected_seconds(todo, values, len(processes))
         faces = sum(len(o.data.polygons) for o in todo)
         log(
             f"[sinew] {stage}: {len(todo)} object(s), {faces} triangles"

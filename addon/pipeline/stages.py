@@ -83,11 +83,10 @@ class Stage:
     group: Callable = None  # (run, objects, scene, params, *, workers, processes) -> None
     doing: str = None  # what a worker is doing, for a crash's or a timeout's line
     # seconds per input triangle on one core of this project's 2-core machine, from
-    # bench_pipeline.py on vhf_lower_leg_l (about linear in the triangle count, bench_scaling.py);
-    # ``seconds_times``: (params) -> a factor the time is also proportional to (smoothing's
-    # mat-vec products over all vertices)
+    # bench_pipeline.py on vhf_lower_leg_l (about linear in the triangle count, bench_scaling.py)
     seconds_per_face: float = None
-    seconds_times: Callable = None
+    # instead: (triangles per object, params, workers) -> seconds, the core's own estimate
+    estimate: Callable = None
     applies: Callable = None  # (obj, scene) -> whether the batch runs the stage on obj; None: all
     not_applicable: str = None  # why the operator is greyed out when it applies to no selected object
     needs_role: bool = False  # its objects need a role (it picks the sizing or the order)
@@ -108,12 +107,13 @@ class Stage:
     def applies_to(self, obj, scene):
         return self.applies is None or bool(self.applies(obj, scene))
 
-    def expected_seconds(self, objects, params):
-        """A rough duration on ``objects``, told to the user before big runs (None: unknown)."""
-        if self.seconds_per_face is None:
-            return None
-        faces = sum(len(o.data.polygons) for o in objects if o.type == "MESH")
-        return self.seconds_per_face * faces * (self.seconds_times(params) if self.seconds_times else 1)
+    def expected_seconds(self, objects, params, workers=1):
+        """A rough duration on ``objects`` in ``workers`` processes, told to the user before big
+        runs (None: unknown)."""
+        faces = [len(o.data.polygons) for o in objects if o.type == "MESH"]
+        if self.estimate is not None:
+            return self.estimate(faces, params, workers)
+        return None if self.seconds_per_face is None else self.seconds_per_face * sum(faces)
 
     def run_job(self, job, cancel=None, worker=None, progress=None):
         """The job's output; ``progress(fraction)`` hears how far it is when the stage reports it."""
@@ -423,6 +423,13 @@ def _topology_writer(
 
 
 # --- the stages ---------------------------------------------------------------------------
+
+#: the smoothing stage's own work per triangle, in the yardstick's units (core.smooth.expected_seconds):
+#: starting the workers, reading each surface from the scene, sending it to a worker and writing it
+#: back. Fitted on batch runs with the yardstick as measured in each (1.2-1.8e-8 s): the whole leg's
+#: 63 surfaces, 1.03 M triangles, in 2 workers 3.2-4.1 s; soleus_l cut to 455k triangles 2.7-3.3 s
+#: and to 1.8 M 11.2-12.0 s, each in one worker
+SMOOTH_STAGE_PRODUCTS = 160
 
 
 def smooth_job(obj, scene, params):
@@ -1127,9 +1134,11 @@ STAGES = (
         outcome=smooth_outcome,
         doing="smoothing",
         reports_progress=True,
-        seconds_per_face=core_smooth.SECONDS_PER_FACE_AND_PRODUCT,
-        seconds_times=lambda p: core_smooth.mat_vec_products(
-            p["smooth_lambda"], p["smooth_mu"], p["smooth_iterations"], p["smooth_keep_volume"]
+        estimate=lambda faces, p, workers: core_smooth.expected_seconds(
+            faces,
+            *(p[k] for k in ("smooth_lambda", "smooth_mu", "smooth_iterations", "smooth_keep_volume")),
+            workers,
+            SMOOTH_STAGE_PRODUCTS,
         ),
         summary=smooth_summary,
     ),

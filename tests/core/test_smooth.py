@@ -4,8 +4,14 @@ import scipy.sparse as sp
 from conftest import real_surface
 
 from core.errors import SinewError
-from core.mesh import signed_volume, vertex_adjacency_matrix
-from core.smooth import taubin_smooth
+from core.mesh import signed_volume, topology, vertex_adjacency_matrix
+from core.smooth import (
+    IN_CACHE_FACES,
+    expected_seconds,
+    seconds_per_face_and_product,
+    taubin_smooth,
+    yardstick_surface,
+)
 
 
 def roughness(v, f):
@@ -147,3 +153,29 @@ def test_progress_of_the_step_by_step_iterations_and_of_plain_taubin():
         fractions = []
         taubin_smooth(v, f, progress=fractions.append, **options)
         assert len(fractions) > 5 and fractions[-1] == 1.0 and np.all(np.diff(fractions) >= 0), options
+
+
+def test_the_time_estimates_yardstick_is_a_closed_torus_smoothed_without_a_warning():
+    v, f = yardstick_surface()
+    topo = topology(f)
+    assert topo.closed and topo.oriented and topo.components == 1 and len(f) == 16_200
+    # a torus of radii 20 and 8: volume 2 pi^2 R r^2, less what the flat facets cut off
+    assert signed_volume(v, f) == pytest.approx(2 * np.pi**2 * 20 * 8**2, rel=0.01)
+    _, result = taubin_smooth(v, f)
+    assert result.warning is None
+    assert 1e-10 < seconds_per_face_and_product() < 1e-6
+
+
+def test_the_time_estimate_shares_surfaces_out_over_the_workers_the_largest_alone_at_least():
+    defaults = (0.33, -0.331, 1000, True)
+    small, big = [20_000] * 8, [4 * IN_CACHE_FACES]
+    one, two = expected_seconds(small, *defaults, 1), expected_seconds(small, *defaults, 2)
+    # each call measures the machine again: ratios between calls hold only loosely
+    assert 0.3 < two / one < 0.75
+    alone = expected_seconds(big, *defaults, 1)
+    assert expected_seconds(big, *defaults, 4) > 0.6 * alone  # one surface cannot be shared out
+    # a surface out of the cache costs more per triangle than small ones of the same total
+    assert expected_seconds([IN_CACHE_FACES // 4] * 16, *defaults, 1) < alone
+    with_serial = expected_seconds(small, *defaults, 2, serial_products=1000)
+    assert with_serial > 2 * two
+    assert expected_seconds([], *defaults) == 0.0
