@@ -63,6 +63,12 @@ PARENT_POLL_S = 0.5
 #: how often a call's progress is written by the worker and read by the parent (seconds)
 PROGRESS_EVERY_S = 0.2
 FOLDER_PREFIX = "sinew_worker_"
+#: one BLAS thread per worker (unless the environment says otherwise): the workers are the
+#: parallelism, one per core, and OpenBLAS's second thread spins while it waits, on the core
+#: another worker needs. The FE fibres of the whole leg: 10.1 CPU s in 5.6 s with it, 4.4 CPU s
+#: in 4.4 s without; smoothing the leg's 63 surfaces in one process 7.4 CPU s against 4.0, the
+#: same time
+WORKER_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: a worker folder whose parent is gone is removed once untouched this long (seconds): a process
 #: in another PID namespace sharing /tmp (a container) looks gone from here
 STALE_FOLDER_S = 600.0
@@ -287,6 +293,7 @@ class Worker:
         with open(os.path.join(self._job, "log.txt"), "wb") as log:
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", _BOOTSTRAP, self._job, str(os.getpid())],
+                env=WORKER_ENVIRONMENT | dict(os.environ),
                 stdin=subprocess.PIPE,
                 stdout=log,
                 stderr=subprocess.STDOUT,

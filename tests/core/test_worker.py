@@ -23,6 +23,10 @@ def _sleep():
     time.sleep(60)
 
 
+def _blas_threads():
+    return os.environ.get("OPENBLAS_NUM_THREADS"), os.environ.get("MKL_NUM_THREADS")
+
+
 def _alive(pid):
     try:
         os.kill(pid, 0)
@@ -223,3 +227,13 @@ def test_progress_reaches_the_caller_from_the_worker():
     assert len(fractions) >= 5 and fractions == sorted(fractions) and 0 < fractions[0] < 0.5
     assert ended - heard[0][0] > 1.0  # heard while it ran
     assert out.shape == v.shape and result.faces == len(f)
+
+
+def test_workers_run_one_blas_thread_each_unless_the_environment_says_otherwise(monkeypatch):
+    """The workers are the parallelism: OpenBLAS's own second thread would spin on another
+    worker's core (the leg's FE fibres: 10.1 CPU s in 5.6 s with it, 4.4 in 4.4 s without)."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    assert call_in_subprocess(_blas_threads, stage="test") == ("1", "1")
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")  # a user's own choice is kept
+    assert call_in_subprocess(_blas_threads, stage="test") == ("2", "1")
