@@ -16,8 +16,8 @@ need next), and fibre lines to show them.
 3. **Report**: the mean angle between the fibres and the origin -> insertion axis (volume
    weighted, fibres taken without sign) and the share pointing towards the insertion.
 4. **Lines** (:func:`fibre_lines`): streamlines through the tet field from seeds spread over the
-   muscle, followed both ways in steps of half the median edge until they leave the mesh; a few
-   hundred polylines per muscle for Blender.
+   muscle, followed both ways in steps of the median edge until they are farther than one step
+   from every tet's centre (they left the mesh); a few hundred polylines per muscle for Blender.
 """
 
 from dataclasses import dataclass, field
@@ -258,7 +258,10 @@ def fibre_lines(
     tets = np.asarray(tets, dtype=np.int64)
     centroids = nodes[tets].mean(axis=1)
     edges = np.linalg.norm(nodes[tets[:, 0]] - nodes[tets[:, 1]], axis=1)
-    step = 0.5 * float(np.median(edges))
+    # a line ends a step from the last tet's centre, as with half steps and a reach of two of them
+    # before: half the points and tree queries (the whole leg's 38 muscles, 200 lines each:
+    # 2.4-3.1 -> 1.8-2.2 s, taking turns in one process)
+    step = float(np.median(edges))
     tree = cKDTree(centroids)
     rng = np.random.default_rng(seed)
     seeds = centroids[rng.choice(len(tets), size=min(count, len(tets)), replace=False)]
@@ -271,7 +274,7 @@ def fibre_lines(
         path = [p.copy()]
         for _ in range(max_steps):
             d, idx = tree.query(p[alive])
-            inside = d <= 2.0 * step  # else it left the mesh: that line ends
+            inside = d <= step  # else it left the mesh: that line ends
             alive, idx = alive[inside], idx[inside]
             if not len(alive):
                 break
