@@ -12,6 +12,7 @@ EXIT_OBJECTS_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 3
 EXIT_INTERRUPTED = 130  # what shells report for Ctrl-C
+EXIT_OUTPUT_CLOSED = 141  # what shells report for a process that wrote to a closed pipe (``| head``)
 
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 

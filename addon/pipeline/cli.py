@@ -5,6 +5,8 @@ when it runs inside the ``bpy`` module, so both take the same path.
 """
 
 import argparse
+import contextlib
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -15,6 +17,7 @@ from ...core.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
+    EXIT_OUTPUT_CLOSED,
     SinewError,
     one_line,
 )
@@ -141,7 +144,8 @@ def run_cohort(args, options):
 
 def main(argv):
     """Entry point; returns the process exit code: 0 all ok, 1 some objects failed, 2 bad invocation
-    or input (nothing written), 3 internal error (traceback in OUT/sinew-error.log), 130 Ctrl-C."""
+    or input (nothing written), 3 internal error (traceback in OUT/sinew-error.log), 130 Ctrl-C,
+    141 the output was closed (``| head`` ended, a pager was quit): stopped as Ctrl-C stops."""
     args = None
     try:
         args = _parser().parse_args(argv)
@@ -152,9 +156,14 @@ def main(argv):
         print(f"[sinew] error: {err}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        where = f"; {args.out} was left as it was" if getattr(args, "out", None) else ""
-        print(f"[sinew] interrupted{one_line(where)}", file=sys.stderr, flush=True)
+        print(f"[sinew] interrupted{_left_as_it_was(args)}", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # whoever read the lines went away: not a bug, the run stops as on Ctrl-C
+        # the interpreter's last flush of the dead pipe would raise again on the way out
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        with contextlib.suppress(OSError):
+            print(f"[sinew] stopped: the output was closed{_left_as_it_was(args)}", file=sys.stderr, flush=True)
+        return EXIT_OUTPUT_CLOSED
     except Exception as err:  # noqa: BLE001  (a bug: one line here, the traceback in the output folder)
         print(
             f"[sinew] internal error: {one_line(f'{type(err).__name__}: {err}', 300)}{_write_error_log(args)}",
@@ -162,6 +171,10 @@ def main(argv):
             flush=True,
         )
         return EXIT_INTERNAL
+
+
+def _left_as_it_was(args):
+    return one_line(f"; {args.out} was left as it was") if getattr(args, "out", None) else ""
 
 
 def _write_error_log(args):

@@ -334,6 +334,24 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(sinew, tmp_path):
     assert worker_folders() <= workers
 
 
+def test_a_closed_output_stops_the_run_as_ctrl_c_does_not_as_an_internal_error(sinew, tmp_path):
+    """``./sinew run ... | head``: once the reader is gone the next progress line cannot be
+    written; before, that was an "internal error ... please report it" with a traceback file."""
+    out = tmp_path / "out"
+    workers = worker_folders()
+    proc, _ = _start_slow_run(tmp_path, out)
+    proc.stdout.close()  # head has its lines and exits
+    stderr = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141, stderr
+    assert "Traceback" not in stderr and "internal error" not in stderr
+    assert [line for line in stderr.splitlines() if "[sinew]" in line] == [
+        f"[sinew] stopped: the output was closed; {out} was left as it was"
+    ]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if ".sinew-partial-" in p.name]
+    assert not _session_processes(proc.pid), "worker processes left running"
+    assert worker_folders() <= workers
+
+
 def _worker_folders_of(proc):
     """The folders of a run's workers: each one's command line's last but one argument."""
     folders = set()
