@@ -354,7 +354,8 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
     original_a = original.solid
     a = copy.copy(original)
     volume_before = a.volume
-    changed, pairs, skipped = False, [], 0
+    # regrown: cut by the region-growing fallback, no longer within the original for certain
+    changed, regrown, pairs, skipped = False, False, [], 0
     for name_b, v_b, f_b in job["later"]:
         if a.empty:  # an earlier subtraction removed it completely: nothing left to cut
             break
@@ -367,6 +368,14 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
         # the raw offset folds): then no boolean per pair is needed for the volume after
         within = _later_solid(run, (name_b, offset, "within"), lambda: _within(b, b_offset))
         if a.solid is not None and b_offset.solid is not None:
+            # most pairs whose boxes meet do not: an intersection with the original tells (its
+            # result is the overlap, small: a fifth of a subtraction's time on the whole leg, where
+            # 268 of 391 pairs miss), and a cut of a part of the original would leave a as it is
+            if not regrown and (original_a ^ b_offset.solid).is_empty():
+                before = 0.0 if within else _intersection_volume(original_a, b.solid)
+                after = 0.0 if within else _intersection_volume(a.solid, b.solid)
+                pairs.append(OverlapPair(name_a, name_b, before, after, 0.0, "manifold3d"))
+                continue
             cut = a.solid - b_offset.solid
             removed = a.solid.volume() - cut.volume()
             untouched = cut.num_tri() == a.solid.num_tri() and removed <= VOLUME_TOLERANCE_MM3
@@ -390,7 +399,7 @@ def subtract_later(job: dict) -> tuple[tuple[np.ndarray, np.ndarray] | None, dic
             pairs.append(OverlapPair(name_a, name_b, before, None, 0.0, "failed", f"{rejected}; {problem}"))
             continue
         a.set_arrays(*out)
-        changed = True
+        changed = regrown = True
         pairs.append(
             OverlapPair(
                 name_a,

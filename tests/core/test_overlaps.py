@@ -91,6 +91,33 @@ def test_spheres_and_bone():
     json.dumps(res.as_dict())
 
 
+def test_pairs_whose_boxes_meet_but_not_their_surfaces_cost_no_subtraction_and_change_nothing():
+    """A later object in a corner of the box, 3 mm clear of the sphere: the intersection with the
+    original says the offset misses it, before or after a real cut of the same object."""
+    big = sphere([0, 0, 0], 10.0)
+    bone = box([-4, -4, -30], [4, 4, -6])
+    corner = sphere([9.0, 9.0, 9.0], 2.0)  # its box touches big's; its surface is 3.6 mm off
+    surfaces = {"big": big, "corner": corner, "bone": bone}
+    roles = {"big": "muscle", "corner": "muscle", "bone": "bone"}
+    new, res = remove_overlaps(surfaces, roles, offset=1.0)
+    assert res.order == ["big", "corner", "bone"]
+    pairs = {(p.a, p.b): p for p in res.pairs}
+    miss = pairs[("big", "corner")]
+    assert (miss.volume_before_mm3, miss.volume_after_mm3, miss.removed_mm3, miss.method) == (
+        0.0,
+        0.0,
+        0.0,
+        "manifold3d",
+    )
+    assert pairs[("big", "bone")].removed_mm3 > 100.0
+    expected = solid(*big) - solid(raw_offset(*bone, 1.0), bone[1])
+    assert solid(*new["big"]).volume() == pytest.approx(expected.volume(), rel=1e-3)
+    # the miss alone: the object comes back as the very same arrays
+    new, res = remove_overlaps({"big": big, "corner": corner}, {"big": "muscle", "corner": "muscle"}, offset=1.0)
+    assert res.subtractions == 1 and res.objects["big"].status == "unchanged"
+    assert new["big"][0] is big[0] and new["big"][1] is big[1]
+
+
 def test_object_inside_a_bone_is_removed_and_reported():
     bone = box([-20, -20, -20], [20, 20, 20])
     inner = sphere([0, 0, 0], 5.0)
