@@ -627,8 +627,9 @@ def _mesh_gmsh(surface, sizing, name):
        when only a few (FAR_FRACTION) are off, a rounded corner, the plain remesh is a candidate;
     2. a remesh that still does not stand for the input (folded, cut through) or tets that do not
        keep the volume: remeshed at half the edge, up to THIN_REFINEMENTS times; tets with a
-       dihedral angle below THIN_MIN_DIHEDRAL_DEG: half the edge once (SLIVER_HALVINGS), else
-       the first (coarsest) mesh that kept the volume;
+       dihedral angle below THIN_MIN_DIHEDRAL_DEG: Netgen's optimiser on them (the first time
+       only, :func:`_optimised_by_netgen`), then half the edge once (SLIVER_HALVINGS), else the
+       first (coarsest) mesh that kept the volume;
     3. the input surface as it is (clean and closed: gmsh fills its own triangles).
     """
     missing = gmsh_unavailable()
@@ -640,7 +641,7 @@ def _mesh_gmsh(surface, sizing, name):
     interior = first_interior = max(edge, min(sizing.cell_size, sqrt(3.0) * sizing.facet_size))
     surface_volume = surface.volume
     notes = [] if why in ("cell size", "facet size", "facet distance") else [f"edge {edge:.2g} mm from thickness"]
-    keep, source, refinements, halvings, best = None, surface, [], 0, None
+    keep, source, refinements, halvings, best, optimised = None, surface, [], 0, None, False
     while True:
         v, f = _remesh(source, edge, sizing.facet_distance, keep=keep)
         problem, far = _remeshed_problem(v, f, surface, edge + sizing.facet_distance)
@@ -658,6 +659,16 @@ def _mesh_gmsh(surface, sizing, name):
                 if len(tets) and abs(kept - 1.0) <= THIN_VOLUME_TOLERANCE:
                     raw = (volumes, *tet_element_quality(nodes, tets))
                     worst = float(np.nan_to_num(raw[1], nan=0.0).min())
+                    # a remesh alone (near-equilateral triangles): its slivers are inside, which
+                    # Netgen's swaps remove; kept input triangles make slivers it cannot (cartilage
+                    # after the pipeline: 1.6 to 1.8 degrees, +2 s). Once per object: it costs
+                    if worst < THIN_MIN_DIHEDRAL_DEG and keep is None and len(far) == 0 and not optimised:
+                        optimised = True
+                        better = _optimised_by_netgen(gmsh, v, f, interior, surface_volume, worst)
+                        if better is not None:
+                            was, (nodes, tets, raw) = worst, better
+                            worst = float(np.nan_to_num(raw[1], nan=0.0).min())
+                            notes.append(f"edge {edge:.2g} mm: slivers ({was:.2g} degrees) to {worst:.2g} by Netgen")
                     if worst >= THIN_MIN_DIHEDRAL_DEG and len(far) == 0:
                         return nodes, tets, len(f), edge, "; ".join(notes), raw
                     # kept input triangles of poor shape make slivers; a rounded corner is off by
@@ -695,6 +706,23 @@ def _mesh_gmsh(surface, sizing, name):
     except Exception as err:  # noqa: BLE001 -- gmsh raises plain Exception with its last error
         raise SinewError(f"gmsh could not mesh it ({'; '.join(notes)}; gmsh: {str(err)[:80]})", obj=name, stage=STAGE)
     return nodes, tets, len(faces), 0.0, "; ".join(notes), None
+
+
+def _optimised_by_netgen(gmsh, v, f, interior, surface_volume, worst):
+    """``(nodes, tets, raw)`` of HXT's tets of ``(v, f)`` after Netgen's optimiser (edge and face
+    swaps: the slivers HXT leaves inside go), if they keep the volume and their smallest dihedral
+    angle is above ``worst``; else None. gastrocnemius_lateral_head_l on the whole leg: one 1.9
+    degree sliver in 20.8k tets; Netgen: 15.6 degrees in 19.8k tets, +1.5 s; halving the edge, the
+    next remedy, gave 13.7 degrees in 164k tets (the leg's other 62 objects have 1.04 M)."""
+    try:
+        nodes, tets = _gmsh_volume(gmsh, v, f, interior, netgen=True)
+    except Exception:  # noqa: BLE001 -- gmsh raises plain Exception; HXT's tets are kept then
+        return None
+    volumes = tet_volumes(nodes, tets)
+    if not len(tets) or abs(abs(volumes).sum() / surface_volume - 1.0) > THIN_VOLUME_TOLERANCE:
+        return None
+    raw = (volumes, *tet_element_quality(nodes, tets))
+    return (nodes, tets, raw) if float(np.nan_to_num(raw[1], nan=0.0).min()) > worst else None
 
 
 def _local_refinements(surface, far, edge, facet_distance):

@@ -106,3 +106,37 @@ def test_every_object_of_the_lower_leg_gets_tets_without_slivers(stages, name):
         # edge everywhere would give 4-8
         regular = sizing.cell_size**3 / (6.0 * sqrt(2.0))
         assert len(tets) < 1.5 * signed_volume(v, f) / regular, result.refinement
+
+
+def test_slivers_hxt_leaves_inside_a_remesh_are_removed_by_netgen_not_by_halving_the_edge(stages):
+    """The whole leg's lateral gastrocnemius after the pipeline: one 1.9 degree sliver at its edge,
+    which sent it to half the edge (164k tets instead of 21k). Here the lower leg's, at the edges
+    near its own where HXT leaves slivers; Netgen's optimiser on the same remesh removes them."""
+    from core.tetmesh import (
+        THIN_MIN_DIHEDRAL_DEG,
+        _gmsh_volume,
+        _optimised_by_netgen,
+        import_gmsh,
+        remesh_surface,
+        surface_edge_length,
+    )
+
+    surfaces, roles, p = stages
+    name = "gastrocnemius_lateral_head_l"
+    v, f = surfaces[name]
+    sizing = sizing_from_parameters(roles[name], p)
+    edge, _ = surface_edge_length(v, f, sizing)
+    gmsh, volume = import_gmsh(), signed_volume(v, f)
+    found = []
+    for scale in (0.95, 0.9, 0.85, 0.8):
+        u, g = remesh_surface(v, f, scale * edge, sizing.facet_distance)
+        nodes, tets = _gmsh_volume(gmsh, u, g, scale * edge)
+        worst = tet_element_quality(nodes, tets)[0].min()
+        if worst < THIN_MIN_DIHEDRAL_DEG:
+            found.append(scale)
+            better = _optimised_by_netgen(gmsh, u, g, scale * edge, volume, worst)
+            assert better is not None, f"Netgen did not improve on {worst:.2g} degrees at {scale} x the edge"
+            _, optimised, (volumes, dihedral, _) = better
+            assert dihedral.min() >= THIN_MIN_DIHEDRAL_DEG and abs(volumes).sum() == pytest.approx(volume, rel=0.01)
+            assert len(optimised) < 1.2 * len(tets)  # the same mesh, swapped: not 8x the tets
+    assert found, "HXT left no sliver at 0.8-0.95 of the edge: the case this test is for is gone"
