@@ -668,7 +668,8 @@ def _mesh_gmsh(surface, sizing, name):
                         if better is not None:
                             was, (nodes, tets, raw) = worst, better
                             worst = float(np.nan_to_num(raw[1], nan=0.0).min())
-                            notes.append(f"edge {edge:.2g} mm: slivers ({was:.2g} degrees) to {worst:.2g} by Netgen")
+                            note = f"slivers (min dihedral {was:.2g} degrees); Netgen's optimiser: {worst:.2g}"
+                            notes.append(f"edge {edge:.2g} mm: {note}")
                     if worst >= THIN_MIN_DIHEDRAL_DEG and len(far) == 0:
                         return nodes, tets, len(f), edge, "; ".join(notes), raw
                     # kept input triangles of poor shape make slivers; a rounded corner is off by
