@@ -15,10 +15,9 @@ The stage runs twice: in this process, and as the batch runs it, its objects' su
 worker processes (``run_each``); the bare loop uses manifold3d's own threads on both cores.
 """
 
-import queue
 import sys
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import manifold3d as m3
@@ -28,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import SCENES, best_of, parse_args, print_table, ratio  # noqa: E402
 
 from core.dataset import load_manifest  # noqa: E402
-from core.overlaps import OFFSET_MM, raw_offset, release_cache, remove_overlaps  # noqa: E402
-from core.workers import Worker, call_in_subprocess  # noqa: E402
+from core.overlaps import OFFSET_MM, job_groups, raw_offset, release_cache, remove_overlaps  # noqa: E402
+from core.workers import Worker, call_in_subprocess, run_queued  # noqa: E402
 
 KNEE = SCENES / "vhf_knee_l.json"
 LEG = SCENES / "vhf_left_leg_l.json"
@@ -84,28 +83,17 @@ def timed(fn):
 
 
 def in_workers(processes):
-    """A ``run_each`` over worker processes, largest job first (as the batch's stage does)."""
+    """A ``run_each`` over worker processes, scheduled as the batch's stage does
+    (``core.overlaps.job_groups``, ``core.workers.run_queued``)."""
 
     def run_each(function, jobs):
-        idle = queue.SimpleQueue()
-        for process in processes:
-            idle.put(process)
+        def call(k, process):
+            return call_in_subprocess(function, stage="overlaps", worker=process, job=jobs[k])
 
-        def one(job):
-            process = idle.get()
-            try:
-                return call_in_subprocess(function, stage="overlaps", worker=process, job=job)
-            finally:
-                idle.put(process)
-
-        size = [len(job["faces"]) + sum(len(later[2]) for later in job["later"]) for job in jobs]
-        order = sorted(range(len(jobs)), key=lambda k: -size[k])
-        with ThreadPoolExecutor(len(processes)) as pool:
-            done = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
-        results = [done[k] for k in range(len(jobs))]
+        done = run_queued(processes, job_groups(jobs, len(processes)), call, threading.Event())
         for process in processes:
             call_in_subprocess(release_cache, stage="overlaps", worker=process)
-        return results
+        return [done[k] for k in range(len(jobs))]
 
     return run_each
 

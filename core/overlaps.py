@@ -26,6 +26,7 @@ from .mesh import as_surface, index_in, signed_volume, vertex_normals, winding_n
 from .parameters import BY_NAME
 from .self_intersections import clean_as_stored, clean_degenerate, subtract_by_region_growing
 from .self_intersections.records import DEFAULT as SELF_INTERSECTION_DEFAULT
+from .workers import job_size
 
 STAGE = "overlaps"
 OFFSET_MM = BY_NAME["overlap_offset"].default
@@ -320,6 +321,26 @@ def remove_overlaps(
         if result.objects[name].status == "unchanged":
             new_surfaces[name] = arrays[name]
     return {name: new_surfaces[name] for name in arrays if name in new_surfaces}, result
+
+
+def job_groups(jobs: list[dict], count: int) -> list[list[int]]:
+    """The indices of :func:`remove_overlaps`'s jobs in ``count`` groups of about equal work
+    (:func:`core.workers.job_size`), cut along the longest axis of the scene, each largest first:
+    one group per worker process (:func:`core.workers.run_queued`). A process builds the solids of
+    every later object its jobs meet, once per run: neighbours in one process share them. Whole
+    left leg, 2 workers: in size order each built 62 and 59 of the 62 solids, by position 50 and
+    42 (the workers' CPU 6 % lower, four runs each)."""
+    if not jobs:
+        return [[] for _ in range(count)]
+    size = [job_size(job) for job in jobs]
+    boxes = np.array([_box(job["vertices"]) for job in jobs])
+    axis = int(np.argmax(boxes[:, 1].max(axis=0) - boxes[:, 0].min(axis=0)))
+    centre = boxes[:, :, axis].mean(axis=1)
+    groups, done, total = [[] for _ in range(count)], 0, max(sum(size), 1)
+    for k in np.argsort(centre, kind="stable"):
+        groups[min(int(done * count / total), count - 1)].append(int(k))
+        done += size[k]
+    return [sorted(group, key=lambda k: -size[k]) for group in groups]
 
 
 #: solids of later objects (originals and offsets), shared by every earlier object that meets

@@ -427,6 +427,57 @@ def call_in_subprocess(
         return one.call(function, **options, **kwargs)
 
 
+def job_size(job: dict) -> int:
+    """How big a job is (its faces and those of the objects it meets: an overlap job's ``later``):
+    the biggest start first, so a stage does not end waiting on one big job started last."""
+    return len(job["faces"]) + sum(len(later[2]) for later in job.get("later", ()))
+
+
+def run_queued(
+    workers: list[Worker],
+    queues: list[list[int]],
+    call: Callable[[int, Worker], object],
+    stop: threading.Event,
+) -> dict[int, object]:
+    """``{k: call(k, worker)}`` for every ``k`` in ``queues``: worker ``i`` takes its own queue's
+    next item, and when that is empty the last (smallest) of the longest other queue, so each
+    worker keeps what it was given but none waits while work is left. One thread per worker; an
+    exception in one, or Ctrl-C here, sets ``stop`` (no item starts after it) and is raised once
+    every thread has returned."""
+    lock, pending = threading.Lock(), [list(q) for q in queues]
+    results, errors = {}, []
+
+    def take(i):
+        with lock:
+            if pending[i]:
+                return pending[i].pop(0)
+            others = [q for q in pending if q]
+            return max(others, key=len).pop() if others else None
+
+    def work(i, worker):
+        try:
+            while not stop.is_set() and (k := take(i)) is not None:
+                results[k] = call(k, worker)
+        except BaseException as err:  # noqa: BLE001 -- handed to the caller's thread below
+            errors.append(err)
+            stop.set()
+
+    threads = [threading.Thread(target=work, args=(i, w), daemon=True) for i, w in enumerate(workers)]
+    for thread in threads:
+        thread.start()
+    try:
+        for thread in threads:
+            thread.join()
+    except BaseException:  # Ctrl-C: the running calls see ``stop`` (their cancel), no new one starts
+        stop.set()
+        for thread in threads:
+            thread.join()
+        raise
+    if errors:
+        raise errors[0]
+    return results
+
+
 def limits_from_parameters(params: dict) -> dict[str, float | None]:
     """``{timeout, memory_limit_mb}`` for :func:`call_in_subprocess` from the parameter table's
     values (0: no limit)."""

@@ -686,19 +686,12 @@ def _lent(processes, call):
     return run
 
 
-def _size(job):
-    """How big a job is (its faces and those of the objects it meets): the biggest start first, so
-    a stage does not end waiting on one big job started last."""
-    return len(job["faces"]) + sum(len(later[2]) for later in job.get("later", ()))
-
-
 def each_in_workers(processes, stage, limits=None):
     """A ``run_each(function, jobs)`` for core functions of one plain-data ``job``: the jobs in the
     worker processes, results in the jobs' order; then each process drops what the stage cached
     (core.overlaps keeps the later objects' solids for the run). ``limits``: the time and memory
     limits of each job (:func:`core.workers.limits_from_parameters`)."""
     import threading
-    from concurrent.futures import ThreadPoolExecutor
 
     def run_each(function, jobs):
         interrupted = threading.Event()
@@ -720,16 +713,9 @@ def each_in_workers(processes, stage, limits=None):
                     raise
                 return core_overlaps.failed_job(job, err.message)  # this object fails, the others go on
 
-        one = _lent(processes, call)
-        order = sorted(range(len(jobs)), key=lambda k: -_size(jobs[k]))
-        try:
-            with ThreadPoolExecutor(max_workers=len(processes)) as pool:
-                try:
-                    results = dict(zip(order, pool.map(one, [jobs[k] for k in order])))
-                except BaseException:  # Ctrl-C: no job may start a new worker after it
-                    interrupted.set()
-                    pool.shutdown(cancel_futures=True)
-                    raise
+        groups = core_overlaps.job_groups(jobs, len(processes))
+        try:  # Ctrl-C or a failure: no job starts after it, the running ones are stopped
+            results = core_workers.run_queued(processes, groups, lambda k, process: call(jobs[k], process), interrupted)
         finally:
             for process in processes if not interrupted.is_set() else ():
                 try:
@@ -954,7 +940,7 @@ class WorkerTask:
         run = _lent(self.processes, run)
         try:
             with ThreadPoolExecutor(max_workers=len(self.processes)) as pool:
-                order = sorted(self.jobs, key=lambda name: -_size(self.jobs[name]))
+                order = sorted(self.jobs, key=lambda name: -core_workers.job_size(self.jobs[name]))
                 futures = {pool.submit(run, self.jobs[name]): name for name in order}
                 for future in as_completed(futures):
                     name = futures[future]
@@ -986,13 +972,13 @@ class WorkerTask:
         """``{object name: fraction done}`` of the objects in the workers now, biggest first (0.0
         for a stage that does not report within an object)."""
         now = {name: x for name, x in dict(self.fractions).items() if name not in self.results}
-        return {name: now[name] for name in sorted(now, key=lambda n: -_size(self.jobs[n]))}
+        return {name: now[name] for name in sorted(now, key=lambda n: -core_workers.job_size(self.jobs[n]))}
 
     @property
     def work_done(self):
         """The fraction of the task's work done: the objects finished and the parts of those
         running, weighted by their size (:func:`_size`)."""
-        sizes = {name: _size(job) for name, job in self.jobs.items()}
+        sizes = {name: core_workers.job_size(job) for name, job in self.jobs.items()}
         total = sum(sizes.values())
         if not total:
             return 1.0

@@ -295,3 +295,39 @@ def test_a_job_that_fails_in_its_worker_fails_that_object_only():
     )
     assert res.objects["small"].status == "pieces" and overlap_volume(new["small"], surfaces["bone"]) < 1e-6
     assert res.objects["bone"].status == "unchanged"
+
+
+def test_jobs_are_grouped_by_position_for_the_workers_with_about_equal_work(knee):
+    """One group per worker process: neighbours together (they share the later solids a process
+    builds), each group about half the work, biggest first, every job once."""
+    from core.overlaps import job_groups
+    from core.workers import job_size
+
+    surfaces = {o.name: (o.vertices, o.faces) for o in knee.objects}
+    roles = {o.name: o.role for o in knee.objects}
+    jobs = []
+
+    def here_keeping_the_jobs(function, given):
+        jobs.extend(given)
+        return [function(job) for job in given]
+
+    remove_overlaps(surfaces, roles, run_each=here_keeping_the_jobs)
+    groups = job_groups(jobs, 2)
+    assert sorted(k for g in groups for k in g) == list(range(len(jobs)))
+    size = [job_size(j) for j in jobs]
+    work = [sum(size[k] for k in g) for g in groups]
+    assert min(work) > 0.3 * sum(work)
+    for g in groups:
+        assert [size[k] for k in g] == sorted((size[k] for k in g), reverse=True)
+    # cut along the scene's longest axis: every job of the first group lies below the second's
+    axis = int(np.argmax(np.ptp(np.concatenate([j["vertices"] for j in jobs]), axis=0)))
+    centre = [np.ptp(j["vertices"][:, axis]) / 2 + j["vertices"][:, axis].min() for j in jobs]
+    assert max(centre[k] for k in groups[0]) <= min(centre[k] for k in groups[1])
+
+    # neighbours together: each process meets fewer of the later objects than in size order
+    def met(indices):
+        return {jobs[k]["name"] for k in indices} | {b for k in indices for b, *_ in jobs[k]["later"]}
+
+    by_size = sorted(range(len(jobs)), key=lambda k: -size[k])
+    assert sum(len(met(g)) for g in groups) < len(met(by_size[0::2])) + len(met(by_size[1::2]))
+    assert job_groups([], 2) == [[], []]

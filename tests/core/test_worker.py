@@ -237,3 +237,40 @@ def test_workers_run_one_blas_thread_each_unless_the_environment_says_otherwise(
     assert call_in_subprocess(_blas_threads, stage="test") == ("1", "1")
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")  # a user's own choice is kept
     assert call_in_subprocess(_blas_threads, stage="test") == ("2", "1")
+
+
+def test_queued_jobs_run_once_each_and_an_idle_worker_takes_from_the_longest_queue():
+    """``run_queued``: each worker its own queue first, then the smallest (last) item of the longest
+    other queue; a failing call stops the rest and is raised."""
+    from core.workers import run_queued
+
+    workers = [Worker(), Worker()]
+    try:
+        ran = []
+
+        def call(k, worker):
+            ran.append((k, workers.index(worker)))
+            return call_in_subprocess(os.getpid, stage="test", worker=worker)
+
+        done = run_queued(workers, [[0, 1, 2, 3, 4, 5], []], call, threading.Event())
+        assert sorted(done) == list(range(6)) and sorted(k for k, _ in ran) == list(range(6))
+        assert {w for _, w in ran} == {0, 1}  # the second worker took from the first one's queue
+        first_of_second = next(k for k, w in ran if w == 1)
+        assert first_of_second == 5  # the smallest: the first worker keeps its biggest
+        pids = {w: done[k] for k, w in ran}
+        assert pids[0] != pids[1]  # each call in its own worker's process
+
+        stop, started = threading.Event(), []
+
+        def failing(k, worker):
+            started.append(k)
+            if k == 0:
+                raise ValueError("job 0 failed")
+            return k
+
+        with pytest.raises(ValueError, match="job 0 failed"):
+            run_queued(workers[:1], [[0, 1, 2]], failing, stop)
+        assert stop.is_set() and started == [0]
+    finally:
+        for worker in workers:
+            worker.close()
