@@ -666,8 +666,7 @@ def _mesh_gmsh(surface, sizing, name):
                         optimised = True
                         better = _optimised_by_netgen(gmsh, v, f, interior, surface_volume, worst)
                         if better is not None:
-                            was, (nodes, tets, raw) = worst, better
-                            worst = float(np.nan_to_num(raw[1], nan=0.0).min())
+                            was, (nodes, tets, raw, worst) = worst, better
                             note = f"slivers (min dihedral {was:.2g} degrees); Netgen's optimiser: {worst:.2g}"
                             notes.append(f"edge {edge:.2g} mm: {note}")
                     if worst >= THIN_MIN_DIHEDRAL_DEG and len(far) == 0:
@@ -710,7 +709,7 @@ def _mesh_gmsh(surface, sizing, name):
 
 
 def _optimised_by_netgen(gmsh, v, f, interior, surface_volume, worst):
-    """``(nodes, tets, raw)`` of HXT's tets of ``(v, f)`` after Netgen's optimiser (edge and face
+    """``(nodes, tets, raw, min dihedral)`` of HXT's tets of ``(v, f)`` after Netgen's optimiser (edge and face
     swaps: the slivers HXT leaves inside go), if they keep the volume and their smallest dihedral
     angle is above ``worst``; else None. gastrocnemius_lateral_head_l on the whole leg: one 1.9
     degree sliver in 20.8k tets; Netgen: 15.6 degrees in 19.8k tets, +1.5 s; halving the edge, the
@@ -723,7 +722,8 @@ def _optimised_by_netgen(gmsh, v, f, interior, surface_volume, worst):
     if not len(tets) or abs(abs(volumes).sum() / surface_volume - 1.0) > THIN_VOLUME_TOLERANCE:
         return None
     raw = (volumes, *tet_element_quality(nodes, tets))
-    return (nodes, tets, raw) if float(np.nan_to_num(raw[1], nan=0.0).min()) > worst else None
+    smallest = float(np.nan_to_num(raw[1], nan=0.0).min())
+    return (nodes, tets, raw, smallest) if smallest > worst else None
 
 
 def _local_refinements(surface, far, edge, facet_distance):

@@ -977,7 +977,7 @@ class WorkerTask:
     @property
     def work_done(self):
         """The fraction of the task's work done: the objects finished and the parts of those
-        running, weighted by their size (:func:`_size`)."""
+        running, weighted by their size (:func:`core.workers.job_size`)."""
         sizes = {name: core_workers.job_size(job) for name, job in self.jobs.items()}
         total = sum(sizes.values())
         if not total:

@@ -136,7 +136,8 @@ def test_slivers_hxt_leaves_inside_a_remesh_are_removed_by_netgen_not_by_halving
             found.append(scale)
             better = _optimised_by_netgen(gmsh, u, g, scale * edge, volume, worst)
             assert better is not None, f"Netgen did not improve on {worst:.2g} degrees at {scale} x the edge"
-            _, optimised, (volumes, dihedral, _) = better
+            _, optimised, (volumes, dihedral, _), smallest = better
+            assert smallest == dihedral.min()
             assert dihedral.min() >= THIN_MIN_DIHEDRAL_DEG and abs(volumes).sum() == pytest.approx(volume, rel=0.01)
             assert len(optimised) < 1.2 * len(tets)  # the same mesh, swapped: not 8x the tets
     assert found, "HXT left no sliver at 0.8-0.95 of the edge: the case this test is for is gone"
