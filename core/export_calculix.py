@@ -57,6 +57,7 @@ from .fe_model import (
     summarize,
 )
 from .atomic import atomic_write
+from .mesh import cross
 from .parameters import BY_NAME
 
 MAX_NAME = 80
@@ -265,7 +266,7 @@ def _write_fibres(fh, fibred, flavour, unique):
     a = np.concatenate([f for _, f in fibred])
     e = np.zeros_like(a)
     e[np.arange(len(a)), np.argmin(np.abs(a), axis=1)] = 1.0
-    b = np.cross(a, e)
+    b = cross(a, e)
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     if flavour == "abaqus":
         fh.write(

@@ -64,6 +64,7 @@ from .fe_model import (
     tet_volumes,
 )
 from .atomic import atomic_write
+from .mesh import cross
 from .repair import CUT_PREFIX as CUT
 from .tetmesh import tet_boundary_faces
 
@@ -104,7 +105,7 @@ def _perpendicular(a):
     """Unit vectors perpendicular to the unit rows of ``a``."""
     e = np.zeros_like(a)
     e[np.arange(len(a)), np.argmin(np.abs(a), axis=1)] = 1.0
-    d = np.cross(a, e)
+    d = cross(a, e)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
@@ -144,7 +145,7 @@ def _cut_faces(nodes, tets, node_ids):
     p = nodes[np.unique(faces)]
     d = p - p.mean(axis=0)
     plane_normal = np.linalg.eigh(d.T @ d)[1][:, 0]
-    n = np.cross(nodes[faces[:, 1]] - nodes[faces[:, 0]], nodes[faces[:, 2]] - nodes[faces[:, 0]])
+    n = cross(nodes[faces[:, 1]] - nodes[faces[:, 0]], nodes[faces[:, 2]] - nodes[faces[:, 0]])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     return faces[np.abs(n @ plane_normal) > np.cos(np.radians(30.0))]
 

@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 from .dataset import ATTACHMENT_PREFIX as ATTACHMENT
 from .dataset import TENDON_GROUP as TENDON
 from .errors import SinewError
+from .mesh import cross
 from .parameters import BY_NAME
 
 END_FRACTION = 0.05  # an inferred end: the nodes within 5 % of the muscle's length from its extreme
@@ -116,7 +117,7 @@ def _gradients(nodes, tets):
     # the inverse of the edge matrix in closed form (its columns are the cross products over the
     # determinant): 20x faster than a batched np.linalg.inv on 100k tets
     g = np.empty((len(tets), 4, 3))
-    g[:, 1], g[:, 2], g[:, 3] = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
+    g[:, 1], g[:, 2], g[:, 3] = cross(e2, e3), cross(e3, e1), cross(e1, e2)
     det = np.einsum("ka,ka->k", e1, g[:, 1])
     safe = np.where(np.abs(det) > 0.0, det, 1.0)
     g[:, 1:] /= safe[:, None, None]

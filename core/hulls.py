@@ -23,6 +23,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from .dataset import ATTACHMENT_PREFIX, TENDON_GROUP, SurfaceObject
 from .errors import SinewError
+from .mesh import cross
 from .parameters import BY_NAME
 
 GROW_MM = BY_NAME["hull_grow"].default
@@ -58,7 +59,7 @@ def _planes(hv, hf):
     """Unit outward normals and offsets of a convex hull's face planes (sliver faces dropped)."""
     hv = np.asarray(hv, dtype=np.float64)
     hf = np.asarray(hf, dtype=np.int64)
-    n = np.cross(hv[hf[:, 1]] - hv[hf[:, 0]], hv[hf[:, 2]] - hv[hf[:, 0]])
+    n = cross(hv[hf[:, 1]] - hv[hf[:, 0]], hv[hf[:, 2]] - hv[hf[:, 0]])
     length = np.linalg.norm(n, axis=1)
     keep = length > 1e-12 * max(float(np.ptp(hv, axis=0).max()), 1.0) ** 2  # sliver faces have no plane
     n = n[keep] / length[keep, None]
@@ -177,7 +178,7 @@ def _convex_hull(points, name):
         raise SinewError(f"convex hull failed: {first}", obj=name, stage="hulls")
     faces = hull.simplices.astype(np.int64)
     p = hull.points
-    n = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+    n = cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
     inward = np.einsum("ij,ij->i", n, hull.equations[:, :3]) < 0  # Qhull's equations point outward
     faces[inward] = faces[inward][:, [0, 2, 1]]
     used = hull.vertices
@@ -189,7 +190,7 @@ def _convex_hull(points, name):
 def _angle_weighted_normals(v, f):
     """Unit vertex normals weighted by the corner angles: unlike a plain average of face normals,
     they do not depend on how Qhull happened to triangulate a large flat facet."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn = cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     vn = np.zeros_like(v)
     for k in range(3):

@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .tetmesh import TET_FACES, face_neighbour_pairs
+from .mesh import cross
 
 KINDS = ("sliding", "tied", "none")
 FACING_DEGREES = 60.0  # the normals of two facing faces are at least 180 - 60 degrees apart
@@ -130,7 +131,7 @@ def boundary_of(
     elements, sides = flat // 4, flat % 4
     faces = tets[elements[:, None], TET_FACES[sides]]
     p = nodes[faces]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n = cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     length = np.linalg.norm(n, axis=1)
     tissue = np.full(len(faces), role, dtype=object)
     if tendon_nodes is not None and len(tendon_nodes) and role != "bone":
@@ -165,13 +166,13 @@ def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.nda
     """Distance from each point (n, 3) to its triangle (n, 3, 3): the plane distance when the
     projection falls inside, else the distance to the nearest edge."""
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    n = np.cross(b - a, c - a)
+    n = cross(b - a, c - a)
     nn = np.maximum(np.einsum("ij,ij->i", n, n), 1e-300)
     plane = np.einsum("ij,ij->i", points - a, n) / nn
     q = points - plane[:, None] * n
     inside = np.ones(len(points), dtype=bool)
     for u, v in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("ij,ij->i", np.cross(v - u, q - u), n) >= 0
+        inside &= np.einsum("ij,ij->i", cross(v - u, q - u), n) >= 0
     edge = np.full(len(points), np.inf)
     for u, v in ((a, b), (b, c), (c, a)):
         e = v - u

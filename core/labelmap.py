@@ -31,7 +31,7 @@ from scipy.sparse.csgraph import connected_components
 from . import parameters as core_parameters
 from .dataset import FORMAT, ROLES, Attachment, Dataset, SurfaceObject
 from .errors import SinewError, one_line
-from .mesh import face_components, signed_volume, vertex_adjacency_matrix
+from .mesh import cross, face_components, signed_volume, vertex_adjacency_matrix
 from .atomic import atomic_write
 from .surface_io import write_ply
 from .volume_io import read_volume, volume_kind
@@ -460,7 +460,7 @@ def label_surface(
     local = in_ijk + t[:, None] * (out_ijk - in_ijk)  # padded voxel index space
     # outward: each triangle's normal points from its tet's inside corners to its outside ones
     tri = local[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     towards_out = (out_ijk[faces] - in_ijk[faces]).sum(axis=1)
     flip = np.einsum("ij,ij->i", normal, towards_out) < 0
     faces[flip] = faces[flip][:, ::-1]
@@ -480,7 +480,7 @@ def _largest_piece(vertices, faces):
     if count > 1:
         volumes = np.zeros(count)
         tri = vertices[faces]
-        np.add.at(volumes, labels, np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0)
+        np.add.at(volumes, labels, np.einsum("ij,ij->i", tri[:, 0], cross(tri[:, 1], tri[:, 2])) / 6.0)
         faces_kept = faces[labels == int(np.argmax(volumes))]
     else:
         faces_kept = faces

@@ -131,10 +131,22 @@ def vertex_adjacency_matrix(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix
     return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
 
 
+def cross(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis of (..., 3) arrays: ``np.cross``'s products and
+    differences (the same bits) without its axis handling, which makes it 2x slower on 50 rows
+    and 7x on 50k."""
+    out = np.empty(np.broadcast_shapes(x.shape, y.shape), dtype=np.result_type(x, y))
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        np.multiply(x[..., i], y[..., j], out=out[..., k])
+        out[..., k] -= x[..., j] * y[..., i]
+    return out
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray, *, unit: bool = True) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     if unit:
         length = np.linalg.norm(n, axis=1, keepdims=True)
         n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
@@ -161,7 +173,7 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
         return 0.0
     c = v[f].mean(axis=(0, 1))  # shift to the centroid for accuracy far from the origin
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
-    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+    return float(np.einsum("ij,ij->i", a, cross(b, d)).sum() / 6.0)
 
 
 def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -263,7 +275,7 @@ def winding_numbers(
         length = np.linalg.norm(d, axis=3)
         a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
         la, lb, lc = length[:, :, 0], length[:, :, 1], length[:, :, 2]
-        num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+        num = np.einsum("pfi,pfi->pf", a, cross(b, c))
         den = (
             la * lb * lc
             + np.einsum("pfi,pfi->pf", a, b) * lc

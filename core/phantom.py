@@ -17,6 +17,7 @@ geometry is known analytically. Built-in segmentation-like defects:
 import numpy as np
 
 from .dataset import Attachment, Dataset, SurfaceObject
+from .mesh import cross
 
 NOISE_MM = 0.4
 SEGMENTS = 64
@@ -35,9 +36,9 @@ CALCANEUS = dict(start=(14, -75, 22.5), end=(14, 25, 22.5), radius=lambda t: (22
 def _frame(tangent):
     """Two unit vectors normal to ``tangent`` (k, 3), varying smoothly along a centreline."""
     ref = np.where(np.abs(tangent[:, [0]]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
-    u = np.cross(tangent, ref)
+    u = cross(tangent, ref)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return u, np.cross(tangent, u)
+    return u, cross(tangent, u)
 
 
 def swept_tube(
@@ -95,7 +96,7 @@ def swept_tube(
     # orient outward: the sign of the enclosed volume decides
     p = vertices[faces]
     c = centre.mean(0)
-    vol = np.einsum("ij,ij->i", p[:, 0] - c, np.cross(p[:, 1] - c, p[:, 2] - c)).sum()
+    vol = np.einsum("ij,ij->i", p[:, 0] - c, cross(p[:, 1] - c, p[:, 2] - c)).sum()
     if vol < 0:
         faces = faces[:, ::-1].copy()
     return vertices, faces

@@ -138,7 +138,8 @@ def _pair_half_edges(v, f, he, inv, count):
     ref = d[first][group]
     ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-300)
     # angle about the edge from the group's first face, in [0, 2 pi): the cyclic order from it
-    angle = np.mod(np.arctan2(np.einsum("ij,ij->i", d, np.cross(axis, ref)), np.einsum("ij,ij->i", d, ref)), 2 * np.pi)
+    sine, cosine = np.einsum("ij,ij->i", d, mesh.cross(axis, ref)), np.einsum("ij,ij->i", d, ref)
+    angle = np.mod(np.arctan2(sine, cosine), 2 * np.pi)
     angle[first] = -1.0
     srt = np.lexsort((angle, group))
     hs, group = hs[srt], group[srt]
@@ -447,7 +448,7 @@ def cap_holes(
         if _cross2(xy, np.roll(xy, -1, axis=0)).sum() < 0:
             w = -w
             xy[:, 1] *= -1
-        normal = np.cross(u, w)
+        normal = mesh.cross(u, w)
         # the ring is now counter-clockwise about `normal`, so the cap's faces point along it
         tri = ring[ear_clip(xy, ring, edge_keys, width)] if len(ring) > 3 else ring[None, :]
         inner = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
@@ -537,7 +538,7 @@ def piece_volumes(
     n, label = connected_components(graph, directed=False)
     c = v[f].reshape(-1, 3).mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
-    vol = np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0, minlength=n)
+    vol = np.bincount(label, weights=np.einsum("ij,ij->i", a, mesh.cross(b, d)) / 6.0, minlength=n)
     return label, np.abs(vol)
 
 

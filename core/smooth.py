@@ -50,7 +50,7 @@ import scipy.fft
 import scipy.sparse as sp
 
 from .errors import SinewError
-from .mesh import as_surface, vertex_adjacency_matrix
+from .mesh import as_surface, cross, vertex_adjacency_matrix
 from .parameters import BY_NAME
 
 LAMBDA = BY_NAME["smooth_lambda"].default
@@ -259,19 +259,10 @@ def _apply_chebyshev(mean_op, x, coefficients, progress):
 FACE_BLOCK = 1 << 18
 
 
-def _cross(x, y):
-    """Row-wise cross product (numpy's general ``cross`` is ~2x slower on (n, 3) arrays)."""
-    out = np.empty_like(x)
-    out[:, 0] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
-    out[:, 1] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
-    out[:, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
-    return out
-
-
 def _area_normals(v, f):
     """Unit vertex normals weighted by face area: the direction in which moving a vertex changes
     the enclosed volume fastest."""
-    fn = _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn = cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     corners = f.ravel()
     vn = np.stack([np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
     length = np.linalg.norm(vn, axis=1, keepdims=True)
@@ -286,13 +277,13 @@ def _volume_polynomial(v, f, direction, apex):
         block = f[first : first + FACE_BLOCK]
         a, b, c = (v[block[:, k]] - apex for k in range(3))
         wa, wb, wc = (direction[block[:, k]] for k in range(3))
-        bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
+        bc, ca, ab = cross(b, c), cross(c, a), cross(a, b)
         coefficients[3] += np.einsum("ij,ij->", a, bc)
         coefficients[2] += np.einsum("ij,ij->", wa, bc) + np.einsum("ij,ij->", wb, ca) + np.einsum("ij,ij->", wc, ab)
         del bc, ca, ab
-        wbc, wca = _cross(wb, wc), _cross(wc, wa)
+        wbc, wca = cross(wb, wc), cross(wc, wa)
         coefficients[1] += (
-            np.einsum("ij,ij->", a, wbc) + np.einsum("ij,ij->", b, wca) + np.einsum("ij,ij->", c, _cross(wa, wb))
+            np.einsum("ij,ij->", a, wbc) + np.einsum("ij,ij->", b, wca) + np.einsum("ij,ij->", c, cross(wa, wb))
         )
         coefficients[0] += np.einsum("ij,ij->", wa, wbc)
     return coefficients / 6.0
@@ -301,7 +292,7 @@ def _volume_polynomial(v, f, direction, apex):
 def _cone_volume(v, f, apex):
     return float(
         sum(
-            np.einsum("ij,ij->", v[block[:, 0]] - apex, _cross(v[block[:, 1]] - apex, v[block[:, 2]] - apex))
+            np.einsum("ij,ij->", v[block[:, 0]] - apex, cross(v[block[:, 1]] - apex, v[block[:, 2]] - apex))
             for block in (f[i : i + FACE_BLOCK] for i in range(0, len(f), FACE_BLOCK))
         )
         / 6.0

@@ -53,7 +53,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
 from .errors import SinewError
-from .mesh import as_surface, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
+from .mesh import as_surface, cross, edges_of, face_adjacency_matrix, face_normals, topology, unique_edges
 from .parameters import BY_NAME
 from .repair import RepairResult
 from .self_intersections import find_self_intersections
@@ -472,7 +472,7 @@ def _centroid(loop, s):
     vertex mean, so unevenly spaced loop vertices do not pull it aside)."""
     o = loop.mean(axis=0)
     a, b = loop - o, np.roll(loop, -1, axis=0) - o
-    area = np.cross(a, b) @ s
+    area = cross(a, b) @ s
     if abs(area.sum()) <= 1e-12 * max(np.abs(area).sum(), 1e-300):
         return o
     return o + (area @ (a + b)) / (3 * area.sum())

@@ -112,6 +112,7 @@ from .parameters import defaults
 from .workers import Worker, crash_here_if_injected
 from .mesh import (
     as_surface,
+    cross,
     face_components,
     face_normals,
     remove_unused_vertices,
@@ -546,8 +547,8 @@ def min_triangle_angle(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The smallest interior angle of the triangles, in degrees."""
     p = np.asarray(vertices, dtype=np.float64)[faces]
     e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
-    cross = np.linalg.norm(np.cross(e_next, e_prev), axis=2)
-    return float(np.degrees(np.arctan2(cross, np.einsum("kij,kij->ki", e_next, e_prev))).min())
+    sine = np.linalg.norm(cross(e_next, e_prev), axis=2)
+    return float(np.degrees(np.arctan2(sine, np.einsum("kij,kij->ki", e_next, e_prev))).min())
 
 
 def gmsh_unavailable() -> str | None:
@@ -1000,7 +1001,7 @@ def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed volume of each tet (k,); positive when d lies on the side (b-a)x(c-a) points to."""
     p = np.asarray(nodes, dtype=np.float64)[np.asarray(tets, dtype=np.int64)]
     a = p[:, 0]
-    return np.einsum("ij,ij->i", p[:, 1] - a, np.cross(p[:, 2] - a, p[:, 3] - a)) / 6.0
+    return np.einsum("ij,ij->i", p[:, 1] - a, cross(p[:, 2] - a, p[:, 3] - a)) / 6.0
 
 
 def face_neighbour_pairs(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1132,7 +1133,7 @@ def tet_element_quality(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray
     a = nodes[tets[:, 0]]
     u, v, w = nodes[tets[:, 1]] - a, nodes[tets[:, 2]] - a, nodes[tets[:, 3]] - a
     # g_k is det * grad(barycentric k): the face opposite vertex k has outward normal -g_k
-    g1, g2, g3 = np.cross(v, w), np.cross(w, u), np.cross(u, v)
+    g1, g2, g3 = cross(v, w), cross(w, u), cross(u, v)
     g = (-(g1 + g2 + g3), g1, g2, g3)
     norm = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in g]
     cos_max = np.full(len(tets), -1.0)

@@ -33,6 +33,7 @@ from mathutils import Matrix, Vector
 from ...core import hulls as core_hulls
 from ...core.dataset import TENDON_GROUP
 from ...core.errors import SinewError
+from ...core.mesh import cross
 from ...core.tetmesh import TET_FACES, face_neighbour_pairs
 from ..pipeline import stages
 from . import appearance
@@ -70,7 +71,7 @@ def view_frame(scene, surfaces):
     axis = int(np.argmax(np.abs(up)))
     anterior = np.zeros(3)
     anterior[1 if axis == 2 else 2 if axis == 1 else 1] = 1.0  # RAS-like: +y anterior
-    side = np.cross(anterior, up)
+    side = cross(anterior, up)
     title = f"Side ({_axis_label(side)})"
     centres = {}
     for o in surfaces:
@@ -91,7 +92,7 @@ class Camera:
 
     def __init__(self, forward, up, centre, scale_mm, size):
         self.forward, self.up = np.asarray(forward, float), np.asarray(up, float)
-        self.right = np.cross(self.forward, self.up)
+        self.right = cross(self.forward, self.up)
         self.centre, self.scale_mm, self.size = np.asarray(centre, float), scale_mm, size
 
     def pixels(self, points_mm):

@@ -25,7 +25,7 @@ class _Arrangement:
         self.n, self.o = _face_frames(v, f)
         a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
         self.corner = np.stack([a, b, c], axis=1)
-        inward = np.cross(self.n[:, None, :], np.roll(self.corner, -1, axis=1) - self.corner)
+        inward = mesh.cross(self.n[:, None, :], np.roll(self.corner, -1, axis=1) - self.corner)
         self.inward = inward / np.maximum(np.linalg.norm(inward, axis=2, keepdims=True), 1e-300)
         self._close_pairs(pairs)
 

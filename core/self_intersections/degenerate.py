@@ -67,9 +67,9 @@ def _angles(v, f):
     """Interior angles (m, 3) in degrees, angle k at vertex k."""
     e_next = v[np.roll(f, -1, axis=1)] - v[f]
     e_prev = v[np.roll(f, 1, axis=1)] - v[f]
-    cross = np.linalg.norm(np.cross(e_next, e_prev), axis=2)
+    sine = np.linalg.norm(mesh.cross(e_next, e_prev), axis=2)
     dot = np.einsum("kij,kij->ki", e_next, e_prev)
-    return np.degrees(np.arctan2(cross, dot))
+    return np.degrees(np.arctan2(sine, dot))
 
 
 def _common_neighbours(edges, which, n):

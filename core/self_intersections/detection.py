@@ -15,16 +15,6 @@ from .records import STAGE
 # detection
 
 
-def _cross(x, y):
-    """Row-wise cross product of (k, 3) arrays: the same products and differences as
-    ``np.cross`` (so the same bits), without its general-axis overhead (~10x on 100k rows)."""
-    out = np.empty_like(x)
-    out[:, 0] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
-    out[:, 1] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
-    out[:, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
-    return out
-
-
 def _planes(normal, corner):
     """Unit normals (zero for zero-area faces) and plane offsets from area normals and one corner
     per face."""
@@ -35,7 +25,7 @@ def _planes(normal, corner):
 
 def _face_frames(v, f):
     tri = np.take(v, f, axis=0)
-    return _planes(_cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri[:, 0])
+    return _planes(mesh.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri[:, 0])
 
 
 def _corner_columns(tri):
@@ -274,9 +264,9 @@ def _interval(d, p):
 def _coplanar_overlap(tri_a, tri_b, normal, tol):
     """Do coplanar triangles overlap in more than a point or an edge? Separating axes in 2D."""
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = _cross(normal, np.broadcast_to(helper, normal.shape))
+    u = mesh.cross(normal, np.broadcast_to(helper, normal.shape))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    w = _cross(normal, u)
+    w = mesh.cross(normal, u)
     a2 = np.stack([np.einsum("kij,kj->ki", tri_a, u), np.einsum("kij,kj->ki", tri_a, w)], axis=2)
     b2 = np.stack([np.einsum("kij,kj->ki", tri_b, u), np.einsum("kij,kj->ki", tri_b, w)], axis=2)
     separated = np.zeros(len(tri_a), dtype=bool)
@@ -318,7 +308,7 @@ def _triangles_intersect(tri_a, fa, na, oa, tri_b, fb, nb, ob, pairs, tol, same_
     straddle = _straddles(d_b) & _straddles(d_a)
     k = np.flatnonzero(straddle & ~coplanar)
     if len(k):
-        line = _cross(na[i[k]], nb[j[k]])
+        line = mesh.cross(na[i[k]], nb[j[k]])
         length = np.linalg.norm(line, axis=1)
         ok = length > 1e-12
         line = line / np.where(ok, length, 1.0)[:, None]
@@ -426,7 +416,7 @@ def _self_pairs(v, f):
         return centre, radius, reach, _SphereSet(tri, centre, radius, reach)
 
     def planes_and_stars():
-        # the area normals and unit normals as _cross and _planes make them (the same bits), on
+        # the area normals and unit normals as mesh.cross and _planes make them (the same bits), on
         # the corner columns; the offsets by _planes' row-wise product
         e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
         normal = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]

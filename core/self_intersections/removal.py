@@ -53,7 +53,7 @@ def _perturb(v, faces_to_move, f, scale, rng):
 def _signed_volumes(v, f, label, n_label):
     c = v[f].reshape(-1, 3).mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
-    return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0, minlength=n_label)
+    return np.bincount(label, weights=np.einsum("ij,ij->i", a, mesh.cross(b, d)) / 6.0, minlength=n_label)
 
 
 def _resolve(v, f, pairs, res, seed_mark, min_edge, min_angle_deg, name, keep_cavities):
