@@ -472,11 +472,23 @@ def _canonical(v, f):
     depends on what its solids went through before (a worker that built an object's solid as a
     later one of an earlier job numbers the cut differently), and the cleanup and the tet mesher
     follow the numbering: without this, two runs of a subject gave different tets."""
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    # by x alone, then the runs of equal x by (x, y, z): the order of a lexsort of all three at a
+    # quarter of its time (ties in x are a few in 10^4)
+    order = np.argsort(v[:, 0], kind="stable")
+    x = v[order, 0]
+    tie = np.flatnonzero(x[1:] == x[:-1])
+    if len(tie):
+        in_run = np.zeros(len(v), dtype=bool)
+        in_run[tie] = in_run[tie + 1] = True
+        run = order[in_run]
+        order[in_run] = run[np.lexsort((v[run, 2], v[run, 1], v[run, 0]))]
     rank = np.empty(len(v), dtype=np.int64)
     rank[order] = np.arange(len(v))
     f = rank[f]
     f = np.take_along_axis(f, (np.argmin(f, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    n = len(v)
+    if n < 2**21:  # each face as one int64 key: one sort instead of three
+        return v[order], f[np.argsort((f[:, 0] * n + f[:, 1]) * n + f[:, 2], kind="stable")]
     return v[order], f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
 
 

@@ -527,9 +527,11 @@ def crosses_near(vertices: np.ndarray, faces: np.ndarray, suspect: np.ndarray) -
     v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if not suspect.any():
         return False
-    tri = v[f]
-    centre = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)
+    # each face's bounding sphere about its centroid, on the corners as (k, 3) rows: half the time
+    # of the same on (k, 3, 3) triangles
+    corners = [np.take(v, f[:, k], axis=0) for k in range(3)]
+    centre = (corners[0] + corners[1] + corners[2]) / 3.0
+    radius = np.sqrt(np.maximum.reduce([np.einsum("ij,ij->i", c - centre, c - centre) for c in corners]))
     reach = radius + radius[suspect].max()
     lo, hi = centre[suspect].min(axis=0), centre[suspect].max(axis=0)
     boxed = np.flatnonzero(np.all((centre >= lo - reach[:, None]) & (centre <= hi + reach[:, None]), axis=1))
