@@ -31,7 +31,9 @@ GROW_MM = BY_NAME["hull_grow"].default
 FLAT_THICKNESS = 1e-3  # mm, half-thickness given to a flat / linear / point set
 _FLAT_RELATIVE = 1e-6  # a principal extent below this fraction of the largest counts as flat
 _INSIDE_TOLERANCE = 1e-9  # mm; points on the hull surface count as inside
-_CHUNK = 1 << 20  # point-plane products evaluated per block (bounds memory)
+#: point-plane products evaluated per block: blocks that stay in the cache (2^16: a fifth of the
+#: time of 2^20 on gastrocnemius_medial_head_l's tendon hull, 11k points by 1.1k planes)
+_CHUNK = 1 << 16
 
 
 def region_hull(
@@ -78,24 +80,26 @@ def points_inside(hv: np.ndarray, hf: np.ndarray, points: np.ndarray) -> np.ndar
         return mask
     hv = np.asarray(hv, dtype=np.float64)
     n, offset = _planes(hv, hf)
+    normals = np.ascontiguousarray(n.T)  # the product with n.T as a view took 3x as long (same bits)
     # only points in the hull's bounding box can be inside: skips most of a muscle's nodes
     lo, hi = hv.min(axis=0) - _INSIDE_TOLERANCE, hv.max(axis=0) + _INSIDE_TOLERANCE
     candidates = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
     step = max(1, _CHUNK // max(len(n), 1))
     for start in range(0, len(candidates), step):
         c = candidates[start : start + step]
-        mask[c] = (p[c] @ n.T - offset <= _INSIDE_TOLERANCE).all(axis=1)
+        mask[c] = (p[c] @ normals - offset <= _INSIDE_TOLERANCE).all(axis=1)
     return mask
 
 
 def _nearest_outside(hv, hf, points, count):
     """The ``count`` points closest to the convex hull (largest plane excess smallest)."""
     n, offset = _planes(hv, hf)
+    normals = np.ascontiguousarray(n.T)
     p = np.asarray(points, dtype=np.float64)
     excess = np.empty(len(p))
     step = max(1, _CHUNK // max(len(n), 1))
     for start in range(0, len(p), step):
-        excess[start : start + step] = (p[start : start + step] @ n.T - offset).max(axis=1)
+        excess[start : start + step] = (p[start : start + step] @ normals - offset).max(axis=1)
     return np.argsort(excess, kind="stable")[:count]
 
 
