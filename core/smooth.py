@@ -131,10 +131,17 @@ def _filter_chebyshev(lam, mu, iterations):
     n = 64
     while n < 2 * iterations:
         k = np.cos(np.pi * (np.arange(n) + 0.5) / n) + 1.0  # Chebyshev points of [0, 2]
-        c = scipy.fft.dct(((1.0 - lam * k) * (1.0 - mu * k)) ** iterations, type=2) / n
+        values = ((1.0 - lam * k) * (1.0 - mu * k)) ** iterations
+        c = scipy.fft.dct(values, type=2) / n
         c[0] /= 2.0
-        if np.abs(c[n // 2 :]).max() < CHEBYSHEV_TOLERANCE:
-            return c[: np.flatnonzero(np.abs(c) >= CHEBYSHEV_TOLERANCE).max() + 1]
+        tail = np.abs(c[n // 2 :]).max()
+        # the coefficients' own rounding, ~n eps of the largest value, can stay above the
+        # tolerance: from N = 20000 (λ=0.33, μ=-0.331) the tail levels off at 2-5e-14, and the
+        # iterations themselves ran instead, 2N products (40000 for 20000, against ~330)
+        floor = max(CHEBYSHEV_TOLERANCE, n * np.finfo(np.float64).eps * float(np.abs(values).max()))
+        if tail < CHEBYSHEV_TOLERANCE or tail < floor:
+            tolerance = CHEBYSHEV_TOLERANCE if tail < CHEBYSHEV_TOLERANCE else floor
+            return c[: np.flatnonzero(np.abs(c) >= tolerance).max() + 1]
         n *= 2
     return None
 

@@ -249,9 +249,10 @@ def test_stages_read_the_evaluated_mesh_and_apply_its_modifiers(scene):
 
 
 def test_batch_shows_the_progress_within_one_long_smoothing(tmp_path):
-    """One muscle that smooths for seconds (soleus cut to 455k triangles by trimesh, 10000
-    iterations): the terminal shows its own progress while it runs, rising tenths with the time
-    so far and the time left, not only the line of its end."""
+    """One muscle that smooths for seconds (soleus cut to 1.8 M triangles by trimesh, 10000
+    iterations: at 455k triangles the stage took 3.1 s on a fast machine, one line of progress
+    after the first 2 s): the terminal shows its own progress while it runs, rising tenths with
+    the time so far and the time left, not only the line of its end."""
     import re
     import subprocess
     import sys
@@ -262,7 +263,7 @@ def test_batch_shows_the_progress_within_one_long_smoothing(tmp_path):
     from core.surface_io import read_surface, write_ply
 
     v, f = read_surface(DATA / "soleus_l.ply")
-    for _ in range(2):
+    for _ in range(3):
         v, f = trimesh.remesh.subdivide(v, f)
     write_ply(tmp_path / "soleus_l.ply", v, f)
     manifest = tmp_path / "one.json"

@@ -8,6 +8,7 @@ from core.mesh import signed_volume, topology, vertex_adjacency_matrix
 from core.smooth import (
     IN_CACHE_FACES,
     expected_seconds,
+    mat_vec_products,
     seconds_per_face_and_product,
     taubin_smooth,
     yardstick_surface,
@@ -82,14 +83,15 @@ def test_one_step_matches_the_definition():
     assert np.allclose(out, x)
 
 
-@pytest.mark.parametrize("iterations, every_vertex", [(1000, True), (10000, True), (1000, False)])
+@pytest.mark.parametrize("iterations, every_vertex", [(1000, True), (10000, True), (20000, True), (1000, False)])
 def test_chebyshev_series_matches_the_iterations(iterations, every_vertex):
     """The filter's Chebyshev series gives the vertices the 2N mat-vec steps give, written out
     here step by step with an independently built mean over the neighbours (also with every
     7th vertex fixed)."""
     v, f = real_surface("gemellus_inferior_l")
     fixed = np.zeros(len(v), bool) if every_vertex else np.arange(len(v)) % 7 == 0
-    out, _ = taubin_smooth(v, f, iterations=iterations, keep_volume=False, fixed=fixed)
+    # 20000 iterations shrink this small muscle by 91 %: past the collapse check, which is not tested here
+    out, _ = taubin_smooth(v, f, iterations=iterations, keep_volume=False, fixed=fixed, max_volume_change_percent=100)
     adj = vertex_adjacency_matrix(f, len(v))
     mean = sp.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
     x = v.copy()
@@ -99,6 +101,14 @@ def test_chebyshev_series_matches_the_iterations(iterations, every_vertex):
     assert np.abs(out - x).max() < 1e-8 * np.ptp(v, axis=0).max()
     assert np.array_equal(out[fixed], v[fixed])
     assert np.abs(out - v).max() > 0.1  # it did smooth
+
+
+@pytest.mark.parametrize("iterations", [20000, 100000])
+def test_many_iterations_cost_a_few_hundred_products(iterations):
+    """From N = 20000 the series' tail levels off at its own rounding (2-5e-14), above the
+    absolute tolerance: it counts as converged there. Before, those N ran their 2N steps (20000
+    on soleus_l: 15.8 s, against 0.16 s by the series, 1.6e-9 mm apart)."""
+    assert mat_vec_products(0.33, -0.331, iterations, keep_volume=False) < 500
 
 
 @pytest.mark.parametrize("kwargs", [dict(lam=0.5, mu=-0.4), dict(iterations=-1), dict(fixed=[10**6])])
