@@ -44,20 +44,26 @@ class Case:
     key: str = None  # report key of a failing object, when it is not ``name``
 
 
-def sphere_ply(folder, name, radius=8.0, centre=(0.0, 0.0, 0.0)):
-    """A small closed icosphere as a binary PLY ``folder/name.ply``; returns the file name."""
+#: the healthy pair's spheres for a run that must still be smoothing seconds after it starts:
+#: 1.3 M triangles each (14 s at 100000 iterations, one core). The filter's series makes the
+#: iteration count cheap (100000: 360 products), so the size is what takes the time
+SLOW_SUBDIVISIONS = 8
+
+
+def sphere_ply(folder, name, radius=8.0, centre=(0.0, 0.0, 0.0), subdivisions=1):
+    """A closed icosphere (small by default) as a binary PLY ``folder/name.ply``; returns the file name."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from core.surface_io import write_ply
 
-    v, f = icosphere(radius, 1, centre=centre)
+    v, f = icosphere(radius, subdivisions, centre=centre)
     write_ply(Path(folder) / f"{name}.ply", v, f)
     return f"{name}.ply"
 
 
-def healthy(folder):
+def healthy(folder, subdivisions=1):
     """The bone and the muscle attached to it that every object run holds: they must finish."""
-    bone = sphere_ply(folder, GOOD_BONE, 12.0)
-    muscle = sphere_ply(folder, GOOD_MUSCLE, 8.0, centre=(0.0, 0.0, 19.0))
+    bone = sphere_ply(folder, GOOD_BONE, 12.0, subdivisions=subdivisions)
+    muscle = sphere_ply(folder, GOOD_MUSCLE, 8.0, centre=(0.0, 0.0, 19.0), subdivisions=subdivisions)
     return [
         {"name": GOOD_BONE, "role": "bone", "surface": bone},
         {
@@ -420,11 +426,12 @@ def name_entries(folder):
 WARNINGS = {"far_away": r"import: far_away: lies \d+ mm from the nearest other object \(more than 1000 mm\)"}
 
 
-def write_object_corpus(folder, cases=OBJECT_CASES, name="hostile"):
-    """One manifest: the healthy pair, every object case, every name case; returns its path."""
+def write_object_corpus(folder, cases=OBJECT_CASES, name="hostile", subdivisions=1):
+    """One manifest: the healthy pair (icospheres of ``subdivisions``), every object case, every
+    name case; returns its path."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    entries = healthy(folder)
+    entries = healthy(folder, subdivisions)
     for case in cases:
         entries += case.build(folder)
     entries += name_entries(folder)

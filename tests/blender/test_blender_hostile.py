@@ -284,7 +284,7 @@ def _session_processes(sid):
 def _start_slow_run(tmp_path, out):
     """``tools/run_in_bpy.py run`` of a slow smoothing (in its own session); returns the process
     once the smoothing has begun."""
-    manifest = hostile.write_object_corpus(tmp_path / "in", cases=())
+    manifest = hostile.write_object_corpus(tmp_path / "in", cases=(), subdivisions=hostile.SLOW_SUBDIVISIONS)
     params = tmp_path / "slow.toml"
     params.write_text("smooth_iterations = 100000\n")
     proc = subprocess.Popen(
@@ -420,7 +420,7 @@ def test_blend_source_objects_get_safe_unique_names(scene, tmp_path, fast_params
 # --- limits (issue 17): the object fails with the parameter to raise, the run goes on -------------
 
 
-def _healthy_manifest(folder):
+def _healthy_manifest(folder, subdivisions=1):
     folder.mkdir(parents=True, exist_ok=True)
     manifest = folder / "pair.json"
     manifest.write_text(
@@ -430,7 +430,7 @@ def _healthy_manifest(folder):
                 "name": "pair",
                 "units": "mm",
                 "superior": "+z",
-                "objects": hostile.healthy(folder),
+                "objects": hostile.healthy(folder, subdivisions),
             }
         )
     )
@@ -442,7 +442,14 @@ def test_time_limit_fails_each_object_with_one_line(sinew, tmp_path):
     params.write_text("smooth_iterations = 100000\n[limits]\nworker_time_limit = 1\n")
     workers = worker_folders()
     code, stdout, _ = cli(
-        "run", _healthy_manifest(tmp_path / "in"), "--out", tmp_path / "out", "--stages", "smooth", "--params", params
+        "run",
+        _healthy_manifest(tmp_path / "in", hostile.SLOW_SUBDIVISIONS),
+        "--out",
+        tmp_path / "out",
+        "--stages",
+        "smooth",
+        "--params",
+        params,
     )
     assert code == 1
     report = json.loads((tmp_path / "out" / "report.json").read_text())

@@ -247,15 +247,24 @@ def test_a_background_smooth_reports_each_objects_progress(scene):
     the status line naming it; the object waiting for a worker has none yet."""
     import re
 
+    import trimesh
+
     lower_leg(scene)
     stages, properties = addon("addon.pipeline.stages"), addon("addon.properties")
-    common = addon("operators.common")
-    scene.sinew.parameters.smooth_iterations = 200000  # step by step: minutes, progress all along
-    objs = [scene.objects["soleus_l"], scene.objects["popliteus_l"]]
+    common, meshdata = addon("operators.common"), addon("addon.adapters.meshdata")
+    # soleus cut to 600k triangles by trimesh: seconds of smoothing (the filter's series makes
+    # even 100000 iterations a few hundred products, so the size is what takes the time)
+    soleus = scene.objects["soleus_l"]
+    v, f, _ = meshdata.read_mesh(soleus, scene)
+    for _ in range(2):
+        v, f = trimesh.remesh.subdivide(v, f)
+    meshdata.write_mesh(soleus, scene, v, f)
+    scene.sinew.parameters.smooth_iterations = 100000
+    objs = [soleus, scene.objects["popliteus_l"]]
     task = stages.WorkerTask("smooth", objs, scene, properties.parameters_of(scene), workers=1).start()
     fractions, work, status = [], [], None
-    deadline = time.perf_counter() + 8
-    while time.perf_counter() < deadline:
+    deadline = time.perf_counter() + 60
+    while time.perf_counter() < deadline and len(set(fractions)) < 4:
         running = task.running
         assert set(running) <= {"soleus_l"}  # the biggest first; popliteus waits for the worker
         if running.get("soleus_l"):
