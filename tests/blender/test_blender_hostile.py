@@ -314,6 +314,9 @@ def _start_slow_run(tmp_path, out):
         lines.append(line)
         if (line.startswith("[sinew] smooth: ") and "object(s)" in line) or time.monotonic() > deadline:
             break
+    # the workers start once the stage has read its 2.6 M triangles from the scene
+    while not _worker_folders_of(proc) and time.monotonic() < deadline:
+        time.sleep(0.1)
     time.sleep(1.0)  # the workers are smoothing
     return proc, lines
 
