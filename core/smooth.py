@@ -139,7 +139,7 @@ def _filter_chebyshev(lam, mu, iterations):
         # tolerance: from N = 20000 (λ=0.33, μ=-0.331) the tail levels off at 2-5e-14, and the
         # iterations themselves ran instead, 2N products (40000 for 20000, against ~330)
         floor = max(CHEBYSHEV_TOLERANCE, n * np.finfo(np.float64).eps * float(np.abs(values).max()))
-        if tail < CHEBYSHEV_TOLERANCE or tail < floor:
+        if tail < floor:
             tolerance = CHEBYSHEV_TOLERANCE if tail < CHEBYSHEV_TOLERANCE else floor
             return c[: np.flatnonzero(np.abs(c) >= tolerance).max() + 1]
         n *= 2
