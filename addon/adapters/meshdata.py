@@ -94,14 +94,20 @@ def _coordinates(mesh):
     return co.reshape(-1, 3).astype(np.float64)
 
 
+def _corners(mesh):
+    """``(data, property)`` that hold each face corner's vertex: the ``.corner_vert``
+    attribute, or in a Blender without it ``mesh.loops`` (the same numbers, one corner at a time)."""
+    attribute = mesh.attributes.get(CORNER_VERTICES)
+    if attribute is not None and attribute.domain == "CORNER":
+        return attribute.data, "value"
+    return mesh.loops, "vertex_index"
+
+
 def _corner_vertices(mesh):
     """The vertex of each face corner (int64), in the mesh's corner order."""
     corners = np.empty(len(mesh.loops), dtype=np.int32)
-    attribute = mesh.attributes.get(CORNER_VERTICES)
-    if attribute is not None and attribute.domain == "CORNER":
-        attribute.data.foreach_get("value", corners)
-    else:  # a Blender without the attribute: the same numbers, one corner at a time
-        mesh.loops.foreach_get("vertex_index", corners)
+    data, name = _corners(mesh)
+    data.foreach_get(name, corners)
     return corners.astype(np.int64)
 
 
@@ -159,11 +165,8 @@ def fill_mesh(mesh, vertices_local, faces):
     mesh.vertices.add(len(v))
     mesh.vertices.foreach_set("co", v.ravel())
     mesh.loops.add(f.size)
-    attribute = mesh.attributes.get(CORNER_VERTICES)
-    if attribute is not None and attribute.domain == "CORNER":
-        attribute.data.foreach_set("value", f.ravel())
-    else:  # see _corner_vertices
-        mesh.loops.foreach_set("vertex_index", f.ravel())
+    data, name = _corners(mesh)
+    data.foreach_set(name, f.ravel())
     mesh.polygons.add(len(f))
     # a face's corners run from its start to the next face's (Blender 4.0 on: no sizes to set)
     mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
