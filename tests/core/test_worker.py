@@ -210,7 +210,9 @@ def test_progress_reaches_the_caller_from_the_worker():
     from core.smooth import taubin_smooth
 
     v, f = real_surface("soleus_l")
-    v, f = trimesh.remesh.subdivide(*trimesh.remesh.subdivide(v, f))  # 455k triangles: seconds
+    # 1.8 M triangles: seconds (at 455k a fast machine's 3.13 run reported 4 fractions, not 5)
+    for _ in range(3):
+        v, f = trimesh.remesh.subdivide(v, f)
     heard = []
     with Worker() as worker:
         out, result = call_in_subprocess(
