@@ -12,11 +12,15 @@ cores manifold3d's own threads already use both.
 
 ``--quick``: only the vastus intermedius / lateralis pair (the data's one real 6.6 mm^3 overlap).
 The stage runs twice: in this process, and as the batch runs it, its objects' subtractions in two
-worker processes (``run_each``); the bare loop uses manifold3d's own threads on both cores.
+worker processes (``run_each``); the bare loop uses manifold3d's own threads on both cores. In the
+first run the sliver cleanup of each cut (``core.overlaps._clean_cut``, one thread of numpy) is
+timed as well: the stage less that time is the rest of its work (the booleans, the per-pair
+volumes, the pieces), to set against the bare loop, which does no cleanup.
 """
 
 import sys
 import threading
+from functools import wraps
 import time
 from pathlib import Path
 
@@ -27,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import SCENES, best_of, parse_args, print_table, ratio  # noqa: E402
 
 from core.dataset import load_manifest  # noqa: E402
+import core.overlaps  # noqa: E402
 from core.overlaps import OFFSET_MM, job_groups, raw_offset, release_cache, remove_overlaps  # noqa: E402
 from core.workers import Worker, call_in_subprocess, run_queued  # noqa: E402
 
@@ -98,6 +103,23 @@ def in_workers(processes):
     return run_each
 
 
+def timing_cleanup(seconds):
+    """``core.overlaps._clean_cut`` as it is, its time added to ``seconds[0]``; returns the
+    original, to put back."""
+    original = core.overlaps._clean_cut
+
+    @wraps(original)
+    def timed_clean_cut(*args):
+        start = time.perf_counter()
+        try:
+            return original(*args)
+        finally:
+            seconds[0] += time.perf_counter() - start
+
+    core.overlaps._clean_cut = timed_clean_cut
+    return original
+
+
 def main():
     args = parse_args(
         __doc__, lambda ap: ap.add_argument("--leg", action="store_true", help="the whole left leg instead of the knee")
@@ -116,7 +138,13 @@ def main():
     roles = {o.name: o.role for o in objects}
     triangles = sum(len(f) for _, f in surfaces.values())
 
-    t_stage, cpu_stage, (_, res) = timed(lambda: remove_overlaps(surfaces, roles))
+    cleanup = [0.0]
+    original = timing_cleanup(cleanup)
+    try:
+        t_stage, cpu_stage, (_, res) = timed(lambda: remove_overlaps(surfaces, roles))
+    finally:
+        core.overlaps._clean_cut = original
+    cuts = sum(o.status in ("cut", "pieces") for o in res.objects.values())
     processes = [Worker() for _ in range(2)]
     try:
         for process in processes:  # started before the clock: the batch's workers outlive a stage
@@ -132,6 +160,8 @@ def main():
         ["run", "time s", "CPU s", "subtractions", "skipped (bbox)"],
         [
             ["sinew remove_overlaps", t_stage, cpu_stage, res.subtractions, res.pairs_skipped_bbox],
+            [f"  of it: sliver cleanup of {cuts} cuts", cleanup[0], "", "", ""],
+            ["  the rest: booleans, volumes, pieces", t_stage - cleanup[0], "", "", ""],
             ["sinew, 2 worker processes", t_workers, "", res.subtractions, res.pairs_skipped_bbox],
             ["bare manifold3d a - off(b)", t_bare, cpu_bare, done, ""],
             ["bare, one batch_boolean per object", t_batched, cpu_batched, done_batched, ""],
@@ -142,6 +172,10 @@ def main():
     print(
         f"bare/sinew: {ratio(t_bare, t_stage)} in one process, {ratio(t_bare, t_workers)} in 2 workers (< 1 is "
         "Sinew's overhead: per-pair before/after volumes, change detection, pieces, sliver cleanup; noisy machine)"
+    )
+    print(
+        f"bare/(sinew less its cleanup): {ratio(t_bare, t_stage - cleanup[0])} in one process (the cleanup is "
+        f"{100 * cleanup[0] / t_stage:.0f} % of the stage; the bare loop leaves the slivers in)"
     )
     print(f"bare/batched: {ratio(t_bare, t_batched)} (< 1: one boolean per object is slower than one per pair)")
     top = sorted(res.pairs, key=lambda p: -p.removed_mm3)[:5]
