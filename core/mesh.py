@@ -143,6 +143,15 @@ def cross(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def triangle_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Interior angles (m, 3) in degrees, angle k at corner k (by ``arctan2``: exact for needles,
+    where ``arccos`` of the cosine loses the small angles)."""
+    p = np.asarray(vertices, dtype=np.float64)[faces]
+    e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
+    sine = np.linalg.norm(cross(e_next, e_prev), axis=2)
+    return np.degrees(np.arctan2(sine, np.einsum("kij,kij->ki", e_next, e_prev)))
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray, *, unit: bool = True) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)

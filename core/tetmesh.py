@@ -118,6 +118,7 @@ from .mesh import (
     remove_unused_vertices,
     signed_volume,
     topology,
+    triangle_angles,
     unique_edges,
     winding_numbers,
 )
@@ -545,10 +546,7 @@ def _remesh_botsch(vertices, faces, edge, fixed):
 
 def min_triangle_angle(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The smallest interior angle of the triangles, in degrees."""
-    p = np.asarray(vertices, dtype=np.float64)[faces]
-    e_next, e_prev = np.roll(p, -1, axis=1) - p, np.roll(p, 1, axis=1) - p
-    sine = np.linalg.norm(cross(e_next, e_prev), axis=2)
-    return float(np.degrees(np.arctan2(sine, np.einsum("kij,kij->ki", e_next, e_prev))).min())
+    return float(triangle_angles(vertices, faces).min())
 
 
 def gmsh_unavailable() -> str | None:

@@ -63,15 +63,6 @@ def _edge_lengths(v, f):
     return np.linalg.norm(v[np.roll(f, -1, axis=1)] - v[f], axis=2)
 
 
-def _angles(v, f):
-    """Interior angles (m, 3) in degrees, angle k at vertex k."""
-    e_next = v[np.roll(f, -1, axis=1)] - v[f]
-    e_prev = v[np.roll(f, 1, axis=1)] - v[f]
-    sine = np.linalg.norm(mesh.cross(e_next, e_prev), axis=2)
-    dot = np.einsum("kij,kij->ki", e_next, e_prev)
-    return np.degrees(np.arctan2(sine, dot))
-
-
 def _common_neighbours(edges, which, n):
     """For the edges ``edges[which]`` (``edges``: unique pairs lo < hi in lexicographic order, of
     vertices < ``n``): how many vertices are neighbours of both ends."""
@@ -160,7 +151,7 @@ def _collapse_round(v, f, min_edge, region, hot):
 
 def _flip_round(v, f, min_angle_deg, region):
     """Flip the longest edge of triangles with an angle below min_angle_deg. Returns (f, flips, left)."""
-    ang = _angles(v, f)
+    ang = mesh.triangle_angles(v, f)
     needle = ang.min(axis=1) < min_angle_deg
     if region is not None:
         needle &= region[f].all(axis=1)
@@ -191,8 +182,8 @@ def _flip_round(v, f, min_angle_deg, region):
     convex = (np.einsum("ij,ij->i", mesh.face_normals(v, new_k, unit=False), ref) > 0) & (
         np.einsum("ij,ij->i", mesh.face_normals(v, new_m, unit=False), ref) > 0
     )
-    old_min = np.minimum(ang[k].min(axis=1), _angles(v, f[mate]).min(axis=1))
-    new_min = np.minimum(_angles(v, new_k).min(axis=1), _angles(v, new_m).min(axis=1))
+    old_min = np.minimum(ang[k].min(axis=1), mesh.triangle_angles(v, f[mate]).min(axis=1))
+    new_min = np.minimum(mesh.triangle_angles(v, new_k).min(axis=1), mesh.triangle_angles(v, new_m).min(axis=1))
     ok = ~exists & convex & (new_min > old_min) & (vh != vg)
     k, mate, new_k, new_m = k[ok], mate[ok], new_k[ok], new_m[ok]
     if len(k) == 0:
