@@ -123,6 +123,24 @@ def face_components(faces: np.ndarray, edge_ids: np.ndarray | None = None) -> tu
     return connected_components(graph, directed=False)
 
 
+#: each coordinate's 10 bits spread to every third bit (bit k to bit 3k): a Z-order key in 3 lookups
+_SPREAD_BITS = np.array([sum(((i >> k) & 1) << (3 * k) for k in range(10)) for i in range(1024)], dtype=np.int64)
+
+
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """An order of ``points`` (n, 3) along a Z-order curve over a 1024^3 grid of their box: points
+    near in space come near in memory. A surface's arrays in that order keep the gathers of its
+    neighbours in the cache; midpoint subdivision (Blender's too) puts each new vertex far from
+    its neighbours."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo = p.min(axis=0)
+    cells = np.clip((p - lo) * (1023.0 / max(float(np.ptp(p, axis=0).max()), 1e-300)), 0, 1023).astype(np.int64)
+    key = _SPREAD_BITS[cells[:, 0]] | (_SPREAD_BITS[cells[:, 1]] << 1) | (_SPREAD_BITS[cells[:, 2]] << 2)
+    return np.argsort(key, kind="stable")
+
+
 def vertex_adjacency_matrix(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Symmetric sparse (n, n) 0/1 matrix of mesh edges."""
     edges, _ = unique_edges(faces)

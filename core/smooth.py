@@ -50,7 +50,7 @@ import scipy.fft
 import scipy.sparse as sp
 
 from .errors import SinewError
-from .mesh import as_surface, cross, vertex_adjacency_matrix
+from .mesh import as_surface, cross, spatial_order, vertex_adjacency_matrix
 from .parameters import BY_NAME
 
 LAMBDA = BY_NAME["smooth_lambda"].default
@@ -379,6 +379,18 @@ def taubin_smooth(
     movable = ~_mask(fixed, n, "fixed")
     if subset is not None:
         movable &= _mask(subset, n, "subset")
+    order = None
+    if len(f) > IN_CACHE_FACES:
+        # out of the cache the products' gathers follow the vertex order. In space order (faces
+        # by their first corner) soleus_l subdivided to 1.8 M triangles, whose midpoints lie far
+        # from their neighbours in memory, smooths in 5.3-5.6 s instead of 6.5-6.9 s, ordering
+        # included (4.6 s when given in that order). The vertices go back to the caller's order
+        order = spatial_order(v)
+        rank = np.empty(n, dtype=np.int64)
+        rank[order] = np.arange(n)
+        f = rank[f]
+        f = np.take(f, np.argsort(f[:, 0], kind="stable"), axis=0)  # take: half the time of f[...]
+        v, movable = np.take(v, order, axis=0), movable[order]
     adjacency = vertex_adjacency_matrix(f, n)
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     movable &= degree > 0  # loose vertices have no neighbours to average
@@ -460,6 +472,8 @@ def taubin_smooth(
             f"the mesh is coarse for {iterations} iterations"
         )
     disp = np.linalg.norm(out - v, axis=1)
+    if order is not None:
+        out[order] = out.copy()
     if progress is not None:
         progress(1.0)
     return out, SmoothResult(

@@ -155,6 +155,25 @@ def test_progress_rises_to_one_through_the_work_on_a_big_mesh():
     assert np.array_equal(out, plain) and result.keep_volume
 
 
+def test_a_big_surface_smooths_the_same_whatever_its_vertex_order():
+    """Above IN_CACHE_FACES the smoothing works on the surface in space order and gives the
+    vertices back in the caller's: with the vertices and the faces shuffled, every vertex ends
+    where it does in the subdivision's order, and fixed vertices stay exactly in place."""
+    v, f = _subdivided(*real_surface("soleus_l"), 2)  # 455k triangles
+    assert len(f) > IN_CACHE_FACES
+    rng = np.random.default_rng(3)
+    shuffle = rng.permutation(len(v))
+    position = np.empty_like(shuffle)
+    position[shuffle] = np.arange(len(v))
+    fixed = np.arange(0, len(v), 101)
+    out, result = taubin_smooth(v, f, fixed=fixed)
+    shuffled, _ = taubin_smooth(v[shuffle], position[f][rng.permutation(len(f))], fixed=position[fixed])
+    assert np.abs(shuffled[position] - out).max() < 1e-9
+    assert np.array_equal(out[fixed], v[fixed])
+    moved = np.linalg.norm(out - v, axis=1)
+    assert moved.max() < 5.0 and result.moved_vertices > 0.9 * len(v)
+
+
 def test_progress_of_the_step_by_step_iterations_and_of_plain_taubin():
     """Few iterations run step by step and plain Taubin skips the give-back: both still report
     increasing fractions ending at 1."""
