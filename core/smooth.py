@@ -150,10 +150,11 @@ def _filter_chebyshev(lam, mu, iterations):
 #: this many rows and columns of quads, 16,200 triangles (0.07 s to smooth on an idle machine)
 YARDSTICK_GRID = 90
 #: surfaces of more triangles than this take longer per triangle and product than the yardstick:
-#: their vectors and matrix outgrow the cache (real surfaces cut to 260k-2 M triangles: 1.3-2.5x
-#: the yardstick's time, 1.5x typical; 16k and 65k: 1.1 and 1.0x)
+#: their vectors and matrix outgrow the cache. Smoothed in space order (taubin_smooth), real
+#: surfaces cut or subdivided to 260k-2 M triangles take 1.0-1.5x the yardstick's time, the
+#: larger the slower (16k and 65k: 1.0x): 1.25x keeps the estimate within 25 % of all of them
 IN_CACHE_FACES = 150_000
-OUT_OF_CACHE_FACTOR = 1.5
+OUT_OF_CACHE_FACTOR = 1.25
 
 
 def yardstick_surface() -> tuple[np.ndarray, np.ndarray]:
@@ -199,16 +200,18 @@ def expected_seconds(
     keep_volume: bool,
     workers: int = 1,
     serial_products: float = 0.0,
+    unit: float | None = None,
 ) -> float:
     """The stage's time estimate for surfaces of ``face_counts`` triangles in ``workers``
     processes: each surface's products (:func:`mat_vec_products`) at this machine's speed now
     (:func:`seconds_per_face_and_product`; a fitted constant, 9e-8 s with other work running, said
     3-4x the time an idle machine took), the surfaces shared out over the workers, the largest
     alone at least; plus ``serial_products`` per triangle of all surfaces, the caller's own work
-    one surface after another (reading and writing them)."""
+    one surface after another (reading and writing them). ``unit``: seconds per triangle and
+    product, measured now when None."""
     if not face_counts:
         return 0.0
-    unit = seconds_per_face_and_product()
+    unit = seconds_per_face_and_product() if unit is None else unit
     products = mat_vec_products(lam, mu, iterations, keep_volume)
     each = [unit * products * n * (OUT_OF_CACHE_FACTOR if n > IN_CACHE_FACES else 1.0) for n in face_counts]
     return max(sum(each) / max(workers, 1), max(each)) + unit * serial_products * sum(face_counts)

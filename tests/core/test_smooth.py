@@ -7,6 +7,7 @@ from core.errors import SinewError
 from core.mesh import signed_volume, topology, vertex_adjacency_matrix
 from core.smooth import (
     IN_CACHE_FACES,
+    OUT_OF_CACHE_FACTOR,
     expected_seconds,
     mat_vec_products,
     seconds_per_face_and_product,
@@ -198,13 +199,17 @@ def test_the_time_estimates_yardstick_is_a_closed_torus_smoothed_without_a_warni
 def test_the_time_estimate_shares_surfaces_out_over_the_workers_the_largest_alone_at_least():
     defaults = (0.33, -0.331, 1000, True)
     small, big = [20_000] * 8, [4 * IN_CACHE_FACES]
-    one, two = expected_seconds(small, *defaults, 1), expected_seconds(small, *defaults, 2)
-    # each call measures the machine again: ratios between calls hold only loosely
-    assert 0.3 < two / one < 0.75
-    alone = expected_seconds(big, *defaults, 1)
-    assert expected_seconds(big, *defaults, 4) > 0.6 * alone  # one surface cannot be shared out
+    # at one speed of the machine (the stage measures it once per estimate)
+    unit = seconds_per_face_and_product()
+    one, two = (expected_seconds(small, *defaults, workers, unit=unit) for workers in (1, 2))
+    assert two == pytest.approx(one / 2)
+    alone = expected_seconds(big, *defaults, 1, unit=unit)
+    assert expected_seconds(big, *defaults, 4, unit=unit) == alone  # one surface cannot be shared out
     # a surface out of the cache costs more per triangle than small ones of the same total
-    assert expected_seconds([IN_CACHE_FACES // 4] * 16, *defaults, 1) < alone
-    with_serial = expected_seconds(small, *defaults, 2, serial_products=1000)
-    assert with_serial > 2 * two
+    pieces = expected_seconds([IN_CACHE_FACES // 4] * 16, *defaults, 1, unit=unit)
+    assert alone == pytest.approx(OUT_OF_CACHE_FACTOR * pieces)
+    with_serial = expected_seconds(small, *defaults, 2, serial_products=1000, unit=unit)
+    assert with_serial == pytest.approx(two + unit * 1000 * sum(small))
+    # measured anew: the same within the machine's noise
+    assert 0.3 < expected_seconds(small, *defaults, 2) / two < 3
     assert expected_seconds([], *defaults) == 0.0
