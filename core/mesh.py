@@ -130,8 +130,8 @@ _SPREAD_BITS = np.array([sum(((i >> k) & 1) << (3 * k) for k in range(10)) for i
 def spatial_order(points: np.ndarray) -> np.ndarray:
     """An order of ``points`` (n, 3) along a Z-order curve over a 1024^3 grid of their box: points
     near in space come near in memory. A surface's arrays in that order keep the gathers of its
-    neighbours in the cache; midpoint subdivision (Blender's too) puts each new vertex far from
-    its neighbours."""
+    neighbours in the cache, where midpoint subdivision puts each new vertex far from its
+    neighbours."""
     p = np.asarray(points, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.int64)
