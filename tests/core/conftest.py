@@ -27,3 +27,14 @@ def real_surface(name):
     from core.surface_io import read_surface
 
     return read_surface(DATA / f"{name}.ply")
+
+
+def subdivided_surface(name, times):
+    """A real surface after ``times`` midpoint subdivisions by trimesh (a library we did not
+    write): 4x the triangles each time."""
+    import trimesh
+
+    v, f = real_surface(name)
+    for _ in range(times):
+        v, f = trimesh.remesh.subdivide(v, f)
+    return v, f

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from conftest import real_surface
+from conftest import real_surface, subdivided_surface
 
 from core.errors import SinewError
 from core.mesh import signed_volume, topology, vertex_adjacency_matrix
@@ -119,22 +119,13 @@ def test_bad_parameters_raise_sinew_error(phantom, kwargs):
         taubin_smooth(obj.vertices, obj.faces, **kwargs)
 
 
-def _subdivided(v, f, times):
-    """Midpoint subdivision by trimesh (a library we did not write): 4x the triangles a time."""
-    import trimesh
-
-    for _ in range(times):
-        v, f = trimesh.remesh.subdivide(v, f)
-    return v, f
-
-
 def test_progress_rises_to_one_through_the_work_on_a_big_mesh():
     """The fractions a long smoothing reports (what the batch line and Blender's bar show) rise
     from near 0 to exactly 1, in many steps, and track the time spent: the half-way report comes
     neither in the first nor in the last fifth of the run."""
     import time
 
-    v, f = _subdivided(*real_surface("soleus_l"), 2)  # 455k triangles
+    v, f = subdivided_surface("soleus_l", 2)  # 455k triangles
     assert len(f) > 400_000
     times, fractions = [], []
     start = time.perf_counter()
@@ -160,7 +151,7 @@ def test_a_big_surface_smooths_the_same_whatever_its_vertex_order():
     """Above IN_CACHE_FACES the smoothing works on the surface in space order and gives the
     vertices back in the caller's: with the vertices and the faces shuffled, every vertex ends
     where it does in the subdivision's order, and fixed vertices stay exactly in place."""
-    v, f = _subdivided(*real_surface("soleus_l"), 2)  # 455k triangles
+    v, f = subdivided_surface("soleus_l", 2)  # 455k triangles
     assert len(f) > IN_CACHE_FACES
     rng = np.random.default_rng(3)
     shuffle = rng.permutation(len(v))

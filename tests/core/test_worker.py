@@ -204,15 +204,12 @@ def test_a_native_allocation_failure_is_named_as_memory():
 def test_progress_reaches_the_caller_from_the_worker():
     """A call with ``progress`` gets the fractions the function reports in the worker process,
     increasing, while it runs (not only at the end), and its file is gone afterwards."""
-    from conftest import real_surface
+    from conftest import subdivided_surface
 
-    import trimesh
     from core.smooth import taubin_smooth
 
-    v, f = real_surface("soleus_l")
     # 1.8 M triangles: seconds (at 455k a fast machine's 3.13 run reported 4 fractions, not 5)
-    for _ in range(3):
-        v, f = trimesh.remesh.subdivide(v, f)
+    v, f = subdivided_surface("soleus_l", 3)
     heard = []
     with Worker() as worker:
         out, result = call_in_subprocess(
